@@ -1,0 +1,39 @@
+# Two commands do all set-up: `make smoke` and `make test` (each creates .venv first if needed).
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+# Warp compiles kernels on first use; keep them in one stable place so runs after the first reuse them.
+export WARP_CACHE_PATH ?= $(HOME)/.cache/meshpriordit/warp
+# Tests and smoke are CPU runs: never touch a GPU even if one exists.
+CPU_ENV := CUDA_VISIBLE_DEVICES=""
+
+.PHONY: install test smoke bench lint clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	# torch first, pinned, so pip takes the CPU wheel on disk and never a multi-GB CUDA build.
+	$(PY) -m pip install -q torch==2.13.0
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+test: $(STAMP)
+	$(CPU_ENV) $(PY) -m pytest -q
+
+smoke: $(STAMP)
+	$(CPU_ENV) $(VENV)/bin/mpd run --config configs/smoke.toml
+
+bench: $(STAMP)
+	$(CPU_ENV) $(PY) bench/sim.py --device cpu
+	$(CPU_ENV) $(PY) bench/data.py --device cpu
+	$(CPU_ENV) $(PY) bench/train.py --device cpu
+	$(CPU_ENV) $(PY) bench/sample.py --device cpu
+
+lint: $(STAMP)
+	$(PY) -m ruff check .
+
+clean:
+	rm -rf runs/smoke .pytest_cache

@@ -1,0 +1,1 @@
+"""clothsim layer."""
