@@ -1,0 +1,310 @@
+"""`mpd`: the MeshPriorDiT command line.
+
+generate -> split -> train -> rollout -> evaluate -> report, each a command; `mpd run --config X` chains them.
+Imports of the layers happen inside the commands so `mpd --help` stays instant.
+User mistakes (ValueError / FileNotFoundError from any layer) become one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+from pathlib import Path
+from typing import Callable, Optional, TypeVar
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="MeshPriorDiT: action-conditioned cloth dynamics.")
+sim_app = typer.Typer(no_args_is_help=True, help="The Warp cloth simulator.")
+data_app = typer.Typer(no_args_is_help=True, help="Inspect and validate datasets.")
+train_app = typer.Typer(no_args_is_help=True, help="Train a model (single process or torchrun/DDP).")
+app.add_typer(sim_app, name="sim")
+app.add_typer(data_app, name="data")
+app.add_typer(train_app, name="train")
+
+F = TypeVar("F", bound=Callable)
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Error handling
+# ------------------------------------------------------------------------------------------------
+
+def user_errors(fn: F) -> F:
+    """Turn a user mistake into `error: <one line>` and exit 2; real bugs still raise with a traceback."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except (ValueError, FileNotFoundError, FileExistsError, NotADirectoryError) as exc:
+            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            typer.secho(f"error: {msg}", fg=typer.colors.RED, err=True)
+            raise typer.Exit(code=2) from None
+
+    return wrapper  # type: ignore[return-value]
+
+
+def _parse_tasks(tasks: Optional[list[str]]) -> Optional[list[int]]:
+    if not tasks:
+        return None
+    from clothsim.tasks import task_id
+
+    names = [t for item in tasks for t in item.split(",") if t]
+    return [task_id(name) for name in names]
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      mpd sim ...
+# ------------------------------------------------------------------------------------------------
+
+@sim_app.command("demo")
+@user_errors
+def sim_demo(
+    task: str = typer.Option("diagonal-fold", help="corner-to-side-fold | diagonal-fold | vertical-lift"),
+    seed: int = typer.Option(0, help="Episode seed."),
+    out: Path = typer.Option(Path("demo.gif"), help="Output GIF."),
+    device: str = typer.Option("cpu", help="cpu | cuda | cuda:N"),
+    mesh: Optional[Path] = typer.Option(None, help="OBJ/PLY template instead of the default 40x40 grid."),
+):
+    """Simulate one scripted episode and render it to a GIF."""
+    from clothsim.demo import run_demo
+
+    path = run_demo(task=task, seed=seed, out=out, device=device, mesh=mesh)
+    typer.echo(f"wrote {path}")
+
+
+@sim_app.command("bench")
+@user_errors
+def sim_bench(
+    device: str = typer.Option("cpu", help="cpu | cuda | cuda:N"),
+    batch: int = typer.Option(16, help="Cloths simulated in one launch."),
+    steps: int = typer.Option(20, help="Control steps (0.08 s each) to time."),
+):
+    """Time the simulator: environment-steps/s and particle-substeps/s."""
+    from clothsim.bench import run_benchmark
+
+    res = run_benchmark(device=device, batch=batch, steps=steps)
+    typer.echo(
+        f"device={res['device']} batch={batch} steps={steps}: "
+        f"{res['env_steps_per_s']:.1f} env-steps/s, {res['particle_substeps_per_s']:.3e} particle-substeps/s"
+    )
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      mpd generate / split / data
+# ------------------------------------------------------------------------------------------------
+
+@app.command("generate")
+@user_errors
+def generate_cmd(
+    episodes: int = typer.Option(..., help="Total episodes in the dataset (e.g. 31034)."),
+    out: Path = typer.Option(Path("data/raw"), help="Raw dataset directory."),
+    device: str = typer.Option("cpu", help="cpu | cuda | cuda:N"),
+    batch: int = typer.Option(64, help="Episodes simulated together in one launch."),
+    seed: int = typer.Option(0, help="Dataset seed: episode i depends only on (seed, i)."),
+    workers: int = typer.Option(1, help="Parallel simulator processes (CPU)."),
+    tasks: Optional[list[str]] = typer.Option(None, help="Subset of tasks (repeat or comma-separate)."),
+    shard_size: int = typer.Option(256, help="Episodes per zarr shard."),
+    shard_index: int = typer.Option(0, help="This job's part when the job is split (0-based)."),
+    num_shards: int = typer.Option(1, help="Number of independent parts the job is split into."),
+    config: Optional[str] = typer.Option(None, help="Experiment config (name or TOML) for simulator settings."),
+):
+    """Simulate scripted episodes into trajectory-complete zarr shards (resumable, crash-safe)."""
+    from dataset.generate import generate
+
+    kwargs = {}
+    if config is not None:
+        from pipeline.config import load_config
+
+        kwargs["sim_config"] = load_config(config).sim
+    summary = generate(
+        out_dir=out, episodes=episodes, seed=seed, device=device, batch=batch, workers=workers,
+        tasks=_parse_tasks(tasks), shard_size=shard_size, shard_index=shard_index, num_shards=num_shards, **kwargs,
+    )
+    typer.echo(
+        f"episodes written {summary['written']}, rejected {summary['rejected']}, "
+        f"skipped (already done) {summary.get('skipped', 0)}, bytes {summary['bytes']:,}"
+    )
+
+
+@app.command("split")
+@user_errors
+def split_cmd(
+    raw_dir: Path = typer.Argument(..., help="Raw dataset directory from `mpd generate`."),
+    out: Path = typer.Option(Path("data/splits"), help="Split directory."),
+    fractions: tuple[float, float, float] = typer.Option((0.8, 0.1, 0.1), help="train val test fractions."),
+    stride: int = typer.Option(2, help="Frames between window starts."),
+    seed: int = typer.Option(0, help="Split seed."),
+):
+    """Trajectory-disjoint, task-balanced train/val/test splits with a window index and statistics."""
+    from dataset.split import split
+
+    summary = split(raw_dir=raw_dir, out_dir=out, fractions=tuple(fractions), stride=stride, seed=seed)
+    typer.echo(" ".join(f"{k}={v}" for k, v in summary.items() if not isinstance(v, (dict, list))))
+
+
+@data_app.command("info")
+@user_errors
+def data_info(path: Path = typer.Argument(..., help="Raw or split dataset directory.")):
+    """Counts per split and task, windows, shapes and sizes."""
+    from rich.console import Console
+
+    from dataset.inspect import info
+
+    Console().print(info(path))
+
+
+@data_app.command("check")
+@user_errors
+def data_check(path: Path = typer.Argument(..., help="Raw or split dataset directory.")):
+    """Validate schema, finiteness, grasp consistency and split disjointness; exit 1 on any fault."""
+    from dataset.inspect import check
+
+    faults = check(path)
+    for fault in faults:
+        typer.secho(f"fault: {fault}", fg=typer.colors.RED, err=True)
+    if faults:
+        raise typer.Exit(code=1)
+    typer.echo(f"ok: {path}")
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      mpd train ...
+# ------------------------------------------------------------------------------------------------
+
+def _train(kind: str, config: str, overrides: list[str], run_dir: Optional[Path], gpus: int, nnodes: int,
+           node_rank: int, master_addr: str, master_port: int, resume: bool, extra: Optional[dict] = None) -> None:
+    from pipeline.launch import train_command
+
+    ckpt = train_command(
+        kind=kind, config=config, overrides=overrides, run_dir=run_dir, gpus=gpus, nnodes=nnodes,
+        node_rank=node_rank, master_addr=master_addr, master_port=master_port, resume=resume, extra=extra or {},
+    )
+    if ckpt is not None:
+        typer.echo(f"checkpoint {ckpt}")
+
+
+_CONFIG = typer.Option("smoke", "--config", "-c", help="Config name (smoke|h100|paper) or TOML path.")
+_SET = typer.Option([], "--set", help="Override a config value: key.sub=value (repeatable).")
+_RUN = typer.Option(None, help="Run directory (default runs/<config name>).")
+_GPUS = typer.Option(0, help="GPUs per node; >1 relaunches through torchrun (NCCL). 0 = this process.")
+_NNODES = typer.Option(1, help="Nodes for multi-node torchrun.")
+_NODE_RANK = typer.Option(0, help="This node's rank (multi-node).")
+_ADDR = typer.Option("127.0.0.1", help="Rendezvous host (multi-node).")
+_PORT = typer.Option(29500, help="Rendezvous port.")
+_RESUME = typer.Option(False, help="Continue from the last checkpoint exactly.")
+
+
+@train_app.command("prior")
+@user_errors
+def train_prior(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Optional[Path] = _RUN, gpus: int = _GPUS,
+                nnodes: int = _NNODES, node_rank: int = _NODE_RANK, master_addr: str = _ADDR,
+                master_port: int = _PORT, resume: bool = _RESUME):
+    """Train the action-conditioned mesh-prior GNN (the paper's GNN-Only)."""
+    _train("prior", config, set_, run_dir, gpus, nnodes, node_rank, master_addr, master_port, resume)
+
+
+@train_app.command("residual")
+@user_errors
+def train_residual(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Optional[Path] = _RUN, gpus: int = _GPUS,
+                   nnodes: int = _NNODES, node_rank: int = _NODE_RANK, master_addr: str = _ADDR,
+                   master_port: int = _PORT, resume: bool = _RESUME,
+                   cache_prior: bool = typer.Option(False, help="Compute the frozen prior's rollouts once per window.")):
+    """Train the Residual DiT (conditional flow matching) on top of the frozen prior."""
+    _train("residual", config, set_, run_dir, gpus, nnodes, node_rank, master_addr, master_port, resume,
+           extra={"cache_prior": cache_prior})
+
+
+@train_app.command("ddpm")
+@user_errors
+def train_ddpm(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Optional[Path] = _RUN, gpus: int = _GPUS,
+               nnodes: int = _NNODES, node_rank: int = _NODE_RANK, master_addr: str = _ADDR,
+               master_port: int = _PORT, resume: bool = _RESUME):
+    """Train the DiT-DDPM baseline (UniClothDiff reproduction)."""
+    _train("ddpm", config, set_, run_dir, gpus, nnodes, node_rank, master_addr, master_port, resume)
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      mpd rollout / evaluate / sweep / report / run
+# ------------------------------------------------------------------------------------------------
+
+@app.command("rollout")
+@user_errors
+def rollout_cmd(
+    model: str = typer.Option("meshpriordit", help="gnn | meshpriordit | ddpm | oracle"),
+    episode: int = typer.Option(0, help="Episode id in the split."),
+    out: Path = typer.Option(Path("rollout.gif"), help="GIF: prediction beside ground truth."),
+    config: str = _CONFIG, set_: list[str] = _SET, run_dir: Optional[Path] = _RUN,
+    split: str = typer.Option("test", help="train | val | test"),
+    horizon: int = typer.Option(35, help="Steps to roll out (a multiple of H=5)."),
+    gamma: Optional[float] = typer.Option(None, help="Residual gain (meshpriordit)."),
+    lam: Optional[float] = typer.Option(None, "--lambda", help="Jacobi smoothing strength (meshpriordit)."),
+    export: Optional[Path] = typer.Option(None, help="Directory for predicted meshes, one OBJ/PLY per frame."),
+    device: str = typer.Option("cpu", help="cpu | cuda"),
+):
+    """Roll one episode out autoregressively and render it beside ground truth."""
+    from pipeline.run import rollout_command
+
+    path = rollout_command(model=model, episode=episode, out=out, config=config, overrides=set_, run_dir=run_dir,
+                           split=split, horizon=horizon, gamma=gamma, lam=lam, export=export, device=device)
+    typer.echo(f"wrote {path}")
+
+
+@app.command("evaluate")
+@user_errors
+def evaluate_cmd(
+    horizon: int = typer.Option(35, help="Longest horizon; 5/15/20/35 up to it are reported."),
+    split: str = typer.Option("test", help="val | test"),
+    config: str = _CONFIG, set_: list[str] = _SET, run_dir: Optional[Path] = _RUN,
+    device: str = typer.Option("cpu", help="cpu | cuda"),
+):
+    """Evaluate every trained model: Table-1-style markdown and JSON under <run>/results/."""
+    from pipeline.run import evaluate_command
+
+    path = evaluate_command(horizon=horizon, split=split, config=config, overrides=set_, run_dir=run_dir,
+                            device=device)
+    typer.echo(f"wrote {path}")
+
+
+@app.command("sweep")
+@user_errors
+def sweep_cmd(
+    split: str = typer.Option("val", help="Operating points are chosen on validation only."),
+    config: str = _CONFIG, set_: list[str] = _SET, run_dir: Optional[Path] = _RUN,
+    device: str = typer.Option("cpu", help="cpu | cuda"),
+):
+    """gamma x lambda sweep at 15 steps; selects the Balanced and MinMSE operating points."""
+    from pipeline.run import sweep_command
+
+    path = sweep_command(split=split, config=config, overrides=set_, run_dir=run_dir, device=device)
+    typer.echo(f"wrote {path}")
+
+
+@app.command("report")
+@user_errors
+def report_cmd(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Optional[Path] = _RUN,
+               device: str = typer.Option("cpu", help="cpu | cuda")):
+    """Write <run>/results/report.md with the table and figures."""
+    from pipeline.run import report_command
+
+    path = report_command(config=config, overrides=set_, run_dir=run_dir, device=device)
+    typer.echo(f"wrote {path}")
+
+
+@app.command("run")
+@user_errors
+def run_cmd(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Optional[Path] = _RUN,
+            device: Optional[str] = typer.Option(None, help="Override the config's device.")):
+    """generate -> split -> train prior/residual/ddpm -> sweep -> evaluate -> report, skipping finished stages."""
+    from pipeline.run import run_all
+
+    path = run_all(config=config, overrides=set_, run_dir=run_dir, device=device)
+    typer.echo(f"done: {path}")
+
+
+def main() -> None:  # pragma: no cover - console entry
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
