@@ -1,0 +1,74 @@
+"""Checkpoints: atomic writes, `weights_only=True` loads, and refusal of the wrong model kind or template.
+
+Two files per stage in `runs/<name>/checkpoints/<kind>/`:
+- `last.pt`   the exported model: `model` (state dict, optionally bf16), `ema` (if kept), `config` (the experiment
+              config as a dict), `normalizers`, `step`, `template_hash`, `kind`, `seed`, `finished`.
+- `resume.pt` everything an exact resume needs: float32 `model` and `ema`, `optimizer`, `scheduler`, per-rank `rng`
+              states, `step`. Kept apart so the exported file stays small (optimizer moments are 2x the weights).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+MODEL_KINDS = ("prior", "residual", "ddpm")
+
+
+def save_atomic(obj: Any, path: str | Path) -> Path:
+    """torch.save to a temp file in the same directory, then os.replace: a crash never leaves half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def load_file(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
+    """torch.load with weights_only=True (no pickled code runs); FileNotFoundError names the path."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except (RuntimeError, EOFError) as exc:  # truncated or not a torch file
+        raise ValueError(f"checkpoint {path} is unreadable: {str(exc).splitlines()[0]}") from None
+
+
+def check_checkpoint(ckpt: dict, path: str | Path, kind: str, template_hash: str | None) -> None:
+    """ValueError (one line) unless `ckpt` is a `kind` checkpoint trained on the template with `template_hash`."""
+    got_kind = ckpt.get("kind")
+    if got_kind != kind:
+        raise ValueError(f"checkpoint {path} holds a {got_kind!r} model, expected {kind!r}")
+    got_hash = ckpt.get("template_hash")
+    if template_hash is not None and got_hash != template_hash:
+        raise ValueError(f"checkpoint {path} was trained on template {str(got_hash)[:12]}..., "
+                         f"this data uses template {template_hash[:12]}...")
+
+
+def load_model_checkpoint(path: str | Path, kind: str, template_hash: str | None,
+                          map_location: str | torch.device = "cpu") -> dict:
+    """Load an exported checkpoint and refuse a different model kind or template."""
+    if kind not in MODEL_KINDS:
+        raise ValueError(f"unknown model kind {kind!r}; expected one of {', '.join(MODEL_KINDS)}")
+    ckpt = load_file(path, map_location)
+    check_checkpoint(ckpt, path, kind, template_hash)
+    return ckpt
+
+
+def state_dict_to(state: dict[str, torch.Tensor], dtype: torch.dtype | None) -> dict[str, torch.Tensor]:
+    """A CPU copy of a state dict; floating tensors cast to `dtype` when given (bf16 export)."""
+    out = {}
+    for k, v in state.items():
+        v = v.detach().to("cpu")
+        if dtype is not None and v.is_floating_point():
+            v = v.to(dtype)
+        out[k] = v.clone()
+    return out

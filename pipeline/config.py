@@ -1,0 +1,216 @@
+"""Experiment configuration: the layers' frozen dataclasses composed into one `ExperimentConfig`.
+
+Each layer owns the dataclass of its own component (SimConfig in clothsim, the models' in models, ...); this module
+only composes them, loads `configs/*.toml` with `--set key.sub=value` overrides and turns dicts back into dataclasses
+(checkpoints store the config as a dict). The dict -> dataclass builder is generic: it reads the field types, so a
+layer can add a field without touching this file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+from clothsim.config import SimConfig
+from dataset.config import GenerateConfig, SplitConfig
+from models.ddpm import DDPMConfig
+from models.mesh_prior import MeshPriorConfig
+from models.residual_dit import ResidualDiTConfig
+from pipeline.evaluation_config import EvalConfig
+from pipeline.trainer import TrainConfig
+
+T = TypeVar("T")
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+CONFIGS: dict[str, Path] = {name: CONFIG_DIR / f"{name}.toml" for name in ("smoke", "h100", "paper")}
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Experiment config
+# ------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """Everything one experiment (`runs/<name>/`) needs, from the simulator to the evaluation."""
+
+    name: str = "experiment"
+    seed: int = 0
+    device: str = "cpu"
+    run_dir: str = ""               # "" = runs/<name>
+    sim: SimConfig = field(default_factory=SimConfig)
+    generate: GenerateConfig = field(default_factory=GenerateConfig)
+    split: SplitConfig = field(default_factory=SplitConfig)
+    prior: MeshPriorConfig = field(default_factory=MeshPriorConfig)
+    residual: ResidualDiTConfig = field(default_factory=ResidualDiTConfig)
+    ddpm: DDPMConfig = field(default_factory=DDPMConfig)
+    train_prior: TrainConfig = field(default_factory=TrainConfig)
+    train_residual: TrainConfig = field(default_factory=TrainConfig)
+    train_ddpm: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def train_config(self, kind: str) -> TrainConfig:
+        if kind not in ("prior", "residual", "ddpm"):
+            raise ValueError(f"unknown model kind {kind!r}; expected prior, residual or ddpm")
+        return getattr(self, f"train_{kind}")
+
+
+def run_dir_for(cfg: ExperimentConfig, override: str | Path | None = None) -> Path:
+    """The run directory: an explicit override, else the config's `run_dir`, else runs/<name>."""
+    if override is not None:
+        return Path(override)
+    return Path(cfg.run_dir) if cfg.run_dir else Path("runs") / cfg.name
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      dict <-> dataclass
+# ------------------------------------------------------------------------------------------------
+
+def config_to_dict(cfg: Any) -> dict:
+    """A dataclass config as plain nested dicts (tuples stay tuples; TOML/JSON turn them into lists)."""
+    return dataclasses.asdict(cfg)
+
+
+def dataclass_from_dict(cls: type[T], data: dict, prefix: str = "") -> T:
+    """Build a (nested, frozen) dataclass from a dict; missing keys keep their defaults.
+
+    Unknown keys and wrongly typed values raise ValueError naming the full dotted key, so a typo in a TOML file or a
+    `--set` override never passes silently.
+    """
+    if not isinstance(data, dict):
+        raise ValueError(f"{prefix or 'config'} must be a table, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    kwargs = {}
+    for key, value in data.items():
+        dotted = f"{prefix}.{key}" if prefix else key
+        if key not in names:
+            raise ValueError(f"unknown config key {dotted!r} (valid: {', '.join(sorted(names))})")
+        kwargs[key] = _coerce(hints[key], value, dotted)
+    return cls(**kwargs)
+
+
+def _coerce(tp: Any, value: Any, dotted: str) -> Any:
+    """`value` converted to the annotated type `tp`, or ValueError naming `dotted`."""
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        return dataclass_from_dict(tp, value, dotted)
+    if origin in (typing.Union, types.UnionType):
+        errors = []
+        for option in typing.get_args(tp):
+            if option is type(None):
+                if value is None:
+                    return None
+                continue
+            try:
+                return _coerce(option, value, dotted)
+            except ValueError as exc:
+                errors.append(str(exc))
+        raise ValueError(errors[0] if errors else f"config key {dotted!r} must not be None")
+    if origin is typing.Literal:
+        if value not in typing.get_args(tp):
+            raise ValueError(f"config key {dotted!r} must be one of {typing.get_args(tp)}, got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"config key {dotted!r} must be a list, got {value!r}")
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(args[0], v, f"{dotted}[{i}]") for i, v in enumerate(value))
+        if args and len(args) != len(value):
+            raise ValueError(f"config key {dotted!r} must have {len(args)} entries, got {len(value)}")
+        return tuple(_coerce(a, v, f"{dotted}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if tp is Any:
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"config key {dotted!r} must be a bool, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"config key {dotted!r} must be an int, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"config key {dotted!r} must be a float, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ValueError(f"config key {dotted!r} must be a string, got {value!r}")
+        return value
+    raise ValueError(f"config key {dotted!r} has an unsupported type {tp!r}")
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      TOML files and overrides
+# ------------------------------------------------------------------------------------------------
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """`a.b.c=value` -> (["a", "b", "c"], value); the value in TOML literal syntax, a bare word as a string."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key or any(not part for part in key.split(".")):
+        raise ValueError(f"override {text!r} must look like key.sub=value")
+    raw = raw.strip()
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw  # `--set device=cuda` without TOML quotes
+    return key.split("."), value
+
+
+def apply_overrides(data: dict, overrides: list[str] | tuple[str, ...]) -> dict:
+    """A copy of the nested dict `data` with each `key.sub=value` override set (tables created on the way)."""
+    data = _deep_copy(data)
+    for text in overrides:
+        path, value = parse_override(text)
+        node = data
+        for i, part in enumerate(path[:-1]):
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise ValueError(f"override {text!r}: {'.'.join(path[: i + 1])!r} is a value, not a table")
+            node = child
+        node[path[-1]] = value
+    return data
+
+
+def _deep_copy(data: dict) -> dict:
+    return {k: _deep_copy(v) if isinstance(v, dict) else v for k, v in data.items()}
+
+
+def resolve_config_path(name_or_path: str | Path) -> Path:
+    """A registry name (smoke, h100, paper) or a path to a TOML file."""
+    if str(name_or_path) in CONFIGS:
+        return CONFIGS[str(name_or_path)]
+    path = Path(name_or_path)
+    if not path.is_file():
+        raise FileNotFoundError(f"config {str(name_or_path)!r} is neither a registry name "
+                                f"({', '.join(CONFIGS)}) nor a TOML file")
+    return path
+
+
+def load_config(name_or_path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> ExperimentConfig:
+    """Load `configs/<name>.toml` (or a path), apply `--set` overrides, build and validate the config."""
+    path = resolve_config_path(name_or_path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"config {path}: {exc}") from None
+    cfg = dataclass_from_dict(ExperimentConfig, apply_overrides(data, list(overrides)))
+    validate_config(cfg)
+    return cfg
+
+
+def validate_config(cfg: Any) -> None:
+    """Call `validate()` on every component config that defines one."""
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            validate_config(value)
+    validate = getattr(cfg, "validate", None)
+    if callable(validate):
+        validate()

@@ -1,0 +1,442 @@
+"""The shared training loop (prior, residual DiT, DDPM): AdamW, warmup + cosine, clipping, bf16, EMA, DDP.
+
+A model is trainable if it exposes `loss(batch) -> (loss, metrics)`; a stage that needs more (the residual DiT with
+its frozen prior) passes an `objective(model, batch) -> (loss, metrics)` instead. Data come from an in-memory window
+dataset's `get_batch(indices)`; the sampler is a pure function of (seed, step), so a resume continues on exactly the
+batch the interrupted run would have drawn.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from functools import partial
+from pathlib import Path
+from typing import Any, Protocol
+
+import torch
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+
+from pipeline.checkpoint import load_file, save_atomic, state_dict_to
+from pipeline.distributed import DistContext, all_gather_objects, all_reduce_mean, barrier
+
+Batch = dict[str, torch.Tensor]
+Objective = Callable[[nn.Module, Batch], tuple[torch.Tensor, dict[str, float]]]
+
+
+class WindowSource(Protocol):
+    """What the trainer reads: the loader's in-memory WindowDataset (or a wrapper adding cached tensors)."""
+
+    def __len__(self) -> int: ...
+
+    def get_batch(self, indices: torch.Tensor) -> Batch: ...
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Training config
+# ------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training stage (prior, residual or ddpm): optimiser, schedule, logging and checkpoint cadence."""
+
+    steps: int = 1000
+    batch_size: int = 64            # global batch, split evenly over the ranks
+    lr: float = 3e-4                # peak learning rate after warmup
+    min_lr_ratio: float = 0.1       # cosine decays to lr * min_lr_ratio at the last step
+    warmup_steps: int = 100
+    weight_decay: float = 0.01
+    betas: tuple[float, float] = (0.9, 0.999)
+    grad_clip: float = 1.0          # max global grad norm; 0 disables clipping
+    ema_decay: float = 0.0          # 0 disables the EMA of the weights
+    bf16: bool = True               # bf16 autocast (CUDA only; CPU runs stay float32)
+    log_every: int = 10
+    val_every: int = 200            # 0 disables validation
+    val_batches: int = 4
+    ckpt_every: int = 500           # 0 = only at the end
+    export_bf16: bool = False       # store the exported weights (last.pt) in bf16 to halve the file
+    scale_fit_batches: int = 8      # residual stage: training batches whose residuals fix the DiT's scale S
+
+    def validate(self) -> None:
+        if self.steps < 1:
+            raise ValueError(f"train.steps must be >= 1, got {self.steps}")
+        if self.batch_size < 1:
+            raise ValueError(f"train.batch_size must be >= 1, got {self.batch_size}")
+        if not self.lr > 0:
+            raise ValueError(f"train.lr must be > 0, got {self.lr}")
+        if not 0.0 <= self.min_lr_ratio <= 1.0:
+            raise ValueError(f"train.min_lr_ratio must be in [0, 1], got {self.min_lr_ratio}")
+        if self.warmup_steps < 0:
+            raise ValueError(f"train.warmup_steps must be >= 0, got {self.warmup_steps}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"train.ema_decay must be in [0, 1), got {self.ema_decay}")
+        if self.grad_clip < 0:
+            raise ValueError(f"train.grad_clip must be >= 0, got {self.grad_clip}")
+        for name in ("log_every", "val_every", "val_batches", "ckpt_every", "scale_fit_batches"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"train.{name} must be >= 0, got {getattr(self, name)}")
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Sampling and schedule
+# ------------------------------------------------------------------------------------------------
+
+class GlobalBatchSampler:
+    """Indices of global batch `step` = a slice of an endless stream of seeded per-epoch permutations.
+
+    Rank r takes rows [r * B / W, (r + 1) * B / W) of the global batch, so W ranks together see exactly the batch
+    one process would see. Stateless: the position is the step, which makes resuming exact.
+    """
+
+    def __init__(self, num_items: int, global_batch: int, seed: int, rank: int = 0, world_size: int = 1):
+        if num_items < 1:
+            raise ValueError("the training split has no windows")
+        if global_batch % world_size:
+            raise ValueError(f"global batch {global_batch} is not divisible by the {world_size} ranks")
+        self.num_items, self.global_batch, self.seed = num_items, global_batch, seed
+        self.local_batch = global_batch // world_size
+        self.rank = rank
+        self._perms: dict[int, torch.Tensor] = {}
+
+    def _perm(self, epoch: int) -> torch.Tensor:
+        if epoch not in self._perms:
+            if len(self._perms) > 4:
+                self._perms.clear()
+            gen = torch.Generator().manual_seed(self.seed * 1_000_003 + epoch)
+            self._perms[epoch] = torch.randperm(self.num_items, generator=gen)
+        return self._perms[epoch]
+
+    def indices(self, step: int) -> torch.Tensor:
+        """This rank's window indices (local_batch,) int64 for global batch `step`."""
+        start = step * self.global_batch + self.rank * self.local_batch
+        pos = torch.arange(start, start + self.local_batch)
+        epochs, offsets = pos // self.num_items, pos % self.num_items
+        out = torch.empty_like(pos)
+        for epoch in epochs.unique().tolist():
+            sel = epochs == epoch
+            out[sel] = self._perm(epoch)[offsets[sel]]
+        return out
+
+
+def lr_factor(step: int, cfg: TrainConfig) -> float:
+    """Linear warmup to 1, then cosine from 1 to `min_lr_ratio` at `cfg.steps`."""
+    if step < cfg.warmup_steps:
+        return (step + 1) / cfg.warmup_steps
+    progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps))
+    return cfg.min_lr_ratio + (1.0 - cfg.min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def make_optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
+    """AdamW with weight decay on matrices only (not on biases, norms or embeddings' scalars)."""
+    params = [p for p in model.parameters() if p.requires_grad]
+    groups = [
+        {"params": [p for p in params if p.dim() >= 2], "weight_decay": cfg.weight_decay},
+        {"params": [p for p in params if p.dim() < 2], "weight_decay": 0.0},
+    ]
+    fused = bool(params) and all(p.is_cuda for p in params)
+    return torch.optim.AdamW(groups, lr=cfg.lr, betas=cfg.betas, fused=fused or None)
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      EMA and the loss module
+# ------------------------------------------------------------------------------------------------
+
+class EMA:
+    """Exponential moving average of a model's floating-point state (what the samplers use).
+
+    The decay ramps up as min(decay, (1 + n) / (10 + n)) over the first updates so that short runs are not
+    dominated by the random initialisation.
+    """
+
+    def __init__(self, model: nn.Module, decay: float):
+        self.decay = decay
+        self.model = copy.deepcopy(model).eval().requires_grad_(False)
+        self.updates = 0
+
+    @torch.no_grad()
+    def update(self, model: nn.Module) -> None:
+        self.updates += 1
+        decay = min(self.decay, (1 + self.updates) / (10 + self.updates))
+        ema_state, state = self.model.state_dict(), model.state_dict()
+        floats = [k for k, v in state.items() if v.is_floating_point()]
+        torch._foreach_lerp_([ema_state[k] for k in floats], [state[k] for k in floats], 1.0 - decay)
+        for k, v in state.items():
+            if not v.is_floating_point():
+                ema_state[k].copy_(v)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"model": state_dict_to(self.model.state_dict(), None), "updates": self.updates}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.model.load_state_dict(state["model"])
+        self.updates = int(state["updates"])
+
+
+class LossModule(nn.Module):
+    """forward(batch) = the model's loss, so DDP's forward hook (gradient sync) wraps the whole objective."""
+
+    def __init__(self, model: nn.Module, objective: Objective | None = None):
+        super().__init__()
+        self.model = model
+        self.objective = objective
+
+    def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+        if self.objective is not None:
+            return self.objective(self.model, batch)
+        return self.model.loss(batch)
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Logging
+# ------------------------------------------------------------------------------------------------
+
+class MetricsLog:
+    """JSONL always (rank 0), TensorBoard when it is installed. On resume, records past the resumed step are dropped
+    (they belong to the part of the interrupted run that no checkpoint kept)."""
+
+    def __init__(self, out_dir: Path, enabled: bool, resume_step: int | None):
+        self.enabled = enabled
+        self.path = out_dir / "metrics.jsonl"
+        self.tb = None
+        if not enabled:
+            return
+        if resume_step is None:
+            self.path.write_text("")
+        elif self.path.exists():
+            kept = [line for line in self.path.read_text().splitlines()
+                    if line.strip() and json.loads(line).get("step", 0) <= resume_step]
+            tmp = self.path.with_name(self.path.name + ".tmp")
+            tmp.write_text("".join(line + "\n" for line in kept))
+            os.replace(tmp, self.path)
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(out_dir / "tensorboard"), purge_step=resume_step)
+        except ImportError:
+            self.tb = None
+
+    def write(self, record: dict[str, Any]) -> None:
+        if not self.enabled:
+            return
+        with self.path.open("a") as fh:
+            fh.write(json.dumps(record) + "\n")
+        if self.tb is not None:
+            for k, v in record.items():
+                if k != "step" and isinstance(v, (int, float)):
+                    self.tb.add_scalar(k, v, record["step"])
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+def _progress_bar(enabled: bool):
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
+                               TimeRemainingColumn)
+
+    return Progress(
+        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+        TextColumn("loss {task.fields[loss]}"), TextColumn("{task.fields[rate]} samples/s"),
+        TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), disable=not enabled,
+    )
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      The loop
+# ------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class TrainResult:
+    checkpoint: Path         # last.pt
+    step: int
+    train_loss: float        # rank-mean loss of the last logged step
+    val_loss: float | None   # last validation loss (EMA weights if kept)
+
+
+def train(
+    model: nn.Module,
+    train_data: WindowSource,
+    val_data: WindowSource | None,
+    cfg: TrainConfig,
+    out_dir: str | Path,
+    *,
+    ctx: DistContext,
+    seed: int,
+    meta: dict[str, Any],
+    objective: Objective | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    stop_at: int | None = None,
+    description: str = "train",
+) -> TrainResult:
+    """Train `model` for `cfg.steps` global batches and write `out_dir/{last,resume}.pt` and `metrics.jsonl`.
+
+    meta: stored in every exported checkpoint (`kind`, `config`, `template_hash`, ...). `stop_at` ends the run
+    early at that step with a checkpoint, as an interrupted job would (the schedule still spans `cfg.steps`).
+    """
+    cfg.validate()
+    out_dir = Path(out_dir)
+    device = ctx.device
+    model.to(device).train()
+    ema = EMA(model, cfg.ema_decay) if cfg.ema_decay > 0 else None
+    optimizer = make_optimizer(model, cfg)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, partial(lr_factor, cfg=cfg))
+    sampler = GlobalBatchSampler(len(train_data), cfg.batch_size, seed, ctx.rank, ctx.world_size)
+
+    step = 0
+    if resume:
+        step = _load_resume(out_dir / "resume.pt", model, ema, optimizer, scheduler, ctx, seed)
+    else:
+        torch.manual_seed(seed * 1_000_003 + 7 + ctx.rank)  # per-rank stream for training noise / flow times
+    if ctx.is_main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    barrier(ctx)
+    log = MetricsLog(out_dir, ctx.is_main, step if resume else None)
+
+    loss_module = LossModule(model, objective)
+    forward = loss_module
+    if ctx.enabled:
+        forward = DistributedDataParallel(loss_module, device_ids=[device] if device.type == "cuda" else None)
+    autocast = (partial(torch.autocast, "cuda", dtype=torch.bfloat16) if cfg.bf16 and device.type == "cuda"
+                else contextlib.nullcontext)
+    params = [p for p in model.parameters() if p.requires_grad]
+
+    last_step = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
+    train_loss, val_loss = float("nan"), None
+    t_last, step_last = time.perf_counter(), step
+    with _progress_bar(progress and ctx.is_main) as bar:
+        task = bar.add_task(description, total=cfg.steps, completed=step, loss="-", rate="-")
+        while step < last_step:
+            batch = _to_device(train_data.get_batch(sampler.indices(step)), device)
+            with autocast():
+                loss, metrics = forward(batch)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = (torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip) if cfg.grad_clip > 0
+                         else torch.zeros((), device=device))
+            optimizer.step()
+            scheduler.step()
+            if ema is not None:
+                ema.update(model)
+            step += 1
+
+            if cfg.log_every and (step % cfg.log_every == 0 or step == last_step):
+                keys = sorted(k for k, v in metrics.items() if isinstance(v, (int, float)))
+                values = torch.tensor([loss.item(), grad_norm.item(), *[float(metrics[k]) for k in keys]],
+                                      device=device, dtype=torch.float64)
+                values = all_reduce_mean(values, ctx).tolist()
+                now = time.perf_counter()
+                rate = (step - step_last) * cfg.batch_size / max(now - t_last, 1e-9)
+                t_last, step_last = now, step
+                train_loss = values[0]
+                log.write({"step": step, "loss": values[0], "grad_norm": values[1], "lr": scheduler.get_last_lr()[0],
+                           "samples_per_s": rate, **dict(zip(keys, values[2:]))})
+                bar.update(task, loss=f"{train_loss:.4g}", rate=f"{rate:,.0f}")
+            if val_data is not None and cfg.val_every and (step % cfg.val_every == 0 or step == cfg.steps):
+                val = {"val_loss": validate(model, val_data, cfg, ctx, seed, objective, autocast)}
+                if ema is not None:
+                    val["val_loss_ema"] = validate(ema.model, val_data, cfg, ctx, seed, objective, autocast)
+                val_loss = val.get("val_loss_ema", val["val_loss"])
+                log.write({"step": step, **val})
+            if (cfg.ckpt_every and step % cfg.ckpt_every == 0) or step == last_step:
+                _save(out_dir, model, ema, optimizer, scheduler, ctx, cfg, step, meta)
+            bar.update(task, completed=step)
+    log.close()
+    return TrainResult(checkpoint=out_dir / "last.pt", step=step, train_loss=train_loss, val_loss=val_loss)
+
+
+@torch.no_grad()
+def validate(model: nn.Module, data: WindowSource, cfg: TrainConfig, ctx: DistContext, seed: int,
+             objective: Objective | None = None, autocast=contextlib.nullcontext) -> float:
+    """Mean loss over `cfg.val_batches` fixed global batches, with a fixed RNG (noise, flow times) so that the
+    numbers are comparable across steps, and without disturbing the training RNG."""
+    was_training = model.training
+    model.eval()
+    sampler = GlobalBatchSampler(len(data), cfg.batch_size, seed + 1, ctx.rank, ctx.world_size)
+    module = LossModule(model, objective)
+    devices = [ctx.device] if ctx.device.type == "cuda" else []
+    total = torch.zeros((), device=ctx.device, dtype=torch.float64)
+    with torch.random.fork_rng(devices=devices):
+        torch.manual_seed(seed * 1_000_003 + 11 + ctx.rank)
+        for i in range(max(1, cfg.val_batches)):
+            with autocast():
+                loss, _ = module(_to_device(data.get_batch(sampler.indices(i)), ctx.device))
+            total += loss.double()
+    model.train(was_training)
+    return all_reduce_mean(total / max(1, cfg.val_batches), ctx).item()
+
+
+def _to_device(batch: Batch, device: torch.device) -> Batch:
+    return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Checkpoints
+# ------------------------------------------------------------------------------------------------
+
+def _rng_state(device: torch.device) -> dict[str, torch.Tensor]:
+    state = {"cpu": torch.get_rng_state()}
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def _save(out_dir: Path, model: nn.Module, ema: EMA | None, optimizer, scheduler, ctx: DistContext,
+          cfg: TrainConfig, step: int, meta: dict[str, Any]) -> None:
+    rng = all_gather_objects(_rng_state(ctx.device), ctx)  # collective: every rank takes part
+    if ctx.is_main:
+        normalizers = model.normalizer_state() if hasattr(model, "normalizer_state") else {}
+        export_dtype = torch.bfloat16 if cfg.export_bf16 else None
+        exported = {
+            **meta,
+            "model": state_dict_to(model.state_dict(), export_dtype),
+            "normalizers": {k: v.detach().cpu() if isinstance(v, torch.Tensor) else v
+                            for k, v in normalizers.items()},
+            "step": step,
+            "finished": step >= cfg.steps,
+            "train_config": asdict(cfg),
+        }
+        if ema is not None:
+            exported["ema"] = state_dict_to(ema.model.state_dict(), export_dtype)
+        resume_state = {
+            "kind": meta.get("kind"),
+            "step": step,
+            "model": state_dict_to(model.state_dict(), None),
+            "ema": ema.state_dict() if ema is not None else None,
+            "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(),
+            "rng": [{k: v.cpu() for k, v in r.items()} for r in rng],
+            "world_size": ctx.world_size,
+        }
+        save_atomic(resume_state, out_dir / "resume.pt")
+        save_atomic(exported, out_dir / "last.pt")
+    barrier(ctx)
+
+
+def _load_resume(path: Path, model: nn.Module, ema: EMA | None, optimizer, scheduler, ctx: DistContext,
+                 seed: int) -> int:
+    """Restore everything and return the step to continue from."""
+    state = load_file(path, map_location="cpu")
+    model.load_state_dict(state["model"])
+    if ema is not None:
+        if state.get("ema") is None:
+            raise ValueError(f"{path} has no EMA state but the config asks for ema_decay > 0")
+        ema.load_state_dict(state["ema"])
+    optimizer.load_state_dict(state["optimizer"])
+    scheduler.load_state_dict(state["scheduler"])
+    step = int(state["step"])
+    if state["world_size"] == ctx.world_size:
+        rng = state["rng"][ctx.rank]
+        torch.set_rng_state(rng["cpu"])
+        if "cuda" in rng and ctx.device.type == "cuda":
+            torch.cuda.set_rng_state(rng["cuda"], ctx.device)
+    else:  # a different number of ranks cannot continue the old per-rank streams: start fresh ones
+        torch.manual_seed(seed * 1_000_003 + 7 + ctx.rank + 7919 * step)
+    return step

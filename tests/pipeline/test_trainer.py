@@ -1,0 +1,125 @@
+"""The shared trainer: learning, exact resume, sampler partitioning, schedule and checkpoint contents."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+from trainer_toy import ToyModel, ToyWindows
+
+from pipeline.checkpoint import load_file
+from pipeline.distributed import DistContext
+from pipeline.trainer import EMA, GlobalBatchSampler, TrainConfig, lr_factor, train
+
+CPU = DistContext(rank=0, local_rank=0, world_size=1, device=torch.device("cpu"))
+META = {"kind": "prior", "config": {"name": "toy"}, "template_hash": "abc123", "seed": 0}
+
+
+def _cfg(**kw) -> TrainConfig:
+    base = dict(steps=12, batch_size=8, lr=3e-3, warmup_steps=2, log_every=1, val_every=4, val_batches=2,
+                ckpt_every=4, ema_decay=0.9)
+    return TrainConfig(**{**base, **kw})
+
+
+def _losses(path) -> dict[int, float]:
+    return {r["step"]: r["loss"] for r in map(json.loads, path.read_text().splitlines()) if "loss" in r}
+
+
+def test_loss_falls_tenfold(tmp_path):
+    torch.manual_seed(0)
+    model = ToyModel()
+    cfg = _cfg(steps=300, batch_size=16, lr=1e-2, warmup_steps=10, val_every=300, ckpt_every=0, log_every=10)
+    result = train(model, ToyWindows(), ToyWindows(num=32, seed=1), cfg, tmp_path, ctx=CPU, seed=0, meta=META,
+                   progress=False)
+    losses = _losses(tmp_path / "metrics.jsonl")
+    assert losses[300] < losses[10] / 10
+    assert result.val_loss is not None and result.val_loss < losses[10] / 10
+
+
+def test_resume_continues_exactly(tmp_path):
+    cfg = _cfg()
+    torch.manual_seed(0)
+    full = ToyModel()
+    train(full, ToyWindows(), ToyWindows(num=16, seed=1), cfg, tmp_path / "full", ctx=CPU, seed=3, meta=META,
+          progress=False)
+
+    torch.manual_seed(0)
+    part = ToyModel()
+    train(part, ToyWindows(), ToyWindows(num=16, seed=1), cfg, tmp_path / "part", ctx=CPU, seed=3, meta=META,
+          progress=False, stop_at=5)  # "killed" after step 5; its last checkpoint is the one written at stop
+    torch.manual_seed(999)  # a fresh process: different global RNG, different init
+    resumed = ToyModel(hidden=32)
+    train(resumed, ToyWindows(), ToyWindows(num=16, seed=1), cfg, tmp_path / "part", ctx=CPU, seed=3, meta=META,
+          progress=False, resume=True)
+
+    full_losses, part_losses = _losses(tmp_path / "full" / "metrics.jsonl"), _losses(tmp_path / "part" / "metrics.jsonl")
+    assert sorted(part_losses) == list(range(1, 13))  # no duplicated or missing steps in the log
+    for step in range(6, 13):
+        assert part_losses[step] == full_losses[step], step
+    for a, b in zip(full.state_dict().values(), resumed.state_dict().values()):
+        assert torch.equal(a, b)
+    last_full, last_part = load_file(tmp_path / "full" / "last.pt"), load_file(tmp_path / "part" / "last.pt")
+    for k in last_full["ema"]:
+        assert torch.equal(last_full["ema"][k], last_part["ema"][k])
+
+
+def test_resume_without_checkpoint_names_the_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="resume.pt"):
+        train(ToyModel(), ToyWindows(), None, _cfg(), tmp_path, ctx=CPU, seed=0, meta=META, progress=False,
+              resume=True)
+
+
+def test_exported_checkpoint_contents(tmp_path):
+    cfg = _cfg(steps=4, export_bf16=True)
+    train(ToyModel(), ToyWindows(), None, cfg, tmp_path, ctx=CPU, seed=0, meta=META, progress=False)
+    ckpt = load_file(tmp_path / "last.pt")
+    assert ckpt["kind"] == "prior" and ckpt["template_hash"] == "abc123" and ckpt["step"] == 4 and ckpt["finished"]
+    assert ckpt["config"] == {"name": "toy"} and ckpt["train_config"]["steps"] == 4
+    assert ckpt["model"]["net.0.weight"].dtype == torch.bfloat16
+    assert ckpt["model"]["calls"].dtype == torch.int64 and ckpt["model"]["calls"].item() == 4
+    resume = load_file(tmp_path / "resume.pt")
+    assert resume["model"]["net.0.weight"].dtype == torch.float32 and resume["step"] == 4
+    assert not list(tmp_path.glob(".*tmp*"))  # atomic writes leave no temp files
+
+
+def test_sampler_ranks_partition_the_global_batch():
+    one = GlobalBatchSampler(num_items=10, global_batch=4, seed=5)
+    ranks = [GlobalBatchSampler(num_items=10, global_batch=4, seed=5, rank=r, world_size=2) for r in range(2)]
+    for step in range(7):
+        assert torch.equal(torch.cat([s.indices(step) for s in ranks]), one.indices(step))
+    # every epoch is a permutation: 5 global batches of 4 cover 2 epochs of 10 items exactly twice each
+    seen = torch.cat([one.indices(s) for s in range(5)])
+    assert torch.equal(torch.bincount(seen, minlength=10), torch.full((10,), 2))
+    assert not torch.equal(one.indices(0), GlobalBatchSampler(10, 4, seed=6).indices(0))
+    with pytest.raises(ValueError, match="not divisible"):
+        GlobalBatchSampler(10, 5, seed=0, rank=0, world_size=2)
+
+
+def test_lr_schedule_warmup_then_cosine():
+    cfg = TrainConfig(steps=110, warmup_steps=10, min_lr_ratio=0.1)
+    assert lr_factor(0, cfg) == pytest.approx(0.1)
+    assert lr_factor(9, cfg) == pytest.approx(1.0)
+    assert lr_factor(60, cfg) == pytest.approx(0.1 + 0.9 * 0.5)
+    assert lr_factor(110, cfg) == pytest.approx(0.1)
+    factors = [lr_factor(s, cfg) for s in range(10, 111)]
+    assert all(a >= b for a, b in zip(factors, factors[1:]))
+
+
+def test_ema_tracks_the_weights():
+    model = torch.nn.Linear(2, 1, bias=False)
+    ema = EMA(model, decay=0.5)
+    with torch.no_grad():
+        model.weight.fill_(1.0)
+    start = ema.model.weight.clone()
+    ema.update(model)  # decay ramps: min(0.5, 2/11)
+    d = 2 / 11
+    assert torch.allclose(ema.model.weight, d * start + (1 - d) * 1.0)
+
+
+def test_bad_train_config_is_rejected(tmp_path):
+    with pytest.raises(ValueError, match="ema_decay"):
+        train(ToyModel(), ToyWindows(), None, _cfg(ema_decay=1.0), tmp_path, ctx=CPU, seed=0, meta=META,
+              progress=False)
+    assert math.isfinite(lr_factor(0, TrainConfig(warmup_steps=0)))
