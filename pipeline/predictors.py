@@ -1,0 +1,153 @@
+"""Predictors: one window batch -> future positions (B, H, N, 3), grasped vertices on the commanded trajectory.
+
+`gnn` is the mesh prior alone (MeshPriorDiT at gamma = 0), `meshpriordit` composes prior and Residual DiT at any
+(gamma, lambda) through models.decoder.compose, `ddpm` integrates the DiT-DDPM baseline's displacements, and `oracle`
+returns ground truth (a check of the rollout and metrics: it must score exactly zero).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from dataset.windows import H_FUTURE, K_HIST
+from models.decoder import commanded_positions, compose, integrate_displacements
+
+MODEL_NAMES = ("gnn", "meshpriordit", "ddpm", "oracle")
+# Checkpoint kinds (pipeline.stages) each predictor needs.
+REQUIRED_CHECKPOINTS = {"gnn": ("prior",), "meshpriordit": ("prior", "residual"), "ddpm": ("ddpm",), "oracle": ()}
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Predictors
+# ------------------------------------------------------------------------------------------------
+
+class OraclePredictor:
+    """Looks the true future up in the episode tensors by (episode id, window start)."""
+
+    def __init__(self, episodes: dict[str, torch.Tensor]):
+        self.positions = episodes["positions"]                           # (E, T, N, 3)
+        self.episode_ids = episodes["episode"]                           # (E,)
+
+    def predict(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        match = batch["episode"][:, None] == self.episode_ids[None, :]  # (B, E)
+        if not bool(match.any(dim=1).all()):
+            raise ValueError("oracle was asked for an episode it does not hold")
+        rows = match.float().argmax(dim=1)                               # (B,)
+        frames = batch["start"][:, None] + K_HIST + torch.arange(H_FUTURE, device=rows.device)  # (B, H)
+        return self.positions[rows[:, None], frames].float()             # (B, H, N, 3)
+
+
+class MeshPriorDiTPredictor:
+    """Mesh-prior rollout -> Residual DiT sample -> topology-aware composition (gamma, lambda).
+
+    With gamma = 0 the residual cannot change the prediction, so it is not sampled: that is GNN-Only.
+    """
+
+    def __init__(self, prior: nn.Module, residual_dit: nn.Module | None, graph, gamma: float, lam: float,
+                 residual_steps: int = 50):
+        if gamma != 0.0 and residual_dit is None:
+            raise ValueError(f"meshpriordit at gamma={gamma} needs a trained Residual DiT")
+        self.prior, self.residual_dit, self.graph = prior, residual_dit, graph
+        self.gamma, self.lam, self.residual_steps = float(gamma), float(lam), int(residual_steps)
+
+    def predict(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        hist, actions, grasp_mask = batch["hist"], batch["actions"], batch["grasp_mask"]
+        prior_disp = self.prior.rollout(hist, actions, grasp_mask)      # (B, H, N, 3)
+        if self.gamma == 0.0:
+            residual = torch.zeros_like(prior_disp)
+        else:
+            residual = self.residual_dit.sample(batch, prior_disp, steps=self.residual_steps)  # (B, H, N, 3)
+        return compose(hist[:, -1], prior_disp, residual, actions, grasp_mask, self.gamma, self.lam, self.graph)
+
+
+class DDPMPredictor:
+    """DiT-DDPM baseline: sampled per-step displacements integrated from the last observed state."""
+
+    def __init__(self, ddpm: nn.Module, steps: int = 100):
+        self.ddpm, self.steps = ddpm, int(steps)
+
+    def predict(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        q_t, actions, grasp_mask = batch["hist"][:, -1], batch["actions"], batch["grasp_mask"]
+        disp = self.ddpm.sample(batch, steps=self.steps)                # (B, H, N, 3)
+        positions = integrate_displacements(q_t, disp)                  # (B, H, N, 3)
+        # The baseline already writes the commanded motion; pinning it here keeps the protocol exact.
+        commanded = commanded_positions(q_t, actions, grasp_mask)
+        return torch.where(grasp_mask[:, None, :, None], commanded, positions)
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Building from a run directory
+# ------------------------------------------------------------------------------------------------
+
+def checkpoint_path(run_dir: Path, kind: str) -> Path:
+    return Path(run_dir) / "checkpoints" / kind / "last.pt"
+
+
+def trained_kinds(run_dir: Path) -> set[str]:
+    return {kind for kind in ("prior", "residual", "ddpm") if checkpoint_path(run_dir, kind).is_file()}
+
+
+def require_checkpoints(run_dir: Path, model: str) -> None:
+    if model not in MODEL_NAMES:
+        raise ValueError(f"unknown model {model!r}; choose one of {', '.join(MODEL_NAMES)}")
+    for kind in REQUIRED_CHECKPOINTS[model]:
+        path = checkpoint_path(run_dir, kind)
+        if not path.is_file():
+            raise FileNotFoundError(f"model {model!r} needs the {kind} checkpoint {path}; run `mpd train {kind}` first")
+
+
+class ModelCache:
+    """Loads each trained model of a run once, refusing a checkpoint of another kind or template."""
+
+    def __init__(self, run_dir: Path, device: str | torch.device, template_hash: str):
+        self.run_dir, self.device, self.template_hash = Path(run_dir), torch.device(device), template_hash
+        self._models: dict[str, nn.Module] = {}
+
+    def get(self, kind: str) -> nn.Module:
+        if kind not in self._models:
+            from pipeline.checkpoint import load_model_checkpoint
+            from pipeline.stages import load_trained
+
+            path = checkpoint_path(self.run_dir, kind)
+            if not path.is_file():
+                raise FileNotFoundError(f"no {kind} checkpoint at {path}; run `mpd train {kind}` first")
+            # Refuse another kind or template with a one-line error before building anything.
+            load_model_checkpoint(path, kind, self.template_hash)
+            self._models[kind] = load_trained(self.run_dir, kind, self.device, ema=True).eval()
+        return self._models[kind]
+
+
+def residual_sampler(model: nn.Module) -> nn.Module:
+    """The residual stage may be saved as the bare ResidualDiT or wrapped with its frozen prior."""
+    if hasattr(model, "sample"):
+        return model
+    for name in ("dit", "residual", "residual_dit"):
+        inner = getattr(model, name, None)
+        if inner is not None and hasattr(inner, "sample"):
+            return inner
+    raise ValueError(f"the residual checkpoint's model {type(model).__name__} has no `sample` method")
+
+
+def build_predictor(model: str, models: ModelCache | None, graph, *, gamma: float | None = None,
+                    lam: float | None = None, residual_steps: int = 50, ddpm_steps: int = 100,
+                    episodes: dict[str, torch.Tensor] | None = None):
+    """Predictor `model` (gnn | meshpriordit | ddpm | oracle); meshpriordit needs gamma and lam."""
+    if model == "oracle":
+        if episodes is None:
+            raise ValueError("the oracle needs the episode tensors")
+        return OraclePredictor(episodes)
+    if model not in MODEL_NAMES:
+        raise ValueError(f"unknown model {model!r}; choose one of {', '.join(MODEL_NAMES)}")
+    if models is None:
+        raise ValueError(f"model {model!r} needs trained checkpoints")
+    if model == "gnn":
+        return MeshPriorDiTPredictor(models.get("prior"), None, graph, 0.0, 0.0)
+    if model == "meshpriordit":
+        if gamma is None or lam is None:
+            raise ValueError("meshpriordit needs both gamma and lambda")
+        dit = residual_sampler(models.get("residual")) if gamma != 0.0 else None
+        return MeshPriorDiTPredictor(models.get("prior"), dit, graph, gamma, lam, residual_steps)
+    return DDPMPredictor(models.get("ddpm"), ddpm_steps)
