@@ -16,7 +16,15 @@ Timestep convention: t = 0 is the least noisy training step; `t_prev = -1` denot
 from models.diffusion.loss import epsilon_loss
 from models.diffusion.path import posterior_mean_variance, predict_eps, predict_x0, q_sample
 from models.diffusion.schedule import SCHEDULES, NoiseSchedule, NoiseScheduleConfig, make_betas
-from models.diffusion.solver import SAMPLERS, SPACINGS, EpsilonModel, ddim_step, ddpm_step, sample, timestep_grid
+from models.diffusion.solver import (
+    SAMPLERS,
+    SPACINGS,
+    EpsilonModel,
+    ddim_step,
+    ddpm_step,
+    sample,
+    timestep_grid,
+)
 
 __all__ = [
     "SAMPLERS",

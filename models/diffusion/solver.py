@@ -7,7 +7,7 @@ q(x_s | x_t, x0_hat)), which the tests check.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 
@@ -105,7 +105,7 @@ def sample(
     stochastic = sampler == "ddpm" or eta > 0.0
     x = noise.float()
     batch = x.shape[0]
-    for t_cur, t_next in zip(grid[:-1], grid[1:]):
+    for t_cur, t_next in zip(grid[:-1], grid[1:], strict=True):
         t = torch.full((batch,), t_cur, dtype=torch.long, device=x.device)
         s = torch.full((batch,), t_next, dtype=torch.long, device=x.device)
         eps = eps_model(x, t).float()

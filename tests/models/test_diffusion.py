@@ -147,7 +147,7 @@ def test_timestep_grid_shapes_and_errors():
         for steps in (1, 7, 100, 1000):
             g = timestep_grid(1000, steps, spacing)
             assert len(g) == steps + 1 and g[-1] == -1
-            assert all(a > b for a, b in zip(g[:-1], g[1:])) and 0 <= g[0] <= 999
+            assert all(a > b for a, b in zip(g[:-1], g[1:], strict=True)) and 0 <= g[0] <= 999
     assert timestep_grid(1000, 1000) == list(range(999, -2, -1))
     with pytest.raises(ValueError, match="sampling steps must be in"):
         timestep_grid(1000, 1001)
