@@ -1,0 +1,226 @@
+"""The on-disk episode store: one zarr v3 group of whole episodes, used for raw shards and split stores alike.
+
+Layout of a group (E episodes of T frames, N vertices):
+    positions  (E, T, N, 3) float32   one chunk per episode, so a reader touches only the episodes it needs
+    actions    (E, T-1, 3)  float32   actions[e, t] moves the grasped vertices from frame t to t+1
+    grasp_mask (E, N)       bool
+    task       (E,)         int64
+    episode_id (E,)         int64
+    attrs: format, format_version, kind, template_hash, seed, sim_config, versions, complete, ...
+Every chunk carries a CRC32C, so a corrupted byte fails loudly; every chunk is written (even all-zero ones), so a
+missing chunk file is detected as truncation instead of reading back as zeros.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import shutil
+from dataclasses import dataclass
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+from zarr.codecs import BloscCodec, Crc32cCodec
+
+FORMAT_NAME = "meshpriordit-episodes"
+FORMAT_VERSION = 1
+
+# name -> (dtype, trailing shape given (T, N))
+EPISODE_ARRAYS: dict[str, str] = {
+    "positions": "float32",
+    "actions": "float32",
+    "grasp_mask": "bool",
+    "task": "int64",
+    "episode_id": "int64",
+}
+_ROWS_PER_CHUNK = 256  # small per-episode arrays: one chunk covers this many episodes
+
+
+def _compressors() -> list:
+    return [BloscCodec(cname="zstd", clevel=3, shuffle="shuffle"), Crc32cCodec()]
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of everything that shapes the bytes of a dataset, recorded in every store."""
+    versions = {"python": platform.python_version()}
+    for pkg in ("meshpriordit", "numpy", "zarr", "warp-lang", "torch"):
+        try:
+            versions[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            versions[pkg] = "not installed"
+    return versions
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Episodes in memory
+# ------------------------------------------------------------------------------------------------
+
+@dataclass
+class Episodes:
+    """A batch of whole episodes as numpy arrays (the rows of a store)."""
+
+    positions: np.ndarray   # (E, T, N, 3) float32
+    actions: np.ndarray     # (E, T-1, 3) float32
+    grasp_mask: np.ndarray  # (E, N) bool
+    task: np.ndarray        # (E,) int64
+    episode_id: np.ndarray  # (E,) int64
+
+    def __len__(self) -> int:
+        return len(self.episode_id)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {name: getattr(self, name) for name in EPISODE_ARRAYS}
+
+    def select(self, rows: np.ndarray) -> Episodes:
+        return Episodes(**{name: arr[rows] for name, arr in self.arrays().items()})
+
+    @staticmethod
+    def concat(parts: list[Episodes]) -> Episodes:
+        return Episodes(**{name: np.concatenate([getattr(p, name) for p in parts]) for name in EPISODE_ARRAYS})
+
+    @staticmethod
+    def from_group(group: zarr.Group, rows: slice | None = None) -> Episodes:
+        rows = slice(None) if rows is None else rows
+        return Episodes(**{name: np.asarray(group[name][rows]) for name in EPISODE_ARRAYS})
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Writing
+# ------------------------------------------------------------------------------------------------
+
+def create_episode_group(path: Path, num_episodes: int, num_frames: int, num_vertices: int,
+                         attrs: dict[str, Any]) -> zarr.Group:
+    """An empty group of the episode schema at `path` (a temporary path: publish it with `publish`)."""
+    group = zarr.open_group(store=str(path), mode="w", zarr_format=3)
+    e, t, n = num_episodes, num_frames, num_vertices
+    rows = max(1, min(_ROWS_PER_CHUNK, e))
+    shapes = {
+        "positions": ((e, t, n, 3), (1, t, n, 3)),
+        "actions": ((e, t - 1, 3), (rows, t - 1, 3)),
+        "grasp_mask": ((e, n), (rows, n)),
+        "task": ((e,), (rows,)),
+        "episode_id": ((e,), (rows,)),
+    }
+    for name, (shape, chunks) in shapes.items():
+        create_array(group, name, shape, chunks, EPISODE_ARRAYS[name])
+    group.attrs.update({"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "complete": False, **attrs})
+    return group
+
+
+def create_array(group: zarr.Group, name: str, shape: tuple, chunks: tuple, dtype: str) -> zarr.Array:
+    chunks = tuple(max(1, c) for c in chunks)
+    return group.create_array(name, shape=shape, chunks=chunks, dtype=dtype, compressors=_compressors(),
+                              fill_value=0, config={"write_empty_chunks": True})
+
+
+def write_rows(group: zarr.Group, offset: int, episodes: Episodes) -> None:
+    """Write `episodes` into rows [offset, offset + len) of every episode array."""
+    end = offset + len(episodes)
+    for name, arr in episodes.arrays().items():
+        group[name][offset:end] = arr
+
+
+def write_episode_group(path: Path, episodes: Episodes, attrs: dict[str, Any]) -> None:
+    """Write a whole group atomically: build it beside `path`, mark it complete, then rename it into place."""
+    _, t, n, _ = episodes.positions.shape
+    tmp = temp_path(path)
+    group = create_episode_group(tmp, len(episodes), t, n, attrs)
+    if len(episodes):
+        write_rows(group, 0, episodes)
+    mark_complete(group)
+    publish(tmp, path)
+
+
+def mark_complete(group: zarr.Group) -> None:
+    group.attrs["complete"] = True
+
+
+def temp_path(path: Path) -> Path:
+    """A private sibling of `path` (same filesystem, so the final rename is atomic)."""
+    return path.parent / f".tmp-{path.name}-{os.getpid()}"
+
+
+def publish(tmp: Path, path: Path) -> None:
+    """Atomically rename a finished temporary store into place; refuse to replace an existing one."""
+    try:
+        os.rename(tmp, path)
+    except OSError as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if path.exists():
+            raise ValueError(f"{path} already exists; another process finished it first") from exc
+        raise
+
+
+def remove_stale_temps(directory: Path, name: str) -> None:
+    """Delete temporary stores left by a killed writer of `name`."""
+    for stale in directory.glob(f".tmp-{name}-*"):
+        shutil.rmtree(stale, ignore_errors=True)
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Reading and validation
+# ------------------------------------------------------------------------------------------------
+
+def open_episode_group(path: Path, template_hash: str | None = None, kind: str | None = None) -> zarr.Group:
+    """Open a finished store read-only, refusing anything that is not one of ours, of this version and template.
+
+    Checks what is cheap (metadata, schema, shapes, every chunk present); chunk contents are verified by their
+    CRC32C when they are read.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist")
+    if not (path / "zarr.json").is_file():
+        raise ValueError(f"{path} is not a zarr v3 store (no zarr.json)")
+    try:
+        group = zarr.open_group(store=str(path), mode="r", zarr_format=3)
+        attrs = dict(group.attrs)
+    except Exception as exc:  # zarr raises several types for unreadable metadata
+        raise ValueError(f"{path} is not a readable zarr v3 group: {exc}") from exc
+    if attrs.get("format") != FORMAT_NAME:
+        raise ValueError(f"{path} is not a MeshPriorDiT episode store (format {attrs.get('format')!r})")
+    if attrs.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{path} has dataset format version {attrs.get('format_version')}, this code reads "
+                         f"version {FORMAT_VERSION}; regenerate it")
+    if kind is not None and attrs.get("kind") != kind:
+        raise ValueError(f"{path} is a {attrs.get('kind')!r} store, expected {kind!r}")
+    if not attrs.get("complete", False):
+        raise ValueError(f"{path} is incomplete (its writer did not finish)")
+    if template_hash is not None and attrs.get("template_hash") != template_hash:
+        raise ValueError(f"{path} was written for another template (hash {str(attrs.get('template_hash'))[:12]}, "
+                         f"expected {template_hash[:12]})")
+    validate_schema(group, path)
+    return group
+
+
+def validate_schema(group: zarr.Group, path: Path) -> tuple[int, int, int]:
+    """Check array names, dtypes, consistent shapes and that no chunk is missing; return (E, T, N)."""
+    names = set(group.array_keys())
+    missing = [name for name in EPISODE_ARRAYS if name not in names]
+    if missing:
+        raise ValueError(f"{path} is missing arrays {missing}")
+    for name, dtype in EPISODE_ARRAYS.items():
+        if str(group[name].dtype) != dtype:
+            raise ValueError(f"{path}/{name} has dtype {group[name].dtype}, expected {dtype}")
+    pos = group["positions"].shape
+    if len(pos) != 4 or pos[3] != 3:
+        raise ValueError(f"{path}/positions has shape {pos}, expected (E, T, N, 3)")
+    e, t, n, _ = pos
+    expected = {"actions": (e, t - 1, 3), "grasp_mask": (e, n), "task": (e,), "episode_id": (e,)}
+    for name, shape in expected.items():
+        if tuple(group[name].shape) != shape:
+            raise ValueError(f"{path}/{name} has shape {tuple(group[name].shape)}, expected {shape}")
+    for name in names:
+        arr = group[name]
+        if arr.nchunks_initialized != arr.nchunks:
+            raise ValueError(f"{path}/{name} is truncated: {arr.nchunks - arr.nchunks_initialized} of "
+                             f"{arr.nchunks} chunks missing")
+    return e, t, n
+
+
+def store_bytes(path: Path) -> int:
+    """Bytes on disk of a store (all files under it)."""
+    return sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())

@@ -1,0 +1,198 @@
+"""`split`: trajectory-disjoint, task-balanced train/val/test stores with a window index and train statistics.
+
+Every task's episodes are shuffled (seeded by (seed, task)) and cut by the fractions (val and test rounded half up,
+train takes the rest), so no trajectory - and no window - crosses splits and each split holds the tasks in the
+proportions of the whole dataset. The raw shards are streamed once, shard by shard: each episode is copied into its
+split's store, and train episodes feed the streaming statistics, so memory stays at about one shard.
+
+    SPLITDIR/{train,val,test}.zarr   episode arrays (dataset.shards) + windows (W, 2) int64 = (episode row, start)
+    SPLITDIR/template.npz            the raw dataset's template
+    SPLITDIR/stats.json              NormStats of the train split
+    SPLITDIR/split.json              params, source, episode ids (in store row order), counts per task
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dataset.config import positive_int, validate_fractions
+from dataset.io import read_json, write_json_atomic
+from dataset.progress import episode_progress
+from dataset.raw import TEMPLATE, RawDataset
+from dataset.shards import (Episodes, create_array, create_episode_group, mark_complete, package_versions,
+                            store_bytes, write_rows)
+from dataset.stats import StatsAccumulator
+from dataset.windows import H_FUTURE, K_HIST, window_index
+
+SPLITS = ("train", "val", "test")
+SPLIT_KIND = "split"
+SPLIT_JSON = "split.json"
+STATS_JSON = "stats.json"
+_READ_ROWS = 64  # episodes read from a raw shard at a time
+
+
+def split_store(split_dir: Path, name: str) -> Path:
+    """Path of one split's store, e.g. split_store(d, "train") -> d/train.zarr."""
+    if name not in SPLITS:
+        raise ValueError(f"unknown split {name!r}; valid splits: {', '.join(SPLITS)}")
+    return Path(split_dir) / f"{name}.zarr"
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Assignment
+# ------------------------------------------------------------------------------------------------
+
+def split_counts(n: int, fractions: tuple[float, float, float]) -> tuple[int, int, int]:
+    """(train, val, test) episode counts of one task's n episodes: val/test round half up, train the rest."""
+    val = int(np.floor(n * fractions[1] + 0.5))
+    test = int(np.floor(n * fractions[2] + 0.5))
+    return n - val - test, val, test
+
+
+def assign_splits(episode_ids: np.ndarray, tasks: np.ndarray, fractions, seed: int) -> np.ndarray:
+    """Split index (0 train, 1 val, 2 test) of every episode; a function of (ids, tasks, fractions, seed) only."""
+    assignment = np.full(len(episode_ids), -1, dtype=np.int64)
+    for task in np.unique(tasks):
+        members = np.flatnonzero(tasks == task)
+        members = members[np.argsort(episode_ids[members], kind="stable")]  # independent of shard order
+        order = np.random.default_rng([int(seed), int(task)]).permutation(len(members))
+        n_train, n_val, _ = split_counts(len(members), fractions)
+        chosen = members[order]
+        assignment[chosen[:n_train]] = 0
+        assignment[chosen[n_train:n_train + n_val]] = 1
+        assignment[chosen[n_train + n_val:]] = 2
+    return assignment
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      split
+# ------------------------------------------------------------------------------------------------
+
+def split(raw_dir: Path, out_dir: Path, fractions=(0.8, 0.1, 0.1), stride: int = 2, seed: int = 0,
+          progress: bool = True) -> dict:
+    """Write SPLITDIR (see module docstring) atomically; an identical finished split is kept (skipped=True)."""
+    fractions = validate_fractions(fractions)
+    positive_int("stride", stride)
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ValueError(f"seed must be an integer, got {seed!r}")
+    raw = RawDataset(raw_dir)
+    raw.require_complete()
+    num_frames = int(raw.params["num_frames"])
+    if num_frames < K_HIST + H_FUTURE:
+        raise ValueError(f"{raw_dir} has episodes of {num_frames} frames; a window needs K+H = {K_HIST + H_FUTURE}")
+    params = {"fractions": list(fractions), "stride": int(stride), "seed": int(seed), "K": K_HIST, "H": H_FUTURE,
+              "source_generation_key": raw.manifest["generation_key"]}
+
+    out_dir = Path(out_dir)
+    existing = _existing_split(out_dir, params)
+    if existing is not None:
+        return {**existing["summary"], "skipped": True}
+
+    # ---- which episode goes where (small arrays only)
+    shards = list(range(raw.plan.num_shards))
+    ids_per_shard = [np.asarray(raw.open_shard(k)["episode_id"][:]) for k in shards]
+    tasks_per_shard = [np.asarray(raw.open_shard(k)["task"][:]) for k in shards]
+    all_ids, all_tasks = np.concatenate(ids_per_shard), np.concatenate(tasks_per_shard)
+    if len(np.unique(all_ids)) != len(all_ids):
+        raise ValueError(f"{raw_dir} holds duplicate episode ids; run `mpd data check {raw_dir}`")
+    assignment = assign_splits(all_ids, all_tasks, fractions, seed)
+    counts = np.bincount(assignment, minlength=3)
+    for name, count in zip(SPLITS, counts):
+        if count == 0:
+            raise ValueError(f"fractions {fractions} leave the {name} split empty with {len(all_ids)} episodes")
+
+    # ---- write every split store into a private temporary directory, then rename it into place
+    tmp = out_dir.parent / f".tmp-{out_dir.name}-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        summary = _write_splits(raw, tmp, shards, assignment, all_ids, all_tasks, counts, num_frames, params,
+                                progress)
+        if out_dir.exists():
+            out_dir.rmdir()  # _existing_split allowed only an empty directory
+        os.rename(tmp, out_dir)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return {**summary, "skipped": False}
+
+
+def _existing_split(out_dir: Path, params: dict) -> dict | None:
+    """The finished split at out_dir if it has these params; None if out_dir is free; else refuse."""
+    if not out_dir.exists():
+        return None
+    if not out_dir.is_dir():
+        raise ValueError(f"{out_dir} exists and is not a directory")
+    if (out_dir / SPLIT_JSON).is_file():
+        existing = read_json(out_dir / SPLIT_JSON, "split description")
+        if existing.get("params") != params:
+            old = existing.get("params", {})
+            diff = sorted(k for k in set(old) | set(params) if old.get(k) != params.get(k))
+            raise ValueError(f"{out_dir} holds a split made with different parameters ({', '.join(diff)}); "
+                             f"use another --out")
+        return existing
+    if any(out_dir.iterdir()):
+        raise ValueError(f"{out_dir} is not empty and is not a split directory (no {SPLIT_JSON}); choose another --out")
+    return None
+
+
+def _write_splits(raw: RawDataset, tmp: Path, shards: list[int], assignment: np.ndarray, all_ids: np.ndarray,
+                  all_tasks: np.ndarray, counts: np.ndarray, num_frames: int, params: dict, progress: bool) -> dict:
+    num_vertices = int(raw.params["num_vertices"])
+    attrs = {"kind": SPLIT_KIND, "template_hash": raw.template_hash, "seed": raw.params["seed"],
+             "sim_config": raw.params["sim_config"], "split_params": params, "versions": package_versions()}
+    groups = {name: create_episode_group(tmp / f"{name}.zarr", int(counts[i]), num_frames, num_vertices,
+                                         {**attrs, "split": name, "num_episodes": int(counts[i])})
+              for i, name in enumerate(SPLITS)}
+    offsets = dict.fromkeys(SPLITS, 0)
+    stats = StatsAccumulator()
+    cursor = 0
+    with episode_progress(f"split {raw.path.name}", len(all_ids), enabled=progress) as advance:
+        for k in shards:
+            shard = raw.open_shard(k)
+            num = shard["episode_id"].shape[0]
+            for lo in range(0, num, _READ_ROWS):
+                hi = min(lo + _READ_ROWS, num)
+                block = Episodes.from_group(shard, slice(lo, hi))
+                where = assignment[cursor + lo:cursor + hi]
+                for i, name in enumerate(SPLITS):
+                    rows = np.flatnonzero(where == i)
+                    if len(rows) == 0:
+                        continue
+                    part = block.select(rows)
+                    if not all(np.isfinite(a).all() for a in (part.positions, part.actions)):
+                        raise ValueError(f"{raw.shard_path(k)} holds non-finite values; run `mpd data check`")
+                    write_rows(groups[name], offsets[name], part)
+                    offsets[name] += len(part)
+                    if name == "train":
+                        stats.update(part)
+                advance(hi - lo)
+            cursor += num
+
+    summary: dict = {"episodes": int(len(all_ids))}
+    split_ids = {}
+    for i, name in enumerate(SPLITS):
+        windows = window_index(int(counts[i]), num_frames, params["stride"])
+        arr = create_array(groups[name], "windows", windows.shape, (min(len(windows), 1 << 16), 2), "int64")
+        arr[:] = windows
+        groups[name].attrs["num_windows"] = len(windows)
+        mark_complete(groups[name])
+        ids = all_ids[assignment == i]  # raw order == store row order
+        split_ids[name] = ids.tolist()
+        summary[name] = int(counts[i])
+        summary[f"{name}_windows"] = len(windows)
+        summary[f"{name}_tasks"] = np.bincount(all_tasks[assignment == i], minlength=3).tolist()
+    norm = stats.result()
+    norm.save(tmp / STATS_JSON)
+    shutil.copy2(raw.path / TEMPLATE, tmp / TEMPLATE)
+    summary["bytes"] = sum(store_bytes(tmp / f"{name}.zarr") for name in SPLITS)
+    write_json_atomic(tmp / SPLIT_JSON, {"params": params, "template_hash": raw.template_hash,
+                                         "source": str(raw.path.resolve()),
+                                         "summary": summary, "episode_ids": split_ids,
+                                         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                                         "versions": package_versions()})
+    return summary
