@@ -1,0 +1,95 @@
+"""`simulate`: plan, run and check a batch of scripted episodes (the one entry point dataset generation uses)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from clothsim.config import SimConfig
+from clothsim.solver import ClothSolver
+from clothsim.tasks import check_task_ids, plan_episode
+from clothsim.template import Template, grid_template
+from clothsim.validity import reject_reason
+
+
+@dataclass
+class EpisodeBatch:
+    positions: np.ndarray  # (B, T, N, 3) float32
+    actions: np.ndarray  # (B, T-1, 3) float32
+    grasp_mask: np.ndarray  # (B, N) bool
+    task: np.ndarray  # (B,) int64
+    episode_id: np.ndarray  # (B,) int64
+    valid: np.ndarray  # (B,) bool
+    reject_reason: list[str] = field(default_factory=list)  # "" where valid
+    seed: int = 0
+
+    def __len__(self) -> int:
+        return int(self.positions.shape[0])
+
+    def select(self, rows) -> EpisodeBatch:
+        rows = np.asarray(rows)
+        if rows.dtype == bool:
+            rows = np.flatnonzero(rows)
+        return EpisodeBatch(self.positions[rows], self.actions[rows], self.grasp_mask[rows], self.task[rows],
+                            self.episode_id[rows], self.valid[rows], [self.reject_reason[i] for i in rows], self.seed)
+
+
+def simulate(
+    episode_ids: Sequence[int],
+    seed: int,
+    template: Template | None = None,
+    config: SimConfig = SimConfig(),
+    device: str = "cpu",
+    tasks: Sequence[int] | int | None = None,
+) -> EpisodeBatch:
+    """Simulate the scripted episodes `episode_ids` (task per episode: `tasks`, default episode_id % 3) together.
+
+    Episode b depends only on (seed, episode_ids[b], tasks[b], config, template).
+    """
+    config.validate()
+    template = grid_template() if template is None else template
+    ids = np.asarray(list(episode_ids) if not isinstance(episode_ids, np.ndarray) else episode_ids)
+    if ids.ndim != 1 or ids.size == 0:
+        raise ValueError("simulate needs a non-empty 1-D list of episode ids")
+    if not np.issubdtype(ids.dtype, np.integer) or ids.min() < 0:
+        raise ValueError(f"episode ids must be non-negative integers, got {ids[:5].tolist()}...")
+    if int(seed) != seed or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    ids = ids.astype(np.int64)
+    if tasks is None:
+        task_arr = ids % 3
+    elif np.ndim(tasks) == 0:
+        task_arr = np.full(ids.shape, tasks)
+    else:
+        task_arr = np.asarray(tasks)
+        if task_arr.shape != ids.shape:
+            raise ValueError(f"tasks has {task_arr.size} entries for {ids.size} episodes")
+    task_arr = check_task_ids(task_arr)
+
+    plans = [plan_episode(template, config, int(seed), int(i), int(t)) for i, t in zip(ids, task_arr)]
+    b, n, t_frames = len(plans), template.num_vertices, config.episode_frames
+    initial = np.stack([pl.initial_positions for pl in plans])  # (B, N, 3)
+    mask = np.stack([pl.grasp_mask for pl in plans])  # (B, N)
+    actions = np.stack([pl.actions for pl in plans])  # (B, T-1, 3)
+
+    solver = ClothSolver(template, config, b, device)
+    solver.reset(initial, mask)
+    dev = solver.device
+    actions_tb = wp.array(np.ascontiguousarray(actions.transpose(1, 0, 2)).reshape(-1, 3), dtype=wp.vec3, device=dev)
+    record = wp.empty(t_frames * b * n, dtype=wp.vec3, device=dev)  # (T, B, N) on device: one copy back at the end
+    p = b * n
+    wp.copy(record, solver.x, dest_offset=0, count=p)
+    for t in range(t_frames - 1):
+        solver.set_action(actions_tb, offset=t * b)
+        solver.step()
+        wp.copy(record, solver.x, dest_offset=(t + 1) * p, count=p)
+    positions = record.numpy().reshape(t_frames, b, n, 3).transpose(1, 0, 2, 3).copy()  # (B, T, N, 3)
+
+    reasons = [reject_reason(positions[k], template, config) for k in range(b)]
+    return EpisodeBatch(
+        positions=positions, actions=actions, grasp_mask=mask, task=task_arr, episode_id=ids,
+        valid=np.array([r == "" for r in reasons]), reject_reason=reasons, seed=int(seed),
+    )
