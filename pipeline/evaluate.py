@@ -15,16 +15,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
 
 from dataset.io import read_json, write_json_atomic
+from dataset.progress import episode_progress
 from pipeline.evaluation_config import EvalConfig
 from pipeline.metrics import EDGE_UNIT, GLOBAL_UNIT, MetricAccumulator, relative_improvement
 from pipeline.rollout import Predictor, episode_chunks, rollout_episodes
@@ -55,30 +48,20 @@ class MethodSpec:
 #                                      Scoring rollouts
 # ------------------------------------------------------------------------------------------------
 
-def make_progress(enabled: bool = True) -> Progress:
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                    TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TimeRemainingColumn(),
-                    disable=not enabled, transient=False)
-
-
 def score_predictor(predictor: Predictor, episodes: dict[str, torch.Tensor], edges: torch.Tensor,
                     rest_lengths: torch.Tensor, horizon: int, horizons: Sequence[int], task_names: Sequence[str],
-                    batch_size: int, start_frame: int = 0, seed: int = 0, progress: Progress | None = None,
+                    batch_size: int, start_frame: int = 0, seed: int = 0, progress: bool = False,
                     description: str = "rollout") -> dict:
     """Roll every episode out `horizon` steps in batches and summarise the errors (metrics.summarize layout)."""
     acc = MetricAccumulator(edges, rest_lengths)
     num = episodes["positions"].shape[0]
-    chunks = list(episode_chunks(num, batch_size))
-    bar = progress.add_task(description, total=num, rate="") if progress is not None else None
-    t0 = time.perf_counter()
-    for i, rows in enumerate(chunks):
-        # Sampling noise depends on (seed, chunk) only: every method and grid point sees the same draws.
-        torch.manual_seed(seed * 1_000_003 + i)
-        pred, target = rollout_episodes(predictor, episodes, horizon, start_frame, rows)
-        acc.add(pred, target, episodes["task"][rows])
-        if bar is not None:
-            done = rows.stop
-            progress.update(bar, completed=done, rate=f"{done / (time.perf_counter() - t0):.2f} ep/s")
+    with episode_progress(description, total=num, enabled=progress) as advance:
+        for i, rows in enumerate(episode_chunks(num, batch_size)):
+            # Sampling noise depends on (seed, chunk) only: every method and grid point sees the same draws.
+            torch.manual_seed(seed * 1_000_003 + i)
+            pred, target = rollout_episodes(predictor, episodes, horizon, start_frame, rows)
+            acc.add(pred, target, episodes["task"][rows])
+            advance(rows.stop - rows.start)
     return acc.summary(horizons, task_names)
 
 
@@ -91,16 +74,15 @@ def evaluate_methods(predictors: dict[str, Predictor], episodes: dict[str, torch
     device = episodes["positions"].device
     edges, rest = graph.mesh_edges.to(device), graph.rest_lengths.to(device)
     out = {}
-    with make_progress(progress) as bars:
-        for label, predictor in predictors.items():
-            t0 = time.perf_counter()
-            out[label] = score_predictor(predictor, episodes, edges, rest, max(horizons), horizons, task_names,
-                                         batch_size, start_frame, seed, bars, label)
-            if log_path is not None:
-                append_jsonl(log_path, {"method": label, "seconds": time.perf_counter() - t0,
-                                        "episodes": out[label]["overall"]["episodes"],
-                                        "global_mse": out[label]["overall"]["global_mse"],
-                                        "edge_mse": out[label]["overall"]["edge_mse"]})
+    for label, predictor in predictors.items():
+        t0 = time.perf_counter()
+        out[label] = score_predictor(predictor, episodes, edges, rest, max(horizons), horizons, task_names,
+                                     batch_size, start_frame, seed, progress, label)
+        if log_path is not None:
+            append_jsonl(log_path, {"method": label, "seconds": time.perf_counter() - t0,
+                                    "episodes": out[label]["overall"]["episodes"],
+                                    "global_mse": out[label]["overall"]["global_mse"],
+                                    "edge_mse": out[label]["overall"]["edge_mse"]})
     return out
 
 

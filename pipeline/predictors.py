@@ -82,15 +82,17 @@ class DDPMPredictor:
 #                                      Building from a run directory
 # ------------------------------------------------------------------------------------------------
 
-def checkpoint_path(run_dir: Path, kind: str) -> Path:
-    return Path(run_dir) / "checkpoints" / kind / "last.pt"
-
-
 def trained_kinds(run_dir: Path) -> set[str]:
+    """Stages whose exported checkpoint exists."""
+    from pipeline.stages import checkpoint_path
+
     return {kind for kind in ("prior", "residual", "ddpm") if checkpoint_path(run_dir, kind).is_file()}
 
 
 def require_checkpoints(run_dir: Path, model: str) -> None:
+    """FileNotFoundError naming the first checkpoint `model` needs that is missing."""
+    from pipeline.stages import checkpoint_path
+
     if model not in MODEL_NAMES:
         raise ValueError(f"unknown model {model!r}; choose one of {', '.join(MODEL_NAMES)}")
     for kind in REQUIRED_CHECKPOINTS[model]:
@@ -100,35 +102,21 @@ def require_checkpoints(run_dir: Path, model: str) -> None:
 
 
 class ModelCache:
-    """Loads each trained model of a run once, refusing a checkpoint of another kind or template."""
+    """Loads each trained model of a run once; pipeline.stages.load_trained refuses another kind or template."""
 
-    def __init__(self, run_dir: Path, device: str | torch.device, template_hash: str):
-        self.run_dir, self.device, self.template_hash = Path(run_dir), torch.device(device), template_hash
+    def __init__(self, run_dir: Path, device: str | torch.device, graph):
+        self.run_dir, self.device, self.graph = Path(run_dir), torch.device(device), graph
         self._models: dict[str, nn.Module] = {}
 
     def get(self, kind: str) -> nn.Module:
         if kind not in self._models:
-            from pipeline.checkpoint import load_model_checkpoint
-            from pipeline.stages import load_trained
+            from pipeline.stages import checkpoint_path, load_trained
 
             path = checkpoint_path(self.run_dir, kind)
             if not path.is_file():
                 raise FileNotFoundError(f"no {kind} checkpoint at {path}; run `mpd train {kind}` first")
-            # Refuse another kind or template with a one-line error before building anything.
-            load_model_checkpoint(path, kind, self.template_hash)
-            self._models[kind] = load_trained(self.run_dir, kind, self.device, ema=True).eval()
+            self._models[kind] = load_trained(self.run_dir, kind, self.device, ema=True, graph=self.graph)
         return self._models[kind]
-
-
-def residual_sampler(model: nn.Module) -> nn.Module:
-    """The residual stage may be saved as the bare ResidualDiT or wrapped with its frozen prior."""
-    if hasattr(model, "sample"):
-        return model
-    for name in ("dit", "residual", "residual_dit"):
-        inner = getattr(model, name, None)
-        if inner is not None and hasattr(inner, "sample"):
-            return inner
-    raise ValueError(f"the residual checkpoint's model {type(model).__name__} has no `sample` method")
 
 
 def build_predictor(model: str, models: ModelCache | None, graph, *, gamma: float | None = None,
@@ -148,6 +136,6 @@ def build_predictor(model: str, models: ModelCache | None, graph, *, gamma: floa
     if model == "meshpriordit":
         if gamma is None or lam is None:
             raise ValueError("meshpriordit needs both gamma and lambda")
-        dit = residual_sampler(models.get("residual")) if gamma != 0.0 else None
+        dit = models.get("residual") if gamma != 0.0 else None
         return MeshPriorDiTPredictor(models.get("prior"), dit, graph, gamma, lam, residual_steps)
     return DDPMPredictor(models.get("ddpm"), ddpm_steps)

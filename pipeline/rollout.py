@@ -105,8 +105,3 @@ def select_episodes(tasks: np.ndarray, max_episodes: int, num_tasks: int = 3) ->
             if rows and len(chosen) < max_episodes:
                 chosen.append(rows.pop(0))
     return np.sort(np.asarray(chosen, dtype=np.int64))
-
-
-def subset_episodes(episodes: dict[str, torch.Tensor], rows: np.ndarray) -> dict[str, torch.Tensor]:
-    index = torch.as_tensor(rows, dtype=torch.long, device=episodes["positions"].device)
-    return {key: value[index] for key, value in episodes.items() if isinstance(value, torch.Tensor)}

@@ -1,0 +1,399 @@
+"""The evaluation commands behind `mpd rollout | evaluate | sweep | report | run`, on one run directory.
+
+Run directory (DESIGN.md "Workspace"): data/raw, data/splits, checkpoints/<kind>/, results/. `run_all` chains
+generate -> split -> train prior -> train residual -> train ddpm -> sweep -> evaluate -> report; a stage whose
+artifact exists is skipped, unless an earlier stage ran in this invocation (its artifact would then be stale), and
+a stage that ran without leaving its artifact stops the chain with an error.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from clothsim.tasks import TASK_NAMES
+from dataset.windows import K_HIST
+from pipeline.config import ExperimentConfig, config_to_dict, load_config, run_dir_for
+from pipeline.evaluate import (
+    METRIC_DEFINITIONS,
+    evaluate_methods,
+    improvements,
+    method_specs,
+    operating_points,
+    write_results,
+)
+from pipeline.predictors import ModelCache, build_predictor, require_checkpoints, trained_kinds
+from pipeline.rollout import check_horizon, rollout_episodes, select_episodes
+from pipeline.sweep import BALANCED_RULE, select_operating_points, sweep_grid
+
+SPLITS = ("train", "val", "test")
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Run context
+# ------------------------------------------------------------------------------------------------
+
+@dataclass
+class RunContext:
+    """One run directory opened for evaluation: config, device, template, mesh graph, trained models."""
+
+    cfg: ExperimentConfig
+    run_dir: Path
+    device: torch.device
+    _template: object = field(default=None, repr=False)
+    _graph: object = field(default=None, repr=False)
+    _models: ModelCache | None = field(default=None, repr=False)
+
+    @property
+    def split_dir(self) -> Path:
+        return self.run_dir / "data" / "splits"
+
+    @property
+    def results_dir(self) -> Path:
+        return self.run_dir / "results"
+
+    def split_path(self, split: str) -> Path:
+        if split not in SPLITS:
+            raise ValueError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
+        path = self.split_dir / f"{split}.zarr"
+        if not path.exists():
+            raise FileNotFoundError(f"no {split} split at {path}; run `mpd split` (or `mpd run`) first")
+        return path
+
+    @property
+    def template(self):
+        if self._template is None:
+            from dataset.loader import load_split_template
+
+            if not self.split_dir.is_dir():
+                raise FileNotFoundError(f"no split directory {self.split_dir}; run `mpd split` (or `mpd run`) first")
+            self._template = load_split_template(self.split_dir)
+        return self._template
+
+    @property
+    def graph(self):
+        if self._graph is None:
+            from models.graph import MeshGraph
+
+            self._graph = MeshGraph.from_template(self.template, self.device)
+        return self._graph
+
+    @property
+    def models(self) -> ModelCache:
+        if self._models is None:
+            self._models = ModelCache(self.run_dir, self.device, self.graph)
+        return self._models
+
+    def split_tasks(self, split: str) -> np.ndarray:
+        """(E,) task id of every episode row of the split, read without loading positions."""
+        from dataset.loader import open_split_store
+
+        return np.asarray(open_split_store(self.split_path(split))["task"][:], dtype=np.int64)
+
+    def split_episode_ids(self, split: str) -> np.ndarray:
+        from dataset.loader import open_split_store
+
+        return np.asarray(open_split_store(self.split_path(split))["episode_id"][:], dtype=np.int64)
+
+    def episodes(self, split: str, max_episodes: int = 0, rows=None) -> dict[str, torch.Tensor]:
+        """Episode `rows` of the split (default: a task-balanced subset of `max_episodes`, 0 = all) on the device."""
+        from dataset.loader import EpisodeDataset
+
+        dataset = EpisodeDataset(self.split_path(split))
+        if len(dataset) == 0:
+            raise ValueError(f"the {split} split has no episodes")
+        if rows is None and max_episodes:
+            rows = select_episodes(self.split_tasks(split), max_episodes, len(TASK_NAMES))
+        return dataset.as_tensors(self.device, rows=rows)
+
+    def predictor(self, model: str, gamma: float | None = None, lam: float | None = None,
+                  episodes: dict[str, torch.Tensor] | None = None):
+        require_checkpoints(self.run_dir, model)
+        return build_predictor(model, self.models, self.graph, gamma=gamma, lam=lam,
+                               residual_steps=self.cfg.eval.residual_steps, ddpm_steps=self.cfg.eval.ddpm_steps,
+                               episodes=episodes)
+
+    def provenance(self) -> dict:
+        """What every artifact records: config (as a dict), seed, where and when."""
+        return {"config": config_to_dict(self.cfg), "config_name": self.cfg.name, "seed": self.cfg.seed,
+                "run_dir": str(self.run_dir), "device": str(self.device), "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
+
+
+def resolve_device(device: str | None, cfg: ExperimentConfig) -> torch.device:
+    name = device or cfg.device
+    try:
+        dev = torch.device(name)
+    except RuntimeError:
+        raise ValueError(f"unknown device {name!r}; use cpu, cuda or cuda:N") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r} requested but CUDA is not available")
+    return dev
+
+
+def open_run(config: str | ExperimentConfig, overrides: list[str] | tuple[str, ...] = (),
+             run_dir: Path | str | None = None, device: str | None = None) -> RunContext:
+    cfg = config if isinstance(config, ExperimentConfig) else load_config(config, list(overrides))
+    cfg.eval.validate()
+    return RunContext(cfg, run_dir_for(cfg, run_dir), resolve_device(device, cfg))
+
+
+def reported_horizons(eval_horizons: tuple[int, ...], horizon: int) -> list[int]:
+    """The configured horizons (5/15/20/35) up to `horizon`, and `horizon` itself."""
+    return sorted({h for h in eval_horizons if h <= horizon} | {horizon})
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      mpd evaluate
+# ------------------------------------------------------------------------------------------------
+
+def evaluate_run(ctx: RunContext, split: str, horizon: int, progress: bool = True) -> Path:
+    """Evaluate every trained model on `split`; returns the Table-1 markdown path (JSON beside it)."""
+    ev = ctx.cfg.eval
+    ctx.split_path(split)
+    if split == "train":
+        raise ValueError("evaluate on val or test; the train split is what the models were fitted to")
+    horizons = reported_horizons(ev.horizons, horizon)
+    points = operating_points(ctx.results_dir, ev)
+    specs = method_specs(trained_kinds(ctx.run_dir), points)
+    episodes = ctx.episodes(split, ev.max_episodes)
+    check_horizon(horizon, ev.start_frame, episodes["positions"].shape[1])
+    predictors = {s.label: ctx.predictor(s.model, s.gamma, s.lam) for s in specs}
+    scores = evaluate_methods(predictors, episodes, ctx.graph, horizons, TASK_NAMES, ev.batch_size, ev.start_frame,
+                              ctx.cfg.seed, progress, ctx.results_dir / "evaluate.jsonl")
+    methods = {s.label: {"model": s.model, "gamma": s.gamma, "lambda": s.lam, "metrics": scores[s.label]}
+               for s in specs}
+    results = {
+        "split": split, "horizons": horizons, "episodes": int(episodes["positions"].shape[0]),
+        "episode_ids": episodes["episode"].cpu().tolist(), "start_frame": ev.start_frame,
+        "residual_steps": ev.residual_steps, "ddpm_steps": ev.ddpm_steps,
+        "task_names": list(TASK_NAMES), "definitions": METRIC_DEFINITIONS,
+        "units": {"global_mse": "m^2 (tables: 1e-5)", "edge_mse": "strain^2 (tables: 1e-3)"},
+        "operating_points": points, "methods": methods,
+        "relative_improvements": improvements(methods, horizons), **ctx.provenance(),
+    }
+    _, md_path = write_results(ctx.results_dir, results)
+    return md_path
+
+
+def evaluate_command(horizon: int, split: str, config: str, overrides: list[str], run_dir: Path | None,
+                     device: str) -> Path:
+    return evaluate_run(open_run(config, overrides, run_dir, device), split, horizon)
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      mpd sweep
+# ------------------------------------------------------------------------------------------------
+
+def sweep_run(ctx: RunContext, split: str, progress: bool = True) -> Path:
+    """gamma x lambda sweep on `split` (never test); writes results/sweep.json and the Figure 5 heatmaps."""
+    from dataset.io import write_json_atomic
+    from pipeline.evaluate import score_predictor
+    from pipeline.figures import sweep_heatmaps
+
+    ev = ctx.cfg.eval
+    if split == "test":
+        raise ValueError("the sweep selects operating points, so it runs on val (or train), never on test")
+    ctx.split_path(split)
+    require_checkpoints(ctx.run_dir, "meshpriordit")
+    episodes = ctx.episodes(split, ev.sweep_max_episodes)
+    check_horizon(ev.sweep_horizon, ev.start_frame, episodes["positions"].shape[1])
+    edges, rest = ctx.graph.mesh_edges, ctx.graph.rest_lengths
+    log_path = ctx.results_dir / "sweep.jsonl"
+
+    def score(predictor) -> dict:
+        label = f"gamma={predictor.gamma:g} lambda={predictor.lam:g}"
+        return score_predictor(predictor, episodes, edges, rest, ev.sweep_horizon, [ev.sweep_horizon], TASK_NAMES,
+                               ev.batch_size, ev.start_frame, ctx.cfg.seed, progress, label)
+
+    def log(gamma: float, lam: float, summary: dict) -> None:
+        from pipeline.evaluate import append_jsonl
+
+        append_jsonl(log_path, {"gamma": gamma, "lambda": lam, "global_mse": summary["overall"]["global_mse"],
+                                "edge_mse": summary["overall"]["edge_mse"]})
+
+    grid = sweep_grid(score, lambda g, lam: ctx.predictor("meshpriordit", g, lam), ev.gammas, ev.lambdas,
+                      ev.sweep_horizon, on_point=log)
+    selected = select_operating_points(grid["global_mse"], grid["edge_mse"], ev.gammas, ev.lambdas,
+                                       ev.balanced_global_weight)
+    rule = BALANCED_RULE.format(w=ev.balanced_global_weight, split=split, h=ev.sweep_horizon)
+    figure = sweep_heatmaps(grid["global_mse"], grid["edge_mse"], ev.gammas, ev.lambdas, selected, ev.sweep_horizon,
+                            ctx.results_dir / "figures" / "fig5_sweep_heatmaps.png")
+    out = ctx.results_dir / "sweep.json"
+    write_json_atomic(out, {
+        "split": split, "horizon": ev.sweep_horizon, "episodes": int(episodes["positions"].shape[0]),
+        "gammas": list(ev.gammas), "lambdas": list(ev.lambdas), "global_mse": grid["global_mse"].tolist(),
+        "edge_mse": grid["edge_mse"].tolist(), "per_task": grid["per_task"], "selected": selected,
+        "balanced_rule": rule, "figure": str(figure.relative_to(ctx.results_dir)), **ctx.provenance(),
+    })
+    return out
+
+
+def sweep_command(split: str, config: str, overrides: list[str], run_dir: Path | None, device: str) -> Path:
+    return sweep_run(open_run(config, overrides, run_dir, device), split)
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      mpd report
+# ------------------------------------------------------------------------------------------------
+
+def report_command(config: str, overrides: list[str], run_dir: Path | None, device: str) -> Path:
+    from pipeline.report import build_report
+
+    return build_report(open_run(config, overrides, run_dir, device))
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      mpd rollout
+# ------------------------------------------------------------------------------------------------
+
+def rollout_command(model: str, episode: int, out: Path, config: str, overrides: list[str], run_dir: Path | None,
+                    split: str, horizon: int, gamma: float | None, lam: float | None, export: Path | None,
+                    device: str) -> Path:
+    """Roll episode row `episode` of `split` out and render it beside ground truth; optionally export meshes."""
+    from clothsim.render import render_gif
+
+    from dataset.loader import EpisodeDataset
+
+    ctx = open_run(config, overrides, run_dir, device)
+    if model == "meshpriordit" and (gamma is None or lam is None):
+        points = operating_points(ctx.results_dir, ctx.cfg.eval)["balanced"]
+        gamma = points["gamma"] if gamma is None else gamma
+        lam = points["lambda"] if lam is None else lam
+    elif model != "meshpriordit" and (gamma is not None or lam is not None):
+        raise ValueError(f"--gamma/--lambda apply to meshpriordit only, not {model!r}")
+    require_checkpoints(ctx.run_dir, model)
+    dataset = EpisodeDataset(ctx.split_path(split))
+    if not 0 <= episode < len(dataset):
+        raise ValueError(f"episode {episode} is out of range: the {split} split has {len(dataset)} episodes "
+                         f"(0..{len(dataset) - 1})")
+    start = ctx.cfg.eval.start_frame
+    episodes = dataset.as_tensors(ctx.device, rows=[episode])
+    check_horizon(horizon, start, episodes["positions"].shape[1])
+    predictor = ctx.predictor(model, gamma, lam, episodes=episodes)
+    torch.manual_seed(ctx.cfg.seed)
+    pred, target = rollout_episodes(predictor, episodes, horizon, start)
+    observed = episodes["positions"][0, start : start + K_HIST].cpu().numpy()             # (K, N, 3)
+    pred_frames = np.concatenate([observed, pred[0].cpu().numpy()])                         # (K+T, N, 3)
+    true_frames = np.concatenate([observed, target[0].cpu().numpy()])
+    actions = episodes["actions"][0, start : start + K_HIST + horizon - 1].cpu().numpy()    # (K+T-1, 3)
+    label = model if model != "meshpriordit" else f"meshpriordit (gamma={gamma:g}, lambda={lam:g})"
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    render_gif([(label, pred_frames), ("ground truth", true_frames)], ctx.template,
+               episodes["grasp_mask"][0].cpu().numpy(), out, actions=actions)
+    if export is not None:
+        export_meshes(pred_frames, ctx.template.faces, Path(export), ctx.cfg.eval.export_format)
+    return out
+
+
+def export_meshes(frames: np.ndarray, faces: np.ndarray, out_dir: Path, fmt: str = "obj") -> list[Path]:
+    """One mesh file per frame (frame_000.obj, ...) through trimesh, each written atomically."""
+    import trimesh
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i, vertices in enumerate(frames):
+        mesh = trimesh.Trimesh(vertices=np.asarray(vertices, dtype=np.float64), faces=np.asarray(faces), process=False)
+        path = out_dir / f"frame_{i:03d}.{fmt}"
+        tmp = out_dir / f".tmp-frame_{i:03d}.{fmt}"
+        mesh.export(tmp, file_type=fmt)
+        os.replace(tmp, path)
+        paths.append(path)
+    return paths
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      mpd run
+# ------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    done: Callable[[], bool]      # is the stage's artifact there (and complete)?
+    run: Callable[[], object]
+    artifact: Path
+
+
+def pipeline_stages(ctx: RunContext) -> list[Stage]:
+    from dataset.generate import generate
+    from dataset.split import split
+    from pipeline.stages import is_trained, train_stage
+
+    cfg, run_dir = ctx.cfg, ctx.run_dir
+    raw, splits, results = run_dir / "data" / "raw", ctx.split_dir, ctx.results_dir
+    device = str(ctx.device)
+
+    def raw_complete() -> bool:
+        from dataset.raw import RawDataset
+
+        if not (raw / "manifest.json").is_file():
+            return False
+        try:
+            RawDataset(raw).require_complete()
+        except ValueError:
+            return False
+        return True
+
+    def train(kind: str) -> Callable[[], object]:
+        resume = (run_dir / "checkpoints" / kind / "resume.pt").is_file()
+        return lambda: train_stage(cfg, run_dir, kind, resume=resume)
+
+    g = cfg.generate
+    stages = [
+        Stage("generate", raw_complete, lambda: generate(
+            out_dir=raw, episodes=g.episodes, seed=g.seed, device=device, batch=g.batch, workers=g.workers,
+            tasks=list(g.tasks) or None, shard_size=g.shard_size, sim_config=cfg.sim), raw / "manifest.json"),
+        Stage("split", lambda: (splits / "split.json").is_file(), lambda: split(
+            raw_dir=raw, out_dir=splits, fractions=tuple(cfg.split.fractions), stride=cfg.split.stride,
+            seed=cfg.split.seed), splits / "split.json"),
+    ]
+    for kind in ("prior", "residual", "ddpm"):
+        ckpt = run_dir / "checkpoints" / kind / "last.pt"
+        stages.append(Stage(f"train {kind}", lambda k=kind: is_trained(run_dir, k), train(kind), ckpt))
+    ev = cfg.eval
+    evaluation = results / f"evaluation_{ev.split}.json"
+    stages += [
+        Stage("sweep", lambda: (results / "sweep.json").is_file(), lambda: sweep_run(ctx, ev.sweep_split),
+              results / "sweep.json"),
+        Stage("evaluate", evaluation.is_file, lambda: evaluate_run(ctx, ev.split, max(ev.horizons)), evaluation),
+        Stage("report", lambda: (results / "report.md").is_file(), lambda: _report(ctx), results / "report.md"),
+    ]
+    return stages
+
+
+def _report(ctx: RunContext) -> Path:
+    from pipeline.report import build_report
+
+    return build_report(ctx)
+
+
+def run_all(config: str, overrides: list[str], run_dir: Path | None, device: str | None) -> Path:
+    """Every stage in order, skipping finished ones; returns the report path."""
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    cfg = load_config(config, list(overrides))
+    if device is not None:
+        # Training reads the device from the config: keep every stage on the device asked for.
+        cfg = replace(cfg, device=device)
+    ctx = open_run(cfg, run_dir=run_dir)
+    ctx.run_dir.mkdir(parents=True, exist_ok=True)
+    ran_upstream = False
+    for stage in pipeline_stages(ctx):
+        if not ran_upstream and stage.done():
+            console.print(f"[green]skip[/green] {stage.name}: {stage.artifact} exists")
+            continue
+        console.rule(f"[bold]{stage.name}")
+        t0 = time.perf_counter()
+        stage.run()
+        if not stage.done():
+            raise RuntimeError(f"stage {stage.name!r} finished without its artifact {stage.artifact}")
+        console.print(f"[green]done[/green] {stage.name} in {time.perf_counter() - t0:.1f} s -> {stage.artifact}")
+        ran_upstream = True
+    return ctx.results_dir / "report.md"
