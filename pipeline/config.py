@@ -35,6 +35,28 @@ CONFIGS: dict[str, Path] = {name: CONFIG_DIR / f"{name}.toml" for name in ("smok
 # ------------------------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
+class TemplateConfig:
+    """Which cloth mesh the experiment simulates and learns on: a grid, or an OBJ/PLY file when `path` is set."""
+
+    nx: int = 40                    # vertices along x (SoftGym's ClothFoldDiagonal: 40 x 40)
+    ny: int = 40
+    spacing: float = 0.00625        # metres between grid neighbours (SoftGym particle spacing)
+    path: str = ""                  # OBJ/PLY template instead of the grid
+
+    def validate(self) -> None:
+        if not self.path and (self.nx < 2 or self.ny < 2 or not self.spacing > 0):
+            raise ValueError(f"template grid needs nx, ny >= 2 and spacing > 0, got {self.nx}, {self.ny}, "
+                             f"{self.spacing}")
+
+
+def make_template(cfg: TemplateConfig):
+    """The clothsim Template the config describes."""
+    from clothsim.template import grid_template, load_template
+
+    return load_template(cfg.path) if cfg.path else grid_template(cfg.nx, cfg.ny, cfg.spacing)
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     """Everything one experiment (`runs/<name>/`) needs, from the simulator to the evaluation."""
 
@@ -42,6 +64,7 @@ class ExperimentConfig:
     seed: int = 0
     device: str = "cpu"
     run_dir: str = ""               # "" = runs/<name>
+    template: TemplateConfig = field(default_factory=TemplateConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     generate: GenerateConfig = field(default_factory=GenerateConfig)
     split: SplitConfig = field(default_factory=SplitConfig)
@@ -75,14 +98,20 @@ def config_to_dict(cfg: Any) -> dict:
     return dataclasses.asdict(cfg)
 
 
-def dataclass_from_dict(cls: type[T], data: dict, prefix: str = "") -> T:
-    """Build a (nested, frozen) dataclass from a dict; missing keys keep their defaults.
+def dataclass_from_dict(cls: type[T], data: dict, prefix: str = "", base: T | None = None) -> T:
+    """Build a (nested, frozen) dataclass from a dict; keys not given keep the defaults.
 
-    Unknown keys and wrongly typed values raise ValueError naming the full dotted key, so a typo in a TOML file or a
-    `--set` override never passes silently.
+    The defaults of a nested table are those of the enclosing default instance (so `[ddpm.backbone]` with one key
+    changes that key of DDPMConfig's own default backbone, not of a bare DiTConfig()). Unknown keys and wrongly
+    typed values raise ValueError naming the full dotted key, so a typo never passes silently.
     """
     if not isinstance(data, dict):
         raise ValueError(f"{prefix or 'config'} must be a table, got {type(data).__name__}")
+    if base is None:
+        try:
+            base = cls()
+        except TypeError:  # a field without default: build from the given keys only
+            base = None
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls) if f.init}
     kwargs = {}
@@ -90,15 +119,18 @@ def dataclass_from_dict(cls: type[T], data: dict, prefix: str = "") -> T:
         dotted = f"{prefix}.{key}" if prefix else key
         if key not in names:
             raise ValueError(f"unknown config key {dotted!r} (valid: {', '.join(sorted(names))})")
-        kwargs[key] = _coerce(hints[key], value, dotted)
-    return cls(**kwargs)
+        kwargs[key] = _coerce(hints[key], value, dotted, getattr(base, key, None))
+    try:
+        return dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
+    except TypeError as exc:
+        raise ValueError(f"{prefix or 'config'}: {exc}") from None
 
 
-def _coerce(tp: Any, value: Any, dotted: str) -> Any:
+def _coerce(tp: Any, value: Any, dotted: str, base: Any = None) -> Any:
     """`value` converted to the annotated type `tp`, or ValueError naming `dotted`."""
     origin = typing.get_origin(tp)
     if dataclasses.is_dataclass(tp):
-        return dataclass_from_dict(tp, value, dotted)
+        return dataclass_from_dict(tp, value, dotted, base if isinstance(base, tp) else None)
     if origin in (typing.Union, types.UnionType):
         errors = []
         for option in typing.get_args(tp):

@@ -149,7 +149,8 @@ def make_optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
 # ------------------------------------------------------------------------------------------------
 
 class EMA:
-    """Exponential moving average of a model's floating-point state (what the samplers use).
+    """Exponential moving average of a model's parameters (what the samplers use); buffers (normalizer statistics,
+    counters) are copied, since an average of running statistics is not a statistic of anything.
 
     The decay ramps up as min(decay, (1 + n) / (10 + n)) over the first updates so that short runs are not
     dominated by the random initialisation.
@@ -164,12 +165,11 @@ class EMA:
     def update(self, model: nn.Module) -> None:
         self.updates += 1
         decay = min(self.decay, (1 + self.updates) / (10 + self.updates))
-        ema_state, state = self.model.state_dict(), model.state_dict()
-        floats = [k for k, v in state.items() if v.is_floating_point()]
-        torch._foreach_lerp_([ema_state[k] for k in floats], [state[k] for k in floats], 1.0 - decay)
-        for k, v in state.items():
-            if not v.is_floating_point():
-                ema_state[k].copy_(v)
+        ema_params = [p for p in self.model.parameters()]
+        params = [p.detach() for p in model.parameters()]
+        torch._foreach_lerp_(ema_params, params, 1.0 - decay)
+        for ema_buf, buf in zip(self.model.buffers(), model.buffers()):
+            ema_buf.copy_(buf)
 
     def state_dict(self) -> dict[str, Any]:
         return {"model": state_dict_to(self.model.state_dict(), None), "updates": self.updates}

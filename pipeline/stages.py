@@ -1,0 +1,224 @@
+"""Training stages: the mesh prior, the Residual DiT on top of the frozen prior, and the DiT-DDPM baseline.
+
+Reads `<run>/data/splits/` and writes `<run>/checkpoints/<kind>/{last.pt,resume.pt,metrics.jsonl}` (DESIGN.md,
+Workspace). `load_trained` is the one way a trained model comes back (template hash and kind checked).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from dataset.loader import WindowDataset, load_split_template, load_stats
+from models.ddpm import DiTDDPM
+from models.graph import MeshGraph
+from models.mesh_prior import MeshPriorGNN
+from models.residual_dit import ResidualDiT, future_displacements
+from pipeline.checkpoint import MODEL_KINDS, load_model_checkpoint
+from pipeline.config import ExperimentConfig, config_to_dict, dataclass_from_dict
+from pipeline.distributed import DistContext, cleanup_distributed, init_distributed
+from pipeline.trainer import Batch, GlobalBatchSampler, train
+
+STAGE_SEED_OFFSET = {"prior": 0, "residual": 1, "ddpm": 2}  # distinct data order / noise streams per stage
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Paths
+# ------------------------------------------------------------------------------------------------
+
+def splits_dir(run_dir: str | Path) -> Path:
+    return Path(run_dir) / "data" / "splits"
+
+
+def checkpoint_dir(run_dir: str | Path, kind: str) -> Path:
+    return Path(run_dir) / "checkpoints" / kind
+
+
+def checkpoint_path(run_dir: str | Path, kind: str) -> Path:
+    """The exported checkpoint of a stage: <run>/checkpoints/<kind>/last.pt."""
+    return checkpoint_dir(run_dir, kind) / "last.pt"
+
+
+def is_trained(run_dir: str | Path, kind: str) -> bool:
+    """True once the stage ran to its last step (what `mpd run` checks to skip it)."""
+    path = checkpoint_path(run_dir, kind)
+    if not path.is_file():
+        return False
+    return bool(torch.load(path, map_location="cpu", weights_only=True).get("finished", False))
+
+
+def _require_splits(run_dir: Path) -> Path:
+    splits = splits_dir(run_dir)
+    for name in ("train.zarr", "val.zarr", "template.npz", "stats.json"):
+        if not (splits / name).exists():
+            raise FileNotFoundError(f"{splits / name} is missing: run `mpd generate` and `mpd split` "
+                                    f"(or `mpd run`) for {run_dir} first")
+    return splits
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Models
+# ------------------------------------------------------------------------------------------------
+
+def build_model(kind: str, exp_cfg: ExperimentConfig, graph: MeshGraph) -> nn.Module:
+    """A freshly initialised model of `kind` for the template behind `graph`."""
+    if kind == "prior":
+        return MeshPriorGNN(exp_cfg.prior, graph)
+    if kind == "residual":
+        return ResidualDiT(exp_cfg.residual, graph)
+    if kind == "ddpm":
+        return DiTDDPM(exp_cfg.ddpm, graph)
+    raise ValueError(f"unknown model kind {kind!r}; expected one of {', '.join(MODEL_KINDS)}")
+
+
+def load_trained(run_dir: str | Path, kind: str, device: str | torch.device = "cpu", ema: bool = True,
+                 graph: MeshGraph | None = None) -> nn.Module:
+    """The trained `kind` model of a run in eval mode (EMA weights when kept and `ema`), built from the config
+    stored in its checkpoint; refuses a checkpoint of another kind or of another template than the run's split."""
+    run_dir = Path(run_dir)
+    if graph is None:
+        graph = MeshGraph.from_template(load_split_template(splits_dir(run_dir)), device)
+    path = checkpoint_path(run_dir, kind)
+    ckpt = load_model_checkpoint(path, kind, graph.template_hash)
+    cfg = dataclass_from_dict(ExperimentConfig, ckpt["config"])
+    model = build_model(kind, cfg, graph.to(device))
+    weights = ckpt["ema"] if ema and ckpt.get("ema") is not None else ckpt["model"]
+    model.load_state_dict(weights)
+    return model.to(device).eval().requires_grad_(False)
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      The frozen prior inside the residual stage
+# ------------------------------------------------------------------------------------------------
+
+@torch.no_grad()
+def prior_rollout(prior: MeshPriorGNN, batch: Batch) -> torch.Tensor:
+    """P^G (B, H, N, 3) of the frozen prior, always float32 (the same numbers cached or on the fly)."""
+    with torch.autocast(batch["hist"].device.type, enabled=False):
+        return prior.rollout(batch["hist"].float(), batch["actions"].float(), batch["grasp_mask"])
+
+
+class PriorCachedWindows:
+    """A window dataset whose batches also carry `prior_disp`, computed once per window (`--cache-prior`).
+
+    Holds W x H x N x 3 float32 on the data's device (400k paper windows of a 1,600-vertex cloth would be 38 GB:
+    use the on-the-fly prior there).
+    """
+
+    def __init__(self, data: WindowDataset, prior: MeshPriorGNN, batch_size: int, progress: bool = False):
+        self.data = data
+        first = data.get_batch(torch.arange(1))
+        h, n = first["future"].shape[1], first["future"].shape[2]
+        device = first["hist"].device
+        need = len(data) * h * n * 3 * 4
+        if device.type == "cuda":
+            free, _ = torch.cuda.mem_get_info(device)
+            if need > 0.5 * free:
+                raise ValueError(f"--cache-prior needs {need / 2**30:.1f} GiB on {device} but only "
+                                 f"{free / 2**30:.1f} GiB are free; train without --cache-prior")
+        self.prior_disp = torch.empty(len(data), h, n, 3, device=device)  # (W, H, N, 3)
+        for start in range(0, len(data), batch_size):
+            idx = torch.arange(start, min(start + batch_size, len(data)), device=device)
+            batch = data.get_batch(idx)
+            self.prior_disp[idx] = prior_rollout(prior, _on(batch, next(prior.parameters()).device)).to(device)
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+    def get_batch(self, indices: torch.Tensor) -> Batch:
+        batch = self.data.get_batch(indices)
+        idx = torch.as_tensor(indices, device=self.prior_disp.device).reshape(-1)
+        return {**batch, "prior_disp": self.prior_disp.index_select(0, idx)}
+
+
+def residual_objective(prior: MeshPriorGNN):
+    """loss(dit, batch) with the prior's displacements taken from the cache or rolled out on the fly."""
+
+    def objective(dit: ResidualDiT, batch: Batch):
+        prior_disp = batch["prior_disp"] if "prior_disp" in batch else prior_rollout(prior, batch)
+        return dit.loss(batch, prior_disp)
+
+    return objective
+
+
+@torch.no_grad()
+def fit_residual_scale(dit: ResidualDiT, prior: MeshPriorGNN, data, batch_size: int, batches: int, seed: int,
+                       device: torch.device) -> torch.Tensor:
+    """S from R* = dQ* - P^G over `batches` seeded training batches (the same on every rank). Returns S (3,)."""
+    sampler = GlobalBatchSampler(len(data), batch_size, seed)
+    residuals, masks = [], []
+    for i in range(max(1, batches)):
+        batch = _on(data.get_batch(sampler.indices(i)), device)
+        prior_disp = batch["prior_disp"] if "prior_disp" in batch else prior_rollout(prior, batch)
+        residuals.append(future_displacements(batch["hist"], batch["future"]) - prior_disp)  # (B, H, N, 3)
+        masks.append(batch["grasp_mask"])
+    return dit.fit_scale(torch.cat(residuals), torch.cat(masks))
+
+
+def _on(batch: Batch, device: torch.device) -> Batch:
+    return {k: v.to(device) for k, v in batch.items()}
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      One stage
+# ------------------------------------------------------------------------------------------------
+
+def train_stage(exp_cfg: ExperimentConfig, run_dir: str | Path, kind: str, resume: bool = False,
+                cache_prior: bool = False, progress: bool = True) -> Path:
+    """Train one stage of a run and return its exported checkpoint <run>/checkpoints/<kind>/last.pt.
+
+    Joins the process group when a launcher (torchrun, srun) started this process as one of several ranks.
+    """
+    if kind not in MODEL_KINDS:
+        raise ValueError(f"unknown model kind {kind!r}; expected one of {', '.join(MODEL_KINDS)}")
+    if cache_prior and kind != "residual":
+        raise ValueError("--cache-prior only applies to the residual stage")
+    run_dir = Path(run_dir)
+    splits = _require_splits(run_dir)
+    out_dir = checkpoint_dir(run_dir, kind)
+    if resume and not (out_dir / "resume.pt").is_file():
+        raise FileNotFoundError(f"nothing to resume: {out_dir / 'resume.pt'} does not exist")
+    ctx = init_distributed(exp_cfg.device)
+    try:
+        return _train_stage(exp_cfg, run_dir, splits, out_dir, kind, resume, cache_prior, progress, ctx)
+    finally:
+        cleanup_distributed()
+
+
+def _train_stage(exp_cfg: ExperimentConfig, run_dir: Path, splits: Path, out_dir: Path, kind: str, resume: bool,
+                 cache_prior: bool, progress: bool, ctx: DistContext) -> Path:
+    device = ctx.device
+    tcfg = exp_cfg.train_config(kind)
+    seed = exp_cfg.seed + STAGE_SEED_OFFSET[kind]
+    graph = MeshGraph.from_template(load_split_template(splits), device)
+    train_data = WindowDataset(splits / "train.zarr", mode="memory", device=device)
+    val_data = WindowDataset(splits / "val.zarr", mode="memory", device=device)
+
+    torch.manual_seed(seed)  # identical initial weights on every rank (DDP also broadcasts rank 0's)
+    model = build_model(kind, exp_cfg, graph).to(device)
+    objective = None
+    if kind == "prior":
+        model.fit_normalizers(load_stats(splits))
+    elif kind == "ddpm" and hasattr(model, "fit_normalizers"):
+        model.fit_normalizers(load_stats(splits))
+    elif kind == "residual":
+        prior = load_trained(run_dir, "prior", device, ema=True, graph=graph)
+        if cache_prior:
+            train_data = PriorCachedWindows(train_data, prior, tcfg.batch_size)
+            val_data = PriorCachedWindows(val_data, prior, tcfg.batch_size)
+        if not resume:  # on resume S comes back with the weights
+            fit_residual_scale(model, prior, train_data, tcfg.batch_size, tcfg.scale_fit_batches, seed, device)
+        objective = residual_objective(prior)
+
+    meta = {
+        "kind": kind,
+        "config": config_to_dict(exp_cfg),
+        "template_hash": graph.template_hash,
+        "seed": seed,
+        "world_size": ctx.world_size,
+    }
+    result = train(model, train_data, val_data, tcfg, out_dir, ctx=ctx, seed=seed, meta=meta, objective=objective,
+                   resume=resume, progress=progress, description=f"train {kind}")
+    return result.checkpoint

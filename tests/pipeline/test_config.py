@@ -1,0 +1,110 @@
+"""Experiment config: the generic dict -> dataclass builder, TOML registry, `--set` overrides, clear errors."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import pytest
+
+from pipeline.config import (
+    CONFIGS,
+    ExperimentConfig,
+    apply_overrides,
+    config_to_dict,
+    dataclass_from_dict,
+    load_config,
+    parse_override,
+)
+
+
+@dataclass(frozen=True)
+class Inner:
+    width: int = 4
+    rate: float = 0.5
+    sizes: tuple[int, ...] = (1, 2)
+    pair: tuple[float, float] = (0.0, 1.0)
+    name: str | None = None
+
+
+@dataclass(frozen=True)
+class Outer:
+    flag: bool = False
+    inner: Inner = field(default_factory=Inner)
+
+
+def test_builder_fills_defaults_and_converts():
+    cfg = dataclass_from_dict(Outer, {"inner": {"width": 8, "rate": 2, "sizes": [3, 4, 5], "pair": [1, 2]}})
+    assert cfg == Outer(inner=Inner(width=8, rate=2.0, sizes=(3, 4, 5), pair=(1.0, 2.0)))
+    assert isinstance(cfg.inner.rate, float) and isinstance(cfg.inner.sizes, tuple)
+    assert dataclass_from_dict(Outer, config_to_dict(cfg)) == cfg  # round trip
+    assert dataclass_from_dict(Outer, {"inner": {"name": "x"}}).inner.name == "x"
+
+
+@pytest.mark.parametrize(("data", "message"), [
+    ({"inner": {"widht": 8}}, "unknown config key 'inner.widht'"),
+    ({"flg": True}, "unknown config key 'flg'"),
+    ({"inner": {"width": 1.5}}, "'inner.width' must be an int"),
+    ({"inner": {"width": True}}, "'inner.width' must be an int"),
+    ({"flag": 1}, "'flag' must be a bool"),
+    ({"inner": {"sizes": [1, "a"]}}, r"'inner.sizes\[1\]' must be an int"),
+    ({"inner": {"pair": [1.0]}}, "'inner.pair' must have 2 entries"),
+    ({"inner": 3}, "inner must be a table"),
+])
+def test_builder_rejects_bad_keys_and_types(data, message):
+    with pytest.raises(ValueError, match=message):
+        dataclass_from_dict(Outer, data)
+
+
+def test_override_parsing():
+    assert parse_override("train_prior.lr=3e-4") == (["train_prior", "lr"], 3e-4)
+    assert parse_override("eval.horizons=[5, 15]") == (["eval", "horizons"], [5, 15])
+    assert parse_override('device="cuda"') == (["device"], "cuda")
+    assert parse_override("device=cuda:1") == (["device"], "cuda:1")  # bare word -> string
+    assert parse_override("x.flag=true") == (["x", "flag"], True)
+    with pytest.raises(ValueError, match="key.sub=value"):
+        parse_override("no-equals-sign")
+    data = apply_overrides({"a": {"b": 1}}, ["a.b=2", "a.c.d=3"])
+    assert data == {"a": {"b": 2, "c": {"d": 3}}}
+    with pytest.raises(ValueError, match="'a.b' is a value"):
+        apply_overrides({"a": {"b": 1}}, ["a.b.c=2"])
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_registry_configs_load(name):
+    cfg = load_config(name)
+    assert isinstance(cfg, ExperimentConfig) and cfg.name == name
+    assert dataclass_from_dict(ExperimentConfig, config_to_dict(cfg)) == cfg
+    # every key in the TOML is a real field (a typo would have raised), and all stages train
+    for kind in ("prior", "residual", "ddpm"):
+        assert cfg.train_config(kind).steps >= 1
+
+
+def test_paper_config_is_the_papers_setup():
+    cfg = load_config("paper")
+    assert (cfg.prior.blocks, cfg.prior.hidden) == (15, 128)
+    assert cfg.generate.episodes == 31034
+    assert cfg.split.fractions == (0.8, 0.1, 0.1)
+    assert cfg.train_residual.batch_size == 2048 and cfg.train_residual.bf16
+    assert cfg.eval.residual_steps == 50 and cfg.eval.horizons == (5, 15, 20, 35)
+
+
+def test_load_config_overrides_and_errors(tmp_path):
+    cfg = load_config("smoke", ["train_prior.steps=7", "prior.hidden=16", 'device="cpu"'])
+    assert cfg.train_prior.steps == 7 and cfg.prior.hidden == 16
+    assert load_config("smoke").train_prior.steps != 7  # overrides do not leak into the registry
+    with pytest.raises(ValueError, match="unknown config key 'train_prior.stepz'"):
+        load_config("smoke", ["train_prior.stepz=7"])
+    with pytest.raises(ValueError, match="train.ema_decay"):
+        load_config("smoke", ["train_residual.ema_decay=1.5"])  # the component's own validate() runs
+    with pytest.raises(FileNotFoundError, match="neither a registry name"):
+        load_config("no-such-config")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("name = 'x'\n[prior]\nhiden = 3\n")
+    with pytest.raises(ValueError, match="'prior.hiden'"):
+        load_config(bad)
+    broken = tmp_path / "broken.toml"
+    broken.write_text("name = \n")
+    with pytest.raises(ValueError, match="broken.toml"):
+        load_config(broken)
+    assert dataclasses.is_dataclass(cfg.sim)
