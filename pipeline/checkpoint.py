@@ -10,6 +10,7 @@ Two files per stage in `runs/<name>/checkpoints/<kind>/`:
 from __future__ import annotations
 
 import os
+import pickle
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +39,8 @@ def load_file(path: str | Path, map_location: str | torch.device = "cpu") -> dic
         raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError:  # weights_only refused an object that is not tensors / plain containers
+        raise ValueError(f"checkpoint {path} holds objects other than weights; refusing to unpickle it") from None
     except (RuntimeError, EOFError) as exc:  # truncated or not a torch file
         raise ValueError(f"checkpoint {path} is unreadable: {str(exc).splitlines()[0]}") from None
 

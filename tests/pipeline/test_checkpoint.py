@@ -1,0 +1,56 @@
+"""Checkpoints: atomic writes, weights_only loading, refusal of the wrong model kind or template."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from pipeline.checkpoint import load_file, load_model_checkpoint, save_atomic
+
+
+def _ckpt(kind="prior", template_hash="a" * 64):
+    return {"kind": kind, "template_hash": template_hash, "model": {"w": torch.ones(2)}, "config": {"seed": 0},
+            "step": 3}
+
+
+def test_round_trip_and_checks(tmp_path):
+    path = save_atomic(_ckpt(), tmp_path / "sub" / "last.pt")
+    assert list(path.parent.iterdir()) == [path]  # no temp file left
+    ckpt = load_model_checkpoint(path, "prior", "a" * 64)
+    assert torch.equal(ckpt["model"]["w"], torch.ones(2)) and ckpt["step"] == 3
+    with pytest.raises(ValueError, match="holds a 'prior' model, expected 'residual'"):
+        load_model_checkpoint(path, "residual", "a" * 64)
+    with pytest.raises(ValueError, match="trained on template aaaaaaaaaaaa"):
+        load_model_checkpoint(path, "prior", "b" * 64)
+    with pytest.raises(ValueError, match="unknown model kind"):
+        load_model_checkpoint(path, "gnn", None)
+
+
+def test_missing_truncated_and_pickled_files(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.pt"):
+        load_file(tmp_path / "nope.pt")
+    path = save_atomic(_ckpt(), tmp_path / "last.pt")
+    path.write_bytes(path.read_bytes()[:40])
+    with pytest.raises(ValueError, match="unreadable"):
+        load_file(path)
+
+    class Evil:
+        def __reduce__(self):
+            return (print, ("code ran",))
+
+    torch.save({"model": Evil()}, tmp_path / "evil.pt")
+    with pytest.raises(ValueError, match="refusing to unpickle"):
+        load_file(tmp_path / "evil.pt")  # weights_only=True refuses arbitrary objects
+
+
+def test_failed_write_keeps_the_old_file(tmp_path, monkeypatch):
+    path = save_atomic(_ckpt(), tmp_path / "last.pt")
+
+    def boom(obj, f):
+        open(f, "wb").write(b"partial")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", boom)
+    with pytest.raises(OSError):
+        save_atomic(_ckpt(kind="ddpm"), path)
+    assert load_file(path)["kind"] == "prior" and list(tmp_path.iterdir()) == [path]

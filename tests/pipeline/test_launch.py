@@ -1,0 +1,72 @@
+"""`mpd train --gpus N --nnodes M`: the torchrun invocation, and the child environment."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from pipeline import launch
+from pipeline.launch import torchrun_argv, train_command
+
+
+def _opt(argv: list[str], name: str) -> str:
+    return argv[argv.index(name) + 1]
+
+
+def test_sixteen_gpus_on_two_nodes():
+    argv = torchrun_argv("residual", "paper", ["train_residual.steps=10"], "/runs/paper", gpus=16, nnodes=2,
+                         node_rank=1, master_addr="node0", master_port=29400, cache_prior=True, python="py")
+    assert argv[:3] == ["py", "-m", "torch.distributed.run"]
+    assert (_opt(argv, "--nproc_per_node"), _opt(argv, "--nnodes"), _opt(argv, "--node_rank")) == ("8", "2", "1")
+    assert (_opt(argv, "--master_addr"), _opt(argv, "--master_port")) == ("node0", "29400")
+    child = argv[argv.index("-m", 3):]  # the rank entry point and its arguments
+    assert child[:3] == ["-m", "pipeline.launch", "residual"]
+    assert _opt(child, "--config") == "paper" and _opt(child, "--run-dir") == "/runs/paper"
+    sets = [child[i + 1] for i, a in enumerate(child) if a == "--set"]
+    assert sets == ["train_residual.steps=10", 'device="cuda"']
+    assert "--cache-prior" in child and "--resume" not in child
+
+
+def test_bad_gpu_layouts_are_rejected():
+    with pytest.raises(ValueError, match="not divisible"):
+        torchrun_argv("prior", "smoke", [], "r", gpus=12, nnodes=5)
+    with pytest.raises(ValueError, match="node_rank"):
+        torchrun_argv("prior", "smoke", [], "r", gpus=16, nnodes=2, node_rank=2)
+    with pytest.raises(ValueError, match="unknown model kind"):
+        torchrun_argv("gnn", "smoke", [], "r", gpus=2)
+    with pytest.raises(ValueError, match="total"):
+        torchrun_argv("prior", "smoke", [], "r", gpus=0, nnodes=2)
+
+
+def test_train_command_relaunches_through_torchrun(monkeypatch, tmp_path):
+    calls = []
+
+    def fake_run(argv, env):
+        calls.append((argv, env))
+        return subprocess.CompletedProcess(argv, 0)
+
+    monkeypatch.setattr(launch.subprocess, "run", fake_run)
+    monkeypatch.setenv("NCCL_NVLS_ENABLE", "1")
+    out = train_command("residual", "smoke", [], tmp_path, gpus=16, nnodes=2, node_rank=0, master_addr="node0",
+                        master_port=29500, resume=True, extra={"cache_prior": False})
+    (argv, env), = calls
+    assert argv[0] == sys.executable and _opt(argv, "--nproc_per_node") == "8" and "--resume" in argv
+    assert env["NCCL_NVLS_ENABLE"] == "0"  # multicast stays off whatever the caller's environment says
+    assert out is None  # no checkpoint was written by the fake ranks
+
+
+def test_train_command_checks_config_before_launching(monkeypatch, tmp_path):
+    monkeypatch.setattr(launch.subprocess, "run", lambda *a, **k: pytest.fail("launched despite a bad config"))
+    with pytest.raises(ValueError, match="unknown config key 'train_prior.stepz'"):
+        train_command("prior", "smoke", ["train_prior.stepz=3"], tmp_path, gpus=2)
+    with pytest.raises(ValueError, match="unknown training options"):
+        train_command("prior", "smoke", [], tmp_path, gpus=2, extra={"bogus": 1})
+
+
+def test_failed_ranks_propagate_the_exit_code(monkeypatch, tmp_path):
+    monkeypatch.setattr(launch.subprocess, "run", lambda argv, env: subprocess.CompletedProcess(argv, 3))
+    with pytest.raises(SystemExit) as info:
+        train_command("prior", "smoke", [], tmp_path, gpus=4)
+    assert info.value.code == 3

@@ -1,0 +1,118 @@
+"""Training stages against the real models on a tiny simulated dataset: prior -> residual (frozen prior) -> ddpm."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+import torch
+
+from clothsim.template import grid_template
+from dataset.generate import generate
+from dataset.loader import WindowDataset
+from dataset.split import split
+from models.graph import MeshGraph
+from models.mesh_prior import MeshPriorGNN
+from models.residual_dit import ResidualDiT
+from pipeline.checkpoint import load_file
+from pipeline.config import load_config, make_template
+from pipeline.stages import (
+    PriorCachedWindows,
+    checkpoint_path,
+    is_trained,
+    load_trained,
+    prior_rollout,
+    splits_dir,
+    train_stage,
+)
+
+# 5 x 4 cloth, 12-frame episodes, loose validity bounds: the real simulator in a second or two.
+TINY = ["template.nx=5", "template.ny=4", "template.spacing=0.02", "sim.episode_frames=12", "sim.substeps=4",
+        "sim.max_strain=1e6", "sim.max_speed=1e6", "sim.max_penetration=1e6",
+        "train_prior.steps=6", "train_prior.batch_size=4", "train_prior.val_every=3", "train_prior.ckpt_every=3",
+        "train_residual.steps=4", "train_residual.batch_size=4", "train_residual.val_every=2",
+        "train_ddpm.steps=3", "train_ddpm.batch_size=4", "train_ddpm.val_every=3"]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("run")
+    cfg = load_config("smoke", TINY)
+    generate(run_dir / "data" / "raw", 9, seed=0, batch=9, shard_size=9, sim_config=cfg.sim,
+             template=make_template(cfg.template), progress=False)
+    split(run_dir / "data" / "raw", splits_dir(run_dir), fractions=(0.34, 0.33, 0.33), stride=2, seed=0,
+          progress=False)
+    return cfg, run_dir
+
+
+def test_prior_stage_trains_and_loads(run):
+    cfg, run_dir = run
+    ckpt = train_stage(cfg, run_dir, "prior", progress=False)
+    assert ckpt == checkpoint_path(run_dir, "prior") and is_trained(run_dir, "prior")
+    state = load_file(ckpt)
+    assert state["kind"] == "prior" and state["step"] == 6 and state["config"]["name"] == "smoke"
+    assert set(state["normalizers"]) >= {"velocity", "action", "target"}
+    prior = load_trained(run_dir, "prior")
+    assert isinstance(prior, MeshPriorGNN) and not prior.training
+    assert prior.template_hash == state["template_hash"]
+    # the fitted statistics came from the split, not the defaults
+    assert not torch.allclose(prior.target_normalizer.std, torch.ones(3))
+
+
+def test_prior_stage_resumes_to_more_steps(run, tmp_path):
+    cfg, run_dir = run
+    run_copy = tmp_path / "run"
+    shutil.copytree(run_dir, run_copy)
+    longer = load_config("smoke", [*TINY, "train_prior.steps=8"])
+    train_stage(longer, run_copy, "prior", resume=True, progress=False)
+    assert load_file(checkpoint_path(run_copy, "prior"))["step"] == 8
+    with pytest.raises(FileNotFoundError, match="nothing to resume"):
+        train_stage(cfg, run_copy, "ddpm", resume=True, progress=False)
+
+
+def test_residual_stage_uses_the_frozen_prior(run):
+    cfg, run_dir = run
+    with pytest.raises(ValueError, match="only applies to the residual"):
+        train_stage(cfg, run_dir, "prior", cache_prior=True, progress=False)
+    ckpt = train_stage(cfg, run_dir, "residual", cache_prior=True, progress=False)
+    dit = load_trained(run_dir, "residual")
+    assert isinstance(dit, ResidualDiT) and bool(dit.scale_fitted) and (dit.residual_scale > 0).all()
+    assert load_file(ckpt)["step"] == 4
+    # the cache holds exactly what the on-the-fly rollout computes
+    prior = load_trained(run_dir, "prior")
+    data = WindowDataset(splits_dir(run_dir) / "train.zarr")
+    cached = PriorCachedWindows(data, prior, batch_size=2)
+    idx = torch.tensor([0, len(data) - 1])
+    torch.testing.assert_close(cached.get_batch(idx)["prior_disp"], prior_rollout(prior, data.get_batch(idx)))
+    # on the fly trains as well
+    train_stage(load_config("smoke", [*TINY, "train_residual.steps=2"]), run_dir, "residual", progress=False)
+    assert load_file(ckpt)["step"] == 2
+
+
+def test_ddpm_stage(run):
+    cfg, run_dir = run
+    train_stage(cfg, run_dir, "ddpm", progress=False)
+    model = load_trained(run_dir, "ddpm", ema=False)
+    assert load_file(checkpoint_path(run_dir, "ddpm"))["kind"] == "ddpm" and not model.training
+
+
+def test_wrong_template_or_kind_is_refused(run, tmp_path):
+    cfg, run_dir = run
+    other = MeshGraph.from_template(grid_template(6, 4, 0.02), "cpu")
+    if not checkpoint_path(run_dir, "prior").exists():
+        train_stage(cfg, run_dir, "prior", progress=False)
+    with pytest.raises(ValueError, match="trained on template"):
+        load_trained(run_dir, "prior", graph=other)
+    wrong = tmp_path / "run"
+    shutil.copytree(splits_dir(run_dir), splits_dir(wrong))
+    checkpoint_path(wrong, "ddpm").parent.mkdir(parents=True)
+    shutil.copy(checkpoint_path(run_dir, "prior"), checkpoint_path(wrong, "ddpm"))
+    with pytest.raises(ValueError, match="holds a 'prior' model, expected 'ddpm'"):
+        load_trained(wrong, "ddpm")
+
+
+def test_missing_data_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="mpd generate"):
+        train_stage(load_config("smoke"), tmp_path, "prior", progress=False)
+    with pytest.raises(ValueError, match="unknown model kind"):
+        train_stage(load_config("smoke"), tmp_path, "gnn", progress=False)
