@@ -26,6 +26,7 @@ from dataset.io import read_json, write_json_atomic
 from dataset.progress import episode_progress
 from dataset.raw import (MANIFEST, RAW_FORMAT, RAW_FORMAT_VERSION, SHARD_KIND, SHARDS_DIR, TEMPLATE, EpisodePlan,
                          RawDataset, shard_name)
+from dataset.windows import WINDOW_FRAMES
 from dataset.shards import Episodes, package_versions, remove_stale_temps, store_bytes, write_episode_group
 
 
@@ -65,10 +66,11 @@ class _ShardBuffer:
 def generation_params(episodes: int, seed: int, tasks: tuple[int, ...], shard_size: int, max_attempts: int,
                       sim_config, template) -> dict:
     """What determines the dataset's content (not batch, workers, device or job split)."""
-    return {"episodes": int(episodes), "seed": int(seed), "tasks": list(tasks), "shard_size": int(shard_size),
+    params = {"episodes": int(episodes), "seed": int(seed), "tasks": list(tasks), "shard_size": int(shard_size),
             "max_attempts": int(max_attempts), "sim_config": asdict(sim_config),
             "num_frames": int(sim_config.episode_frames), "num_vertices": int(template.num_vertices),
             "template_hash": template.template_hash()}
+    return json.loads(json.dumps(params))  # JSON-normal form (tuples -> lists), as it is stored
 
 
 def generation_key(params: dict) -> str:
@@ -97,6 +99,9 @@ def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", b
         raise ValueError(f"workers > 1 runs CPU processes; on {device} raise --batch instead")
     sim_config = SimConfig() if sim_config is None else sim_config
     sim_config.validate()
+    if sim_config.episode_frames < WINDOW_FRAMES:
+        raise ValueError(f"episodes of {sim_config.episode_frames} frames are shorter than one K+H = {WINDOW_FRAMES} "
+                         f"window; raise sim.episode_frames")
     template = grid_template() if template is None else template
 
     out_dir = Path(out_dir)

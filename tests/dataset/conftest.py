@@ -7,6 +7,8 @@ so split / loader / stats tests stay fast; generation tests also run the real Wa
 
 from __future__ import annotations
 
+import importlib
+
 import numpy as np
 import pytest
 
@@ -51,7 +53,7 @@ def fake_simulate(episode_ids, seed, template=None, config=SimConfig(), device="
 @pytest.fixture
 def fake_sim(monkeypatch):
     """Route generate() through fake_simulate; returns a setter for the rejection rule."""
-    import clothsim.simulate as sim
+    sim = importlib.import_module("clothsim.simulate")
 
     rule = {"reject": lambda e: False}
     monkeypatch.setattr(sim, "simulate", lambda *a, **k: fake_simulate(*a, **k, reject=rule["reject"]))
@@ -74,7 +76,7 @@ def generate_fake(out_dir, episodes: int, **kwargs) -> dict:
 @pytest.fixture(scope="session")
 def raw_dir(tmp_path_factory):
     """60 fake episodes (20 per task) in shards of 8."""
-    import clothsim.simulate as sim
+    sim = importlib.import_module("clothsim.simulate")
 
     path = tmp_path_factory.mktemp("raw") / "raw"
     original = sim.simulate

@@ -1,0 +1,197 @@
+"""generate(): determinism, resumption after kill -9, rejection handling, refusal of mismatched reruns."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dataset.generate import generate
+from dataset.raw import MANIFEST, RawDataset
+from tests.dataset.conftest import generate_fake, read_raw_episodes, tiny_sim_config, tiny_template
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def assert_same_dataset(a, b):
+    ea, eb = read_raw_episodes(a), read_raw_episodes(b)
+    for name, arr in ea.arrays().items():
+        np.testing.assert_array_equal(arr, getattr(eb, name), err_msg=name)
+
+
+def real_generate(out, episodes=6, **kw):
+    kw.setdefault("shard_size", 2)
+    return generate(out, episodes, seed=11, template=tiny_template(), sim_config=tiny_sim_config(), progress=False,
+                    **kw)
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Real simulator
+# ------------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "raw"
+    summary = real_generate(out, batch=6)
+    return out, summary
+
+
+def test_real_generation_writes_complete_self_describing_shards(reference):
+    out, summary = reference
+    assert summary["written"] == 6 and summary["rejected"] == 0 and summary["skipped"] == 0
+    assert summary["shards_written"] == 3 and summary["bytes"] > 0
+    raw = RawDataset(out)
+    assert raw.load_template().template_hash() == tiny_template().template_hash()
+    g = raw.open_shard(0)
+    attrs = dict(g.attrs)
+    assert attrs["seed"] == 11 and attrs["sim_config"]["episode_frames"] == 12
+    assert attrs["template_hash"] == tiny_template().template_hash() and "zarr" in attrs["versions"]
+    assert g["positions"].shape == (2, 12, 20, 3) and g["actions"].shape == (2, 11, 3)
+    eps = read_raw_episodes(out)
+    assert eps.episode_id.tolist() == list(range(6))
+    assert eps.task.tolist() == [i % 3 for i in range(6)]  # balanced by id
+    pos, act, mask = eps.positions, eps.actions, eps.grasp_mask
+    assert mask.any(axis=1).all()
+    for e in range(6):  # the grasp constraint holds exactly in what was stored
+        m = mask[e]
+        np.testing.assert_array_equal(pos[e, 1:, m], pos[e, :-1, m] + act[e][None, :, :].repeat(m.sum(), 0))
+    log = [json.loads(line) for line in (out / "generate.jsonl").read_text().splitlines()]
+    assert [e["event"] for e in log] == ["start", "shard", "shard", "shard", "end"]
+    manifest = json.loads((out / MANIFEST).read_text())
+    assert manifest["summary"]["complete"] and manifest["summary"]["episodes_written"] == 6
+
+
+def test_episodes_do_not_depend_on_batch_workers_or_job_split(reference, tmp_path):
+    ref, _ = reference
+    real_generate(tmp_path / "batch1", batch=1)
+    assert_same_dataset(ref, tmp_path / "batch1")
+    real_generate(tmp_path / "workers", batch=4, workers=2)  # spawned CPU processes
+    assert_same_dataset(ref, tmp_path / "workers")
+    for k in range(2):  # two independent array jobs into one directory
+        s = real_generate(tmp_path / "jobs", batch=3, shard_index=k, num_shards=2)
+        assert s["shards_written"] == (2 if k == 0 else 1)
+    assert_same_dataset(ref, tmp_path / "jobs")
+
+
+def test_kill_minus_nine_then_rerun_equals_uninterrupted_run(reference, tmp_path):
+    ref, _ = reference
+    out = tmp_path / "raw"
+    # The child dies by SIGKILL while its second shard is fully written but not yet renamed into place.
+    script = textwrap.dedent(f"""
+        import os, signal, sys
+        sys.path.insert(0, {str(REPO)!r})
+        import dataset.shards as shards
+        from tests.dataset.test_generate import real_generate
+        calls = []
+        original = shards.mark_complete
+        def mark_then_die(group):
+            calls.append(1)
+            if len(calls) == 2:
+                os.kill(os.getpid(), signal.SIGKILL)
+            original(group)
+        shards.mark_complete = mark_then_die
+        real_generate({str(out)!r}, batch=2)
+    """)
+    env = {**os.environ, "CUDA_VISIBLE_DEVICES": ""}
+    proc = subprocess.run([sys.executable, "-c", script], env=env, cwd=REPO, capture_output=True, timeout=120)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()[-2000:]
+    shards_dir = out / "shards"
+    assert sorted(p.name for p in shards_dir.glob("shard-*")) == ["shard-00000.zarr"]
+    assert len(list(shards_dir.glob(".tmp-*"))) == 1  # the half-published shard stayed invisible
+    with pytest.raises(ValueError, match="incomplete"):
+        RawDataset(out).require_complete()
+
+    summary = real_generate(out, batch=2)
+    assert summary["skipped"] == 2 and summary["written"] == 4
+    assert not list(shards_dir.glob(".tmp-*"))
+    assert_same_dataset(ref, out)
+    again = real_generate(out, batch=2)  # a finished job reruns as a no-op
+    assert again["written"] == 0 and again["skipped"] == 6
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Rejections (fake simulator)
+# ------------------------------------------------------------------------------------------------
+
+def test_rejected_slots_are_retried_with_fresh_ids_and_recorded(fake_sim, tmp_path):
+    fake_sim(lambda e: e in (4, 7, 16))  # 16 = slot 4's first retry id (id_stride = 12)
+    summary = generate_fake(tmp_path / "raw", 12, shard_size=5)
+    assert summary["written"] == 12 and summary["rejected"] == 3 and summary["shortfall"] == 0
+    eps = read_raw_episodes(tmp_path / "raw")
+    assert sorted(eps.episode_id.tolist()) == [0, 1, 2, 3, 5, 6, 8, 9, 10, 11, 19, 28]
+    assert (eps.task == eps.episode_id % 3).all()  # retries keep their slot's task
+    manifest = json.loads((tmp_path / "raw" / MANIFEST).read_text())
+    rejected = {r["episode_id"]: r for r in manifest["summary"]["rejected"]}
+    assert set(rejected) == {4, 7, 16} and rejected[16]["slot"] == 4
+    assert rejected[7]["reason"] == "fake rejection of episode 7"
+
+
+def test_slots_failing_every_attempt_are_the_reported_shortfall(fake_sim, tmp_path):
+    fake_sim(lambda e: e % 9 == 2)  # slot 2 -> ids 2, 11, 20: all rejected
+    summary = generate_fake(tmp_path / "raw", 9, max_attempts=3)
+    assert summary["written"] == 8 and summary["shortfall"] == 1 and summary["rejected"] == 3
+    manifest = json.loads((tmp_path / "raw" / MANIFEST).read_text())
+    assert manifest["summary"]["shortfall_slots"] == [2]
+
+
+def test_tasks_subset_cycles_by_slot(fake_sim, tmp_path):
+    generate_fake(tmp_path / "raw", 6, tasks=[2, 0])
+    eps = read_raw_episodes(tmp_path / "raw")
+    assert eps.task.tolist() == [2, 0, 2, 0, 2, 0]
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Bad input
+# ------------------------------------------------------------------------------------------------
+
+def test_rerun_with_other_parameters_is_refused_and_nothing_changes(fake_sim, tmp_path):
+    out = tmp_path / "raw"
+    generate_fake(out, 10)
+    before = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file() and p.name != "generate.jsonl"}
+    with pytest.raises(ValueError, match=r"different parameters \(episodes\)"):
+        generate_fake(out, 12)
+    with pytest.raises(ValueError, match="seed"):
+        generate_fake(out, 10, seed=1)
+    with pytest.raises(ValueError, match="template_hash"):
+        generate(out, 10, template=tiny_template().__class__(*[a for a in _shifted(tiny_template())]),
+                 sim_config=tiny_sim_config(), shard_size=8, progress=False)
+    after = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file() and p.name != "generate.jsonl"}
+    assert before == after
+
+
+def _shifted(t):
+    return t.rest_positions + np.float32(0.5), t.uv, t.faces, t.edges
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"episodes": 0}, "episodes must be a positive integer"),
+    ({"episodes": -3}, "episodes must be a positive integer"),
+    ({"batch": 0}, "batch must be"),
+    ({"shard_size": -1}, "shard_size must be"),
+    ({"workers": 0}, "workers must be"),
+    ({"shard_index": 2, "num_shards": 2}, "shard_index must be in 0..1"),
+    ({"num_shards": 0}, "num_shards must be"),
+    ({"tasks": [3]}, "task ids must be in 0..2"),
+    ({"tasks": [1, 1]}, "listed twice"),
+    ({"workers": 2, "device": "cuda"}, "workers > 1 runs CPU processes"),
+])
+def test_bad_generation_arguments(tmp_path, kwargs, match):
+    args = {"episodes": 4, **kwargs}
+    with pytest.raises(ValueError, match=match):
+        generate(tmp_path / "raw", template=tiny_template(), sim_config=tiny_sim_config(), progress=False, **args)
+    assert not (tmp_path / "raw").exists()
+
+
+def test_too_short_episodes_and_foreign_directories_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="K\\+H"):
+        generate(tmp_path / "raw", 3, template=tiny_template(), sim_config=tiny_sim_config(frames=6), progress=False)
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match="not a raw dataset directory"):
+        generate(tmp_path / "other", 3, template=tiny_template(), sim_config=tiny_sim_config(), progress=False)
+    assert [p.name for p in (tmp_path / "other").iterdir()] == ["notes.txt"]

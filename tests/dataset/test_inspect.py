@@ -1,0 +1,99 @@
+"""check() finds every kind of fault in raw and split directories; info() reports counts."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import zarr
+
+from dataset.inspect import check, info
+from dataset.split import split_store
+
+
+@pytest.fixture
+def raw_copy(raw_dir, tmp_path):
+    shutil.copytree(raw_dir, tmp_path / "raw")
+    return tmp_path / "raw"
+
+
+@pytest.fixture
+def split_copy(split_dir, tmp_path):
+    shutil.copytree(split_dir, tmp_path / "splits")
+    return tmp_path / "splits"
+
+
+def test_valid_datasets_have_no_faults(raw_dir, split_dir):
+    assert check(raw_dir) == []
+    assert check(split_dir) == []
+
+
+def test_info_reports_counts_per_split_and_task(raw_dir, split_dir):
+    text = info(split_dir)
+    for token in ("train", "val", "test", "diagonal-fold", "108", "(36, 12, 20, 3)"):
+        assert token in text
+    assert "8/8 shards" in info(raw_dir) and "60" in info(raw_dir)
+
+
+def test_corrupted_chunk_is_a_fault(raw_copy):
+    chunk = sorted(p for p in (raw_copy / "shards" / "shard-00002.zarr" / "positions" / "c").rglob("*")
+                   if p.is_file())[0]
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    chunk.write_bytes(bytes(data))
+    faults = check(raw_copy)
+    assert len(faults) == 1 and "shard-00002" in faults[0] and "unreadable" in faults[0]
+
+
+def test_missing_shard_and_truncated_shard_are_faults(raw_copy):
+    shutil.rmtree(raw_copy / "shards" / "shard-00005.zarr")
+    chunk = sorted(p for p in (raw_copy / "shards" / "shard-00001.zarr" / "actions" / "c").rglob("*")
+                   if p.is_file())[0]
+    chunk.unlink()
+    faults = check(raw_copy)
+    assert any("shard-00005.zarr: missing" in f for f in faults)
+    assert any("shard-00001.zarr/actions is truncated" in f for f in faults)
+
+
+def test_broken_grasp_constraint_and_nan_are_faults(raw_copy):
+    g = zarr.open_group(str(raw_copy / "shards" / "shard-00003.zarr"), mode="r+")
+    e = int(g["episode_id"][1])
+    mask = g["grasp_mask"][1]
+    pos = g["positions"][1]
+    pos[5, np.flatnonzero(mask)[0], 1] += np.float32(1e-4)  # a grasped vertex off the commanded path
+    pos[2, np.flatnonzero(~mask)[0], 0] = np.nan
+    g["positions"][1] = pos
+    faults = check(raw_copy)
+    assert any(f"grasped vertices do not follow the actions in episodes [{e}]" in f for f in faults)
+    assert any(f"non-finite positions in episodes [{e}]" in f for f in faults)
+
+
+def test_overlapping_splits_and_bad_window_index_are_faults(split_copy):
+    val = zarr.open_group(str(split_store(split_copy, "val")), mode="r+")
+    train_id = int(zarr.open_group(str(split_store(split_copy, "train")), mode="r")["episode_id"][0])
+    ids = val["episode_id"][:]
+    ids[0] = train_id
+    val["episode_id"][:] = ids
+    test = zarr.open_group(str(split_store(split_copy, "test")), mode="r+")
+    w = test["windows"][:]
+    w[3, 1] = 9  # 9 + 8 > 12 frames
+    test["windows"][:] = w
+    faults = check(split_copy)
+    assert any("episodes in both train and val" in f for f in faults)
+    assert any("val.zarr: episode ids differ from split.json" in f for f in faults)
+    assert any("test.zarr: window index" in f for f in faults)
+
+
+def test_check_and_info_refuse_unknown_paths(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        check(tmp_path / "missing")
+    (tmp_path / "d").mkdir()
+    with pytest.raises(ValueError, match="neither a raw dataset"):
+        info(tmp_path / "d")
+
+
+def test_corrupted_manifest_is_one_fault(raw_copy):
+    (raw_copy / "manifest.json").write_text("{not json")
+    faults = check(raw_copy)
+    assert len(faults) == 1 and "corrupted" in faults[0]
+    json.loads((raw_copy / "shards" / "shard-00000.zarr" / "zarr.json").read_text())  # shards untouched
