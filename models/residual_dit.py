@@ -1,0 +1,249 @@
+"""Residual DiT: conditional flow matching of the residual between true future displacements and the mesh prior.
+
+Paper, "Residual DiT" and "Conditional Residual Flow Matching":
+    R* = dQ* - P^G,  R_bar = F_H * clip(R* / S, -1, 1),  eps = F_H * eps0,
+    X_tau = (1 - tau) eps + tau R_bar,  u* = R_bar - eps,  v_hat = F_H * v_phi(X_tau, tau | Q^-, A, P^G, M),
+    L = E ||v_hat - u*||^2 / (3 H N_F);  sampling: Heun from X_0 = eps to X_1, R_phy = S * X_1.
+
+Inputs to the backbone (all normalized by fixed scales from the config, translation-invariant):
+    history frames  (B, K, N, 7): [position - centroid(q_t)] / position_scale, [q_k - q_{k-1}] / displacement_scale
+                                  (0 for the first frame), grasp mask;
+    residual frames (B, H, N, 7): noisy residual X_tau, 3 zero channels (same width as history frames), grasp mask;
+    action tokens   (B, H, D):    a_{t+h} / action_scale through a linear map + fixed sin-cos step embedding;
+    prior tokens    (B, P, D):    per patch, over the H steps: prior increment and cumulative prior displacement
+                                  (/ displacement_scale) and the grasp indicator, through a patch embedding.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from models.dit import DIT_SIZES, DiTConfig, PatchDiT, PatchEmbed, build_patch_layout, initialize_weights
+from models.dit.embed import sinusoidal_features
+from models.flow import CUDAGraphVelocity, LinearPath, heun_integrate, masked_velocity_loss
+from models.graph import MeshGraph
+
+SAMPLER_ACCELERATIONS = ("none", "cuda_graph", "compile")
+FRAME_CHANNELS = 7       # 3 + 3 + grasp mask, for history and residual frames alike
+PRIOR_CHANNELS = 7       # increment (3) + cumulative (3) + grasp indicator
+
+
+# --------------------------------------------------------------------------------------------------------------------
+#                                                     Config
+# --------------------------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ResidualDiTConfig:
+    """Residual DiT hyper-parameters; sizes in RESIDUAL_DIT_SIZES.
+
+    scale_quantile: S is, per coordinate, this quantile of |R*| over free vertices of the training residuals, so
+    only a fraction 1 - scale_quantile of the targets is clipped by clip(R / S, -1, 1).
+    sampler_acceleration: "cuda_graph" captures one velocity evaluation in a CUDA graph per sampling call,
+    "compile" runs the backbone through torch.compile; both only on CUDA ("none" elsewhere).
+    """
+
+    backbone: DiTConfig = field(default_factory=lambda: DIT_SIZES["B"])
+    history_frames: int = 3
+    future_frames: int = 5
+    time_scale: float = 1000.0
+    position_scale: float = 0.1
+    displacement_scale: float = 0.01
+    action_scale: float = 0.02
+    scale_quantile: float = 0.995
+    sample_steps: int = 50
+    sampler_acceleration: str = "cuda_graph"
+
+    def validate(self) -> None:
+        self.backbone.validate()
+        if self.history_frames < 2 or self.future_frames < 1:
+            raise ValueError(f"need history_frames >= 2 and future_frames >= 1, got {self.history_frames}, "
+                             f"{self.future_frames}")
+        if min(self.time_scale, self.position_scale, self.displacement_scale, self.action_scale) <= 0:
+            raise ValueError("time_scale, position_scale, displacement_scale and action_scale must be positive")
+        if not 0.5 <= self.scale_quantile <= 1.0:
+            raise ValueError(f"scale_quantile must be in [0.5, 1], got {self.scale_quantile}")
+        if self.sample_steps < 1:
+            raise ValueError(f"sample_steps must be >= 1, got {self.sample_steps}")
+        if self.sampler_acceleration not in SAMPLER_ACCELERATIONS:
+            raise ValueError(f"unknown sampler_acceleration {self.sampler_acceleration!r}; "
+                             f"expected one of {SAMPLER_ACCELERATIONS}")
+
+
+RESIDUAL_DIT_SIZES: dict[str, ResidualDiTConfig] = {name: ResidualDiTConfig(backbone=cfg)
+                                                     for name, cfg in DIT_SIZES.items()}
+
+
+def future_displacements(hist: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
+    """Target displacements dQ*[h] = future[h] - future[h-1] with future[-1] = hist[-1]: (B, H, N, 3)."""
+    return torch.diff(torch.cat([hist[:, -1:], future], dim=1), dim=1)
+
+
+@dataclass(frozen=True)
+class WindowContext:
+    """What the velocity field is conditioned on, computed once per window batch (outside the ODE loop)."""
+
+    history: torch.Tensor        # (B, K, N, 7)
+    cond_tokens: torch.Tensor    # (B, H + P, D)
+    grasp: torch.Tensor          # (B, H, N, 1) float, grasp mask broadcast over the residual frames
+    free: torch.Tensor           # (B, N) float, F = 1 - M
+
+
+# --------------------------------------------------------------------------------------------------------------------
+#                                                  Residual DiT
+# --------------------------------------------------------------------------------------------------------------------
+
+class ResidualDiT(nn.Module):
+    """Conditional flow-matching model of the normalized mesh-prior residual."""
+
+    def __init__(self, config: ResidualDiTConfig, graph: MeshGraph):
+        super().__init__()
+        config.validate()
+        self.config = config
+        self.num_vertices = graph.num_vertices
+        k, h, d = config.history_frames, config.future_frames, config.backbone.hidden_dim
+        b = config.backbone
+        layout = build_patch_layout(graph.uv.detach().cpu(), b.patching, b.patch_size, b.num_patches)
+        self.net = PatchDiT(b, layout, FRAME_CHANNELS, 3, num_frames=k + h, out_frames=h,
+                            time_scale=config.time_scale)
+        self.prior_embed = PatchEmbed(layout, PRIOR_CHANNELS, d, frames_per_token=h)
+        self.action_embed = nn.Linear(3, d)
+        self.token_type = nn.Parameter(torch.zeros(2, d))                          # action, prior
+        self.register_buffer("action_pos_embed", sinusoidal_features(torch.arange(h, dtype=torch.float32), d),
+                             persistent=False)
+        self.register_buffer("residual_scale", torch.ones(3))                      # S, set by fit_scale
+        self.register_buffer("scale_fitted", torch.tensor(False))
+        self.path = LinearPath()
+        self._compiled_net = None
+        initialize_weights(self)
+        nn.init.normal_(self.token_type, std=0.02)
+
+    # ----------------------------------------------------------------------------------------------------------------
+    #                                              Residual scale S
+    # ----------------------------------------------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def fit_scale(self, residual: torch.Tensor, grasp_mask: torch.Tensor) -> torch.Tensor:
+        """Set S (3,) from training residuals R* (M, H, N, 3) and grasp masks (M, N): per coordinate the
+        scale_quantile of |R*| over free vertices (floored at 1e-8 m). Returns S."""
+        if residual.ndim != 4 or residual.shape[-1] != 3 or grasp_mask.shape != (residual.shape[0], residual.shape[2]):
+            raise ValueError(f"fit_scale expects residual (M, H, N, 3) and grasp_mask (M, N), got "
+                             f"{tuple(residual.shape)} and {tuple(grasp_mask.shape)}")
+        free = ~grasp_mask.bool()
+        values = residual.detach().float().abs().permute(0, 2, 1, 3)[free]         # (M_free, H, 3)
+        values = values.reshape(-1, 3)
+        if values.shape[0] == 0:
+            raise ValueError("fit_scale got no free vertices")
+        if not torch.isfinite(values).all():
+            raise ValueError("fit_scale got non-finite residuals")
+        rank = math.ceil(self.config.scale_quantile * (values.shape[0] - 1)) + 1     # torch.quantile 'higher'
+        scale = values.kthvalue(rank, dim=0).values.clamp_min(1e-8)                # (3,)
+        self.residual_scale.copy_(scale.to(self.residual_scale))
+        self.scale_fitted.fill_(True)
+        return self.residual_scale.clone()
+
+    def normalized_residual(self, batch: dict[str, torch.Tensor], prior_disp: torch.Tensor) -> torch.Tensor:
+        """R_bar = F_H * clip((dQ* - P^G) / S, -1, 1): (B, H, N, 3)."""
+        residual = future_displacements(batch["hist"], batch["future"]) - prior_disp   # (B, H, N, 3)
+        free = (~batch["grasp_mask"].bool()).to(residual.dtype)[:, None, :, None]
+        return free * torch.clamp(residual / self.residual_scale, -1.0, 1.0)
+
+    # ----------------------------------------------------------------------------------------------------------------
+    #                                       Conditioning and velocity field
+    # ----------------------------------------------------------------------------------------------------------------
+
+    def context(self, batch: dict[str, torch.Tensor], prior_disp: torch.Tensor) -> WindowContext:
+        """Build every conditioning input in one place: history frames, action tokens, prior tokens, masks."""
+        cfg = self.config
+        hist, actions, mask = batch["hist"], batch["actions"], batch["grasp_mask"]
+        b, k, n, _ = hist.shape
+        h = cfg.future_frames
+        if k != cfg.history_frames or n != self.num_vertices or prior_disp.shape != (b, h, n, 3) \
+                or actions.shape != (b, h, 3) or mask.shape != (b, n):
+            raise ValueError(f"window shapes do not match the model (K={cfg.history_frames}, H={h}, "
+                             f"N={self.num_vertices}): hist {tuple(hist.shape)}, actions {tuple(actions.shape)}, "
+                             f"grasp_mask {tuple(mask.shape)}, prior_disp {tuple(prior_disp.shape)}")
+        grasp = mask.to(hist.dtype)                                                  # (B, N)
+        centroid = hist[:, -1].mean(dim=1, keepdim=True)                             # (B, 1, 3)
+        position = (hist - centroid[:, None]) / cfg.position_scale                   # (B, K, N, 3)
+        velocity = torch.diff(hist, dim=1, prepend=hist[:, :1]) / cfg.displacement_scale
+        grasp_k = grasp[:, None, :, None].expand(b, k, n, 1)
+        history = torch.cat([position, velocity, grasp_k], dim=-1)                   # (B, K, N, 7)
+
+        grasp_h = grasp[:, None, :, None].expand(b, h, n, 1)
+        prior = torch.cat([prior_disp / cfg.displacement_scale,
+                           torch.cumsum(prior_disp, dim=1) / cfg.displacement_scale, grasp_h], dim=-1)
+        spatial = self.net.spatial_pos_embed
+        prior_tokens = self.prior_embed(prior)[:, 0] + spatial + self.token_type[1]  # (B, P, D)
+        action_tokens = (self.action_embed(actions / cfg.action_scale) + self.action_pos_embed
+                         + self.token_type[0])                                       # (B, H, D)
+        cond = torch.cat([action_tokens, prior_tokens], dim=1)                       # (B, H + P, D)
+        return WindowContext(history=history, cond_tokens=cond, grasp=grasp_h, free=1.0 - grasp)
+
+    def velocity(self, x: torch.Tensor, tau: torch.Tensor, ctx: WindowContext, net: nn.Module | None = None
+                 ) -> torch.Tensor:
+        """Effective velocity F_H * v_phi(X_tau, tau | context): x (B, H, N, 3), tau (B,) -> (B, H, N, 3)."""
+        residual_frames = torch.cat([x.to(ctx.history.dtype), torch.zeros_like(x, dtype=ctx.history.dtype),
+                                     ctx.grasp], dim=-1)                            # (B, H, N, 7)
+        frames = torch.cat([ctx.history, residual_frames], dim=1)                    # (B, K + H, N, 7)
+        v = (net or self.net)(frames, ctx.cond_tokens, tau)                          # (B, H, N, 3)
+        return v.float() * ctx.free[:, None, :, None]
+
+    # ----------------------------------------------------------------------------------------------------------------
+    #                                              Training loss
+    # ----------------------------------------------------------------------------------------------------------------
+
+    def loss(self, batch: dict[str, torch.Tensor], prior_disp: torch.Tensor,
+             generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+        """Flow-matching loss on a window batch given the frozen prior's displacements (B, H, N, 3)."""
+        if not bool(self.scale_fitted):
+            raise ValueError("ResidualDiT.fit_scale must be called before training (residual scale S is unset)")
+        prior_disp = prior_disp.detach()
+        ctx = self.context(batch, prior_disp)                                        # validates shapes
+        target = self.normalized_residual(batch, prior_disp)                         # (B, H, N, 3)
+        free4 = ctx.free[:, None, :, None]
+        eps = torch.randn(target.shape, device=target.device, generator=generator) * free4
+        tau = torch.rand(target.shape[0], device=target.device, generator=generator)
+        point = self.path.sample(target, eps, tau)
+        loss = masked_velocity_loss(self.velocity(point.x_tau, tau, ctx), point.dx_tau, ctx.free)
+        clipped = ((target.abs() >= 1.0).float() * free4).sum() / (free4.sum() * target.shape[1] * 3)
+        loss_value, clip_value = torch.stack([loss.detach(), clipped]).tolist()     # one host sync
+        return loss, {"loss": loss_value, "clip_fraction": clip_value}
+
+    # ----------------------------------------------------------------------------------------------------------------
+    #                                                 Sampling
+    # ----------------------------------------------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def sample(self, batch: dict[str, torch.Tensor], prior_disp: torch.Tensor, steps: int | None = None,
+               generator: torch.Generator | None = None, acceleration: str | None = None) -> torch.Tensor:
+        """Heun-integrate from X_0 = F_H * eps0 to X_1; returns the physical residual S * X_1 (B, H, N, 3),
+        exactly zero at grasped vertices. steps Heun steps = 2 * steps network evaluations (default 50 = NFE 100)."""
+        steps = self.config.sample_steps if steps is None else steps
+        acceleration = self.config.sampler_acceleration if acceleration is None else acceleration
+        if acceleration not in SAMPLER_ACCELERATIONS:
+            raise ValueError(f"unknown acceleration {acceleration!r}; expected one of {SAMPLER_ACCELERATIONS}")
+        cuda = prior_disp.is_cuda
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=cuda):
+            ctx = self.context(batch, prior_disp.float())
+        free4 = ctx.free[:, None, :, None].float()
+        x0 = torch.randn(prior_disp.shape, device=prior_disp.device, generator=generator) * free4
+        net = self.compiled_net() if acceleration == "compile" and cuda else self.net
+
+        def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=cuda):
+                return self.velocity(x, tau, ctx, net)
+
+        if acceleration == "cuda_graph" and cuda:
+            velocity = CUDAGraphVelocity(velocity, x0, torch.zeros(x0.shape[0], device=x0.device))
+        x1 = heun_integrate(velocity, x0, steps, project=lambda z: z * free4)
+        return x1 * self.residual_scale.to(x1.dtype)
+
+    def compiled_net(self) -> nn.Module:
+        """The backbone through torch.compile (built once, kept out of the state dict)."""
+        if self._compiled_net is None:
+            object.__setattr__(self, "_compiled_net", torch.compile(self.net, dynamic=False))
+        return self._compiled_net

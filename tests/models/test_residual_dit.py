@@ -1,0 +1,140 @@
+"""Residual DiT: exact grasp constraints, the residual scale S, a falling loss, the right conditional mean."""
+
+import pytest
+import torch
+
+from clothsim.template import grid_template
+from models.dit import DIT_SIZES
+from models.graph import MeshGraph
+from models.residual_dit import RESIDUAL_DIT_SIZES, ResidualDiT, ResidualDiTConfig, future_displacements
+
+K, H = 3, 5
+
+
+@pytest.fixture
+def one_thread():
+    """Tiny models are overhead-bound; one intra-op thread avoids oversubscription on a shared 2-core runner."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def tiny_model(seed: int = 0) -> ResidualDiT:
+    torch.manual_seed(seed)
+    graph = MeshGraph.from_template(grid_template(4, 4, 0.05))
+    return ResidualDiT(ResidualDiTConfig(backbone=DIT_SIZES["XS"], sample_steps=8), graph)
+
+
+def windows(model: ResidualDiT, b: int, residual: torch.Tensor | None = None, seed: int = 0):
+    """Windows over the rest grid with random translation/motion, one grasped corner; future = hist + prior + R."""
+    g = torch.Generator().manual_seed(seed)
+    n = model.num_vertices
+    rest = torch.as_tensor(grid_template(4, 4, 0.05).rest_positions.copy())
+    hist = rest + 0.01 * torch.randn(b, K, n, 3, generator=g) + torch.randn(b, 1, 1, 3, generator=g)
+    actions = 0.01 * torch.randn(b, H, 3, generator=g)
+    mask = torch.zeros(b, n, dtype=torch.bool)
+    mask[:, 0] = True
+    prior = 0.005 * torch.randn(b, H, n, 3, generator=g)
+    prior[:, :, 0] = actions
+    r = 0.003 * torch.randn(b, H, n, 3, generator=g) if residual is None else residual.clone()
+    r[:, :, 0] = 0.0
+    future = hist[:, -1:] + torch.cumsum(prior + r, dim=1)
+    batch = {"hist": hist, "future": future, "actions": actions, "grasp_mask": mask}
+    return batch, prior, r
+
+
+def randomize(model: ResidualDiT) -> None:
+    """Move off the zero init so the velocity is non-trivial."""
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+
+
+def test_velocity_and_samples_exactly_zero_at_grasped_vertices():
+    model = tiny_model()
+    batch, prior, r = windows(model, 4)
+    model.fit_scale(r, batch["grasp_mask"])
+    randomize(model)
+    ctx = model.context(batch, prior)
+    v = model.velocity(torch.randn(4, H, 16, 3), torch.rand(4), ctx)
+    assert torch.all(v[:, :, 0] == 0) and torch.all(v[:, :, 1:] != 0)
+    sample = model.sample(batch, prior, steps=3, generator=torch.Generator().manual_seed(1))
+    assert sample.shape == (4, H, 16, 3)
+    assert torch.all(sample[:, :, 0] == 0) and torch.all(sample[:, :, 1:] != 0)
+
+
+def test_fit_scale_quantile_ignores_grasped_vertices_and_clips_rarely():
+    model = tiny_model()
+    batch, prior, r = windows(model, 64)
+    r_big = r.clone()
+    r_big[:, :, 0] = 1e3                                                           # grasped: must not matter
+    scale = model.fit_scale(r_big, batch["grasp_mask"])
+    free = r[:, :, 1:].abs().reshape(-1, 3)
+    assert torch.allclose(scale, torch.quantile(free, 0.995, dim=0, interpolation="higher"))
+    target = model.normalized_residual(batch, prior)
+    assert target.abs().max() <= 1.0 and torch.all(target[:, :, 0] == 0)
+    assert torch.allclose(future_displacements(batch["hist"], batch["future"]) - prior, r, atol=1e-6)
+    _, metrics = model.loss(batch, prior)
+    assert 0.0 < metrics["clip_fraction"] < 0.02
+    with pytest.raises(ValueError, match="fit_scale expects"):
+        model.fit_scale(r[0], batch["grasp_mask"])
+
+
+def test_loss_needs_scale_and_checks_shapes():
+    model = tiny_model()
+    batch, prior, _ = windows(model, 2)
+    with pytest.raises(ValueError, match="fit_scale"):
+        model.loss(batch, prior)
+    model.fit_scale(prior, batch["grasp_mask"])
+    with pytest.raises(ValueError, match="window shapes"):
+        model.loss(batch, prior[:, :4])
+    with pytest.raises(ValueError, match="sampler_acceleration"):
+        ResidualDiTConfig(sampler_acceleration="tensorrt").validate()
+    assert {"XS", "S", "B"} <= set(RESIDUAL_DIT_SIZES)
+
+
+def test_loss_falls_on_a_handful_of_windows(one_thread):
+    model = tiny_model()
+    batch, prior, r = windows(model, 6)
+    model.fit_scale(r, batch["grasp_mask"])
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
+    g = torch.Generator().manual_seed(0)
+    history = []
+    for _ in range(150):
+        loss, metrics = model.loss(batch, prior, generator=g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        history.append(metrics["loss"])
+    first, last = sum(history[:15]) / 15, sum(history[-15:]) / 15
+    assert last < 0.6 * first, (first, last)
+
+
+def test_tiny_model_samples_the_conditional_mean(one_thread):
+    """Toy conditional law: R = s * mu + 0.15 |mu| z, with the sign s read from the first planned action."""
+    model = tiny_model(seed=3)
+    mu = torch.tensor([0.004, -0.002, 0.003])
+
+    def toy(b: int, seed: int):
+        g = torch.Generator().manual_seed(seed)
+        s = torch.where(torch.rand(b, generator=g) < 0.5, -1.0, 1.0)
+        r = s[:, None, None, None] * mu + 0.15 * mu.abs() * torch.randn(b, H, 16, 3, generator=g)
+        batch, prior, r = windows(model, b, residual=r, seed=seed)
+        batch["actions"][:, 0, 0] = 0.02 * s                                        # the condition
+        return batch, prior, r, s
+
+    batch, prior, r, _ = toy(512, 0)
+    model.fit_scale(r, batch["grasp_mask"])
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    for step in range(250):
+        idx = torch.randint(0, 512, (64,), generator=torch.Generator().manual_seed(step))
+        loss, _ = model.loss({k: v[idx] for k, v in batch.items()}, prior[idx])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    batch, prior, _, s = toy(128, 1)
+    sample = model.sample(batch, prior, steps=8, generator=torch.Generator().manual_seed(2))
+    for sign in (-1.0, 1.0):
+        mean = sample[s == sign][:, :, 1:].mean(dim=(0, 1, 2))                      # over windows, steps, free vertices
+        assert torch.allclose(mean, sign * mu, atol=0.2 * mu.abs().max()), (sign, mean)
