@@ -18,8 +18,8 @@ import numpy as np
 import torch
 
 from clothsim.tasks import TASK_NAMES
-from dataset.windows import K_HIST
-from pipeline.config import ExperimentConfig, config_to_dict, load_config, run_dir_for
+from dataset.windows import H_FUTURE, K_HIST
+from pipeline.config import ExperimentConfig, config_to_dict, load_config, make_template, run_dir_for
 from pipeline.evaluate import (
     METRIC_DEFINITIONS,
     evaluate_methods,
@@ -28,7 +28,7 @@ from pipeline.evaluate import (
     operating_points,
     write_results,
 )
-from pipeline.predictors import ModelCache, build_predictor, require_checkpoints, trained_kinds
+from pipeline.predictors import MODEL_NAMES, ModelCache, build_predictor, require_checkpoints, trained_kinds
 from pipeline.rollout import check_horizon, rollout_episodes, select_episodes
 from pipeline.sweep import BALANCED_RULE, select_operating_points, sweep_grid
 
@@ -155,9 +155,11 @@ def reported_horizons(eval_horizons: tuple[int, ...], horizon: int) -> list[int]
 def evaluate_run(ctx: RunContext, split: str, horizon: int, progress: bool = True) -> Path:
     """Evaluate every trained model on `split`; returns the Table-1 markdown path (JSON beside it)."""
     ev = ctx.cfg.eval
-    ctx.split_path(split)
     if split == "train":
         raise ValueError("evaluate on val or test; the train split is what the models were fitted to")
+    if horizon <= 0 or horizon % H_FUTURE:
+        raise ValueError(f"--horizon must be a positive multiple of H={H_FUTURE}, got {horizon}")
+    ctx.split_path(split)
     horizons = reported_horizons(ev.horizons, horizon)
     points = operating_points(ctx.results_dir, ev)
     specs = method_specs(trained_kinds(ctx.run_dir), points)
@@ -256,10 +258,10 @@ def rollout_command(model: str, episode: int, out: Path, config: str, overrides:
                     split: str, horizon: int, gamma: float | None, lam: float | None, export: Path | None,
                     device: str) -> Path:
     """Roll episode row `episode` of `split` out and render it beside ground truth; optionally export meshes."""
-    from clothsim.render import render_gif
-
     from dataset.loader import EpisodeDataset
 
+    if model not in MODEL_NAMES:
+        raise ValueError(f"unknown model {model!r}; choose one of {', '.join(MODEL_NAMES)}")
     ctx = open_run(config, overrides, run_dir, device)
     if model == "meshpriordit" and (gamma is None or lam is None):
         points = operating_points(ctx.results_dir, ctx.cfg.eval)["balanced"]
@@ -282,6 +284,8 @@ def rollout_command(model: str, episode: int, out: Path, config: str, overrides:
     pred_frames = np.concatenate([observed, pred[0].cpu().numpy()])                         # (K+T, N, 3)
     true_frames = np.concatenate([observed, target[0].cpu().numpy()])
     actions = episodes["actions"][0, start : start + K_HIST + horizon - 1].cpu().numpy()    # (K+T-1, 3)
+    from clothsim.render import render_gif
+
     label = model if model != "meshpriordit" else f"meshpriordit (gamma={gamma:g}, lambda={lam:g})"
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -348,7 +352,8 @@ def pipeline_stages(ctx: RunContext) -> list[Stage]:
     stages = [
         Stage("generate", raw_complete, lambda: generate(
             out_dir=raw, episodes=g.episodes, seed=g.seed, device=device, batch=g.batch, workers=g.workers,
-            tasks=list(g.tasks) or None, shard_size=g.shard_size, sim_config=cfg.sim), raw / "manifest.json"),
+            tasks=list(g.tasks) or None, shard_size=g.shard_size, sim_config=cfg.sim,
+            template=make_template(cfg.template), max_attempts=g.max_attempts), raw / "manifest.json"),
         Stage("split", lambda: (splits / "split.json").is_file(), lambda: split(
             raw_dir=raw, out_dir=splits, fractions=tuple(cfg.split.fractions), stride=cfg.split.stride,
             seed=cfg.split.seed), splits / "split.json"),

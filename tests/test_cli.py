@@ -1,0 +1,53 @@
+"""The CLI surface: every command is listed, and user mistakes give one `error:` line and exit code 2."""
+
+import pytest
+from typer.testing import CliRunner
+
+from cli import app
+
+runner = CliRunner()
+
+
+def test_help_lists_every_command():
+    result = runner.invoke(app, ["--help"])
+    assert result.exit_code == 0
+    for command in ("sim", "data", "train", "generate", "split", "rollout", "evaluate", "sweep", "report", "run"):
+        assert command in result.output
+    for group, commands in (("sim", ("demo", "bench")), ("data", ("info", "check")),
+                            ("train", ("prior", "residual", "ddpm"))):
+        sub = runner.invoke(app, [group, "--help"])
+        assert sub.exit_code == 0
+        assert all(c in sub.output for c in commands)
+
+
+def _error_lines(result) -> list[str]:
+    return [line for line in result.stderr.splitlines() if line.strip()]
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["evaluate", "--config", "no-such-config"], "no-such-config"),
+    (["evaluate", "--set", "eval.not_a_key=1"], "eval.not_a_key"),
+    (["evaluate", "--horizon", "7"], "multiple of H=5"),
+    (["evaluate", "--split", "train"], "val or test"),
+    (["sweep", "--split", "test"], "never on test"),
+    (["evaluate", "--set", "eval.horizons=[15, 5]"], "eval.horizons"),
+    (["rollout", "--model", "transformer"], "unknown model"),
+    (["rollout", "--model", "gnn", "--gamma", "0.5"], "meshpriordit only"),
+    (["evaluate", "--device", "cuda"], "CUDA is not available"),
+    (["run", "--set", "generate.episodes=0"], "episodes"),
+    (["split", "/no/such/raw/dir"], "/no/such/raw/dir"),
+])
+def test_bad_inputs_give_one_error_line_and_exit_2(args, fragment, tmp_path):
+    result = runner.invoke(app, [*args, "--run-dir", str(tmp_path / "run")] if args[0] != "split" else args)
+    assert result.exit_code == 2, result.output
+    lines = _error_lines(result)
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    assert fragment in lines[0]
+
+
+def test_missing_run_artifacts_are_named(tmp_path):
+    result = runner.invoke(app, ["evaluate", "--run-dir", str(tmp_path)])
+    assert result.exit_code == 2
+    assert "mpd split" in result.stderr and str(tmp_path) in result.stderr
+    result = runner.invoke(app, ["report", "--run-dir", str(tmp_path)])
+    assert result.exit_code == 2 and "mpd evaluate" in result.stderr
