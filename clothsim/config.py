@@ -29,14 +29,15 @@ class TaskRanges:
 class SimConfig:
     # ---- time
     frame_dt: float = 0.08  # one control step (SoftGym env step)
-    substeps: int = 20  # XPBD substeps per control step, one Jacobi iteration each ("small steps")
+    substeps: int = 20  # XPBD substeps per control step, one Gauss-Seidel iteration each ("small steps")
+    sweep: str = "coloured"  # "coloured": parallel GS over constraint colours; "ordered": per-episode sweep (WIP, unstable)
+    strain_limit: float = 0.03  # ordered sweep: Provot strain limit on mesh edges
     episode_frames: int = 38  # frames per episode (3 observed + 35 predicted); actions = frames - 1
     # ---- material
     areal_density: float = 8.0  # kg/m^2 (SoftGym: ~0.5 kg over 0.25 m x 0.25 m)
     stretch_compliance: float = 1e-8  # m/N, mesh edges: nearly inextensible
     shear_compliance: float = 1e-6  # m/N, the other quad diagonal
     bend_compliance: float = 2e-3  # m/N, opposite vertices across non-diagonal edges: soft, folds easily
-    jacobi_relaxation: float = 1.5  # omega of averaged Jacobi (Macklin et al. 2014)
     air_drag: float = 0.3  # 1/s, linear drag on absolute velocity
     internal_damping: float = 0.02  # fraction of constraint-aligned relative velocity removed per substep
     gravity: float = 9.8
@@ -77,13 +78,13 @@ class SimConfig:
     def validate(self) -> SimConfig:
         """Raise ValueError naming the first bad value; return self so calls can chain."""
         positive = ("frame_dt", "areal_density", "gravity", "collision_distance", "grasp_radius", "max_strain",
-                    "max_speed", "jacobi_relaxation")
+                    "max_speed")
         for name in positive:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"sim config {name} must be positive, got {value!r}")
         non_negative = ("stretch_compliance", "shear_compliance", "bend_compliance", "air_drag", "internal_damping",
-                        "ground_friction", "collision_skin", "self_friction", "max_penetration", "rest_skip_factor")
+                        "ground_friction", "collision_skin", "self_friction", "max_penetration", "rest_skip_factor", "strain_limit")
         for name in non_negative:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):

@@ -1,10 +1,11 @@
-"""Warp kernels of the XPBD cloth solver. Two launches per substep: `predict_positions` then `solve_constraints`.
+"""Warp kernels of the XPBD cloth solver. Per substep: `predict_positions`, one
+`solve_distance_color` launch per constraint colour (Gauss-Seidel), then `resolve_contacts`.
 
 All particle arrays are flat over the batch: particle p = b * N + i for episode b, template vertex i. Template
 data (constraint adjacency, material coordinates) is shared by every episode and indexed by i.
 
-Every kernel is a *gather*: a thread only writes its own particle, reading neighbours from the previous buffer
-(Jacobi). There are no atomics, so results are identical run to run on any device and do not depend on how many
+Every thread writes only particles it owns (its own, or the two of a constraint in a colour class where no two
+constraints share a vertex), reading others from the previous buffer. There are no atomics, so results are identical run to run on any device and do not depend on how many
 other episodes share the launch.
 """
 
@@ -28,6 +29,7 @@ def predict_positions(
     gravity: float,
     drag_factor: float,  # 1 / (1 + air_drag * dt): implicit linear drag
     internal_damping: float,
+    ground_friction: float,
     x_pred: wp.array(dtype=wp.vec3),  # (P,) out
 ):
     p = wp.tid()
@@ -42,7 +44,7 @@ def predict_positions(
     # Internal damping: remove part of the relative velocity along each constraint (kills stretch jitter, leaves
     # rigid motion and free fall untouched).
     dv = wp.vec3(0.0)
-    count = float(0.0)
+    count = 0.0
     for k in range(nbr_offsets[i], nbr_offsets[i + 1]):
         q = base + nbr_index[k]
         d = x[q] - x[p]
@@ -54,43 +56,60 @@ def predict_positions(
     if count > 0.0:
         vi = vi + dv * (internal_damping / count)
     vi = (vi + wp.vec3(0.0, -gravity * dt, 0.0)) * drag_factor
+    if x[p][1] <= 1.0e-5:
+        # On the ground: Coulomb friction with the weight as normal force removes up to mu * g * dt of sliding
+        # speed. Acting on the velocity (before the constraints) it never undoes a constraint's pull.
+        vt = wp.vec3(vi[0], 0.0, vi[2])
+        speed = wp.length(vt)
+        if speed > 0.0:
+            vi = vi - vt * (wp.min(speed, ground_friction * gravity * dt) / speed)
     x_pred[p] = x[p] + vi * dt
 
 
-@wp.func
-def ground_contact(p_new: wp.vec3, p_old: wp.vec3, friction: float):
-    """Project below-ground positions to y = 0 with position-based Coulomb friction on the substep's sliding."""
-    if p_new[1] >= 0.0:
-        return p_new
-    depth = -p_new[1]
-    slide = wp.vec3(p_new[0] - p_old[0], 0.0, p_new[2] - p_old[2])
-    slide_len = wp.length(slide)
-    out = wp.vec3(p_new[0], 0.0, p_new[2])
-    if slide_len <= friction * depth:
-        out = wp.vec3(p_old[0], 0.0, p_old[2])  # static: no sliding
-    else:
-        out = out - slide * (friction * depth / slide_len)  # dynamic
-    return out
+@wp.kernel
+def solve_distance_color(
+    x_pred: wp.array(dtype=wp.vec3),  # (P,) updated in place
+    inv_mass: wp.array(dtype=wp.float32),  # (P,)
+    pair_i: wp.array(dtype=wp.int32),  # (C,) template vertex, constraints sorted by colour
+    pair_j: wp.array(dtype=wp.int32),  # (C,)
+    rest: wp.array(dtype=wp.float32),  # (C,) rest distance
+    alpha: wp.array(dtype=wp.float32),  # (C,) compliance / dt^2 (XPBD alpha tilde)
+    first: int,  # first constraint of this colour
+    num_vertices: int,
+):
+    # One colour = constraints sharing no vertex, so each thread owns both of its particles: Gauss-Seidel across
+    # colours, race-free within one, and deterministic.
+    b, k = wp.tid()
+    c = first + k
+    base = b * num_vertices
+    i = base + pair_i[c]
+    j = base + pair_j[c]
+    wi = inv_mass[i]
+    wj = inv_mass[j]
+    if wi + wj == 0.0:
+        return
+    d = x_pred[i] - x_pred[j]
+    length = wp.length(d)
+    if length < 1.0e-9:
+        return
+    dlambda = -(length - rest[c]) / (wi + wj + alpha[c])
+    n = d / length
+    x_pred[i] = x_pred[i] + n * (wi * dlambda)
+    x_pred[j] = x_pred[j] - n * (wj * dlambda)
 
 
 @wp.kernel
-def solve_constraints(
+def resolve_contacts(
     x: wp.array(dtype=wp.vec3),  # (P,) positions at the start of the substep
-    x_pred: wp.array(dtype=wp.vec3),  # (P,) predicted positions
+    x_pred: wp.array(dtype=wp.vec3),  # (P,) positions after the distance constraints
     inv_mass: wp.array(dtype=wp.float32),  # (P,)
-    nbr_offsets: wp.array(dtype=wp.int32),  # (N+1,)
-    nbr_index: wp.array(dtype=wp.int32),  # (M,)
-    nbr_rest: wp.array(dtype=wp.float32),  # (M,) rest distance
-    nbr_alpha: wp.array(dtype=wp.float32),  # (M,) compliance / dt^2 (XPBD alpha tilde)
     uv: wp.array(dtype=wp.vec2),  # (N,) material coordinates
     grid: wp.uint64,
     num_vertices: int,
-    relaxation: float,
     collision_distance: float,
     query_radius: float,
     rest_skip: float,
     self_friction: float,
-    ground_friction: float,
     tether_anchor: wp.array(dtype=wp.int32),  # (P,) particle index of the nearest grasped vertex, -1 = none
     tether_length: wp.array(dtype=wp.float32),  # (P,) its material distance
     inv_dt: float,
@@ -108,27 +127,12 @@ def solve_constraints(
     i = p - b * num_vertices
     base = b * num_vertices
 
-    # ---- distance constraints (stretch / shear / bend), averaged Jacobi XPBD, one iteration per substep
-    corr = wp.vec3(0.0)
-    count = float(0.0)
-    for k in range(nbr_offsets[i], nbr_offsets[i + 1]):
-        q = base + nbr_index[k]
-        d = xp - x_pred[q]
-        length = wp.length(d)
-        if length > 1.0e-9:
-            c = length - nbr_rest[k]
-            dlambda = -c / (w + inv_mass[q] + nbr_alpha[k])
-            corr = corr + d * (w * dlambda / length)
-            count += 1.0
-    if count > 0.0:
-        corr = corr * (relaxation / count)
-
-    # ---- self-collision against non-neighbouring particles of the same episode (grouped hash grid)
+    # ---- self-collision against non-neighbouring particles of the same episode (grouped hash grid), Jacobi
     ccorr = wp.vec3(0.0)
-    ccount = float(0.0)
+    ccount = 0.0
     ui = uv[i]
     query = wp.hash_grid_query(grid, xp, query_radius, b)
-    other = int(0)
+    other = 0
     while wp.hash_grid_query_next(query, other):
         j = other - base
         if j == i:
@@ -154,7 +158,7 @@ def solve_constraints(
     if ccount > 0.0:
         ccorr = ccorr / ccount
 
-    out = xp + corr + ccorr
+    out = xp + ccorr
     # ---- long-range attachment (Kim et al. 2012): never farther from the pinch than the material distance, so
     # the gripper cannot over-stretch the cloth however slowly Jacobi propagates its pull.
     anchor_p = tether_anchor[p]
@@ -163,6 +167,65 @@ def solve_constraints(
         length = wp.length(d)
         if length > tether_length[p]:
             out = x_pred[anchor_p] + d * (tether_length[p] / length)
-    out = ground_contact(out, x[p], ground_friction)
+    out = wp.vec3(out[0], wp.max(out[1], 0.0), out[2])  # ground plane y = 0
     x_out[p] = out
     v_out[p] = (out - x[p]) * inv_dt
+
+
+@wp.kernel
+def solve_distance_ordered(
+    x_pred: wp.array(dtype=wp.vec3),  # (P,) updated in place
+    inv_mass: wp.array(dtype=wp.float32),  # (P,)
+    pair_i: wp.array(dtype=wp.int32),  # (C,) template vertex
+    pair_j: wp.array(dtype=wp.int32),  # (C,)
+    rest: wp.array(dtype=wp.float32),  # (C,) rest distance
+    alpha: wp.array(dtype=wp.float32),  # (C,) compliance / dt^2 (XPBD alpha tilde)
+    order: wp.array(dtype=wp.int32),  # (B * C,) per-episode sweep order: outward from the grasp
+    grasp_distance: wp.array(dtype=wp.float32),  # (P,) material distance to the pinch
+    is_stretch: wp.array(dtype=wp.int32),  # (C,) 1 for mesh edges
+    strain_limit: float,  # Provot strain limiting: mesh edges never longer than (1 + limit) * rest after a sweep
+    num_constraints: int,
+    num_vertices: int,
+):
+    # One thread per episode sweeps all its constraints in order of distance from the pinch, so the gripper's pull
+    # travels across the whole cloth in a single sweep (a coloured parallel sweep moves it ~1 edge per sweep).
+    b = wp.tid()
+    base = b * num_vertices
+    for k in range(num_constraints):
+        c = order[b * num_constraints + k]
+        i = base + pair_i[c]
+        j = base + pair_j[c]
+        wi = inv_mass[i]
+        wj = inv_mass[j]
+        if wi + wj > 0.0:
+            d = x_pred[i] - x_pred[j]
+            length = wp.length(d)
+            if length > 1.0e-9:
+                dlambda = -(length - rest[c]) / (wi + wj + alpha[c])
+                n = d / length
+                x_pred[i] = x_pred[i] + n * (wi * dlambda)
+                x_pred[j] = x_pred[j] - n * (wj * dlambda)
+    # Strain limiting (Provot 1995), outward from the pinch: an over-long mesh edge pulls its far endpoint in.
+    # Unilateral, so it only acts where the sweep above left an edge stretched beyond the limit.
+    for k in range(num_constraints):
+        c = order[b * num_constraints + k]
+        if is_stretch[c] == 1:
+            i = base + pair_i[c]
+            j = base + pair_j[c]
+            d = x_pred[j] - x_pred[i]
+            length = wp.length(d)
+            max_len = rest[c] * (1.0 + strain_limit)
+            if length > max_len:
+                wi = inv_mass[i]
+                wj = inv_mass[j]
+                # Share by inverse mass, the endpoint farther from the pinch taking all when both are free.
+                if grasp_distance[i] > grasp_distance[j] and wi > 0.0:
+                    wi = 1.0
+                    wj = 0.0
+                elif grasp_distance[j] > grasp_distance[i] and wj > 0.0:
+                    wi = 0.0
+                    wj = 1.0
+                if wi + wj > 0.0:
+                    excess = (length - max_len) / length
+                    x_pred[i] = x_pred[i] + d * (excess * wi / (wi + wj))
+                    x_pred[j] = x_pred[j] - d * (excess * wj / (wi + wj))

@@ -4,9 +4,11 @@ Why XPBD distance constraints rather than explicit springs: cloth is nearly inex
 its cloth is too stretchy), and stiff explicit springs need a step far below the 0.08 s control step to stay
 stable. XPBD (Macklin et al. 2016) is unconditionally stable, its compliance alpha = 1/k is a physical stiffness
 independent of the step, and with many substeps of one iteration each ("small steps", Macklin et al. 2019) it
-converges far better than many iterations of one large step. The constraint solve is averaged Jacobi
-(Macklin et al. 2014) written as a per-particle gather, which parallelises over B x N particles without atomics
-and is therefore deterministic on CPU and CUDA alike.
+converges far better than many iterations of one large step. The constraint solve is Gauss-Seidel over a
+greedy colouring of the constraints (no two constraints of a colour share a vertex; ~15 colours for the grid), so
+each launch parallelises over B x (constraints of a colour) without atomics and is deterministic on CPU and CUDA.
+(Averaged Jacobi, tried first, propagates a pull one vertex per iteration and left a lifted 40 x 40 cloth
+stretched by > 30% even at 80 substeps.) Collisions, tethers and the ground are then one per-particle Jacobi pass.
 
 Constraints, derived from the triangle topology so any template works:
 - stretch: every mesh edge (for the grid: the 1-apart neighbours and one quad diagonal);
@@ -32,7 +34,6 @@ import warp as wp
 from clothsim import kernels
 from clothsim.config import SimConfig
 from clothsim.template import Template
-
 
 # ------------------------------------------------------------------------------------------------
 #                                      Device
@@ -83,6 +84,21 @@ def constraint_pairs(template: Template) -> tuple[np.ndarray, np.ndarray]:
     return pairs[first], kinds[first]
 
 
+def colour_constraints(pairs: np.ndarray, num_vertices: int) -> np.ndarray:
+    """Greedy colouring: (C, 2) pairs -> (C,) colour such that no two constraints of one colour share a vertex."""
+    used = [set() for _ in range(num_vertices)]
+    colour = np.empty(len(pairs), np.int64)
+    for c, (i, j) in enumerate(pairs.tolist()):
+        taken = used[i] | used[j]
+        k = 0
+        while k in taken:
+            k += 1
+        colour[c] = k
+        used[i].add(k)
+        used[j].add(k)
+    return colour
+
+
 def lumped_masses(template: Template, areal_density: float) -> np.ndarray:
     """(N,) vertex masses: a third of each adjacent triangle's area times the areal density."""
     p = template.rest_positions.astype(np.float64)
@@ -129,27 +145,31 @@ class ClothSolver:
         dt = config.substep_dt
 
         pairs, kinds = constraint_pairs(template)
+        colour = colour_constraints(pairs, n)
+        order = np.lexsort((np.arange(len(pairs)), colour))  # contiguous colour ranges, stable inside
+        pairs, kinds, colour = pairs[order], kinds[order], colour[order]
         rest = template.rest_positions.astype(np.float64)
         rest_len = np.linalg.norm(rest[pairs[:, 1]] - rest[pairs[:, 0]], axis=1)
         compliance = np.array([config.stretch_compliance, config.shear_compliance, config.bend_compliance])[kinds]
-        # CSR over vertices, both directions.
-        src = np.concatenate([pairs[:, 0], pairs[:, 1]])
-        dst = np.concatenate([pairs[:, 1], pairs[:, 0]])
-        order = np.lexsort((dst, src))
-        src, dst = src[order], dst[order]
-        offsets = np.zeros(n + 1, np.int32)
-        np.add.at(offsets, src + 1, 1)
-        offsets = np.cumsum(offsets).astype(np.int32)
+        counts = np.bincount(colour)
+        self.colour_ranges = [(int(a), int(c)) for a, c in zip(np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)]
         self.constraint_kinds = kinds
         self.constraint_pairs = pairs
 
         dev = self.device
-        self.nbr_offsets = wp.array(offsets, dtype=wp.int32, device=dev)
-        self.nbr_index = wp.array(dst.astype(np.int32), dtype=wp.int32, device=dev)
-        self.nbr_rest = wp.array(np.concatenate([rest_len, rest_len])[order].astype(np.float32), dtype=wp.float32,
-                                 device=dev)
-        self.nbr_alpha = wp.array((np.concatenate([compliance, compliance])[order] / dt**2).astype(np.float32),
-                                  dtype=wp.float32, device=dev)
+        self.pair_i = wp.array(pairs[:, 0].astype(np.int32), dtype=wp.int32, device=dev)
+        self.pair_j = wp.array(pairs[:, 1].astype(np.int32), dtype=wp.int32, device=dev)
+        self.pair_rest = wp.array(rest_len.astype(np.float32), dtype=wp.float32, device=dev)
+        self.is_stretch = wp.array((kinds == 0).astype(np.int32), dtype=wp.int32, device=dev)
+        self.pair_alpha = wp.array((compliance / dt**2).astype(np.float32), dtype=wp.float32, device=dev)
+        # Constraint adjacency (CSR over template vertices, both directions) for the internal damping.
+        src = np.concatenate([pairs[:, 0], pairs[:, 1]])
+        dst = np.concatenate([pairs[:, 1], pairs[:, 0]])
+        csr = np.lexsort((dst, src))
+        offsets = np.zeros(n + 1, np.int64)
+        np.add.at(offsets, src + 1, 1)
+        self.nbr_offsets = wp.array(np.cumsum(offsets).astype(np.int32), dtype=wp.int32, device=dev)
+        self.nbr_index = wp.array(dst[csr].astype(np.int32), dtype=wp.int32, device=dev)
         self.uv = wp.array(template.uv, dtype=wp.vec2, device=dev)
         self.vertex_inv_mass = (1.0 / lumped_masses(template, config.areal_density)).astype(np.float32)
 
@@ -163,6 +183,8 @@ class ClothSolver:
         self.inv_mass = wp.zeros(p, dtype=wp.float32, device=dev)
         self.tether_anchor = wp.full(p, -1, dtype=wp.int32, device=dev)
         self.tether_length = wp.zeros(p, dtype=wp.float32, device=dev)
+        self.sweep_order = wp.array(np.tile(np.arange(len(pairs), dtype=np.int32), self.batch), dtype=wp.int32,
+                                    device=dev)
         self.action = wp.zeros(self.batch, dtype=wp.vec3, device=dev)
         self.groups = wp.array(np.repeat(np.arange(self.batch, dtype=np.int32), n), dtype=wp.int32, device=dev)
         self.grid = wp.HashGrid(128, 128, 128, device=dev)
@@ -182,6 +204,11 @@ class ClothSolver:
         self.v.zero_()
         self.inv_mass.assign(inv_mass)
         anchor, length = tethers(self.template.uv, mask)
+        dist = length.reshape(b, n)
+        pi, pj = self.constraint_pairs[:, 0], self.constraint_pairs[:, 1]
+        key = np.minimum(dist[:, pi], dist[:, pj])  # (B, C)
+        order = np.argsort(key, axis=1, kind="stable").astype(np.int32)
+        self.sweep_order.assign(order.ravel())
         self.tether_anchor.assign(anchor)
         self.tether_length.assign(length)
 
@@ -215,17 +242,27 @@ class ClothSolver:
             frac = float(k + 1) / float(n_sub)
             wp.launch(kernels.predict_positions, dim=p, device=dev,
                       inputs=[x_a, self.v, self.inv_mass, self.anchor, self.action, self.nbr_offsets,
-                              self.nbr_index, self.num_vertices, frac, dt, cfg.gravity, drag, cfg.internal_damping],
+                              self.nbr_index, self.num_vertices, frac, dt, cfg.gravity, drag, cfg.internal_damping,
+                              cfg.ground_friction],
                       outputs=[self.x_pred])
-            wp.launch(kernels.solve_constraints, dim=p, device=dev,
-                      inputs=[x_a, self.x_pred, self.inv_mass, self.nbr_offsets, self.nbr_index, self.nbr_rest,
-                              self.nbr_alpha, self.uv, self.grid.id, self.num_vertices, cfg.jacobi_relaxation,
+            if cfg.sweep == "ordered":
+                wp.launch(kernels.solve_distance_ordered, dim=self.batch, device=dev,
+                          inputs=[self.x_pred, self.inv_mass, self.pair_i, self.pair_j, self.pair_rest,
+                                  self.pair_alpha, self.sweep_order, self.tether_length, self.is_stretch, cfg.strain_limit,
+                                  len(self.constraint_pairs), self.num_vertices])
+            else:
+                for first, count in self.colour_ranges:
+                    wp.launch(kernels.solve_distance_color, dim=(self.batch, count), device=dev,
+                              inputs=[self.x_pred, self.inv_mass, self.pair_i, self.pair_j, self.pair_rest,
+                                      self.pair_alpha, first, self.num_vertices])
+            wp.launch(kernels.resolve_contacts, dim=p, device=dev,
+                      inputs=[x_a, self.x_pred, self.inv_mass, self.uv, self.grid.id, self.num_vertices,
                               cfg.collision_distance, self.cell_size, skip, cfg.self_friction,
-                              cfg.ground_friction, self.tether_anchor, self.tether_length, 1.0 / dt],
+                              self.tether_anchor, self.tether_length, 1.0 / dt],
                       outputs=[x_b, self.v])
             x_a, x_b = x_b, x_a
         if x_a is not self.x:
             wp.copy(self.x, x_a)
 
     def positions(self) -> np.ndarray:
-        return self.x.numpy().reshape(self.batch, self.num_vertices, 3)
+        return self.x.numpy().reshape(self.batch, self.num_vertices, 3).copy()  # numpy() aliases CPU memory

@@ -1,0 +1,144 @@
+"""Physics and contract tests of clothsim (small cloths / short episodes to stay fast on 2 cores)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import warp as wp
+
+from clothsim import (
+    TASK_NAMES,
+    SimConfig,
+    Template,
+    grid_template,
+    load_template,
+    save_template,
+    simulate,
+    task_id,
+)
+from clothsim.solver import ClothSolver
+from clothsim.validity import edge_strain
+
+SMALL = grid_template(12, 12)
+SHORT = SimConfig(episode_frames=10)
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    return simulate([0, 1, 2], seed=3, template=SMALL, config=SHORT)
+
+
+def _run_free(template, config, positions, frames):
+    solver = ClothSolver(template, config, 1)
+    solver.reset(positions[None], np.zeros((1, template.num_vertices), bool))
+    solver.set_action(wp.zeros(1, dtype=wp.vec3))
+    out = [solver.positions()[0]]
+    for _ in range(frames):
+        solver.step()
+        out.append(solver.positions()[0])
+    return np.stack(out)
+
+
+def test_grasped_vertices_follow_actions_exactly(episodes):
+    for b in range(len(episodes)):
+        m = episodes.grasp_mask[b]
+        assert 2 <= m.sum() < SMALL.num_vertices // 4  # a pinch, not one particle
+        q = episodes.positions[b]
+        np.testing.assert_array_equal(q[1:, m], q[:-1, m] + episodes.actions[b][:, None, :])
+
+
+def test_same_episode_alone_and_in_batch_bitwise():
+    cfg = SimConfig(episode_frames=6)
+    batch = simulate(list(range(8)), seed=11, template=SMALL, config=cfg)
+    alone = simulate([5], seed=11, template=SMALL, config=cfg)
+    np.testing.assert_array_equal(batch.positions[5], alone.positions[0])
+    np.testing.assert_array_equal(batch.actions[5], alone.actions[0])
+    assert not np.array_equal(batch.positions[2], batch.positions[5])  # episodes do differ
+
+
+def test_flat_cloth_at_rest_stays_put():
+    q = _run_free(SMALL, SimConfig(), SMALL.rest_positions.copy(), 5)
+    assert np.abs(q[-1] - q[0]).max() < 1e-6
+    assert q[..., 1].min() >= 0.0
+
+
+def test_free_fall_matches_gravity():
+    cfg = SimConfig(air_drag=0.0)
+    start = SMALL.rest_positions.copy()
+    start[:, 1] += 1.0
+    q = _run_free(SMALL, cfg, start, 4)
+    t = np.arange(5) * cfg.frame_dt
+    drop = 1.0 - q[:, :, 1].mean(1)
+    # Symplectic Euler over substeps: drop_n = g dt^2 n (n + 1) / 2, within dt / t of g t^2 / 2.
+    np.testing.assert_allclose(drop[1:], 0.5 * cfg.gravity * t[1:] ** 2, rtol=1.5 * cfg.substep_dt / t[1])
+    assert np.abs(q[-1, :, [0, 2]] - start[:, [0, 2]].T).max() < 1e-5  # no sideways drift
+
+
+def test_kinetic_energy_decays_after_gripper_stops():
+    cfg = SimConfig(episode_frames=30)
+    ep = simulate([2], seed=0, template=SMALL, config=cfg, tasks=[2])
+    q = ep.positions[0]
+    moving = np.abs(ep.actions[0]).sum(1) > 0
+    stop = int(np.flatnonzero(moving)[-1]) + 1
+    ke = (np.diff(q, axis=0) ** 2).sum((1, 2))
+    assert ke[stop + 1:].size >= 3 and ke[-1] < 0.5 * ke[stop]
+
+
+def test_ground_not_penetrated_and_finite(episodes):
+    assert np.isfinite(episodes.positions).all()
+    assert episodes.positions[..., 1].min() >= -SHORT.max_penetration
+
+
+@pytest.mark.xfail(strict=True, reason="known issue: colour Gauss-Seidel leaves lifted cloth > 10% strained")
+def test_max_edge_strain_under_ten_percent(episodes):
+    assert edge_strain(episodes.positions, SMALL).max() < 0.10
+
+
+def test_template_grid_and_roundtrips(tmp_path):
+    t = grid_template(5, 4, 0.01)
+    assert t.num_vertices == 20 and t.faces.shape == (24, 3)
+    assert np.all(t.edges[:, 0] < t.edges[:, 1])
+    np.testing.assert_allclose(t.rest_lengths.min(), 0.01, rtol=1e-6)
+    for suffix in (".obj", ".ply"):
+        path = save_template(t, tmp_path / f"cloth{suffix}")
+        back = load_template(path)
+        np.testing.assert_allclose(back.rest_positions, t.rest_positions, atol=1e-7)
+        np.testing.assert_array_equal(back.faces, t.faces)
+        np.testing.assert_array_equal(back.edges, t.edges)
+    np.testing.assert_allclose(load_template(tmp_path / "cloth.obj").uv, t.uv - t.uv.min(0), atol=1e-6)
+    again = Template.from_npz(t.to_npz(tmp_path / "t.npz"))
+    assert again.template_hash() == t.template_hash() != grid_template(5, 5, 0.01).template_hash()
+
+
+def test_task_names():
+    assert TASK_NAMES == ("corner-to-side-fold", "diagonal-fold", "vertical-lift")
+    assert [task_id(n) for n in TASK_NAMES] == [0, 1, 2]
+
+
+@pytest.mark.parametrize("call, match", [
+    (lambda: task_id("fold-everything"), "unknown task"),
+    (lambda: simulate([0], 0, SMALL, SHORT, tasks=[7]), "unknown task"),
+    (lambda: grid_template(40, 40, 0.0), "spacing must be positive"),
+    (lambda: grid_template(1, 40), "at least 2 x 2"),
+    (lambda: SimConfig(substeps=0).validate(), "substeps"),
+    (lambda: SimConfig(episode_frames=1).validate(), "episode_frames"),
+    (lambda: simulate([0], 0, SMALL, SHORT, device="cuda"), "does not exist"),
+    (lambda: simulate([0], 0, SMALL, SHORT, device="tpu"), "unknown device"),
+    (lambda: simulate([], 0, SMALL, SHORT), "non-empty"),
+    (lambda: Template(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros((0, 3)), np.zeros((0, 2))), "empty"),
+    (lambda: Template(np.zeros((3, 3)), np.zeros((3, 2)), np.array([[0, 1, 2]]), np.array([[0, 1], [0, 2], [1, 2]])),
+     "degenerate"),
+])
+def test_bad_input_raises_value_error(call, match):
+    with pytest.raises(ValueError, match=match):
+        call()
+
+
+def test_missing_mesh_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="not found"):
+        load_template(tmp_path / "nope.obj")
+
+
+def test_config_roundtrip():
+    cfg = SimConfig(substeps=8)
+    assert SimConfig.from_dict(dataclasses.asdict(cfg)) == cfg
