@@ -1,0 +1,94 @@
+"""The report from evaluation and sweep JSON: files exist, links resolve, the table parses back to the numbers."""
+
+import re
+
+import numpy as np
+import pytest
+import torch
+
+from dataset.io import write_json_atomic
+from pipeline.config import ExperimentConfig
+from pipeline.evaluate import improvements, write_results
+from pipeline.figures import boundary_edges
+from pipeline.report import build_report
+from pipeline.run import RunContext
+from pipeline.sweep import BALANCED_RULE, select_operating_points
+
+TASKS = ["corner-to-side-fold", "diagonal-fold", "vertical-lift"]
+
+
+def fake_metrics(scale, rng):
+    per_step = scale * (1 + np.arange(15)) * (1 + 0.1 * rng.random(15))
+    node = lambda n: {"episodes": n, "global_mse": {str(h): float(per_step[:h].mean()) for h in (5, 15)},  # noqa: E731
+                      "edge_mse": {str(h): float(10 * per_step[:h].mean()) for h in (5, 15)},
+                      "per_step_mse": per_step.tolist(), "per_step_edge_mse": (10 * per_step).tolist()}
+    return {"overall": node(6), "per_task": {t: node(2) for t in TASKS}}
+
+
+@pytest.fixture()
+def run(tmp_path):
+    rng = np.random.default_rng(0)
+    methods = {label: {"model": model, "gamma": g, "lambda": lam, "metrics": fake_metrics(s, rng)}
+               for label, model, g, lam, s in (("DiT-DDPM", "ddpm", None, None, 4e-5),
+                                               ("GNN-Only", "gnn", 0.0, 0.0, 2e-5),
+                                               ("MeshPriorDiT-Balanced", "meshpriordit", 0.5, 0.8, 1.2e-5),
+                                               ("MeshPriorDiT-MinMSE", "meshpriordit", 1.0, 0.8, 1e-5))}
+    gammas, lambdas = [0.0, 0.5, 1.0], [0.0, 0.5]
+    g, e = rng.random((3, 2)) * 1e-5, rng.random((3, 2)) * 1e-3
+    selected = select_operating_points(g, e, gammas, lambdas)
+    cfg = ExperimentConfig(name="unit")
+    ctx = RunContext(cfg, tmp_path, torch.device("cpu"))
+    results = {"split": "test", "horizons": [5, 15], "episodes": 6, "episode_ids": list(range(6)), "start_frame": 0,
+               "residual_steps": 4, "ddpm_steps": 10, "task_names": TASKS,
+               "definitions": {"global_mse": "GLOBAL-DEF", "edge_mse": "EDGE-DEF"},
+               "operating_points": {"source": "sweep.json", "balanced": {"gamma": 0.5, "lambda": 0.8},
+                                    "minmse": {"gamma": 1.0, "lambda": 0.8}},
+               "methods": methods, "relative_improvements": improvements(methods, [5, 15]), **ctx.provenance()}
+    write_results(ctx.results_dir, results)
+    write_json_atomic(ctx.results_dir / "sweep.json", {
+        "split": "val", "horizon": 15, "gammas": gammas, "lambdas": lambdas, "global_mse": g.tolist(),
+        "edge_mse": e.tolist(), "selected": selected, "balanced_rule": BALANCED_RULE.format(w=0.5, split="val", h=15)})
+    return ctx, methods
+
+
+def parse_first_table(text: str) -> dict[str, list[float]]:
+    block = text[text.index("| Method |"):]
+    rows = {}
+    for line in block.splitlines()[2:]:
+        if not line.startswith("| "):
+            break
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        rows[cells[0]] = [float(c.strip("*_")) for c in cells[1:]]
+    return rows
+
+
+def test_report_files_exist_and_table_parses(run):
+    ctx, methods = run
+    path = build_report(ctx, with_rollouts=False)
+    text = path.read_text()
+    assert path == ctx.results_dir / "report.md"
+    for link in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text):
+        assert (ctx.results_dir / link).is_file(), link
+    assert (ctx.results_dir / "figures" / "fig3_per_step_mse.png").is_file()
+    assert (ctx.results_dir / "figures" / "fig5_sweep_heatmaps.png").is_file()
+    table = parse_first_table(text)
+    assert list(table) == ["DiT-DDPM", "GNN-Only", "MeshPriorDiT-Balanced", "MeshPriorDiT-MinMSE"]
+    for label, values in table.items():
+        m = methods[label]["metrics"]["overall"]
+        assert values[0] == pytest.approx(m["global_mse"]["5"] / 1e-5, abs=5e-4)
+        assert values[1] == pytest.approx(m["global_mse"]["15"] / 1e-5, abs=5e-4)
+        assert values[2] == pytest.approx(m["edge_mse"]["15"] / 1e-3, abs=5e-4)
+    assert "GLOBAL-DEF" in text and "Balanced = argmin" in text and "seed 0" in text
+    for task in TASKS:
+        assert f"### {task} (2 episodes)" in text
+
+
+def test_report_without_evaluation_is_a_clear_error(tmp_path):
+    ctx = RunContext(ExperimentConfig(), tmp_path, torch.device("cpu"))
+    with pytest.raises(FileNotFoundError, match="mpd evaluate"):
+        build_report(ctx)
+
+
+def test_boundary_edges_of_a_square():
+    faces = np.array([[0, 1, 2], [0, 2, 3]])
+    assert boundary_edges(faces).tolist() == [[0, 1], [0, 3], [1, 2], [2, 3]]
