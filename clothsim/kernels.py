@@ -44,7 +44,7 @@ def predict_positions(
     # Internal damping: remove part of the relative velocity along each constraint (kills stretch jitter, leaves
     # rigid motion and free fall untouched).
     dv = wp.vec3(0.0)
-    count = 0.0
+    count = wp.float32(0.0)  # dynamic loop variable
     for k in range(nbr_offsets[i], nbr_offsets[i + 1]):
         q = base + nbr_index[k]
         d = x[q] - x[p]
@@ -129,10 +129,10 @@ def resolve_contacts(
 
     # ---- self-collision against non-neighbouring particles of the same episode (grouped hash grid), Jacobi
     ccorr = wp.vec3(0.0)
-    ccount = 0.0
+    ccount = wp.float32(0.0)
     ui = uv[i]
     query = wp.hash_grid_query(grid, xp, query_radius, b)
-    other = 0
+    other = wp.int32(0)
     while wp.hash_grid_query_next(query, other):
         j = other - base
         if j == i:

@@ -69,7 +69,7 @@ def simulate(
             raise ValueError(f"tasks has {task_arr.size} entries for {ids.size} episodes")
     task_arr = check_task_ids(task_arr)
 
-    plans = [plan_episode(template, config, int(seed), int(i), int(t)) for i, t in zip(ids, task_arr)]
+    plans = [plan_episode(template, config, int(seed), int(i), int(t)) for i, t in zip(ids, task_arr, strict=True)]
     b, n, t_frames = len(plans), template.num_vertices, config.episode_frames
     initial = np.stack([pl.initial_positions for pl in plans])  # (B, N, 3)
     mask = np.stack([pl.grasp_mask for pl in plans])  # (B, N)

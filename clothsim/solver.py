@@ -152,7 +152,7 @@ class ClothSolver:
         rest_len = np.linalg.norm(rest[pairs[:, 1]] - rest[pairs[:, 0]], axis=1)
         compliance = np.array([config.stretch_compliance, config.shear_compliance, config.bend_compliance])[kinds]
         counts = np.bincount(colour)
-        self.colour_ranges = [(int(a), int(c)) for a, c in zip(np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)]
+        self.colour_ranges = [(int(a), int(c)) for a, c in zip(np.cumsum(counts) - counts, counts, strict=True)]
         self.constraint_kinds = kinds
         self.constraint_pairs = pairs
 
