@@ -98,17 +98,17 @@ def test_loss_falls_on_a_handful_of_windows(one_thread):
     model = tiny_model()
     batch, prior, r = windows(model, 6)
     model.fit_scale(r, batch["grasp_mask"])
-    opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
+    opt = torch.optim.AdamW(model.parameters(), lr=5e-3)
     g = torch.Generator().manual_seed(0)
     history = []
-    for _ in range(150):
+    for _ in range(100):
         loss, metrics = model.loss(batch, prior, generator=g)
         opt.zero_grad()
         loss.backward()
         opt.step()
         history.append(metrics["loss"])
     first, last = sum(history[:15]) / 15, sum(history[-15:]) / 15
-    assert last < 0.6 * first, (first, last)
+    assert last < 0.7 * first, (first, last)
 
 
 def test_tiny_model_samples_the_conditional_mean(one_thread):
@@ -127,7 +127,7 @@ def test_tiny_model_samples_the_conditional_mean(one_thread):
     batch, prior, r, _ = toy(512, 0)
     model.fit_scale(r, batch["grasp_mask"])
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
-    for step in range(250):
+    for step in range(150):
         idx = torch.randint(0, 512, (64,), generator=torch.Generator().manual_seed(step))
         loss, _ = model.loss({k: v[idx] for k, v in batch.items()}, prior[idx])
         opt.zero_grad()

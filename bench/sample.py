@@ -1,0 +1,165 @@
+"""Residual DiT sampling speed: latency and windows/s of a full Heun solve (default 50 steps = NFE 100).
+
+    python bench/sample.py --device cpu                         # small: size S, 2 windows
+    python bench/sample.py --device cuda --batch 1024 --size B  # the H100 target: 1,024 windows in < 1 s
+
+Compares the eager sampler with the CUDA-graph velocity and torch.compile (CUDA only), bf16 autocast on CUDA.
+Each mode is warmed up once (capture / compilation), then timed over --repeats solves. Also reports the model
+FLOPs per window (forward FLOPs x NFE, from torch's FlopCounterMode) and the achieved FLOP/s. Results replace this
+device's section of results/bench-sample.md (command, commit, device, config and seed recorded).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from clothsim.template import grid_template  # noqa: E402
+from models.dit.flops import count_flops  # noqa: E402
+from models.graph import MeshGraph  # noqa: E402
+from models.residual_dit import RESIDUAL_DIT_SIZES, ResidualDiT  # noqa: E402
+
+K, H = 3, 5
+
+
+def synthetic_windows(rest: torch.Tensor, batch: int, seed: int) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """Drifting-cloth windows, one grasped corner, and a prior that is the truth minus a small residual."""
+    g = torch.Generator().manual_seed(seed)
+    n = rest.shape[0]
+    velocity = 0.004 * torch.randn(batch, 1, n, 3, generator=g)
+    frames = rest + velocity * torch.arange(K + H).view(1, -1, 1, 1) + 1e-4 * torch.randn(batch, K + H, n, 3,
+                                                                                          generator=g)
+    grasp = torch.zeros(batch, n, dtype=torch.bool)
+    grasp[:, 0] = True
+    batch_dict = {"hist": frames[:, :K], "future": frames[:, K:], "actions": torch.diff(frames[:, K - 1:, 0], dim=1),
+                  "grasp_mask": grasp}
+    disp = torch.diff(frames[:, K - 1:], dim=1)
+    prior = disp + 1e-3 * torch.randn(disp.shape, generator=g) * (~grasp)[:, None, :, None]
+    return batch_dict, prior
+
+
+def timed_solves(model: ResidualDiT, batch, prior, steps: int, mode: str, repeats: int, cuda: bool) -> list[float]:
+    model.sample(batch, prior, steps=steps, acceleration=mode)                      # warm-up: capture / compile
+    times = []
+    for _ in range(repeats):
+        if cuda:
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        model.sample(batch, prior, steps=steps, acceleration=mode)
+        if cuda:
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - start)
+    return times
+
+
+def update_section(path: Path, title: str, body: str) -> None:
+    """Replace (or append) the '## title' section of a markdown file, atomically."""
+    text = path.read_text() if path.exists() else "# Residual DiT sampling benchmark\n"
+    head, *sections = text.split("\n## ")
+    kept = [s for s in sections if s.split("\n", 1)[0].strip() != title]
+    text = "\n## ".join([head.rstrip("\n") + "\n", *[s.rstrip("\n") + "\n" for s in kept], f"{title}\n\n{body}"])
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--batch", type=int, default=None, help="windows per solve (default 1024 on CUDA, 4 on CPU)")
+    parser.add_argument("--size", default=None, choices=sorted(RESIDUAL_DIT_SIZES), help="default B on CUDA, S on CPU")
+    parser.add_argument("--steps", type=int, default=50, help="Heun steps (NFE = 2 x steps)")
+    parser.add_argument("--modes", default=None, help="comma list of none,cuda_graph,compile (CUDA default: all)")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--grid", type=int, default=40, help="cloth is grid x grid vertices")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=0, help="CPU intra-op threads (0 = torch default)")
+    parser.add_argument("--out", type=Path, default=ROOT / "results" / "bench-sample.md")
+    args = parser.parse_args()
+
+    device = torch.device(args.device)
+    cuda = device.type == "cuda"
+    if cuda and not torch.cuda.is_available():
+        raise SystemExit("error: --device cuda but CUDA is not available")
+    batch_size = args.batch or (1024 if cuda else 2)
+    size = args.size or ("B" if cuda else "S")
+    modes = (args.modes or ("none,cuda_graph,compile" if cuda else "none")).split(",")
+    if not cuda and modes != ["none"]:
+        raise SystemExit("error: cuda_graph and compile modes need --device cuda")
+    torch.manual_seed(args.seed)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if cuda:
+        torch.backends.cuda.matmul.allow_tf32 = True
+
+    template = grid_template(args.grid, args.grid)
+    graph = MeshGraph.from_template(template, device)
+    config = RESIDUAL_DIT_SIZES[size]
+    model = ResidualDiT(config, graph).to(device).eval()
+    batch, prior = synthetic_windows(torch.as_tensor(template.rest_positions.copy()), batch_size, args.seed)
+    batch = {k: v.to(device) for k, v in batch.items()}
+    prior = prior.to(device)
+    model.fit_scale(future_disp := torch.diff(torch.cat([batch["hist"][:, -1:], batch["future"]], 1), dim=1)
+                    - prior, batch["grasp_mask"])
+    del future_disp
+
+    one = {k: v[:1] for k, v in batch.items()}
+    with torch.no_grad():
+        ctx = model.context(one, prior[:1])
+        fwd_flops = count_flops(lambda: model.velocity(prior[:1], torch.zeros(1, device=device), ctx))
+    nfe = 2 * args.steps
+    flops_per_window = fwd_flops * nfe
+    params = sum(p.numel() for p in model.parameters())
+    tokens = model.net.num_patches * model.net.num_tubelets + ctx.cond_tokens.shape[1]
+
+    rows = []
+    for mode in modes:
+        times = timed_solves(model, batch, prior, args.steps, mode, args.repeats, cuda)
+        best = min(times)
+        rows.append(f"| {mode} | {batch_size} | {nfe} | {best:.3f} | {sum(times) / len(times):.3f} | "
+                    f"{batch_size / best:,.2f} | {flops_per_window * batch_size / best / 1e12:.2f} |")
+        print(rows[-1], flush=True)
+
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                            text=True).stdout.strip()
+    device_name = torch.cuda.get_device_name(device) if cuda else f"CPU ({platform.processor() or platform.machine()}, " \
+                                                                 f"{torch.get_num_threads()} threads)"
+    body = "\n".join([
+        f"- command: `python bench/sample.py {' '.join(sys.argv[1:])}`",
+        f"- commit: `{commit}`, torch {torch.__version__}, device: {device_name}",
+        f"- model: size {size}, {params / 1e6:.1f} M parameters, {tokens} tokens per window "
+        f"(patches x tubelets + action + prior tokens), {args.grid}x{args.grid} cloth; seed {args.seed}",
+        f"- model FLOPs per window: {fwd_flops / 1e9:.2f} GFLOP per evaluation, {flops_per_window / 1e9:.1f} GFLOP "
+        f"at NFE {nfe}" + (" (bf16 autocast)" if cuda else " (fp32)"),
+        "",
+        "| mode | windows | NFE | best latency (s) | mean latency (s) | windows/s | achieved TFLOP/s |",
+        "|---|---|---|---|---|---|---|",
+        *rows,
+        "",
+        "<details><summary>config</summary>",
+        "",
+        "```json",
+        json.dumps(dataclasses.asdict(config), indent=1),
+        "```",
+        "</details>",
+        "",
+    ])
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    update_section(args.out, device_name, body)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
