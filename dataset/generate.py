@@ -14,21 +14,30 @@ import multiprocessing as mp
 import queue as queue_lib
 import time
 from collections import deque
+from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from dataset.config import positive_int, validate_generation
 from dataset.io import read_json, write_json_atomic
 from dataset.progress import episode_progress
-from dataset.raw import (MANIFEST, RAW_FORMAT, RAW_FORMAT_VERSION, SHARD_KIND, SHARDS_DIR, TEMPLATE, EpisodePlan,
-                         RawDataset, shard_name)
-from dataset.windows import WINDOW_FRAMES
+from dataset.raw import (
+    MANIFEST,
+    RAW_FORMAT,
+    RAW_FORMAT_VERSION,
+    SHARD_KIND,
+    SHARDS_DIR,
+    TEMPLATE,
+    EpisodePlan,
+    RawDataset,
+    shard_name,
+)
 from dataset.shards import Episodes, package_versions, remove_stale_temps, store_bytes, write_episode_group
-
+from dataset.windows import WINDOW_FRAMES
 
 # ------------------------------------------------------------------------------------------------
 #                                      One job's description

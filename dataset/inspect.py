@@ -46,11 +46,9 @@ def info(path: Path) -> str:
     if kind == "raw":
         raw = RawDataset(path)
         totals = np.zeros(3, dtype=np.int64)
-        shape, size = None, 0
+        size = 0
         for k in raw.present_shards():
-            g = raw.open_shard(k)
-            totals += np.bincount(np.asarray(g["task"][:]), minlength=3)
-            shape = g["positions"].shape
+            totals += np.bincount(np.asarray(raw.open_shard(k)["task"][:]), minlength=3)
             size += store_bytes(raw.shard_path(k))
         s = raw.manifest.get("summary", {})
         t, n = raw.params["num_frames"], raw.params["num_vertices"]
@@ -59,7 +57,6 @@ def info(path: Path) -> str:
         lines = [f"seed {raw.params['seed']}, {raw.params['episodes']} slots, shard size {raw.params['shard_size']}, "
                  f"tasks {raw.params['tasks']}, rejected {len(s.get('rejected', []))}, "
                  f"shortfall {len(s.get('shortfall_slots', []))}", f"template {raw.template_hash[:16]}"]
-        del shape
     else:
         from dataset.loader import open_split_store
 

@@ -24,8 +24,15 @@ from dataset.config import positive_int, validate_fractions
 from dataset.io import read_json, write_json_atomic
 from dataset.progress import episode_progress
 from dataset.raw import TEMPLATE, RawDataset
-from dataset.shards import (Episodes, create_array, create_episode_group, mark_complete, package_versions,
-                            store_bytes, write_rows)
+from dataset.shards import (
+    Episodes,
+    create_array,
+    create_episode_group,
+    mark_complete,
+    package_versions,
+    store_bytes,
+    write_rows,
+)
 from dataset.stats import StatsAccumulator
 from dataset.windows import H_FUTURE, K_HIST, window_index
 
@@ -102,7 +109,7 @@ def split(raw_dir: Path, out_dir: Path, fractions=(0.8, 0.1, 0.1), stride: int =
         raise ValueError(f"{raw_dir} holds duplicate episode ids; run `mpd data check {raw_dir}`")
     assignment = assign_splits(all_ids, all_tasks, fractions, seed)
     counts = np.bincount(assignment, minlength=3)
-    for name, count in zip(SPLITS, counts):
+    for name, count in zip(SPLITS, counts, strict=True):
         if count == 0:
             raise ValueError(f"fractions {fractions} leave the {name} split empty with {len(all_ids)} episodes")
 

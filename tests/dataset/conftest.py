@@ -46,7 +46,7 @@ def fake_simulate(episode_ids, seed, template=None, config=SimConfig(), device="
             free_step = rng.normal(0.0, 0.005, (n, 3)).astype(np.float32)
             pos[b, f + 1] = np.where(mask[b, :, None], pos[b, f] + act[b, f], pos[b, f] + free_step)
     valid = np.array([not reject(int(e)) for e in ids])
-    reasons = ["" if v else f"fake rejection of episode {int(e)}" for v, e in zip(valid, ids)]
+    reasons = ["" if v else f"fake rejection of episode {int(e)}" for v, e in zip(valid, ids, strict=True)]
     return EpisodeBatch(pos, act, mask, tasks, ids, valid, reasons, int(seed))
 
 
