@@ -125,8 +125,8 @@ def window_frames(hist: torch.Tensor, x_t: torch.Tensor, grasp_mask: torch.Tenso
     b, k, n, _ = hist.shape
     h = x_t.shape[1]
     q_t = hist[:, -1]                                                               # (B, N, 3)
-    horizontal = torch.tensor([1.0, 0.0, 1.0], dtype=hist.dtype, device=hist.device)
-    origin = q_t.mean(dim=1, keepdim=True) * horizontal                             # (B, 1, 3)
+    centroid = q_t.mean(dim=1, keepdim=True)                                        # (B, 1, 3)
+    origin = torch.cat([centroid[..., :1], torch.zeros_like(centroid[..., 1:2]), centroid[..., 2:]], dim=-1)
     position = (hist - origin[:, None]) / config.position_scale                     # (B, K, N, 3)
     velocity = torch.diff(hist, dim=1, prepend=hist[:, :1]) / config.disp_scale     # (B, K, N, 3), frame 0 zero
     history = torch.cat([position, velocity], dim=-1)                               # (B, K, N, 6)

@@ -9,7 +9,7 @@ import torch
 from clothsim.template import grid_template
 from models.ddpm import DDPM_SIZES, DDPMConfig, DiTDDPM, displacement_targets, window_frames
 from models.decoder import commanded_positions, integrate_displacements
-from models.diffusion import NoiseScheduleConfig
+from models.diffusion import NoiseScheduleConfig, predict_eps
 from models.dit import DIT_SIZES
 from models.graph import MeshGraph
 
@@ -203,6 +203,24 @@ def test_steps_set_the_number_of_network_evaluations(perturbed_model, steps, exp
     finally:
         handle.remove()
     assert len(calls) == expected_nfe
+
+
+@pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
+def test_an_exact_denoiser_samples_the_true_displacements(graph, sampler):
+    """With the network replaced by the exact epsilon of the window's own target, sampling must return that
+    target in metres: checks scaling, conditioning plumbing and un-normalization end to end."""
+    model = DiTDDPM(replace(DDPM_SIZES["XS"], sampler=sampler), graph).eval()
+    batch = make_windows(batch=2)
+    truth = displacement_targets(batch["hist"], batch["future"])                # (B, H, N, 3) metres
+    x0 = model.normalize_targets(truth)
+
+    def exact_eps(x_t, t, hist, actions, grasp_mask):
+        assert torch.equal(hist, batch["hist"]) and torch.equal(grasp_mask, batch["grasp_mask"])
+        return predict_eps(model.schedule, x_t, t, x0)
+
+    model.forward = exact_eps
+    disp = model.sample(batch, steps=20)
+    torch.testing.assert_close(disp, truth, atol=2e-6, rtol=0)
 
 
 def test_stochastic_ddpm_sampler_also_obeys_the_constraint(graph):
