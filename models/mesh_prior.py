@@ -91,7 +91,7 @@ class MLP(nn.Sequential):
     def __init__(self, in_dim: int, hidden: int, out_dim: int, hidden_layers: int, layer_norm: bool) -> None:
         widths = [in_dim] + [hidden] * hidden_layers + [out_dim]
         layers: list[nn.Module] = []
-        for i, (a, b) in enumerate(zip(widths[:-1], widths[1:])):
+        for i, (a, b) in enumerate(zip(widths[:-1], widths[1:], strict=True)):
             layers.append(nn.Linear(a, b))
             if i < len(widths) - 2:
                 layers.append(nn.ReLU())

@@ -2,7 +2,13 @@ import pytest
 import torch
 
 from clothsim.template import grid_template
-from models.decoder import commanded_positions, compose, integrate_displacements, prior_positions, topology_smooth
+from models.decoder import (
+    commanded_positions,
+    compose,
+    integrate_displacements,
+    prior_positions,
+    topology_smooth,
+)
 from models.graph import MeshGraph
 
 B, H = 2, 5

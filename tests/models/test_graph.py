@@ -20,7 +20,7 @@ def test_directed_edges_both_ways_and_degrees():
     graph = MeshGraph.from_template(template)
     assert graph.num_vertices == 4 and graph.num_edges == 10
     assert graph.edge_index.shape == (2, 10)
-    pairs = set(zip(graph.senders.tolist(), graph.receivers.tolist()))
+    pairs = set(zip(graph.senders.tolist(), graph.receivers.tolist(), strict=True))
     undirected = {(0, 1), (0, 2), (1, 2), (1, 3), (2, 3)}
     assert pairs == undirected | {(j, i) for i, j in undirected}
     assert graph.degree.tolist() == [2.0, 3.0, 3.0, 2.0]

@@ -12,6 +12,15 @@ from models.mesh_prior import MESH_PRIOR_SIZES, GraphNetBlock, MeshPriorConfig, 
 TINY = MESH_PRIOR_SIZES["tiny"]
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny graphs: a second thread only adds sync overhead, and on a busy 2-core CI box it costs 10x."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def two_triangle_graph() -> MeshGraph:
     rest = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 1.0]], np.float32)
     uv = np.array([[0.0, 0.0], [2.0, 0.0], [0.0, 1.0], [2.0, 1.0]], np.float32)  # uv != rest xz on purpose
@@ -53,7 +62,7 @@ def test_features_equal_the_paper_formulas_on_two_triangles():
                                     [0.0, 0.0, 0.0, 1, 0], [-0.2, 0.0, 0.1, 1, 0]]])
     torch.testing.assert_close(nodes, expected_nodes)
     assert edges.shape == (1, 10, 7)
-    for k, (i, j) in enumerate(zip(graph.senders.tolist(), graph.receivers.tolist())):
+    for k, (i, j) in enumerate(zip(graph.senders.tolist(), graph.receivers.tolist(), strict=True)):
         dq = q_cur[0, i] - q_cur[0, j]
         du = graph.uv[i] - graph.uv[j]
         expected = torch.cat([dq, dq.norm().view(1), du, du.norm().view(1)])
@@ -187,7 +196,7 @@ def test_small_model_overfits_a_handful_of_windows():
     batch = window_batch(graph, 6, seed=8)
     optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
     losses = []
-    for _ in range(200):
+    for _ in range(100):
         loss, _ = model.loss(batch)
         optimizer.zero_grad()
         loss.backward()
