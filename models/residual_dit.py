@@ -234,7 +234,8 @@ class ResidualDiT(nn.Module):
         net = self.compiled_net() if acceleration == "compile" and cuda else self.net
 
         def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
-            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=cuda):
+            # No autocast weight cache: its casts must not outlive a CUDA-graph capture.
+            with torch.autocast("cuda", dtype=torch.bfloat16, enabled=cuda, cache_enabled=False):
                 return self.velocity(x, tau, ctx, net)
 
         if acceleration == "cuda_graph" and cuda:
