@@ -9,12 +9,13 @@ layer can add a field without touching this file.
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
+
+import tomllib
 
 from clothsim.config import SimConfig
 from dataset.config import GenerateConfig, SplitConfig
@@ -155,7 +156,7 @@ def _coerce(tp: Any, value: Any, dotted: str, base: Any = None) -> Any:
             return tuple(_coerce(args[0], v, f"{dotted}[{i}]") for i, v in enumerate(value))
         if args and len(args) != len(value):
             raise ValueError(f"config key {dotted!r} must have {len(args)} entries, got {len(value)}")
-        return tuple(_coerce(a, v, f"{dotted}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+        return tuple(_coerce(a, v, f"{dotted}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True)))
     if tp is Any:
         return value
     if tp is bool:

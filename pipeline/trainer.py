@@ -165,10 +165,10 @@ class EMA:
     def update(self, model: nn.Module) -> None:
         self.updates += 1
         decay = min(self.decay, (1 + self.updates) / (10 + self.updates))
-        ema_params = [p for p in self.model.parameters()]
+        ema_params = list(self.model.parameters())
         params = [p.detach() for p in model.parameters()]
         torch._foreach_lerp_(ema_params, params, 1.0 - decay)
-        for ema_buf, buf in zip(self.model.buffers(), model.buffers()):
+        for ema_buf, buf in zip(self.model.buffers(), model.buffers(), strict=True):
             ema_buf.copy_(buf)
 
     def state_dict(self) -> dict[str, Any]:
@@ -238,8 +238,14 @@ class MetricsLog:
 
 
 def _progress_bar(enabled: bool):
-    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
-                               TimeRemainingColumn)
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     return Progress(
         TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
@@ -337,7 +343,7 @@ def train(
                 t_last, step_last = now, step
                 train_loss = values[0]
                 log.write({"step": step, "loss": values[0], "grad_norm": values[1], "lr": scheduler.get_last_lr()[0],
-                           "samples_per_s": rate, **dict(zip(keys, values[2:]))})
+                           "samples_per_s": rate, **dict(zip(keys, values[2:], strict=True))})
                 bar.update(task, loss=f"{train_loss:.4g}", rate=f"{rate:,.0f}")
             if val_data is not None and cfg.val_every and (step % cfg.val_every == 0 or step == cfg.steps):
                 val = {"val_loss": validate(model, val_data, cfg, ctx, seed, objective, autocast)}

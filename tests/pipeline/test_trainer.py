@@ -58,7 +58,7 @@ def test_resume_continues_exactly(tmp_path):
     assert sorted(part_losses) == list(range(1, 13))  # no duplicated or missing steps in the log
     for step in range(6, 13):
         assert part_losses[step] == full_losses[step], step
-    for a, b in zip(full.state_dict().values(), resumed.state_dict().values()):
+    for a, b in zip(full.state_dict().values(), resumed.state_dict().values(), strict=True):
         assert torch.equal(a, b)
     last_full, last_part = load_file(tmp_path / "full" / "last.pt"), load_file(tmp_path / "part" / "last.pt")
     for k in last_full["ema"]:
@@ -104,7 +104,7 @@ def test_lr_schedule_warmup_then_cosine():
     assert lr_factor(60, cfg) == pytest.approx(0.1 + 0.9 * 0.5)
     assert lr_factor(110, cfg) == pytest.approx(0.1)
     factors = [lr_factor(s, cfg) for s in range(10, 111)]
-    assert all(a >= b for a, b in zip(factors, factors[1:]))
+    assert all(a >= b for a, b in zip(factors, factors[1:], strict=False))
 
 
 def test_ema_tracks_the_weights():

@@ -1,0 +1,174 @@
+"""Training throughput per model: samples/s of full optimizer steps, and for the DiTs the model FLOP utilisation.
+
+    python bench/train.py --device cpu            # the h100 config's models on the 40 x 40 cloth, small batches
+    python bench/train.py --device cuda --batch 256
+
+One step = forward + backward + AdamW step on synthetic windows of the config's template, exactly as the trainer
+runs it (bf16 autocast on CUDA). The prior's sample is one single-step graph; the Residual DiT's is one window with
+its prior displacements precomputed (the `--cache-prior` path, so the number is the DiT's own); the DDPM's is one
+window. FLOPs are counted with torch's FlopCounterMode on one step; utilisation is against the card's dense bf16 peak.
+Results are merged into results/bench-train.json (keyed by device and model) and rendered to results/bench-train.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import platform
+import subprocess
+import sys
+import time
+from functools import partial
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from models.graph import MeshGraph  # noqa: E402
+from pipeline.config import load_config, make_template  # noqa: E402
+from pipeline.stages import build_model  # noqa: E402
+from pipeline.trainer import LossModule, make_optimizer  # noqa: E402
+
+K, H = 3, 5
+# Dense bf16 tensor-core peaks (FLOP/s) by device-name fragment, for the utilisation column.
+BF16_PEAK = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
+
+
+def synthetic_batch(template, batch: int, device: torch.device, seed: int = 0) -> dict[str, torch.Tensor]:
+    """Windows of the cloth falling and drifting with a few grasped vertices (values only need to be plausible)."""
+    gen = torch.Generator().manual_seed(seed)
+    n = template.num_vertices
+    rest = torch.tensor(template.rest_positions)
+    velocity = 0.004 * torch.randn(batch, 1, n, 3, generator=gen)
+    frames = rest + velocity * torch.arange(K + H).view(1, -1, 1, 1) + 1e-4 * torch.randn(batch, K + H, n, 3,
+                                                                                          generator=gen)
+    grasp = torch.zeros(batch, n, dtype=torch.bool)
+    grasp[:, 0] = True
+    actions = torch.diff(frames[:, K - 1:, 0], dim=1)                         # (B, H, 3)
+    out = {"hist": frames[:, :K], "future": frames[:, K:], "actions": actions, "grasp_mask": grasp,
+           "task": torch.zeros(batch, dtype=torch.int64), "episode": torch.arange(batch),
+           "start": torch.zeros(batch, dtype=torch.int64)}
+    return {k: v.to(device) for k, v in out.items()}
+
+
+def bench_model(kind: str, cfg, graph, template, batch: int, steps: int, device: torch.device) -> dict:
+    torch.manual_seed(0)
+    model = build_model(kind, cfg, graph).to(device).train()
+    data = synthetic_batch(template, batch, device)
+    objective = None
+    if kind == "residual":
+        residual = torch.diff(torch.cat([data["hist"][:, -1:], data["future"]], 1), dim=1)
+        data["prior_disp"] = 0.9 * residual
+        model.fit_scale(residual - data["prior_disp"], data["grasp_mask"])
+        objective = lambda m, b: m.loss(b, b["prior_disp"])  # noqa: E731
+    module = LossModule(model, objective)
+    optimizer = make_optimizer(model, cfg.train_config(kind))
+    autocast = (partial(torch.autocast, "cuda", dtype=torch.bfloat16) if device.type == "cuda"
+                else contextlib.nullcontext)
+
+    def step():
+        with autocast():
+            loss, _ = module(data)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with counter:
+        step()
+    flops_per_step = counter.get_total_flops()
+    for _ in range(2):  # warm-up (allocator, cuDNN/cuBLAS heuristics)
+        step()
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    sync()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        step()
+    sync()
+    seconds = (time.perf_counter() - t0) / steps
+    params = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    row = {"model": kind, "params_m": params / 1e6, "batch": batch, "steps_per_s": 1 / seconds,
+           "samples_per_s": batch / seconds, "tflops_per_s": flops_per_step / seconds / 1e12, "mfu": None}
+    peak = next((v for k, v in BF16_PEAK.items() if device.type == "cuda" and k in torch.cuda.get_device_name(device)),
+                None)
+    if peak is not None:
+        row["mfu"] = flops_per_step / seconds / peak
+    return row
+
+
+def device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"CPU {platform.processor() or platform.machine()} x{torch.get_num_threads()} threads"
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def render(results: dict) -> str:
+    lines = ["# Training throughput", "",
+             "Full optimizer steps (forward + backward + AdamW) on synthetic windows; bf16 autocast on CUDA.",
+             "prior: one sample = one single-step graph; residual: one window, prior displacements precomputed "
+             "(`--cache-prior`); ddpm: one window. MFU = model FLOP/s (FlopCounterMode) / dense bf16 peak.", ""]
+    for key in sorted(results):
+        entry = results[key]
+        lines += [f"## {entry['device']}", "", f"- command: `{entry['command']}`", f"- commit: {entry['commit']}",
+                  f"- config: {entry['config']} ({entry['vertices']} vertices)", "",
+                  "| model | params (M) | batch | steps/s | samples/s | TFLOP/s | MFU |",
+                  "|---|---:|---:|---:|---:|---:|---:|"]
+        for r in entry["rows"]:
+            mfu = f"{100 * r['mfu']:.1f}%" if r["mfu"] is not None else "-"
+            lines.append(f"| {r['model']} | {r['params_m']:.2f} | {r['batch']} | {r['steps_per_s']:.2f} | "
+                         f"{r['samples_per_s']:,.1f} | {r['tflops_per_s']:.3f} | {mfu} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--config", default="h100", help="whose model sizes and template to time")
+    parser.add_argument("--batch", type=int, default=None, help="samples per step (default 4 on CPU, 256 on CUDA)")
+    parser.add_argument("--steps", type=int, default=None, help="timed steps (default 3 on CPU, 20 on CUDA)")
+    parser.add_argument("--models", default="prior,residual,ddpm")
+    parser.add_argument("--out", default=str(ROOT / "results" / "bench-train.md"))
+    args = parser.parse_args()
+
+    device = torch.device(args.device)
+    cuda = device.type == "cuda"
+    batch = args.batch or (256 if cuda else 4)
+    steps = args.steps or (20 if cuda else 3)
+    cfg = load_config(args.config)
+    template = make_template(cfg.template)
+    graph = MeshGraph.from_template(template, device)
+    rows = []
+    for kind in args.models.split(","):
+        row = bench_model(kind, cfg, graph, template, batch, steps, device)
+        print(json.dumps(row))
+        rows.append(row)
+
+    out = Path(args.out)
+    store = out.with_suffix(".json")
+    results = json.loads(store.read_text()) if store.exists() else {}
+    results[device_name(device)] = {
+        "device": device_name(device), "command": "python " + " ".join(sys.argv), "commit": git_commit(),
+        "config": args.config, "vertices": template.num_vertices, "rows": rows,
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    store.write_text(json.dumps(results, indent=2) + "\n")
+    out.write_text(render(results))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
