@@ -38,9 +38,10 @@ class MeshPriorConfig:
     hidden: int = 128  # latent width of nodes and edges (paper / MeshGraphNets)
     blocks: int = 15  # message-passing blocks, separate weights (paper / MeshGraphNets)
     mlp_layers: int = 2  # hidden layers per MLP, MeshGraphNets' convention: widths [hidden] * mlp_layers + [out]
-    # Training noise on the current positions of free vertices, in metres. MeshGraphNets uses 0.003 on its flag,
-    # whose edges are a few centimetres; we keep the same ratio to the edge length (~3% of our 0.00625 m spacing):
-    # large enough to cover one-step errors of a 35-step rollout, small next to real strains and per-frame motion.
+    # Training noise on the current positions of free vertices, in metres. MeshGraphNets' 0.003 is in the units of
+    # its flag mesh and does not transfer; we size it to our cloth: 2e-4 m is 3% of the 0.00625 m spacing
+    # (edge-length noise ~4.5%, below real strains) and ~10% of a slow vertex's per-frame motion, the order of a
+    # one-step error that a 35-step rollout must learn to correct.
     noise_std: float = 2e-4
     noise_gamma: float = 0.1  # target keeps (1 - gamma) of the noise (MeshGraphNets)
     max_accumulations: int = 1_000_000  # online normalizer stops after this many batches (MeshGraphNets)
