@@ -203,3 +203,15 @@ def test_small_model_overfits_a_handful_of_windows():
         optimizer.step()
         losses.append(loss.item())
     assert np.mean(losses[-10:]) < 0.1 * np.mean(losses[:3]), (losses[:3], losses[-10:])
+
+
+def test_eval_loss_is_noise_free_and_leaves_statistics_alone():
+    graph = MeshGraph.from_template(grid_template(3, 3))
+    model = MeshPriorGNN(dataclasses.replace(TINY, noise_std=1e-3), graph)
+    batch = window_batch(graph, 2, seed=9)
+    model.train().loss(batch)  # accumulates once
+    before = model.normalizer_state()
+    model.eval()
+    with torch.no_grad():
+        first, second = model.loss(batch)[0], model.loss(batch)[0]
+    assert torch.equal(first, second) and model.normalizer_state() == before
