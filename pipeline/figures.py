@@ -67,14 +67,17 @@ def per_step_curves(methods: dict[str, dict], task_names: Sequence[str], out_pat
 def sweep_heatmaps(global_mse: np.ndarray, edge_mse: np.ndarray, gammas: Sequence[float], lambdas: Sequence[float],
                    selected: dict, horizon: int, out_path: Path) -> Path:
     """Global (1e-5) and Edge-strain (1e-3) MSE over the grid, Balanced (solid) and MinMSE (dashed) outlined."""
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.4), layout="constrained")
     for ax, grid, unit, title in ((axes[0], global_mse, GLOBAL_UNIT, f"{horizon}-step Global MSE (1e-5)"),
                                   (axes[1], edge_mse, EDGE_UNIT, f"{horizon}-step Edge-strain MSE (1e-3)")):
         values = np.asarray(grid) / unit
         im = ax.imshow(values, cmap="viridis_r", aspect="auto", origin="lower")
+        mid = 0.5 * (np.nanmin(values) + np.nanmax(values))
         for i in range(values.shape[0]):
             for j in range(values.shape[1]):
-                ax.text(j, i, f"{values[i, j]:.3g}", ha="center", va="center", fontsize=7, color="white")
+                # viridis_r is light at low values: dark text there, light text on the dark high values.
+                ax.text(j, i, f"{values[i, j]:.3g}", ha="center", va="center", fontsize=7,
+                        color="black" if values[i, j] < mid else "white")
         for key, style in (("balanced", "-"), ("minmse", "--")):
             i, j = list(gammas).index(selected[key]["gamma"]), list(lambdas).index(selected[key]["lambda"])
             ax.add_patch(Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, edgecolor="red", lw=2, ls=style))
@@ -83,7 +86,7 @@ def sweep_heatmaps(global_mse: np.ndarray, edge_mse: np.ndarray, gammas: Sequenc
         ax.set_xlabel("lambda (Jacobi smoothing)")
         ax.set_ylabel("gamma (residual gain)")
         ax.set_title(title)
-        fig.colorbar(im, ax=ax, fraction=0.046)
+        fig.colorbar(im, ax=ax)
     fig.suptitle("red outline: Balanced (solid), MinMSE (dashed)", fontsize=9)
     return save_figure(fig, out_path)
 
