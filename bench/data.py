@@ -68,7 +68,7 @@ def bench_generation(device: str, episodes: int, batch: int, workers: int, tmp: 
     """End-to-end `generate` (simulate + validity + zarr writes) on the default 40x40 cloth, 38 frames."""
     generate(tmp / "warmup", min(batch, 2), device=device, batch=min(batch, 2), progress=False,
              max_attempts=1)  # compiles / loads kernels outside the timing
-    s = generate(tmp / "raw", episodes, device=device, batch=batch, workers=workers, shard_size=max(batch, 64),
+    s = generate(tmp / "raw", episodes, device=device, batch=batch, workers=workers,
                  progress=False, max_attempts=1)
     simulated = s["written"] + s["rejected"]
     rate = simulated / s["seconds"]

@@ -41,7 +41,8 @@ def info(path: Path) -> str:
     path = Path(path)
     kind = _kind(path)
     table = Table(title=f"{kind} dataset {path}")
-    for col in ("store", "episodes", *TASK_NAMES, "windows", "positions", "MB"):
+    task_cols = [f"task {i}" for i in range(len(TASK_NAMES))]
+    for col in ("store", "episodes", *task_cols, "windows", "episode shape", "MB"):
         table.add_column(col, justify="right" if col != "store" else "left")
     if kind == "raw":
         raw = RawDataset(path)
@@ -53,7 +54,7 @@ def info(path: Path) -> str:
         s = raw.manifest.get("summary", {})
         t, n = raw.params["num_frames"], raw.params["num_vertices"]
         table.add_row(f"{len(raw.present_shards())}/{raw.plan.num_shards} shards", str(int(totals.sum())),
-                      *map(str, totals.tolist()), "-", f"(E, {t}, {n}, 3)", f"{size / 1e6:.1f}")
+                      *map(str, totals.tolist()), "-", f"{t}x{n}x3", f"{size / 1e6:.1f}")
         lines = [f"seed {raw.params['seed']}, {raw.params['episodes']} slots, shard size {raw.params['shard_size']}, "
                  f"tasks {raw.params['tasks']}, rejected {len(s.get('rejected', []))}, "
                  f"shortfall {len(s.get('shortfall_slots', []))}", f"template {raw.template_hash[:16]}"]
@@ -65,13 +66,14 @@ def info(path: Path) -> str:
             g = open_split_store(split_store(path, name))
             tasks = np.bincount(np.asarray(g["task"][:]), minlength=3)
             table.add_row(name, str(g["positions"].shape[0]), *map(str, tasks.tolist()), str(g["windows"].shape[0]),
-                          str(tuple(g["positions"].shape)), f"{store_bytes(split_store(path, name)) / 1e6:.1f}")
+                          "x".join(map(str, g["positions"].shape[1:])), f"{store_bytes(split_store(path, name)) / 1e6:.1f}")
         p = meta["params"]
         lines = [f"fractions {p['fractions']}, stride {p['stride']}, seed {p['seed']}, K={p['K']} H={p['H']}",
                  f"template {meta['template_hash'][:16]}, source {meta.get('source', '?')}"]
     buf = io.StringIO()
-    console = Console(file=buf, width=120, force_terminal=False)
+    console = Console(file=buf, width=80, force_terminal=False)
     console.print(table)
+    lines.append("tasks: " + ", ".join(f"{i} {name}" for i, name in enumerate(TASK_NAMES)))
     for line in lines:
         console.print(line, markup=False)
     return buf.getvalue()

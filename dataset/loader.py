@@ -22,6 +22,7 @@ from dataset.stats import NormStats
 from dataset.windows import H_FUTURE, K_HIST, WINDOW_FRAMES
 
 MODES = ("memory", "stream")
+_LOAD_ROWS = 256  # episodes copied to the device at a time in memory mode
 
 
 def open_split_store(split_path: Path) -> zarr.Group:
@@ -81,12 +82,15 @@ class WindowDataset(torch.utils.data.Dataset):
         self._cached_row: int | None = None
         self._cached_positions: np.ndarray | None = None
         if mode == "memory":
-            self._to_device(np.asarray(group["positions"][:]))
+            self._to_device(group)
 
-    def _to_device(self, positions: np.ndarray) -> None:
+    def _to_device(self, group: zarr.Group) -> None:
         dev = self.device
-        e, t, n, _ = positions.shape
-        self.positions = torch.from_numpy(positions).to(dev).reshape(e * t, n, 3)  # (E*T, N, 3) frames
+        e, t, n, _ = group["positions"].shape
+        positions = torch.empty((e, t, n, 3), dtype=torch.float32, device=dev)  # (E, T, N, 3)
+        for lo in range(0, e, _LOAD_ROWS):  # block by block: no second full copy in host memory
+            positions[lo:lo + _LOAD_ROWS] = torch.from_numpy(np.asarray(group["positions"][lo:lo + _LOAD_ROWS]))
+        self.positions = positions.view(e * t, n, 3)                               # (E*T, N, 3) frames
         self.actions = torch.from_numpy(self._actions).to(dev).reshape(-1, 3)      # (E*(T-1), 3)
         self.grasp_mask = torch.from_numpy(self._grasp).to(dev)                    # (E, N)
         self.task = torch.from_numpy(self._task).to(dev)                           # (E,)

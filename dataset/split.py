@@ -30,7 +30,9 @@ from dataset.shards import (
     create_episode_group,
     mark_complete,
     package_versions,
+    remove_stale_temps,
     store_bytes,
+    temp_path,
     write_rows,
 )
 from dataset.stats import StatsAccumulator
@@ -105,6 +107,8 @@ def split(raw_dir: Path, out_dir: Path, fractions=(0.8, 0.1, 0.1), stride: int =
     ids_per_shard = [np.asarray(raw.open_shard(k)["episode_id"][:]) for k in shards]
     tasks_per_shard = [np.asarray(raw.open_shard(k)["task"][:]) for k in shards]
     all_ids, all_tasks = np.concatenate(ids_per_shard), np.concatenate(tasks_per_shard)
+    if len(all_ids) == 0:
+        raise ValueError(f"{raw_dir} holds no episodes (every slot was rejected; see its manifest.json)")
     if len(np.unique(all_ids)) != len(all_ids):
         raise ValueError(f"{raw_dir} holds duplicate episode ids; run `mpd data check {raw_dir}`")
     assignment = assign_splits(all_ids, all_tasks, fractions, seed)
@@ -114,9 +118,10 @@ def split(raw_dir: Path, out_dir: Path, fractions=(0.8, 0.1, 0.1), stride: int =
             raise ValueError(f"fractions {fractions} leave the {name} split empty with {len(all_ids)} episodes")
 
     # ---- write every split store into a private temporary directory, then rename it into place
-    tmp = out_dir.parent / f".tmp-{out_dir.name}-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(out_dir.parent, out_dir.name)  # left by a killed run
+    tmp = temp_path(out_dir)
+    tmp.mkdir()
     try:
         summary = _write_splits(raw, tmp, shards, assignment, all_ids, all_tasks, counts, num_frames, params,
                                 progress)
@@ -164,7 +169,11 @@ def _write_splits(raw: RawDataset, tmp: Path, shards: list[int], assignment: np.
             num = shard["episode_id"].shape[0]
             for lo in range(0, num, _READ_ROWS):
                 hi = min(lo + _READ_ROWS, num)
-                block = Episodes.from_group(shard, slice(lo, hi))
+                try:
+                    block = Episodes.from_group(shard, slice(lo, hi))
+                except Exception as exc:  # CRC / codec failures come as several exception types
+                    raise ValueError(f"{raw.shard_path(k)} is corrupted (episodes {lo}..{hi - 1}): "
+                                     f"{str(exc).splitlines()[0]}; run `mpd data check`") from exc
                 where = assignment[cursor + lo:cursor + hi]
                 for i, name in enumerate(SPLITS):
                     rows = np.flatnonzero(where == i)

@@ -30,7 +30,7 @@ def test_valid_datasets_have_no_faults(raw_dir, split_dir):
 
 def test_info_reports_counts_per_split_and_task(raw_dir, split_dir):
     text = info(split_dir)
-    for token in ("train", "val", "test", "diagonal-fold", "108", "(36, 12, 20, 3)"):
+    for token in ("train", "val", "test", "1 diagonal-fold", "task 2", "108", "12x20x3"):
         assert token in text
     assert "8/8 shards" in info(raw_dir) and "60" in info(raw_dir)
 

@@ -142,3 +142,23 @@ def test_bad_sources_and_destinations(raw_dir, fake_sim, tmp_path):
         split(raw_dir, tmp_path / "taken", progress=False)
     assert [p.name for p in (tmp_path / "taken").iterdir()] == ["keep.txt"]
     assert not (tmp_path / "s").exists()
+
+
+def test_corrupted_or_foreign_version_raw_data_is_refused(raw_dir, tmp_path):
+    import shutil
+
+    raw = tmp_path / "raw"
+    shutil.copytree(raw_dir, raw)
+    chunk = sorted(p for p in (raw / "shards" / "shard-00004.zarr" / "positions" / "c").rglob("*") if p.is_file())[2]
+    data = bytearray(chunk.read_bytes())
+    data[-10] ^= 0x55
+    chunk.write_bytes(bytes(data))
+    (tmp_path / f".tmp-s-{12345}").mkdir()  # a killed split's leftovers
+    with pytest.raises(ValueError, match=r"shard-00004.zarr is corrupted \(episodes 0..7\)"):
+        split(raw, tmp_path / "s", fractions=(0.6, 0.2, 0.2), progress=False)
+    assert not (tmp_path / "s").exists() and not list(tmp_path.glob(".tmp-*"))
+    manifest = json.loads((raw / "manifest.json").read_text())
+    manifest["format_version"] = 7
+    (raw / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="raw format version 7, this code reads 1"):
+        split(raw, tmp_path / "s", progress=False)
