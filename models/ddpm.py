@@ -59,10 +59,12 @@ BATCH_KEYS = ("hist", "actions", "grasp_mask")
 def _uniclothdiff_backbone(size: str) -> DiTConfig:
     """The dit engineer's size with UniClothDiff's tokens: ~100 farthest-point patches, one token per patch and frame.
 
-    Per-frame tokens are not optional here: an epsilon (or velocity) network must pass the full-dimensional noise
-    of its patch through each token, and a token holding all H frames of a 25-vertex patch carries 375 noise values
-    in a width of 384, which caps the epsilon loss far above zero; one frame per token carries 75. XS (tests) uses
-    16 patches of its 8 x 8 grid for the same reason."""
+    Per-frame tokens matter for a noise-predicting network: every token must pass its patch's full-dimensional noise
+    through the model width. A token folding all H frames of a 25-vertex patch carries 375 noise values, more than
+    DiT-S's 192 and about B's 384; one frame per token carries 75. Measured on the test windows (8 x 8 grid, 4-vertex
+    patches, 400 AdamW steps): width 32 -> eps loss 0.50 with all-frame tokens (60 values) vs 0.016 per frame (12);
+    width 64 -> 0.030 vs 0.013. XS (tests) uses 16 patches of its 8 x 8 grid for the same reason.
+    """
     base = DIT_SIZES[size]
     return replace(base, patching="fps", num_patches=16 if size == "XS" else 100, frames_per_token=1)
 
