@@ -6,8 +6,8 @@ same patch-token backbone as the Residual DiT (`models/dit`). Choices, each afte
 - Target: dQ[h] = future[h] - future[h-1] (future[-1] = hist[-1]) divided by disp_scale = 0.05 m and clipped to
   [-1, 1]; positions are rebuilt by a cumulative sum from the last history frame (the predictor does it).
 - DDPM, 1,000 training steps, scaled-linear betas, epsilon prediction, loss over every vertex. UniClothDiff feeds
-  the grasp mask as an input channel and leaves noise and loss unmasked, so we do too; the grasp constraint is
-  enforced afterwards: `sample` writes the commanded actions into the grasped rows, so the final composition puts
+  the grasp mask as an input channel (our reference facts mention no masking of noise or loss), so we leave both
+  unmasked and enforce the grasp constraint afterwards: `sample` writes the commanded actions into the grasped rows, so the final composition puts
   grasped vertices exactly on the commanded trajectory like every other model.
 - Inputs per frame and vertex (7 channels, built in `window_frames`): history frames carry their position relative
   to the horizontal centroid of q_t (height kept absolute: the ground y = 0 breaks vertical translation invariance)
