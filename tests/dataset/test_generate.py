@@ -195,3 +195,27 @@ def test_too_short_episodes_and_foreign_directories_are_refused(tmp_path):
     with pytest.raises(ValueError, match="not a raw dataset directory"):
         generate(tmp_path / "other", 3, template=tiny_template(), sim_config=tiny_sim_config(), progress=False)
     assert [p.name for p in (tmp_path / "other").iterdir()] == ["notes.txt"]
+
+
+def test_progress_bar_run_logs_and_summarizes(fake_sim, tmp_path, capsys):
+    from dataset.generate import generate
+
+    s = generate(tmp_path / "raw", 7, template=tiny_template(), sim_config=tiny_sim_config(), shard_size=4,
+                 batch=3, progress=True)
+    assert s["written"] == 7 and s["shards_written"] == 2 and s["episodes_per_s"] > 0
+    assert "ep/s" in capsys.readouterr().out
+
+
+def test_a_shard_from_another_generation_is_refused(fake_sim, tmp_path):
+    import shutil
+
+    from dataset.inspect import check
+
+    generate_fake(tmp_path / "a", 16, seed=0)
+    generate_fake(tmp_path / "b", 16, seed=1)
+    shutil.rmtree(tmp_path / "a" / "shards" / "shard-00001.zarr")
+    shutil.copytree(tmp_path / "b" / "shards" / "shard-00001.zarr", tmp_path / "a" / "shards" / "shard-00001.zarr")
+    with pytest.raises(ValueError, match="generated with other parameters"):
+        generate_fake(tmp_path / "a", 16, seed=0)
+    faults = check(tmp_path / "a")
+    assert len(faults) == 1 and "shard-00001.zarr was generated with other parameters" in faults[0]
