@@ -55,10 +55,15 @@ def test_a_stage_without_its_artifact_fails_loudly(tmp_path, monkeypatch):
     assert calls == ["generate", "split", "train prior", "sweep"]
 
 
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("tiny") / "run"
+    return run_dir, run_all("smoke", TINY, run_dir, "cpu")
+
+
 @pytest.mark.slow
-def test_run_all_end_to_end_on_a_tiny_config(tmp_path):
-    run_dir = tmp_path / "run"
-    report = run_all("smoke", TINY, run_dir, "cpu")
+def test_run_all_end_to_end_on_a_tiny_config(tiny_run):
+    run_dir, report = tiny_run
     assert report == run_dir / "results" / "report.md" and report.is_file()
     results = json.loads((run_dir / "results" / "evaluation_test.json").read_text())
     assert set(results["methods"]) == {"DiT-DDPM", "GNN-Only", "MeshPriorDiT-Balanced", "MeshPriorDiT-MinMSE"}
@@ -74,3 +79,58 @@ def test_run_all_end_to_end_on_a_tiny_config(tmp_path):
     t0 = time.perf_counter()
     run_all("smoke", TINY, run_dir, "cpu")
     assert report.stat().st_mtime_ns == stamp and time.perf_counter() - t0 < 20
+
+
+def test_export_meshes_round_trip(tmp_path):
+    import numpy as np
+    import trimesh
+
+    from clothsim.template import grid_template
+    from pipeline.run import export_meshes
+
+    template = grid_template(3, 3)
+    frames = template.rest_positions[None] + np.arange(2, dtype=np.float32)[:, None, None] * 0.01
+    paths = export_meshes(frames, template.faces, tmp_path / "meshes", "ply")
+    assert [p.name for p in paths] == ["frame_000.ply", "frame_001.ply"]
+    mesh = trimesh.load(paths[1], process=False)
+    np.testing.assert_allclose(mesh.vertices, frames[1], atol=1e-6)
+    np.testing.assert_array_equal(mesh.faces, template.faces)
+
+
+@pytest.mark.slow
+def test_rollout_command_renders_and_exports(tiny_run, tmp_path):
+    pytest.importorskip("clothsim.render")
+    run_dir, _ = tiny_run
+    out = run_module.rollout_command(model="gnn", episode=0, out=tmp_path / "r.gif", config="smoke", overrides=TINY,
+                                     run_dir=run_dir, split="test", horizon=10, gamma=None, lam=None,
+                                     export=tmp_path / "meshes", device="cpu")
+    assert out.is_file() and out.stat().st_size > 0
+    assert len(list((tmp_path / "meshes").glob("frame_*.obj"))) == 3 + 10
+    with pytest.raises(ValueError, match="out of range"):
+        run_module.rollout_command(model="oracle", episode=99, out=tmp_path / "o.gif", config="smoke", overrides=TINY,
+                                   run_dir=run_dir, split="test", horizon=10, gamma=None, lam=None, export=None,
+                                   device="cpu")
+
+
+def test_missing_checkpoint_is_named(tmp_path):
+    from pipeline.predictors import require_checkpoints
+
+    with pytest.raises(FileNotFoundError, match="residual checkpoint .*mpd train residual"):
+        (tmp_path / "checkpoints" / "prior").mkdir(parents=True)
+        (tmp_path / "checkpoints" / "prior" / "last.pt").write_bytes(b"")
+        require_checkpoints(tmp_path, "meshpriordit")
+
+
+@pytest.mark.slow
+def test_checkpoint_from_another_template_is_refused(tiny_run):
+    from clothsim.template import grid_template
+    from dataset.loader import load_split_template
+    from models.graph import MeshGraph
+    from pipeline.predictors import ModelCache
+
+    run_dir, _ = tiny_run
+    other = MeshGraph.from_template(grid_template(4, 4))
+    with pytest.raises(ValueError, match="template"):
+        ModelCache(run_dir, "cpu", other).get("prior")
+    own = MeshGraph.from_template(load_split_template(run_dir / "data" / "splits"))
+    assert ModelCache(run_dir, "cpu", own).get("prior").template_hash == own.template_hash
