@@ -84,7 +84,9 @@ def load_trained(run_dir: str | Path, kind: str, device: str | torch.device = "c
     ckpt = load_model_checkpoint(path, kind, graph.template_hash)
     cfg = dataclass_from_dict(ExperimentConfig, ckpt["config"])
     model = build_model(kind, cfg, graph.to(device))
-    weights = ckpt["ema"] if ema and ckpt.get("ema") is not None else ckpt["model"]
+    weights = ckpt["ema"] if ema and ckpt.get("ema") is not None else ckpt.get("model")
+    if weights is None:
+        raise ValueError(f"checkpoint {path} keeps only EMA weights (export_ema_only); load it with ema=True")
     model.load_state_dict(weights)
     return model.to(device).eval().requires_grad_(False)
 

@@ -62,6 +62,7 @@ class TrainConfig:
     val_batches: int = 4
     ckpt_every: int = 500           # 0 = only at the end
     export_bf16: bool = False       # store the exported weights (last.pt) in bf16 to halve the file
+    export_ema_only: bool = False   # with EMA on, last.pt keeps only the EMA weights (what sampling uses)
     scale_fit_batches: int = 8      # residual stage: training batches whose residuals fix the DiT's scale S
 
     def validate(self) -> None:
@@ -402,7 +403,8 @@ def _save(out_dir: Path, model: nn.Module, ema: EMA | None, optimizer, scheduler
         export_dtype = torch.bfloat16 if cfg.export_bf16 else None
         exported = {
             **meta,
-            "model": state_dict_to(model.state_dict(), export_dtype),
+            "model": (None if ema is not None and cfg.export_ema_only
+                      else state_dict_to(model.state_dict(), export_dtype)),
             "normalizers": {k: v.detach().cpu() if isinstance(v, torch.Tensor) else v
                             for k, v in normalizers.items()},
             "step": step,

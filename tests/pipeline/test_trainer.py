@@ -82,6 +82,10 @@ def test_exported_checkpoint_contents(tmp_path):
     resume = load_file(tmp_path / "resume.pt")
     assert resume["model"]["net.0.weight"].dtype == torch.float32 and resume["step"] == 4
     assert not list(tmp_path.glob(".*tmp*"))  # atomic writes leave no temp files
+    train(ToyModel(), ToyWindows(), None, _cfg(steps=2, export_ema_only=True), tmp_path / "ema", ctx=CPU, seed=0,
+          meta=META, progress=False)
+    ema_only = load_file(tmp_path / "ema" / "last.pt")
+    assert ema_only["model"] is None and ema_only["ema"]["net.0.weight"].dtype == torch.float32
 
 
 def test_sampler_ranks_partition_the_global_batch():
