@@ -68,7 +68,8 @@ def bench_generation(device: str, episodes: int, batch: int, workers: int, tmp: 
     """End-to-end `generate` (simulate + validity + zarr writes) on the default 40x40 cloth, 38 frames."""
     generate(tmp / "warmup", min(batch, 2), device=device, batch=min(batch, 2), progress=False,
              max_attempts=1)  # compiles / loads kernels outside the timing
-    s = generate(tmp / "raw", episodes, device=device, batch=batch, workers=workers,
+    shard_size = -(-episodes // workers) if workers > 1 else 256  # one shard per worker process
+    s = generate(tmp / "raw", episodes, device=device, batch=batch, workers=workers, shard_size=shard_size,
                  progress=False, max_attempts=1)
     simulated = s["written"] + s["rejected"]
     rate = simulated / s["seconds"]
@@ -128,19 +129,23 @@ def bench_memory(path: Path, device: str, batch: int, iters: int) -> dict:
             "load_seconds": load_s}
 
 
-def bench_stream(path: Path, batch: int, workers: int, max_batches: int) -> dict:
+def bench_stream(path: Path, batch: int, workers: int, max_batches: int, grouped: bool) -> dict:
+    """DataLoader over stream mode: fully shuffled windows, or `grouped_order` (episodes shuffled, their windows
+    together, so each episode is decoded once)."""
     from dataset.loader import WindowDataset
 
     ds = WindowDataset(path, mode="stream")
-    loader = torch.utils.data.DataLoader(ds, batch_size=batch, shuffle=True, num_workers=workers,
-                                         persistent_workers=False, generator=torch.Generator().manual_seed(0))
+    g = torch.Generator().manual_seed(0)
+    order = ds.grouped_order(g) if grouped else torch.randperm(len(ds), generator=g)
+    loader = torch.utils.data.DataLoader(ds, batch_size=batch, sampler=order.tolist(), num_workers=workers)
     it = iter(loader)
     next(it)  # worker start-up outside the timing
     t0, seen = time.perf_counter(), 0
     for _, b in zip(range(max_batches), it, strict=False):
         seen += len(b["start"])
     sec = time.perf_counter() - t0
-    return {"batch": batch, "workers": workers, "windows_per_s": seen / sec, "ms_per_batch": 1e3 * sec * batch / seen}
+    return {"batch": batch, "workers": workers, "order": "grouped" if grouped else "shuffled",
+            "windows_per_s": seen / sec, "ms_per_batch": 1e3 * sec * batch / seen}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -148,7 +153,7 @@ def bench_stream(path: Path, batch: int, workers: int, max_batches: int) -> dict
 # ------------------------------------------------------------------------------------------------
 
 def render_section(r: dict) -> str:
-    g, ls, m, st = r["generation"], r["loader_store"], r["memory"], r["stream"]
+    g, ls, m = r["generation"], r["loader_store"], r["memory"]
     bpe = g["bytes_per_episode"] or ls["bytes_per_episode"]
     lines = [
         f"## {r['device']} — {r['device_name']}",
@@ -166,10 +171,11 @@ def render_section(r: dict) -> str:
         f"{'generated shards' if g['bytes_per_episode'] else 'loader store'}) |",
         f"| loader, memory mode (`get_batch`, batch {m['batch']}) | {m['windows_per_s']:,.0f} windows/s "
         f"({m['ms_per_batch']:.2f} ms/batch; load {ls['episodes']} episodes in {m['load_seconds']:.2f} s) |",
-        f"| loader, stream mode (DataLoader, batch {st['batch']}, {st['workers']} workers, shuffled) | "
-        f"{st['windows_per_s']:,.0f} windows/s ({st['ms_per_batch']:.1f} ms/batch) |",
-        "",
     ]
+    for st in (r["stream"], r["stream_grouped"]):
+        lines.append(f"| loader, stream mode (DataLoader, batch {st['batch']}, {st['workers']} workers, {st['order']}) "
+                     f"| {st['windows_per_s']:,.0f} windows/s ({st['ms_per_batch']:.1f} ms/batch) |")
+    lines.append("")
     return "\n".join(lines)
 
 
@@ -215,11 +221,13 @@ def main() -> None:
         store = tmp / "bench.zarr"
         ls = build_loader_store(store, loader_episodes, args.device)
         mem = bench_memory(store, args.device, args.loader_batch, iters=200 if cuda else 50)
-        stream = bench_stream(store, args.loader_batch, args.stream_workers, max_batches=20)
+        stream = bench_stream(store, args.loader_batch, args.stream_workers, max_batches=10, grouped=False)
+        grouped = bench_stream(store, args.loader_batch, args.stream_workers, max_batches=10, grouped=True)
     result = {"device": "cuda" if cuda else "cpu", "device_name": device_name(args.device),
               "command": "python " + " ".join(shlex.quote(a) for a in ["bench/data.py", *sys.argv[1:]]),
               "commit": git_commit(), "date": time.strftime("%Y-%m-%d %H:%M"), "versions": package_versions(),
-              "generation": gen, "loader_store": ls, "memory": mem, "stream": stream}
+              "generation": gen, "loader_store": ls, "memory": mem, "stream": stream,
+              "stream_grouped": grouped}
     path = write_report(result)
     print(render_section(result))
     print(f"wrote {path}")

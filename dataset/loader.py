@@ -125,6 +125,17 @@ class WindowDataset(torch.utils.data.Dataset):
             "start": starts,                                                     # (B,)
         }
 
+    def grouped_order(self, generator: torch.Generator | None = None) -> torch.Tensor:
+        """A random order of all windows that keeps each episode's windows together (episodes shuffled, windows
+        shuffled within each), so stream mode decodes an episode once per epoch instead of once per window.
+        Use as a DataLoader sampler: DataLoader(ds, batch_size, sampler=ds.grouped_order(g).tolist()).  # (W,)"""
+        rows = torch.from_numpy(self._windows[:, 0])                                   # (W,)
+        num_episodes = int(rows.max()) + 1 if len(rows) else 0
+        rank = torch.empty(num_episodes, dtype=torch.float64)
+        rank[torch.randperm(num_episodes, generator=generator)] = torch.arange(num_episodes, dtype=torch.float64)
+        key = rank[rows] + torch.rand(len(rows), generator=generator, dtype=torch.float64)  # episode, then random
+        return torch.argsort(key)
+
     # ---- either mode: one window --------------------------------------------------------------
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:

@@ -130,3 +130,20 @@ def test_stores_of_another_version_or_template_or_truncated_are_refused(split_co
     victim.unlink()
     with pytest.raises(ValueError, match=r"positions is truncated: 1 of 36 chunks missing"):
         WindowDataset(train, mode="stream")
+
+
+def test_grouped_order_is_a_permutation_keeping_episodes_together(split_dir):
+    stream = WindowDataset(split_store(split_dir, "train"), mode="stream")
+    order = stream.grouped_order(torch.Generator().manual_seed(3))
+    assert sorted(order.tolist()) == list(range(len(stream)))
+    rows = stream._windows[order.numpy(), 0]
+    changes = np.flatnonzero(np.diff(rows)) + 1
+    assert len(changes) == 36 - 1  # each episode's 3 windows form one run
+    assert not np.array_equal(np.unique(rows[np.r_[0, changes]]), rows[np.r_[0, changes]])  # episodes shuffled
+    other = stream.grouped_order(torch.Generator().manual_seed(4))
+    assert not torch.equal(order, other)
+    mem = WindowDataset(split_store(split_dir, "train"), mode="memory")
+    loader = torch.utils.data.DataLoader(stream, batch_size=10, sampler=order.tolist())
+    b = next(iter(loader))
+    ref = mem.get_batch(order[:10])
+    assert all(torch.equal(b[k], ref[k]) for k in ref)
