@@ -95,7 +95,8 @@ class WindowDataset(torch.utils.data.Dataset):
         self.grasp_mask = torch.from_numpy(self._grasp).to(dev)                    # (E, N)
         self.task = torch.from_numpy(self._task).to(dev)                           # (E,)
         self.episode = torch.from_numpy(self._episode).to(dev)                     # (E,)
-        self.windows = torch.from_numpy(self._windows).to(dev)                     # (W, 2)
+        self.window_rows = torch.from_numpy(self._windows[:, 0].copy()).to(dev)    # (W,) episode row
+        self.window_starts = torch.from_numpy(self._windows[:, 1].copy()).to(dev)  # (W,) start frame
         self._frame_offsets = torch.arange(WINDOW_FRAMES, device=dev)              # (K+H,)
         self._action_offsets = torch.arange(K_HIST - 1, K_HIST - 1 + H_FUTURE, device=dev)  # (H,)
 
@@ -109,16 +110,18 @@ class WindowDataset(torch.utils.data.Dataset):
         if self.mode != "memory":
             raise ValueError("get_batch needs mode='memory'; in stream mode use a DataLoader")
         idx = torch.as_tensor(indices, device=self.device).reshape(-1)
-        win = self.windows.index_select(0, idx)                                  # (B, 2)
-        rows, starts = win[:, 0], win[:, 1]
-        frames = (rows * self.num_frames + starts)[:, None] + self._frame_offsets  # (B, K+H)
-        clip = self.positions.index_select(0, frames.reshape(-1))                # (B*(K+H), N, 3)
-        clip = clip.view(len(idx), WINDOW_FRAMES, self.num_vertices, 3)          # (B, K+H, N, 3)
+        rows = self.window_rows.index_select(0, idx)                             # (B,)
+        starts = self.window_starts.index_select(0, idx)                         # (B,)
+        b, n = len(idx), self.num_vertices
+        frames = (rows * self.num_frames + starts)[:, None] + self._frame_offsets  # (B, K+H) flat frame ids
+        # Two gathers rather than one sliced clip, so hist and future come out contiguous.
+        hist = self.positions.index_select(0, frames[:, :K_HIST].reshape(-1)).view(b, K_HIST, n, 3)
+        future = self.positions.index_select(0, frames[:, K_HIST:].reshape(-1)).view(b, H_FUTURE, n, 3)
         steps = (rows * (self.num_frames - 1) + starts)[:, None] + self._action_offsets  # (B, H)
         return {
-            "hist": clip[:, :K_HIST],                                            # (B, K, N, 3)
-            "future": clip[:, K_HIST:],                                          # (B, H, N, 3)
-            "actions": self.actions.index_select(0, steps.reshape(-1)).view(len(idx), H_FUTURE, 3),
+            "hist": hist,                                                        # (B, K, N, 3)
+            "future": future,                                                    # (B, H, N, 3)
+            "actions": self.actions.index_select(0, steps.reshape(-1)).view(b, H_FUTURE, 3),
             "grasp_mask": self.grasp_mask.index_select(0, rows),                 # (B, N)
             "task": self.task.index_select(0, rows),                             # (B,)
             "episode": self.episode.index_select(0, rows),                       # (B,)

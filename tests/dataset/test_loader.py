@@ -23,6 +23,7 @@ def test_memory_windows_match_the_raw_episodes(raw_dir, split_dir):
     assert batch["actions"].shape == (36, 5, 3) and batch["grasp_mask"].shape == (36, 20)
     assert batch["hist"].dtype == torch.float32 and batch["grasp_mask"].dtype == torch.bool
     assert batch["task"].dtype == batch["episode"].dtype == batch["start"].dtype == torch.int64
+    assert all(v.is_contiguous() for v in batch.values())
     for i in range(len(ds)):
         e, s = int(batch["episode"][i]), int(batch["start"][i])
         hist, future, actions = cut_window(raw.positions[e], raw.actions[e], s)
