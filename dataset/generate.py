@@ -11,7 +11,9 @@ from __future__ import annotations
 import hashlib
 import json
 import multiprocessing as mp
+import os
 import queue as queue_lib
+import shutil
 import time
 from collections import deque
 from collections.abc import Callable
@@ -36,7 +38,14 @@ from dataset.raw import (
     RawDataset,
     shard_name,
 )
-from dataset.shards import Episodes, package_versions, remove_stale_temps, store_bytes, write_episode_group
+from dataset.shards import (
+    Episodes,
+    package_versions,
+    remove_stale_temps,
+    store_bytes,
+    temp_path,
+    write_episode_group,
+)
 from dataset.windows import WINDOW_FRAMES
 
 # ------------------------------------------------------------------------------------------------
@@ -182,14 +191,26 @@ def _prepare_out_dir(out_dir: Path, params: dict, key: str, template) -> None:
     if out_dir.exists() and any(out_dir.iterdir()):
         raise ValueError(f"{out_dir} is not empty and is not a raw dataset directory (no {MANIFEST}); "
                          f"choose another --out")
-    (out_dir / SHARDS_DIR).mkdir(parents=True, exist_ok=True)
-    template.to_npz(out_dir / TEMPLATE)
-    write_json_atomic(manifest_path, {
+    # Build the skeleton (template, manifest, shards/) beside out_dir and rename it into place, so a kill here
+    # never leaves a half-made directory that a rerun would refuse.
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(out_dir.parent, out_dir.name)
+    tmp = temp_path(out_dir)
+    (tmp / SHARDS_DIR).mkdir(parents=True)
+    template.to_npz(tmp / TEMPLATE)
+    write_json_atomic(tmp / MANIFEST, {
         "format": RAW_FORMAT, "format_version": RAW_FORMAT_VERSION, "generation_key": key, "params": params,
         "num_shards_total": EpisodePlan(params["episodes"], params["shard_size"], tuple(params["tasks"]),
                                         params["max_attempts"]).num_shards,
         "versions": package_versions(), "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     })
+    try:
+        os.rename(tmp, out_dir)  # POSIX: replaces out_dir only if it is an empty directory
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if not manifest_path.is_file():
+            raise
+        _prepare_out_dir(out_dir, params, key, template)  # a parallel job made it first: check it instead
 
 
 def refresh_manifest_summary(out_dir: Path) -> dict:

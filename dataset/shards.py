@@ -119,8 +119,10 @@ def create_array(group: zarr.Group, name: str, shape: tuple, chunks: tuple, dtyp
 def write_rows(group: zarr.Group, offset: int, episodes: Episodes) -> None:
     """Write `episodes` into rows [offset, offset + len) of every episode array."""
     end = offset + len(episodes)
-    for name, arr in episodes.arrays().items():
-        group[name][offset:end] = arr
+    # Array config is not stored in metadata: reopened arrays must be told again to write all-zero chunks too.
+    with zarr.config.set({"array.write_empty_chunks": True}):
+        for name, arr in episodes.arrays().items():
+            group[name][offset:end] = arr
 
 
 def write_episode_group(path: Path, episodes: Episodes, attrs: dict[str, Any]) -> None:

@@ -64,6 +64,10 @@ def test_real_generation_writes_complete_self_describing_shards(reference):
     assert [e["event"] for e in log] == ["start", "shard", "shard", "shard", "end"]
     manifest = json.loads((out / MANIFEST).read_text())
     assert manifest["summary"]["complete"] and manifest["summary"]["episodes_written"] == 6
+    from dataset.inspect import check
+
+    assert check(out) == []  # real simulator output passes the exact grasp check
+    assert sorted(p.name for p in out.iterdir()) == ["generate.jsonl", "manifest.json", "shards", "template.npz"]
 
 
 def test_episodes_do_not_depend_on_batch_workers_or_job_split(reference, tmp_path):
@@ -190,6 +194,10 @@ def test_bad_generation_arguments(tmp_path, kwargs, match):
 def test_too_short_episodes_and_foreign_directories_are_refused(tmp_path):
     with pytest.raises(ValueError, match="K\\+H"):
         generate(tmp_path / "raw", 3, template=tiny_template(), sim_config=tiny_sim_config(frames=6), progress=False)
+    assert not list(tmp_path.iterdir())  # refused before anything was written
+    (tmp_path / "empty").mkdir()  # an existing empty directory is fine
+    generate(tmp_path / "empty", 1, template=tiny_template(), sim_config=tiny_sim_config(), progress=False)
+    assert (tmp_path / "empty" / "manifest.json").is_file()
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "notes.txt").write_text("mine")
     with pytest.raises(ValueError, match="not a raw dataset directory"):
