@@ -323,11 +323,15 @@ def _run_workers(job: _Job, shards: list[int], workers: int, advance, on_shard) 
     with ProcessPoolExecutor(max_workers=min(workers, len(shards)), mp_context=ctx, initializer=_init_worker,
                              initargs=(progress_queue,)) as pool:
         futures = {pool.submit(_worker_shard, job, k) for k in shards}
-        while futures:
-            finished, futures = wait(futures, timeout=0.2, return_when=FIRST_COMPLETED)
-            _drain(progress_queue, advance)
-            for fut in finished:
-                on_shard(fut.result())
+        try:
+            while futures:
+                finished, futures = wait(futures, timeout=0.2, return_when=FIRST_COMPLETED)
+                _drain(progress_queue, advance)
+                for fut in finished:
+                    on_shard(fut.result())
+        except BaseException:  # a failed worker or Ctrl-C: finish nothing new (finished shards stay valid)
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
         _drain(progress_queue, advance)
 
 

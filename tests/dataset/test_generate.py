@@ -227,3 +227,29 @@ def test_a_shard_from_another_generation_is_refused(fake_sim, tmp_path):
         generate_fake(tmp_path / "a", 16, seed=0)
     faults = check(tmp_path / "a")
     assert len(faults) == 1 and "shard-00001.zarr was generated with other parameters" in faults[0]
+
+
+def test_failure_mid_run_then_rerun_equals_uninterrupted_run(monkeypatch, tmp_path):
+    import importlib
+
+    from tests.dataset.conftest import fake_simulate
+
+    sim = importlib.import_module("clothsim.simulate")
+    calls = []
+
+    def failing(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 4:
+            raise RuntimeError("injected simulator crash")
+        return fake_simulate(*args, **kwargs)
+
+    monkeypatch.setattr(sim, "simulate", fake_simulate)
+    generate_fake(tmp_path / "ref", 20, shard_size=6, batch=4)
+    monkeypatch.setattr(sim, "simulate", failing)
+    with pytest.raises(RuntimeError, match="injected"):
+        generate_fake(tmp_path / "raw", 20, shard_size=6, batch=4)
+    assert len(list((tmp_path / "raw" / "shards").glob("shard-*"))) == 2  # 12 slots done before the crash
+    monkeypatch.setattr(sim, "simulate", fake_simulate)
+    summary = generate_fake(tmp_path / "raw", 20, shard_size=6, batch=4)
+    assert summary["skipped"] == 12 and summary["written"] == 8
+    assert_same_dataset(tmp_path / "ref", tmp_path / "raw")
