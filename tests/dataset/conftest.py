@@ -1,60 +1,17 @@
-"""Fixtures of the dataset tests: a tiny cloth, a fast fake simulator, and small raw / split datasets.
-
-The fake simulator honours the simulator's contract (each episode a function of (seed, episode_id, task) only,
-grasped vertices moved exactly by the actions in float32, a validity flag with reasons) at a fraction of the cost,
-so split / loader / stats tests stay fast; generation tests also run the real Warp simulator.
-"""
+"""Fixtures of the dataset tests: the fake simulator switch and small raw / split datasets (session-wide)."""
 
 from __future__ import annotations
 
 import importlib
 
-import numpy as np
 import pytest
-
-from clothsim.config import SimConfig
-from clothsim.simulate import EpisodeBatch
-from clothsim.template import grid_template
-
-FRAMES = 12
-
-
-def tiny_template():
-    return grid_template(5, 4, 0.02)  # N = 20
-
-
-def tiny_sim_config(frames: int = FRAMES) -> SimConfig:
-    # Loose validity bounds so the (coarse, 4-substep) real simulator keeps every episode.
-    return SimConfig(episode_frames=frames, substeps=4, max_strain=1e6, max_speed=1e6, max_penetration=1e6)
-
-
-def fake_simulate(episode_ids, seed, template=None, config=SimConfig(), device="cpu", tasks=None,
-                  reject=lambda episode_id: False):
-    """Deterministic per (seed, id) episodes with exact grasp consistency; `reject(id)` marks invalid ones."""
-    ids = np.asarray(episode_ids, dtype=np.int64)
-    n, t = template.num_vertices, config.episode_frames
-    tasks = ids % 3 if tasks is None else np.asarray(tasks, dtype=np.int64)
-    pos = np.zeros((len(ids), t, n, 3), np.float32)
-    act = np.zeros((len(ids), t - 1, 3), np.float32)
-    mask = np.zeros((len(ids), n), bool)
-    for b, e in enumerate(ids):
-        rng = np.random.default_rng([seed, int(e), int(tasks[b])])
-        mask[b, rng.choice(n, size=2, replace=False)] = True
-        act[b] = rng.normal(0.0, 0.01, (t - 1, 3)).astype(np.float32)
-        pos[b, 0] = template.rest_positions + rng.normal(0.0, 0.001, (n, 3)).astype(np.float32)
-        for f in range(t - 1):
-            free_step = rng.normal(0.0, 0.005, (n, 3)).astype(np.float32)
-            pos[b, f + 1] = np.where(mask[b, :, None], pos[b, f] + act[b, f], pos[b, f] + free_step)
-    valid = np.array([not reject(int(e)) for e in ids])
-    reasons = ["" if v else f"fake rejection of episode {int(e)}" for v, e in zip(valid, ids, strict=True)]
-    return EpisodeBatch(pos, act, mask, tasks, ids, valid, reasons, int(seed))
+from dataset_fakes import fake_simulate, generate_fake
 
 
 @pytest.fixture
 def fake_sim(monkeypatch):
     """Route generate() through fake_simulate; returns a setter for the rejection rule."""
     sim = importlib.import_module("clothsim.simulate")
-
     rule = {"reject": lambda e: False}
     monkeypatch.setattr(sim, "simulate", lambda *a, **k: fake_simulate(*a, **k, reject=rule["reject"]))
 
@@ -62,15 +19,6 @@ def fake_sim(monkeypatch):
         rule["reject"] = fn
 
     return set_reject
-
-
-def generate_fake(out_dir, episodes: int, **kwargs) -> dict:
-    from dataset.generate import generate
-
-    kwargs.setdefault("shard_size", 8)
-    kwargs.setdefault("batch", 5)
-    return generate(out_dir, episodes, template=tiny_template(), sim_config=tiny_sim_config(), progress=False,
-                    **kwargs)
 
 
 @pytest.fixture(scope="session")
@@ -95,14 +43,3 @@ def split_dir(raw_dir, tmp_path_factory):
     path = tmp_path_factory.mktemp("split") / "splits"
     split(raw_dir, path, fractions=(0.6, 0.2, 0.2), stride=2, seed=1, progress=False)
     return path
-
-
-def read_raw_episodes(raw_dir):
-    """Every episode of a raw directory, sorted by id, as an Episodes."""
-    from dataset.raw import RawDataset
-    from dataset.shards import Episodes
-
-    raw = RawDataset(raw_dir)
-    parts = [Episodes.from_group(raw.open_shard(k)) for k in raw.present_shards()]
-    eps = Episodes.concat(parts)
-    return eps.select(np.argsort(eps.episode_id))

@@ -10,24 +10,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from dataset_fakes import generate_fake, read_raw_episodes, real_generate, tiny_sim_config, tiny_template
 
 from dataset.generate import generate
 from dataset.raw import MANIFEST, RawDataset
-from tests.dataset.conftest import generate_fake, read_raw_episodes, tiny_sim_config, tiny_template
 
-REPO = Path(__file__).resolve().parents[2]
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parents[1]
 
 
 def assert_same_dataset(a, b):
     ea, eb = read_raw_episodes(a), read_raw_episodes(b)
     for name, arr in ea.arrays().items():
         np.testing.assert_array_equal(arr, getattr(eb, name), err_msg=name)
-
-
-def real_generate(out, episodes=6, **kw):
-    kw.setdefault("shard_size", 2)
-    return generate(out, episodes, seed=11, template=tiny_template(), sim_config=tiny_sim_config(), progress=False,
-                    **kw)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -88,9 +83,9 @@ def test_kill_minus_nine_then_rerun_equals_uninterrupted_run(reference, tmp_path
     # The child dies by SIGKILL while its second shard is fully written but not yet renamed into place.
     script = textwrap.dedent(f"""
         import os, signal, sys
-        sys.path.insert(0, {str(REPO)!r})
+        sys.path[:0] = [{str(REPO)!r}, {str(HERE)!r}]
         import dataset.shards as shards
-        from tests.dataset.test_generate import real_generate
+        from dataset_fakes import real_generate
         calls = []
         original = shards.mark_complete
         def mark_then_die(group):
@@ -232,7 +227,7 @@ def test_a_shard_from_another_generation_is_refused(fake_sim, tmp_path):
 def test_failure_mid_run_then_rerun_equals_uninterrupted_run(monkeypatch, tmp_path):
     import importlib
 
-    from tests.dataset.conftest import fake_simulate
+    from dataset_fakes import fake_simulate
 
     sim = importlib.import_module("clothsim.simulate")
     calls = []

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 import zarr
+from dataset_fakes import read_raw_episodes, tiny_template
 
 from dataset.loader import EpisodeDataset, WindowDataset, load_split_template, load_stats
 from dataset.split import split_store
 from dataset.windows import cut_window
-from tests.dataset.conftest import read_raw_episodes, tiny_template
 
 
 def test_memory_windows_match_the_raw_episodes(raw_dir, split_dir):

@@ -5,11 +5,11 @@ import json
 import numpy as np
 import pytest
 import zarr
+from dataset_fakes import generate_fake, read_raw_episodes
 
 from dataset.split import SPLITS, assign_splits, split, split_counts, split_store
 from dataset.stats import MomentAccumulator, NormStats
 from dataset.windows import window_index
-from tests.dataset.conftest import generate_fake, read_raw_episodes
 
 
 def store(split_dir, name):
