@@ -1,7 +1,22 @@
-"""Simulator throughput: environment-steps/s, particle-substeps/s and an estimate of achieved memory traffic."""
+"""Simulator throughput: environment-steps/s, particle-substeps/s and an estimate of the achieved memory traffic.
+
+An environment step is one control step (0.08 s of simulated time) of one cloth. The timed loop is exactly what
+dataset generation runs per step (`ClothSolver.step`, a replayed CUDA graph on GPUs); the first step, which compiles
+or loads the kernels and captures the graph, is a warm-up and is not timed.
+
+Memory traffic is a model, not a counter reading: `traffic_per_control_step` adds up, kernel by kernel, the bytes of
+the per-particle and per-constraint arrays each launch reads and writes, counting every element once per launch
+(what the launch must move if nothing stays in cache between launches). Reads of neighbouring particles inside a
+launch (constraint adjacency, hash-grid candidates) are counted as cache hits, and template arrays shared by all
+cloths (constraint indices, rest lengths, uv) are counted once per launch, not per cloth. Divided by the measured
+time it gives an effective bandwidth to hold against the card's peak (H100 SXM ~3.35 TB/s): how far the launch
+sequence is from being bandwidth-bound. On a large batch part of it is served by the 50 MB L2, so DRAM traffic can be
+lower than this figure.
+"""
 
 from __future__ import annotations
 
+import statistics
 import time
 
 import numpy as np
@@ -12,37 +27,110 @@ from clothsim.solver import ClothSolver
 from clothsim.tasks import plan_episode
 from clothsim.template import Template, grid_template
 
+VEC3, F32, I32, I64 = 12, 4, 4, 8  # bytes
+HASH_GRID_CELLS_VISITED = 27  # query radius = cell size: a 3 x 3 x 3 block of cells per particle
+RADIX_SORT_PASSES = 8  # (cell, group) keys are 64-bit, sorted 8 bits per pass, each pass reading and writing pairs
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Memory-traffic model
+# ------------------------------------------------------------------------------------------------
+
+def traffic_per_control_step(num_vertices: int, constraint_kinds: np.ndarray, batch: int, config: SimConfig,
+                             grid_cells: int = 128**3) -> dict[str, float]:
+    """Bytes moved per control step of `batch` cloths, per kernel (see the module docstring for what is counted).
+
+    constraint_kinds (C,): 0 stretch, 1 shear, 2 bend (ClothSolver.constraint_kinds); only their count matters now.
+    """
+    p = num_vertices * batch
+    c = len(constraint_kinds)
+    sub = config.substeps
+    sweeps = sub * getattr(config, "iterations", 1)  # Gauss-Seidel sweeps over all constraint colours
+    rebuilds = -(-sub // config.grid_rebuild_every)
+    # predict_positions: read x, v, inv_mass; write x_pred (neighbours' x, v: cache hits).
+    predict = p * (2 * VEC3 + F32 + VEC3)
+    # solve_distance_color, one launch per colour: both endpoints read and written, both inverse masses; the
+    # template's pair indices, rest lengths and compliances once per sweep for all cloths.
+    solve = batch * c * (4 * VEC3 + 2 * F32) + c * (2 * I32 + 2 * F32)
+    # resolve_contacts: read x_pred, x, inv_mass; write x_out, v; the hash-grid cell ranges of the 3 x 3 x 3 block
+    # (candidates' positions and the pinch vertices' positions for the tethers: cache hits).
+    contacts = p * (2 * VEC3 + F32 + 2 * VEC3) + p * HASH_GRID_CELLS_VISITED * 2 * I32
+    # Hash-grid rebuild: copy points; keys (read point, group; write key, id); radix sort of (u64 key, i32 id);
+    # extract cells (read key, write cell); cell offsets (read cells, write starts/ends); clear both cell tables.
+    per_point = 2 * VEC3 + (VEC3 + I32 + I64 + I32) + RADIX_SORT_PASSES * 2 * (I64 + I32) + (I64 + I32) + 3 * I32
+    grid = p * per_point + 2 * grid_cells * I32
+    anchor_copy = p * 2 * VEC3  # copy x -> anchor at the start of the control step
+    items = {
+        "predict_positions": sub * predict,
+        "solve_distance": sweeps * solve,
+        "resolve_contacts": sub * contacts,
+        "hash_grid_build": rebuilds * grid,
+        "anchor_copy": anchor_copy,
+    }
+    items["total"] = float(sum(items.values()))
+    return items
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Benchmark
+# ------------------------------------------------------------------------------------------------
 
 def run_benchmark(device: str = "cpu", batch: int = 16, steps: int = 20, template: Template | None = None,
-                  config: SimConfig = SimConfig()) -> dict:
-    """Time `steps` control steps of `batch` diagonal-fold cloths after one warm-up step (compile, graph capture)."""
-    if batch < 1 or steps < 1:
-        raise ValueError(f"batch and steps must be positive, got batch={batch}, steps={steps}")
+                  config: SimConfig = SimConfig(), repeats: int = 1, task: int = 1) -> dict:
+    """Time `steps` control steps of `batch` cloths (scripted episodes of `task`, default diagonal-fold).
+
+    The warm-up step (kernel load, CUDA graph capture) is excluded. With repeats > 1 the `steps` are timed that many
+    times and the median is reported (robust on a shared machine), with the fastest and slowest alongside.
+    """
+    if batch < 1 or steps < 1 or repeats < 1:
+        raise ValueError(f"batch, steps and repeats must be positive, got batch={batch}, steps={steps}, "
+                         f"repeats={repeats}")
+    config.validate()
     template = grid_template() if template is None else template
     solver = ClothSolver(template, config, batch, device)
-    plans = [plan_episode(template, config, 0, i, 1) for i in range(batch)]
+    plans = [plan_episode(template, config, 0, i, task) for i in range(batch)]
     solver.reset(np.stack([p.initial_positions for p in plans]), np.stack([p.grasp_mask for p in plans]))
-    actions = wp.array(np.stack([p.actions[0] for p in plans]), dtype=wp.vec3, device=solver.device)
+    # Mid-motion actions (the gripper is carrying the cloth: contacts, stretch) rather than the still start.
+    frame = min(config.num_actions - 1, config.tasks.start_delay[1] + config.tasks.move_steps[0] // 2)
+    actions = wp.array(np.stack([p.actions[frame] for p in plans]), dtype=wp.vec3, device=solver.device)
     solver.set_action(actions)
-    solver.step()
-    wp.synchronize_device(solver.device)
+
     start = time.perf_counter()
-    for _ in range(steps):
-        solver.step()
+    solver.step()  # warm-up: kernel compile/load and CUDA graph capture
     wp.synchronize_device(solver.device)
-    seconds = time.perf_counter() - start
-    n, c = template.num_vertices, len(solver.constraint_pairs)
-    # Bytes per substep and cloth, counting each array element read or written once (a lower bound):
-    # predict ~ (x, v, inv_mass, anchor, x_pred) + neighbour reads; colours 2 x (x_pred rw) per constraint + its data;
-    # contacts x, x_pred, out, v + tethers.
-    per_substep = n * (12 * 5 + 4) + 2 * c * (12 * 4) + c * 16 + n * (12 * 4 + 8) + n * 8 * 12
-    substeps = steps * config.substeps * batch
+    warmup = time.perf_counter() - start
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(steps):
+            solver.step()
+        wp.synchronize_device(solver.device)
+        times.append(time.perf_counter() - start)
+    if not np.isfinite(solver.positions()).all():
+        raise RuntimeError("benchmark state went non-finite: the solver diverged")
+    seconds = statistics.median(times)
+
+    n = template.num_vertices
+    traffic = traffic_per_control_step(n, solver.constraint_kinds, batch, config,
+                                       grid_cells=solver.grid._dim_x * solver.grid._dim_y * solver.grid._dim_z)
+    env_steps = steps * batch
     return {
         "device": solver.device,
+        "device_name": wp.get_device(solver.device).name,
         "batch": batch,
         "steps": steps,
+        "repeats": repeats,
+        "num_vertices": n,
+        "num_constraints": len(solver.constraint_pairs),
+        "substeps": config.substeps,
+        "iterations": getattr(config, "iterations", 1),
+        "warmup_seconds": warmup,
         "seconds": seconds,
-        "env_steps_per_s": steps * batch / seconds,
-        "particle_substeps_per_s": substeps * n / seconds,
-        "memory_traffic_gb_per_s": substeps * per_substep / seconds / 1e9,
+        "seconds_min": min(times),
+        "seconds_max": max(times),
+        "env_steps_per_s": env_steps / seconds,
+        "env_steps_per_s_best": env_steps / min(times),
+        "particle_substeps_per_s": env_steps * config.substeps * n / seconds,
+        "bytes_per_control_step": traffic,
+        "memory_traffic_gb_per_s": steps * traffic["total"] / seconds / 1e9,
     }

@@ -1,0 +1,219 @@
+"""Simulator throughput: environment-steps/s, particle-substeps/s and estimated memory traffic, per batch size.
+
+    python bench/sim.py --device cpu                        # batch 1 and 8 of the default 40 x 40 cloth
+    python bench/sim.py --device cuda --batch 1 1024 4096   # on the GPU machine
+
+Each batch size runs `clothsim.bench.run_benchmark`: one untimed warm-up control step (kernel load, CUDA graph
+capture), then `--steps` control steps timed `--repeats` times; the median is reported. The device's section of
+results/bench-sim.md (keyed by device kind and name) is replaced, so CPU and GPU sections live side by side.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import warp as wp  # noqa: E402
+
+from clothsim.bench import run_benchmark  # noqa: E402
+from clothsim.config import SimConfig  # noqa: E402
+from clothsim.template import grid_template  # noqa: E402
+
+TITLE = "# Simulator throughput"
+INTRO = """\
+One environment step = one 0.08 s control step of one cloth (`ClothSolver.step`, a replayed CUDA graph on GPUs).
+Warm-up (kernel load, CUDA graph capture) is excluded; each batch is timed `repeats` times, the median is shown
+(best in brackets). Memory traffic is the model in `clothsim/bench.py` (`traffic_per_control_step`): bytes of the
+per-particle and per-constraint arrays each launch reads and writes, every element once per launch; neighbour reads
+are counted as cache hits. It is an effective bandwidth, compared with the card's peak DRAM bandwidth.
+
+Targets (issue #2), default 40 x 40 cloth: >= 100 env-steps/s on the 2-core CPU for one cloth; >= 10,000 env-steps/s
+on one H100 with a batch >= 1,024. Reference: SoftGym (FleX) runs ~55 env-steps/s on an RTX 3080.
+"""
+CPU_TARGET, GPU_TARGET, GPU_TARGET_BATCH = 100.0, 10_000.0, 1024
+# Peak DRAM bandwidth (bytes/s) by device-name fragment, most specific first.
+PEAK_BANDWIDTH = (("H100 PCIe", 2.0e12), ("H100 NVL", 3.9e12), ("H100", 3.35e12), ("H200", 4.8e12),
+                  ("A100-SXM4-80GB", 2.04e12), ("A100", 1.555e12), ("RTX 3080", 0.76e12))
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Provenance
+# ------------------------------------------------------------------------------------------------
+
+def git_commit() -> str:
+    """Short HEAD commit, "+dirty" when tracked files differ from it; "unknown" outside a git checkout."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                              check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
+def cpu_model() -> str:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.processor() or platform.machine()
+    match = re.search(r"^model name\s*:\s*(.+)$", text, re.MULTILINE)
+    return match.group(1).strip() if match else platform.machine()
+
+
+def device_label(device: str) -> str:
+    """Human name of the device: the CPU model, or Warp's name of the GPU."""
+    if device == "cpu":
+        return f"{cpu_model()} ({os.cpu_count()} logical cores)"
+    return wp.get_device(device).name
+
+
+def peak_bandwidth(name: str) -> float | None:
+    return next((bw for fragment, bw in PEAK_BANDWIDTH if fragment in name), None)
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Results file
+# ------------------------------------------------------------------------------------------------
+
+def section_markers(key: str) -> tuple[str, str]:
+    return f"<!-- section: {key} -->", f"<!-- end section: {key} -->"
+
+
+def replace_section(text: str, key: str, body: str) -> str:
+    """`text` of the results file with the section `key` set to `body` (appended when new); other sections kept."""
+    begin, end = section_markers(key)
+    block = f"{begin}\n{body.rstrip()}\n{end}"
+    if not text.strip():
+        text = f"{TITLE}\n\n{INTRO}"
+    pattern = re.compile(re.escape(begin) + r".*?" + re.escape(end), re.DOTALL)
+    if pattern.search(text):
+        return pattern.sub(lambda _: block, text, count=1)
+    return text.rstrip() + "\n\n" + block + "\n"
+
+
+def write_atomically(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def format_section(results: list[dict], args: argparse.Namespace, command: str) -> str:
+    first = results[0]
+    device, name = first["device"], device_label(first["device"])
+    peak = peak_bandwidth(name) if device != "cpu" else None
+    load = os.getloadavg()
+    nx, ny = args.grid
+    lines = [
+        f"## {device.split(':')[0].upper()}: {name}",
+        "",
+        f"- command: `{command}`",
+        f"- commit: {git_commit()}",
+        f"- date: {datetime.datetime.now().astimezone().isoformat(timespec='seconds')}",
+        f"- warp {wp.config.version}, python {platform.python_version()}",
+        f"- template: {nx} x {ny} grid, {first['num_vertices']} vertices, {first['num_constraints']} distance "
+        f"constraints; {first['substeps']} substeps x {first['iterations']} sweep(s) per control step",
+        f"- load average while measuring (1, 5, 15 min): {load[0]:.2f}, {load[1]:.2f}, {load[2]:.2f}"
+        + (f" — the machine was shared with other jobs ({os.cpu_count()} cores): rates are lower bounds"
+           if load[0] > 2 else ""),
+        "",
+        "| batch | steps x repeats | env-steps/s (best) | particle-substeps/s | est. traffic GB/s"
+        + (" | % of peak |" if peak else " |") + " warm-up s |",
+        "|---:|---:|---:|---:|---:|" + ("---:|" if peak else "") + "---:|",
+    ]
+    for r in results:
+        row = (f"| {r['batch']} | {r['steps']} x {r['repeats']} | {r['env_steps_per_s']:,.1f} "
+               f"({r['env_steps_per_s_best']:,.1f}) | {r['particle_substeps_per_s']:.3e} | "
+               f"{r['memory_traffic_gb_per_s']:.2f} |")
+        if peak:
+            row += f" {100 * r['memory_traffic_gb_per_s'] * 1e9 / peak:.1f} |"
+        lines.append(row + f" {r['warmup_seconds']:.2f} |")
+
+    lines += ["", target_line(results, device, (nx, ny))]
+    biggest = max(results, key=lambda r: r["batch"])
+    traffic = biggest["bytes_per_control_step"]
+    lines += ["", f"Estimated bytes per control step at batch {biggest['batch']} (MB):", "",
+              "| " + " | ".join(traffic) + " |", "|" + "---:|" * len(traffic),
+              "| " + " | ".join(f"{v / 1e6:.2f}" for v in traffic.values()) + " |"]
+    if peak:
+        lines += ["", f"Peak DRAM bandwidth assumed for {name}: {peak / 1e12:.2f} TB/s."]
+    return "\n".join(lines)
+
+
+def target_line(results: list[dict], device: str, grid: tuple[int, int]) -> str:
+    if tuple(grid) != (40, 40):
+        return "Targets apply to the default 40 x 40 cloth; not assessed for this template."
+    if device == "cpu":
+        one = [r for r in results if r["batch"] == 1]
+        if not one:
+            return f"CPU target (>= {CPU_TARGET:.0f} env-steps/s, batch 1): not measured (no batch-1 run)."
+        rate = one[0]["env_steps_per_s"]
+        verdict = "met" if rate >= CPU_TARGET else "NOT met"
+        return f"CPU target >= {CPU_TARGET:.0f} env-steps/s for one cloth: {verdict} ({rate:,.1f})."
+    big = [r for r in results if r["batch"] >= GPU_TARGET_BATCH]
+    if not big:
+        return f"GPU target (>= {GPU_TARGET:,.0f} env-steps/s at batch >= {GPU_TARGET_BATCH}): not measured."
+    best = max(big, key=lambda r: r["env_steps_per_s"])
+    verdict = "met" if best["env_steps_per_s"] >= GPU_TARGET else "NOT met"
+    return (f"GPU target >= {GPU_TARGET:,.0f} env-steps/s at batch >= {GPU_TARGET_BATCH}: {verdict} "
+            f"({best['env_steps_per_s']:,.0f} at batch {best['batch']}; SoftGym ~55 on an RTX 3080).")
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Main
+# ------------------------------------------------------------------------------------------------
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
+    parser.add_argument("--batch", type=int, nargs="+", default=None,
+                        help="cloths per launch, several allowed (default: 1 8 on cpu, 1 256 1024 4096 on cuda)")
+    parser.add_argument("--steps", type=int, default=None, help="timed control steps (default 10 cpu, 50 cuda)")
+    parser.add_argument("--repeats", type=int, default=3, help="timings per batch size; the median is reported")
+    parser.add_argument("--grid", type=int, nargs=2, default=(40, 40), metavar=("NX", "NY"), help="cloth grid size")
+    parser.add_argument("--out", type=Path, default=ROOT / "results" / "bench-sim.md")
+    args = parser.parse_args(argv)
+    cuda = args.device != "cpu"
+    args.batch = args.batch or ([1, 256, 1024, 4096] if cuda else [1, 8])
+    args.steps = args.steps or (50 if cuda else 10)
+    if min(args.batch) < 1 or args.steps < 1 or args.repeats < 1:
+        parser.error("--batch, --steps and --repeats must be positive")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    wp.config.quiet = True
+    template = grid_template(*args.grid)
+    results = []
+    for batch in args.batch:
+        try:
+            r = run_benchmark(args.device, batch, args.steps, template=template, config=SimConfig(),
+                              repeats=args.repeats)
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        results.append(r)
+        print(f"{r['device']} batch {batch:>5}: {r['env_steps_per_s']:>10,.1f} env-steps/s  "
+              f"{r['particle_substeps_per_s']:.3e} particle-substeps/s  "
+              f"{r['memory_traffic_gb_per_s']:8.2f} GB/s (est.)  warm-up {r['warmup_seconds']:.2f} s", flush=True)
+    command = "python bench/sim.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    key = f"{results[0]['device'].split(':')[0]}: {device_label(results[0]['device'])}"
+    text = args.out.read_text() if args.out.is_file() else ""
+    write_atomically(args.out, replace_section(text, key, format_section(results, args, command.strip())))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

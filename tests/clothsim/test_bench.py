@@ -1,0 +1,68 @@
+"""Simulator benchmark: rates from a real (tiny) run, the traffic model's scaling, the results file's sections."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from clothsim import SimConfig, grid_template
+from clothsim.bench import run_benchmark, traffic_per_control_step
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def load_bench_script():
+    spec = importlib.util.spec_from_file_location("bench_sim", ROOT / "bench" / "sim.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_benchmark_reports_consistent_rates():
+    config = SimConfig(substeps=4)
+    r = run_benchmark("cpu", batch=2, steps=2, template=grid_template(6, 6), config=config, repeats=2)
+    assert r["device"] == "cpu" and r["num_vertices"] == 36
+    assert r["seconds_min"] <= r["seconds"] <= r["seconds_max"]
+    assert r["env_steps_per_s"] == pytest.approx(2 * 2 / r["seconds"])
+    assert r["particle_substeps_per_s"] == pytest.approx(r["env_steps_per_s"] * 4 * 36)
+    assert r["memory_traffic_gb_per_s"] == pytest.approx(2 * r["bytes_per_control_step"]["total"] / r["seconds"] / 1e9)
+    with pytest.raises(ValueError, match="batch"):
+        run_benchmark("cpu", batch=0, steps=1)
+    with pytest.raises(ValueError, match="device"):
+        run_benchmark("tpu", batch=1, steps=1)
+
+
+def test_traffic_model_scales_with_batch_substeps_and_sweeps():
+    kinds = np.zeros(100, np.int64)
+    base = traffic_per_control_step(50, kinds, 1, SimConfig(), grid_cells=0)
+    double = traffic_per_control_step(50, kinds, 2, SimConfig(), grid_cells=0)
+    per_cloth = {k: double[k] - base[k] for k in base}
+    # Everything but the template data shared by all cloths grows linearly with the batch.
+    for name in ("predict_positions", "resolve_contacts", "hash_grid_build", "anchor_copy"):
+        assert per_cloth[name] == base[name]
+    # Per cloth and sweep each constraint reads and writes both endpoints (2 x 2 x 12 B) and reads two inverse masses;
+    # the template's constraint data is read once for all cloths.
+    sweeps = SimConfig().substeps * SimConfig().iterations
+    assert per_cloth["solve_distance"] == sweeps * 100 * (4 * 12 + 2 * 4)
+    assert base["solve_distance"] > per_cloth["solve_distance"]
+    fine = traffic_per_control_step(50, kinds, 1, SimConfig(substeps=40), grid_cells=0)
+    assert fine["predict_positions"] == 2 * base["predict_positions"]
+    # Clearing the hash-grid tables costs the same whatever the batch.
+    cleared = traffic_per_control_step(50, kinds, 1, SimConfig(), grid_cells=1000)
+    rebuilds = -(-SimConfig().substeps // SimConfig().grid_rebuild_every)
+    assert cleared["hash_grid_build"] - base["hash_grid_build"] == rebuilds * 2 * 1000 * 4
+    assert base["total"] == pytest.approx(sum(v for k, v in base.items() if k != "total"))
+
+
+def test_results_file_keeps_other_devices_sections():
+    sim = load_bench_script()
+    text = sim.replace_section("", "cpu: A", "## CPU A\nold")
+    text = sim.replace_section(text, "cuda: H100", "## H100\nfast")
+    text = sim.replace_section(text, "cpu: A", "## CPU A\nnew")
+    assert text.startswith(sim.TITLE)
+    assert "new" in text and "old" not in text and "fast" in text
+    assert text.count("<!-- section: cpu: A -->") == 1
+    assert text.index("## CPU A") < text.index("## H100")  # a replaced section stays where it was
+    assert sim.peak_bandwidth("NVIDIA H100 80GB HBM3") == 3.35e12
+    assert sim.peak_bandwidth("NVIDIA H100 PCIe") == 2.0e12
