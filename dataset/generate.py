@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import multiprocessing as mp
+import numbers
 import os
 import queue as queue_lib
 import shutil
@@ -111,6 +112,8 @@ def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", b
 
     tasks = validate_generation(episodes, batch, shard_size, workers, max_attempts, tasks)
     positive_int("num_shards", num_shards)
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     if isinstance(shard_index, bool) or not isinstance(shard_index, int) or not 0 <= shard_index < num_shards:
         raise ValueError(f"shard_index must be in 0..{num_shards - 1}, got {shard_index!r}")
     if workers > 1 and not str(device).startswith("cpu"):
@@ -133,7 +136,7 @@ def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", b
     done = [k for k in mine if raw.shard_path(k).exists()]
     for k in done:  # a present shard was renamed into place complete; verify it is really ours and intact
         raw.open_shard(k)
-    todo = [k for k in mine if k not in set(done)]
+    todo = [k for k in mine if k not in done]
     for k in todo:
         remove_stale_temps(raw.shards_dir, shard_name(k))
 

@@ -175,6 +175,7 @@ def _shifted(t):
     ({"workers": 0}, "workers must be"),
     ({"shard_index": 2, "num_shards": 2}, "shard_index must be in 0..1"),
     ({"num_shards": 0}, "num_shards must be"),
+    ({"seed": -1}, "seed must be a non-negative integer"),
     ({"tasks": [3]}, "task ids must be in 0..2"),
     ({"tasks": [1, 1]}, "listed twice"),
     ({"workers": 2, "device": "cuda"}, "workers > 1 runs CPU processes"),
