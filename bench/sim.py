@@ -122,7 +122,7 @@ def format_section(results: list[dict], args: argparse.Namespace, command: str) 
         f"- date: {datetime.datetime.now().astimezone().isoformat(timespec='seconds')}",
         f"- warp {wp.config.version}, python {platform.python_version()}",
         f"- template: {nx} x {ny} grid, {first['num_vertices']} vertices, {first['num_constraints']} distance "
-        f"constraints; {first['substeps']} substeps x {first['iterations']} sweep(s) per control step",
+        f"constraints, {first['num_limit_pairs']} long-range limits; {first['substeps']} substeps x {first['iterations']} sweep(s) per control step",
         f"- load average while measuring (1, 5, 15 min): {load[0]:.2f}, {load[1]:.2f}, {load[2]:.2f}"
         + (f" — the machine was shared with other jobs ({os.cpu_count()} cores): rates are lower bounds"
            if load[0] > 2 else ""),

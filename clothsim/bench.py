@@ -36,14 +36,14 @@ RADIX_SORT_PASSES = 8  # (cell, group) keys are 64-bit, sorted 8 bits per pass, 
 #                                      Memory-traffic model
 # ------------------------------------------------------------------------------------------------
 
-def traffic_per_control_step(num_vertices: int, constraint_kinds: np.ndarray, batch: int, config: SimConfig,
-                             grid_cells: int = 128**3) -> dict[str, float]:
+def traffic_per_control_step(num_vertices: int, num_pairs: int, batch: int, config: SimConfig,
+                             grid_cells: int = 128**3, num_limit_pairs: int = 0) -> dict[str, float]:
     """Bytes moved per control step of `batch` cloths, per kernel (see the module docstring for what is counted).
 
-    constraint_kinds (C,): 0 stretch, 1 shear, 2 bend (ClothSolver.constraint_kinds); only their count matters now.
+    num_pairs: distance constraints (stretch, shear, bend); num_limit_pairs: unilateral long-range limits, if the
+    solver has them (their writes counted as if every limit were active: an upper bound for that kernel).
     """
     p = num_vertices * batch
-    c = len(constraint_kinds)
     sub = config.substeps
     sweeps = sub * getattr(config, "iterations", 1)  # Gauss-Seidel sweeps over all constraint colours
     rebuilds = -(-sub // config.grid_rebuild_every)
@@ -51,7 +51,9 @@ def traffic_per_control_step(num_vertices: int, constraint_kinds: np.ndarray, ba
     predict = p * (2 * VEC3 + F32 + VEC3)
     # solve_distance_color, one launch per colour: both endpoints read and written, both inverse masses; the
     # template's pair indices, rest lengths and compliances once per sweep for all cloths.
-    solve = batch * c * (4 * VEC3 + 2 * F32) + c * (2 * I32 + 2 * F32)
+    solve = batch * num_pairs * (4 * VEC3 + 2 * F32) + num_pairs * (2 * I32 + 2 * F32)
+    # solve_max_distance_color: the same per pair; template data = indices and the limit.
+    limits = batch * num_limit_pairs * (4 * VEC3 + 2 * F32) + num_limit_pairs * (2 * I32 + F32)
     # resolve_contacts: read x_pred, x, inv_mass; write x_out, v; the hash-grid cell ranges of the 3 x 3 x 3 block
     # (candidates' positions and the pinch vertices' positions for the tethers: cache hits).
     contacts = p * (2 * VEC3 + F32 + 2 * VEC3) + p * HASH_GRID_CELLS_VISITED * 2 * I32
@@ -63,6 +65,7 @@ def traffic_per_control_step(num_vertices: int, constraint_kinds: np.ndarray, ba
     items = {
         "predict_positions": sub * predict,
         "solve_distance": sweeps * solve,
+        "solve_max_distance": sweeps * limits,
         "resolve_contacts": sub * contacts,
         "hash_grid_build": rebuilds * grid,
         "anchor_copy": anchor_copy,
@@ -111,8 +114,10 @@ def run_benchmark(device: str = "cpu", batch: int = 16, steps: int = 20, templat
     seconds = statistics.median(times)
 
     n = template.num_vertices
-    traffic = traffic_per_control_step(n, solver.constraint_kinds, batch, config,
-                                       grid_cells=solver.grid._dim_x * solver.grid._dim_y * solver.grid._dim_z)
+    num_limits = solver.long_i.shape[0] if hasattr(solver, "long_i") else 0
+    traffic = traffic_per_control_step(n, len(solver.constraint_pairs), batch, config,
+                                       grid_cells=solver.grid._dim_x * solver.grid._dim_y * solver.grid._dim_z,
+                                       num_limit_pairs=num_limits)
     env_steps = steps * batch
     return {
         "device": solver.device,
@@ -122,6 +127,7 @@ def run_benchmark(device: str = "cpu", batch: int = 16, steps: int = 20, templat
         "repeats": repeats,
         "num_vertices": n,
         "num_constraints": len(solver.constraint_pairs),
+        "num_limit_pairs": num_limits,
         "substeps": config.substeps,
         "iterations": getattr(config, "iterations", 1),
         "warmup_seconds": warmup,

@@ -3,7 +3,6 @@
 import importlib.util
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from clothsim import SimConfig, grid_template
@@ -34,9 +33,8 @@ def test_benchmark_reports_consistent_rates():
 
 
 def test_traffic_model_scales_with_batch_substeps_and_sweeps():
-    kinds = np.zeros(100, np.int64)
-    base = traffic_per_control_step(50, kinds, 1, SimConfig(), grid_cells=0)
-    double = traffic_per_control_step(50, kinds, 2, SimConfig(), grid_cells=0)
+    base = traffic_per_control_step(50, 100, 1, SimConfig(), grid_cells=0)
+    double = traffic_per_control_step(50, 100, 2, SimConfig(), grid_cells=0)
     per_cloth = {k: double[k] - base[k] for k in base}
     # Everything but the template data shared by all cloths grows linearly with the batch.
     for name in ("predict_positions", "resolve_contacts", "hash_grid_build", "anchor_copy"):
@@ -46,10 +44,13 @@ def test_traffic_model_scales_with_batch_substeps_and_sweeps():
     sweeps = SimConfig().substeps * SimConfig().iterations
     assert per_cloth["solve_distance"] == sweeps * 100 * (4 * 12 + 2 * 4)
     assert base["solve_distance"] > per_cloth["solve_distance"]
-    fine = traffic_per_control_step(50, kinds, 1, SimConfig(substeps=40), grid_cells=0)
+    assert base["solve_max_distance"] == 0
+    limited = traffic_per_control_step(50, 100, 1, SimConfig(), grid_cells=0, num_limit_pairs=100)
+    assert limited["solve_max_distance"] > 0 and limited["total"] > base["total"]
+    fine = traffic_per_control_step(50, 100, 1, SimConfig(substeps=40), grid_cells=0)
     assert fine["predict_positions"] == 2 * base["predict_positions"]
     # Clearing the hash-grid tables costs the same whatever the batch.
-    cleared = traffic_per_control_step(50, kinds, 1, SimConfig(), grid_cells=1000)
+    cleared = traffic_per_control_step(50, 100, 1, SimConfig(), grid_cells=1000)
     rebuilds = -(-SimConfig().substeps // SimConfig().grid_rebuild_every)
     assert cleared["hash_grid_build"] - base["hash_grid_build"] == rebuilds * 2 * 1000 * 4
     assert base["total"] == pytest.approx(sum(v for k, v in base.items() if k != "total"))
