@@ -99,6 +99,37 @@ def solve_distance_color(
 
 
 @wp.kernel
+def solve_max_distance_color(
+    x_pred: wp.array(dtype=wp.vec3),  # (P,) updated in place
+    inv_mass: wp.array(dtype=wp.float32),  # (P,)
+    pair_i: wp.array(dtype=wp.int32),  # (L,) template vertex, long-range pairs sorted by colour
+    pair_j: wp.array(dtype=wp.int32),  # (L,)
+    max_length: wp.array(dtype=wp.float32),  # (L,) material distance: no configuration of the cloth is longer
+    first: int,
+    num_vertices: int,
+):
+    # Unilateral long-range limits between vertices a few edges apart: a Gauss-Seidel sweep over them moves a pull
+    # 2-8 edges at once instead of one, which is what keeps the cloth from over-stretching at few iterations.
+    b, k = wp.tid()
+    c = first + k
+    base = b * num_vertices
+    i = base + pair_i[c]
+    j = base + pair_j[c]
+    wi = inv_mass[i]
+    wj = inv_mass[j]
+    if wi + wj == 0.0:
+        return
+    d = x_pred[i] - x_pred[j]
+    length = wp.length(d)
+    if length <= max_length[c]:
+        return
+    dlambda = -(length - max_length[c]) / (wi + wj)
+    n = d / length
+    x_pred[i] = x_pred[i] + n * (wi * dlambda)
+    x_pred[j] = x_pred[j] - n * (wj * dlambda)
+
+
+@wp.kernel
 def resolve_contacts(
     x: wp.array(dtype=wp.vec3),  # (P,) positions at the start of the substep
     x_pred: wp.array(dtype=wp.vec3),  # (P,) positions after the distance constraints
@@ -110,8 +141,8 @@ def resolve_contacts(
     query_radius: float,
     rest_skip: float,
     self_friction: float,
-    tether_anchor: wp.array(dtype=wp.int32),  # (P,) particle index of the nearest grasped vertex, -1 = none
-    tether_length: wp.array(dtype=wp.float32),  # (P,) its material distance
+    grasp_index: wp.array(dtype=wp.int32),  # (B * G,) particle index of each grasped vertex, -1 pads the row
+    max_grasped: int,  # G
     inv_dt: float,
     x_out: wp.array(dtype=wp.vec3),  # (P,) solved positions
     v_out: wp.array(dtype=wp.vec3),  # (P,) (x_out - x) / dt
@@ -159,73 +190,19 @@ def resolve_contacts(
         ccorr = ccorr / ccount
 
     out = xp + ccorr
-    # ---- long-range attachment (Kim et al. 2012): never farther from the pinch than the material distance, so
-    # the gripper cannot over-stretch the cloth however slowly Jacobi propagates its pull.
-    anchor_p = tether_anchor[p]
-    if anchor_p >= 0:
-        d = out - x_pred[anchor_p]
+    # ---- long-range attachments (Kim et al. 2012) to EVERY grasped vertex: never farther from a pinch vertex than
+    # the material distance. One tether to the nearest pinch vertex leaves the first rings around the pinch free to
+    # stretch (they carry the whole cloth's weight and one Gauss-Seidel pass per substep cannot transmit it); the
+    # full set pins them between the pinch vertices, like the cloth's real geodesic limit.
+    for g in range(max_grasped):
+        a = grasp_index[b * max_grasped + g]
+        if a < 0:
+            break
+        limit = wp.length(uv[a - base] - ui)
+        d = out - x_pred[a]
         length = wp.length(d)
-        if length > tether_length[p]:
-            out = x_pred[anchor_p] + d * (tether_length[p] / length)
+        if length > limit:
+            out = x_pred[a] + d * (limit / length)
     out = wp.vec3(out[0], wp.max(out[1], 0.0), out[2])  # ground plane y = 0
     x_out[p] = out
     v_out[p] = (out - x[p]) * inv_dt
-
-
-@wp.kernel
-def solve_distance_ordered(
-    x_pred: wp.array(dtype=wp.vec3),  # (P,) updated in place
-    inv_mass: wp.array(dtype=wp.float32),  # (P,)
-    pair_i: wp.array(dtype=wp.int32),  # (C,) template vertex
-    pair_j: wp.array(dtype=wp.int32),  # (C,)
-    rest: wp.array(dtype=wp.float32),  # (C,) rest distance
-    alpha: wp.array(dtype=wp.float32),  # (C,) compliance / dt^2 (XPBD alpha tilde)
-    order: wp.array(dtype=wp.int32),  # (B * C,) per-episode sweep order: outward from the grasp
-    grasp_distance: wp.array(dtype=wp.float32),  # (P,) material distance to the pinch
-    is_stretch: wp.array(dtype=wp.int32),  # (C,) 1 for mesh edges
-    strain_limit: float,  # Provot strain limiting: mesh edges never longer than (1 + limit) * rest after a sweep
-    num_constraints: int,
-    num_vertices: int,
-):
-    # One thread per episode sweeps all its constraints in order of distance from the pinch, so the gripper's pull
-    # travels across the whole cloth in a single sweep (a coloured parallel sweep moves it ~1 edge per sweep).
-    b = wp.tid()
-    base = b * num_vertices
-    for k in range(num_constraints):
-        c = order[b * num_constraints + k]
-        i = base + pair_i[c]
-        j = base + pair_j[c]
-        wi = inv_mass[i]
-        wj = inv_mass[j]
-        if wi + wj > 0.0:
-            d = x_pred[i] - x_pred[j]
-            length = wp.length(d)
-            if length > 1.0e-9:
-                dlambda = -(length - rest[c]) / (wi + wj + alpha[c])
-                n = d / length
-                x_pred[i] = x_pred[i] + n * (wi * dlambda)
-                x_pred[j] = x_pred[j] - n * (wj * dlambda)
-    # Strain limiting (Provot 1995), outward from the pinch: an over-long mesh edge pulls its far endpoint in.
-    # Unilateral, so it only acts where the sweep above left an edge stretched beyond the limit.
-    for k in range(num_constraints):
-        c = order[b * num_constraints + k]
-        if is_stretch[c] == 1:
-            i = base + pair_i[c]
-            j = base + pair_j[c]
-            d = x_pred[j] - x_pred[i]
-            length = wp.length(d)
-            max_len = rest[c] * (1.0 + strain_limit)
-            if length > max_len:
-                wi = inv_mass[i]
-                wj = inv_mass[j]
-                # Share by inverse mass, the endpoint farther from the pinch taking all when both are free.
-                if grasp_distance[i] > grasp_distance[j] and wi > 0.0:
-                    wi = 1.0
-                    wj = 0.0
-                elif grasp_distance[j] > grasp_distance[i] and wj > 0.0:
-                    wi = 0.0
-                    wj = 1.0
-                if wi + wj > 0.0:
-                    excess = (length - max_len) / length
-                    x_pred[i] = x_pred[i] + d * (excess * wi / (wi + wj))
-                    x_pred[j] = x_pred[j] - d * (excess * wj / (wi + wj))

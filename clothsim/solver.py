@@ -8,7 +8,14 @@ converges far better than many iterations of one large step. The constraint solv
 greedy colouring of the constraints (no two constraints of a colour share a vertex; ~15 colours for the grid), so
 each launch parallelises over B x (constraints of a colour) without atomics and is deterministic on CPU and CUDA.
 (Averaged Jacobi, tried first, propagates a pull one vertex per iteration and left a lifted 40 x 40 cloth
-stretched by > 30% even at 80 substeps.) Collisions, tethers and the ground are then one per-particle Jacobi pass.
+stretched by > 30% even at 80 substeps.) Gauss-Seidel still carries a pull only a few edges per sweep, so two kinds
+of unilateral long-range limits keep the cloth from over-stretching at 40 sweeps per control step:
+- max-distance limits between vertices 2, 4 and 8 edges apart (hierarchical position-based dynamics, Mueller 2008),
+  solved in the same coloured sweep: no cloth configuration is longer than the material distance;
+- tethers from every particle to EVERY grasped vertex (long-range attachments, Kim et al. 2012), in the contact pass.
+Measured at the defaults (40 x 40, all tasks): mean |strain| ~1 %, 99th percentile ~7 %, worst edge 0.25-0.5 in the
+crumpled ring around the pinch; without the limits the 99th percentile was 12-21 %. Collisions, tethers and the ground
+are one per-particle Jacobi pass at the end of the substep.
 
 Constraints, derived from the triangle topology so any template works:
 - stretch: every mesh edge (for the grid: the 1-apart neighbours and one quad diagonal);
@@ -99,6 +106,37 @@ def colour_constraints(pairs: np.ndarray, num_vertices: int) -> np.ndarray:
     return colour
 
 
+def long_range_pairs(template: Template, hops: tuple[int, ...]) -> np.ndarray:
+    """(L, 2) vertex pairs about h edges apart (h in hops) along 4 material directions, for unilateral max-distance
+    limits (hierarchical position-based dynamics). For a grid these are the straight 2-, 4-, 8-apart neighbours; for
+    any mesh the vertex nearest each target point in material space, kept when within half an edge of it."""
+    uv = template.uv.astype(np.float64)
+    edge = float(np.median(template.rest_lengths))
+    directions = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [1.0, -1.0]])
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    # Bucket vertices on a uv grid of cell = one edge for nearest-target lookups.
+    cell = np.floor((uv - uv.min(0)) / edge).astype(np.int64)
+    buckets: dict[tuple[int, int], list[int]] = {}
+    for v, (cx, cy) in enumerate(cell.tolist()):
+        buckets.setdefault((cx, cy), []).append(v)
+    pairs = set()
+    for h in hops:
+        for d in directions:
+            targets = uv + d * (h * edge)
+            tc = np.floor((targets - uv.min(0)) / edge).astype(np.int64)
+            for i in range(len(uv)):
+                best, best_d = -1, 0.5 * edge
+                for dx in (-1, 0, 1):
+                    for dy in (-1, 0, 1):
+                        for j in buckets.get((int(tc[i, 0]) + dx, int(tc[i, 1]) + dy), ()):
+                            dist = float(np.linalg.norm(uv[j] - targets[i]))
+                            if dist < best_d:
+                                best, best_d = j, dist
+                if best >= 0 and best != i:
+                    pairs.add((min(i, best), max(i, best)))
+    return np.array(sorted(pairs), np.int64).reshape(-1, 2)
+
+
 def lumped_masses(template: Template, areal_density: float) -> np.ndarray:
     """(N,) vertex masses: a third of each adjacent triangle's area times the areal density."""
     p = template.rest_positions.astype(np.float64)
@@ -109,22 +147,16 @@ def lumped_masses(template: Template, areal_density: float) -> np.ndarray:
     return mass * areal_density
 
 
-def tethers(uv: np.ndarray, grasp_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Long-range attachments: for every particle of every episode the flat index of the grasped vertex nearest in
-    material space and that distance; -1 / 0 where the episode grasps nothing. grasp_mask (B, N) -> (B*N,) x 2."""
+def grasp_table(grasp_mask: np.ndarray) -> np.ndarray:
+    """(B, N) bool -> (B, G) int32 flat particle indices of each episode's grasped vertices in vertex order, padded
+    with -1 (G = the largest pinch in the batch; kernels stop at the first -1, so padding never changes a result)."""
     b, n = grasp_mask.shape
-    anchor = np.full((b, n), -1, np.int32)
-    length = np.zeros((b, n), np.float32)
-    uv = uv.astype(np.float64)
+    width = max(1, int(grasp_mask.sum(1).max()))
+    table = np.full((b, width), -1, np.int32)
     for k in range(b):
         held = np.flatnonzero(grasp_mask[k])
-        if held.size == 0:
-            continue
-        dist = np.linalg.norm(uv[:, None, :] - uv[None, held, :], axis=-1)  # (N, G)
-        nearest = dist.argmin(1)
-        anchor[k] = held[nearest] + k * n
-        length[k] = dist[np.arange(n), nearest]
-    return anchor.ravel(), length.ravel()
+        table[k, : held.size] = held + k * n
+    return table
 
 
 # ------------------------------------------------------------------------------------------------
@@ -155,6 +187,12 @@ class ClothSolver:
         self.colour_ranges = [(int(a), int(c)) for a, c in zip(np.cumsum(counts) - counts, counts, strict=True)]
         self.constraint_kinds = kinds
         self.constraint_pairs = pairs
+        long_pairs = long_range_pairs(template, config.long_range_hops)
+        long_colour = colour_constraints(long_pairs, n)
+        long_order = np.lexsort((np.arange(len(long_pairs)), long_colour))
+        long_pairs, long_colour = long_pairs[long_order], long_colour[long_order]
+        long_counts = np.bincount(long_colour) if len(long_pairs) else np.zeros(0, np.int64)
+        self.long_ranges = [(int(a), int(c)) for a, c in zip(np.cumsum(long_counts) - long_counts, long_counts, strict=True)]
 
         dev = self.device
         self.pair_i = wp.array(pairs[:, 0].astype(np.int32), dtype=wp.int32, device=dev)
@@ -171,6 +209,11 @@ class ClothSolver:
         self.nbr_offsets = wp.array(np.cumsum(offsets).astype(np.int32), dtype=wp.int32, device=dev)
         self.nbr_index = wp.array(dst[csr].astype(np.int32), dtype=wp.int32, device=dev)
         self.uv = wp.array(template.uv, dtype=wp.vec2, device=dev)
+        uv64 = template.uv.astype(np.float64)
+        self.long_i = wp.array(long_pairs[:, 0].astype(np.int32), dtype=wp.int32, device=dev)
+        self.long_j = wp.array(long_pairs[:, 1].astype(np.int32), dtype=wp.int32, device=dev)
+        self.long_max = wp.array(np.linalg.norm(uv64[long_pairs[:, 1]] - uv64[long_pairs[:, 0]], axis=1).astype(np.float32),
+                                 dtype=wp.float32, device=dev)
         self.vertex_inv_mass = (1.0 / lumped_masses(template, config.areal_density)).astype(np.float32)
 
         zeros = np.zeros((p, 3), np.float32)
@@ -181,13 +224,11 @@ class ClothSolver:
         self.anchor = wp.zeros_like(self.x)
         self.grid_points = wp.zeros_like(self.x)
         self.inv_mass = wp.zeros(p, dtype=wp.float32, device=dev)
-        self.tether_anchor = wp.full(p, -1, dtype=wp.int32, device=dev)
-        self.tether_length = wp.zeros(p, dtype=wp.float32, device=dev)
-        self.sweep_order = wp.array(np.tile(np.arange(len(pairs), dtype=np.int32), self.batch), dtype=wp.int32,
-                                    device=dev)
+        self.grasp_index = wp.full(self.batch, -1, dtype=wp.int32, device=dev)
+        self.max_grasped = 1
         self.action = wp.zeros(self.batch, dtype=wp.vec3, device=dev)
         self.groups = wp.array(np.repeat(np.arange(self.batch, dtype=np.int32), n), dtype=wp.int32, device=dev)
-        self.grid = wp.HashGrid(128, 128, 128, device=dev)
+        self.grid = wp.HashGrid(64, 64, 64, device=dev)  # 128^3 cost 4x more to clear per build
         self.grid.reserve(p, with_groups=True)
         self.cell_size = config.collision_distance + config.collision_skin
         self._graph = None
@@ -203,14 +244,10 @@ class ClothSolver:
         self.x.assign(positions)
         self.v.zero_()
         self.inv_mass.assign(inv_mass)
-        anchor, length = tethers(self.template.uv, mask)
-        dist = length.reshape(b, n)
-        pi, pj = self.constraint_pairs[:, 0], self.constraint_pairs[:, 1]
-        key = np.minimum(dist[:, pi], dist[:, pj])  # (B, C)
-        order = np.argsort(key, axis=1, kind="stable").astype(np.int32)
-        self.sweep_order.assign(order.ravel())
-        self.tether_anchor.assign(anchor)
-        self.tether_length.assign(length)
+        table = grasp_table(mask) if self.config.tethers else np.full((mask.shape[0], 1), -1, np.int32)
+        self.grasp_index = wp.array(table.ravel(), dtype=wp.int32, device=self.device)
+        self.max_grasped = table.shape[1]
+        self._graph = None  # the captured graph holds the old grasp table
 
     def set_action(self, action: wp.array, offset: int = 0) -> None:
         """Copy this control step's (B,) vec3 gripper displacement from `action[offset : offset + B]`."""
@@ -245,20 +282,19 @@ class ClothSolver:
                               self.nbr_index, self.num_vertices, frac, dt, cfg.gravity, drag, cfg.internal_damping,
                               cfg.ground_friction],
                       outputs=[self.x_pred])
-            if cfg.sweep == "ordered":
-                wp.launch(kernels.solve_distance_ordered, dim=self.batch, device=dev,
-                          inputs=[self.x_pred, self.inv_mass, self.pair_i, self.pair_j, self.pair_rest,
-                                  self.pair_alpha, self.sweep_order, self.tether_length, self.is_stretch, cfg.strain_limit,
-                                  len(self.constraint_pairs), self.num_vertices])
-            else:
+            for _ in range(cfg.iterations):
                 for first, count in self.colour_ranges:
                     wp.launch(kernels.solve_distance_color, dim=(self.batch, count), device=dev,
                               inputs=[self.x_pred, self.inv_mass, self.pair_i, self.pair_j, self.pair_rest,
                                       self.pair_alpha, first, self.num_vertices])
+                for first, count in self.long_ranges:
+                    wp.launch(kernels.solve_max_distance_color, dim=(self.batch, count), device=dev,
+                              inputs=[self.x_pred, self.inv_mass, self.long_i, self.long_j, self.long_max, first,
+                                      self.num_vertices])
             wp.launch(kernels.resolve_contacts, dim=p, device=dev,
                       inputs=[x_a, self.x_pred, self.inv_mass, self.uv, self.grid.id, self.num_vertices,
                               cfg.collision_distance, self.cell_size, skip, cfg.self_friction,
-                              self.tether_anchor, self.tether_length, 1.0 / dt],
+                              self.grasp_index, self.max_grasped, 1.0 / dt],
                       outputs=[x_b, self.v])
             x_a, x_b = x_b, x_a
         if x_a is not self.x:

@@ -8,4 +8,4 @@ os.environ.setdefault("WARP_CACHE_PATH", str(Path.home() / ".cache" / "meshprior
 
 import torch  # noqa: E402
 
-torch.set_num_threads(min(2, os.cpu_count() or 1))
+torch.set_num_threads(1)  # tiny test models: extra threads only add sync cost on 2 busy cores

@@ -47,7 +47,7 @@ def test_traffic_model_scales_with_batch_substeps_and_sweeps():
     assert base["solve_max_distance"] == 0
     limited = traffic_per_control_step(50, 100, 1, SimConfig(), grid_cells=0, num_limit_pairs=100)
     assert limited["solve_max_distance"] > 0 and limited["total"] > base["total"]
-    fine = traffic_per_control_step(50, 100, 1, SimConfig(substeps=40), grid_cells=0)
+    fine = traffic_per_control_step(50, 100, 1, SimConfig(substeps=2 * SimConfig().substeps), grid_cells=0)
     assert fine["predict_positions"] == 2 * base["predict_positions"]
     # Clearing the hash-grid tables costs the same whatever the batch.
     cleared = traffic_per_control_step(50, 100, 1, SimConfig(), grid_cells=1000)
