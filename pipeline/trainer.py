@@ -25,7 +25,7 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
 from pipeline.checkpoint import load_file, save_atomic, state_dict_to
-from pipeline.distributed import DistContext, all_gather_objects, all_reduce_mean, barrier
+from pipeline.distributed import DistContext, all_gather_objects, all_reduce_mean, barrier, broadcast_object
 
 Batch = dict[str, torch.Tensor]
 Objective = Callable[[nn.Module, Batch], tuple[torch.Tensor, dict[str, float]]]
@@ -64,6 +64,7 @@ class TrainConfig:
     export_bf16: bool = False       # store the exported weights (last.pt) in bf16 to halve the file
     export_ema_only: bool = False   # with EMA on, last.pt keeps only the EMA weights (what sampling uses)
     scale_fit_batches: int = 8      # residual stage: training batches whose residuals fix the DiT's scale S
+    time_budget_s: float = 0.0      # > 0: after a short probe, shorten the run (and its cosine) to end in this time
 
     def validate(self) -> None:
         if self.steps < 1:
@@ -80,6 +81,8 @@ class TrainConfig:
             raise ValueError(f"train.ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.grad_clip < 0:
             raise ValueError(f"train.grad_clip must be >= 0, got {self.grad_clip}")
+        if self.time_budget_s < 0:
+            raise ValueError(f"train.time_budget_s must be >= 0, got {self.time_budget_s}")
         for name in ("log_every", "val_every", "val_batches", "ckpt_every", "scale_fit_batches"):
             if getattr(self, name) < 0:
                 raise ValueError(f"train.{name} must be >= 0, got {getattr(self, name)}")
@@ -126,11 +129,12 @@ class GlobalBatchSampler:
         return out
 
 
-def lr_factor(step: int, cfg: TrainConfig) -> float:
-    """Linear warmup to 1, then cosine from 1 to `min_lr_ratio` at `cfg.steps`."""
+def lr_factor(step: int, cfg: TrainConfig, total: int | None = None) -> float:
+    """Linear warmup to 1, then cosine from 1 to `min_lr_ratio` at `total` (default `cfg.steps`)."""
+    total = cfg.steps if total is None else total
     if step < cfg.warmup_steps:
         return (step + 1) / cfg.warmup_steps
-    progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps))
+    progress = min(1.0, (step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps))
     return cfg.min_lr_ratio + (1.0 - cfg.min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
@@ -267,6 +271,16 @@ class TrainResult:
     val_loss: float | None   # last validation loss (EMA weights if kept)
 
 
+BUDGET_WARMUP_STEPS = 5   # not timed: compilation, allocator and cudnn warm-up
+BUDGET_PROBE_STEPS = 20   # timed steps that set the run's length under a time budget
+
+
+def budget_steps(step: int, total: int, seconds_per_step: float, elapsed_s: float, budget_s: float) -> int:
+    """The run's new length so that it ends inside `budget_s` (10 % kept back for validation and checkpoints)."""
+    remaining = max(0.0, 0.9 * budget_s - elapsed_s)
+    return max(step, min(total, step + int(remaining / max(seconds_per_step, 1e-9))))
+
+
 def train(
     model: nn.Module,
     train_data: WindowSource,
@@ -287,6 +301,8 @@ def train(
 
     meta: stored in every exported checkpoint (`kind`, `config`, `template_hash`, ...). `stop_at` ends the run
     early at that step with a checkpoint, as an interrupted job would (the schedule still spans `cfg.steps`).
+    With `cfg.time_budget_s`, the first steps are timed once and the run (and its cosine) is shortened to end in
+    the budget; the shortened length is saved, so a resume continues the same schedule.
     """
     cfg.validate()
     out_dir = Path(out_dir)
@@ -294,12 +310,18 @@ def train(
     model.to(device).train()
     ema = EMA(model, cfg.ema_decay) if cfg.ema_decay > 0 else None
     optimizer = make_optimizer(model, cfg)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, partial(lr_factor, cfg=cfg))
+    horizon = {"steps": cfg.steps}  # the schedule's length; a time budget may shorten it once
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, cfg, horizon["steps"]))
     sampler = GlobalBatchSampler(len(train_data), cfg.batch_size, seed, ctx.rank, ctx.world_size)
 
     step = 0
+    budget_pending = cfg.time_budget_s > 0
+    budgeted: int | None = None  # the run's length once a time budget has set it
     if resume:
-        step = _load_resume(out_dir / "resume.pt", model, ema, optimizer, scheduler, ctx, seed)
+        step, budgeted = _load_resume(out_dir / "resume.pt", model, ema, optimizer, scheduler, ctx, seed)
+        # A run shortened by its time budget keeps that schedule; otherwise the (possibly longer) config decides.
+        horizon["steps"] = budgeted if budgeted is not None else cfg.steps
+        budget_pending = False
     else:
         torch.manual_seed(seed * 1_000_003 + 7 + ctx.rank)  # per-rank stream for training noise / flow times
     if ctx.is_main:
@@ -315,11 +337,12 @@ def train(
                 else contextlib.nullcontext)
     params = [p for p in model.parameters() if p.requires_grad]
 
-    last_step = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
+    last_step = horizon["steps"] if stop_at is None else min(stop_at, horizon["steps"])
     train_loss, val_loss = float("nan"), None
-    t_last, step_last = time.perf_counter(), step
+    t_start = t_last = t_probe = time.perf_counter()
+    step_last, step_first = step, step
     with _progress_bar(progress and ctx.is_main) as bar:
-        task = bar.add_task(description, total=cfg.steps, completed=step, loss="-", rate="-")
+        task = bar.add_task(description, total=horizon["steps"], completed=step, loss="-", rate="-")
         while step < last_step:
             batch = _to_device(train_data.get_batch(sampler.indices(step)), device)
             with autocast():
@@ -333,6 +356,20 @@ def train(
             if ema is not None:
                 ema.update(model)
             step += 1
+            if budget_pending and step - step_first == BUDGET_WARMUP_STEPS:
+                _sync(device)
+                t_probe = time.perf_counter()
+            elif budget_pending and step - step_first == BUDGET_WARMUP_STEPS + BUDGET_PROBE_STEPS:
+                _sync(device)
+                now = time.perf_counter()
+                new_total = budget_steps(step, horizon["steps"], (now - t_probe) / BUDGET_PROBE_STEPS,
+                                         now - t_start, cfg.time_budget_s)
+                horizon["steps"] = broadcast_object(new_total, ctx)  # every rank stops at the same step
+                budgeted = horizon["steps"]
+                last_step = horizon["steps"] if stop_at is None else min(stop_at, horizon["steps"])
+                budget_pending = False
+                bar.update(task, total=horizon["steps"])
+                log.write({"step": step, "time_budget_s": cfg.time_budget_s, "scheduled_steps": horizon["steps"]})
 
             if cfg.log_every and (step % cfg.log_every == 0 or step == last_step):
                 keys = sorted(k for k, v in metrics.items() if isinstance(v, (int, float)))
@@ -346,14 +383,15 @@ def train(
                 log.write({"step": step, "loss": values[0], "grad_norm": values[1], "lr": scheduler.get_last_lr()[0],
                            "samples_per_s": rate, **dict(zip(keys, values[2:], strict=True))})
                 bar.update(task, loss=f"{train_loss:.4g}", rate=f"{rate:,.0f}")
-            if val_data is not None and cfg.val_every and (step % cfg.val_every == 0 or step == cfg.steps):
+            if val_data is not None and cfg.val_every and (step % cfg.val_every == 0 or step == horizon["steps"]):
                 val = {"val_loss": validate(model, val_data, cfg, ctx, seed, objective, autocast)}
                 if ema is not None:
                     val["val_loss_ema"] = validate(ema.model, val_data, cfg, ctx, seed, objective, autocast)
                 val_loss = val.get("val_loss_ema", val["val_loss"])
                 log.write({"step": step, **val})
             if (cfg.ckpt_every and step % cfg.ckpt_every == 0) or step == last_step:
-                _save(out_dir, model, ema, optimizer, scheduler, ctx, cfg, step, meta)
+                _save(out_dir, model, ema, optimizer, scheduler, ctx, cfg, step, meta, horizon["steps"],
+                      budgeted)
             bar.update(task, completed=step)
     log.close()
     return TrainResult(checkpoint=out_dir / "last.pt", step=step, train_loss=train_loss, val_loss=val_loss)
@@ -380,6 +418,11 @@ def validate(model: nn.Module, data: WindowSource, cfg: TrainConfig, ctx: DistCo
     return all_reduce_mean(total / max(1, cfg.val_batches), ctx).item()
 
 
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
 def _to_device(batch: Batch, device: torch.device) -> Batch:
     return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
@@ -396,7 +439,7 @@ def _rng_state(device: torch.device) -> dict[str, torch.Tensor]:
 
 
 def _save(out_dir: Path, model: nn.Module, ema: EMA | None, optimizer, scheduler, ctx: DistContext,
-          cfg: TrainConfig, step: int, meta: dict[str, Any]) -> None:
+          cfg: TrainConfig, step: int, meta: dict[str, Any], total: int, budgeted: int | None) -> None:
     rng = all_gather_objects(_rng_state(ctx.device), ctx)  # collective: every rank takes part
     if ctx.is_main:
         normalizers = model.normalizer_state() if hasattr(model, "normalizer_state") else {}
@@ -408,7 +451,8 @@ def _save(out_dir: Path, model: nn.Module, ema: EMA | None, optimizer, scheduler
             "normalizers": {k: v.detach().cpu() if isinstance(v, torch.Tensor) else v
                             for k, v in normalizers.items()},
             "step": step,
-            "finished": step >= cfg.steps,
+            "finished": step >= total,
+            "scheduled_steps": total,
             "train_config": asdict(cfg),
         }
         if ema is not None:
@@ -416,6 +460,7 @@ def _save(out_dir: Path, model: nn.Module, ema: EMA | None, optimizer, scheduler
         resume_state = {
             "kind": meta.get("kind"),
             "step": step,
+            "budgeted_steps": budgeted,
             "model": state_dict_to(model.state_dict(), None),
             "ema": ema.state_dict() if ema is not None else None,
             "optimizer": optimizer.state_dict(),
@@ -429,8 +474,8 @@ def _save(out_dir: Path, model: nn.Module, ema: EMA | None, optimizer, scheduler
 
 
 def _load_resume(path: Path, model: nn.Module, ema: EMA | None, optimizer, scheduler, ctx: DistContext,
-                 seed: int) -> int:
-    """Restore everything and return the step to continue from."""
+                 seed: int) -> tuple[int, int | None]:
+    """Restore everything and return (the step to continue from, the length a time budget set, if any)."""
     state = load_file(path, map_location="cpu")
     model.load_state_dict(state["model"])
     if ema is not None:
@@ -447,4 +492,5 @@ def _load_resume(path: Path, model: nn.Module, ema: EMA | None, optimizer, sched
             torch.cuda.set_rng_state(rng["cuda"], ctx.device)
     else:  # a different number of ranks cannot continue the old per-rank streams: start fresh ones
         torch.manual_seed(seed * 1_000_003 + 7 + ctx.rank + 7919 * step)
-    return step
+    budgeted = state.get("budgeted_steps")
+    return step, None if budgeted is None else int(budgeted)

@@ -127,3 +127,19 @@ def test_bad_train_config_is_rejected(tmp_path):
         train(ToyModel(), ToyWindows(), None, _cfg(ema_decay=1.0), tmp_path, ctx=CPU, seed=0, meta=META,
               progress=False)
     assert math.isfinite(lr_factor(0, TrainConfig(warmup_steps=0)))
+
+
+def test_time_budget_shortens_run_and_schedule(tmp_path):
+    from pipeline.trainer import BUDGET_PROBE_STEPS, BUDGET_WARMUP_STEPS, budget_steps
+
+    assert budget_steps(25, 1000, 0.01, 1.0, 10.0) == 25 + int((9.0 - 1.0) / 0.01)
+    assert budget_steps(25, 100, 0.01, 1.0, 10.0) == 100  # never longer than configured
+    assert budget_steps(25, 1000, 0.01, 20.0, 10.0) == 25  # over budget already: stop now
+    probe = BUDGET_WARMUP_STEPS + BUDGET_PROBE_STEPS
+    cfg = _cfg(steps=200, time_budget_s=1e-6, ckpt_every=0, val_every=0)
+    result = train(ToyModel(), ToyWindows(), None, cfg, tmp_path, ctx=CPU, seed=0, meta=META, progress=False)
+    assert result.step == probe
+    ckpt = load_file(tmp_path / "last.pt")
+    assert ckpt["finished"] and ckpt["scheduled_steps"] == probe
+    assert lr_factor(probe, cfg, probe) == pytest.approx(cfg.min_lr_ratio)  # the cosine ends with the run
+    assert lr_factor(probe, cfg) > 2 * cfg.min_lr_ratio  # (the configured 200-step cosine would not have)
