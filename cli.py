@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import functools
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, Optional, TypeVar
+from typing import TypeVar
 
 import typer
 
@@ -44,7 +45,7 @@ def user_errors(fn: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
-def _parse_tasks(tasks: Optional[list[str]]) -> Optional[list[int]]:
+def _parse_tasks(tasks: list[str] | None) -> list[int] | None:
     if not tasks:
         return None
     from clothsim.tasks import task_id
@@ -64,12 +65,18 @@ def sim_demo(
     seed: int = typer.Option(0, help="Episode seed."),
     out: Path = typer.Option(Path("demo.gif"), help="Output GIF."),
     device: str = typer.Option("cpu", help="cpu | cuda | cuda:N"),
-    mesh: Optional[Path] = typer.Option(None, help="OBJ/PLY template instead of the default 40x40 grid."),
+    mesh: Path | None = typer.Option(None, help="OBJ/PLY template instead of the default 40x40 grid."),
 ):
     """Simulate one scripted episode and render it to a GIF."""
+    import warnings
+
     from clothsim.demo import run_demo
 
-    path = run_demo(task=task, seed=seed, out=out, device=device, mesh=mesh)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        path = run_demo(task=task, seed=seed, out=out, device=device, mesh=mesh)
+    for warning in caught:
+        typer.secho(f"warning: {warning.message}", fg=typer.colors.YELLOW, err=True)
     typer.echo(f"wrote {path}")
 
 
@@ -103,20 +110,21 @@ def generate_cmd(
     batch: int = typer.Option(64, help="Episodes simulated together in one launch."),
     seed: int = typer.Option(0, help="Dataset seed: episode i depends only on (seed, i)."),
     workers: int = typer.Option(1, help="Parallel simulator processes (CPU)."),
-    tasks: Optional[list[str]] = typer.Option(None, help="Subset of tasks (repeat or comma-separate)."),
+    tasks: list[str] | None = typer.Option(None, help="Subset of tasks (repeat or comma-separate)."),
     shard_size: int = typer.Option(256, help="Episodes per zarr shard."),
     shard_index: int = typer.Option(0, help="This job's part when the job is split (0-based)."),
     num_shards: int = typer.Option(1, help="Number of independent parts the job is split into."),
-    config: Optional[str] = typer.Option(None, help="Experiment config (name or TOML) for simulator settings."),
+    config: str | None = typer.Option(None, help="Experiment config (name or TOML) for simulator settings."),
 ):
     """Simulate scripted episodes into trajectory-complete zarr shards (resumable, crash-safe)."""
     from dataset.generate import generate
 
     kwargs = {}
     if config is not None:
-        from pipeline.config import load_config
+        from pipeline.config import load_config, make_template
 
-        kwargs["sim_config"] = load_config(config).sim
+        cfg = load_config(config)
+        kwargs.update(sim_config=cfg.sim, template=make_template(cfg.template), max_attempts=cfg.generate.max_attempts)
     summary = generate(
         out_dir=out, episodes=episodes, seed=seed, device=device, batch=batch, workers=workers,
         tasks=_parse_tasks(tasks), shard_size=shard_size, shard_index=shard_index, num_shards=num_shards, **kwargs,
@@ -172,8 +180,8 @@ def data_check(path: Path = typer.Argument(..., help="Raw or split dataset direc
 #                                      mpd train ...
 # ------------------------------------------------------------------------------------------------
 
-def _train(kind: str, config: str, overrides: list[str], run_dir: Optional[Path], gpus: int, nnodes: int,
-           node_rank: int, master_addr: str, master_port: int, resume: bool, extra: Optional[dict] = None) -> None:
+def _train(kind: str, config: str, overrides: list[str], run_dir: Path | None, gpus: int, nnodes: int,
+           node_rank: int, master_addr: str, master_port: int, resume: bool, extra: dict | None = None) -> None:
     from pipeline.launch import train_command
 
     ckpt = train_command(
@@ -187,7 +195,8 @@ def _train(kind: str, config: str, overrides: list[str], run_dir: Optional[Path]
 _CONFIG = typer.Option("smoke", "--config", "-c", help="Config name (smoke|h100|paper) or TOML path.")
 _SET = typer.Option([], "--set", help="Override a config value: key.sub=value (repeatable).")
 _RUN = typer.Option(None, help="Run directory (default runs/<config name>).")
-_GPUS = typer.Option(0, help="GPUs per node; >1 relaunches through torchrun (NCCL). 0 = this process.")
+_GPUS = typer.Option(0, help="GPUs in total over all nodes (per node = gpus / nnodes); >1 relaunches through "
+                                "torchrun (NCCL). 0 = this process on the config's device (or the ranks srun started).")
 _NNODES = typer.Option(1, help="Nodes for multi-node torchrun.")
 _NODE_RANK = typer.Option(0, help="This node's rank (multi-node).")
 _ADDR = typer.Option("127.0.0.1", help="Rendezvous host (multi-node).")
@@ -197,7 +206,7 @@ _RESUME = typer.Option(False, help="Continue from the last checkpoint exactly.")
 
 @train_app.command("prior")
 @user_errors
-def train_prior(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Optional[Path] = _RUN, gpus: int = _GPUS,
+def train_prior(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN, gpus: int = _GPUS,
                 nnodes: int = _NNODES, node_rank: int = _NODE_RANK, master_addr: str = _ADDR,
                 master_port: int = _PORT, resume: bool = _RESUME):
     """Train the action-conditioned mesh-prior GNN (the paper's GNN-Only)."""
@@ -206,7 +215,7 @@ def train_prior(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Optional
 
 @train_app.command("residual")
 @user_errors
-def train_residual(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Optional[Path] = _RUN, gpus: int = _GPUS,
+def train_residual(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN, gpus: int = _GPUS,
                    nnodes: int = _NNODES, node_rank: int = _NODE_RANK, master_addr: str = _ADDR,
                    master_port: int = _PORT, resume: bool = _RESUME,
                    cache_prior: bool = typer.Option(False, help="Compute the frozen prior's rollouts once per window.")):
@@ -217,7 +226,7 @@ def train_residual(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Optio
 
 @train_app.command("ddpm")
 @user_errors
-def train_ddpm(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Optional[Path] = _RUN, gpus: int = _GPUS,
+def train_ddpm(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN, gpus: int = _GPUS,
                nnodes: int = _NNODES, node_rank: int = _NODE_RANK, master_addr: str = _ADDR,
                master_port: int = _PORT, resume: bool = _RESUME):
     """Train the DiT-DDPM baseline (UniClothDiff reproduction)."""
@@ -232,14 +241,14 @@ def train_ddpm(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Optional[
 @user_errors
 def rollout_cmd(
     model: str = typer.Option("meshpriordit", help="gnn | meshpriordit | ddpm | oracle"),
-    episode: int = typer.Option(0, help="Episode id in the split."),
+    episode: int = typer.Option(0, help="Episode index in the split (0-based); the GIF title shows its episode id."),
     out: Path = typer.Option(Path("rollout.gif"), help="GIF: prediction beside ground truth."),
-    config: str = _CONFIG, set_: list[str] = _SET, run_dir: Optional[Path] = _RUN,
+    config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN,
     split: str = typer.Option("test", help="train | val | test"),
     horizon: int = typer.Option(35, help="Steps to roll out (a multiple of H=5)."),
-    gamma: Optional[float] = typer.Option(None, help="Residual gain (meshpriordit)."),
-    lam: Optional[float] = typer.Option(None, "--lambda", help="Jacobi smoothing strength (meshpriordit)."),
-    export: Optional[Path] = typer.Option(None, help="Directory for predicted meshes, one OBJ/PLY per frame."),
+    gamma: float | None = typer.Option(None, help="Residual gain (meshpriordit)."),
+    lam: float | None = typer.Option(None, "--lambda", help="Jacobi smoothing strength (meshpriordit)."),
+    export: Path | None = typer.Option(None, help="Directory for predicted meshes, one OBJ/PLY per frame."),
     device: str = typer.Option("cpu", help="cpu | cuda"),
 ):
     """Roll one episode out autoregressively and render it beside ground truth."""
@@ -255,7 +264,7 @@ def rollout_cmd(
 def evaluate_cmd(
     horizon: int = typer.Option(35, help="Longest horizon; 5/15/20/35 up to it are reported."),
     split: str = typer.Option("test", help="val | test"),
-    config: str = _CONFIG, set_: list[str] = _SET, run_dir: Optional[Path] = _RUN,
+    config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN,
     device: str = typer.Option("cpu", help="cpu | cuda"),
 ):
     """Evaluate every trained model: Table-1-style markdown and JSON under <run>/results/."""
@@ -270,7 +279,7 @@ def evaluate_cmd(
 @user_errors
 def sweep_cmd(
     split: str = typer.Option("val", help="Operating points are chosen on validation only."),
-    config: str = _CONFIG, set_: list[str] = _SET, run_dir: Optional[Path] = _RUN,
+    config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN,
     device: str = typer.Option("cpu", help="cpu | cuda"),
 ):
     """gamma x lambda sweep at 15 steps; selects the Balanced and MinMSE operating points."""
@@ -282,7 +291,7 @@ def sweep_cmd(
 
 @app.command("report")
 @user_errors
-def report_cmd(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Optional[Path] = _RUN,
+def report_cmd(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN,
                device: str = typer.Option("cpu", help="cpu | cuda")):
     """Write <run>/results/report.md with the table and figures."""
     from pipeline.run import report_command
@@ -293,12 +302,13 @@ def report_cmd(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Optional[
 
 @app.command("run")
 @user_errors
-def run_cmd(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Optional[Path] = _RUN,
-            device: Optional[str] = typer.Option(None, help="Override the config's device.")):
+def run_cmd(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN,
+            device: str | None = typer.Option(None, help="Override the config's device."),
+            until: str | None = typer.Option(None, help="Stop after this stage (e.g. 'train prior').")):
     """generate -> split -> train prior/residual/ddpm -> sweep -> evaluate -> report, skipping finished stages."""
     from pipeline.run import run_all
 
-    path = run_all(config=config, overrides=set_, run_dir=run_dir, device=device)
+    path = run_all(config=config, overrides=set_, run_dir=run_dir, device=device, until=until)
     typer.echo(f"done: {path}")
 
 

@@ -35,6 +35,8 @@ On CUDA the whole control step (grid rebuilds included) is captured once in a CU
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import warp as wp
 
@@ -257,9 +259,16 @@ class ClothSolver:
         """Advance one control step (config.frame_dt) with the action set by `set_action`."""
         if wp.get_device(self.device).is_cuda:
             if self._graph is None:
-                with wp.ScopedCapture(device=self.device, force_module_load=True) as capture:
-                    self._control_step()
-                self._graph = capture.graph
+                try:
+                    with wp.ScopedCapture(device=self.device, force_module_load=True) as capture:
+                        self._control_step()
+                    self._graph = capture.graph
+                except Exception as exc:  # a driver/toolkit without graph support: same launches, uncaptured
+                    warnings.warn(f"CUDA graph capture failed ({exc}); launching the substeps eagerly", stacklevel=2)
+                    self._graph = False
+            if self._graph is False:
+                self._control_step()
+                return
             wp.capture_launch(self._graph)
         else:
             self._control_step()

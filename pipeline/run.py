@@ -378,8 +378,10 @@ def _report(ctx: RunContext) -> Path:
     return build_report(ctx)
 
 
-def run_all(config: str, overrides: list[str], run_dir: Path | None, device: str | None) -> Path:
-    """Every stage in order, skipping finished ones; returns the report path."""
+def run_all(config: str, overrides: list[str], run_dir: Path | None, device: str | None,
+            until: str | None = None) -> Path:
+    """Every stage in order (or up to and including `until`), skipping finished ones; returns the report path, or
+    the artifact of the `until` stage."""
     from rich.console import Console
 
     console = Console(stderr=True)
@@ -390,7 +392,13 @@ def run_all(config: str, overrides: list[str], run_dir: Path | None, device: str
     ctx = open_run(cfg, run_dir=run_dir)
     ctx.run_dir.mkdir(parents=True, exist_ok=True)
     ran_upstream = False
-    for stage in pipeline_stages(ctx):
+    stages = pipeline_stages(ctx)
+    names = [stage.name for stage in stages]
+    if until is not None and until not in names:
+        raise ValueError(f"unknown stage {until!r} for --until; expected one of: {', '.join(names)}")
+    if until is not None:
+        stages = stages[: names.index(until) + 1]
+    for stage in stages:
         if not ran_upstream and stage.done():
             console.print(f"[green]skip[/green] {stage.name}: {stage.artifact} exists")
             continue
@@ -401,4 +409,4 @@ def run_all(config: str, overrides: list[str], run_dir: Path | None, device: str
             raise RuntimeError(f"stage {stage.name!r} finished without its artifact {stage.artifact}")
         console.print(f"[green]done[/green] {stage.name} in {time.perf_counter() - t0:.1f} s -> {stage.artifact}")
         ran_upstream = True
-    return ctx.results_dir / "report.md"
+    return stages[-1].artifact if until is not None else ctx.results_dir / "report.md"

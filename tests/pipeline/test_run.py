@@ -47,6 +47,17 @@ def test_stages_skip_when_done_and_rerun_downstream(tmp_path, monkeypatch):
     assert calls == ["train prior", "sweep", "evaluate", "report"]  # later artifacts are stale once it re-ran
 
 
+def test_until_stops_after_the_named_stage(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(run_module, "pipeline_stages", lambda ctx: fake_stages(tmp_path, calls))
+    assert run_all("smoke", [], tmp_path / "run", None, until="train prior") == tmp_path / "train prior.done"
+    assert calls == ["generate", "split", "train prior"]
+    run_all("smoke", [], tmp_path / "run", None)
+    assert calls == ["generate", "split", "train prior", "sweep", "evaluate", "report"]  # the rest, later
+    with pytest.raises(ValueError, match="unknown stage 'train'"):
+        run_all("smoke", [], tmp_path / "run", None, until="train")
+
+
 def test_a_stage_without_its_artifact_fails_loudly(tmp_path, monkeypatch):
     calls = []
     monkeypatch.setattr(run_module, "pipeline_stages", lambda ctx: fake_stages(tmp_path, calls, broken="sweep"))
