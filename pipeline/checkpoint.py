@@ -66,12 +66,14 @@ def load_model_checkpoint(path: str | Path, kind: str, template_hash: str | None
     return ckpt
 
 
-def state_dict_to(state: dict[str, torch.Tensor], dtype: torch.dtype | None) -> dict[str, torch.Tensor]:
-    """A CPU copy of a state dict; floating tensors cast to `dtype` when given (bf16 export)."""
+def state_dict_to(state: dict[str, torch.Tensor], dtype: torch.dtype | None,
+                  cast_keys: set[str] | None = None) -> dict[str, torch.Tensor]:
+    """A CPU copy of a state dict; floating tensors cast to `dtype` when given (bf16 export). `cast_keys` limits the
+    cast to those entries (the parameters): buffers such as normalizer statistics keep their precision."""
     out = {}
     for k, v in state.items():
         v = v.detach().to("cpu")
-        if dtype is not None and v.is_floating_point():
+        if dtype is not None and v.is_floating_point() and (cast_keys is None or k in cast_keys):
             v = v.to(dtype)
         out[k] = v.clone()
     return out

@@ -444,10 +444,11 @@ def _save(out_dir: Path, model: nn.Module, ema: EMA | None, optimizer, scheduler
     if ctx.is_main:
         normalizers = model.normalizer_state() if hasattr(model, "normalizer_state") else {}
         export_dtype = torch.bfloat16 if cfg.export_bf16 else None
+        params = {name for name, _ in model.named_parameters()}  # buffers (normalizer statistics) stay exact
         exported = {
             **meta,
             "model": (None if ema is not None and cfg.export_ema_only
-                      else state_dict_to(model.state_dict(), export_dtype)),
+                      else state_dict_to(model.state_dict(), export_dtype, params)),
             "normalizers": {k: v.detach().cpu() if isinstance(v, torch.Tensor) else v
                             for k, v in normalizers.items()},
             "step": step,
@@ -456,7 +457,7 @@ def _save(out_dir: Path, model: nn.Module, ema: EMA | None, optimizer, scheduler
             "train_config": asdict(cfg),
         }
         if ema is not None:
-            exported["ema"] = state_dict_to(ema.model.state_dict(), export_dtype)
+            exported["ema"] = state_dict_to(ema.model.state_dict(), export_dtype, params)
         resume_state = {
             "kind": meta.get("kind"),
             "step": step,

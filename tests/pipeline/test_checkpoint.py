@@ -54,3 +54,15 @@ def test_failed_write_keeps_the_old_file(tmp_path, monkeypatch):
     with pytest.raises(OSError):
         save_atomic(_ckpt(kind="ddpm"), path)
     assert load_file(path)["kind"] == "prior" and list(tmp_path.iterdir()) == [path]
+
+
+def test_bf16_export_keeps_buffers_exact():
+    from pipeline.checkpoint import state_dict_to
+
+    model = torch.nn.Linear(3, 2)
+    model.register_buffer("norm_mean", torch.tensor([1.0 + 1e-6], dtype=torch.float32))
+    model.register_buffer("norm_sum", torch.tensor([123456.789], dtype=torch.float64))
+    params = {name for name, _ in model.named_parameters()}
+    out = state_dict_to(model.state_dict(), torch.bfloat16, params)
+    assert out["weight"].dtype == torch.bfloat16 and out["bias"].dtype == torch.bfloat16
+    assert torch.equal(out["norm_mean"], model.norm_mean) and torch.equal(out["norm_sum"], model.norm_sum)
