@@ -76,9 +76,11 @@ def solve_distance_color(
     alpha: wp.array(dtype=wp.float32),  # (C,) compliance / dt^2 (XPBD alpha tilde)
     first: int,  # first constraint of this colour
     num_vertices: int,
+    unilateral: int,  # 1: a limit that only acts when longer than `rest` (the long-range max-distance limits)
 ):
     # One colour = constraints sharing no vertex, so each thread owns both of its particles: Gauss-Seidel across
-    # colours, race-free within one, and deterministic.
+    # colours, race-free within one, and deterministic. The unilateral long-range limits between vertices 2-8 edges
+    # apart move a pull several edges per sweep, which keeps the cloth from over-stretching at few iterations.
     b, k = wp.tid()
     c = first + k
     base = b * num_vertices
@@ -90,40 +92,9 @@ def solve_distance_color(
         return
     d = x_pred[i] - x_pred[j]
     length = wp.length(d)
-    if length < 1.0e-9:
+    if length < 1.0e-9 or (unilateral == 1 and length <= rest[c]):
         return
     dlambda = -(length - rest[c]) / (wi + wj + alpha[c])
-    n = d / length
-    x_pred[i] = x_pred[i] + n * (wi * dlambda)
-    x_pred[j] = x_pred[j] - n * (wj * dlambda)
-
-
-@wp.kernel
-def solve_max_distance_color(
-    x_pred: wp.array(dtype=wp.vec3),  # (P,) updated in place
-    inv_mass: wp.array(dtype=wp.float32),  # (P,)
-    pair_i: wp.array(dtype=wp.int32),  # (L,) template vertex, long-range pairs sorted by colour
-    pair_j: wp.array(dtype=wp.int32),  # (L,)
-    max_length: wp.array(dtype=wp.float32),  # (L,) material distance: no configuration of the cloth is longer
-    first: int,
-    num_vertices: int,
-):
-    # Unilateral long-range limits between vertices a few edges apart: a Gauss-Seidel sweep over them moves a pull
-    # 2-8 edges at once instead of one, which is what keeps the cloth from over-stretching at few iterations.
-    b, k = wp.tid()
-    c = first + k
-    base = b * num_vertices
-    i = base + pair_i[c]
-    j = base + pair_j[c]
-    wi = inv_mass[i]
-    wj = inv_mass[j]
-    if wi + wj == 0.0:
-        return
-    d = x_pred[i] - x_pred[j]
-    length = wp.length(d)
-    if length <= max_length[c]:
-        return
-    dlambda = -(length - max_length[c]) / (wi + wj)
     n = d / length
     x_pred[i] = x_pred[i] + n * (wi * dlambda)
     x_pred[j] = x_pred[j] - n * (wj * dlambda)

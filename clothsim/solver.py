@@ -216,6 +216,7 @@ class ClothSolver:
         self.long_j = wp.array(long_pairs[:, 1].astype(np.int32), dtype=wp.int32, device=dev)
         self.long_max = wp.array(np.linalg.norm(uv64[long_pairs[:, 1]] - uv64[long_pairs[:, 0]], axis=1).astype(np.float32),
                                  dtype=wp.float32, device=dev)
+        self.long_alpha = wp.zeros(len(long_pairs), dtype=wp.float32, device=dev)  # hard limits: no compliance
         self.vertex_inv_mass = (1.0 / lumped_masses(template, config.areal_density)).astype(np.float32)
 
         zeros = np.zeros((p, 3), np.float32)
@@ -295,11 +296,11 @@ class ClothSolver:
                 for first, count in self.colour_ranges:
                     wp.launch(kernels.solve_distance_color, dim=(self.batch, count), device=dev,
                               inputs=[self.x_pred, self.inv_mass, self.pair_i, self.pair_j, self.pair_rest,
-                                      self.pair_alpha, first, self.num_vertices])
+                                      self.pair_alpha, first, self.num_vertices, 0])
                 for first, count in self.long_ranges:
-                    wp.launch(kernels.solve_max_distance_color, dim=(self.batch, count), device=dev,
-                              inputs=[self.x_pred, self.inv_mass, self.long_i, self.long_j, self.long_max, first,
-                                      self.num_vertices])
+                    wp.launch(kernels.solve_distance_color, dim=(self.batch, count), device=dev,
+                              inputs=[self.x_pred, self.inv_mass, self.long_i, self.long_j, self.long_max,
+                                      self.long_alpha, first, self.num_vertices, 1])
             wp.launch(kernels.resolve_contacts, dim=p, device=dev,
                       inputs=[x_a, self.x_pred, self.inv_mass, self.uv, self.grid.id, self.num_vertices,
                               cfg.collision_distance, self.cell_size, skip, cfg.self_friction,

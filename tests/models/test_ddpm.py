@@ -16,15 +16,6 @@ from models.graph import MeshGraph
 NX = 8   # 8 x 8 grid, 64 vertices: small enough for 2 CPU cores
 
 
-@pytest.fixture(autouse=True)
-def single_thread():
-    """These models are tiny: a second intra-op thread only adds synchronisation (and spins on a busy CI box)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def graph() -> MeshGraph:
     return MeshGraph.from_template(grid_template(NX, NX))

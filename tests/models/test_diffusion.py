@@ -21,15 +21,6 @@ from models.diffusion import (
 )
 
 
-@pytest.fixture(autouse=True)
-def single_thread():
-    """Small tensors: a second intra-op thread only adds synchronisation (and spins on a busy CI box)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def schedule() -> NoiseSchedule:
     return NoiseSchedule(NoiseScheduleConfig())

@@ -16,15 +16,6 @@ from models.dit import (
 from models.dit.patching import grid_patches
 
 
-@pytest.fixture
-def one_thread():
-    """Tiny models are overhead-bound; one intra-op thread avoids oversubscription on a shared 2-core runner."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def grid_uv(nx: int, ny: int, spacing: float = 0.00625) -> torch.Tensor:
     u, v = torch.meshgrid(torch.arange(nx) * spacing, torch.arange(ny) * spacing, indexing="ij")
     return torch.stack([u.flatten(), v.flatten()], dim=1).float()
@@ -89,7 +80,7 @@ def test_patch_embed_unpatchify_round_trip():
 
 
 @pytest.mark.parametrize("frames_per_token", [0, 1])
-def test_adaln_zero_output_starts_at_zero_and_learns(frames_per_token, one_thread):
+def test_adaln_zero_output_starts_at_zero_and_learns(frames_per_token):
     cfg = DiTConfig(hidden_dim=32, depth=2, num_heads=4, patch_size=2, frames_per_token=frames_per_token)
     net = build_patch_dit(cfg, grid_uv(4, 6), in_channels=4, out_channels=3, num_frames=8, out_frames=5,
                           time_scale=1000.0)

@@ -12,15 +12,6 @@ from models.mesh_prior import MESH_PRIOR_SIZES, GraphNetBlock, MeshPriorConfig, 
 TINY = MESH_PRIOR_SIZES["tiny"]
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny graphs: a second thread only adds sync overhead, and on a busy 2-core CI box it costs 10x."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def two_triangle_graph() -> MeshGraph:
     rest = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 1.0]], np.float32)
     uv = np.array([[0.0, 0.0], [2.0, 0.0], [0.0, 1.0], [2.0, 1.0]], np.float32)  # uv != rest xz on purpose

@@ -11,15 +11,6 @@ from models.residual_dit import RESIDUAL_DIT_SIZES, ResidualDiT, ResidualDiTConf
 K, H = 3, 5
 
 
-@pytest.fixture
-def one_thread():
-    """Tiny models are overhead-bound; one intra-op thread avoids oversubscription on a shared 2-core runner."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def tiny_model(seed: int = 0) -> ResidualDiT:
     torch.manual_seed(seed)
     graph = MeshGraph.from_template(grid_template(4, 4, 0.05))
@@ -94,7 +85,7 @@ def test_loss_needs_scale_and_checks_shapes():
     assert {"XS", "S", "B"} <= set(RESIDUAL_DIT_SIZES)
 
 
-def test_loss_falls_on_a_handful_of_windows(one_thread):
+def test_loss_falls_on_a_handful_of_windows():
     model = tiny_model()
     batch, prior, r = windows(model, 6)
     model.fit_scale(r, batch["grasp_mask"])
@@ -111,7 +102,7 @@ def test_loss_falls_on_a_handful_of_windows(one_thread):
     assert last < 0.7 * first, (first, last)
 
 
-def test_tiny_model_samples_the_conditional_mean(one_thread):
+def test_tiny_model_samples_the_conditional_mean():
     """Toy conditional law: R = s * mu + 0.15 |mu| z, with the sign s read from the first planned action."""
     model = tiny_model(seed=3)
     mu = torch.tensor([0.004, -0.002, 0.003])
