@@ -1,5 +1,10 @@
-"""Warp kernels of the XPBD cloth solver. Per substep: `predict_positions`, one
-`solve_distance_color` launch per constraint colour (Gauss-Seidel), then `resolve_contacts`.
+"""Warp kernels of the XPBD cloth solver. Per substep: predict, Gauss-Seidel over the constraint colours, contacts.
+
+The physics lives in three `wp.func`s (`predict_particle`, `project_pair`, `contact_particle`) that two schedules
+share. On CUDA, one launch per stage and colour parallelises over B x (particles or constraints of a colour). On
+the CPU, where Warp runs a launch's threads one after another, the launch overhead of ~30 colour launches per substep
+dominated; `substep_serial` runs the whole substep of one episode in one thread, visiting particles and constraints
+in the same order, so it computes the same numbers with one launch per substep.
 
 All particle arrays are flat over the batch: particle p = b * N + i for episode b, template vertex i. Template
 data (constraint adjacency, material coordinates) is shared by every episode and indexed by i.
@@ -14,8 +19,9 @@ from __future__ import annotations
 import warp as wp
 
 
-@wp.kernel
-def predict_positions(
+@wp.func
+def predict_particle(
+    p: int,
     x: wp.array(dtype=wp.vec3),  # (P,) positions at the start of the substep
     v: wp.array(dtype=wp.vec3),  # (P,) velocities from the previous substep
     inv_mass: wp.array(dtype=wp.float32),  # (P,) 0 = grasped (kinematic)
@@ -32,7 +38,6 @@ def predict_positions(
     ground_friction: float,
     x_pred: wp.array(dtype=wp.vec3),  # (P,) out
 ):
-    p = wp.tid()
     b = p // num_vertices
     if inv_mass[p] == 0.0:
         # Kinematic: the pinch is exactly on the commanded path (frac = 1 on the last substep gives anchor + action).
@@ -66,23 +71,22 @@ def predict_positions(
     x_pred[p] = x[p] + vi * dt
 
 
-@wp.kernel
-def solve_distance_color(
+@wp.func
+def project_pair(
+    b: int,
+    c: int,
     x_pred: wp.array(dtype=wp.vec3),  # (P,) updated in place
     inv_mass: wp.array(dtype=wp.float32),  # (P,)
     pair_i: wp.array(dtype=wp.int32),  # (C,) template vertex, constraints sorted by colour
     pair_j: wp.array(dtype=wp.int32),  # (C,)
     rest: wp.array(dtype=wp.float32),  # (C,) rest distance
     alpha: wp.array(dtype=wp.float32),  # (C,) compliance / dt^2 (XPBD alpha tilde)
-    first: int,  # first constraint of this colour
     num_vertices: int,
     unilateral: int,  # 1: a limit that only acts when longer than `rest` (the long-range max-distance limits)
 ):
     # One colour = constraints sharing no vertex, so each thread owns both of its particles: Gauss-Seidel across
     # colours, race-free within one, and deterministic. The unilateral long-range limits between vertices 2-8 edges
     # apart move a pull several edges per sweep, which keeps the cloth from over-stretching at few iterations.
-    b, k = wp.tid()
-    c = first + k
     base = b * num_vertices
     i = base + pair_i[c]
     j = base + pair_j[c]
@@ -100,8 +104,9 @@ def solve_distance_color(
     x_pred[j] = x_pred[j] - n * (wj * dlambda)
 
 
-@wp.kernel
-def resolve_contacts(
+@wp.func
+def contact_particle(
+    p: int,
     x: wp.array(dtype=wp.vec3),  # (P,) positions at the start of the substep
     x_pred: wp.array(dtype=wp.vec3),  # (P,) positions after the distance constraints
     inv_mass: wp.array(dtype=wp.float32),  # (P,)
@@ -118,7 +123,6 @@ def resolve_contacts(
     x_out: wp.array(dtype=wp.vec3),  # (P,) solved positions
     v_out: wp.array(dtype=wp.vec3),  # (P,) (x_out - x) / dt
 ):
-    p = wp.tid()
     b = p // num_vertices
     xp = x_pred[p]
     w = inv_mass[p]
@@ -177,3 +181,73 @@ def resolve_contacts(
     out = wp.vec3(out[0], wp.max(out[1], 0.0), out[2])  # ground plane y = 0
     x_out[p] = out
     v_out[p] = (out - x[p]) * inv_dt
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Parallel schedule (CUDA)
+# ------------------------------------------------------------------------------------------------
+
+@wp.kernel
+def predict_positions(
+    x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32),
+    anchor: wp.array(dtype=wp.vec3), action: wp.array(dtype=wp.vec3), nbr_offsets: wp.array(dtype=wp.int32),
+    nbr_index: wp.array(dtype=wp.int32), num_vertices: int, frac: float, dt: float, gravity: float,
+    drag_factor: float, internal_damping: float, ground_friction: float, x_pred: wp.array(dtype=wp.vec3),
+):
+    predict_particle(wp.tid(), x, v, inv_mass, anchor, action, nbr_offsets, nbr_index, num_vertices, frac, dt,
+                     gravity, drag_factor, internal_damping, ground_friction, x_pred)
+
+
+@wp.kernel
+def solve_distance_color(
+    x_pred: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), pair_i: wp.array(dtype=wp.int32),
+    pair_j: wp.array(dtype=wp.int32), rest: wp.array(dtype=wp.float32), alpha: wp.array(dtype=wp.float32),
+    first: int, num_vertices: int, unilateral: int,
+):
+    b, k = wp.tid()
+    project_pair(b, first + k, x_pred, inv_mass, pair_i, pair_j, rest, alpha, num_vertices, unilateral)
+
+
+@wp.kernel
+def resolve_contacts(
+    x: wp.array(dtype=wp.vec3), x_pred: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32),
+    uv: wp.array(dtype=wp.vec2), grid: wp.uint64, num_vertices: int, collision_distance: float,
+    query_radius: float, rest_skip: float, self_friction: float, grasp_index: wp.array(dtype=wp.int32),
+    max_grasped: int, inv_dt: float, x_out: wp.array(dtype=wp.vec3), v_out: wp.array(dtype=wp.vec3),
+):
+    contact_particle(wp.tid(), x, x_pred, inv_mass, uv, grid, num_vertices, collision_distance, query_radius,
+                     rest_skip, self_friction, grasp_index, max_grasped, inv_dt, x_out, v_out)
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Serial schedule (CPU)
+# ------------------------------------------------------------------------------------------------
+
+@wp.kernel
+def substep_serial(
+    x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32),
+    anchor: wp.array(dtype=wp.vec3), action: wp.array(dtype=wp.vec3), nbr_offsets: wp.array(dtype=wp.int32),
+    nbr_index: wp.array(dtype=wp.int32), num_vertices: int, frac: float, dt: float, gravity: float,
+    drag_factor: float, internal_damping: float, ground_friction: float, x_pred: wp.array(dtype=wp.vec3),
+    pair_i: wp.array(dtype=wp.int32), pair_j: wp.array(dtype=wp.int32), rest: wp.array(dtype=wp.float32),
+    alpha: wp.array(dtype=wp.float32), num_pairs: int,
+    long_i: wp.array(dtype=wp.int32), long_j: wp.array(dtype=wp.int32), long_max: wp.array(dtype=wp.float32),
+    long_alpha: wp.array(dtype=wp.float32), num_long: int, iterations: int,
+    uv: wp.array(dtype=wp.vec2), grid: wp.uint64, collision_distance: float, query_radius: float, rest_skip: float,
+    self_friction: float, grasp_index: wp.array(dtype=wp.int32), max_grasped: int, inv_dt: float,
+    x_out: wp.array(dtype=wp.vec3), v_out: wp.array(dtype=wp.vec3),
+):
+    # One thread = one episode's whole substep, in the parallel schedule's order (constraints sorted by colour).
+    b = wp.tid()
+    first = b * num_vertices
+    for p in range(first, first + num_vertices):
+        predict_particle(p, x, v, inv_mass, anchor, action, nbr_offsets, nbr_index, num_vertices, frac, dt,
+                         gravity, drag_factor, internal_damping, ground_friction, x_pred)
+    for _it in range(iterations):
+        for c in range(num_pairs):
+            project_pair(b, c, x_pred, inv_mass, pair_i, pair_j, rest, alpha, num_vertices, 0)
+        for c in range(num_long):
+            project_pair(b, c, x_pred, inv_mass, long_i, long_j, long_max, long_alpha, num_vertices, 1)
+    for p in range(first, first + num_vertices):
+        contact_particle(p, x, x_pred, inv_mass, uv, grid, num_vertices, collision_distance, query_radius,
+                         rest_skip, self_friction, grasp_index, max_grasped, inv_dt, x_out, v_out)

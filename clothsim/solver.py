@@ -235,6 +235,8 @@ class ClothSolver:
         self.grid.reserve(p, with_groups=True)
         self.cell_size = config.collision_distance + config.collision_skin
         self._graph = None
+        # CPU: one launch per substep (kernels.substep_serial); CUDA: parallel launches per stage and colour.
+        self.serial = not wp.get_device(self.device).is_cuda
 
     # --------------------------------------------------------------------------------------------
 
@@ -287,6 +289,18 @@ class ClothSolver:
                 wp.copy(self.grid_points, x_a)
                 self.grid.build(self.grid_points, self.cell_size, groups=self.groups)
             frac = float(k + 1) / float(n_sub)
+            if self.serial:
+                wp.launch(kernels.substep_serial, dim=self.batch, device=dev,
+                          inputs=[x_a, self.v, self.inv_mass, self.anchor, self.action, self.nbr_offsets,
+                                  self.nbr_index, self.num_vertices, frac, dt, cfg.gravity, drag,
+                                  cfg.internal_damping, cfg.ground_friction, self.x_pred,
+                                  self.pair_i, self.pair_j, self.pair_rest, self.pair_alpha, self.pair_i.shape[0],
+                                  self.long_i, self.long_j, self.long_max, self.long_alpha, self.long_i.shape[0],
+                                  cfg.iterations, self.uv, self.grid.id, cfg.collision_distance, self.cell_size,
+                                  skip, cfg.self_friction, self.grasp_index, self.max_grasped, 1.0 / dt],
+                          outputs=[x_b, self.v])
+                x_a, x_b = x_b, x_a
+                continue
             wp.launch(kernels.predict_positions, dim=p, device=dev,
                       inputs=[x_a, self.v, self.inv_mass, self.anchor, self.action, self.nbr_offsets,
                               self.nbr_index, self.num_vertices, frac, dt, cfg.gravity, drag, cfg.internal_damping,

@@ -164,3 +164,27 @@ def test_missing_mesh_file(tmp_path):
 def test_config_roundtrip():
     cfg = SimConfig(substeps=8)
     assert SimConfig.from_dict(dataclasses.asdict(cfg)) == cfg
+
+
+def test_serial_cpu_schedule_equals_parallel_schedule():
+    # The CPU runs each substep as one serial launch; CUDA uses the per-colour parallel launches. Both visit the
+    # same constraints in the same order, so on the CPU they agree bit for bit (this also runs CUDA's kernels).
+    from clothsim.tasks import plan_episode
+
+    cfg = SimConfig(episode_frames=5)
+
+    plans = [plan_episode(SMALL, cfg, 4, i, i % 3) for i in range(3)]
+    runs = []
+    for serial in (True, False):
+        solver = ClothSolver(SMALL, cfg, 3)
+        solver.serial = serial
+        solver.reset(np.stack([p.initial_positions for p in plans]), np.stack([p.grasp_mask for p in plans]))
+        actions = np.stack([p.actions for p in plans])  # (B, T-1, 3)
+        frames = []
+        for t in range(cfg.num_actions):
+            solver.set_action(wp.array(actions[:, t], dtype=wp.vec3))
+            solver.step()
+            frames.append(solver.positions())
+        runs.append(np.stack(frames))
+    assert np.abs(runs[0][-1] - runs[0][0]).max() > 1e-3  # the cloth moved
+    np.testing.assert_array_equal(runs[0], runs[1])
