@@ -2,8 +2,8 @@
 # One H100 session of the project, in parts that each fit the device tool's 10-minute call:
 #   bash bench/gpu_session.sh bench      # simulator, data, training and sampling benchmarks -> results/bench-*.md
 #   bash bench/gpu_session.sh prior      # mpd run --config h100 up to 'train prior' (generate, split, prior)
-#   bash bench/gpu_session.sh residual   # ... up to 'train residual'
-#   bash bench/gpu_session.sh final      # ... train ddpm, sweep, evaluate, report
+#   bash bench/gpu_session.sh models     # ... up to 'train ddpm' (the Residual DiT, then the DiT-DDPM baseline)
+#   bash bench/gpu_session.sh final      # ... sweep, evaluate, report
 # The machine has PyTorch but not warp-lang/zarr/matplotlib: they are unpacked into /tmp/site beforehand (README,
 # "GPU runs"). Everything a part writes that should come back is packed under $OUT.
 set -u
@@ -13,16 +13,16 @@ OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
 run() { python3 cli.py run --config h100 "$@"; }
 
-case "${1:?usage: gpu_session.sh bench|prior|residual|final}" in
+case "${1:?usage: gpu_session.sh bench|prior|models|final}" in
   bench)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
     python3 bench/sim.py --device cuda 2>&1 | tee "$OUT/bench-sim.log"
-    python3 bench/data.py --device cuda --episodes 2048 --batch 1024 2>&1 | tee "$OUT/bench-data.log"
+    python3 bench/data.py --device cuda --episodes 1024 --batch 1024 --loader-episodes 1024 2>&1 | tee "$OUT/bench-data.log"
     python3 bench/train.py --device cuda --batch 64 2>&1 | tee "$OUT/bench-train.log"
     python3 bench/sample.py --device cuda --batch 1024 --size B --modes none,cuda_graph 2>&1 | tee "$OUT/bench-sample.log"
     ;;
   prior) run --until "train prior" 2>&1 | tee "$OUT/run-prior.log" ;;
-  residual) run --until "train residual" 2>&1 | tee "$OUT/run-residual.log" ;;
+  models) run --until "train ddpm" 2>&1 | tee "$OUT/run-models.log" ;;
   final) run 2>&1 | tee "$OUT/run-final.log" ;;
   *) echo "unknown part $1" >&2; exit 2 ;;
 esac
