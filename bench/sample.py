@@ -16,7 +16,6 @@ import dataclasses
 import json
 import os
 import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -26,6 +25,7 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench.provenance import git_commit  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
 from models.dit.flops import count_flops  # noqa: E402
 from models.graph import MeshGraph  # noqa: E402
@@ -132,8 +132,7 @@ def main() -> None:
                     f"{batch_size / best:,.2f} | {flops_per_window * batch_size / best / 1e12:.2f} |")
         print(rows[-1], flush=True)
 
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
-                            text=True).stdout.strip()
+    commit = git_commit()
     device_name = torch.cuda.get_device_name(device) if cuda else f"CPU ({platform.processor() or platform.machine()}, " \
                                                                  f"{torch.get_num_threads()} threads)"
     body = "\n".join([

@@ -15,7 +15,6 @@ import datetime
 import os
 import platform
 import re
-import subprocess
 import sys
 from pathlib import Path
 
@@ -24,6 +23,7 @@ sys.path.insert(0, str(ROOT))
 
 import warp as wp  # noqa: E402
 
+from bench.provenance import cpu_model, git_commit  # noqa: E402
 from clothsim.bench import run_benchmark  # noqa: E402
 from clothsim.config import SimConfig  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
@@ -49,31 +49,10 @@ PEAK_BANDWIDTH = (("H100 PCIe", 2.0e12), ("H100 NVL", 3.9e12), ("H100", 3.35e12)
 #                                      Provenance
 # ------------------------------------------------------------------------------------------------
 
-def git_commit() -> str:
-    """Short HEAD commit, "+dirty" when tracked files differ from it; "unknown" outside a git checkout."""
-    try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                              check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
-                               capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return head + ("+dirty" if dirty else "")
-
-
-def cpu_model() -> str:
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return platform.processor() or platform.machine()
-    match = re.search(r"^model name\s*:\s*(.+)$", text, re.MULTILINE)
-    return match.group(1).strip() if match else platform.machine()
-
-
 def device_label(device: str) -> str:
     """Human name of the device: the CPU model, or Warp's name of the GPU."""
     if device == "cpu":
-        return f"{cpu_model()} ({os.cpu_count()} logical cores)"
+        return cpu_model()
     return wp.get_device(device).name
 
 

@@ -16,7 +16,6 @@ import argparse
 import contextlib
 import json
 import platform
-import subprocess
 import sys
 import time
 from functools import partial
@@ -27,6 +26,7 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench.provenance import git_commit  # noqa: E402
 from models.graph import MeshGraph  # noqa: E402
 from pipeline.config import load_config, make_template  # noqa: E402
 from pipeline.stages import build_model  # noqa: E402
@@ -105,14 +105,6 @@ def device_name(device: torch.device) -> str:
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
     return f"CPU {platform.processor() or platform.machine()} x{torch.get_num_threads()} threads"
-
-
-def git_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                              check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def render(results: dict) -> str:
