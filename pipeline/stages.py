@@ -207,7 +207,7 @@ def _train_stage(exp_cfg: ExperimentConfig, run_dir: Path, splits: Path, out_dir
         model.fit_normalizers(load_stats(splits))
     elif kind == "residual":
         prior = load_trained(run_dir, "prior", device, ema=True, graph=graph)
-        if cache_prior:
+        if cache_prior or tcfg.cache_prior:
             train_data = PriorCachedWindows(train_data, prior, tcfg.batch_size)
             val_data = PriorCachedWindows(val_data, prior, tcfg.batch_size)
         if not resume:  # on resume S comes back with the weights

@@ -65,6 +65,7 @@ class TrainConfig:
     export_ema_only: bool = False   # with EMA on, last.pt keeps only the EMA weights (what sampling uses)
     scale_fit_batches: int = 8      # residual stage: training batches whose residuals fix the DiT's scale S
     time_budget_s: float = 0.0      # > 0: after a short probe, shorten the run (and its cosine) to end in this time
+    cache_prior: bool = False       # residual stage: roll the frozen prior out once per window (= --cache-prior)
 
     def validate(self) -> None:
         if self.steps < 1:
