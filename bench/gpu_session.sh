@@ -18,7 +18,7 @@ case "${1:?usage: gpu_session.sh bench|prior|models|final}" in
   bench)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
     python3 bench/sim.py --device cuda 2>&1 | tee "$OUT/bench-sim.log"
-    python3 bench/data.py --device cuda --episodes 1024 --batch 1024 --loader-episodes 1024 2>&1 | tee "$OUT/bench-data.log"
+    python3 bench/data.py --device cuda --episodes 512 --batch 512 --loader-episodes 512 2>&1 | tee "$OUT/bench-data.log"
     python3 bench/train.py --device cuda --batch 64 2>&1 | tee "$OUT/bench-train.log"
     python3 bench/sample.py --device cuda --batch 1024 --size B --modes none,cuda_graph 2>&1 | tee "$OUT/bench-sample.log"
     ;;
