@@ -71,6 +71,22 @@ def topology_smooth(e_raw: torch.Tensor, grasp_mask: torch.Tensor, lam: float, g
     return torch.where(free, smoothed, torch.zeros_like(smoothed))
 
 
+def position_residual(q_t: torch.Tensor, prior_disp: torch.Tensor, residual: torch.Tensor, actions: torch.Tensor,
+                      grasp_mask: torch.Tensor, gamma: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(q_prior, e_raw), each (B, H, N, 3): the prior trajectory and the raw position residual relative to it after
+    scaling the displacement residual by gamma and accumulating (zero at grasped vertices)."""
+    q_prior = prior_positions(q_t, prior_disp, actions, grasp_mask)  # (B, H, N, 3)
+    dq_raw = action_displacements(actions, grasp_mask, prior_disp + gamma * residual)  # (B, H, N, 3)
+    return q_prior, integrate_displacements(q_t, dq_raw) - q_prior
+
+
+def neighbor_variation(e: torch.Tensor, grasp_mask: torch.Tensor, graph: MeshGraph) -> torch.Tensor:
+    """Mean over free vertices of |e_i - mean of e over i's material neighbours|: e (B, ..., N, 3) -> (B,)."""
+    dev = (e - graph.neighbor_mean(e)).norm(dim=-1)  # (B, ..., N)
+    free = (~grasp_mask).to(dev.dtype).view(grasp_mask.shape[0], *([1] * (dev.dim() - 2)), -1)
+    return (dev * free).flatten(1).sum(1) / free.expand_as(dev).flatten(1).sum(1).clamp_min(1)
+
+
 def compose(q_t: torch.Tensor, prior_disp: torch.Tensor, residual: torch.Tensor, actions: torch.Tensor,
             grasp_mask: torch.Tensor, gamma: float, lam: float, graph: MeshGraph) -> torch.Tensor:
     """Final positions (B, H, N, 3) from the prior displacements P^G and the physical residual R^phy."""
@@ -83,10 +99,8 @@ def compose(q_t: torch.Tensor, prior_disp: torch.Tensor, residual: torch.Tensor,
         raise ValueError(f"window has {q_t.shape[1]} vertices, the mesh graph {graph.num_vertices}")
     prior_disp, residual = prior_disp.to(q_t.dtype), residual.to(q_t.dtype)
 
-    q_prior = prior_positions(q_t, prior_disp, actions, grasp_mask)  # (B, H, N, 3)
-    dq_raw = action_displacements(actions, grasp_mask, prior_disp + gamma * residual)  # (B, H, N, 3)
-    q_raw = integrate_displacements(q_t, dq_raw)  # (B, H, N, 3)
-    e_topo = topology_smooth(q_raw - q_prior, grasp_mask, lam, graph)  # (B, H, N, 3)
+    q_prior, e_raw = position_residual(q_t, prior_disp, residual, actions, grasp_mask, gamma)  # (B, H, N, 3) x 2
+    e_topo = topology_smooth(e_raw, grasp_mask, lam, graph)  # (B, H, N, 3)
     q_cmd = commanded_positions(q_t, actions, grasp_mask)  # (B, H, N, 3)
     return torch.where(grasp_mask[:, None, :, None], q_cmd, q_prior + e_topo)
 

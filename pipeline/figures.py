@@ -91,6 +91,29 @@ def sweep_heatmaps(global_mse: np.ndarray, edge_mse: np.ndarray, gammas: Sequenc
     return save_figure(fig, out_path)
 
 
+def residual_smoothing(base: np.ndarray, e_raw: np.ndarray, e_topo: np.ndarray, grasp_mask: np.ndarray,
+                       stats: dict[str, tuple[float, float]], lam: float, title: str, out_path: Path,
+                       magnify: float = 4.0) -> Path:
+    """Figure 5, top row: the raw position residual and its topology-aware counterpart at one step, drawn as arrows
+    from the prior's vertex positions projected on the x-z plane (magnified), with raw -> smoothed statistics."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6), layout="constrained", sharex=True, sharey=True)
+    free = ~grasp_mask
+    scale = magnify
+    summary = ", ".join(f"{name} {a:.3g} -> {b:.3g}" for name, (a, b) in stats.items())
+    for ax, e, label in ((axes[0], e_raw, "raw residual (lambda = 0)"),
+                         (axes[1], e_topo, f"topology-aware (lambda = {lam:g})")):
+        ax.quiver(base[free, 0], base[free, 2], e[free, 0] * scale, e[free, 2] * scale, angles="xy",
+                  scale_units="xy", scale=1.0, width=0.002, color="tab:green")
+        ax.scatter(base[grasp_mask, 0], base[grasp_mask, 2], color="red", s=12, label="grasped")
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (m)")
+        ax.set_title(f"{label}, x{magnify:g}", fontsize=9)
+    axes[0].set_ylabel("z (m)")
+    axes[0].legend(fontsize=8, loc="upper right")
+    fig.suptitle(f"{title}\n{summary}", fontsize=9)
+    return save_figure(fig, out_path)
+
+
 # ------------------------------------------------------------------------------------------------
 #                                      Figure 2: qualitative rollouts
 # ------------------------------------------------------------------------------------------------

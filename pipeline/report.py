@@ -14,9 +14,16 @@ import numpy as np
 import torch
 
 from dataset.io import read_json
-from dataset.windows import K_HIST
+from dataset.windows import H_FUTURE, K_HIST
 from pipeline.evaluate import format_improvements, format_table, write_text_atomic
-from pipeline.figures import SnapshotRow, error_maps, per_step_curves, rollout_snapshots, sweep_heatmaps
+from pipeline.figures import (
+    SnapshotRow,
+    error_maps,
+    per_step_curves,
+    residual_smoothing,
+    rollout_snapshots,
+    sweep_heatmaps,
+)
 from pipeline.rollout import rollout_episodes
 
 if TYPE_CHECKING:
@@ -92,7 +99,49 @@ def qualitative_figures(ctx: RunContext, evaluation: dict, figures_dir: Path) ->
                 chosen["grasp_mask"][i].cpu().numpy(),
                 f"{task}, episode {int(chosen['episode'][i])}, step {horizon}: GNN-Only vs {best}",
                 figures_dir / f"fig4_error_{task}_ep{int(chosen['episode'][i])}.png")
+        # The Balanced lambda, or the paper's (0.8) when the sweep chose no smoothing, so the panels can differ.
+        lam = methods.get("MeshPriorDiT-Balanced", methods[best])["lambda"] or ctx.cfg.eval.balanced_lambda
+        out["fig5_residual"] = smoothing_figure(ctx, chosen, lam, names, figures_dir)
     return out
+
+
+@torch.no_grad()
+def smoothing_figure(ctx: RunContext, chosen: dict[str, torch.Tensor], lam: float, names: list[str],
+                     figures_dir: Path) -> Path:
+    """Figure 5's top row on the first window of a vertical-lift episode (else the first chosen one): the raw
+    residual (gamma = 1) against its Jacobi-smoothed version, with neighbour variation, edge-strain and coordinate
+    MSE before and after, at the window's last step."""
+    from models.decoder import neighbor_variation, position_residual, topology_smooth
+    from pipeline.metrics import per_step_edge_strain_mse
+
+    lift = [i for i in range(len(chosen["task"])) if names[int(chosen["task"][i])] == "vertical-lift"]
+    i = lift[0] if lift else 0
+    start = ctx.cfg.eval.start_frame
+    t = start + K_HIST - 1
+    positions = chosen["positions"][i : i + 1]
+    batch = {"hist": positions[:, start : t + 1], "future": positions[:, t + 1 : t + 1 + H_FUTURE],
+             "actions": chosen["actions"][i : i + 1, t : t + H_FUTURE], "grasp_mask": chosen["grasp_mask"][i : i + 1]}
+    prior, dit, graph = ctx.models.get("prior"), ctx.models.get("residual"), ctx.graph
+    prior_disp = prior.rollout(batch["hist"], batch["actions"], batch["grasp_mask"])
+    torch.manual_seed(ctx.cfg.seed)
+    residual = dit.sample(batch, prior_disp, steps=ctx.cfg.eval.residual_steps)
+    q_prior, e_raw = position_residual(batch["hist"][:, -1], prior_disp, residual, batch["actions"],
+                                       batch["grasp_mask"], 1.0)
+    e_topo = topology_smooth(e_raw, batch["grasp_mask"], lam, graph)
+    target, mask = batch["future"], batch["grasp_mask"]
+    edges, rest = graph.mesh_edges, graph.rest_lengths
+    measures = {
+        "neighbour variation (mm)": lambda e: 1e3 * neighbor_variation(e[:, -1], mask, graph),
+        "coordinate MSE (1e-5)": lambda e: ((q_prior + e - target)[:, -1] ** 2).mean() / 1e-5,
+        "edge-strain MSE (1e-3)": lambda e: per_step_edge_strain_mse(q_prior + e, target, edges, rest)[:, -1] / 1e-3,
+    }
+    stats = {name: (float(fn(e_raw)), float(fn(e_topo))) for name, fn in measures.items()}
+    task = names[int(chosen["task"][i])]
+    return residual_smoothing(
+        q_prior[0, -1].cpu().numpy(), e_raw[0, -1].cpu().numpy(), e_topo[0, -1].cpu().numpy(),
+        batch["grasp_mask"][0].cpu().numpy(), stats, lam,
+        f"{task}, episode {int(chosen['episode'][i])}, step {H_FUTURE} of the first window",
+        figures_dir / "fig5_residual_smoothing.png")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -165,6 +214,9 @@ def report_markdown(evaluation: dict, sweep: dict | None, figures: dict, results
         ("fig2", f"Figure 2: qualitative rollouts ({figures.get('fig2_method', '')}), one row per task. Blue: predicted "
                  "boundary; gray: ground truth; red: grasped vertices; orange: planned gripper path."),
         ("fig3", "Figure 3: per-step MSE (1e-5) over the rollout, overall and per task."),
+        ("fig5_residual", "Figure 5 (top): the raw generated position residual and its topology-aware (Jacobi-smoothed) "
+                          "counterpart, x-z projection, with neighbour variation, coordinate and edge-strain MSE "
+                          "before -> after."),
         ("fig5", "Figure 5: gamma x lambda sweep on validation; Balanced (solid) and MinMSE (dashed) outlined."),
     ]
     lines += ["", "## Figures"]

@@ -114,3 +114,19 @@ def test_bad_arguments_raise(graph):
         compose(q_t, prior_disp, residual, actions, grasp_mask, gamma=-1.0, lam=0.5, graph=graph)
     with pytest.raises(ValueError, match="residual"):
         compose(q_t, prior_disp, residual[:, :3], actions, grasp_mask, gamma=1.0, lam=0.5, graph=graph)
+
+
+def test_neighbor_variation_matches_hand_computation_and_smoothing_lowers_it():
+    from models.decoder import neighbor_variation
+
+    graph = MeshGraph.from_template(grid_template(4, 4, 0.1))
+    torch.manual_seed(0)
+    e = torch.randn(2, 16, 3)
+    mask = torch.zeros(2, 16, dtype=torch.bool)
+    mask[:, 0] = True
+    adj = graph.adjacency_dense().double()
+    mean = (adj / adj.sum(1, keepdim=True)) @ e.double()  # (2, 16, 3)
+    dev = (e.double() - mean).norm(dim=-1)[:, 1:]  # free vertices only
+    torch.testing.assert_close(neighbor_variation(e, mask, graph).double(), dev.mean(1), rtol=1e-5, atol=1e-6)
+    smoothed = topology_smooth(e[:, None], mask, 0.8, graph)[:, 0]
+    assert (neighbor_variation(smoothed, mask, graph) < neighbor_variation(e, mask, graph)).all()
