@@ -17,10 +17,10 @@ run() { python3 cli.py run --config h100 "$@"; }
 case "${1:?usage: gpu_session.sh bench|prior|models|final}" in
   bench)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
-    python3 bench/sim.py --device cuda 2>&1 | tee "$OUT/bench-sim.log"
+    python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"
     python3 bench/data.py --device cuda --episodes 512 --batch 512 --loader-episodes 512 2>&1 | tee "$OUT/bench-data.log"
-    python3 bench/train.py --device cuda --batch 64 2>&1 | tee "$OUT/bench-train.log"
-    python3 bench/sample.py --device cuda --batch 1024 --size B --modes none,cuda_graph 2>&1 | tee "$OUT/bench-sample.log"
+    python3 bench/train.py --device cuda --batch 64 --steps 10 2>&1 | tee "$OUT/bench-train.log"
+    python3 bench/sample.py --device cuda --batch 1024 --size B --modes none,cuda_graph --repeats 2 2>&1 | tee "$OUT/bench-sample.log"
     ;;
   prior) run --until "train prior" 2>&1 | tee "$OUT/run-prior.log" ;;
   models) run --until "train ddpm" 2>&1 | tee "$OUT/run-models.log" ;;
