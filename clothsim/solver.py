@@ -25,8 +25,8 @@ Contact: ground plane y = 0 with Coulomb friction (position based), and particle
 grouped `wp.HashGrid` (group = episode, so queries never leave their episode) skipping pairs whose material
 distance is below `rest_skip_factor * collision_distance` (rest neighbours, which the constraints already space).
 The grid is rebuilt every `grid_rebuild_every` substeps; the query radius carries a skin so a particle moving less
-than `collision_skin` since the rebuild is still found (at the default 20 substeps and rebuild every 4, that is
-~0.19 m/s of relative speed at the moment of contact; landing folds approach far slower than that).
+than `collision_skin` since the rebuild is still found (at the default 40 substeps and rebuild every 4, that is
+~0.37 m/s of relative speed at the moment of contact; landing folds approach slower than that).
 
 Grasped vertices have inverse mass 0 and sit on the commanded path: at substep k of n they are at
 anchor + action * (k / n), so at the end of the control step they are exactly anchor + action in float32.
