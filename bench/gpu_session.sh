@@ -4,8 +4,8 @@
 #   bash bench/gpu_session.sh prior      # mpd run --config h100 up to 'train prior' (generate, split, prior)
 #   bash bench/gpu_session.sh models     # ... up to 'train ddpm' (the Residual DiT, then the DiT-DDPM baseline)
 #   bash bench/gpu_session.sh final      # ... sweep, evaluate, report
-# The machine has PyTorch but not warp-lang/zarr/matplotlib: they are unpacked into /tmp/site beforehand (README,
-# "GPU runs"). Everything a part writes that should come back is packed under $OUT. The tree arrives without .git:
+# The machine has PyTorch but not warp-lang/zarr/matplotlib: they are unpacked into /tmp/site beforehand
+# (bench/gpu_wheels.sh stages them and lists the calls). Everything a part writes that should come back is packed under $OUT. The tree arrives without .git:
 # pass MPD_COMMIT=<commit> so the benchmark files name it.
 set -u
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 NCCL_NVLS_ENABLE=0
