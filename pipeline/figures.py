@@ -17,6 +17,7 @@ from matplotlib.patches import Rectangle  # noqa: E402
 from matplotlib.tri import Triangulation  # noqa: E402
 from mpl_toolkits.mplot3d.art3d import Line3DCollection  # noqa: E402
 
+from clothsim.render import boundary_edges, to_plot_coords  # noqa: E402
 from pipeline.metrics import EDGE_UNIT, GLOBAL_UNIT  # noqa: E402
 
 METHOD_COLORS = {"DiT-DDPM": "tab:purple", "GNN-Only": "tab:orange", "MeshPriorDiT-Balanced": "tab:blue",
@@ -130,19 +131,6 @@ class SnapshotRow:
     grasp_mask: np.ndarray       # (N,) bool
 
 
-def boundary_edges(faces: np.ndarray) -> np.ndarray:
-    """Undirected edges that belong to exactly one face: the cloth's boundary.  # (B, 2)"""
-    pairs = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]).astype(np.int64)
-    pairs.sort(axis=1)
-    unique, counts = np.unique(pairs, axis=0, return_counts=True)
-    return unique[counts == 1]
-
-
-def _to_plot(p: np.ndarray) -> np.ndarray:
-    """Simulator frame (y up) -> matplotlib 3-D frame (z up)."""
-    return p[..., [0, 2, 1]]
-
-
 def rollout_snapshots(rows: Sequence[SnapshotRow], faces: np.ndarray, snapshots: int, out_path: Path) -> Path:
     """Rows = tasks, columns = snapshots: predicted (blue) vs ground-truth (gray) boundary, grasped vertices (red),
     planned gripper path (orange)."""
@@ -152,18 +140,18 @@ def rollout_snapshots(rows: Sequence[SnapshotRow], faces: np.ndarray, snapshots:
     for r, row in enumerate(rows):
         T = row.prediction.shape[0]
         steps = np.unique(np.linspace(1, T, cols).round().astype(int))
-        all_pts = _to_plot(np.concatenate([row.prediction, row.target, row.observed_last[None]]).reshape(-1, 3))
+        all_pts = to_plot_coords(np.concatenate([row.prediction, row.target, row.observed_last[None]]).reshape(-1, 3))
         lo, hi = all_pts.min(0), all_pts.max(0)
         grasp_path = row.observed_last[row.grasp_mask].mean(0) + np.concatenate(
             [np.zeros((1, 3)), np.cumsum(row.actions, axis=0)])            # (T+1, 3)
         for c, step in enumerate(steps):
             ax = fig.add_subplot(len(rows), cols, r * cols + c + 1, projection="3d")
             for positions, color, lw in ((row.target[step - 1], "0.55", 1.2), (row.prediction[step - 1], "tab:blue", 1.4)):
-                segs = _to_plot(positions[boundary])                       # (B, 2, 3)
+                segs = to_plot_coords(positions[boundary])                       # (B, 2, 3)
                 ax.add_collection3d(Line3DCollection(segs, colors=color, linewidths=lw))
-            path = _to_plot(grasp_path)
+            path = to_plot_coords(grasp_path)
             ax.plot(path[:, 0], path[:, 1], path[:, 2], color="tab:orange", lw=1.2)
-            g = _to_plot(row.prediction[step - 1][row.grasp_mask])
+            g = to_plot_coords(row.prediction[step - 1][row.grasp_mask])
             ax.scatter(g[:, 0], g[:, 1], g[:, 2], color="red", s=8, depthshade=False)
             ax.set_xlim(lo[0], hi[0])
             ax.set_ylim(lo[1], hi[1])

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
+from clothsim.render import boundary_edges
 from dataset.io import write_json_atomic
 from pipeline.config import ExperimentConfig
 from pipeline.evaluate import improvements, write_results
-from pipeline.figures import boundary_edges
 from pipeline.report import build_report
 from pipeline.run import RunContext
 from pipeline.sweep import BALANCED_RULE, select_operating_points
