@@ -25,6 +25,7 @@ import torch  # noqa: E402
 
 from bench.provenance import cpu_model, git_commit  # noqa: E402
 from dataset.generate import generate  # noqa: E402
+from dataset.io import write_text_atomic  # noqa: E402
 from dataset.shards import (  # noqa: E402
     Episodes,
     create_array,
@@ -176,15 +177,11 @@ def write_report(result: dict) -> Path:
     raw_path = out_dir / "bench-data.json"
     runs = json.loads(raw_path.read_text()) if raw_path.is_file() else {}
     runs[result["device"]] = result
-    tmp = raw_path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(runs, indent=2) + "\n")
-    os.replace(tmp, raw_path)
+    write_text_atomic(raw_path, json.dumps(runs, indent=2) + "\n")
     body = ["# Dataset benchmark", "", "Written by `bench/data.py`; one section per device (rerun replaces it).", ""]
     body += [render_section(runs[d]) for d in sorted(runs)]
     md = out_dir / "bench-data.md"
-    tmp = md.with_suffix(".md.tmp")
-    tmp.write_text("\n".join(body))
-    os.replace(tmp, md)
+    write_text_atomic(md, "\n".join(body))
     return md
 
 

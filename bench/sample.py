@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import platform
 import sys
 import time
@@ -27,6 +26,7 @@ sys.path.insert(0, str(ROOT))
 
 from bench.provenance import git_commit  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
+from dataset.io import write_text_atomic  # noqa: E402
 from models.dit.flops import count_flops  # noqa: E402
 from models.graph import MeshGraph  # noqa: E402
 from models.residual_dit import RESIDUAL_DIT_SIZES, ResidualDiT  # noqa: E402
@@ -70,9 +70,7 @@ def update_section(path: Path, title: str, body: str) -> None:
     head, *sections = text.split("\n## ")
     kept = [s for s in sections if s.split("\n", 1)[0].strip() != title]
     text = "\n## ".join([head.rstrip("\n") + "\n", *[s.rstrip("\n") + "\n" for s in kept], f"{title}\n\n{body}"])
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    write_text_atomic(path, text)
 
 
 def main() -> None:

@@ -27,6 +27,7 @@ from bench.provenance import cpu_model, git_commit  # noqa: E402
 from clothsim.bench import run_benchmark  # noqa: E402
 from clothsim.config import SimConfig  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
+from dataset.io import write_text_atomic  # noqa: E402
 
 TITLE = "# Simulator throughput"
 INTRO = """\
@@ -78,13 +79,6 @@ def replace_section(text: str, key: str, body: str) -> str:
     if pattern.search(text):
         return pattern.sub(lambda _: block, text, count=1)
     return text.rstrip() + "\n\n" + block + "\n"
-
-
-def write_atomically(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def format_section(results: list[dict], args: argparse.Namespace, command: str) -> str:
@@ -189,7 +183,8 @@ def main(argv: list[str] | None = None) -> int:
     command = "python bench/sim.py " + " ".join(argv if argv is not None else sys.argv[1:])
     key = f"{results[0]['device'].split(':')[0]}: {device_label(results[0]['device'])}"
     text = args.out.read_text() if args.out.is_file() else ""
-    write_atomically(args.out, replace_section(text, key, format_section(results, args, command.strip())))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(args.out, replace_section(text, key, format_section(results, args, command.strip())))
     print(f"wrote {args.out}")
     return 0
 

@@ -27,6 +27,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from bench.provenance import git_commit  # noqa: E402
+from dataset.io import write_text_atomic  # noqa: E402
 from models.graph import MeshGraph  # noqa: E402
 from pipeline.config import load_config, make_template  # noqa: E402
 from pipeline.stages import build_model  # noqa: E402
@@ -157,8 +158,8 @@ def main() -> None:
         "config": args.config, "vertices": template.num_vertices, "rows": rows,
     }
     out.parent.mkdir(parents=True, exist_ok=True)
-    store.write_text(json.dumps(results, indent=2) + "\n")
-    out.write_text(render(results))
+    write_text_atomic(store, json.dumps(results, indent=2) + "\n")
+    write_text_atomic(out, render(results))
     print(f"wrote {out}")
 
 

@@ -1,4 +1,4 @@
-"""Small atomic-write helpers shared by the dataset writers."""
+"""Small atomic-write helpers shared by every writer of text files (dataset, pipeline, bench)."""
 
 from __future__ import annotations
 
@@ -8,12 +8,17 @@ from pathlib import Path
 from typing import Any
 
 
-def write_json_atomic(path: Path, data: Any) -> None:
-    """Write JSON to a private temporary file beside `path`, then rename it over `path`."""
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write text to a private temporary file beside `path`, then rename it over `path`."""
     path = Path(path)
     tmp = path.parent / f".tmp-{path.name}-{os.getpid()}"
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    tmp.write_text(text)
     os.replace(tmp, path)
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Write JSON (indented, sorted keys) atomically."""
+    write_text_atomic(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
 
 
 def read_json(path: Path, what: str) -> dict:

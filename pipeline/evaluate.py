@@ -16,7 +16,7 @@ from pathlib import Path
 
 import torch
 
-from dataset.io import read_json, write_json_atomic
+from dataset.io import read_json, write_json_atomic, write_text_atomic
 from dataset.progress import episode_progress
 from pipeline.evaluation_config import EvalConfig
 from pipeline.metrics import EDGE_UNIT, GLOBAL_UNIT, MetricAccumulator, relative_improvement
@@ -208,13 +208,6 @@ def table_markdown(results: dict) -> str:
     parts += ["\n## Relative reduction (from unrounded values; positive = lower error)\n",
               format_improvements(results["relative_improvements"], horizons)]
     return "\n".join(parts)
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    path = Path(path)
-    tmp = path.parent / f".tmp-{path.name}"
-    tmp.write_text(text)
-    tmp.replace(path)
 
 
 def write_results(results_dir: Path, results: dict) -> tuple[Path, Path]:

@@ -13,9 +13,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from dataset.io import read_json
+from dataset.io import read_json, write_text_atomic
 from dataset.windows import H_FUTURE, K_HIST
-from pipeline.evaluate import format_improvements, format_table, write_text_atomic
+from pipeline.evaluate import format_improvements, format_table
 from pipeline.figures import (
     SnapshotRow,
     error_maps,
