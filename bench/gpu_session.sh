@@ -12,19 +12,23 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 NCCL_NVLS_ENABLE=0
 export WARP_CACHE_PATH=/tmp/warp-cache MPLBACKEND=Agg
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
-run() { python3 cli.py run --config h100 "$@"; }
+run=(python3 cli.py run --config h100)
 
-case "${1:?usage: gpu_session.sh bench|prior|models|final}" in
+# Each piece runs under `timeout` so that a hang still leaves time to pack what came back (the call's limit is 600 s).
+case "${1:?usage: gpu_session.sh bench|prior|models|final|all}" in
   bench)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
-    python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"
-    python3 bench/data.py --device cuda --episodes 512 --batch 512 --loader-episodes 512 2>&1 | tee "$OUT/bench-data.log"
-    python3 bench/train.py --device cuda --batch 64 --steps 10 2>&1 | tee "$OUT/bench-train.log"
-    python3 bench/sample.py --device cuda --batch 1024 --size B --modes none,cuda_graph --repeats 2 2>&1 | tee "$OUT/bench-sample.log"
+    timeout 140 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"
+    timeout 120 python3 bench/data.py --device cuda --episodes 1024 --batch 1024 --loader-episodes 512 2>&1 | tee "$OUT/bench-data.log"
+    timeout 90 python3 bench/train.py --device cuda --batch 256 --steps 10 2>&1 | tee "$OUT/bench-train.log"
+    timeout 60 python3 bench/train.py --device cuda --config paper --models residual,ddpm --batch 64 --steps 10 \
+      --out results/bench-train-paper.md 2>&1 | tee -a "$OUT/bench-train.log"
+    timeout 110 python3 bench/sample.py --device cuda --batch 1024 --size B --modes none,cuda_graph --repeats 2 2>&1 | tee "$OUT/bench-sample.log"
     ;;
-  prior) run --until "train prior" 2>&1 | tee "$OUT/run-prior.log" ;;
-  models) run --until "train ddpm" 2>&1 | tee "$OUT/run-models.log" ;;
-  final) run 2>&1 | tee "$OUT/run-final.log" ;;
+  prior) timeout 560 "${run[@]}" --until "train prior" 2>&1 | tee "$OUT/run-prior.log" ;;
+  models) timeout 560 "${run[@]}" --until "train ddpm" 2>&1 | tee "$OUT/run-models.log" ;;
+  final) timeout 560 "${run[@]}" 2>&1 | tee "$OUT/run-final.log" ;;
+  all) timeout "${MPD_TIMEOUT:-560}" "${run[@]}" 2>&1 | tee "$OUT/run-all.log" ;;
   *) echo "unknown part $1" >&2; exit 2 ;;
 esac
 status=${PIPESTATUS[0]}
