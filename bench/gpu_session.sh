@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # One H100 session of the project, in parts that each fit the device tool's 10-minute call:
 #   bash bench/gpu_session.sh bench      # simulator, data, training and sampling benchmarks -> results/bench-*.md
+#   bash bench/gpu_session.sh profile    # per-kernel simulator profile; torch.compile training and sampling
+#   bash bench/gpu_session.sh all        # the whole h100 run in one call (MPD_TIMEOUT seconds, default 560)
 #   bash bench/gpu_session.sh prior      # mpd run --config h100 up to 'train prior' (generate, split, prior)
 #   bash bench/gpu_session.sh models     # ... up to 'train ddpm' (the Residual DiT, then the DiT-DDPM baseline)
 #   bash bench/gpu_session.sh final      # ... sweep, evaluate, report
@@ -15,7 +17,7 @@ mkdir -p "$OUT"
 run=(python3 cli.py run --config h100)
 
 # Each piece runs under `timeout` so that a hang still leaves time to pack what came back (the call's limit is 600 s).
-case "${1:?usage: gpu_session.sh bench|prior|models|final|all}" in
+case "${1:?usage: gpu_session.sh bench|profile|prior|models|final|all}" in
   bench)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
     timeout 140 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"
@@ -24,6 +26,11 @@ case "${1:?usage: gpu_session.sh bench|prior|models|final|all}" in
     timeout 60 python3 bench/train.py --device cuda --config paper --models residual,ddpm --batch 64 --steps 10 \
       --out results/bench-train-paper.md 2>&1 | tee -a "$OUT/bench-train.log"
     timeout 110 python3 bench/sample.py --device cuda --batch 1024 --size B --modes none,cuda_graph --repeats 2 2>&1 | tee "$OUT/bench-sample.log"
+    ;;
+  profile)  # where the simulator's GPU time goes, and what torch.compile buys training and sampling
+    timeout 45 python3 bench/sim_profile.py --device cuda --batch 1 1024 --steps 3 2>&1 | tee "$OUT/profile-sim.log"
+    timeout 150 python3 bench/train.py --device cuda --compile --models prior,residual --batch 256 --steps 10 2>&1 | tee "$OUT/bench-train-compile.log"
+    timeout 120 python3 bench/sample.py --device cuda --batch 1024 --size B --modes none,compile --repeats 2 2>&1 | tee "$OUT/bench-sample.log"
     ;;
   prior) timeout 560 "${run[@]}" --until "train prior" 2>&1 | tee "$OUT/run-prior.log" ;;
   models) timeout 560 "${run[@]}" --until "train ddpm" 2>&1 | tee "$OUT/run-models.log" ;;

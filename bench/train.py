@@ -55,7 +55,8 @@ def synthetic_batch(template, batch: int, device: torch.device, seed: int = 0) -
     return {k: v.to(device) for k, v in out.items()}
 
 
-def bench_model(kind: str, cfg, graph, template, batch: int, steps: int, device: torch.device) -> dict:
+def bench_model(kind: str, cfg, graph, template, batch: int, steps: int, device: torch.device,
+                compile_model: bool = False) -> dict:
     torch.manual_seed(0)
     model = build_model(kind, cfg, graph).to(device).train()
     data = synthetic_batch(template, batch, device)
@@ -70,9 +71,11 @@ def bench_model(kind: str, cfg, graph, template, batch: int, steps: int, device:
     autocast = (partial(torch.autocast, "cuda", dtype=torch.bfloat16) if device.type == "cuda"
                 else contextlib.nullcontext)
 
+    forward = module
+
     def step():
         with autocast():
-            loss, _ = module(data)
+            loss, _ = forward(data)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -83,7 +86,9 @@ def bench_model(kind: str, cfg, graph, template, batch: int, steps: int, device:
     with counter:
         step()
     flops_per_step = counter.get_total_flops()
-    for _ in range(2):  # warm-up (allocator, cuDNN/cuBLAS heuristics)
+    if compile_model:  # counted eagerly above; the compiled graph does the same FLOPs
+        forward = torch.compile(module)
+    for _ in range(2 + 2 * compile_model):  # warm-up (allocator, cuDNN/cuBLAS heuristics)
         step()
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     sync()
@@ -134,6 +139,7 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=None, help="samples per step (default 4 on CPU, 256 on CUDA)")
     parser.add_argument("--steps", type=int, default=None, help="timed steps (default 3 on CPU, 20 on CUDA)")
     parser.add_argument("--models", default="prior,residual,ddpm")
+    parser.add_argument("--compile", action="store_true", help="time the loss module through torch.compile")
     parser.add_argument("--out", default=str(ROOT / "results" / "bench-train.md"))
     args = parser.parse_args()
 
@@ -146,15 +152,16 @@ def main() -> None:
     graph = MeshGraph.from_template(template, device)
     rows = []
     for kind in args.models.split(","):
-        row = bench_model(kind, cfg, graph, template, batch, steps, device)
+        row = bench_model(kind, cfg, graph, template, batch, steps, device, compile_model=args.compile)
         print(json.dumps(row))
         rows.append(row)
 
     out = Path(args.out)
     store = out.with_suffix(".json")
     results = json.loads(store.read_text()) if store.exists() else {}
-    results[device_name(device)] = {
-        "device": device_name(device), "command": "python " + " ".join(sys.argv), "commit": git_commit(),
+    key = device_name(device) + (", torch.compile" if args.compile else "")
+    results[key] = {
+        "device": key, "command": "python " + " ".join(sys.argv), "commit": git_commit(),
         "config": args.config, "vertices": template.num_vertices, "rows": rows,
     }
     out.parent.mkdir(parents=True, exist_ok=True)
