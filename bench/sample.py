@@ -154,7 +154,7 @@ def main() -> None:
         "",
     ])
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    update_section(args.out, device_name, body)
+    update_section(args.out, f"{device_name}, size {size}", body)
     print(f"wrote {args.out}")
 
 
