@@ -27,16 +27,19 @@ case "${1:?usage: gpu_session.sh bench|profile|prior|models|final|all}" in
       --out results/bench-train-paper.md 2>&1 | tee -a "$OUT/bench-train.log"
     timeout 110 python3 bench/sample.py --device cuda --batch 1024 --size B --modes none,cuda_graph --repeats 2 2>&1 | tee "$OUT/bench-sample.log"
     ;;
-  profile)  # where the simulator's GPU time goes, and what torch.compile buys training and sampling
-    timeout 45 python3 bench/sim_profile.py --device cuda --batch 1 1024 --steps 3 2>&1 | tee "$OUT/profile-sim.log"
-    timeout 150 python3 bench/train.py --device cuda --compile --models prior,residual --batch 256 --steps 10 2>&1 | tee "$OUT/bench-train-compile.log"
-    timeout 120 python3 bench/sample.py --device cuda --batch 1024 --size B --modes none,cuda_graph,compile --repeats 2 2>&1 | tee "$OUT/bench-sample.log"
-    timeout 60 python3 bench/sample.py --device cuda --batch 1024 --size S --modes none,compile --repeats 2 2>&1 | tee -a "$OUT/bench-sample.log"
+  profile)  # where the simulator's GPU time goes, and what torch.compile / a larger batch buy training and sampling
+    timeout 40 python3 bench/sim_profile.py --device cuda --batch 1 1024 --steps 3 2>&1 | tee "$OUT/profile-sim.log"
+    timeout 80 python3 bench/train.py --device cuda --compile --models prior --batch 256 --steps 10 2>&1 | tee "$OUT/bench-train.log"
+    timeout 60 python3 bench/train.py --device cuda --config paper --models residual,ddpm --batch 512 --steps 10 \
+      --out results/bench-train-paper.md 2>&1 | tee -a "$OUT/bench-train.log"
+    timeout 50 python3 bench/sample.py --device cuda --batch 1024 --size S --modes none,compile --repeats 2 2>&1 | tee "$OUT/bench-sample.log"
     ;;
   prior) timeout 560 "${run[@]}" --until "train prior" 2>&1 | tee "$OUT/run-prior.log" ;;
   models) timeout 560 "${run[@]}" --until "train ddpm" 2>&1 | tee "$OUT/run-models.log" ;;
   final) timeout 560 "${run[@]}" 2>&1 | tee "$OUT/run-final.log" ;;
-  all) timeout "${MPD_TIMEOUT:-560}" "${run[@]}" 2>&1 | tee "$OUT/run-all.log" ;;
+  all)
+    [ -n "${MPD_PROFILE:-}" ] && timeout 40 python3 bench/sim_profile.py --device cuda --batch 1 1024 --steps 3 2>&1 | tee "$OUT/profile-sim.log"
+    timeout "${MPD_TIMEOUT:-560}" "${run[@]}" 2>&1 | tee "$OUT/run-all.log" ;;
   *) echo "unknown part $1" >&2; exit 2 ;;
 esac
 status=${PIPESTATUS[0]}
