@@ -39,7 +39,7 @@ case "${1:?usage: gpu_session.sh bench|profile|prior|models|final|all}" in
   final) timeout 560 "${run[@]}" 2>&1 | tee "$OUT/run-final.log" ;;
   all)
     [ -n "${MPD_PROFILE:-}" ] && timeout 40 python3 bench/sim_profile.py --device cuda --batch 1 1024 --steps 3 2>&1 | tee "$OUT/profile-sim.log"
-    timeout "${MPD_TIMEOUT:-560}" "${run[@]}" 2>&1 | tee "$OUT/run-all.log" ;;
+    timeout "${MPD_TIMEOUT:-560}" "${run[@]}" "${@:2}" 2>&1 | tee "$OUT/run-all.log" ;;
   *) echo "unknown part $1" >&2; exit 2 ;;
 esac
 status=${PIPESTATUS[0]}
