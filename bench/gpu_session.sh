@@ -17,7 +17,7 @@ mkdir -p "$OUT"
 run=(python3 cli.py run --config h100)
 
 # Each piece runs under `timeout` so that a hang still leaves time to pack what came back (the call's limit is 600 s).
-case "${1:?usage: gpu_session.sh bench|profile|prior|models|final|all}" in
+case "${1:?usage: gpu_session.sh bench|profile|prior|models|final|all|short}" in
   bench)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
     timeout 140 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"
@@ -40,6 +40,13 @@ case "${1:?usage: gpu_session.sh bench|profile|prior|models|final|all}" in
   all)
     [ -n "${MPD_PROFILE:-}" ] && timeout 40 python3 bench/sim_profile.py --device cuda --batch 1 1024 --steps 3 2>&1 | tee "$OUT/profile-sim.log"
     timeout "${MPD_TIMEOUT:-560}" "${run[@]}" "${@:2}" 2>&1 | tee "$OUT/run-all.log" ;;
+  short)  # one call for a short lease: simulator profile, a shortened h100 run, then compiled training/sampling
+    timeout 40 python3 bench/sim_profile.py --device cuda --batch 1 1024 --steps 3 2>&1 | tee "$OUT/profile-sim.log"
+    timeout "${MPD_TIMEOUT:-420}" "${run[@]}" "${@:2}" 2>&1 | tee "$OUT/run-all.log"
+    run_status=${PIPESTATUS[0]}
+    timeout 60 python3 bench/train.py --device cuda --compile --models prior --batch 256 --steps 10 2>&1 | tee "$OUT/bench-train.log"
+    timeout 45 python3 bench/sample.py --device cuda --batch 1024 --size S --modes none,compile --repeats 2 2>&1 | tee "$OUT/bench-sample.log"
+    (exit "$run_status") ;;
   *) echo "unknown part $1" >&2; exit 2 ;;
 esac
 status=${PIPESTATUS[0]}
