@@ -66,6 +66,7 @@ class TrainConfig:
     scale_fit_batches: int = 8      # residual stage: training batches whose residuals fix the DiT's scale S
     time_budget_s: float = 0.0      # > 0: after a short probe, shorten the run (and its cosine) to end in this time
     cache_prior: bool = False       # residual stage: roll the frozen prior out once per window (= --cache-prior)
+    compile: bool = False           # run the training forward (loss) through torch.compile; the weights are the same
 
     def validate(self) -> None:
         if self.steps < 1:
@@ -332,6 +333,8 @@ def train(
     forward = loss_module
     if ctx.enabled:
         forward = DistributedDataParallel(loss_module, device_ids=[device] if device.type == "cuda" else None)
+    if cfg.compile:  # after the DDP wrap, as torch documents; checkpoints keep the plain module's names
+        forward = torch.compile(forward)
     autocast = (partial(torch.autocast, "cuda", dtype=torch.bfloat16) if cfg.bf16 and device.type == "cuda"
                 else contextlib.nullcontext)
     params = [p for p in model.parameters() if p.requires_grad]

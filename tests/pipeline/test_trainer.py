@@ -143,3 +143,23 @@ def test_time_budget_shortens_run_and_schedule(tmp_path):
     assert ckpt["finished"] and ckpt["scheduled_steps"] == probe
     assert lr_factor(probe, cfg, probe) == pytest.approx(cfg.min_lr_ratio)  # the cosine ends with the run
     assert lr_factor(probe, cfg) > 2 * cfg.min_lr_ratio  # (the configured 200-step cosine would not have)
+
+
+def test_compiled_forward_trains_like_eager(tmp_path):
+    """cfg.compile runs the loss through torch.compile: same losses as eager (to float tolerance), same weights.
+    No input noise here: compiled random ops draw from their own generator, so only deterministic losses compare."""
+    cfg = _cfg(steps=6, val_every=0, ckpt_every=0)
+    runs = {}
+    for name, compiled in (("eager", False), ("compiled", True)):
+        torch.manual_seed(0)
+        model = ToyModel(noise=0.0)
+        train(model, ToyWindows(), None, TrainConfig(**{**cfg.__dict__, "compile": compiled}), tmp_path / name,
+              ctx=CPU, seed=0, meta=META, progress=False)
+        runs[name] = (_losses(tmp_path / name / "metrics.jsonl"), model.state_dict())
+    (eager_losses, eager_state), (compiled_losses, compiled_state) = runs["eager"], runs["compiled"]
+    assert sorted(compiled_losses) == list(range(1, 7))
+    for step, loss in eager_losses.items():
+        assert compiled_losses[step] == pytest.approx(loss, rel=1e-4, abs=1e-6), step
+    assert set(compiled_state) == set(eager_state)  # no "_orig_mod." prefixes in what gets saved
+    for key, value in eager_state.items():
+        torch.testing.assert_close(compiled_state[key], value, rtol=1e-4, atol=1e-5)
