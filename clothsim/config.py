@@ -23,6 +23,7 @@ class TaskRanges:
     target_jitter: float = 0.015  # uniform in-plane jitter of the fold target (m)
     side_fraction: tuple[float, float] = (0.3, 0.7)  # where on the opposite side a corner-to-side fold lands
     lift_height: tuple[float, float] = (0.30, 0.40)  # vertical-lift height above the ground (m)
+    land_clearance: float = 2.5  # a fold sets the pinch down this many collision distances above the lower layer
 
 
 @dataclass(frozen=True)
@@ -52,8 +53,9 @@ class SimConfig:
     # ---- gripper
     grasp_radius: float = 0.01  # vertices within this material distance of the pick point are grasped (a pinch)
     # ---- validity (an episode violating any of these is rejected)
-    # Measured at the defaults (40 x 40, 9 episodes of all tasks): mean |strain| ~1%, 99th percentile ~7%, the worst
-    # single edge 0.25-0.5 (in the crumpled ring around the pinch and in tight folds); 0.6 rejects blow-ups only.
+    # Measured at the defaults (40 x 40, 9 episodes of all tasks): median |strain| < 1%, 99th percentile 6-11%, the
+    # worst single edge 0.27-0.33 in folds and 0.40-0.50 in vertical lifts, always in the ring of cloth around the rigid
+    # pinch; 0.6 rejects blow-ups only. Issue #2's "max < 10 %" is not met (tests/clothsim xfail it strictly).
     max_strain: float = 0.6  # |l - L| / L of any material edge in any frame
     max_speed: float = 4.0  # m/s of any vertex between frames
     max_penetration: float = 1e-4  # m below the ground plane
@@ -111,6 +113,8 @@ class SimConfig:
             lo, hi = getattr(t, name)
             if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
                 raise ValueError(f"sim config tasks.{name} must be a range lo <= hi, got {(lo, hi)}")
+        if not (math.isfinite(t.land_clearance) and t.land_clearance >= 0):
+            raise ValueError(f"sim config tasks.land_clearance must be >= 0, got {t.land_clearance}")
         if t.lift_height[0] <= 0:
             raise ValueError(f"sim config tasks.lift_height must be positive, got {t.lift_height}")
         return self

@@ -13,8 +13,12 @@ of unilateral long-range limits keep the cloth from over-stretching at 40 sweeps
 - max-distance limits between vertices 2, 4 and 8 edges apart (hierarchical position-based dynamics, Mueller 2008),
   solved in the same coloured sweep: no cloth configuration is longer than the material distance;
 - tethers from every particle to EVERY grasped vertex (long-range attachments, Kim et al. 2012), in the contact pass.
-Measured at the defaults (40 x 40, all tasks): mean |strain| ~1 %, 99th percentile ~7 %, worst edge 0.25-0.5 in the
-crumpled ring around the pinch; without the limits the 99th percentile was 12-21 %. Collisions, tethers and the ground
+Measured at the defaults (40 x 40, all tasks): median |strain| < 1 %, 99th percentile 6-11 %, worst edge 0.27-0.5 in
+the ring around the pinch; without the limits the 99th percentile was 12-21 %. That worst edge is not a convergence
+limit (4 iterations or 120 substeps leave it at 0.2-0.4): around a rigid, flat pinch the draped cloth must crumple,
+and with the quads made rigid by the stiff shear pairs (alpha~ 0.25 against 1/m ~ 3200) and bending at ~93 % of a full
+projection per substep, that crumple costs edge strain; the hard tethers and the contact pass at the end of the
+substep then pin such states (a held cloth stays at 15 % for many frames). Collisions, tethers and the ground
 are one per-particle Jacobi pass at the end of the substep.
 
 Constraints, derived from the triangle topology so any template works:

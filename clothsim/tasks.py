@@ -107,9 +107,11 @@ def plan_episode(template: Template, config: SimConfig, seed: int, episode_id: i
         arc = 0.0
     else:
         jitter = rng.uniform(-r.target_jitter, r.target_jitter, size=2)
-        # Land on top of the lower layer: one collision distance above it.
-        target = initial[target_vertex].astype(np.float64) + np.array([jitter[0], config.collision_distance,
-                                                                        jitter[1]])
+        # Land above the lower layer with room for the ring of cloth that hangs just below the pinch: landing at one
+        # collision distance left it none, so the kinematic pinch drove that ring through the lower layer (worst
+        # edge ~50 %, layers 0.28 collision distances apart on the 40 x 40 cloth).
+        target = initial[target_vertex].astype(np.float64) + np.array(
+            [jitter[0], r.land_clearance * config.collision_distance, jitter[1]])
         arc = rng.uniform(*r.arc_height)
     move = int(rng.integers(r.move_steps[0], r.move_steps[1] + 1))
     delay = int(rng.integers(r.start_delay[0], r.start_delay[1] + 1))

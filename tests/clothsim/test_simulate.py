@@ -98,7 +98,7 @@ def full_episodes():
 
 def test_edge_strain_bounded_on_all_tasks(full_episodes):
     # Measured at the defaults: 99th percentile 6-8 %, the worst single edge 0.25-0.5 (the crumpled ring around the
-    # pinch and tight folds; see SimConfig.max_strain). The issue's "max < 10 %" is not met; the bulk is.
+    # pinch; see SimConfig.max_strain). The issue's "max < 10 %" is not met (xfail tests below); the bulk is.
     strain = edge_strain(full_episodes.positions, COARSE)  # (B, T, E)
     assert full_episodes.valid.all(), full_episodes.reject_reason
     assert np.quantile(strain, 0.99) < 0.10
@@ -114,6 +114,53 @@ def test_self_collision_keeps_layers_apart(full_episodes):
         dist = np.linalg.norm(q[:, :, None] - q[:, None], axis=-1)  # (T, N, N)
         # One Jacobi contact pass per substep resolves most, not all, of an approach: allow 25 % of the distance.
         assert dist[:, far].min() > 0.75 * cfg.collision_distance
+
+
+@pytest.fixture(scope="module")
+def default_episodes():
+    """Issue #2's setting: all three tasks, full episodes, the default 40 x 40 cloth and default physics."""
+    return simulate([0, 1, 2], seed=3, template=grid_template(), config=SimConfig())
+
+
+def _min_far_distance(q, template, config):
+    """Smallest distance over all frames between particles the self-collision must space (material distance >=
+    rest_skip_factor * collision_distance): q (T, N, 3) -> metres."""
+    uv = template.uv.astype(np.float64)
+    far = np.linalg.norm(uv[:, None] - uv[None], axis=-1) >= config.rest_skip_factor * config.collision_distance
+    best = np.inf
+    for x in q.astype(np.float64):
+        sq = (x * x).sum(1)
+        d2 = sq[:, None] + sq[None, :] - 2.0 * x @ x.T
+        best = min(best, float(d2[far].min()))
+    return float(np.sqrt(max(best, 0.0)))
+
+
+def test_default_cloth_episodes_valid_and_bounded(default_episodes):
+    # Measured (seed 3, tasks 0/1/2): worst edge 0.30 / 0.33 / 0.44, 99th percentile 0.10 / 0.08 / 0.08, median
+    # under 1 %; non-neighbouring particles no closer than 0.73 / 0.86 / 0.64 collision distances.
+    strain = edge_strain(default_episodes.positions, grid_template())
+    assert default_episodes.valid.all(), default_episodes.reject_reason
+    assert np.median(strain) < 0.01
+    assert strain.max() < SimConfig().max_strain
+    cfg = SimConfig()
+    for q in default_episodes.positions:
+        assert _min_far_distance(q, grid_template(), cfg) > 0.5 * cfg.collision_distance
+
+
+@pytest.mark.xfail(strict=True, reason="issue #2 not met: the worst edge next to the pinch reaches 0.3-0.5 "
+                                       "(see SimConfig.max_strain); strict so it fails loudly once fixed")
+def test_issue_2_max_edge_strain_under_10_percent(default_episodes):
+    strain = edge_strain(default_episodes.positions, grid_template())  # (B, T, E)
+    assert strain.max(axis=(1, 2)).max() < 0.10
+
+
+@pytest.mark.xfail(strict=True, reason="issue #2 not met on the 40 x 40 cloth: vertical lift brings non-neighbouring "
+                                       "particles to 0.64 collision distances")
+def test_issue_2_collision_distance_on_default_cloth(default_episodes):
+    cfg = SimConfig()
+    for q in default_episodes.positions:
+        # The same allowance as test_self_collision_keeps_layers_apart on the coarse cloth.
+        assert _min_far_distance(q, grid_template(), cfg) > 0.75 * cfg.collision_distance
 
 
 def test_template_grid_and_roundtrips(tmp_path):
