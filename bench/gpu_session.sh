@@ -33,7 +33,9 @@ case "${1:?usage: gpu_session.sh bench|profile|prior|models|final|all|short}" in
     timeout 60 python3 bench/train.py --device cuda --config paper --models residual,ddpm --batch 512 --steps 10 \
       --out results/bench-train-paper.md 2>&1 | tee -a "$OUT/bench-train.log"
     timeout 50 python3 bench/sample.py --device cuda --batch 1024 --size S --modes none,compile --repeats 2 2>&1 | tee "$OUT/bench-sample.log"
-    ;;
+    [ -n "${MPD_SAMPLE_B:-}" ] && timeout 100 python3 bench/sample.py --device cuda --batch 1024 --size B \
+      --modes none,cuda_graph,compile --repeats 2 2>&1 | tee -a "$OUT/bench-sample.log"
+    true ;;
   prior) timeout 560 "${run[@]}" --until "train prior" 2>&1 | tee "$OUT/run-prior.log" ;;
   models) timeout 560 "${run[@]}" --until "train ddpm" 2>&1 | tee "$OUT/run-models.log" ;;
   final) timeout 560 "${run[@]}" 2>&1 | tee "$OUT/run-final.log" ;;
