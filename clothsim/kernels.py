@@ -112,6 +112,7 @@ def contact_particle(
     inv_mass: wp.array(dtype=wp.float32),  # (P,)
     uv: wp.array(dtype=wp.vec2),  # (N,) material coordinates
     grid: wp.uint64,
+    cloth_offset: wp.array(dtype=wp.vec3),  # (B,) where each cloth sits in the hash grid (see grid_cloth_offsets)
     num_vertices: int,
     collision_distance: float,
     query_radius: float,
@@ -137,7 +138,7 @@ def contact_particle(
     ccorr = wp.vec3(0.0)
     ccount = wp.float32(0.0)
     ui = uv[i]
-    query = wp.hash_grid_query(grid, xp, query_radius, b)
+    query = wp.hash_grid_query(grid, xp + cloth_offset[b], query_radius, b)
     other = wp.int32(0)
     while wp.hash_grid_query_next(query, other):
         j = other - base
@@ -199,6 +200,13 @@ def predict_positions(
 
 
 @wp.kernel
+def offset_grid_points(x: wp.array(dtype=wp.vec3), cloth_offset: wp.array(dtype=wp.vec3), num_vertices: int,
+                       points: wp.array(dtype=wp.vec3)):
+    p = wp.tid()
+    points[p] = x[p] + cloth_offset[p // num_vertices]
+
+
+@wp.kernel
 def solve_distance_color(
     x_pred: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), pair_i: wp.array(dtype=wp.int32),
     pair_j: wp.array(dtype=wp.int32), rest: wp.array(dtype=wp.float32), alpha: wp.array(dtype=wp.float32),
@@ -211,12 +219,13 @@ def solve_distance_color(
 @wp.kernel
 def resolve_contacts(
     x: wp.array(dtype=wp.vec3), x_pred: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32),
-    uv: wp.array(dtype=wp.vec2), grid: wp.uint64, num_vertices: int, collision_distance: float,
-    query_radius: float, rest_skip: float, self_friction: float, grasp_index: wp.array(dtype=wp.int32),
-    max_grasped: int, inv_dt: float, x_out: wp.array(dtype=wp.vec3), v_out: wp.array(dtype=wp.vec3),
+    uv: wp.array(dtype=wp.vec2), grid: wp.uint64, cloth_offset: wp.array(dtype=wp.vec3), num_vertices: int,
+    collision_distance: float, query_radius: float, rest_skip: float, self_friction: float,
+    grasp_index: wp.array(dtype=wp.int32), max_grasped: int, inv_dt: float, x_out: wp.array(dtype=wp.vec3),
+    v_out: wp.array(dtype=wp.vec3),
 ):
-    contact_particle(wp.tid(), x, x_pred, inv_mass, uv, grid, num_vertices, collision_distance, query_radius,
-                     rest_skip, self_friction, grasp_index, max_grasped, inv_dt, x_out, v_out)
+    contact_particle(wp.tid(), x, x_pred, inv_mass, uv, grid, cloth_offset, num_vertices, collision_distance,
+                     query_radius, rest_skip, self_friction, grasp_index, max_grasped, inv_dt, x_out, v_out)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -233,8 +242,8 @@ def substep_serial(
     alpha: wp.array(dtype=wp.float32), num_pairs: int,
     long_i: wp.array(dtype=wp.int32), long_j: wp.array(dtype=wp.int32), long_max: wp.array(dtype=wp.float32),
     long_alpha: wp.array(dtype=wp.float32), num_long: int, iterations: int,
-    uv: wp.array(dtype=wp.vec2), grid: wp.uint64, collision_distance: float, query_radius: float, rest_skip: float,
-    self_friction: float, grasp_index: wp.array(dtype=wp.int32), max_grasped: int, inv_dt: float,
+    uv: wp.array(dtype=wp.vec2), grid: wp.uint64, cloth_offset: wp.array(dtype=wp.vec3), collision_distance: float,
+    query_radius: float, rest_skip: float, self_friction: float, grasp_index: wp.array(dtype=wp.int32), max_grasped: int, inv_dt: float,
     x_out: wp.array(dtype=wp.vec3), v_out: wp.array(dtype=wp.vec3),
 ):
     # One thread = one episode's whole substep, in the parallel schedule's order (constraints sorted by colour).
@@ -249,5 +258,5 @@ def substep_serial(
         for c in range(num_long):
             project_pair(b, c, x_pred, inv_mass, long_i, long_j, long_max, long_alpha, num_vertices, 1)
     for p in range(first, first + num_vertices):
-        contact_particle(p, x, x_pred, inv_mass, uv, grid, num_vertices, collision_distance, query_radius,
-                         rest_skip, self_friction, grasp_index, max_grasped, inv_dt, x_out, v_out)
+        contact_particle(p, x, x_pred, inv_mass, uv, grid, cloth_offset, num_vertices, collision_distance,
+                         query_radius, rest_skip, self_friction, grasp_index, max_grasped, inv_dt, x_out, v_out)

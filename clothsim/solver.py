@@ -153,6 +153,24 @@ def lumped_masses(template: Template, areal_density: float) -> np.ndarray:
     return mass * areal_density
 
 
+def grid_cloth_offsets(batch: int, cell: float, dims: tuple[int, int, int]) -> np.ndarray:
+    """(B, 3) float32 shifts of each cloth inside the periodic hash grid, whole cells, spread evenly over its period.
+
+    Without them all B cloths occupy the same cells (they start from the same rest shape), so each visited cell holds
+    ~B x its own points and the grouped query binary-searches its group's slice of them in every one of the 27 cells:
+    the contact pass then costs ~log(B) dependent reads per cell. Shifted by a 3-D low-discrepancy sequence (the R3
+    sequence, Roberts 2018), cloths land in different buckets and a cell holds ~B x (cells per cloth) / (grid cells)
+    cloths. Whole-cell shifts keep every cloth's own cell layout, and the contact test uses true positions, so the
+    contacts found are the same; only the order in which a particle sums them can change (float rounding).
+    """
+    g = 1.2207440846057596  # the plastic number: R3 uses 1/g, 1/g^2, 1/g^3
+    alpha = np.array([1 / g, 1 / g**2, 1 / g**3])
+    frac = np.mod(0.5 + np.arange(batch)[:, None] * alpha[None, :], 1.0)  # (B, 3) in [0, 1)
+    cells = np.floor(frac * np.asarray(dims)[None, :])
+    cells[0] = 0  # cloth 0 stays in place: a batch of one is the unshifted grid
+    return (cells * cell).astype(np.float32)
+
+
 def grasp_table(grasp_mask: np.ndarray) -> np.ndarray:
     """(B, N) bool -> (B, G) int32 flat particle indices of each episode's grasped vertices in vertex order, padded
     with -1 (G = the largest pinch in the batch; kernels stop at the first -1, so padding never changes a result)."""
@@ -172,7 +190,11 @@ def grasp_table(grasp_mask: np.ndarray) -> np.ndarray:
 class ClothSolver:
     """State and launches for B episodes of one template. Allocates once; `step` allocates nothing."""
 
-    def __init__(self, template: Template, config: SimConfig, batch: int, device: str = "cpu"):
+    def __init__(self, template: Template, config: SimConfig, batch: int, device: str = "cpu",
+                 spread_grid: bool | None = None):
+        """spread_grid: shift each cloth to its own region of the hash grid (`grid_cloth_offsets`); default on CUDA,
+        where it makes the contact pass of a large batch several times cheaper. Off on the CPU by default so an
+        episode is bit-identical whichever batch slot it runs in (with it, only to float rounding)."""
         config.validate()
         if batch < 1:
             raise ValueError(f"batch must be >= 1, got {batch}")
@@ -235,9 +257,16 @@ class ClothSolver:
         self.max_grasped = 1
         self.action = wp.zeros(self.batch, dtype=wp.vec3, device=dev)
         self.groups = wp.array(np.repeat(np.arange(self.batch, dtype=np.int32), n), dtype=wp.int32, device=dev)
-        self.grid = wp.HashGrid(64, 64, 64, device=dev)  # 128^3 cost 4x more to clear per build
-        self.grid.reserve(p, with_groups=True)
         self.cell_size = config.collision_distance + config.collision_skin
+        cuda = wp.get_device(dev).is_cuda
+        self.spread_grid = cuda if spread_grid is None else bool(spread_grid)
+        # Clearing a 128^3 table costs ~16 MB per build: nothing on a GPU, but 4x a 64^3 one for a small CPU batch.
+        dim = 128 if cuda and self.batch >= 64 else 64
+        self.grid = wp.HashGrid(dim, dim, dim, device=dev)
+        self.grid.reserve(p, with_groups=True)
+        offsets = (grid_cloth_offsets(self.batch, self.cell_size, (dim, dim, dim)) if self.spread_grid
+                   else np.zeros((self.batch, 3), np.float32))
+        self.cloth_offset = wp.array(offsets, dtype=wp.vec3, device=dev)
         self._graph = None
         # CPU: one launch per substep (kernels.substep_serial); CUDA: parallel launches per stage and colour.
         self.serial = not wp.get_device(self.device).is_cuda
@@ -290,7 +319,8 @@ class ClothSolver:
         x_a, x_b = self.x, self.x_tmp
         for k in range(n_sub):
             if k % cfg.grid_rebuild_every == 0:
-                wp.copy(self.grid_points, x_a)
+                wp.launch(kernels.offset_grid_points, dim=p, device=dev,
+                          inputs=[x_a, self.cloth_offset, self.num_vertices], outputs=[self.grid_points])
                 self.grid.build(self.grid_points, self.cell_size, groups=self.groups)
             frac = float(k + 1) / float(n_sub)
             if self.serial:
@@ -300,8 +330,8 @@ class ClothSolver:
                                   cfg.internal_damping, cfg.ground_friction, self.x_pred,
                                   self.pair_i, self.pair_j, self.pair_rest, self.pair_alpha, self.pair_i.shape[0],
                                   self.long_i, self.long_j, self.long_max, self.long_alpha, self.long_i.shape[0],
-                                  cfg.iterations, self.uv, self.grid.id, cfg.collision_distance, self.cell_size,
-                                  skip, cfg.self_friction, self.grasp_index, self.max_grasped, 1.0 / dt],
+                                  cfg.iterations, self.uv, self.grid.id, self.cloth_offset,
+                                  cfg.collision_distance, self.cell_size, skip, cfg.self_friction, self.grasp_index, self.max_grasped, 1.0 / dt],
                           outputs=[x_b, self.v])
                 x_a, x_b = x_b, x_a
                 continue
@@ -320,7 +350,8 @@ class ClothSolver:
                               inputs=[self.x_pred, self.inv_mass, self.long_i, self.long_j, self.long_max,
                                       self.long_alpha, first, self.num_vertices, 1])
             wp.launch(kernels.resolve_contacts, dim=p, device=dev,
-                      inputs=[x_a, self.x_pred, self.inv_mass, self.uv, self.grid.id, self.num_vertices,
+                      inputs=[x_a, self.x_pred, self.inv_mass, self.uv, self.grid.id, self.cloth_offset,
+                              self.num_vertices,
                               cfg.collision_distance, self.cell_size, skip, cfg.self_friction,
                               self.grasp_index, self.max_grasped, 1.0 / dt],
                       outputs=[x_b, self.v])

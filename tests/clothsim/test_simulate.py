@@ -235,3 +235,34 @@ def test_serial_cpu_schedule_equals_parallel_schedule():
         runs.append(np.stack(frames))
     assert np.abs(runs[0][-1] - runs[0][0]).max() > 1e-3  # the cloth moved
     np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_spread_hash_grid_finds_the_same_contacts():
+    # CUDA shifts every cloth to its own region of the hash grid (solver.grid_cloth_offsets) so that a big batch's
+    # cells are not shared by all cloths. The contacts found must not change: same trajectories up to the order in
+    # which a particle sums its contacts. Diagonal folds bring the layers into contact range.
+    from clothsim.solver import grid_cloth_offsets
+    from clothsim.tasks import plan_episode
+
+    cfg = SimConfig()
+    plans = [plan_episode(SMALL, cfg, 5, i, 1) for i in range(3)]
+    offsets = grid_cloth_offsets(3, 0.01, (64, 64, 64))
+    assert not offsets[0].any() and len({tuple(o) for o in offsets}) == 3
+    runs = []
+    for spread in (False, True):
+        solver = ClothSolver(SMALL, cfg, 3, spread_grid=spread)
+        solver.serial = False  # the CUDA schedule, run on the CPU
+        solver.reset(np.stack([p.initial_positions for p in plans]), np.stack([p.grasp_mask for p in plans]))
+        actions = np.stack([p.actions for p in plans])  # (B, T-1, 3)
+        frames = []
+        for t in range(cfg.num_actions):
+            solver.set_action(wp.array(actions[:, t], dtype=wp.vec3))
+            solver.step()
+            frames.append(solver.positions())
+        runs.append(np.stack(frames, axis=1))  # (B, T-1, N, 3)
+    uv = SMALL.uv.astype(np.float64)
+    far = np.linalg.norm(uv[:, None] - uv[None], axis=-1) >= cfg.rest_skip_factor * cfg.collision_distance
+    for b in range(3):
+        closest = min(np.linalg.norm(x[:, None] - x[None], axis=-1)[far].min() for x in runs[0][b])
+        assert closest < 1.5 * cfg.collision_distance, b  # the self-collision is acting in every episode
+    np.testing.assert_allclose(runs[1], runs[0], rtol=0, atol=2e-5)
