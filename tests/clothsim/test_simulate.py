@@ -213,6 +213,20 @@ def test_config_roundtrip():
     assert SimConfig.from_dict(dataclasses.asdict(cfg)) == cfg
 
 
+def _run_plans(plans, cfg: SimConfig, serial: bool, spread_grid: bool = False) -> np.ndarray:
+    """Step a ClothSolver through the planned episodes with the chosen schedule -> (B, T-1, N, 3) positions."""
+    solver = ClothSolver(SMALL, cfg, len(plans), spread_grid=spread_grid)
+    solver.serial = serial
+    solver.reset(np.stack([p.initial_positions for p in plans]), np.stack([p.grasp_mask for p in plans]))
+    actions = np.stack([p.actions for p in plans])  # (B, T-1, 3)
+    frames = []
+    for t in range(cfg.num_actions):
+        solver.set_action(wp.array(actions[:, t], dtype=wp.vec3))
+        solver.step()
+        frames.append(solver.positions())
+    return np.stack(frames, axis=1)
+
+
 def test_serial_cpu_schedule_equals_parallel_schedule():
     # The CPU runs each substep as one serial launch; CUDA uses the per-colour parallel launches. Both visit the
     # same constraints in the same order, so on the CPU they agree bit for bit (this also runs CUDA's kernels).
@@ -221,19 +235,8 @@ def test_serial_cpu_schedule_equals_parallel_schedule():
     cfg = SimConfig(episode_frames=5)
 
     plans = [plan_episode(SMALL, cfg, 4, i, i % 3) for i in range(3)]
-    runs = []
-    for serial in (True, False):
-        solver = ClothSolver(SMALL, cfg, 3)
-        solver.serial = serial
-        solver.reset(np.stack([p.initial_positions for p in plans]), np.stack([p.grasp_mask for p in plans]))
-        actions = np.stack([p.actions for p in plans])  # (B, T-1, 3)
-        frames = []
-        for t in range(cfg.num_actions):
-            solver.set_action(wp.array(actions[:, t], dtype=wp.vec3))
-            solver.step()
-            frames.append(solver.positions())
-        runs.append(np.stack(frames))
-    assert np.abs(runs[0][-1] - runs[0][0]).max() > 1e-3  # the cloth moved
+    runs = [_run_plans(plans, cfg, serial=serial) for serial in (True, False)]
+    assert np.abs(runs[0][:, -1] - runs[0][:, 0]).max() > 1e-3  # the cloth moved
     np.testing.assert_array_equal(runs[0], runs[1])
 
 
@@ -248,18 +251,7 @@ def test_spread_hash_grid_finds_the_same_contacts():
     plans = [plan_episode(SMALL, cfg, 5, i, 1) for i in range(3)]
     offsets = grid_cloth_offsets(3, 0.01, (64, 64, 64))
     assert not offsets[0].any() and len({tuple(o) for o in offsets}) == 3
-    runs = []
-    for spread in (False, True):
-        solver = ClothSolver(SMALL, cfg, 3, spread_grid=spread)
-        solver.serial = False  # the CUDA schedule, run on the CPU
-        solver.reset(np.stack([p.initial_positions for p in plans]), np.stack([p.grasp_mask for p in plans]))
-        actions = np.stack([p.actions for p in plans])  # (B, T-1, 3)
-        frames = []
-        for t in range(cfg.num_actions):
-            solver.set_action(wp.array(actions[:, t], dtype=wp.vec3))
-            solver.step()
-            frames.append(solver.positions())
-        runs.append(np.stack(frames, axis=1))  # (B, T-1, N, 3)
+    runs = [_run_plans(plans, cfg, serial=False, spread_grid=spread) for spread in (False, True)]  # CUDA schedule
     uv = SMALL.uv.astype(np.float64)
     far = np.linalg.norm(uv[:, None] - uv[None], axis=-1) >= cfg.rest_skip_factor * cfg.collision_distance
     for b in range(3):
