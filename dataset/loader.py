@@ -79,6 +79,7 @@ class WindowDataset(torch.utils.data.Dataset):
         self._episode = np.asarray(group["episode_id"][:])   # (E,)
         self._group: zarr.Group | None = None
         self._group_pid: int | None = None
+        self._positions_array: zarr.Array | None = None
         self._cached_row: int | None = None
         self._cached_positions: np.ndarray | None = None
         if mode == "memory":
@@ -164,16 +165,17 @@ class WindowDataset(torch.utils.data.Dataset):
         """One episode's frames from zarr (its single chunk), cached so consecutive windows of it are free."""
         if self._group is None or self._group_pid != os.getpid():  # first use in this (worker) process
             self._group = zarr.open_group(store=str(self.split_path), mode="r", zarr_format=3)
+            self._positions_array = self._group["positions"]  # opened once: each lookup re-reads its metadata
             self._group_pid = os.getpid()
             self._cached_row = None
         if self._cached_row != row:
-            self._cached_positions = np.asarray(self._group["positions"][row])  # (T, N, 3)
+            self._cached_positions = np.asarray(self._positions_array[row])  # (T, N, 3)
             self._cached_row = row
         return self._cached_positions
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        state.update(_group=None, _group_pid=None, _cached_row=None, _cached_positions=None)
+        state.update(_group=None, _positions_array=None, _group_pid=None, _cached_row=None, _cached_positions=None)
         return state
 
 
