@@ -28,6 +28,8 @@ Constraints, derived from the triangle topology so any template works:
 Contact: ground plane y = 0 with Coulomb friction (position based), and particle-particle self-collision through a
 grouped `wp.HashGrid` (group = episode, so queries never leave their episode) skipping pairs whose material
 distance is below `rest_skip_factor * collision_distance` (rest neighbours, which the constraints already space).
+On CUDA each cloth is also shifted by whole cells to its own region of the (periodic) grid, `grid_cloth_offsets`, so
+a large batch does not pile every cloth into the same cells.
 The grid is rebuilt every `grid_rebuild_every` substeps; the query radius carries a skin so a particle moving less
 than `collision_skin` since the rebuild is still found (at the default 40 substeps and rebuild every 4, that is
 ~0.37 m/s of relative speed at the moment of contact; landing folds approach slower than that).
