@@ -3,12 +3,14 @@
 #   bash bench/gpu_session.sh bench      # simulator, data, training and sampling benchmarks -> results/bench-*.md
 #   bash bench/gpu_session.sh profile    # per-kernel simulator profile; torch.compile training and sampling
 #   bash bench/gpu_session.sh all        # the whole h100 run in one call (MPD_TIMEOUT seconds, default 560)
+#   bash bench/gpu_session.sh short      # profile (simulator only) + a shortened run (--set overrides) + compiled benches
 #   bash bench/gpu_session.sh prior      # mpd run --config h100 up to 'train prior' (generate, split, prior)
 #   bash bench/gpu_session.sh models     # ... up to 'train ddpm' (the Residual DiT, then the DiT-DDPM baseline)
 #   bash bench/gpu_session.sh final      # ... sweep, evaluate, report
 # The machine has PyTorch but not warp-lang/zarr/matplotlib: they are unpacked into /tmp/site beforehand
-# (bench/gpu_wheels.sh stages them and lists the calls). Everything a part writes that should come back is packed under $OUT. The tree arrives without .git:
-# pass MPD_COMMIT=<commit> so the benchmark files name it.
+# (bench/gpu_wheels.sh stages them and lists the calls). Everything a part writes that should come back is packed
+# under $OUT. prior/models/final share runs/h100 only while the machine stays warm between calls. The tree arrives
+# without .git: pass MPD_COMMIT=<commit> so the benchmark files name it.
 set -u
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 NCCL_NVLS_ENABLE=0
 export WARP_CACHE_PATH=/tmp/warp-cache MPLBACKEND=Agg
