@@ -36,7 +36,7 @@ case "${1:?usage: gpu_session.sh bench|profile|prior|models|final|all|short}" in
     timeout 60 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
     timeout 40 python3 bench/sim_profile.py --device cuda --batch 1 1024 --steps 3 2>&1 | tee "$OUT/profile-sim.log"; pack
     timeout 50 python3 bench/sample.py --device cuda --batch 1024 --size S --modes none,compile --repeats 2 2>&1 | tee "$OUT/bench-sample.log"; pack
-    timeout 80 python3 bench/train.py --device cuda --compile --models prior --batch 256 --steps 10 2>&1 | tee "$OUT/bench-train.log"; pack
+    timeout 100 python3 bench/train.py --device cuda --compile --models prior --batch 64 256 1024 --steps 10 2>&1 | tee "$OUT/bench-train.log"; pack
     timeout 60 python3 bench/train.py --device cuda --config paper --models residual,ddpm --batch 512 --steps 10 \
       --out results/bench-train-paper.md 2>&1 | tee -a "$OUT/bench-train.log"; pack
     [ -n "${MPD_SAMPLE_B:-}" ] && timeout 100 python3 bench/sample.py --device cuda --batch 1024 --size B \

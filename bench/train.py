@@ -136,7 +136,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--config", default="h100", help="whose model sizes and template to time")
-    parser.add_argument("--batch", type=int, default=None, help="samples per step (default 4 on CPU, 256 on CUDA)")
+    parser.add_argument("--batch", type=int, nargs="+", default=None,
+                        help="samples per step, several allowed (default 4 on CPU, 256 on CUDA)")
     parser.add_argument("--steps", type=int, default=None, help="timed steps (default 3 on CPU, 20 on CUDA)")
     parser.add_argument("--models", default="prior,residual,ddpm")
     parser.add_argument("--compile", action="store_true", help="time the loss module through torch.compile")
@@ -145,16 +146,19 @@ def main() -> None:
 
     device = torch.device(args.device)
     cuda = device.type == "cuda"
-    batch = args.batch or (256 if cuda else 4)
+    batches = args.batch or [256 if cuda else 4]
     steps = args.steps or (20 if cuda else 3)
     cfg = load_config(args.config)
     template = make_template(cfg.template)
     graph = MeshGraph.from_template(template, device)
     rows = []
     for kind in args.models.split(","):
-        row = bench_model(kind, cfg, graph, template, batch, steps, device, compile_model=args.compile)
-        print(json.dumps(row))
-        rows.append(row)
+        for batch in batches:
+            row = bench_model(kind, cfg, graph, template, batch, steps, device, compile_model=args.compile)
+            print(json.dumps(row))
+            rows.append(row)
+            if device.type == "cuda":
+                torch.cuda.empty_cache()
 
     out = Path(args.out)
     store = out.with_suffix(".json")
