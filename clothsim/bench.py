@@ -45,7 +45,7 @@ def traffic_per_control_step(num_vertices: int, num_pairs: int, batch: int, conf
     """
     p = num_vertices * batch
     sub = config.substeps
-    sweeps = sub * getattr(config, "iterations", 1)  # Gauss-Seidel sweeps over all constraint colours
+    sweeps = sub * config.iterations  # Gauss-Seidel sweeps over all constraint colours
     rebuilds = -(-sub // config.grid_rebuild_every)
     # predict_positions: read x, v, inv_mass; write x_pred (neighbours' x, v: cache hits).
     predict = p * (2 * VEC3 + F32 + VEC3)
@@ -114,7 +114,7 @@ def run_benchmark(device: str = "cpu", batch: int = 16, steps: int = 20, templat
     seconds = statistics.median(times)
 
     n = template.num_vertices
-    num_limits = solver.long_i.shape[0] if hasattr(solver, "long_i") else 0
+    num_limits = solver.long_i.shape[0]
     traffic = traffic_per_control_step(n, len(solver.constraint_pairs), batch, config,
                                        grid_cells=solver.grid._dim_x * solver.grid._dim_y * solver.grid._dim_z,
                                        num_limit_pairs=num_limits)
@@ -129,7 +129,7 @@ def run_benchmark(device: str = "cpu", batch: int = 16, steps: int = 20, templat
         "num_constraints": len(solver.constraint_pairs),
         "num_limit_pairs": num_limits,
         "substeps": config.substeps,
-        "iterations": getattr(config, "iterations", 1),
+        "iterations": config.iterations,
         "warmup_seconds": warmup,
         "seconds": seconds,
         "seconds_min": min(times),

@@ -114,6 +114,15 @@ def colour_constraints(pairs: np.ndarray, num_vertices: int) -> np.ndarray:
     return colour
 
 
+def colour_order(pairs: np.ndarray, num_vertices: int) -> tuple[np.ndarray, list[tuple[int, int]]]:
+    """Constraints regrouped colour by colour: the permutation (stable inside a colour) and (first, count) of each
+    colour in the permuted order, one launch range per colour."""
+    colour = colour_constraints(pairs, num_vertices)
+    order = np.argsort(colour, kind="stable")
+    counts = np.bincount(colour)
+    return order, [(int(a), int(c)) for a, c in zip(np.cumsum(counts) - counts, counts, strict=True)]
+
+
 def long_range_pairs(template: Template, hops: tuple[int, ...]) -> np.ndarray:
     """(L, 2) vertex pairs about h edges apart (h in hops) along 4 material directions, for unilateral max-distance
     limits (hierarchical position-based dynamics). For a grid these are the straight 2-, 4-, 8-apart neighbours; for
@@ -207,28 +216,21 @@ class ClothSolver:
         dt = config.substep_dt
 
         pairs, kinds = constraint_pairs(template)
-        colour = colour_constraints(pairs, n)
-        order = np.lexsort((np.arange(len(pairs)), colour))  # contiguous colour ranges, stable inside
-        pairs, kinds, colour = pairs[order], kinds[order], colour[order]
+        order, self.colour_ranges = colour_order(pairs, n)
+        pairs, kinds = pairs[order], kinds[order]
         rest = template.rest_positions.astype(np.float64)
         rest_len = np.linalg.norm(rest[pairs[:, 1]] - rest[pairs[:, 0]], axis=1)
         compliance = np.array([config.stretch_compliance, config.shear_compliance, config.bend_compliance])[kinds]
-        counts = np.bincount(colour)
-        self.colour_ranges = [(int(a), int(c)) for a, c in zip(np.cumsum(counts) - counts, counts, strict=True)]
         self.constraint_kinds = kinds
         self.constraint_pairs = pairs
         long_pairs = long_range_pairs(template, config.long_range_hops)
-        long_colour = colour_constraints(long_pairs, n)
-        long_order = np.lexsort((np.arange(len(long_pairs)), long_colour))
-        long_pairs, long_colour = long_pairs[long_order], long_colour[long_order]
-        long_counts = np.bincount(long_colour) if len(long_pairs) else np.zeros(0, np.int64)
-        self.long_ranges = [(int(a), int(c)) for a, c in zip(np.cumsum(long_counts) - long_counts, long_counts, strict=True)]
+        long_order, self.long_ranges = colour_order(long_pairs, n)
+        long_pairs = long_pairs[long_order]
 
         dev = self.device
         self.pair_i = wp.array(pairs[:, 0].astype(np.int32), dtype=wp.int32, device=dev)
         self.pair_j = wp.array(pairs[:, 1].astype(np.int32), dtype=wp.int32, device=dev)
         self.pair_rest = wp.array(rest_len.astype(np.float32), dtype=wp.float32, device=dev)
-        self.is_stretch = wp.array((kinds == 0).astype(np.int32), dtype=wp.int32, device=dev)
         self.pair_alpha = wp.array((compliance / dt**2).astype(np.float32), dtype=wp.float32, device=dev)
         # Constraint adjacency (CSR over template vertices, both directions) for the internal damping.
         src = np.concatenate([pairs[:, 0], pairs[:, 1]])
