@@ -25,29 +25,13 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from bench.provenance import git_commit  # noqa: E402
+from bench.synthetic import synthetic_windows  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
 from dataset.io import write_text_atomic  # noqa: E402
+from models.decoder import future_displacements  # noqa: E402
 from models.dit.flops import count_flops  # noqa: E402
 from models.graph import MeshGraph  # noqa: E402
 from models.residual_dit import RESIDUAL_DIT_SIZES, ResidualDiT  # noqa: E402
-
-K, H = 3, 5
-
-
-def synthetic_windows(rest: torch.Tensor, batch: int, seed: int) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-    """Drifting-cloth windows, one grasped corner, and a prior that is the truth minus a small residual."""
-    g = torch.Generator().manual_seed(seed)
-    n = rest.shape[0]
-    velocity = 0.004 * torch.randn(batch, 1, n, 3, generator=g)
-    frames = rest + velocity * torch.arange(K + H).view(1, -1, 1, 1) + 1e-4 * torch.randn(batch, K + H, n, 3,
-                                                                                          generator=g)
-    grasp = torch.zeros(batch, n, dtype=torch.bool)
-    grasp[:, 0] = True
-    batch_dict = {"hist": frames[:, :K], "future": frames[:, K:], "actions": torch.diff(frames[:, K - 1:, 0], dim=1),
-                  "grasp_mask": grasp}
-    disp = torch.diff(frames[:, K - 1:], dim=1)
-    prior = disp + 1e-3 * torch.randn(disp.shape, generator=g) * (~grasp)[:, None, :, None]
-    return batch_dict, prior
 
 
 def timed_solves(model: ResidualDiT, batch, prior, steps: int, mode: str, repeats: int, cuda: bool) -> list[float]:
@@ -106,12 +90,12 @@ def main() -> None:
     graph = MeshGraph.from_template(template, device)
     config = RESIDUAL_DIT_SIZES[size]
     model = ResidualDiT(config, graph).to(device).eval()
-    batch, prior = synthetic_windows(torch.as_tensor(template.rest_positions.copy()), batch_size, args.seed)
-    batch = {k: v.to(device) for k, v in batch.items()}
-    prior = prior.to(device)
-    model.fit_scale(future_disp := torch.diff(torch.cat([batch["hist"][:, -1:], batch["future"]], 1), dim=1)
-                    - prior, batch["grasp_mask"])
-    del future_disp
+    batch = synthetic_windows(template, batch_size, device, args.seed)
+    # A prior that is the truth minus a small residual at the free vertices.
+    truth = future_displacements(batch["hist"], batch["future"])                   # (B, H, N, 3)
+    noise = torch.randn(truth.shape, generator=torch.Generator().manual_seed(args.seed + 1)).to(device)
+    prior = truth + 1e-3 * noise * (~batch["grasp_mask"])[:, None, :, None]
+    model.fit_scale(future_displacements(batch["hist"], batch["future"]) - prior, batch["grasp_mask"])
 
     one = {k: v[:1] for k, v in batch.items()}
     with torch.no_grad():

@@ -27,42 +27,27 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from bench.provenance import git_commit  # noqa: E402
+from bench.synthetic import synthetic_windows  # noqa: E402
 from dataset.io import write_text_atomic  # noqa: E402
+from models.decoder import future_displacements  # noqa: E402
+from models.dit.flops import count_flops  # noqa: E402
 from models.graph import MeshGraph  # noqa: E402
 from pipeline.config import load_config, make_template  # noqa: E402
 from pipeline.stages import build_model  # noqa: E402
 from pipeline.trainer import LossModule, make_optimizer  # noqa: E402
 
-K, H = 3, 5
 # Dense bf16 tensor-core peaks (FLOP/s) by device-name fragment, for the utilisation column.
 BF16_PEAK = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
-
-
-def synthetic_batch(template, batch: int, device: torch.device, seed: int = 0) -> dict[str, torch.Tensor]:
-    """Windows of the cloth falling and drifting with a few grasped vertices (values only need to be plausible)."""
-    gen = torch.Generator().manual_seed(seed)
-    n = template.num_vertices
-    rest = torch.tensor(template.rest_positions)
-    velocity = 0.004 * torch.randn(batch, 1, n, 3, generator=gen)
-    frames = rest + velocity * torch.arange(K + H).view(1, -1, 1, 1) + 1e-4 * torch.randn(batch, K + H, n, 3,
-                                                                                          generator=gen)
-    grasp = torch.zeros(batch, n, dtype=torch.bool)
-    grasp[:, 0] = True
-    actions = torch.diff(frames[:, K - 1:, 0], dim=1)                         # (B, H, 3)
-    out = {"hist": frames[:, :K], "future": frames[:, K:], "actions": actions, "grasp_mask": grasp,
-           "task": torch.zeros(batch, dtype=torch.int64), "episode": torch.arange(batch),
-           "start": torch.zeros(batch, dtype=torch.int64)}
-    return {k: v.to(device) for k, v in out.items()}
 
 
 def bench_model(kind: str, cfg, graph, template, batch: int, steps: int, device: torch.device,
                 compile_model: bool = False) -> dict:
     torch.manual_seed(0)
     model = build_model(kind, cfg, graph).to(device).train()
-    data = synthetic_batch(template, batch, device)
+    data = synthetic_windows(template, batch, device)
     objective = None
     if kind == "residual":
-        residual = torch.diff(torch.cat([data["hist"][:, -1:], data["future"]], 1), dim=1)
+        residual = future_displacements(data["hist"], data["future"])
         data["prior_disp"] = 0.9 * residual
         model.fit_scale(residual - data["prior_disp"], data["grasp_mask"])
         objective = lambda m, b: m.loss(b, b["prior_disp"])  # noqa: E731
@@ -80,12 +65,7 @@ def bench_model(kind: str, cfg, graph, template, batch: int, steps: int, device:
         loss.backward()
         optimizer.step()
 
-    from torch.utils.flop_counter import FlopCounterMode
-
-    counter = FlopCounterMode(display=False)
-    with counter:
-        step()
-    flops_per_step = counter.get_total_flops()
+    flops_per_step = count_flops(step)
     if compile_model:  # counted eagerly above; the compiled graph does the same FLOPs
         forward = torch.compile(module)
     for _ in range(2 + 2 * compile_model):  # warm-up (allocator, cuDNN/cuBLAS heuristics)

@@ -36,7 +36,7 @@ import torch
 from torch import nn
 
 from dataset.windows import H_FUTURE, K_HIST
-from models.decoder import action_displacements
+from models.decoder import action_displacements, future_displacements
 from models.diffusion import (
     SAMPLERS,
     SPACINGS,
@@ -115,11 +115,6 @@ DDPM_SIZES: dict[str, DDPMConfig] = {name: DDPMConfig(backbone=_uniclothdiff_bac
 # ------------------------------------------------------------------------------------------------
 #                                    Targets and input features
 # ------------------------------------------------------------------------------------------------
-
-def displacement_targets(hist: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
-    """dQ (B, H, N, 3): dQ[h] = future[h] - future[h-1], future[-1] = hist[-1] (B, K, N, 3)."""
-    return torch.diff(future, dim=1, prepend=hist[:, -1:])
-
 
 def window_frames(hist: torch.Tensor, x_t: torch.Tensor, grasp_mask: torch.Tensor,
                   config: DDPMConfig) -> torch.Tensor:
@@ -210,7 +205,7 @@ class DiTDDPM(nn.Module):
         hist, actions, grasp_mask = self._unpack(batch)
         if "future" not in batch:
             raise ValueError("DiT-DDPM loss needs batch['future']")
-        disp = displacement_targets(hist.float(), batch["future"].float())         # (B, H, N, 3)
+        disp = future_displacements(hist.float(), batch["future"].float())         # (B, H, N, 3)
         x0 = self.normalize_targets(disp)
 
         def eps_model(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:

@@ -20,12 +20,19 @@ import torch
 
 from models.graph import MeshGraph
 
-__all__ = ["commanded_positions", "compose", "integrate_displacements", "prior_positions", "topology_smooth"]
+__all__ = ["commanded_positions", "compose", "future_displacements", "integrate_displacements", "prior_positions",
+           "topology_smooth"]
 
 
 # ------------------------------------------------------------------------------------------------
 #                                      Trajectories from displacements
 # ------------------------------------------------------------------------------------------------
+
+def future_displacements(hist: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
+    """A window's per-step displacements dQ*[h] = future[h] - future[h-1], future[-1] = hist[-1]: (B, H, N, 3) from
+    hist (B, K, N, 3) and future (B, H, N, 3); the inverse of `integrate_displacements` from q_t = hist[:, -1]."""
+    return torch.diff(future, dim=1, prepend=hist[:, -1:])
+
 
 def integrate_displacements(q_t: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
     """Positions (B, H, N, 3) with q[h] = q[h-1] + disp[h], q[-1] = q_t (B, N, 3); sequential, no parallel scan."""

@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
+from models.decoder import future_displacements
 from models.dit import DIT_SIZES, DiTConfig, PatchDiT, PatchEmbed, build_patch_layout, initialize_weights
 from models.dit.embed import sinusoidal_features
 from models.flow import CUDAGraphVelocity, LinearPath, heun_integrate, masked_velocity_loss
@@ -75,11 +76,6 @@ class ResidualDiTConfig:
 
 RESIDUAL_DIT_SIZES: dict[str, ResidualDiTConfig] = {name: ResidualDiTConfig(backbone=cfg)
                                                      for name, cfg in DIT_SIZES.items()}
-
-
-def future_displacements(hist: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
-    """Target displacements dQ*[h] = future[h] - future[h-1] with future[-1] = hist[-1]: (B, H, N, 3)."""
-    return torch.diff(torch.cat([hist[:, -1:], future], dim=1), dim=1)
 
 
 @dataclass(frozen=True)

@@ -13,9 +13,10 @@ from torch import nn
 
 from dataset.loader import WindowDataset, load_split_template, load_stats
 from models.ddpm import DiTDDPM
+from models.decoder import future_displacements
 from models.graph import MeshGraph
 from models.mesh_prior import MeshPriorGNN
-from models.residual_dit import ResidualDiT, future_displacements
+from models.residual_dit import ResidualDiT
 from pipeline.checkpoint import MODEL_KINDS, load_model_checkpoint
 from pipeline.config import ExperimentConfig, config_to_dict, dataclass_from_dict
 from pipeline.distributed import DistContext, cleanup_distributed, init_distributed

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from clothsim.template import grid_template
-from models.ddpm import DDPM_SIZES, DDPMConfig, DiTDDPM, displacement_targets, window_frames
-from models.decoder import commanded_positions, integrate_displacements
+from models.ddpm import DDPM_SIZES, DDPMConfig, DiTDDPM, window_frames
+from models.decoder import commanded_positions, future_displacements, integrate_displacements
 from models.diffusion import NoiseScheduleConfig, predict_eps
 from models.dit import DIT_SIZES
 from models.graph import MeshGraph
@@ -35,7 +35,7 @@ def make_windows(batch: int = 4, seed: int = 0) -> dict[str, torch.Tensor]:
     grasp_mask = torch.zeros(batch, n, dtype=torch.bool)
     grasp_mask[:, 0] = True
     hist, future = positions[:, :3], positions[:, 3:]
-    actions = displacement_targets(hist, future)[:, :, 0]                               # (B, H, 3)
+    actions = future_displacements(hist, future)[:, :, 0]                               # (B, H, 3)
     return {"hist": hist, "future": future, "actions": actions, "grasp_mask": grasp_mask}
 
 
@@ -96,7 +96,7 @@ def test_bad_schedules_raise(schedule, message):
 
 def test_targets_rebuild_the_future_by_cumulative_sum():
     batch = make_windows()
-    disp = displacement_targets(batch["hist"], batch["future"])
+    disp = future_displacements(batch["hist"], batch["future"])
     rebuilt = integrate_displacements(batch["hist"][:, -1], disp)
     torch.testing.assert_close(rebuilt, batch["future"], atol=1e-6, rtol=0)
     # grasped rows of the targets are the actions (the window's own commanded motion)
@@ -202,7 +202,7 @@ def test_an_exact_denoiser_samples_the_true_displacements(graph, sampler):
     target in metres: checks scaling, conditioning plumbing and un-normalization end to end."""
     model = DiTDDPM(replace(DDPM_SIZES["XS"], sampler=sampler), graph).eval()
     batch = make_windows(batch=2)
-    truth = displacement_targets(batch["hist"], batch["future"])                # (B, H, N, 3) metres
+    truth = future_displacements(batch["hist"], batch["future"])                # (B, H, N, 3) metres
     x0 = model.normalize_targets(truth)
 
     def exact_eps(x_t, t, hist, actions, grasp_mask):

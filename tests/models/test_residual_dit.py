@@ -4,9 +4,10 @@ import pytest
 import torch
 
 from clothsim.template import grid_template
+from models.decoder import future_displacements
 from models.dit import DIT_SIZES
 from models.graph import MeshGraph
-from models.residual_dit import RESIDUAL_DIT_SIZES, ResidualDiT, ResidualDiTConfig, future_displacements
+from models.residual_dit import RESIDUAL_DIT_SIZES, ResidualDiT, ResidualDiTConfig
 
 K, H = 3, 5
 
