@@ -20,7 +20,7 @@ from models.residual_dit import ResidualDiT
 from pipeline.checkpoint import MODEL_KINDS, load_model_checkpoint
 from pipeline.config import ExperimentConfig, config_to_dict, dataclass_from_dict
 from pipeline.distributed import DistContext, cleanup_distributed, init_distributed
-from pipeline.trainer import Batch, GlobalBatchSampler, train
+from pipeline.trainer import Batch, GlobalBatchSampler, batch_to_device, train
 
 STAGE_SEED_OFFSET = {"prior": 0, "residual": 1, "ddpm": 2}  # distinct data order / noise streams per stage
 
@@ -122,10 +122,11 @@ class PriorCachedWindows:
                 raise ValueError(f"--cache-prior needs {need / 2**30:.1f} GiB on {device} but only "
                                  f"{free / 2**30:.1f} GiB are free; train without --cache-prior")
         self.prior_disp = torch.empty(len(data), h, n, 3, device=device)  # (W, H, N, 3)
+        prior_device = next(prior.parameters()).device
         for start in range(0, len(data), batch_size):
             idx = torch.arange(start, min(start + batch_size, len(data)), device=device)
             batch = data.get_batch(idx)
-            self.prior_disp[idx] = prior_rollout(prior, _on(batch, next(prior.parameters()).device)).to(device)
+            self.prior_disp[idx] = prior_rollout(prior, batch_to_device(batch, prior_device)).to(device)
 
     def __len__(self) -> int:
         return len(self.data)
@@ -136,12 +137,16 @@ class PriorCachedWindows:
         return {**batch, "prior_disp": self.prior_disp.index_select(0, idx)}
 
 
+def batch_prior_disp(prior: MeshPriorGNN, batch: Batch) -> torch.Tensor:
+    """P^G of a batch: from the cache (`PriorCachedWindows`) when the batch carries it, else rolled out now."""
+    return batch["prior_disp"] if "prior_disp" in batch else prior_rollout(prior, batch)
+
+
 def residual_objective(prior: MeshPriorGNN):
     """loss(dit, batch) with the prior's displacements taken from the cache or rolled out on the fly."""
 
     def objective(dit: ResidualDiT, batch: Batch):
-        prior_disp = batch["prior_disp"] if "prior_disp" in batch else prior_rollout(prior, batch)
-        return dit.loss(batch, prior_disp)
+        return dit.loss(batch, batch_prior_disp(prior, batch))
 
     return objective
 
@@ -153,15 +158,10 @@ def fit_residual_scale(dit: ResidualDiT, prior: MeshPriorGNN, data, batch_size: 
     sampler = GlobalBatchSampler(len(data), batch_size, seed)
     residuals, masks = [], []
     for i in range(max(1, batches)):
-        batch = _on(data.get_batch(sampler.indices(i)), device)
-        prior_disp = batch["prior_disp"] if "prior_disp" in batch else prior_rollout(prior, batch)
-        residuals.append(future_displacements(batch["hist"], batch["future"]) - prior_disp)  # (B, H, N, 3)
+        batch = batch_to_device(data.get_batch(sampler.indices(i)), device)
+        residuals.append(future_displacements(batch["hist"], batch["future"]) - batch_prior_disp(prior, batch))
         masks.append(batch["grasp_mask"])
     return dit.fit_scale(torch.cat(residuals), torch.cat(masks))
-
-
-def _on(batch: Batch, device: torch.device) -> Batch:
-    return {k: v.to(device) for k, v in batch.items()}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -203,8 +203,6 @@ def _train_stage(exp_cfg: ExperimentConfig, run_dir: Path, splits: Path, out_dir
     model = build_model(kind, exp_cfg, graph).to(device)
     objective = None
     if kind == "prior":
-        model.fit_normalizers(load_stats(splits))
-    elif kind == "ddpm" and hasattr(model, "fit_normalizers"):
         model.fit_normalizers(load_stats(splits))
     elif kind == "residual":
         prior = load_trained(run_dir, "prior", device, ema=True, graph=graph)

@@ -346,7 +346,7 @@ def train(
     with _progress_bar(progress and ctx.is_main) as bar:
         task = bar.add_task(description, total=horizon["steps"], completed=step, loss="-", rate="-")
         while step < last_step:
-            batch = _to_device(train_data.get_batch(sampler.indices(step)), device)
+            batch = batch_to_device(train_data.get_batch(sampler.indices(step)), device)
             with autocast():
                 loss, metrics = forward(batch)
             optimizer.zero_grad(set_to_none=True)
@@ -414,7 +414,7 @@ def validate(model: nn.Module, data: WindowSource, cfg: TrainConfig, ctx: DistCo
         torch.manual_seed(seed * 1_000_003 + 11 + ctx.rank)
         for i in range(max(1, cfg.val_batches)):
             with autocast():
-                loss, _ = module(_to_device(data.get_batch(sampler.indices(i)), ctx.device))
+                loss, _ = module(batch_to_device(data.get_batch(sampler.indices(i)), ctx.device))
             total += loss.double()
     model.train(was_training)
     return all_reduce_mean(total / max(1, cfg.val_batches), ctx).item()
@@ -425,7 +425,7 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def _to_device(batch: Batch, device: torch.device) -> Batch:
+def batch_to_device(batch: Batch, device: torch.device) -> Batch:
     return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
 
