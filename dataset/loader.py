@@ -87,10 +87,11 @@ class WindowDataset(torch.utils.data.Dataset):
 
     def _to_device(self, group: zarr.Group) -> None:
         dev = self.device
-        e, t, n, _ = group["positions"].shape
+        stored = group["positions"]  # one lookup: each re-reads the array's metadata
+        e, t, n, _ = stored.shape
         positions = torch.empty((e, t, n, 3), dtype=torch.float32, device=dev)  # (E, T, N, 3)
         for lo in range(0, e, _LOAD_ROWS):  # block by block: no second full copy in host memory
-            positions[lo:lo + _LOAD_ROWS] = torch.from_numpy(np.asarray(group["positions"][lo:lo + _LOAD_ROWS]))
+            positions[lo:lo + _LOAD_ROWS] = torch.from_numpy(np.asarray(stored[lo:lo + _LOAD_ROWS]))
         self.positions = positions.view(e * t, n, 3)                               # (E*T, N, 3) frames
         self.actions = torch.from_numpy(self._actions).to(dev).reshape(-1, 3)      # (E*(T-1), 3)
         self.grasp_mask = torch.from_numpy(self._grasp).to(dev)                    # (E, N)

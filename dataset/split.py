@@ -104,9 +104,9 @@ def split(raw_dir: Path, out_dir: Path, fractions=(0.8, 0.1, 0.1), stride: int =
 
     # ---- which episode goes where (small arrays only)
     shards = list(range(raw.plan.num_shards))
-    ids_per_shard = [np.asarray(raw.open_shard(k)["episode_id"][:]) for k in shards]
-    tasks_per_shard = [np.asarray(raw.open_shard(k)["task"][:]) for k in shards]
-    all_ids, all_tasks = np.concatenate(ids_per_shard), np.concatenate(tasks_per_shard)
+    groups = [raw.open_shard(k) for k in shards]  # each opened (and checked) once
+    all_ids = np.concatenate([np.asarray(g["episode_id"][:]) for g in groups])
+    all_tasks = np.concatenate([np.asarray(g["task"][:]) for g in groups])
     if len(all_ids) == 0:
         raise ValueError(f"{raw_dir} holds no episodes (every slot was rejected; see its manifest.json)")
     if len(np.unique(all_ids)) != len(all_ids):
