@@ -18,25 +18,18 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-import numpy as np  # noqa: E402
 import warp as wp  # noqa: E402
 
 from bench.provenance import git_commit  # noqa: E402
+from clothsim.bench import mid_motion_solver  # noqa: E402
 from clothsim.config import SimConfig  # noqa: E402
-from clothsim.solver import ClothSolver  # noqa: E402
-from clothsim.tasks import plan_episode  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
 from dataset.io import write_text_atomic  # noqa: E402
 
 
 def profile(device: str, batch: int, steps: int, config: SimConfig) -> tuple[list[tuple[str, int, float]], float]:
     """[(name, launches, device seconds)] sorted by time, and the summed device seconds, over `steps` steps."""
-    template = grid_template()
-    solver = ClothSolver(template, config, batch, device)
-    plans = [plan_episode(template, config, 0, i, 1) for i in range(batch)]
-    solver.reset(np.stack([p.initial_positions for p in plans]), np.stack([p.grasp_mask for p in plans]))
-    frame = min(config.num_actions - 1, config.tasks.start_delay[1] + config.tasks.move_steps[0] // 2)
-    solver.set_action(wp.array(np.stack([p.actions[frame] for p in plans]), dtype=wp.vec3, device=solver.device))
+    solver = mid_motion_solver(grid_template(), config, batch, device)
     solver._control_step()  # warm-up: module load
     wp.synchronize_device(solver.device)
     wp.timing_begin(cuda_filter=wp.TIMING_ALL)

@@ -78,6 +78,18 @@ def traffic_per_control_step(num_vertices: int, num_pairs: int, batch: int, conf
 #                                      Benchmark
 # ------------------------------------------------------------------------------------------------
 
+def mid_motion_solver(template: Template, config: SimConfig, batch: int, device: str, task: int = 1) -> ClothSolver:
+    """A solver holding `batch` scripted episodes of `task` with a mid-motion action set (the gripper carrying the
+    cloth: contacts and stretch, rather than the still start): what the benchmark and the profiler time."""
+    config.validate()
+    solver = ClothSolver(template, config, batch, device)
+    plans = [plan_episode(template, config, 0, i, task) for i in range(batch)]
+    solver.reset(np.stack([p.initial_positions for p in plans]), np.stack([p.grasp_mask for p in plans]))
+    frame = min(config.num_actions - 1, config.tasks.start_delay[1] + config.tasks.move_steps[0] // 2)
+    solver.set_action(wp.array(np.stack([p.actions[frame] for p in plans]), dtype=wp.vec3, device=solver.device))
+    return solver
+
+
 def run_benchmark(device: str = "cpu", batch: int = 16, steps: int = 20, template: Template | None = None,
                   config: SimConfig = SimConfig(), repeats: int = 1, task: int = 1) -> dict:
     """Time `steps` control steps of `batch` cloths (scripted episodes of `task`, default diagonal-fold).
@@ -88,15 +100,8 @@ def run_benchmark(device: str = "cpu", batch: int = 16, steps: int = 20, templat
     if batch < 1 or steps < 1 or repeats < 1:
         raise ValueError(f"batch, steps and repeats must be positive, got batch={batch}, steps={steps}, "
                          f"repeats={repeats}")
-    config.validate()
     template = grid_template() if template is None else template
-    solver = ClothSolver(template, config, batch, device)
-    plans = [plan_episode(template, config, 0, i, task) for i in range(batch)]
-    solver.reset(np.stack([p.initial_positions for p in plans]), np.stack([p.grasp_mask for p in plans]))
-    # Mid-motion actions (the gripper is carrying the cloth: contacts, stretch) rather than the still start.
-    frame = min(config.num_actions - 1, config.tasks.start_delay[1] + config.tasks.move_steps[0] // 2)
-    actions = wp.array(np.stack([p.actions[frame] for p in plans]), dtype=wp.vec3, device=solver.device)
-    solver.set_action(actions)
+    solver = mid_motion_solver(template, config, batch, device, task)
 
     start = time.perf_counter()
     solver.step()  # warm-up: kernel compile/load and CUDA graph capture
