@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +28,7 @@ from matplotlib.figure import Figure
 from mpl_toolkits.mplot3d import Axes3D  # noqa: F401  (registers the "3d" projection)
 from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
+from clothsim.fileio import write_atomically
 from clothsim.template import Template
 
 PANEL_COLORS = ("tab:blue", "tab:green", "tab:purple", "tab:brown", "tab:cyan")
@@ -340,18 +340,6 @@ def _atomic_path(out_path: str | os.PathLike, suffixes: Sequence[str]) -> Path:
     return out_path
 
 
-def _write_atomically(out_path: Path, write) -> Path:
-    fd, tmp = tempfile.mkstemp(prefix=f".{out_path.stem}-", suffix=out_path.suffix, dir=out_path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, out_path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return out_path
-
-
 def render_frame(panels: Sequence[tuple[str, np.ndarray]], template: Template, grasp_mask: np.ndarray,
                  out_path: str | os.PathLike, actions: np.ndarray | None = None, *, style: str = "surface",
                  title: str | None = None, elev: float = DEFAULT_ELEV, azim: float = DEFAULT_AZIM, dpi: int = 100,
@@ -375,7 +363,7 @@ def render_frame(panels: Sequence[tuple[str, np.ndarray]], template: Template, g
                    actions=actions if mask.any() else None)
     if title:
         fig.suptitle(title, fontsize=9, y=0.995)
-    return _write_atomically(out_path, lambda tmp: fig.savefig(tmp, dpi=dpi))
+    return write_atomically(out_path, lambda tmp: fig.savefig(tmp, dpi=dpi))
 
 
 def render_gif(panels: Sequence[tuple[str, np.ndarray]], template: Template, grasp_mask: np.ndarray,
@@ -431,5 +419,5 @@ def render_gif(panels: Sequence[tuple[str, np.ndarray]], template: Template, gra
 
     comment = json.dumps(metadata, sort_keys=True, default=str) if metadata else None
     extra = {"comment": comment} if comment else {}
-    return _write_atomically(out_path, lambda tmp: iio.imwrite(
+    return write_atomically(out_path, lambda tmp: iio.imwrite(
         tmp, np.stack(frames), extension=".gif", duration=1000.0 / fps, loop=0, **extra))

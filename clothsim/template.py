@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from clothsim.fileio import write_atomically
 
 MESH_SUFFIXES = (".obj", ".ply")
 
@@ -65,8 +66,12 @@ class Template:
 
     def to_npz(self, path: str | os.PathLike) -> Path:
         path = Path(path)
-        _atomic_write(path, lambda f: np.savez(f, rest_positions=self.rest_positions, uv=self.uv,
-                                                faces=self.faces, edges=self.edges))
+
+        def save(tmp: Path) -> None:
+            with open(tmp, "wb") as f:  # a file object: np.savez given a path would append its own ".npz"
+                np.savez(f, rest_positions=self.rest_positions, uv=self.uv, faces=self.faces, edges=self.edges)
+
+        write_atomically(path, save)
         return path
 
     @classmethod
@@ -150,10 +155,10 @@ def save_template(template: Template, path: str | os.PathLike) -> Path:
     if suffix == ".obj":
         mesh.visual = trimesh.visual.TextureVisuals(uv=template.uv.astype(np.float64))
         text = trimesh.exchange.obj.export_obj(mesh, include_texture=True, include_normals=False, digits=9)
-        _atomic_write(path, lambda f: f.write(text.encode()))
+        write_atomically(path, lambda tmp: tmp.write_bytes(text.encode()))
     else:
         data = trimesh.exchange.ply.export_ply(mesh, encoding="binary", include_attributes=False)
-        _atomic_write(path, lambda f: f.write(data))
+        write_atomically(path, lambda tmp: tmp.write_bytes(data))
     return path
 
 
@@ -206,17 +211,3 @@ def _flatten_to_plane(vertices: np.ndarray) -> np.ndarray:
     centred = vertices - vertices.mean(axis=0)
     _, _, vt = np.linalg.svd(centred, full_matrices=False)
     return centred @ vt[:2].T
-
-
-def _atomic_write(path: Path, write) -> None:
-    """Write through a temp file in the same directory, then rename: never a half-written file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise

@@ -3,17 +3,15 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
+
+from clothsim.fileio import write_atomically
 
 
 def write_text_atomic(path: Path, text: str) -> None:
     """Write text to a private temporary file beside `path`, then rename it over `path`."""
-    path = Path(path)
-    tmp = path.parent / f".tmp-{path.name}-{os.getpid()}"
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    write_atomically(path, lambda tmp: tmp.write_text(text))
 
 
 def write_json_atomic(path: Path, data: Any) -> None:

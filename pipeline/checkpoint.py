@@ -9,27 +9,20 @@ Two files per stage in `runs/<name>/checkpoints/<kind>/`:
 
 from __future__ import annotations
 
-import os
 import pickle
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from clothsim.fileio import write_atomically
+
 MODEL_KINDS = ("prior", "residual", "ddpm")
 
 
 def save_atomic(obj: Any, path: str | Path) -> Path:
     """torch.save to a temp file in the same directory, then os.replace: a crash never leaves half a file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    return write_atomically(path, lambda tmp: torch.save(obj, tmp))
 
 
 def load_file(path: str | Path, map_location: str | torch.device = "cpu") -> dict:

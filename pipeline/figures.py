@@ -3,7 +3,6 @@ snapshots (Fig 2) and per-vertex error maps before/after the residual correction
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +16,7 @@ from matplotlib.patches import Rectangle  # noqa: E402
 from matplotlib.tri import Triangulation  # noqa: E402
 from mpl_toolkits.mplot3d.art3d import Line3DCollection  # noqa: E402
 
+from clothsim.fileio import write_atomically  # noqa: E402
 from clothsim.render import boundary_edges, to_plot_coords  # noqa: E402
 from pipeline.metrics import EDGE_UNIT, GLOBAL_UNIT  # noqa: E402
 
@@ -26,13 +26,10 @@ METHOD_COLORS = {"DiT-DDPM": "tab:purple", "GNN-Only": "tab:orange", "MeshPriorD
 
 def save_figure(fig, path: Path) -> Path:
     """Write a PNG atomically and close the figure."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".tmp-{path.stem}-{os.getpid()}.png"
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, path)
-    return path
+    try:
+        return write_atomically(path, lambda tmp: fig.savefig(tmp, dpi=110, bbox_inches="tight"))
+    finally:
+        plt.close(fig)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -8,7 +8,6 @@ a stage that ran without leaving its artifact stops the chain with an error.
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -17,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from clothsim.fileio import write_atomically
 from clothsim.tasks import TASK_NAMES
 from dataset.windows import H_FUTURE, K_HIST
 from pipeline.config import ExperimentConfig, config_to_dict, load_config, make_template, run_dir_for
@@ -304,11 +304,8 @@ def export_meshes(frames: np.ndarray, faces: np.ndarray, out_dir: Path, fmt: str
     paths = []
     for i, vertices in enumerate(frames):
         mesh = trimesh.Trimesh(vertices=np.asarray(vertices, dtype=np.float64), faces=np.asarray(faces), process=False)
-        path = out_dir / f"frame_{i:03d}.{fmt}"
-        tmp = out_dir / f".tmp-frame_{i:03d}.{fmt}"
-        mesh.export(tmp, file_type=fmt)
-        os.replace(tmp, path)
-        paths.append(path)
+        paths.append(write_atomically(out_dir / f"frame_{i:03d}.{fmt}",
+                                      lambda tmp, mesh=mesh: mesh.export(tmp, file_type=fmt)))
     return paths
 
 
