@@ -54,9 +54,12 @@ def traffic_per_control_step(num_vertices: int, num_pairs: int, batch: int, conf
     solve = batch * num_pairs * (4 * VEC3 + 2 * F32) + num_pairs * (2 * I32 + 2 * F32)
     # solve_max_distance_color: the same per pair; template data = indices and the limit.
     limits = batch * num_limit_pairs * (4 * VEC3 + 2 * F32) + num_limit_pairs * (2 * I32 + F32)
-    # resolve_contacts: read x_pred, x, inv_mass; write x_out, v; the hash-grid cell ranges of the 3 x 3 x 3 block
-    # (candidates' positions and the pinch vertices' positions for the tethers: cache hits).
-    contacts = p * (2 * VEC3 + F32 + 2 * VEC3) + p * HASH_GRID_CELLS_VISITED * 2 * I32
+    # resolve_contacts: read x_pred, x, inv_mass, the candidate count; write x_out, v (the candidates' indices and
+    # positions and the pinch vertices' positions for the tethers: cache hits, most particles have none).
+    contacts = p * (2 * VEC3 + F32 + I32 + 2 * VEC3)
+    # collect_candidates, once per rebuild: read x, inv_mass and the hash-grid cell ranges of the 3 x 3 x 3 block;
+    # write the count and the overflow flag.
+    collect = p * (VEC3 + F32 + HASH_GRID_CELLS_VISITED * 2 * I32 + 2 * I32)
     # Hash-grid rebuild: copy points; keys (read point, group; write key, id); radix sort of (u64 key, i32 id);
     # extract cells (read key, write cell); cell offsets (read cells, write starts/ends); clear both cell tables.
     per_point = 2 * VEC3 + (VEC3 + I32 + I64 + I32) + RADIX_SORT_PASSES * 2 * (I64 + I32) + (I64 + I32) + 3 * I32
@@ -68,6 +71,7 @@ def traffic_per_control_step(num_vertices: int, num_pairs: int, batch: int, conf
         "solve_max_distance": sweeps * limits,
         "resolve_contacts": sub * contacts,
         "hash_grid_build": rebuilds * grid,
+        "collect_candidates": rebuilds * collect,
         "anchor_copy": anchor_copy,
     }
     items["total"] = float(sum(items.values()))

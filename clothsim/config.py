@@ -47,8 +47,9 @@ class SimConfig:
     ground_friction: float = 0.75  # Coulomb, position-based (static = dynamic)
     collision_distance: float = 0.006  # self-collision: min distance between non-neighbouring particles (m)
     rest_skip_factor: float = 2.0  # pairs closer than factor * collision_distance in material space never collide
-    collision_skin: float = 0.003  # extra query radius covering motion between hash-grid rebuilds (m)
-    grid_rebuild_every: int = 4  # substeps between hash-grid rebuilds
+    collision_skin: float = 0.006  # contact candidates reach this much past the collision distance (m)
+    grid_rebuild_every: int = 4  # substeps between hash-grid rebuilds (and contact-candidate lists)
+    max_contact_candidates: int = 32  # per particle and rebuild; an episode that needs more is rejected
     self_friction: float = 0.3  # friction between cloth layers in contact
     # ---- gripper
     grasp_radius: float = 0.01  # vertices within this material distance of the pick point are grasped (a pinch)
@@ -94,7 +95,7 @@ class SimConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"sim config {name} must be >= 0, got {value!r}")
-        for name in ("substeps", "grid_rebuild_every"):
+        for name in ("substeps", "grid_rebuild_every", "max_contact_candidates"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"sim config {name} must be a positive integer, got {value!r}")

@@ -4,14 +4,15 @@ The physics lives in three `wp.func`s (`predict_particle`, `project_pair`, `cont
 share. On CUDA, one launch per stage and colour parallelises over B x (particles or constraints of a colour). On
 the CPU, where Warp runs a launch's threads one after another, the launch overhead of ~30 colour launches per substep
 dominated; `substep_serial` runs the whole substep of one episode in one thread, visiting particles and constraints
-in the same order, so it computes the same numbers with one launch per substep.
+in the same order, so it computes the same numbers with one launch per substep. Both take their self-collision
+candidates from `collect_candidates`, which queries the hash grid once per grid rebuild (a Verlet list).
 
 All particle arrays are flat over the batch: particle p = b * N + i for episode b, template vertex i. Template
 data (constraint adjacency, material coordinates) is shared by every episode and indexed by i.
 
 Every thread writes only particles it owns (its own, or the two of a constraint in a colour class where no two
-constraints share a vertex), reading others from the previous buffer. There are no atomics, so results are identical run to run on any device and do not depend on how many
-other episodes share the launch.
+constraints share a vertex), reading others from the previous buffer. There are no atomics, so results are
+identical run to run on any device and do not depend on how many other episodes share the launch.
 """
 
 from __future__ import annotations
@@ -111,12 +112,11 @@ def contact_particle(
     x_pred: wp.array(dtype=wp.vec3),  # (P,) positions after the distance constraints
     inv_mass: wp.array(dtype=wp.float32),  # (P,)
     uv: wp.array(dtype=wp.vec2),  # (N,) material coordinates
-    grid: wp.uint64,
-    cloth_offset: wp.array(dtype=wp.vec3),  # (B,) where each cloth sits in the hash grid (see grid_cloth_offsets)
+    candidates: wp.array(dtype=wp.int32),  # (P * K,) contact candidates of each particle (collect_candidates)
+    candidate_count: wp.array(dtype=wp.int32),  # (P,) how many of its K slots are used
+    max_candidates: int,  # K
     num_vertices: int,
     collision_distance: float,
-    query_radius: float,
-    rest_skip: float,
     self_friction: float,
     grasp_index: wp.array(dtype=wp.int32),  # (B * G,) particle index of each grasped vertex, -1 pads the row
     max_grasped: int,  # G
@@ -134,18 +134,13 @@ def contact_particle(
     i = p - b * num_vertices
     base = b * num_vertices
 
-    # ---- self-collision against non-neighbouring particles of the same episode (grouped hash grid), Jacobi
+    # ---- self-collision against the non-neighbouring particles of the same episode found at the last grid
+    # rebuild (a Verlet list: rest neighbours are already filtered out), Jacobi
     ccorr = wp.vec3(0.0)
     ccount = wp.float32(0.0)
     ui = uv[i]
-    query = wp.hash_grid_query(grid, xp + cloth_offset[b], query_radius, b)
-    other = wp.int32(0)
-    while wp.hash_grid_query_next(query, other):
-        j = other - base
-        if j == i:
-            continue
-        if wp.length(uv[j] - ui) < rest_skip:
-            continue  # rest neighbours: their distance is the constraints' business
+    for k in range(candidate_count[p]):
+        other = candidates[p * max_candidates + k]
         xo = x_pred[other]
         d = xp - xo
         length = wp.length(d)
@@ -185,6 +180,53 @@ def contact_particle(
 
 
 # ------------------------------------------------------------------------------------------------
+#                                      Contact candidates (both schedules, at each grid rebuild)
+# ------------------------------------------------------------------------------------------------
+
+@wp.kernel
+def collect_candidates(
+    x: wp.array(dtype=wp.vec3),  # (P,) positions at the rebuild (what the grid holds, before the cloth offset)
+    inv_mass: wp.array(dtype=wp.float32),  # (P,)
+    uv: wp.array(dtype=wp.vec2),  # (N,)
+    grid: wp.uint64,
+    cloth_offset: wp.array(dtype=wp.vec3),  # (B,)
+    num_vertices: int,
+    query_radius: float,  # collision distance + skin
+    rest_skip: float,
+    max_candidates: int,  # K
+    candidates: wp.array(dtype=wp.int32),  # (P * K,) out
+    candidate_count: wp.array(dtype=wp.int32),  # (P,) out
+    overflow: wp.array(dtype=wp.int32),  # (P,) set to 1 (never cleared here) when more than K were in range
+):
+    # The grouped hash-grid query (group = episode) is the expensive part of contact handling; it runs once per
+    # rebuild, and the substeps in between only test the particles it found within collision distance + skin.
+    p = wp.tid()
+    b = p // num_vertices
+    count = wp.int32(0)  # dynamic loop variable
+    if inv_mass[p] > 0.0:  # grasped vertices are kinematic and never pushed
+        i = p - b * num_vertices
+        base = b * num_vertices
+        xp = x[p]
+        ui = uv[i]
+        query = wp.hash_grid_query(grid, xp + cloth_offset[b], query_radius, b)
+        other = wp.int32(0)
+        while wp.hash_grid_query_next(query, other):
+            j = other - base
+            if j == i:
+                continue
+            if wp.length(uv[j] - ui) < rest_skip:
+                continue  # rest neighbours: their distance is the constraints' business
+            if wp.length(x[other] - xp) >= query_radius:
+                continue  # the query returns whole cells, not a sphere
+            if count < max_candidates:
+                candidates[p * max_candidates + count] = other
+            else:
+                overflow[p] = 1
+            count += 1
+    candidate_count[p] = wp.min(count, max_candidates)
+
+
+# ------------------------------------------------------------------------------------------------
 #                                      Parallel schedule (CUDA)
 # ------------------------------------------------------------------------------------------------
 
@@ -219,13 +261,13 @@ def solve_distance_color(
 @wp.kernel
 def resolve_contacts(
     x: wp.array(dtype=wp.vec3), x_pred: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32),
-    uv: wp.array(dtype=wp.vec2), grid: wp.uint64, cloth_offset: wp.array(dtype=wp.vec3), num_vertices: int,
-    collision_distance: float, query_radius: float, rest_skip: float, self_friction: float,
+    uv: wp.array(dtype=wp.vec2), candidates: wp.array(dtype=wp.int32), candidate_count: wp.array(dtype=wp.int32),
+    max_candidates: int, num_vertices: int, collision_distance: float, self_friction: float,
     grasp_index: wp.array(dtype=wp.int32), max_grasped: int, inv_dt: float, x_out: wp.array(dtype=wp.vec3),
     v_out: wp.array(dtype=wp.vec3),
 ):
-    contact_particle(wp.tid(), x, x_pred, inv_mass, uv, grid, cloth_offset, num_vertices, collision_distance,
-                     query_radius, rest_skip, self_friction, grasp_index, max_grasped, inv_dt, x_out, v_out)
+    contact_particle(wp.tid(), x, x_pred, inv_mass, uv, candidates, candidate_count, max_candidates, num_vertices,
+                     collision_distance, self_friction, grasp_index, max_grasped, inv_dt, x_out, v_out)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -242,9 +284,9 @@ def substep_serial(
     alpha: wp.array(dtype=wp.float32), num_pairs: int,
     long_i: wp.array(dtype=wp.int32), long_j: wp.array(dtype=wp.int32), long_max: wp.array(dtype=wp.float32),
     long_alpha: wp.array(dtype=wp.float32), num_long: int, iterations: int,
-    uv: wp.array(dtype=wp.vec2), grid: wp.uint64, cloth_offset: wp.array(dtype=wp.vec3), collision_distance: float,
-    query_radius: float, rest_skip: float, self_friction: float, grasp_index: wp.array(dtype=wp.int32), max_grasped: int, inv_dt: float,
-    x_out: wp.array(dtype=wp.vec3), v_out: wp.array(dtype=wp.vec3),
+    uv: wp.array(dtype=wp.vec2), candidates: wp.array(dtype=wp.int32), candidate_count: wp.array(dtype=wp.int32),
+    max_candidates: int, collision_distance: float, self_friction: float, grasp_index: wp.array(dtype=wp.int32),
+    max_grasped: int, inv_dt: float, x_out: wp.array(dtype=wp.vec3), v_out: wp.array(dtype=wp.vec3),
 ):
     # One thread = one episode's whole substep, in the parallel schedule's order (constraints sorted by colour).
     b = wp.tid()
@@ -258,5 +300,5 @@ def substep_serial(
         for c in range(num_long):
             project_pair(b, c, x_pred, inv_mass, long_i, long_j, long_max, long_alpha, num_vertices, 1)
     for p in range(first, first + num_vertices):
-        contact_particle(p, x, x_pred, inv_mass, uv, grid, cloth_offset, num_vertices, collision_distance,
-                         query_radius, rest_skip, self_friction, grasp_index, max_grasped, inv_dt, x_out, v_out)
+        contact_particle(p, x, x_pred, inv_mass, uv, candidates, candidate_count, max_candidates, num_vertices,
+                         collision_distance, self_friction, grasp_index, max_grasped, inv_dt, x_out, v_out)

@@ -88,7 +88,10 @@ def simulate(
         wp.copy(record, solver.x, dest_offset=(t + 1) * p, count=p)
     positions = record.numpy().reshape(t_frames, b, n, 3).transpose(1, 0, 2, 3).copy()  # (B, T, N, 3)
 
-    reasons = [reject_reason(positions[k], template, config) for k in range(b)]
+    overflow = solver.contact_overflow()
+    reasons = [f"more than {config.max_contact_candidates} self-contact candidates for one particle "
+               "(raise max_contact_candidates)" if overflow[k] else reject_reason(positions[k], template, config)
+               for k in range(b)]
     return EpisodeBatch(
         positions=positions, actions=actions, grasp_mask=mask, task=task_arr, episode_id=ids,
         valid=np.array([r == "" for r in reasons]), reject_reason=reasons, seed=int(seed),

@@ -30,9 +30,12 @@ grouped `wp.HashGrid` (group = episode, so queries never leave their episode) sk
 distance is below `rest_skip_factor * collision_distance` (rest neighbours, which the constraints already space).
 On CUDA each cloth is also shifted by whole cells to its own region of the (periodic) grid, `grid_cloth_offsets`, so
 a large batch does not pile every cloth into the same cells.
-The grid is rebuilt every `grid_rebuild_every` substeps; the query radius carries a skin so a particle moving less
-than `collision_skin` since the rebuild is still found (at the default 40 substeps and rebuild every 4, that is
-~0.37 m/s of relative speed at the moment of contact; landing folds approach slower than that).
+The grid is rebuilt every `grid_rebuild_every` substeps and queried once per rebuild: each particle keeps the
+non-neighbouring particles within collision distance + `collision_skin` as its contact candidates (a Verlet list,
+at most `max_contact_candidates`; an episode that overflows it is rejected), and the substeps until the next
+rebuild test only those. A pair approaching by less than the skin between rebuilds is still found (at the default
+40 substeps and rebuild every 4, ~0.37 m/s of relative speed at the moment of contact; landing folds approach slower
+than that). The per-substep hash-grid query this replaced was half of a CPU substep.
 
 Grasped vertices have inverse mass 0 and sit on the commanded path: at substep k of n they are at
 anchor + action * (k / n), so at the end of the control step they are exactly anchor + action in float32.
@@ -271,6 +274,10 @@ class ClothSolver:
         offsets = (grid_cloth_offsets(self.batch, self.cell_size, (dim, dim, dim)) if self.spread_grid
                    else np.zeros((self.batch, 3), np.float32))
         self.cloth_offset = wp.array(offsets, dtype=wp.vec3, device=dev)
+        k = config.max_contact_candidates
+        self.candidates = wp.zeros(p * k, dtype=wp.int32, device=dev)  # (P, K) flat
+        self.candidate_count = wp.zeros(p, dtype=wp.int32, device=dev)
+        self.candidate_overflow = wp.zeros(p, dtype=wp.int32, device=dev)  # sticky until reset
         self._graph = None
         # CPU: one launch per substep (kernels.substep_serial); CUDA: parallel launches per stage and colour.
         self.serial = not wp.get_device(self.device).is_cuda
@@ -286,10 +293,16 @@ class ClothSolver:
         self.x.assign(positions)
         self.v.zero_()
         self.inv_mass.assign(inv_mass)
+        self.candidate_overflow.zero_()
         table = grasp_table(mask) if self.config.tethers else np.full((mask.shape[0], 1), -1, np.int32)
         self.grasp_index = wp.array(table.ravel(), dtype=wp.int32, device=self.device)
         self.max_grasped = table.shape[1]
         self._graph = None  # the captured graph holds the old grasp table
+
+    def contact_overflow(self) -> np.ndarray:
+        """(B,) bool: an episode had a particle with more than `max_contact_candidates` candidates at some rebuild
+        since `reset` (its extra contacts were not resolved)."""
+        return self.candidate_overflow.numpy().reshape(self.batch, self.num_vertices).any(axis=1)
 
     def set_action(self, action: wp.array, offset: int = 0) -> None:
         """Copy this control step's (B,) vec3 gripper displacement from `action[offset : offset + B]`."""
@@ -326,6 +339,10 @@ class ClothSolver:
                 wp.launch(kernels.offset_grid_points, dim=p, device=dev,
                           inputs=[x_a, self.cloth_offset, self.num_vertices], outputs=[self.grid_points])
                 self.grid.build(self.grid_points, self.cell_size, groups=self.groups)
+                wp.launch(kernels.collect_candidates, dim=p, device=dev,
+                          inputs=[x_a, self.inv_mass, self.uv, self.grid.id, self.cloth_offset, self.num_vertices,
+                                  self.cell_size, skip, cfg.max_contact_candidates],
+                          outputs=[self.candidates, self.candidate_count, self.candidate_overflow])
             frac = float(k + 1) / float(n_sub)
             if self.serial:
                 wp.launch(kernels.substep_serial, dim=self.batch, device=dev,
@@ -334,8 +351,9 @@ class ClothSolver:
                                   cfg.internal_damping, cfg.ground_friction, self.x_pred,
                                   self.pair_i, self.pair_j, self.pair_rest, self.pair_alpha, self.pair_i.shape[0],
                                   self.long_i, self.long_j, self.long_max, self.long_alpha, self.long_i.shape[0],
-                                  cfg.iterations, self.uv, self.grid.id, self.cloth_offset,
-                                  cfg.collision_distance, self.cell_size, skip, cfg.self_friction, self.grasp_index, self.max_grasped, 1.0 / dt],
+                                  cfg.iterations, self.uv, self.candidates, self.candidate_count,
+                                  cfg.max_contact_candidates, cfg.collision_distance, cfg.self_friction,
+                                  self.grasp_index, self.max_grasped, 1.0 / dt],
                           outputs=[x_b, self.v])
                 x_a, x_b = x_b, x_a
                 continue
@@ -354,10 +372,9 @@ class ClothSolver:
                               inputs=[self.x_pred, self.inv_mass, self.long_i, self.long_j, self.long_max,
                                       self.long_alpha, first, self.num_vertices, 1])
             wp.launch(kernels.resolve_contacts, dim=p, device=dev,
-                      inputs=[x_a, self.x_pred, self.inv_mass, self.uv, self.grid.id, self.cloth_offset,
-                              self.num_vertices,
-                              cfg.collision_distance, self.cell_size, skip, cfg.self_friction,
-                              self.grasp_index, self.max_grasped, 1.0 / dt],
+                      inputs=[x_a, self.x_pred, self.inv_mass, self.uv, self.candidates, self.candidate_count,
+                              cfg.max_contact_candidates, self.num_vertices, cfg.collision_distance,
+                              cfg.self_friction, self.grasp_index, self.max_grasped, 1.0 / dt],
                       outputs=[x_b, self.v])
             x_a, x_b = x_b, x_a
         if x_a is not self.x:

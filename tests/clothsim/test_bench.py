@@ -37,7 +37,7 @@ def test_traffic_model_scales_with_batch_substeps_and_sweeps():
     double = traffic_per_control_step(50, 100, 2, SimConfig(), grid_cells=0)
     per_cloth = {k: double[k] - base[k] for k in base}
     # Everything but the template data shared by all cloths grows linearly with the batch.
-    for name in ("predict_positions", "resolve_contacts", "hash_grid_build", "anchor_copy"):
+    for name in ("predict_positions", "resolve_contacts", "hash_grid_build", "collect_candidates", "anchor_copy"):
         assert per_cloth[name] == base[name]
     # Per cloth and sweep each constraint reads and writes both endpoints (2 x 2 x 12 B) and reads two inverse masses;
     # the template's constraint data is read once for all cloths.

@@ -155,7 +155,7 @@ def test_issue_2_max_edge_strain_under_10_percent(default_episodes):
 
 
 @pytest.mark.xfail(strict=True, reason="issue #2 not met on the 40 x 40 cloth: vertical lift brings non-neighbouring "
-                                       "particles to 0.64 collision distances")
+                                       "particles to 0.62 collision distances")
 def test_issue_2_collision_distance_on_default_cloth(default_episodes):
     cfg = SimConfig()
     for q in default_episodes.positions:
@@ -258,3 +258,53 @@ def test_spread_hash_grid_finds_the_same_contacts():
         closest = min(np.linalg.norm(x[:, None] - x[None], axis=-1)[far].min() for x in runs[0][b])
         assert closest < 1.5 * cfg.collision_distance, b  # the self-collision is acting in every episode
     np.testing.assert_allclose(runs[1], runs[0], rtol=0, atol=2e-5)
+
+
+def _crumpled_solver(batch: int, config: SimConfig, spread_grid: bool = False) -> tuple[ClothSolver, np.ndarray]:
+    """A solver holding `batch` copies of SMALL crumpled at random (many non-neighbours within contact range)."""
+    rng = np.random.default_rng(7)
+    pos = np.stack([SMALL.rest_positions * np.float32(0.35) + rng.uniform(0, 0.004, (SMALL.num_vertices, 3))
+                    for _ in range(batch)]).astype(np.float32)
+    pos[..., 1] += 0.01
+    mask = np.zeros((batch, SMALL.num_vertices), bool)
+    mask[:, 0] = True
+    solver = ClothSolver(SMALL, config, batch, spread_grid=spread_grid)
+    solver.reset(pos, mask)
+    return solver, pos
+
+
+@pytest.mark.parametrize("spread", [False, True])
+def test_contact_candidates_are_the_particles_in_range(spread):
+    # The Verlet list built at each grid rebuild must hold exactly the free particle's non-neighbours of its own
+    # episode within collision distance + skin: what the substeps between rebuilds test.
+    cfg = SimConfig(max_contact_candidates=256, substeps=1)
+    solver, pos = _crumpled_solver(2, cfg, spread_grid=spread)
+    solver.step()  # one substep: the only rebuild is from the reset positions
+    n, k = SMALL.num_vertices, cfg.max_contact_candidates
+    count = solver.candidate_count.numpy()
+    cand = solver.candidates.numpy().reshape(-1, k)
+    uv = SMALL.uv.astype(np.float64)
+    far = np.linalg.norm(uv[:, None] - uv[None], axis=-1) >= cfg.rest_skip_factor * cfg.collision_distance
+    radius = cfg.collision_distance + cfg.collision_skin
+    total = 0
+    for b in range(2):
+        dist = np.linalg.norm(pos[b][:, None] - pos[b][None], axis=-1)
+        for i in range(n):
+            p = b * n + i
+            expect = set() if i == 0 else set((np.flatnonzero(far[i] & (dist[i] < radius)) + b * n).tolist())
+            assert set(cand[p, : count[p]].tolist()) == expect, (b, i)
+            total += len(expect)
+    assert total > 10 * n  # crumpled: the lists are far from empty
+    assert not solver.contact_overflow().any()
+
+
+def test_contact_candidate_overflow_rejects_the_episode():
+    solver, _ = _crumpled_solver(1, SimConfig(max_contact_candidates=2))
+    solver.step()
+    assert solver.contact_overflow().tolist() == [True]
+    assert solver.candidate_count.numpy().max() == 2
+    cfg = SimConfig(episode_frames=6, max_contact_candidates=1)
+    batch = simulate([1], seed=0, template=SMALL, config=cfg)  # a diagonal fold brings layers together
+    assert not batch.valid[0] and "max_contact_candidates" in batch.reject_reason[0]
+    with pytest.raises(ValueError, match="max_contact_candidates"):
+        SimConfig(max_contact_candidates=0).validate()
