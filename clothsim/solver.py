@@ -53,6 +53,8 @@ from clothsim import kernels
 from clothsim.config import SimConfig
 from clothsim.template import Template
 
+SERIAL_FRAC_ARG = [a.label for a in kernels.substep_serial.adj.args].index("frac")
+
 # ------------------------------------------------------------------------------------------------
 #                                      Device
 # ------------------------------------------------------------------------------------------------
@@ -279,6 +281,7 @@ class ClothSolver:
         self.candidate_count = wp.zeros(p, dtype=wp.int32, device=dev)
         self.candidate_overflow = wp.zeros(p, dtype=wp.int32, device=dev)  # sticky until reset
         self._graph = None
+        self._launches: dict = {}
         # CPU: one launch per substep (kernels.substep_serial); CUDA: parallel launches per stage and colour.
         self.serial = not wp.get_device(self.device).is_cuda
 
@@ -298,6 +301,7 @@ class ClothSolver:
         self.grasp_index = wp.array(table.ravel(), dtype=wp.int32, device=self.device)
         self.max_grasped = table.shape[1]
         self._graph = None  # the captured graph holds the old grasp table
+        self._launches = {}  # so do the recorded launches
 
     def contact_overflow(self) -> np.ndarray:
         """(B,) bool: an episode had a particle with more than `max_contact_candidates` candidates at some rebuild
@@ -326,6 +330,16 @@ class ClothSolver:
         else:
             self._control_step()
 
+    def _record(self, key, kernel, dim, inputs, outputs=()) -> wp.Launch:
+        """A launch recorded once and replayed (CPU): packing ~40 arguments anew every substep cost as much as the
+        whole substep of a small cloth. Dropped by `reset`, which replaces the grasp table."""
+        launch = self._launches.get(key)
+        if launch is None:
+            launch = wp.launch(kernel, dim=dim, device=self.device, inputs=list(inputs), outputs=list(outputs),
+                               record_cmd=True)
+            self._launches[key] = launch
+        return launch
+
     def _control_step(self) -> None:
         cfg = self.config
         n_sub, dt = cfg.substeps, cfg.substep_dt
@@ -335,26 +349,30 @@ class ClothSolver:
         skip = cfg.rest_skip_factor * cfg.collision_distance
         x_a, x_b = self.x, self.x_tmp
         for k in range(n_sub):
+            parity = k % 2  # x_a is self.x on even substeps, self.x_tmp on odd ones
             if k % cfg.grid_rebuild_every == 0:
-                wp.launch(kernels.offset_grid_points, dim=p, device=dev,
-                          inputs=[x_a, self.cloth_offset, self.num_vertices], outputs=[self.grid_points])
+                self._record(("offset", parity), kernels.offset_grid_points, p,
+                             [x_a, self.cloth_offset, self.num_vertices], [self.grid_points]).launch()
                 self.grid.build(self.grid_points, self.cell_size, groups=self.groups)
-                wp.launch(kernels.collect_candidates, dim=p, device=dev,
-                          inputs=[x_a, self.inv_mass, self.uv, self.grid.id, self.cloth_offset, self.num_vertices,
-                                  self.cell_size, skip, cfg.max_contact_candidates],
-                          outputs=[self.candidates, self.candidate_count, self.candidate_overflow])
+                self._record(("collect", parity), kernels.collect_candidates, p,
+                             [x_a, self.inv_mass, self.uv, self.grid.id, self.cloth_offset, self.num_vertices,
+                              self.cell_size, skip, cfg.max_contact_candidates],
+                             [self.candidates, self.candidate_count, self.candidate_overflow]).launch()
             frac = float(k + 1) / float(n_sub)
             if self.serial:
-                wp.launch(kernels.substep_serial, dim=self.batch, device=dev,
-                          inputs=[x_a, self.v, self.inv_mass, self.anchor, self.action, self.nbr_offsets,
-                                  self.nbr_index, self.num_vertices, frac, dt, cfg.gravity, drag,
-                                  cfg.internal_damping, cfg.ground_friction, self.x_pred,
-                                  self.pair_i, self.pair_j, self.pair_rest, self.pair_alpha, self.pair_i.shape[0],
-                                  self.long_i, self.long_j, self.long_max, self.long_alpha, self.long_i.shape[0],
-                                  cfg.iterations, self.uv, self.candidates, self.candidate_count,
-                                  cfg.max_contact_candidates, cfg.collision_distance, cfg.self_friction,
-                                  self.grasp_index, self.max_grasped, 1.0 / dt],
-                          outputs=[x_b, self.v])
+                launch = self._record(("substep", parity), kernels.substep_serial, self.batch,
+                                      [x_a, self.v, self.inv_mass, self.anchor, self.action, self.nbr_offsets,
+                                       self.nbr_index, self.num_vertices, frac, dt, cfg.gravity, drag,
+                                       cfg.internal_damping, cfg.ground_friction, self.x_pred,
+                                       self.pair_i, self.pair_j, self.pair_rest, self.pair_alpha,
+                                       self.pair_i.shape[0], self.long_i, self.long_j, self.long_max,
+                                       self.long_alpha, self.long_i.shape[0], cfg.iterations, self.uv,
+                                       self.candidates, self.candidate_count, cfg.max_contact_candidates,
+                                       cfg.collision_distance, cfg.self_friction, self.grasp_index,
+                                       self.max_grasped, 1.0 / dt],
+                                      [x_b, self.v])
+                launch.set_param_at_index(SERIAL_FRAC_ARG, frac)
+                launch.launch()
                 x_a, x_b = x_b, x_a
                 continue
             wp.launch(kernels.predict_positions, dim=p, device=dev,
