@@ -18,12 +18,13 @@ from __future__ import annotations
 
 import statistics
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import warp as wp
 
 from clothsim.config import SimConfig
-from clothsim.solver import ClothSolver
+from clothsim.solver import ClothSolver, resolve_device
 from clothsim.tasks import plan_episode
 from clothsim.template import Template, grid_template
 
@@ -95,43 +96,62 @@ def mid_motion_solver(template: Template, config: SimConfig, batch: int, device:
 
 
 def run_benchmark(device: str = "cpu", batch: int = 16, steps: int = 20, template: Template | None = None,
-                  config: SimConfig = SimConfig(), repeats: int = 1, task: int = 1) -> dict:
+                  config: SimConfig = SimConfig(), repeats: int = 1, task: int = 1, threads: int = 1) -> dict:
     """Time `steps` control steps of `batch` cloths (scripted episodes of `task`, default diagonal-fold).
 
     The warm-up step (kernel load, CUDA graph capture) is excluded. With repeats > 1 the `steps` are timed that many
     times and the median is reported (robust on a shared machine), with the fastest and slowest alongside.
+    threads > 1 (CPU): the batch is split over that many solvers stepping in parallel threads, as
+    `clothsim.simulate(..., threads=)` runs it.
     """
-    if batch < 1 or steps < 1 or repeats < 1:
-        raise ValueError(f"batch, steps and repeats must be positive, got batch={batch}, steps={steps}, "
-                         f"repeats={repeats}")
+    if batch < 1 or steps < 1 or repeats < 1 or threads < 1:
+        raise ValueError(f"batch, steps, repeats and threads must be positive, got batch={batch}, steps={steps}, "
+                         f"repeats={repeats}, threads={threads}")
+    if threads > batch:
+        raise ValueError(f"threads ({threads}) must not exceed the batch ({batch}): each thread steps >= 1 cloth")
     template = grid_template() if template is None else template
-    solver = mid_motion_solver(template, config, batch, device, task)
+    if threads > 1 and not resolve_device(device).startswith("cpu"):
+        raise ValueError(f"threads > 1 splits the batch over CPU cores; on {device} raise the batch instead")
+    solvers = [mid_motion_solver(template, config, len(rows), device, task)
+               for rows in np.array_split(np.arange(batch), threads)]
+    solver = solvers[0]
+    pool = ThreadPoolExecutor(threads) if threads > 1 else None
+
+    def step_all(n: int) -> None:
+        if pool is None:
+            for _ in range(n):
+                solver.step()
+            return
+        list(pool.map(lambda s: [s.step() for _ in range(n)], solvers))
 
     start = time.perf_counter()
-    solver.step()  # warm-up: kernel compile/load and CUDA graph capture
+    for s in solvers:  # warm-up: kernel compile/load and CUDA graph capture, one solver at a time
+        s.step()
     wp.synchronize_device(solver.device)
     warmup = time.perf_counter() - start
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
-        for _ in range(steps):
-            solver.step()
+        step_all(steps)
         wp.synchronize_device(solver.device)
         times.append(time.perf_counter() - start)
-    if not np.isfinite(solver.positions()).all():
+    if pool is not None:
+        pool.shutdown()
+    if not all(np.isfinite(s.positions()).all() for s in solvers):
         raise RuntimeError("benchmark state went non-finite: the solver diverged")
     seconds = statistics.median(times)
 
     n = template.num_vertices
     num_limits = solver.long_i.shape[0]
     traffic = traffic_per_control_step(n, len(solver.constraint_pairs), batch, config,
-                                       grid_cells=solver.grid._dim_x * solver.grid._dim_y * solver.grid._dim_z,
+                                       grid_cells=sum(sv.grid_cells for sv in solvers),
                                        num_limit_pairs=num_limits)
     env_steps = steps * batch
     return {
         "device": solver.device,
         "device_name": wp.get_device(solver.device).name,
         "batch": batch,
+        "threads": threads,
         "steps": steps,
         "repeats": repeats,
         "num_vertices": n,

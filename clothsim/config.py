@@ -49,7 +49,7 @@ class SimConfig:
     rest_skip_factor: float = 2.0  # pairs closer than factor * collision_distance in material space never collide
     collision_skin: float = 0.006  # contact candidates reach this much past the collision distance (m)
     grid_rebuild_every: int = 4  # substeps between hash-grid rebuilds (and contact-candidate lists)
-    max_contact_candidates: int = 32  # per particle and rebuild; an episode that needs more is rejected
+    max_contact_candidates: int = 64  # per particle and rebuild (default episodes need <= ~25); more is rejected
     self_friction: float = 0.3  # friction between cloth layers in contact
     # ---- gripper
     grasp_radius: float = 0.01  # vertices within this material distance of the pick point are grasped (a pinch)

@@ -183,12 +183,42 @@ def contact_particle(
 #                                      Contact candidates (both schedules, at each grid rebuild)
 # ------------------------------------------------------------------------------------------------
 
+@wp.func
+def add_candidate(
+    p: int,
+    j: int,  # template vertex the query returned
+    base: int,  # first particle of p's episode
+    x: wp.array(dtype=wp.vec3),
+    uv: wp.array(dtype=wp.vec2),
+    query_radius: float,
+    rest_skip: float,
+    max_candidates: int,
+    count: int,  # candidates p holds so far
+    candidates: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+) -> int:
+    """Store particle base + j as a contact candidate of p if it is a non-neighbour in range; the new count."""
+    i = p - base
+    if j == i:
+        return count
+    if wp.length(uv[j] - uv[i]) < rest_skip:
+        return count  # rest neighbours: their distance is the constraints' business
+    other = base + j
+    if wp.length(x[other] - x[p]) >= query_radius:
+        return count  # the query returns whole cells, not a sphere
+    if count < max_candidates:
+        candidates[p * max_candidates + count] = other
+    else:
+        overflow[p] = 1
+    return count + 1
+
+
 @wp.kernel
 def collect_candidates(
     x: wp.array(dtype=wp.vec3),  # (P,) positions at the rebuild (what the grid holds, before the cloth offset)
     inv_mass: wp.array(dtype=wp.float32),  # (P,)
     uv: wp.array(dtype=wp.vec2),  # (N,)
-    grid: wp.uint64,
+    grid: wp.uint64,  # one grid over all particles, group = episode
     cloth_offset: wp.array(dtype=wp.vec3),  # (B,)
     num_vertices: int,
     query_radius: float,  # collision distance + skin
@@ -202,27 +232,36 @@ def collect_candidates(
     # rebuild, and the substeps in between only test the particles it found within collision distance + skin.
     p = wp.tid()
     b = p // num_vertices
+    base = b * num_vertices
     count = wp.int32(0)  # dynamic loop variable
     if inv_mass[p] > 0.0:  # grasped vertices are kinematic and never pushed
-        i = p - b * num_vertices
-        base = b * num_vertices
-        xp = x[p]
-        ui = uv[i]
-        query = wp.hash_grid_query(grid, xp + cloth_offset[b], query_radius, b)
+        query = wp.hash_grid_query(grid, x[p] + cloth_offset[b], query_radius, b)
         other = wp.int32(0)
         while wp.hash_grid_query_next(query, other):
-            j = other - base
-            if j == i:
-                continue
-            if wp.length(uv[j] - ui) < rest_skip:
-                continue  # rest neighbours: their distance is the constraints' business
-            if wp.length(x[other] - xp) >= query_radius:
-                continue  # the query returns whole cells, not a sphere
-            if count < max_candidates:
-                candidates[p * max_candidates + count] = other
-            else:
-                overflow[p] = 1
-            count += 1
+            count = add_candidate(p, other - base, base, x, uv, query_radius, rest_skip, max_candidates, count,
+                                  candidates, overflow)
+    candidate_count[p] = wp.min(count, max_candidates)
+
+
+@wp.kernel
+def collect_candidates_per_episode(
+    x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), uv: wp.array(dtype=wp.vec2),
+    grids: wp.array(dtype=wp.uint64),  # (B,) one grid per episode over its own N particles, no groups
+    num_vertices: int, query_radius: float, rest_skip: float, max_candidates: int,
+    candidates: wp.array(dtype=wp.int32), candidate_count: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+):
+    # The CPU's variant: an ungrouped query skips the per-cell binary search for the episode's slice, half the cost.
+    p = wp.tid()
+    b = p // num_vertices
+    base = b * num_vertices
+    count = wp.int32(0)  # dynamic loop variable
+    if inv_mass[p] > 0.0:
+        query = wp.hash_grid_query(grids[b], x[p], query_radius)
+        j = wp.int32(0)
+        while wp.hash_grid_query_next(query, j):
+            count = add_candidate(p, j, base, x, uv, query_radius, rest_skip, max_candidates, count, candidates,
+                                  overflow)
     candidate_count[p] = wp.min(count, max_candidates)
 
 

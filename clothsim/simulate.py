@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
 import warp as wp
 
+from clothsim import kernels
 from clothsim.config import SimConfig
-from clothsim.solver import ClothSolver
+from clothsim.solver import ClothSolver, resolve_device
 from clothsim.tasks import check_task_ids, plan_episode
 from clothsim.template import Template, grid_template
 from clothsim.validity import reject_reason
@@ -37,6 +39,25 @@ class EpisodeBatch:
                             self.episode_id[rows], self.valid[rows], [self.reject_reason[i] for i in rows], self.seed)
 
 
+def _run_episodes(plans: list, template: Template, config: SimConfig, device: str) -> tuple[np.ndarray, np.ndarray]:
+    """Step one solver through the planned episodes -> positions (B, T, N, 3), contact-list overflow (B,)."""
+    b, n, t_frames = len(plans), template.num_vertices, config.episode_frames
+    solver = ClothSolver(template, config, b, device)
+    solver.reset(np.stack([pl.initial_positions for pl in plans]), np.stack([pl.grasp_mask for pl in plans]))
+    dev = solver.device
+    actions = np.stack([pl.actions for pl in plans])  # (B, T-1, 3)
+    actions_tb = wp.array(np.ascontiguousarray(actions.transpose(1, 0, 2)).reshape(-1, 3), dtype=wp.vec3, device=dev)
+    record = wp.empty(t_frames * b * n, dtype=wp.vec3, device=dev)  # (T, B, N) on device: one copy back at the end
+    p = b * n
+    wp.copy(record, solver.x, dest_offset=0, count=p)
+    for t in range(t_frames - 1):
+        solver.set_action(actions_tb, offset=t * b)
+        solver.step()
+        wp.copy(record, solver.x, dest_offset=(t + 1) * p, count=p)
+    positions = record.numpy().reshape(t_frames, b, n, 3).transpose(1, 0, 2, 3).copy()  # (B, T, N, 3)
+    return positions, solver.contact_overflow()
+
+
 def simulate(
     episode_ids: Sequence[int],
     seed: int,
@@ -44,10 +65,12 @@ def simulate(
     config: SimConfig = SimConfig(),
     device: str = "cpu",
     tasks: Sequence[int] | int | None = None,
+    threads: int = 1,
 ) -> EpisodeBatch:
     """Simulate the scripted episodes `episode_ids` (task per episode: `tasks`, default episode_id % 3) together.
 
-    Episode b depends only on (seed, episode_ids[b], tasks[b], config, template).
+    Episode b depends only on (seed, episode_ids[b], tasks[b], config, template). threads > 1 (CPU only) splits the
+    batch over that many solvers stepping in parallel threads.
     """
     config.validate()
     template = grid_template() if template is None else template
@@ -68,30 +91,31 @@ def simulate(
         if task_arr.shape != ids.shape:
             raise ValueError(f"tasks has {task_arr.size} entries for {ids.size} episodes")
     task_arr = check_task_ids(task_arr)
+    if not isinstance(threads, int) or threads < 1:
+        raise ValueError(f"threads must be a positive integer, got {threads!r}")
+    if threads > 1 and not str(device).strip().lower().startswith("cpu"):
+        raise ValueError(f"threads > 1 splits the batch over CPU cores; on {device} raise the batch instead")
 
     plans = [plan_episode(template, config, int(seed), int(i), int(t)) for i, t in zip(ids, task_arr, strict=True)]
-    b, n, t_frames = len(plans), template.num_vertices, config.episode_frames
-    initial = np.stack([pl.initial_positions for pl in plans])  # (B, N, 3)
     mask = np.stack([pl.grasp_mask for pl in plans])  # (B, N)
     actions = np.stack([pl.actions for pl in plans])  # (B, T-1, 3)
+    chunks = np.array_split(np.arange(len(plans)), max(1, min(int(threads), len(plans))))
+    if len(chunks) == 1:
+        positions, overflow = _run_episodes(plans, template, config, device)
+    else:
+        # Warp's CPU launches release the GIL, so each thread's solver runs on its own core. On the CPU an episode
+        # is bit-identical whatever batch it runs in, so the split does not change the result. The kernels are
+        # loaded here first so that no two threads compile or load the module at once.
+        wp.load_module(kernels, device=resolve_device(device))
+        with ThreadPoolExecutor(len(chunks)) as pool:
+            parts = list(pool.map(lambda rows: _run_episodes([plans[r] for r in rows], template, config, device),
+                                  chunks))
+        positions = np.concatenate([q for q, _ in parts])
+        overflow = np.concatenate([o for _, o in parts])
 
-    solver = ClothSolver(template, config, b, device)
-    solver.reset(initial, mask)
-    dev = solver.device
-    actions_tb = wp.array(np.ascontiguousarray(actions.transpose(1, 0, 2)).reshape(-1, 3), dtype=wp.vec3, device=dev)
-    record = wp.empty(t_frames * b * n, dtype=wp.vec3, device=dev)  # (T, B, N) on device: one copy back at the end
-    p = b * n
-    wp.copy(record, solver.x, dest_offset=0, count=p)
-    for t in range(t_frames - 1):
-        solver.set_action(actions_tb, offset=t * b)
-        solver.step()
-        wp.copy(record, solver.x, dest_offset=(t + 1) * p, count=p)
-    positions = record.numpy().reshape(t_frames, b, n, 3).transpose(1, 0, 2, 3).copy()  # (B, T, N, 3)
-
-    overflow = solver.contact_overflow()
     reasons = [f"more than {config.max_contact_candidates} self-contact candidates for one particle "
                "(raise max_contact_candidates)" if overflow[k] else reject_reason(positions[k], template, config)
-               for k in range(b)]
+               for k in range(len(plans))]
     return EpisodeBatch(
         positions=positions, actions=actions, grasp_mask=mask, task=task_arr, episode_id=ids,
         valid=np.array([r == "" for r in reasons]), reject_reason=reasons, seed=int(seed),

@@ -207,10 +207,12 @@ class ClothSolver:
     """State and launches for B episodes of one template. Allocates once; `step` allocates nothing."""
 
     def __init__(self, template: Template, config: SimConfig, batch: int, device: str = "cpu",
-                 spread_grid: bool | None = None):
-        """spread_grid: shift each cloth to its own region of the hash grid (`grid_cloth_offsets`); default on CUDA,
-        where it makes the contact pass of a large batch several times cheaper. Off on the CPU by default so an
-        episode is bit-identical whichever batch slot it runs in (with it, only to float rounding)."""
+                 spread_grid: bool | None = None, episode_grids: bool | None = None):
+        """episode_grids: one small ungrouped hash grid per episode instead of one grouped grid for the batch;
+        default on the CPU (half the query cost there, and an episode is bit-identical whichever batch slot it runs
+        in), off on CUDA (one grid keeps a rebuild to a handful of launches).
+        spread_grid (one grouped grid only): shift each cloth to its own region of the grid (`grid_cloth_offsets`);
+        default on CUDA, where it makes the candidate query of a large batch several times cheaper."""
         config.validate()
         if batch < 1:
             raise ValueError(f"batch must be >= 1, got {batch}")
@@ -271,8 +273,18 @@ class ClothSolver:
         self.spread_grid = cuda if spread_grid is None else bool(spread_grid)
         # Clearing a 128^3 table costs ~16 MB per build: nothing on a GPU, but 4x a 64^3 one for a small CPU batch.
         dim = 128 if cuda and self.batch >= 64 else 64
-        self.grid = wp.HashGrid(dim, dim, dim, device=dev)
-        self.grid.reserve(p, with_groups=True)
+        self.grid = self.episode_grids = self.episode_grid_ids = None
+        if (not cuda) if episode_grids is None else episode_grids:
+            # A 32^3 table per episode: cheap to clear; where the cloth spans more than its period (0.38 m at the
+            # default cell) far cells share buckets, which costs visits, not contacts (the query checks distance).
+            self.episode_grids = [wp.HashGrid(32, 32, 32, device=dev) for _ in range(self.batch)]
+            self.episode_grid_ids = wp.array(np.array([g.id for g in self.episode_grids], np.uint64),
+                                             dtype=wp.uint64, device=dev)
+            self.grid_cells = 32**3 * self.batch  # cleared per rebuild
+        else:
+            self.grid = wp.HashGrid(dim, dim, dim, device=dev)
+            self.grid.reserve(p, with_groups=True)
+            self.grid_cells = dim**3
         offsets = (grid_cloth_offsets(self.batch, self.cell_size, (dim, dim, dim)) if self.spread_grid
                    else np.zeros((self.batch, 3), np.float32))
         self.cloth_offset = wp.array(offsets, dtype=wp.vec3, device=dev)
@@ -340,6 +352,25 @@ class ClothSolver:
             self._launches[key] = launch
         return launch
 
+    def _collect_candidates(self, x_a: wp.array, parity: int, skip: float) -> None:
+        """Rebuild the hash grid(s) from x_a and each free particle's list of contact candidates."""
+        cfg, p = self.config, self.num_particles
+        outputs = [self.candidates, self.candidate_count, self.candidate_overflow]
+        if self.episode_grids is not None:
+            n = self.num_vertices
+            for b, grid in enumerate(self.episode_grids):
+                grid.build(x_a[b * n:(b + 1) * n], self.cell_size)
+            self._record(("collect", parity), kernels.collect_candidates_per_episode, p,
+                         [x_a, self.inv_mass, self.uv, self.episode_grid_ids, n, self.cell_size, skip,
+                          cfg.max_contact_candidates], outputs).launch()
+            return
+        self._record(("offset", parity), kernels.offset_grid_points, p,
+                     [x_a, self.cloth_offset, self.num_vertices], [self.grid_points]).launch()
+        self.grid.build(self.grid_points, self.cell_size, groups=self.groups)
+        self._record(("collect", parity), kernels.collect_candidates, p,
+                     [x_a, self.inv_mass, self.uv, self.grid.id, self.cloth_offset, self.num_vertices,
+                      self.cell_size, skip, cfg.max_contact_candidates], outputs).launch()
+
     def _control_step(self) -> None:
         cfg = self.config
         n_sub, dt = cfg.substeps, cfg.substep_dt
@@ -351,13 +382,7 @@ class ClothSolver:
         for k in range(n_sub):
             parity = k % 2  # x_a is self.x on even substeps, self.x_tmp on odd ones
             if k % cfg.grid_rebuild_every == 0:
-                self._record(("offset", parity), kernels.offset_grid_points, p,
-                             [x_a, self.cloth_offset, self.num_vertices], [self.grid_points]).launch()
-                self.grid.build(self.grid_points, self.cell_size, groups=self.groups)
-                self._record(("collect", parity), kernels.collect_candidates, p,
-                             [x_a, self.inv_mass, self.uv, self.grid.id, self.cloth_offset, self.num_vertices,
-                              self.cell_size, skip, cfg.max_contact_candidates],
-                             [self.candidates, self.candidate_count, self.candidate_overflow]).launch()
+                self._collect_candidates(x_a, parity, skip)
             frac = float(k + 1) / float(n_sub)
             if self.serial:
                 launch = self._record(("substep", parity), kernels.substep_serial, self.batch,

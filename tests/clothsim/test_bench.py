@@ -26,8 +26,12 @@ def test_benchmark_reports_consistent_rates():
     assert r["env_steps_per_s"] == pytest.approx(2 * 2 / r["seconds"])
     assert r["particle_substeps_per_s"] == pytest.approx(r["env_steps_per_s"] * 4 * 36)
     assert r["memory_traffic_gb_per_s"] == pytest.approx(2 * r["bytes_per_control_step"]["total"] / r["seconds"] / 1e9)
+    threaded = run_benchmark("cpu", batch=3, steps=2, template=grid_template(6, 6), config=config, threads=2)
+    assert threaded["threads"] == 2 and threaded["env_steps_per_s"] == pytest.approx(3 * 2 / threaded["seconds"])
     with pytest.raises(ValueError, match="batch"):
         run_benchmark("cpu", batch=0, steps=1)
+    with pytest.raises(ValueError, match="must not exceed the batch"):
+        run_benchmark("cpu", batch=1, steps=1, threads=2)
     with pytest.raises(ValueError, match="device"):
         run_benchmark("tpu", batch=1, steps=1)
 

@@ -213,9 +213,9 @@ def test_config_roundtrip():
     assert SimConfig.from_dict(dataclasses.asdict(cfg)) == cfg
 
 
-def _run_plans(plans, cfg: SimConfig, serial: bool, spread_grid: bool = False) -> np.ndarray:
+def _run_plans(plans, cfg: SimConfig, serial: bool, spread_grid: bool = False, episode_grids: bool = True):
     """Step a ClothSolver through the planned episodes with the chosen schedule -> (B, T-1, N, 3) positions."""
-    solver = ClothSolver(SMALL, cfg, len(plans), spread_grid=spread_grid)
+    solver = ClothSolver(SMALL, cfg, len(plans), spread_grid=spread_grid, episode_grids=episode_grids)
     solver.serial = serial
     solver.reset(np.stack([p.initial_positions for p in plans]), np.stack([p.grasp_mask for p in plans]))
     actions = np.stack([p.actions for p in plans])  # (B, T-1, 3)
@@ -251,16 +251,20 @@ def test_spread_hash_grid_finds_the_same_contacts():
     plans = [plan_episode(SMALL, cfg, 5, i, 1) for i in range(3)]
     offsets = grid_cloth_offsets(3, 0.01, (64, 64, 64))
     assert not offsets[0].any() and len({tuple(o) for o in offsets}) == 3
-    runs = [_run_plans(plans, cfg, serial=False, spread_grid=spread) for spread in (False, True)]  # CUDA schedule
+    runs = [_run_plans(plans, cfg, serial=False, spread_grid=spread, episode_grids=False)  # CUDA's layout
+            for spread in (False, True)]
+    runs.append(_run_plans(plans, cfg, serial=False, episode_grids=True))  # the CPU's per-episode grids
     uv = SMALL.uv.astype(np.float64)
     far = np.linalg.norm(uv[:, None] - uv[None], axis=-1) >= cfg.rest_skip_factor * cfg.collision_distance
     for b in range(3):
         closest = min(np.linalg.norm(x[:, None] - x[None], axis=-1)[far].min() for x in runs[0][b])
         assert closest < 1.5 * cfg.collision_distance, b  # the self-collision is acting in every episode
     np.testing.assert_allclose(runs[1], runs[0], rtol=0, atol=2e-5)
+    np.testing.assert_allclose(runs[2], runs[0], rtol=0, atol=2e-5)
 
 
-def _crumpled_solver(batch: int, config: SimConfig, spread_grid: bool = False) -> tuple[ClothSolver, np.ndarray]:
+def _crumpled_solver(batch: int, config: SimConfig, spread_grid: bool = False,
+                     episode_grids: bool = True) -> tuple[ClothSolver, np.ndarray]:
     """A solver holding `batch` copies of SMALL crumpled at random (many non-neighbours within contact range)."""
     rng = np.random.default_rng(7)
     pos = np.stack([SMALL.rest_positions * np.float32(0.35) + rng.uniform(0, 0.004, (SMALL.num_vertices, 3))
@@ -268,17 +272,19 @@ def _crumpled_solver(batch: int, config: SimConfig, spread_grid: bool = False) -
     pos[..., 1] += 0.01
     mask = np.zeros((batch, SMALL.num_vertices), bool)
     mask[:, 0] = True
-    solver = ClothSolver(SMALL, config, batch, spread_grid=spread_grid)
+    solver = ClothSolver(SMALL, config, batch, spread_grid=spread_grid, episode_grids=episode_grids)
     solver.reset(pos, mask)
     return solver, pos
 
 
-@pytest.mark.parametrize("spread", [False, True])
-def test_contact_candidates_are_the_particles_in_range(spread):
+@pytest.mark.parametrize("episode_grids, spread", [(True, False), (False, False), (False, True)])
+def test_contact_candidates_are_the_particles_in_range(episode_grids, spread):
     # The Verlet list built at each grid rebuild must hold exactly the free particle's non-neighbours of its own
-    # episode within collision distance + skin: what the substeps between rebuilds test.
+    # episode within collision distance + skin: what the substeps between rebuilds test. Per-episode grids (CPU),
+    # one grouped grid (CUDA), and the grouped grid with every cloth shifted to its own cells.
     cfg = SimConfig(max_contact_candidates=256, substeps=1)
-    solver, pos = _crumpled_solver(2, cfg, spread_grid=spread)
+    solver, pos = _crumpled_solver(2, cfg, spread_grid=spread, episode_grids=episode_grids)
+    assert (solver.episode_grids is not None) == episode_grids
     solver.step()  # one substep: the only rebuild is from the reset positions
     n, k = SMALL.num_vertices, cfg.max_contact_candidates
     count = solver.candidate_count.numpy()
@@ -308,3 +314,15 @@ def test_contact_candidate_overflow_rejects_the_episode():
     assert not batch.valid[0] and "max_contact_candidates" in batch.reject_reason[0]
     with pytest.raises(ValueError, match="max_contact_candidates"):
         SimConfig(max_contact_candidates=0).validate()
+
+
+def test_threads_split_the_batch_without_changing_it():
+    cfg = SimConfig(episode_frames=6)
+    one = simulate([0, 1, 2], seed=2, template=SMALL, config=cfg)
+    three = simulate([0, 1, 2], seed=2, template=SMALL, config=cfg, threads=3)
+    np.testing.assert_array_equal(one.positions, three.positions)
+    assert three.reject_reason == one.reject_reason and list(three.episode_id) == [0, 1, 2]
+    with pytest.raises(ValueError, match="threads must be a positive integer"):
+        simulate([0], seed=0, template=SMALL, config=cfg, threads=0)
+    with pytest.raises(ValueError, match="CPU cores"):
+        simulate([0], seed=0, template=SMALL, config=cfg, device="cuda", threads=2)
