@@ -44,30 +44,36 @@ def bench_model(kind: str, cfg, graph, template, batch: int, steps: int, device:
                 compile_model: bool = False) -> dict:
     torch.manual_seed(0)
     model = build_model(kind, cfg, graph).to(device).train()
-    data = synthetic_windows(template, batch, device)
     objective = None
     if kind == "residual":
-        residual = future_displacements(data["hist"], data["future"])
-        data["prior_disp"] = 0.9 * residual
-        model.fit_scale(residual - data["prior_disp"], data["grasp_mask"])
         objective = lambda m, b: m.loss(b, b["prior_disp"])  # noqa: E731
     module = LossModule(model, objective)
     optimizer = make_optimizer(model, cfg.train_config(kind))
     autocast = (partial(torch.autocast, "cuda", dtype=torch.bfloat16) if device.type == "cuda"
                 else contextlib.nullcontext)
 
-    forward = module
+    def windows(n: int) -> dict:
+        batch_data = synthetic_windows(template, n, device)
+        if kind == "residual":
+            residual = future_displacements(batch_data["hist"], batch_data["future"])
+            batch_data["prior_disp"] = 0.9 * residual
+            model.fit_scale(residual - batch_data["prior_disp"], batch_data["grasp_mask"])
+        return batch_data
 
-    def step():
-        with autocast():
-            loss, _ = forward(data)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
+    def make_step(batch_data: dict, forward):
+        def step():
+            with autocast():
+                loss, _ = forward(batch_data)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+        return step
 
-    flops_per_step = count_flops(step)
-    if compile_model:  # counted eagerly above; the compiled graph does the same FLOPs
-        forward = torch.compile(module)
+    # FLOPs grow linearly with the batch: count them eagerly on a few windows, so that a batch that only fits
+    # compiled (the prior at 256 on an 80 GB card) can still be measured.
+    counted = min(batch, 4)
+    flops_per_step = count_flops(make_step(windows(counted), module)) * batch / counted
+    step = make_step(windows(batch), torch.compile(module) if compile_model else module)
     for _ in range(2 + 2 * compile_model):  # warm-up (allocator, cuDNN/cuBLAS heuristics)
         step()
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)

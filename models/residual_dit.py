@@ -185,7 +185,7 @@ class ResidualDiT(nn.Module):
         residual_frames = torch.cat([x.to(ctx.history.dtype), torch.zeros_like(x, dtype=ctx.history.dtype),
                                      ctx.grasp], dim=-1)                            # (B, H, N, 7)
         frames = torch.cat([ctx.history, residual_frames], dim=1)                    # (B, K + H, N, 7)
-        v = (net or self.net)(frames, ctx.cond_tokens, tau)                          # (B, H, N, 3)
+        v = (self.net if net is None else net)(frames, ctx.cond_tokens, tau)  # (B, H, N, 3)
         return v.float() * ctx.free[:, None, :, None]
 
     # ----------------------------------------------------------------------------------------------------------------

@@ -56,6 +56,19 @@ def test_velocity_and_samples_exactly_zero_at_grasped_vertices():
     assert torch.all(sample[:, :, 0] == 0) and torch.all(sample[:, :, 1:] != 0)
 
 
+def test_velocity_through_a_compiled_backbone_equals_eager():
+    # sample(acceleration="compile") passes the torch.compile'd backbone; an OptimizedModule must be called, not
+    # tested for truth (it has no len()). The "eager" backend runs dynamo without inductor: quick on the CPU.
+    model = tiny_model()
+    batch, prior, r = windows(model, 2)
+    model.fit_scale(r, batch["grasp_mask"])
+    randomize(model)
+    ctx = model.context(batch, prior)
+    x, tau = torch.randn(2, H, 16, 3), torch.rand(2)
+    compiled = torch.compile(model.net, backend="eager")
+    torch.testing.assert_close(model.velocity(x, tau, ctx, compiled), model.velocity(x, tau, ctx))
+
+
 def test_fit_scale_quantile_ignores_grasped_vertices_and_clips_rarely():
     model = tiny_model()
     batch, prior, r = windows(model, 64)
