@@ -2,6 +2,7 @@
 # One H100 session of the project, in parts that each fit the device tool's 10-minute call:
 #   bash bench/gpu_session.sh bench      # simulator, data, training and sampling benchmarks -> results/bench-*.md
 #   bash bench/gpu_session.sh profile    # per-kernel simulator profile; torch.compile training and sampling
+#   bash bench/gpu_session.sh compiled   # torch.compile sampling (sizes S, B) and compiled prior training only
 #   bash bench/gpu_session.sh all        # the whole h100 run in one call (MPD_TIMEOUT seconds, default 560)
 #   bash bench/gpu_session.sh short      # profile (simulator only) + a shortened run (--set overrides) + compiled benches
 #   bash bench/gpu_session.sh prior      # mpd run --config h100 up to 'train prior' (generate, split, prior)
@@ -19,7 +20,7 @@ mkdir -p "$OUT"
 run=(python3 cli.py run --config h100)
 
 # Each piece runs under `timeout` so that a hang still leaves time to pack what came back (the call's limit is 600 s).
-case "${1:?usage: gpu_session.sh bench|profile|prior|models|final|all|short}" in
+case "${1:?usage: gpu_session.sh bench|profile|compiled|prior|models|final|all|short}" in
   bench)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
     timeout 140 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"
@@ -41,6 +42,13 @@ case "${1:?usage: gpu_session.sh bench|profile|prior|models|final|all|short}" in
       --out results/bench-train-paper.md 2>&1 | tee -a "$OUT/bench-train.log"; pack
     [ -n "${MPD_SAMPLE_B:-}" ] && timeout 100 python3 bench/sample.py --device cuda --batch 1024 --size B \
       --modes none,cuda_graph,compile --repeats 2 2>&1 | tee -a "$OUT/bench-sample.log"
+    true ;;
+  compiled)  # what `profile` measures of torch.compile, alone (packed after every piece)
+    pack() { tar czf "$OUT/results-compiled.tgz" results; }
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
+    timeout 120 python3 bench/train.py --device cuda --compile --models prior --batch 64 256 1024 --steps 10 2>&1 | tee "$OUT/bench-train.log"; pack
+    timeout 90 python3 bench/sample.py --device cuda --batch 1024 --size S --modes none,compile --repeats 2 2>&1 | tee "$OUT/bench-sample.log"; pack
+    timeout 150 python3 bench/sample.py --device cuda --batch 1024 --size B --modes none,cuda_graph,compile --repeats 2 2>&1 | tee -a "$OUT/bench-sample.log"; pack
     true ;;
   prior) timeout 560 "${run[@]}" --until "train prior" 2>&1 | tee "$OUT/run-prior.log" ;;
   models) timeout 560 "${run[@]}" --until "train ddpm" 2>&1 | tee "$OUT/run-models.log" ;;
