@@ -184,28 +184,18 @@ def contact_particle(
 # ------------------------------------------------------------------------------------------------
 
 @wp.func
-def add_candidate(
-    p: int,
-    j: int,  # template vertex the query returned
-    base: int,  # first particle of p's episode
-    x: wp.array(dtype=wp.vec3),
-    uv: wp.array(dtype=wp.vec2),
-    query_radius: float,
-    rest_skip: float,
-    max_candidates: int,
-    count: int,  # candidates p holds so far
-    candidates: wp.array(dtype=wp.int32),
-    overflow: wp.array(dtype=wp.int32),
-) -> int:
-    """Store particle base + j as a contact candidate of p if it is a non-neighbour in range; the new count."""
-    i = p - base
-    if j == i:
-        return count
-    if wp.length(uv[j] - uv[i]) < rest_skip:
-        return count  # rest neighbours: their distance is the constraints' business
-    other = base + j
-    if wp.length(x[other] - x[p]) >= query_radius:
-        return count  # the query returns whole cells, not a sphere
+def in_contact_range(xi: wp.vec3, xj: wp.vec3, ui: wp.vec2, uj: wp.vec2, radius_sq: float, rest_skip_sq: float) -> bool:
+    """A candidate pair: far apart on the cloth (rest neighbours are the constraints' business) and within the query
+    radius in space (a grid query returns whole cells, not a sphere). Squared distances: no square roots."""
+    du = uj - ui
+    dx = xj - xi
+    return wp.dot(du, du) >= rest_skip_sq and wp.dot(dx, dx) < radius_sq
+
+
+@wp.func
+def store_candidate(p: int, other: int, max_candidates: int, count: int, candidates: wp.array(dtype=wp.int32),
+                    overflow: wp.array(dtype=wp.int32)) -> int:
+    """Append `other` to p's candidate list (or flag the overflow); the new count."""
     if count < max_candidates:
         candidates[p * max_candidates + count] = other
     else:
@@ -235,34 +225,98 @@ def collect_candidates(
     base = b * num_vertices
     count = wp.int32(0)  # dynamic loop variable
     if inv_mass[p] > 0.0:  # grasped vertices are kinematic and never pushed
-        query = wp.hash_grid_query(grid, x[p] + cloth_offset[b], query_radius, b)
+        xp = x[p]
+        ui = uv[p - base]
+        radius_sq = query_radius * query_radius
+        skip_sq = rest_skip * rest_skip
+        query = wp.hash_grid_query(grid, xp + cloth_offset[b], query_radius, b)
         other = wp.int32(0)
         while wp.hash_grid_query_next(query, other):
-            count = add_candidate(p, other - base, base, x, uv, query_radius, rest_skip, max_candidates, count,
-                                  candidates, overflow)
+            if other != p and in_contact_range(xp, x[other], ui, uv[other - base], radius_sq, skip_sq):
+                count = store_candidate(p, other, max_candidates, count, candidates, overflow)
     candidate_count[p] = wp.min(count, max_candidates)
 
 
 @wp.kernel
-def collect_candidates_per_episode(
+def collect_candidates_serial(
     x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), uv: wp.array(dtype=wp.vec2),
-    grids: wp.array(dtype=wp.uint64),  # (B,) one grid per episode over its own N particles, no groups
     num_vertices: int, query_radius: float, rest_skip: float, max_candidates: int,
+    grid_dim: int,  # D: a dense D^3 grid over the episode's bounding box
+    cell_start: wp.array(dtype=wp.int32),  # (B * (D^3 + 1),) scratch: first sorted slot of each cell
+    cell_fill: wp.array(dtype=wp.int32),  # (B * D^3,) scratch: next free slot of each cell while sorting
+    sorted_particle: wp.array(dtype=wp.int32),  # (P,) scratch: the episode's vertices ordered by cell
+    particle_cell: wp.array(dtype=wp.int32),  # (P,) scratch
     candidates: wp.array(dtype=wp.int32), candidate_count: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
 ):
-    # The CPU's variant: an ungrouped query skips the per-cell binary search for the episode's slice, half the cost.
-    p = wp.tid()
-    b = p // num_vertices
-    base = b * num_vertices
-    count = wp.int32(0)  # dynamic loop variable
-    if inv_mass[p] > 0.0:
-        query = wp.hash_grid_query(grids[b], x[p], query_radius)
-        j = wp.int32(0)
-        while wp.hash_grid_query_next(query, j):
-            count = add_candidate(p, j, base, x, uv, query_radius, rest_skip, max_candidates, count, candidates,
-                                  overflow)
-    candidate_count[p] = wp.min(count, max_candidates)
+    # The CPU's variant: one thread per episode counting-sorts its particles into a dense grid over its own bounding
+    # box (cell >= query radius, so a query spans at most 3 cells per axis) and scans the neighbour cells as plain
+    # array ranges.
+    b = wp.tid()
+    n = num_vertices
+    base = b * n
+    lo = x[base]
+    hi = x[base]
+    for i in range(n):
+        lo = wp.min(lo, x[base + i])
+        hi = wp.max(hi, x[base + i])
+    extent = wp.max(wp.max(hi[0] - lo[0], hi[1] - lo[1]), hi[2] - lo[2])
+    cell = wp.max(query_radius, extent / float(grid_dim) * 1.0001)  # every point lands inside the D^3 grid
+    inv_cell = 1.0 / cell
+    cells = grid_dim * grid_dim * grid_dim
+    cs = b * (cells + 1)
+    cf = b * cells
+    for c in range(cells + 1):
+        cell_start[cs + c] = 0
+    for i in range(n):
+        r = (x[base + i] - lo) * inv_cell
+        c = (wp.min(int(r[0]), grid_dim - 1) * grid_dim + wp.min(int(r[1]), grid_dim - 1)) * grid_dim \
+            + wp.min(int(r[2]), grid_dim - 1)
+        particle_cell[base + i] = c
+        cell_start[cs + c + 1] = cell_start[cs + c + 1] + 1
+    for c in range(cells):
+        cell_start[cs + c + 1] = cell_start[cs + c + 1] + cell_start[cs + c]
+        cell_fill[cf + c] = cell_start[cs + c]
+    for i in range(n):  # in vertex order: each cell lists its vertices ascending
+        c = particle_cell[base + i]
+        sorted_particle[base + cell_fill[cf + c]] = i
+        cell_fill[cf + c] = cell_fill[cf + c] + 1
+
+    # Each pair once (j > i), stored in the list of each of its free particles: half the visits of a per-particle
+    # query. A list then holds its partners in ascending order of the vertex that found the pair.
+    radius_sq = query_radius * query_radius
+    skip_sq = rest_skip * rest_skip
+    for i in range(n):
+        candidate_count[base + i] = 0
+    for i in range(n):
+        p = base + i
+        xp = x[p]
+        ui = uv[i]
+        free_i = inv_mass[p] > 0.0
+        r0 = (xp - lo - wp.vec3(query_radius)) * inv_cell
+        r1 = (xp - lo + wp.vec3(query_radius)) * inv_cell
+        x0 = wp.max(int(wp.floor(r0[0])), 0)
+        y0 = wp.max(int(wp.floor(r0[1])), 0)
+        z0 = wp.max(int(wp.floor(r0[2])), 0)
+        x1 = wp.min(int(r1[0]), grid_dim - 1)
+        y1 = wp.min(int(r1[1]), grid_dim - 1)
+        z1 = wp.min(int(r1[2]), grid_dim - 1)
+        for cx in range(x0, x1 + 1):
+            for cy in range(y0, y1 + 1):
+                for cz in range(z0, z1 + 1):
+                    c = (cx * grid_dim + cy) * grid_dim + cz
+                    for k in range(cell_start[cs + c], cell_start[cs + c + 1]):
+                        j = sorted_particle[base + k]
+                        if j > i and in_contact_range(xp, x[base + j], ui, uv[j], radius_sq, skip_sq):
+                            q = base + j
+                            if free_i:
+                                candidate_count[p] = store_candidate(p, q, max_candidates, candidate_count[p],
+                                                                     candidates, overflow)
+                            if inv_mass[q] > 0.0:
+                                candidate_count[q] = store_candidate(q, p, max_candidates, candidate_count[q],
+                                                                     candidates, overflow)
+    for i in range(n):
+        candidate_count[base + i] = wp.min(candidate_count[base + i], max_candidates)
 
 
 # ------------------------------------------------------------------------------------------------

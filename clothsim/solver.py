@@ -25,17 +25,17 @@ Constraints, derived from the triangle topology so any template works:
 - stretch: every mesh edge (for the grid: the 1-apart neighbours and one quad diagonal);
 - shear: the opposite vertices of two triangles whose shared edge is the longest of both (the other quad diagonal);
 - bend: the opposite vertices across every other interior edge (soft, so the cloth folds).
-Contact: ground plane y = 0 with Coulomb friction (position based), and particle-particle self-collision through a
-grouped `wp.HashGrid` (group = episode, so queries never leave their episode) skipping pairs whose material
-distance is below `rest_skip_factor * collision_distance` (rest neighbours, which the constraints already space).
-On CUDA each cloth is also shifted by whole cells to its own region of the (periodic) grid, `grid_cloth_offsets`, so
-a large batch does not pile every cloth into the same cells.
-The grid is rebuilt every `grid_rebuild_every` substeps and queried once per rebuild: each particle keeps the
-non-neighbouring particles within collision distance + `collision_skin` as its contact candidates (a Verlet list,
-at most `max_contact_candidates`; an episode that overflows it is rejected), and the substeps until the next
-rebuild test only those. A pair approaching by less than the skin between rebuilds is still found (at the default
-40 substeps and rebuild every 4, ~0.37 m/s of relative speed at the moment of contact; landing folds approach slower
-than that). The per-substep hash-grid query this replaced was half of a CPU substep.
+Contact: ground plane y = 0 with Coulomb friction (position based), and particle-particle self-collision between
+particles of the same episode whose material distance is at least `rest_skip_factor * collision_distance` (closer
+ones are rest neighbours, which the constraints already space). Every `grid_rebuild_every` substeps a spatial grid
+gives each free particle the particles within collision distance + `collision_skin` as its contact candidates (a
+Verlet list, at most `max_contact_candidates`; an episode that overflows it is rejected), and the substeps until the
+next rebuild test only those. A pair approaching by less than the skin between rebuilds is still found: at the
+default 40 substeps and rebuild every 4, 0.75 m/s of relative speed (a 3 mm skin let the swinging layers of a vertical
+lift through on a coarse cloth). The grid: on CUDA one grouped `wp.HashGrid` (group = episode), each cloth shifted by
+whole cells to its own region of the periodic grid (`grid_cloth_offsets`) so a large batch does not pile every cloth
+into the same cells; on the CPU a dense grid per episode, counting-sorted by one thread (`episode_grids`). Querying
+a hash grid every substep, as before the lists, was half of a CPU substep.
 
 Grasped vertices have inverse mass 0 and sit on the commanded path: at substep k of n they are at
 anchor + action * (k / n), so at the end of the control step they are exactly anchor + action in float32.
@@ -53,6 +53,9 @@ from clothsim import kernels
 from clothsim.config import SimConfig
 from clothsim.template import Template
 
+# Cells per axis of a per-episode grid: cell = max(query radius, bounding-box extent / 32), so a 12 mm query on the
+# 0.25 m cloth keeps 12 mm cells while it spans less than 0.38 m, and coarser ones only beyond.
+EPISODE_GRID_DIM = 32
 SERIAL_FRAC_ARG = [a.label for a in kernels.substep_serial.adj.args].index("frac")
 
 # ------------------------------------------------------------------------------------------------
@@ -208,9 +211,10 @@ class ClothSolver:
 
     def __init__(self, template: Template, config: SimConfig, batch: int, device: str = "cpu",
                  spread_grid: bool | None = None, episode_grids: bool | None = None):
-        """episode_grids: one small ungrouped hash grid per episode instead of one grouped grid for the batch;
-        default on the CPU (half the query cost there, and an episode is bit-identical whichever batch slot it runs
-        in), off on CUDA (one grid keeps a rebuild to a handful of launches).
+        """episode_grids: each episode sorts its own particles into a dense grid, one thread per episode
+        (`kernels.collect_candidates_serial`), instead of one grouped `wp.HashGrid` for the batch; default on the
+        CPU (a third of the hash grid's cost there, and an episode is bit-identical whichever batch slot it runs in),
+        off on CUDA (where one thread per episode would leave the GPU idle).
         spread_grid (one grouped grid only): shift each cloth to its own region of the grid (`grid_cloth_offsets`);
         default on CUDA, where it makes the candidate query of a large batch several times cheaper."""
         config.validate()
@@ -273,14 +277,16 @@ class ClothSolver:
         self.spread_grid = cuda if spread_grid is None else bool(spread_grid)
         # Clearing a 128^3 table costs ~16 MB per build: nothing on a GPU, but 4x a 64^3 one for a small CPU batch.
         dim = 128 if cuda and self.batch >= 64 else 64
-        self.grid = self.episode_grids = self.episode_grid_ids = None
-        if (not cuda) if episode_grids is None else episode_grids:
-            # A 32^3 table per episode: cheap to clear; where the cloth spans more than its period (0.38 m at the
-            # default cell) far cells share buckets, which costs visits, not contacts (the query checks distance).
-            self.episode_grids = [wp.HashGrid(32, 32, 32, device=dev) for _ in range(self.batch)]
-            self.episode_grid_ids = wp.array(np.array([g.id for g in self.episode_grids], np.uint64),
-                                             dtype=wp.uint64, device=dev)
-            self.grid_cells = 32**3 * self.batch  # cleared per rebuild
+        self.grid = None
+        self.episode_grids = (not cuda) if episode_grids is None else bool(episode_grids)
+        if self.episode_grids:
+            # Dense per-episode grids sorted by one thread per episode (kernels.collect_candidates_serial).
+            cells = EPISODE_GRID_DIM**3
+            self.cell_start = wp.zeros(self.batch * (cells + 1), dtype=wp.int32, device=dev)
+            self.cell_fill = wp.zeros(self.batch * cells, dtype=wp.int32, device=dev)
+            self.sorted_particle = wp.zeros(p, dtype=wp.int32, device=dev)
+            self.particle_cell = wp.zeros(p, dtype=wp.int32, device=dev)
+            self.grid_cells = cells * self.batch  # cleared per rebuild
         else:
             self.grid = wp.HashGrid(dim, dim, dim, device=dev)
             self.grid.reserve(p, with_groups=True)
@@ -356,13 +362,11 @@ class ClothSolver:
         """Rebuild the hash grid(s) from x_a and each free particle's list of contact candidates."""
         cfg, p = self.config, self.num_particles
         outputs = [self.candidates, self.candidate_count, self.candidate_overflow]
-        if self.episode_grids is not None:
-            n = self.num_vertices
-            for b, grid in enumerate(self.episode_grids):
-                grid.build(x_a[b * n:(b + 1) * n], self.cell_size)
-            self._record(("collect", parity), kernels.collect_candidates_per_episode, p,
-                         [x_a, self.inv_mass, self.uv, self.episode_grid_ids, n, self.cell_size, skip,
-                          cfg.max_contact_candidates], outputs).launch()
+        if self.episode_grids:
+            self._record(("collect", parity), kernels.collect_candidates_serial, self.batch,
+                         [x_a, self.inv_mass, self.uv, self.num_vertices, self.cell_size, skip,
+                          cfg.max_contact_candidates, EPISODE_GRID_DIM, self.cell_start, self.cell_fill,
+                          self.sorted_particle, self.particle_cell], outputs).launch()
             return
         self._record(("offset", parity), kernels.offset_grid_points, p,
                      [x_a, self.cloth_offset, self.num_vertices], [self.grid_points]).launch()

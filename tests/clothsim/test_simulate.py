@@ -284,7 +284,7 @@ def test_contact_candidates_are_the_particles_in_range(episode_grids, spread):
     # one grouped grid (CUDA), and the grouped grid with every cloth shifted to its own cells.
     cfg = SimConfig(max_contact_candidates=256, substeps=1)
     solver, pos = _crumpled_solver(2, cfg, spread_grid=spread, episode_grids=episode_grids)
-    assert (solver.episode_grids is not None) == episode_grids
+    assert solver.episode_grids == episode_grids
     solver.step()  # one substep: the only rebuild is from the reset positions
     n, k = SMALL.num_vertices, cfg.max_contact_candidates
     count = solver.candidate_count.numpy()
