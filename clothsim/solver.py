@@ -213,7 +213,7 @@ class ClothSolver:
                  spread_grid: bool | None = None, episode_grids: bool | None = None):
         """episode_grids: each episode sorts its own particles into a dense grid, one thread per episode
         (`kernels.collect_candidates_serial`), instead of one grouped `wp.HashGrid` for the batch; default on the
-        CPU (a third of the hash grid's cost there, and an episode is bit-identical whichever batch slot it runs in),
+        CPU (~30 % cheaper than the hash grid there, and an episode is bit-identical whichever batch slot it runs in),
         off on CUDA (where one thread per episode would leave the GPU idle).
         spread_grid (one grouped grid only): shift each cloth to its own region of the grid (`grid_cloth_offsets`);
         default on CUDA, where it makes the candidate query of a large batch several times cheaper."""
