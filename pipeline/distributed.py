@@ -77,6 +77,15 @@ def detect_launch_env(env: Mapping[str, str] | None = None) -> LaunchEnv | None:
     return LaunchEnv(rank=rank, local_rank=local, world_size=world, master_addr=addr, master_port=port)
 
 
+def use_tensor_cores(device: torch.device) -> None:
+    """On CUDA let float32 matmuls run on TF32 tensor cores (as DiT's reference training does; cuDNN already
+    does by default). What stays float32 here is the mesh prior outside autocast (its rollouts for the residual
+    stage, the sweep and evaluation); TF32's 10-bit mantissa is far below that model's error. The CPU is left as it
+    is."""
+    if device.type == "cuda":
+        torch.set_float32_matmul_precision("high")
+
+
 def init_distributed(device: str = "cpu", env: Mapping[str, str] | None = None) -> DistContext:
     """Join the process group the launcher set up (if any) and pick this rank's device.
 
@@ -86,6 +95,7 @@ def init_distributed(device: str = "cpu", env: Mapping[str, str] | None = None) 
     dev = torch.device(device)
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {device!r} requested but CUDA is not available")
+    use_tensor_cores(dev)
     if launch is None:
         return DistContext(rank=0, local_rank=0, world_size=1, device=dev)
     if dev.type == "cuda":

@@ -20,6 +20,7 @@ from clothsim.fileio import write_atomically
 from clothsim.tasks import TASK_NAMES
 from dataset.windows import H_FUTURE, K_HIST
 from pipeline.config import ExperimentConfig, config_to_dict, load_config, make_template, run_dir_for
+from pipeline.distributed import use_tensor_cores
 from pipeline.evaluate import (
     METRIC_DEFINITIONS,
     evaluate_methods,
@@ -133,6 +134,7 @@ def resolve_device(device: str | None, cfg: ExperimentConfig) -> torch.device:
         raise ValueError(f"unknown device {name!r}; use cpu, cuda or cuda:N") from None
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {name!r} requested but CUDA is not available")
+    use_tensor_cores(dev)
     return dev
 
 

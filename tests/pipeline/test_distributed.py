@@ -85,3 +85,17 @@ def test_single_process_and_bad_env():
         detect_launch_env({"RANK": "0", "WORLD_SIZE": "2"})
     with pytest.raises(ValueError, match="WORLD_SIZE"):
         detect_launch_env({"RANK": "0", "WORLD_SIZE": "two", "MASTER_ADDR": "x"})
+
+
+def test_tensor_cores_on_cuda_only():
+    from pipeline.distributed import use_tensor_cores
+
+    before = torch.get_float32_matmul_precision()
+    try:
+        torch.set_float32_matmul_precision("highest")
+        use_tensor_cores(torch.device("cpu"))
+        assert torch.get_float32_matmul_precision() == "highest"
+        use_tensor_cores(torch.device("cuda", 0))  # the setting needs no GPU
+        assert torch.get_float32_matmul_precision() == "high"
+    finally:
+        torch.set_float32_matmul_precision(before)
