@@ -282,8 +282,9 @@ def collect_candidates_serial(
         sorted_particle[base + cell_fill[cf + c]] = i
         cell_fill[cf + c] = cell_fill[cf + c] + 1
 
-    # Each pair once (j > i), stored in the list of each of its free particles: half the visits of a per-particle
-    # query. A list then holds its partners in ascending order of the vertex that found the pair.
+    # Each pair once, stored in the list of each of its free particles: a particle scans its own cell for higher
+    # vertices and, of the neighbour cells its query box touches, only the 13 "forward" ones (lexicographically
+    # greater offsets); a pair in two cells is then met from the lower cell only. Half the visits of a full query.
     radius_sq = query_radius * query_radius
     skip_sq = rest_skip * rest_skip
     for i in range(n):
@@ -293,28 +294,38 @@ def collect_candidates_serial(
         xp = x[p]
         ui = uv[i]
         free_i = inv_mass[p] > 0.0
+        c0 = particle_cell[p]
+        cz0 = c0 % grid_dim
+        cy0 = (c0 // grid_dim) % grid_dim
+        cx0 = c0 // (grid_dim * grid_dim)
         r0 = (xp - lo - wp.vec3(query_radius)) * inv_cell
         r1 = (xp - lo + wp.vec3(query_radius)) * inv_cell
-        x0 = wp.max(int(wp.floor(r0[0])), 0)
-        y0 = wp.max(int(wp.floor(r0[1])), 0)
-        z0 = wp.max(int(wp.floor(r0[2])), 0)
-        x1 = wp.min(int(r1[0]), grid_dim - 1)
-        y1 = wp.min(int(r1[1]), grid_dim - 1)
-        z1 = wp.min(int(r1[2]), grid_dim - 1)
-        for cx in range(x0, x1 + 1):
-            for cy in range(y0, y1 + 1):
-                for cz in range(z0, z1 + 1):
-                    c = (cx * grid_dim + cy) * grid_dim + cz
-                    for k in range(cell_start[cs + c], cell_start[cs + c + 1]):
-                        j = sorted_particle[base + k]
-                        if j > i and in_contact_range(xp, x[base + j], ui, uv[j], radius_sq, skip_sq):
-                            q = base + j
-                            if free_i:
-                                candidate_count[p] = store_candidate(p, q, max_candidates, candidate_count[p],
-                                                                     candidates, overflow)
-                            if inv_mass[q] > 0.0:
-                                candidate_count[q] = store_candidate(q, p, max_candidates, candidate_count[q],
-                                                                     candidates, overflow)
+        for dx in range(0, 2):
+            for dy in range(-1, 2):
+                for dz in range(-1, 2):
+                    forward = dx > 0 or dy > 0 or (dy == 0 and dz >= 0)
+                    cx = cx0 + dx
+                    cy = cy0 + dy
+                    cz = cz0 + dz
+                    if forward and cx < grid_dim and cy >= 0 and cy < grid_dim and cz >= 0 and cz < grid_dim:
+                        # skip cells the query box misses (cell >= radius: the box spans at most 3 per axis)
+                        if float(cx) <= r1[0] and float(cy + 1) > r0[1] and float(cy) <= r1[1] \
+                                and float(cz + 1) > r0[2] and float(cz) <= r1[2]:
+                            own = dx == 0 and dy == 0 and dz == 0
+                            c = (cx * grid_dim + cy) * grid_dim + cz
+                            for k in range(cell_start[cs + c], cell_start[cs + c + 1]):
+                                j = sorted_particle[base + k]
+                                if (j > i or not own) and in_contact_range(xp, x[base + j], ui, uv[j], radius_sq,
+                                                                           skip_sq):
+                                    q = base + j
+                                    if free_i:
+                                        candidate_count[p] = store_candidate(p, q, max_candidates,
+                                                                             candidate_count[p], candidates,
+                                                                             overflow)
+                                    if inv_mass[q] > 0.0:
+                                        candidate_count[q] = store_candidate(q, p, max_candidates,
+                                                                             candidate_count[q], candidates,
+                                                                             overflow)
     for i in range(n):
         candidate_count[base + i] = wp.min(candidate_count[base + i], max_candidates)
 
