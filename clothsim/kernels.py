@@ -96,8 +96,10 @@ def project_pair(
     if wi + wj == 0.0:
         return
     d = x_pred[i] - x_pred[j]
+    if unilateral == 1 and wp.dot(d, d) <= rest[c] * rest[c]:
+        return  # an inactive limit (most of them): no square root
     length = wp.length(d)
-    if length < 1.0e-9 or (unilateral == 1 and length <= rest[c]):
+    if length < 1.0e-9:
         return
     dlambda = -(length - rest[c]) / (wi + wj + alpha[c])
     n = d / length
