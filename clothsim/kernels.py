@@ -28,7 +28,7 @@ def predict_particle(
     inv_mass: wp.array(dtype=wp.float32),  # (P,) 0 = grasped (kinematic)
     anchor: wp.array(dtype=wp.vec3),  # (P,) positions at the start of the control step
     action: wp.array(dtype=wp.vec3),  # (B,) gripper displacement of this control step
-    nbr_offsets: wp.array(dtype=wp.int32),  # (N+1,) CSR over template vertices
+    nbr_offsets: wp.array(dtype=wp.int32),  # (N+1,) CSR over template vertices: their mesh-edge neighbours
     nbr_index: wp.array(dtype=wp.int32),  # (M,) neighbour template vertex
     num_vertices: int,
     frac: float,  # fraction of the control step reached at the end of this substep
@@ -47,7 +47,7 @@ def predict_particle(
     i = p - b * num_vertices
     base = b * num_vertices
     vi = v[p]
-    # Internal damping: remove part of the relative velocity along each constraint (kills stretch jitter, leaves
+    # Internal damping: remove part of the relative velocity along each mesh edge (kills stretch jitter, leaves
     # rigid motion and free fall untouched).
     dv = wp.vec3(0.0)
     count = wp.float32(0.0)  # dynamic loop variable

@@ -243,9 +243,11 @@ class ClothSolver:
         self.pair_j = wp.array(pairs[:, 1].astype(np.int32), dtype=wp.int32, device=dev)
         self.pair_rest = wp.array(rest_len.astype(np.float32), dtype=wp.float32, device=dev)
         self.pair_alpha = wp.array((compliance / dt**2).astype(np.float32), dtype=wp.float32, device=dev)
-        # Constraint adjacency (CSR over template vertices, both directions) for the internal damping.
-        src = np.concatenate([pairs[:, 0], pairs[:, 1]])
-        dst = np.concatenate([pairs[:, 1], pairs[:, 0]])
+        # Mesh-edge adjacency (CSR over template vertices, both directions) for the internal damping: the stretch
+        # edges span every in-plane direction; adding the shear and bend pairs doubled the cost for the same strain.
+        edge_pairs = pairs[kinds == 0]
+        src = np.concatenate([edge_pairs[:, 0], edge_pairs[:, 1]])
+        dst = np.concatenate([edge_pairs[:, 1], edge_pairs[:, 0]])
         csr = np.lexsort((dst, src))
         offsets = np.zeros(n + 1, np.int64)
         np.add.at(offsets, src + 1, 1)
