@@ -171,11 +171,12 @@ def contact_particle(
         a = grasp_index[b * max_grasped + g]
         if a < 0:
             break
-        limit = wp.length(uv[a - base] - ui)
+        du = uv[a - base] - ui
         d = out - x_pred[a]
-        length = wp.length(d)
-        if length > limit:
-            out = x_pred[a] + d * (limit / length)
+        length_sq = wp.dot(d, d)
+        limit_sq = wp.dot(du, du)
+        if length_sq > limit_sq:  # squared: the square root only for a taut tether
+            out = x_pred[a] + d * wp.sqrt(limit_sq / length_sq)
     out = wp.vec3(out[0], wp.max(out[1], 0.0), out[2])  # ground plane y = 0
     x_out[p] = out
     v_out[p] = (out - x[p]) * inv_dt
@@ -203,6 +204,20 @@ def store_candidate(p: int, other: int, max_candidates: int, count: int, candida
     else:
         overflow[p] = 1
     return count + 1
+
+
+@wp.func
+def sort_candidates(p: int, count: int, max_candidates: int, candidates: wp.array(dtype=wp.int32)):
+    """Insertion sort of p's list (a handful of entries): the contact pass then sums a particle's contacts in one
+    order whichever grid found them, so every grid layout gives bit-identical trajectories."""
+    first = p * max_candidates
+    for a in range(1, count):
+        value = candidates[first + a]
+        k = a - 1
+        while k >= 0 and candidates[first + k] > value:
+            candidates[first + k + 1] = candidates[first + k]
+            k -= 1
+        candidates[first + k + 1] = value
 
 
 @wp.kernel
@@ -236,7 +251,9 @@ def collect_candidates(
         while wp.hash_grid_query_next(query, other):
             if other != p and in_contact_range(xp, x[other], ui, uv[other - base], radius_sq, skip_sq):
                 count = store_candidate(p, other, max_candidates, count, candidates, overflow)
-    candidate_count[p] = wp.min(count, max_candidates)
+    count = wp.min(count, max_candidates)
+    sort_candidates(p, count, max_candidates, candidates)
+    candidate_count[p] = count
 
 
 @wp.kernel
@@ -329,7 +346,9 @@ def collect_candidates_serial(
                                                                              candidate_count[q], candidates,
                                                                              overflow)
     for i in range(n):
-        candidate_count[base + i] = wp.min(candidate_count[base + i], max_candidates)
+        count = wp.min(candidate_count[base + i], max_candidates)
+        sort_candidates(base + i, count, max_candidates, candidates)
+        candidate_count[base + i] = count
 
 
 # ------------------------------------------------------------------------------------------------

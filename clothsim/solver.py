@@ -180,7 +180,7 @@ def grid_cloth_offsets(batch: int, cell: float, dims: tuple[int, int, int]) -> n
     the contact pass then costs ~log(B) dependent reads per cell. Shifted by a 3-D low-discrepancy sequence (the R3
     sequence, Roberts 2018), cloths land in different buckets and a cell holds ~B x (cells per cloth) / (grid cells)
     cloths. Whole-cell shifts keep every cloth's own cell layout, and the contact test uses true positions, so the
-    contacts found are the same; only the order in which a particle sums them can change (float rounding).
+    contacts found are the same (and, the candidate lists being sorted, summed in the same order).
     """
     g = 1.2207440846057596  # the plastic number: R3 uses 1/g, 1/g^2, 1/g^3
     alpha = np.array([1 / g, 1 / g**2, 1 / g**3])

@@ -240,10 +240,10 @@ def test_serial_cpu_schedule_equals_parallel_schedule():
     np.testing.assert_array_equal(runs[0], runs[1])
 
 
-def test_spread_hash_grid_finds_the_same_contacts():
-    # CUDA shifts every cloth to its own region of the hash grid (solver.grid_cloth_offsets) so that a big batch's
-    # cells are not shared by all cloths. The contacts found must not change: same trajectories up to the order in
-    # which a particle sums its contacts. Diagonal folds bring the layers into contact range.
+def test_grid_layouts_find_the_same_contacts():
+    # CUDA uses one grouped hash grid with every cloth shifted to its own region (solver.grid_cloth_offsets) so that
+    # a big batch's cells are not shared by all cloths; the CPU a dense grid per episode. The contacts found must
+    # not depend on the layout. Diagonal folds bring the layers into contact range.
     from clothsim.solver import grid_cloth_offsets
     from clothsim.tasks import plan_episode
 
@@ -259,8 +259,9 @@ def test_spread_hash_grid_finds_the_same_contacts():
     for b in range(3):
         closest = min(np.linalg.norm(x[:, None] - x[None], axis=-1)[far].min() for x in runs[0][b])
         assert closest < 1.5 * cfg.collision_distance, b  # the self-collision is acting in every episode
-    np.testing.assert_allclose(runs[1], runs[0], rtol=0, atol=2e-5)
-    np.testing.assert_allclose(runs[2], runs[0], rtol=0, atol=2e-5)
+    # Candidate lists are sorted, so the same contacts are summed in the same order: bit-identical.
+    np.testing.assert_array_equal(runs[1], runs[0])
+    np.testing.assert_array_equal(runs[2], runs[0])
 
 
 def _crumpled_solver(batch: int, config: SimConfig, spread_grid: bool = False,
