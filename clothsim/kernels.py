@@ -260,7 +260,7 @@ def collect_candidates(
 def collect_candidates_serial(
     x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), uv: wp.array(dtype=wp.vec2),
     num_vertices: int, query_radius: float, rest_skip: float, max_candidates: int,
-    grid_dim: int,  # D: a dense D^3 grid over the episode's bounding box
+    grid_dim: int,  # D: at most D cells per axis over the episode's bounding box
     cell_start: wp.array(dtype=wp.int32),  # (B * (D^3 + 1),) scratch: first sorted slot of each cell
     cell_fill: wp.array(dtype=wp.int32),  # (B * D^3,) scratch: next free slot of each cell while sorting
     sorted_particle: wp.array(dtype=wp.int32),  # (P,) scratch: the episode's vertices ordered by cell
@@ -269,8 +269,8 @@ def collect_candidates_serial(
     overflow: wp.array(dtype=wp.int32),
 ):
     # The CPU's variant: one thread per episode counting-sorts its particles into a dense grid over its own bounding
-    # box (cell >= query radius, so a query spans at most 3 cells per axis) and scans the neighbour cells as plain
-    # array ranges.
+    # box (cells >= query radius, so a query spans at most 3 per axis; as many per axis as the box needs, so a flat
+    # cloth sorts into ~21 x 1 x 21 cells, not D^3) and scans the neighbour cells as plain array ranges.
     b = wp.tid()
     n = num_vertices
     base = b * n
@@ -279,18 +279,22 @@ def collect_candidates_serial(
     for i in range(n):
         lo = wp.min(lo, x[base + i])
         hi = wp.max(hi, x[base + i])
-    extent = wp.max(wp.max(hi[0] - lo[0], hi[1] - lo[1]), hi[2] - lo[2])
-    cell = wp.max(query_radius, extent / float(grid_dim) * 1.0001)  # every point lands inside the D^3 grid
-    inv_cell = 1.0 / cell
-    cells = grid_dim * grid_dim * grid_dim
-    cs = b * (cells + 1)
-    cf = b * cells
+    ext = hi - lo
+    d = float(grid_dim)
+    cell = wp.vec3(wp.max(query_radius, ext[0] / d * 1.0001), wp.max(query_radius, ext[1] / d * 1.0001),
+                   wp.max(query_radius, ext[2] / d * 1.0001))
+    inv_cell = wp.cw_div(wp.vec3(1.0), cell)
+    nx = wp.min(grid_dim, int(ext[0] * inv_cell[0]) + 1)
+    ny = wp.min(grid_dim, int(ext[1] * inv_cell[1]) + 1)
+    nz = wp.min(grid_dim, int(ext[2] * inv_cell[2]) + 1)
+    cells = nx * ny * nz
+    cs = b * (grid_dim * grid_dim * grid_dim + 1)
+    cf = b * grid_dim * grid_dim * grid_dim
     for c in range(cells + 1):
         cell_start[cs + c] = 0
     for i in range(n):
-        r = (x[base + i] - lo) * inv_cell
-        c = (wp.min(int(r[0]), grid_dim - 1) * grid_dim + wp.min(int(r[1]), grid_dim - 1)) * grid_dim \
-            + wp.min(int(r[2]), grid_dim - 1)
+        r = wp.cw_mul(x[base + i] - lo, inv_cell)
+        c = (wp.min(int(r[0]), nx - 1) * ny + wp.min(int(r[1]), ny - 1)) * nz + wp.min(int(r[2]), nz - 1)
         particle_cell[base + i] = c
         cell_start[cs + c + 1] = cell_start[cs + c + 1] + 1
     for c in range(cells):
@@ -314,11 +318,11 @@ def collect_candidates_serial(
         ui = uv[i]
         free_i = inv_mass[p] > 0.0
         c0 = particle_cell[p]
-        cz0 = c0 % grid_dim
-        cy0 = (c0 // grid_dim) % grid_dim
-        cx0 = c0 // (grid_dim * grid_dim)
-        r0 = (xp - lo - wp.vec3(query_radius)) * inv_cell
-        r1 = (xp - lo + wp.vec3(query_radius)) * inv_cell
+        cz0 = c0 % nz
+        cy0 = (c0 // nz) % ny
+        cx0 = c0 // (ny * nz)
+        r0 = wp.cw_mul(xp - lo - wp.vec3(query_radius), inv_cell)
+        r1 = wp.cw_mul(xp - lo + wp.vec3(query_radius), inv_cell)
         for dx in range(0, 2):
             for dy in range(-1, 2):
                 for dz in range(-1, 2):
@@ -326,12 +330,12 @@ def collect_candidates_serial(
                     cx = cx0 + dx
                     cy = cy0 + dy
                     cz = cz0 + dz
-                    if forward and cx < grid_dim and cy >= 0 and cy < grid_dim and cz >= 0 and cz < grid_dim:
-                        # skip cells the query box misses (cell >= radius: the box spans at most 3 per axis)
+                    if forward and cx < nx and cy >= 0 and cy < ny and cz >= 0 and cz < nz:
+                        # skip cells the query box misses (cells >= radius: the box spans at most 3 per axis)
                         if float(cx) <= r1[0] and float(cy + 1) > r0[1] and float(cy) <= r1[1] \
                                 and float(cz + 1) > r0[2] and float(cz) <= r1[2]:
                             own = dx == 0 and dy == 0 and dz == 0
-                            c = (cx * grid_dim + cy) * grid_dim + cz
+                            c = (cx * ny + cy) * nz + cz
                             for k in range(cell_start[cs + c], cell_start[cs + c + 1]):
                                 j = sorted_particle[base + k]
                                 if (j > i or not own) and in_contact_range(xp, x[base + j], ui, uv[j], radius_sq,

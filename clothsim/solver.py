@@ -53,8 +53,8 @@ from clothsim import kernels
 from clothsim.config import SimConfig
 from clothsim.template import Template
 
-# Cells per axis of a per-episode grid: cell = max(query radius, bounding-box extent / 32), so a 12 mm query on the
-# 0.25 m cloth keeps 12 mm cells while it spans less than 0.38 m, and coarser ones only beyond.
+# Most cells per axis of a per-episode grid: per axis, cell = max(query radius, bounding-box extent / 32), so a
+# 12 mm query keeps 12 mm cells while the cloth spans less than 0.38 m that way, and coarser ones only beyond.
 EPISODE_GRID_DIM = 32
 SERIAL_FRAC_ARG = [a.label for a in kernels.substep_serial.adj.args].index("frac")
 
