@@ -43,12 +43,17 @@ def randomize(model: ResidualDiT) -> None:
             p.add_(0.05 * torch.randn_like(p))
 
 
-def test_velocity_and_samples_exactly_zero_at_grasped_vertices():
+def fitted_context(b: int):
+    """A tiny randomized model with its residual scale fitted, b windows, and their sampling context."""
     model = tiny_model()
-    batch, prior, r = windows(model, 4)
+    batch, prior, r = windows(model, b)
     model.fit_scale(r, batch["grasp_mask"])
     randomize(model)
-    ctx = model.context(batch, prior)
+    return model, batch, prior, model.context(batch, prior)
+
+
+def test_velocity_and_samples_exactly_zero_at_grasped_vertices():
+    model, batch, prior, ctx = fitted_context(4)
     v = model.velocity(torch.randn(4, H, 16, 3), torch.rand(4), ctx)
     assert torch.all(v[:, :, 0] == 0) and torch.all(v[:, :, 1:] != 0)
     sample = model.sample(batch, prior, steps=3, generator=torch.Generator().manual_seed(1))
@@ -59,11 +64,7 @@ def test_velocity_and_samples_exactly_zero_at_grasped_vertices():
 def test_velocity_through_a_compiled_backbone_equals_eager():
     # sample(acceleration="compile") passes the torch.compile'd backbone; an OptimizedModule must be called, not
     # tested for truth (it has no len()). The "eager" backend runs dynamo without inductor: quick on the CPU.
-    model = tiny_model()
-    batch, prior, r = windows(model, 2)
-    model.fit_scale(r, batch["grasp_mask"])
-    randomize(model)
-    ctx = model.context(batch, prior)
+    model, _, _, ctx = fitted_context(2)
     x, tau = torch.randn(2, H, 16, 3), torch.rand(2)
     compiled = torch.compile(model.net, backend="eager")
     torch.testing.assert_close(model.velocity(x, tau, ctx, compiled), model.velocity(x, tau, ctx))
