@@ -46,7 +46,8 @@ case "${1:?usage: gpu_session.sh bench|profile|compiled|prior|models|final|all|s
   compiled)  # what `profile` measures of torch.compile, alone (packed after every piece)
     pack() { tar czf "$OUT/results-compiled.tgz" results; }
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
-    timeout 120 python3 bench/train.py --device cuda --compile --models prior --batch 64 256 1024 --steps 10 2>&1 | tee "$OUT/bench-train.log"; pack
+    # Compiling the 15-block prior per batch shape takes minutes: 120 s ended the last try inside batch 256's compile.
+    timeout 300 python3 bench/train.py --device cuda --compile --models prior --batch 256 1024 --steps 10 2>&1 | tee "$OUT/bench-train.log"; pack
     timeout 90 python3 bench/sample.py --device cuda --batch 1024 --size S --modes none,compile --repeats 2 2>&1 | tee "$OUT/bench-sample.log"; pack
     timeout 150 python3 bench/sample.py --device cuda --batch 1024 --size B --modes none,cuda_graph,compile --repeats 2 2>&1 | tee -a "$OUT/bench-sample.log"; pack
     true ;;
