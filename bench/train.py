@@ -137,6 +137,10 @@ def main() -> None:
     cfg = load_config(args.config)
     template = make_template(cfg.template)
     graph = MeshGraph.from_template(template, device)
+    out = Path(args.out)
+    store = out.with_suffix(".json")
+    results = json.loads(store.read_text()) if store.exists() else {}
+    key = device_name(device) + (", torch.compile" if args.compile else "")
     rows = []
     for kind in args.models.split(","):
         for batch in batches:
@@ -145,18 +149,14 @@ def main() -> None:
             rows.append(row)
             if device.type == "cuda":
                 torch.cuda.empty_cache()
-
-    out = Path(args.out)
-    store = out.with_suffix(".json")
-    results = json.loads(store.read_text()) if store.exists() else {}
-    key = device_name(device) + (", torch.compile" if args.compile else "")
-    results[key] = {
-        "device": key, "command": "python " + " ".join(sys.argv), "commit": git_commit(),
-        "config": args.config, "vertices": template.num_vertices, "rows": rows,
-    }
-    out.parent.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(store, json.dumps(results, indent=2) + "\n")
-    write_text_atomic(out, render(results))
+            # Written after every row: a run ended by a timeout (the GPU calls have one) keeps what it measured.
+            results[key] = {
+                "device": key, "command": "python " + " ".join(sys.argv), "commit": git_commit(),
+                "config": args.config, "vertices": template.num_vertices, "rows": rows,
+            }
+            out.parent.mkdir(parents=True, exist_ok=True)
+            write_text_atomic(store, json.dumps(results, indent=2) + "\n")
+            write_text_atomic(out, render(results))
     print(f"wrote {out}")
 
 
