@@ -24,7 +24,7 @@ import numpy as np
 import warp as wp
 
 from clothsim.config import SimConfig
-from clothsim.solver import ClothSolver, resolve_device
+from clothsim.solver import ClothSolver, check_cpu_threads
 from clothsim.tasks import plan_episode
 from clothsim.template import Template, grid_template
 
@@ -104,14 +104,13 @@ def run_benchmark(device: str = "cpu", batch: int = 16, steps: int = 20, templat
     threads > 1 (CPU): the batch is split over that many solvers stepping in parallel threads, as
     `clothsim.simulate(..., threads=)` runs it.
     """
-    if batch < 1 or steps < 1 or repeats < 1 or threads < 1:
-        raise ValueError(f"batch, steps, repeats and threads must be positive, got batch={batch}, steps={steps}, "
-                         f"repeats={repeats}, threads={threads}")
+    if batch < 1 or steps < 1 or repeats < 1:
+        raise ValueError(f"batch, steps and repeats must be positive, got batch={batch}, steps={steps}, "
+                         f"repeats={repeats}")
+    check_cpu_threads(threads, device)
     if threads > batch:
         raise ValueError(f"threads ({threads}) must not exceed the batch ({batch}): each thread steps >= 1 cloth")
     template = grid_template() if template is None else template
-    if threads > 1 and not resolve_device(device).startswith("cpu"):
-        raise ValueError(f"threads > 1 splits the batch over CPU cores; on {device} raise the batch instead")
     solvers = [mid_motion_solver(template, config, len(rows), device, task)
                for rows in np.array_split(np.arange(batch), threads)]
     solver = solvers[0]

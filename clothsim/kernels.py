@@ -5,7 +5,8 @@ share. On CUDA, one launch per stage and colour parallelises over B x (particles
 the CPU, where Warp runs a launch's threads one after another, the launch overhead of ~30 colour launches per substep
 dominated; `substep_serial` runs the whole substep of one episode in one thread, visiting particles and constraints
 in the same order, so it computes the same numbers with one launch per substep. Both take their self-collision
-candidates from `collect_candidates`, which queries the hash grid once per grid rebuild (a Verlet list).
+candidates from lists rebuilt every few substeps (Verlet lists): `collect_candidates` from one grouped hash grid
+(CUDA), `collect_candidates_serial` from a dense grid per episode (CPU).
 
 All particle arrays are flat over the batch: particle p = b * N + i for episode b, template vertex i. Template
 data (constraint adjacency, material coordinates) is shared by every episode and indexed by i.

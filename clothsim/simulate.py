@@ -11,7 +11,7 @@ import warp as wp
 
 from clothsim import kernels
 from clothsim.config import SimConfig
-from clothsim.solver import ClothSolver, resolve_device
+from clothsim.solver import ClothSolver, check_cpu_threads
 from clothsim.tasks import check_task_ids, plan_episode
 from clothsim.template import Template, grid_template
 from clothsim.validity import reject_reason
@@ -91,22 +91,19 @@ def simulate(
         if task_arr.shape != ids.shape:
             raise ValueError(f"tasks has {task_arr.size} entries for {ids.size} episodes")
     task_arr = check_task_ids(task_arr)
-    if not isinstance(threads, int) or threads < 1:
-        raise ValueError(f"threads must be a positive integer, got {threads!r}")
-    if threads > 1 and not str(device).strip().lower().startswith("cpu"):
-        raise ValueError(f"threads > 1 splits the batch over CPU cores; on {device} raise the batch instead")
+    check_cpu_threads(threads, device)
 
     plans = [plan_episode(template, config, int(seed), int(i), int(t)) for i, t in zip(ids, task_arr, strict=True)]
     mask = np.stack([pl.grasp_mask for pl in plans])  # (B, N)
     actions = np.stack([pl.actions for pl in plans])  # (B, T-1, 3)
-    chunks = np.array_split(np.arange(len(plans)), max(1, min(int(threads), len(plans))))
+    chunks = np.array_split(np.arange(len(plans)), min(threads, len(plans)))
     if len(chunks) == 1:
         positions, overflow = _run_episodes(plans, template, config, device)
     else:
         # Warp's CPU launches release the GIL, so each thread's solver runs on its own core. On the CPU an episode
         # is bit-identical whatever batch it runs in, so the split does not change the result. The kernels are
         # loaded here first so that no two threads compile or load the module at once.
-        wp.load_module(kernels, device=resolve_device(device))
+        wp.load_module(kernels, device="cpu")
         with ThreadPoolExecutor(len(chunks)) as pool:
             parts = list(pool.map(lambda rows: _run_episodes([plans[r] for r in rows], template, config, device),
                                   chunks))

@@ -77,6 +77,15 @@ def resolve_device(device: str) -> str:
     raise ValueError(f"unknown device '{device}'; use cpu, cuda or cuda:N")
 
 
+def check_cpu_threads(threads: int, device: str) -> int:
+    """`threads` for splitting a batch over CPU cores: a positive integer, and 1 off the CPU; ValueError otherwise."""
+    if not isinstance(threads, int) or threads < 1:
+        raise ValueError(f"threads must be a positive integer, got {threads!r}")
+    if threads > 1 and str(device).strip().lower() != "cpu":
+        raise ValueError(f"threads > 1 splits the batch over CPU cores; on {device} raise the batch instead")
+    return threads
+
+
 # ------------------------------------------------------------------------------------------------
 #                                      Template-derived constants
 # ------------------------------------------------------------------------------------------------
@@ -268,34 +277,35 @@ class ClothSolver:
         self.x_pred = wp.zeros_like(self.x)
         self.v = wp.zeros_like(self.x)
         self.anchor = wp.zeros_like(self.x)
-        self.grid_points = wp.zeros_like(self.x)
         self.inv_mass = wp.zeros(p, dtype=wp.float32, device=dev)
         self.grasp_index = wp.full(self.batch, -1, dtype=wp.int32, device=dev)
         self.max_grasped = 1
         self.action = wp.zeros(self.batch, dtype=wp.vec3, device=dev)
-        self.groups = wp.array(np.repeat(np.arange(self.batch, dtype=np.int32), n), dtype=wp.int32, device=dev)
         self.cell_size = config.collision_distance + config.collision_skin
         cuda = wp.get_device(dev).is_cuda
-        self.spread_grid = cuda if spread_grid is None else bool(spread_grid)
-        # Clearing a 128^3 table costs ~16 MB per build: nothing on a GPU, but 4x a 64^3 one for a small CPU batch.
-        dim = 128 if cuda and self.batch >= 64 else 64
         self.grid = None
         self.episode_grids = (not cuda) if episode_grids is None else bool(episode_grids)
+        self.spread_grid = (cuda if spread_grid is None else bool(spread_grid)) and not self.episode_grids
         if self.episode_grids:
-            # Dense per-episode grids sorted by one thread per episode (kernels.collect_candidates_serial).
+            # Dense per-episode grids sorted by one thread per episode (kernels.collect_candidates_serial); each
+            # rebuild clears only the cells its bounding box needs, at most D^3 per episode.
             cells = EPISODE_GRID_DIM**3
             self.cell_start = wp.zeros(self.batch * (cells + 1), dtype=wp.int32, device=dev)
             self.cell_fill = wp.zeros(self.batch * cells, dtype=wp.int32, device=dev)
             self.sorted_particle = wp.zeros(p, dtype=wp.int32, device=dev)
             self.particle_cell = wp.zeros(p, dtype=wp.int32, device=dev)
-            self.grid_cells = cells * self.batch  # cleared per rebuild
+            self.grid_cells = cells * self.batch  # an upper bound for the traffic model
         else:
+            # Clearing a 128^3 table costs ~16 MB per build: nothing on a GPU, 4x a 64^3 one for a small batch.
+            dim = 128 if cuda and self.batch >= 64 else 64
             self.grid = wp.HashGrid(dim, dim, dim, device=dev)
             self.grid.reserve(p, with_groups=True)
             self.grid_cells = dim**3
-        offsets = (grid_cloth_offsets(self.batch, self.cell_size, (dim, dim, dim)) if self.spread_grid
-                   else np.zeros((self.batch, 3), np.float32))
-        self.cloth_offset = wp.array(offsets, dtype=wp.vec3, device=dev)
+            self.grid_points = wp.zeros_like(self.x)  # x + cloth_offset, what the grid is built from
+            self.groups = wp.array(np.repeat(np.arange(self.batch, dtype=np.int32), n), dtype=wp.int32, device=dev)
+            offsets = (grid_cloth_offsets(self.batch, self.cell_size, (dim, dim, dim)) if self.spread_grid
+                       else np.zeros((self.batch, 3), np.float32))
+            self.cloth_offset = wp.array(offsets, dtype=wp.vec3, device=dev)
         k = config.max_contact_candidates
         self.candidates = wp.zeros(p * k, dtype=wp.int32, device=dev)  # (P, K) flat
         self.candidate_count = wp.zeros(p, dtype=wp.int32, device=dev)
@@ -303,7 +313,7 @@ class ClothSolver:
         self._graph = None
         self._launches: dict = {}
         # CPU: one launch per substep (kernels.substep_serial); CUDA: parallel launches per stage and colour.
-        self.serial = not wp.get_device(self.device).is_cuda
+        self.serial = not cuda
 
     # --------------------------------------------------------------------------------------------
 
