@@ -137,7 +137,6 @@ def main() -> None:
         "</details>",
         "",
     ])
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     update_section(args.out, f"{device_name}, size {size}", body)
     print(f"wrote {args.out}")
 

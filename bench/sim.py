@@ -189,7 +189,6 @@ def main(argv: list[str] | None = None) -> int:
     command = "python bench/sim.py " + " ".join(argv if argv is not None else sys.argv[1:])
     key = f"{results[0]['device'].split(':')[0]}: {device_label(results[0]['device'])}"
     text = args.out.read_text() if args.out.is_file() else ""
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(args.out, replace_section(text, key, format_section(results, args, command.strip())))
     print(f"wrote {args.out}")
     return 0

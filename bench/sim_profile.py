@@ -74,7 +74,6 @@ def main() -> int:
         lines.append("")
     text = "\n".join(lines)
     print(text)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(args.out, text + "\n")
     return 0
 

@@ -52,13 +52,11 @@ def bench_model(kind: str, cfg, graph, template, batch: int, steps: int, device:
     autocast = (partial(torch.autocast, "cuda", dtype=torch.bfloat16) if device.type == "cuda"
                 else contextlib.nullcontext)
 
-    def windows(n: int) -> dict:
-        batch_data = synthetic_windows(template, n, device)
-        if kind == "residual":
-            residual = future_displacements(batch_data["hist"], batch_data["future"])
-            batch_data["prior_disp"] = 0.9 * residual
-            model.fit_scale(residual - batch_data["prior_disp"], batch_data["grasp_mask"])
-        return batch_data
+    data = synthetic_windows(template, batch, device)
+    if kind == "residual":
+        residual = future_displacements(data["hist"], data["future"])
+        data["prior_disp"] = 0.9 * residual
+        model.fit_scale(residual - data["prior_disp"], data["grasp_mask"])
 
     def make_step(batch_data: dict, forward):
         def step():
@@ -72,8 +70,9 @@ def bench_model(kind: str, cfg, graph, template, batch: int, steps: int, device:
     # FLOPs grow linearly with the batch: count them eagerly on a few windows, so that a batch that only fits
     # compiled (the prior at 256 on an 80 GB card) can still be measured.
     counted = min(batch, 4)
-    flops_per_step = count_flops(make_step(windows(counted), module)) * batch / counted
-    step = make_step(windows(batch), torch.compile(module) if compile_model else module)
+    few = {k: v[:counted] for k, v in data.items()}
+    flops_per_step = count_flops(make_step(few, module)) * batch / counted
+    step = make_step(data, torch.compile(module) if compile_model else module)
     for _ in range(2 + 2 * compile_model):  # warm-up (allocator, cuDNN/cuBLAS heuristics)
         step()
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
@@ -154,7 +153,6 @@ def main() -> None:
                 "device": key, "command": "python " + " ".join(sys.argv), "commit": git_commit(),
                 "config": args.config, "vertices": template.num_vertices, "rows": rows,
             }
-            out.parent.mkdir(parents=True, exist_ok=True)
             write_text_atomic(store, json.dumps(results, indent=2) + "\n")
             write_text_atomic(out, render(results))
     print(f"wrote {out}")
