@@ -3,6 +3,8 @@
 #   bash bench/gpu_session.sh bench      # simulator, data, training and sampling benchmarks -> results/bench-*.md
 #   bash bench/gpu_session.sh profile    # per-kernel simulator profile; torch.compile training and sampling
 #   bash bench/gpu_session.sh compiled   # torch.compile sampling (sizes S, B) and compiled prior training only
+#   bash bench/gpu_session.sh sim-prior  # simulator benchmark; the prior's training: kernel profile, compiled blocks
+#   bash bench/gpu_session.sh dit        # the DiTs' training with compiled blocks, its profile; sampling profile
 #   bash bench/gpu_session.sh all        # the whole h100 run in one call (MPD_TIMEOUT seconds, default 560)
 #   bash bench/gpu_session.sh short      # profile (simulator only) + a shortened run (--set overrides) + compiled benches
 #   bash bench/gpu_session.sh prior      # mpd run --config h100 up to 'train prior' (generate, split, prior)
@@ -20,7 +22,7 @@ mkdir -p "$OUT"
 run=(python3 cli.py run --config h100)
 
 # Each piece runs under `timeout` so that a hang still leaves time to pack what came back (the call's limit is 600 s).
-case "${1:?usage: gpu_session.sh bench|profile|compiled|prior|models|final|all|short}" in
+case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|prior|models|final|all|short}" in
   bench)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
     timeout 140 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"
@@ -50,6 +52,26 @@ case "${1:?usage: gpu_session.sh bench|profile|compiled|prior|models|final|all|s
     timeout 300 python3 bench/train.py --device cuda --compile --models prior --batch 256 1024 --steps 10 2>&1 | tee "$OUT/bench-train.log"; pack
     timeout 90 python3 bench/sample.py --device cuda --batch 1024 --size S --modes none,compile --repeats 2 2>&1 | tee "$OUT/bench-sample.log"; pack
     timeout 150 python3 bench/sample.py --device cuda --batch 1024 --size B --modes none,cuda_graph,compile --repeats 2 2>&1 | tee -a "$OUT/bench-sample.log"; pack
+    true ;;
+  sim-prior)  # packed after every piece
+    pack() { tar czf "$OUT/results-sim-prior.tgz" results; }
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
+    timeout 60 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
+    timeout 60 python3 bench/train_profile.py --device cuda --model prior --batch 64 2>&1 | tee "$OUT/profile-train.log"; pack
+    timeout 240 python3 bench/train.py --device cuda --compile blocks --models prior --batch 64 128 256 --steps 10 \
+      2>&1 | tee "$OUT/bench-train.log"; pack
+    timeout 90 python3 bench/train_profile.py --device cuda --model prior --batch 128 --compile blocks 2>&1 \
+      | tee -a "$OUT/profile-train.log"; pack
+    true ;;
+  dit)  # packed after every piece
+    pack() { tar czf "$OUT/results-dit.tgz" results; }
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
+    timeout 200 python3 bench/train.py --device cuda --config paper --compile blocks --models residual,ddpm --batch 512 \
+      --steps 10 --out results/bench-train-paper.md 2>&1 | tee "$OUT/bench-train.log"; pack
+    timeout 90 python3 bench/train_profile.py --device cuda --config paper --model residual --batch 512 --compile blocks \
+      2>&1 | tee "$OUT/profile-train.log"; pack
+    timeout 150 python3 bench/sample.py --device cuda --batch 1024 --size B --modes none,compile --repeats 2 --profile \
+      2>&1 | tee "$OUT/bench-sample.log"; pack
     true ;;
   prior) timeout 560 "${run[@]}" --until "train prior" 2>&1 | tee "$OUT/run-prior.log" ;;
   models) timeout 560 "${run[@]}" --until "train ddpm" 2>&1 | tee "$OUT/run-models.log" ;;

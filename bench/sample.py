@@ -24,10 +24,10 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.provenance import git_commit  # noqa: E402
+from bench.provenance import git_commit, write_section  # noqa: E402
 from bench.synthetic import synthetic_windows  # noqa: E402
+from bench.train_profile import kernel_table, markdown_name  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
-from dataset.io import write_text_atomic  # noqa: E402
 from models.decoder import future_displacements  # noqa: E402
 from models.dit.flops import count_flops  # noqa: E402
 from models.graph import MeshGraph  # noqa: E402
@@ -48,13 +48,21 @@ def timed_solves(model: ResidualDiT, batch, prior, steps: int, mode: str, repeat
     return times
 
 
-def update_section(path: Path, title: str, body: str) -> None:
-    """Replace (or append) the '## title' section of a markdown file, atomically."""
-    text = path.read_text() if path.exists() else "# Residual DiT sampling benchmark\n"
-    head, *sections = text.split("\n## ")
-    kept = [s for s in sections if s.split("\n", 1)[0].strip() != title]
-    text = "\n## ".join([head.rstrip("\n") + "\n", *[s.rstrip("\n") + "\n" for s in kept], f"{title}\n\n{body}"])
-    write_text_atomic(path, text)
+def profiled_solve(model: ResidualDiT, batch, prior, mode: str, steps: int = 2) -> list[str]:
+    """Markdown lines: device time per kernel and network evaluation of a `steps`-step solve in `mode` (warm)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    model.sample(batch, prior, steps=steps, acceleration=mode)
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+        model.sample(batch, prior, steps=steps, acceleration=mode)
+        torch.cuda.synchronize()
+    nfe = 2 * steps
+    rows, total_ms = kernel_table(prof, nfe, top=20)
+    lines = ["", f"Device time per network evaluation, `{mode}` ({nfe} evaluations profiled): {total_ms:.2f} ms", "",
+             "| kernel | calls/eval | ms/eval | share |", "|---|---:|---:|---:|"]
+    lines += [f"| `{markdown_name(k)}` | {calls} | {ms:.3f} | {100 * ms / total_ms:.1f}% |" for k, calls, ms in rows]
+    return lines
 
 
 def main() -> None:
@@ -68,6 +76,8 @@ def main() -> None:
     parser.add_argument("--grid", type=int, default=40, help="cloth is grid x grid vertices")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=0, help="CPU intra-op threads (0 = torch default)")
+    parser.add_argument("--profile", action="store_true",
+                        help="also record a 2-step solve of the last mode with torch.profiler: device time per kernel")
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "bench-sample.md")
     args = parser.parse_args()
 
@@ -114,6 +124,11 @@ def main() -> None:
                     f"{batch_size / best:,.2f} | {flops_per_window * batch_size / best / 1e12:.2f} |")
         print(rows[-1], flush=True)
 
+    profile_lines = []
+    if args.profile and cuda:
+        profile_lines = profiled_solve(model, batch, prior, modes[-1])
+        print("\n".join(profile_lines), flush=True)
+
     commit = git_commit()
     device_name = torch.cuda.get_device_name(device) if cuda else f"CPU ({platform.processor() or platform.machine()}, " \
                                                                  f"{torch.get_num_threads()} threads)"
@@ -128,6 +143,7 @@ def main() -> None:
         "| mode | windows | NFE | best latency (s) | mean latency (s) | windows/s | achieved TFLOP/s |",
         "|---|---|---|---|---|---|---|",
         *rows,
+        *profile_lines,
         "",
         "<details><summary>config</summary>",
         "",
@@ -137,7 +153,8 @@ def main() -> None:
         "</details>",
         "",
     ])
-    update_section(args.out, f"{device_name}, size {size}", body)
+    write_section(args.out, f"{device_name}, size {size}", f"## {device_name}, size {size}\n\n{body}",
+                  "# Residual DiT sampling benchmark")
     print(f"wrote {args.out}")
 
 

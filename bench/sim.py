@@ -14,7 +14,6 @@ import argparse
 import datetime
 import os
 import platform
-import re
 import sys
 from pathlib import Path
 
@@ -23,11 +22,10 @@ sys.path.insert(0, str(ROOT))
 
 import warp as wp  # noqa: E402
 
-from bench.provenance import cpu_model, git_commit  # noqa: E402
+from bench.provenance import cpu_model, git_commit, write_section  # noqa: E402
 from clothsim.bench import run_benchmark  # noqa: E402
 from clothsim.config import SimConfig  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
-from dataset.io import write_text_atomic  # noqa: E402
 
 TITLE = "# Simulator throughput"
 INTRO = """\
@@ -64,22 +62,6 @@ def peak_bandwidth(name: str) -> float | None:
 # ------------------------------------------------------------------------------------------------
 #                                      Results file
 # ------------------------------------------------------------------------------------------------
-
-def section_markers(key: str) -> tuple[str, str]:
-    return f"<!-- section: {key} -->", f"<!-- end section: {key} -->"
-
-
-def replace_section(text: str, key: str, body: str) -> str:
-    """`text` of the results file with the section `key` set to `body` (appended when new); other sections kept."""
-    begin, end = section_markers(key)
-    block = f"{begin}\n{body.rstrip()}\n{end}"
-    if not text.strip():
-        text = f"{TITLE}\n\n{INTRO}"
-    pattern = re.compile(re.escape(begin) + r".*?" + re.escape(end), re.DOTALL)
-    if pattern.search(text):
-        return pattern.sub(lambda _: block, text, count=1)
-    return text.rstrip() + "\n\n" + block + "\n"
-
 
 def format_section(results: list[dict], args: argparse.Namespace, command: str) -> str:
     first = results[0]
@@ -188,8 +170,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['memory_traffic_gb_per_s']:8.2f} GB/s (est.)  warm-up {r['warmup_seconds']:.2f} s", flush=True)
     command = "python bench/sim.py " + " ".join(argv if argv is not None else sys.argv[1:])
     key = f"{results[0]['device'].split(':')[0]}: {device_label(results[0]['device'])}"
-    text = args.out.read_text() if args.out.is_file() else ""
-    write_text_atomic(args.out, replace_section(text, key, format_section(results, args, command.strip())))
+    write_section(args.out, key, format_section(results, args, command.strip()), f"{TITLE}\n\n{INTRO}")
     print(f"wrote {args.out}")
     return 0
 

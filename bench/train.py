@@ -34,14 +34,15 @@ from models.dit.flops import count_flops  # noqa: E402
 from models.graph import MeshGraph  # noqa: E402
 from pipeline.config import load_config, make_template  # noqa: E402
 from pipeline.stages import build_model  # noqa: E402
-from pipeline.trainer import LossModule, make_optimizer  # noqa: E402
+from pipeline.trainer import COMPILE_SCOPES, LossModule, compiled_blocks, make_optimizer  # noqa: E402
 
 # Dense bf16 tensor-core peaks (FLOP/s) by device-name fragment, for the utilisation column.
 BF16_PEAK = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
 
 
-def bench_model(kind: str, cfg, graph, template, batch: int, steps: int, device: torch.device,
-                compile_model: bool = False) -> dict:
+def build_step(kind: str, cfg, graph, template, batch: int, device: torch.device):
+    """(model, loss module, synthetic data, make_step) for full optimizer steps on `batch` windows, as the trainer
+    runs them (make_step(data, forward) -> a step closure)."""
     torch.manual_seed(0)
     model = build_model(kind, cfg, graph).to(device).train()
     objective = None
@@ -67,24 +68,34 @@ def bench_model(kind: str, cfg, graph, template, batch: int, steps: int, device:
             optimizer.step()
         return step
 
+    return model, module, data, make_step
+
+
+def bench_model(kind: str, cfg, graph, template, batch: int, steps: int, device: torch.device,
+                compile_scope: str | None = None) -> dict:
+    model, module, data, make_step = build_step(kind, cfg, graph, template, batch, device)
     # FLOPs grow linearly with the batch: count them eagerly on a few windows, so that a batch that only fits
     # compiled (the prior at 256 on an 80 GB card) can still be measured.
     counted = min(batch, 4)
     few = {k: v[:counted] for k, v in data.items()}
     flops_per_step = count_flops(make_step(few, module)) * batch / counted
-    step = make_step(data, torch.compile(module) if compile_model else module)
-    for _ in range(2 + 2 * compile_model):  # warm-up (allocator, cuDNN/cuBLAS heuristics)
-        step()
-    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
-    sync()
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        step()
-    sync()
-    seconds = (time.perf_counter() - t0) / steps
+    with compiled_blocks(model, compile_scope == "blocks"):
+        step = make_step(data, torch.compile(module) if compile_scope == "full" else module)
+        t_compile = time.perf_counter()
+        for _ in range(2 + 2 * bool(compile_scope)):  # warm-up (allocator, cuBLAS heuristics, compiling)
+            step()
+        sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+        sync()
+        warmup_s = time.perf_counter() - t_compile
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            step()
+        sync()
+        seconds = (time.perf_counter() - t0) / steps
     params = sum(p.numel() for p in model.parameters() if p.requires_grad)
     row = {"model": kind, "params_m": params / 1e6, "batch": batch, "steps_per_s": 1 / seconds,
-           "samples_per_s": batch / seconds, "tflops_per_s": flops_per_step / seconds / 1e12, "mfu": None}
+           "samples_per_s": batch / seconds, "tflops_per_s": flops_per_step / seconds / 1e12, "mfu": None,
+           "warmup_s": warmup_s}
     peak = next((v for k, v in BF16_PEAK.items() if device.type == "cuda" and k in torch.cuda.get_device_name(device)),
                 None)
     if peak is not None:
@@ -107,12 +118,13 @@ def render(results: dict) -> str:
         entry = results[key]
         lines += [f"## {entry['device']}", "", f"- command: `{entry['command']}`", f"- commit: {entry['commit']}",
                   f"- config: {entry['config']} ({entry['vertices']} vertices)", "",
-                  "| model | params (M) | batch | steps/s | samples/s | TFLOP/s | MFU |",
-                  "|---|---:|---:|---:|---:|---:|---:|"]
+                  "| model | params (M) | batch | steps/s | samples/s | TFLOP/s | MFU | warm-up (s) |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|"]
         for r in entry["rows"]:
             mfu = f"{100 * r['mfu']:.1f}%" if r["mfu"] is not None else "-"
+            warmup = f"{r['warmup_s']:.1f}" if "warmup_s" in r else "-"  # compiling included, when compiled
             lines.append(f"| {r['model']} | {r['params_m']:.2f} | {r['batch']} | {r['steps_per_s']:.2f} | "
-                         f"{r['samples_per_s']:,.1f} | {r['tflops_per_s']:.3f} | {mfu} |")
+                         f"{r['samples_per_s']:,.1f} | {r['tflops_per_s']:.3f} | {mfu} | {warmup} |")
         lines.append("")
     return "\n".join(lines)
 
@@ -125,7 +137,8 @@ def main() -> None:
                         help="samples per step, several allowed (default 4 on CPU, 256 on CUDA)")
     parser.add_argument("--steps", type=int, default=None, help="timed steps (default 3 on CPU, 20 on CUDA)")
     parser.add_argument("--models", default="prior,residual,ddpm")
-    parser.add_argument("--compile", action="store_true", help="time the loss module through torch.compile")
+    parser.add_argument("--compile", nargs="?", const="blocks", default=None, choices=COMPILE_SCOPES,
+                        help="time through torch.compile: each repeated block (default) or the whole loss")
     parser.add_argument("--out", default=str(ROOT / "results" / "bench-train.md"))
     args = parser.parse_args()
 
@@ -139,11 +152,11 @@ def main() -> None:
     out = Path(args.out)
     store = out.with_suffix(".json")
     results = json.loads(store.read_text()) if store.exists() else {}
-    key = device_name(device) + (", torch.compile" if args.compile else "")
+    key = device_name(device) + (f", torch.compile ({args.compile})" if args.compile else "")
     rows = []
     for kind in args.models.split(","):
         for batch in batches:
-            row = bench_model(kind, cfg, graph, template, batch, steps, device, compile_model=args.compile)
+            row = bench_model(kind, cfg, graph, template, batch, steps, device, compile_scope=args.compile)
             print(json.dumps(row))
             rows.append(row)
             if device.type == "cuda":

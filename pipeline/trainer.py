@@ -43,6 +43,9 @@ class WindowSource(Protocol):
 #                                      Training config
 # ------------------------------------------------------------------------------------------------
 
+COMPILE_SCOPES = ("blocks", "full")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """One training stage (prior, residual or ddpm): optimiser, schedule, logging and checkpoint cadence."""
@@ -67,6 +70,8 @@ class TrainConfig:
     time_budget_s: float = 0.0      # > 0: after a short probe, shorten the run (and its cosine) to end in this time
     cache_prior: bool = False       # residual stage: roll the frozen prior out once per window (= --cache-prior)
     compile: bool = False           # run the training forward (loss) through torch.compile; the weights are the same
+    compile_scope: str = "blocks"   # "blocks": each block of the model's repeated stacks (compiled once, reused by
+    #                                 every block: seconds, not minutes, for 15 GNN blocks); "full": the whole loss
 
     def validate(self) -> None:
         if self.steps < 1:
@@ -85,6 +90,8 @@ class TrainConfig:
             raise ValueError(f"train.grad_clip must be >= 0, got {self.grad_clip}")
         if self.time_budget_s < 0:
             raise ValueError(f"train.time_budget_s must be >= 0, got {self.time_budget_s}")
+        if self.compile_scope not in COMPILE_SCOPES:
+            raise ValueError(f"train.compile_scope must be one of {COMPILE_SCOPES}, got {self.compile_scope!r}")
         for name in ("log_every", "val_every", "val_batches", "ckpt_every", "scale_fit_batches"):
             if getattr(self, name) < 0:
                 raise ValueError(f"train.{name} must be >= 0, got {getattr(self, name)}")
@@ -333,8 +340,8 @@ def train(
     forward = loss_module
     if ctx.enabled:
         forward = DistributedDataParallel(loss_module, device_ids=[device] if device.type == "cuda" else None)
-    if cfg.compile:  # after the DDP wrap, as torch documents; checkpoints keep the plain module's names
-        forward = torch.compile(forward)
+    if cfg.compile and cfg.compile_scope == "full":  # after the DDP wrap, as torch documents; checkpoints keep
+        forward = torch.compile(forward)               # the plain module's names
     autocast = (partial(torch.autocast, "cuda", dtype=torch.bfloat16) if cfg.bf16 and device.type == "cuda"
                 else contextlib.nullcontext)
     params = [p for p in model.parameters() if p.requires_grad]
@@ -343,7 +350,8 @@ def train(
     train_loss, val_loss = float("nan"), None
     t_start = t_last = t_probe = time.perf_counter()
     step_last, step_first = step, step
-    with _progress_bar(progress and ctx.is_main) as bar:
+    blocks = cfg.compile and cfg.compile_scope == "blocks"
+    with _progress_bar(progress and ctx.is_main) as bar, compiled_blocks(model, blocks):
         task = bar.add_task(description, total=horizon["steps"], completed=step, loss="-", rate="-")
         while step < last_step:
             batch = batch_to_device(train_data.get_batch(sampler.indices(step)), device)
@@ -397,6 +405,25 @@ def train(
             bar.update(task, completed=step)
     log.close()
     return TrainResult(checkpoint=out_dir / "last.pt", step=step, train_loss=train_loss, val_loss=val_loss)
+
+
+@contextlib.contextmanager
+def compiled_blocks(model: nn.Module, enabled: bool = True):
+    """torch.compile, in place, every block of the model's repeated stacks (the children of each nn.ModuleList:
+    the prior's 15 GNN blocks, the DiTs' transformer blocks) for the duration of the context.
+
+    Blocks of one stack share their code, so dynamo compiles it once and every block reuses it: seconds of
+    compiling where the whole 15-block prior takes minutes. The model leaves as it came (later rollouts and
+    sampling run it eagerly or through their own acceleration).
+    """
+    blocks = [b for stack in model.modules() if isinstance(stack, nn.ModuleList) for b in stack] if enabled else []
+    for block in blocks:
+        block.compile()
+    try:
+        yield blocks
+    finally:
+        for block in blocks:
+            block._compiled_call_impl = None
 
 
 @torch.no_grad()

@@ -60,11 +60,15 @@ def test_traffic_model_scales_with_batch_substeps_and_sweeps():
     assert base["total"] == pytest.approx(sum(v for k, v in base.items() if k != "total"))
 
 
-def test_results_file_keeps_other_devices_sections():
-    sim = load_bench_script()
-    text = sim.replace_section("", "cpu: A", "## CPU A\nold")
-    text = sim.replace_section(text, "cuda: H100", "## H100\nfast")
-    text = sim.replace_section(text, "cpu: A", "## CPU A\nnew")
+def test_results_file_keeps_other_devices_sections(tmp_path):
+    sim = load_bench_script()  # puts the repository root on sys.path, so bench.provenance imports
+    from bench.provenance import write_section
+
+    path = tmp_path / "bench-sim.md"
+    write_section(path, "cpu: A", "## CPU A\nold", sim.TITLE)
+    write_section(path, "cuda: H100", "## H100\nfast", sim.TITLE)
+    write_section(path, "cpu: A", "## CPU A\nnew", sim.TITLE)
+    text = path.read_text()
     assert text.startswith(sim.TITLE)
     assert "new" in text and "old" not in text and "fast" in text
     assert text.count("<!-- section: cpu: A -->") == 1

@@ -145,17 +145,35 @@ def test_time_budget_shortens_run_and_schedule(tmp_path):
     assert lr_factor(probe, cfg) > 2 * cfg.min_lr_ratio  # (the configured 200-step cosine would not have)
 
 
-def test_compiled_forward_trains_like_eager(tmp_path):
-    """cfg.compile runs the loss through torch.compile: same losses as eager (to float tolerance), same weights.
-    No input noise here: compiled random ops draw from their own generator, so only deterministic losses compare."""
-    cfg = _cfg(steps=6, val_every=0, ckpt_every=0)
+def test_compile_scope_is_checked():
+    with pytest.raises(ValueError, match="compile_scope"):
+        TrainConfig(compile_scope="everything").validate()
+
+
+@pytest.mark.parametrize("scope", ["blocks", "full"])
+def test_compiled_forward_trains_like_eager(tmp_path, scope):
+    """cfg.compile runs the loss (or each repeated block) through torch.compile: same losses as eager (to float
+    tolerance), same weights. No input noise: compiled random ops draw from their own generator."""
+    from torch._dynamo.utils import counters
+
+    cfg = _cfg(steps=6, val_every=0, ckpt_every=0, compile_scope=scope)
     runs = {}
     for name, compiled in (("eager", False), ("compiled", True)):
         torch.manual_seed(0)
-        model = ToyModel(noise=0.0)
+        model = ToyModel(noise=0.0, blocks=3)
+        torch._dynamo.reset()
+        counters.clear()
         train(model, ToyWindows(), None, TrainConfig(**{**cfg.__dict__, "compile": compiled}), tmp_path / name,
               ctx=CPU, seed=0, meta=META, progress=False)
         runs[name] = (_losses(tmp_path / name / "metrics.jsonl"), model.state_dict())
+        assert all(block._compiled_call_impl is None for block in model.blocks)  # leaves training as it came
+        graphs = counters["stats"]["unique_graphs"]
+        if not compiled:
+            assert graphs == 0
+        elif scope == "blocks":  # one graph serves the three blocks (a second where grad mode differs at most)
+            assert 1 <= graphs <= 2, graphs
+        else:
+            assert graphs >= 1
     (eager_losses, eager_state), (compiled_losses, compiled_state) = runs["eager"], runs["compiled"]
     assert sorted(compiled_losses) == list(range(1, 7))
     for step, loss in eager_losses.items():

@@ -26,9 +26,11 @@ class ToyModel(nn.Module):
     """An MLP whose loss injects input noise (uses the global RNG, as the prior's training noise does) and counts
     its training calls in an integer buffer (non-float state the EMA must copy, not average)."""
 
-    def __init__(self, dim: int = 6, hidden: int = 32, noise: float = 0.01):
+    def __init__(self, dim: int = 6, hidden: int = 32, noise: float = 0.01, blocks: int = 0):
         super().__init__()
         self.net = nn.Sequential(nn.Linear(dim, hidden), nn.LayerNorm(hidden), nn.SiLU(), nn.Linear(hidden, 3))
+        # An optional repeated stack on the input (what cfg.compile_scope = "blocks" compiles), zero-initialised.
+        self.blocks = nn.ModuleList(ToyBlock(dim) for _ in range(blocks))
         self.noise = noise
         self.register_buffer("calls", torch.zeros((), dtype=torch.int64))
 
@@ -37,5 +39,19 @@ class ToyModel(nn.Module):
         if self.training:
             x = x + self.noise * torch.randn_like(x)
             self.calls += 1
+        for block in self.blocks:
+            x = block(x)
         err = (self.net(x) - batch["y"]).square().mean()
         return err, {"rmse": err.detach().sqrt().item()}
+
+
+class ToyBlock(nn.Module):
+    """x + W2 tanh(W1 x): a residual block that starts as the identity."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.inner, self.outer = nn.Linear(dim, dim), nn.Linear(dim, dim)
+        nn.init.zeros_(self.outer.weight)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.outer(torch.tanh(self.inner(x)))

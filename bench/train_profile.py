@@ -1,0 +1,103 @@
+"""Where a training step's GPU time goes: device time per CUDA kernel of one model's optimizer step.
+
+    python bench/train_profile.py --device cuda --model prior --batch 256
+    python bench/train_profile.py --device cuda --model residual --config paper --batch 512 --compile blocks
+
+Builds the step exactly as bench/train.py times it (synthetic windows, bf16 autocast, AdamW), warms it up, then
+records `--steps` steps with torch.profiler and sums self device time by kernel name. Prints the table and writes it
+to results/profile-train.md (one section per device, model, batch and compile scope; command and commit inside).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torch.profiler import ProfilerActivity, profile
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from bench.provenance import git_commit, write_section  # noqa: E402
+from bench.train import build_step, device_name  # noqa: E402
+from models.graph import MeshGraph  # noqa: E402
+from pipeline.config import load_config, make_template  # noqa: E402
+from pipeline.trainer import COMPILE_SCOPES, compiled_blocks  # noqa: E402
+
+TITLE = "# Training step: device time per kernel"
+
+
+def markdown_name(kernel: str, width: int = 100) -> str:
+    """A kernel name fit for a table cell: shortened, no pipes."""
+    return (kernel if len(kernel) <= width else kernel[:width - 3] + "...").replace("|", "/")
+
+
+def kernel_table(prof, steps: int, top: int) -> tuple[list[tuple[str, int, float]], float]:
+    """[(kernel, calls per step, ms per step)] of the `top` most expensive kernels, and all kernels' ms per step."""
+    rows = []
+    for event in prof.key_averages():
+        us = getattr(event, "self_device_time_total", None) or getattr(event, "self_cuda_time_total", 0.0)
+        ms = us / 1e3 / steps
+        if ms > 0 and str(event.device_type).endswith("CUDA"):
+            rows.append((event.key, round(event.count / steps), ms))
+    rows.sort(key=lambda row: -row[2])
+    return rows[:top], sum(row[2] for row in rows)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cuda")
+    parser.add_argument("--config", default="h100")
+    parser.add_argument("--model", default="prior", choices=["prior", "residual", "ddpm"])
+    parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--steps", type=int, default=3, help="profiled steps")
+    parser.add_argument("--compile", default=None, choices=COMPILE_SCOPES)
+    parser.add_argument("--top", type=int, default=25)
+    parser.add_argument("--out", type=Path, default=ROOT / "results" / "profile-train.md")
+    args = parser.parse_args()
+    device = torch.device(args.device)
+    if device.type != "cuda" or not torch.cuda.is_available():
+        print("error: the kernel profile needs --device cuda on a machine with a GPU", file=sys.stderr)
+        return 2
+
+    cfg = load_config(args.config)
+    template = make_template(cfg.template)
+    graph = MeshGraph.from_template(template, device)
+    model, module, data, make_step = build_step(args.model, cfg, graph, template, args.batch, device)
+    with compiled_blocks(model, args.compile == "blocks"):
+        step = make_step(data, torch.compile(module) if args.compile == "full" else module)
+        for _ in range(3 + 2 * bool(args.compile)):
+            step()
+        torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        for _ in range(args.steps):
+            step()
+        torch.cuda.synchronize()
+        wall_ms = (time.perf_counter() - t0) / args.steps * 1e3
+        with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+            for _ in range(args.steps):
+                step()
+            torch.cuda.synchronize()
+    rows, device_ms = kernel_table(prof, args.steps, args.top)
+
+    name = device_name(device)
+    scope = args.compile or "eager"
+    lines = [f"## {name}: {args.model}, batch {args.batch}, {scope}", "",
+             f"- command: `python bench/train_profile.py {' '.join(sys.argv[1:])}`",
+             f"- commit: {git_commit()}, torch {torch.__version__}",
+             f"- step wall time {wall_ms:.1f} ms (unprofiled), kernels' device time {device_ms:.1f} ms per step "
+             f"({args.batch / wall_ms * 1e3:,.0f} samples/s)", "",
+             "| kernel | calls/step | ms/step | share |", "|---|---:|---:|---:|"]
+    lines += [f"| `{markdown_name(k)}` | {calls} | {ms:.2f} | {100 * ms / device_ms:.1f}% |" for k, calls, ms in rows]
+    body = "\n".join(lines) + "\n"
+    print(body)
+    write_section(args.out, f"{name}: {args.model} {args.batch} {scope}", body, TITLE)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
