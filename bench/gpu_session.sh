@@ -5,6 +5,7 @@
 #   bash bench/gpu_session.sh compiled   # torch.compile sampling (sizes S, B) and compiled prior training only
 #   bash bench/gpu_session.sh sim-prior  # simulator benchmark; the prior's training: kernel profile, compiled blocks
 #   bash bench/gpu_session.sh dit        # the DiTs' training with compiled blocks, its profile; sampling profile
+#   bash bench/gpu_session.sh gathers    # the prior's training after the atomic-free gathers; DiT-B autotuned sampling
 #   bash bench/gpu_session.sh all        # the whole h100 run in one call (MPD_TIMEOUT seconds, default 560)
 #   bash bench/gpu_session.sh short      # profile (simulator only) + a shortened run (--set overrides) + compiled benches
 #   bash bench/gpu_session.sh prior      # mpd run --config h100 up to 'train prior' (generate, split, prior)
@@ -22,7 +23,7 @@ mkdir -p "$OUT"
 run=(python3 cli.py run --config h100)
 
 # Each piece runs under `timeout` so that a hang still leaves time to pack what came back (the call's limit is 600 s).
-case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|prior|models|final|all|short}" in
+case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|prior|models|final|all|short}" in
   bench)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
     timeout 140 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"
@@ -72,6 +73,17 @@ case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|prior|mode
       2>&1 | tee "$OUT/profile-train.log"; pack
     timeout 150 python3 bench/sample.py --device cuda --batch 1024 --size B --modes none,compile --repeats 2 --profile \
       2>&1 | tee "$OUT/bench-sample.log"; pack
+    true ;;
+  gathers)  # packed after every piece
+    pack() { tar czf "$OUT/results-gathers.tgz" results; }
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
+    timeout 150 python3 bench/train.py --device cuda --compile blocks --models prior --batch 64 128 256 --steps 10 \
+      2>&1 | tee "$OUT/bench-train.log"; pack
+    timeout 60 python3 bench/train_profile.py --device cuda --model prior --batch 128 --compile blocks 2>&1 \
+      | tee "$OUT/profile-train.log"; pack
+    timeout 50 python3 bench/train.py --device cuda --models prior --batch 64 --steps 10 2>&1 | tee -a "$OUT/bench-train.log"; pack
+    timeout 230 python3 bench/sample.py --device cuda --batch 1024 --size B --modes compile --repeats 2 \
+      --compile-mode max-autotune-no-cudagraphs 2>&1 | tee "$OUT/bench-sample.log"; pack
     true ;;
   prior) timeout 560 "${run[@]}" --until "train prior" 2>&1 | tee "$OUT/run-prior.log" ;;
   models) timeout 560 "${run[@]}" --until "train ddpm" 2>&1 | tee "$OUT/run-models.log" ;;

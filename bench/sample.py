@@ -76,6 +76,8 @@ def main() -> None:
     parser.add_argument("--grid", type=int, default=40, help="cloth is grid x grid vertices")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=0, help="CPU intra-op threads (0 = torch default)")
+    parser.add_argument("--compile-mode", default="default",
+                        help="torch.compile mode of the compile mode (default, max-autotune-no-cudagraphs, ...)")
     parser.add_argument("--profile", action="store_true",
                         help="also record a 2-step solve of the last mode with torch.profiler: device time per kernel")
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "bench-sample.md")
@@ -98,7 +100,7 @@ def main() -> None:
 
     template = grid_template(args.grid, args.grid)
     graph = MeshGraph.from_template(template, device)
-    config = RESIDUAL_DIT_SIZES[size]
+    config = dataclasses.replace(RESIDUAL_DIT_SIZES[size], compile_mode=args.compile_mode)
     model = ResidualDiT(config, graph).to(device).eval()
     batch = synthetic_windows(template, batch_size, device, args.seed)
     # A prior that is the truth minus a small residual at the free vertices.
@@ -153,7 +155,8 @@ def main() -> None:
         "</details>",
         "",
     ])
-    write_section(args.out, f"{device_name}, size {size}", f"## {device_name}, size {size}\n\n{body}",
+    title = f"{device_name}, size {size}" + ("" if args.compile_mode == "default" else f", compile {args.compile_mode}")
+    write_section(args.out, title, f"## {title}\n\n{body}",
                   "# Residual DiT sampling benchmark")
     print(f"wrote {args.out}")
 

@@ -116,19 +116,16 @@ class GraphNetBlock(nn.Module):
         self.edge_rest = nn.Sequential(nn.ReLU(), MLP(hidden, hidden, hidden, mlp_layers - 1, layer_norm=True))
         self.node_mlp = MLP(2 * hidden, hidden, hidden, mlp_layers, layer_norm=True)
 
-    def edge_update(self, nodes: torch.Tensor, edges: torch.Tensor, senders: torch.Tensor,
-                    receivers: torch.Tensor) -> torch.Tensor:
+    def edge_update(self, nodes: torch.Tensor, edges: torch.Tensor, graph: MeshGraph) -> torch.Tensor:
         w_edge, w_send, w_recv = self.edge_first.weight.split(self.hidden, dim=1)
         x = (F.linear(edges, w_edge, self.edge_first.bias)  # (B, 2E, D)
-             + F.linear(nodes, w_send).index_select(1, senders)  # N-row projection, then gather
-             + F.linear(nodes, w_recv).index_select(1, receivers))
+             + graph.gather_senders(F.linear(nodes, w_send))  # N-row projection, then gather
+             + graph.gather_receivers(F.linear(nodes, w_recv)))
         return self.edge_rest(x)  # (B, 2E, D)
 
-    def forward(self, nodes: torch.Tensor, edges: torch.Tensor, senders: torch.Tensor,
-                receivers: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        new_edges = self.edge_update(nodes, edges, senders, receivers)  # (B, 2E, D)
-        incoming = new_edges.new_zeros(nodes.shape[0], nodes.shape[1], new_edges.shape[-1])
-        incoming = incoming.index_add_(1, receivers, new_edges)  # (B, N, D) sum over receivers
+    def forward(self, nodes: torch.Tensor, edges: torch.Tensor, graph: MeshGraph) -> tuple[torch.Tensor, torch.Tensor]:
+        new_edges = self.edge_update(nodes, edges, graph)  # (B, 2E, D)
+        incoming = graph.sum_incoming(new_edges)  # (B, N, D) sum over each vertex's incoming edges
         new_nodes = self.node_mlp(torch.cat([nodes.to(incoming.dtype), incoming], dim=-1))  # (B, N, D)
         return nodes + new_nodes, edges + new_edges
 
@@ -207,7 +204,7 @@ class MeshPriorGNN(nn.Module):
         h_nodes = self.node_encoder(nodes)  # (B, N, D)
         h_edges = self.edge_encoder(edges)  # (B, 2E, D)
         for block in self.processor:
-            h_nodes, h_edges = block(h_nodes, h_edges, self.graph.senders, self.graph.receivers)
+            h_nodes, h_edges = block(h_nodes, h_edges, self.graph)
         return self.decoder(h_nodes)  # (B, N, 3)
 
     # --------------------------------------------------------------------------------------------

@@ -29,6 +29,7 @@ from models.flow import CUDAGraphVelocity, LinearPath, heun_integrate, masked_ve
 from models.graph import MeshGraph
 
 SAMPLER_ACCELERATIONS = ("none", "cuda_graph", "compile")
+COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")  # torch.compile's
 FRAME_CHANNELS = 7       # 3 + 3 + grasp mask, for history and residual frames alike
 PRIOR_CHANNELS = 7       # increment (3) + cumulative (3) + grasp indicator
 
@@ -44,7 +45,8 @@ class ResidualDiTConfig:
     scale_quantile: S is, per coordinate, this quantile of |R*| over free vertices of the training residuals, so
     only a fraction 1 - scale_quantile of the targets is clipped by clip(R / S, -1, 1).
     sampler_acceleration: "cuda_graph" captures one velocity evaluation in a CUDA graph per sampling call,
-    "compile" runs the backbone through torch.compile; both only on CUDA ("none" elsewhere).
+    "compile" runs the backbone through torch.compile in `compile_mode` ("default", or e.g.
+    "max-autotune-no-cudagraphs": fused matmul kernels searched at a longer compile); both only on CUDA.
     """
 
     backbone: DiTConfig = field(default_factory=lambda: DIT_SIZES["B"])
@@ -57,6 +59,7 @@ class ResidualDiTConfig:
     scale_quantile: float = 0.995
     sample_steps: int = 50
     sampler_acceleration: str = "cuda_graph"
+    compile_mode: str = "default"
 
     def validate(self) -> None:
         self.backbone.validate()
@@ -69,6 +72,8 @@ class ResidualDiTConfig:
             raise ValueError(f"scale_quantile must be in [0.5, 1], got {self.scale_quantile}")
         if self.sample_steps < 1:
             raise ValueError(f"sample_steps must be >= 1, got {self.sample_steps}")
+        if self.compile_mode not in COMPILE_MODES:
+            raise ValueError(f"unknown compile_mode {self.compile_mode!r}; expected one of {COMPILE_MODES}")
         if self.sampler_acceleration not in SAMPLER_ACCELERATIONS:
             raise ValueError(f"unknown sampler_acceleration {self.sampler_acceleration!r}; "
                              f"expected one of {SAMPLER_ACCELERATIONS}")
@@ -113,7 +118,7 @@ class ResidualDiT(nn.Module):
         self.register_buffer("residual_scale", torch.ones(3))                      # S, set by fit_scale
         self.register_buffer("scale_fitted", torch.tensor(False))
         self.path = LinearPath()
-        self._compiled_net = None
+        self._compiled_nets: dict[str, nn.Module] = {}
         initialize_weights(self)
         nn.init.normal_(self.token_type, std=0.02)
 
@@ -227,7 +232,7 @@ class ResidualDiT(nn.Module):
             ctx = self.context(batch, prior_disp.float())
         free4 = ctx.free[:, None, :, None].float()
         x0 = torch.randn(prior_disp.shape, device=prior_disp.device, generator=generator) * free4
-        net = self.compiled_net() if acceleration == "compile" and cuda else self.net
+        net = self.compiled_net(self.config.compile_mode) if acceleration == "compile" and cuda else self.net
 
         def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
             # No autocast weight cache: its casts must not outlive a CUDA-graph capture.
@@ -239,8 +244,9 @@ class ResidualDiT(nn.Module):
         x1 = heun_integrate(velocity, x0, steps, project=lambda z: z * free4)
         return x1 * self.residual_scale.to(x1.dtype)
 
-    def compiled_net(self) -> nn.Module:
-        """The backbone through torch.compile (built once, kept out of the state dict)."""
-        if self._compiled_net is None:
-            object.__setattr__(self, "_compiled_net", torch.compile(self.net, dynamic=False))
-        return self._compiled_net
+    def compiled_net(self, mode: str = "default") -> nn.Module:
+        """The backbone through torch.compile in `mode` (e.g. "max-autotune-no-cudagraphs", which searches fused
+        matmul kernels at a longer compile); built once per mode, kept out of the state dict."""
+        if mode not in self._compiled_nets:
+            self._compiled_nets[mode] = torch.compile(self.net, dynamic=False, mode=None if mode == "default" else mode)
+        return self._compiled_nets[mode]

@@ -60,3 +60,27 @@ def test_graph_buffers_follow_module_moves_but_stay_out_of_state_dict():
     holder.graph = graph
     assert holder.state_dict() == {}
     assert holder.to(torch.float64).graph.senders.dtype == torch.int64
+
+
+def test_edge_gathers_and_incoming_sums_match_scatter_references_with_gradients():
+    """The atomic-free message passing equals index_select / index_add_ in value and gradient (float64 gradcheck),
+    on a mesh with unequal degrees (the 5 x 4 grid: corners, sides, interior)."""
+    graph = MeshGraph.from_template(grid_template(5, 4, spacing=0.1))
+    n, m = graph.num_vertices, graph.num_edges
+    assert graph.in_edges.shape == graph.out_edges.shape == (n, int(graph.degree.max()))
+    assert torch.equal(graph.in_mask.sum((1, 2)), graph.degree) and torch.equal(graph.out_mask.sum((1, 2)), graph.degree)
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(2, n, 3, generator=gen, dtype=torch.float64, requires_grad=True)  # (B, N, C)
+    e = torch.randn(2, m, 3, generator=gen, dtype=torch.float64, requires_grad=True)  # (B, 2E, C)
+    reference = torch.zeros(2, n, 3, dtype=torch.float64).index_add(1, graph.receivers, e)
+    torch.testing.assert_close(graph.sum_incoming(e), reference)
+    torch.testing.assert_close(graph.gather_senders(x), x.index_select(1, graph.senders))
+    torch.testing.assert_close(graph.gather_receivers(x), x.index_select(1, graph.receivers))
+    for fn, ref, arg in [(graph.sum_incoming, lambda t: torch.zeros_like(x).index_add(1, graph.receivers, t), e),
+                         (graph.gather_senders, lambda t: t.index_select(1, graph.senders), x),
+                         (graph.gather_receivers, lambda t: t.index_select(1, graph.receivers), x)]:
+        assert torch.autograd.gradcheck(fn, (arg,))
+        upstream = torch.randn(ref(arg).shape, generator=gen, dtype=torch.float64)
+        (ours,) = torch.autograd.grad(fn(arg), arg, upstream)
+        (theirs,) = torch.autograd.grad(ref(arg), arg, upstream)
+        torch.testing.assert_close(ours, theirs)

@@ -69,8 +69,8 @@ def test_concat_trick_equals_the_naive_edge_mlp():
     nodes, edges = torch.randn(2, 4, 8), torch.randn(2, 10, 8)
     naive_in = torch.cat([edges, nodes[:, graph.senders], nodes[:, graph.receivers]], dim=-1)
     naive = block.edge_rest(block.edge_first(naive_in))
-    torch.testing.assert_close(block.edge_update(nodes, edges, graph.senders, graph.receivers), naive)
-    new_nodes, new_edges = block(nodes, edges, graph.senders, graph.receivers)
+    torch.testing.assert_close(block.edge_update(nodes, edges, graph), naive)
+    new_nodes, new_edges = block(nodes, edges, graph)
     incoming = torch.stack([naive[:, graph.receivers == i].sum(1) for i in range(4)], dim=1)  # sum over receivers
     torch.testing.assert_close(new_nodes, nodes + block.node_mlp(torch.cat([nodes, incoming], -1)))
     torch.testing.assert_close(new_edges, edges + naive)

@@ -97,6 +97,8 @@ def test_loss_needs_scale_and_checks_shapes():
         model.loss(batch, prior[:, :4])
     with pytest.raises(ValueError, match="sampler_acceleration"):
         ResidualDiTConfig(sampler_acceleration="tensorrt").validate()
+    with pytest.raises(ValueError, match="compile_mode"):
+        ResidualDiTConfig(compile_mode="fastest").validate()
     assert {"XS", "S", "B"} <= set(RESIDUAL_DIT_SIZES)
 
 
