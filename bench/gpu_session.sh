@@ -81,8 +81,7 @@ case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|pr
       2>&1 | tee "$OUT/bench-train.log"; pack
     timeout 60 python3 bench/train_profile.py --device cuda --model prior --batch 128 --compile blocks 2>&1 \
       | tee "$OUT/profile-train.log"; pack
-    timeout 50 python3 bench/train.py --device cuda --models prior --batch 64 --steps 10 2>&1 | tee -a "$OUT/bench-train.log"; pack
-    timeout 230 python3 bench/sample.py --device cuda --batch 1024 --size B --modes compile --repeats 2 \
+    timeout 180 python3 bench/sample.py --device cuda --batch 1024 --size B --modes compile --repeats 2 \
       --compile-mode max-autotune-no-cudagraphs 2>&1 | tee "$OUT/bench-sample.log"; pack
     true ;;
   prior) timeout 560 "${run[@]}" --until "train prior" 2>&1 | tee "$OUT/run-prior.log" ;;
