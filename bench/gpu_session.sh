@@ -77,8 +77,13 @@ case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|pr
   gathers)  # packed after every piece
     pack() { tar czf "$OUT/results-gathers.tgz" results; }
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
-    timeout 150 python3 bench/train.py --device cuda --compile blocks --models prior --batch 64 128 256 --steps 10 \
+    timeout 120 python3 bench/train.py --device cuda --compile blocks --models prior --batch 128 256 --steps 10 \
       2>&1 | tee "$OUT/bench-train.log"; pack
+    if [ -d old_models ]; then  # the same card's baseline: the previous (scattering) message passing, untracked copy
+      rm -rf /tmp/old && cp -r . /tmp/old && cp old_models/*.py /tmp/old/models/ && (cd /tmp/old && timeout 60 \
+        python3 bench/train.py --device cuda --compile blocks --models prior --batch 128 --steps 10 --out /tmp/old.md \
+        2>&1 | tee "$OUT/bench-train-baseline.log")
+    fi
     timeout 60 python3 bench/train_profile.py --device cuda --model prior --batch 128 --compile blocks 2>&1 \
       | tee "$OUT/profile-train.log"; pack
     timeout 180 python3 bench/sample.py --device cuda --batch 1024 --size B --modes compile --repeats 2 \
