@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import warp as wp
 
+CONTACT_OMEGA = wp.constant(1.5)  # over-relaxation of the Jacobi contact pass (see contact_particle)
+
 
 @wp.func
 def predict_particle(
@@ -136,12 +138,26 @@ def contact_particle(
         return
     i = p - b * num_vertices
     base = b * num_vertices
+    ui = uv[i]
 
+    # ---- long-range attachments (Kim et al. 2012) to EVERY grasped vertex: never farther from a pinch vertex than
+    # the material distance. One tether to the nearest pinch vertex leaves the first rings around the pinch free to
+    # stretch (they carry the whole cloth's weight and one Gauss-Seidel pass per substep cannot transmit it); the
+    # full set pins them between the pinch vertices, like the cloth's real geodesic limit.
+    for g in range(max_grasped):
+        a = grasp_index[b * max_grasped + g]
+        if a < 0:
+            break
+        du = uv[a - base] - ui
+        d = xp - x_pred[a]
+        length_sq = wp.dot(d, d)
+        limit_sq = wp.dot(du, du)
+        if length_sq > limit_sq:  # squared: the square root only for a taut tether
+            xp = x_pred[a] + d * wp.sqrt(limit_sq / length_sq)
     # ---- self-collision against the non-neighbouring particles of the same episode found at the last grid
     # rebuild (a Verlet list: rest neighbours are already filtered out), Jacobi
     ccorr = wp.vec3(0.0)
     ccount = wp.float32(0.0)
-    ui = uv[i]
     for k in range(candidate_count[p]):
         other = candidates[p * max_candidates + k]
         xo = x_pred[other]
@@ -149,7 +165,12 @@ def contact_particle(
         length = wp.length(d)
         if length < collision_distance and length > 1.0e-9:
             n = d / length
-            share = w / (w + inv_mass[other])
+            w_other = inv_mass[other]
+            if xo[1] <= 1.0e-5 and n[1] > 0.0:
+                # The other particle rests on the ground, which takes its half of the push (the clamp below undoes
+                # it): this one takes the whole push, or a layer sags into the one lying on the floor.
+                w_other = 0.0
+            share = w / (w + w_other)
             push = n * ((collision_distance - length) * share)
             # Friction between layers: cancel part of the tangential relative motion over the substep.
             rel = (xp - x[p]) - (xo - x[other])
@@ -161,23 +182,12 @@ def contact_particle(
             ccorr = ccorr + push
             ccount += 1.0
     if ccount > 0.0:
-        ccorr = ccorr / ccount
+        # Jacobi over the contacts with over-relaxation (Macklin et al. 2014): the summed pushes scaled by
+        # omega / n, never beyond one push's own size (omega = 1.5). Plain averaging (1 / n) left a particle
+        # pressed by several others short of the collision distance (0.6 of it in folds).
+        ccorr = ccorr * (CONTACT_OMEGA / wp.max(ccount, CONTACT_OMEGA))
 
     out = xp + ccorr
-    # ---- long-range attachments (Kim et al. 2012) to EVERY grasped vertex: never farther from a pinch vertex than
-    # the material distance. One tether to the nearest pinch vertex leaves the first rings around the pinch free to
-    # stretch (they carry the whole cloth's weight and one Gauss-Seidel pass per substep cannot transmit it); the
-    # full set pins them between the pinch vertices, like the cloth's real geodesic limit.
-    for g in range(max_grasped):
-        a = grasp_index[b * max_grasped + g]
-        if a < 0:
-            break
-        du = uv[a - base] - ui
-        d = out - x_pred[a]
-        length_sq = wp.dot(d, d)
-        limit_sq = wp.dot(du, du)
-        if length_sq > limit_sq:  # squared: the square root only for a taut tether
-            out = x_pred[a] + d * wp.sqrt(limit_sq / length_sq)
     out = wp.vec3(out[0], wp.max(out[1], 0.0), out[2])  # ground plane y = 0
     x_out[p] = out
     v_out[p] = (out - x[p]) * inv_dt

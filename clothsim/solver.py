@@ -18,8 +18,17 @@ the ring around the pinch; without the limits the 99th percentile was 12-21 %. T
 limit (4 iterations or 120 substeps leave it at 0.2-0.4): around a rigid, flat pinch the draped cloth must crumple,
 and with the quads made rigid by the stiff shear pairs (alpha~ 0.25 against 1/m ~ 3200) and bending at ~93 % of a full
 projection per substep, that crumple costs edge strain; the hard tethers and the contact pass at the end of the
-substep then pin such states (a held cloth stays at 15 % for many frames). Collisions, tethers and the ground
-are one per-particle Jacobi pass at the end of the substep.
+substep then pin such states (a held cloth stays at 15 % for many frames). Tethers, collisions and the ground
+are one per-particle Jacobi pass at the end of the substep, in that order, so that the contacts have the last word
+over the tethers (the other way round, a tether pulled a draped layer back into the one beside it: 0.52-0.65
+collision distances in lifts). Its contact pushes are over-relaxed (sum x 1.5 / n, at most one push; plain averaging
+left particles pressed by several others at 0.6 collision distances in folds), and a push against a particle lying
+on the ground goes whole to the particle above (the floor takes the other half, which the ground clamp undid:
+the upper layer sagged into the lower one). Over 30 episodes (seeds 100-109 x 3 tasks) the closest non-neighbours
+moved from 0.58-0.62 to 0.83-0.96 collision distances in folds (medians 0.81-0.85 -> 0.97-0.98) and from a median
+of 0.72 to 0.93 in lifts; two early lifts still reach 0.56-0.69, where layers swing together faster than the skin
+below covers between rebuilds. The price: a few more lifts rejected for edge strain near the pinch (3 of 26 against
+1 of 26 before, seeds 100-109 and 16 lifts of seed 7).
 
 Constraints, derived from the triangle topology so any template works:
 - stretch: every mesh edge (for the grid: the 1-apart neighbours and one quad diagonal);
