@@ -158,9 +158,12 @@ def test_issue_2_collision_distance_on_default_cloth(default_episodes):
     # The default episodes (0.95 / 0.98 / 0.81 collision distances); over 30 episodes the folds stay >= 0.83 and
     # the lifts' median is 0.93, but two of ten early lifts reach 0.56-0.69 (see clothsim/solver.py).
     cfg = SimConfig()
-    for q in default_episodes.positions:
-        # The same allowance as test_self_collision_keeps_layers_apart on the coarse cloth.
-        assert _min_far_distance(q, grid_template(), cfg) > 0.75 * cfg.collision_distance
+    closest = [_min_far_distance(q, grid_template(), cfg) / cfg.collision_distance for q in default_episodes.positions]
+    # The same allowance as test_self_collision_keeps_layers_apart on the coarse cloth ...
+    assert min(closest) > 0.75, closest
+    # ... and a folded layer resting on the one below (on the floor) keeps nearly the full distance: a push against
+    # a particle lying on the ground goes whole to the one above (half of it was lost to the ground clamp: 0.73).
+    assert min(closest[:2]) > 0.9, closest
 
 
 def test_template_grid_and_roundtrips(tmp_path):
