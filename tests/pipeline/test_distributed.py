@@ -26,10 +26,10 @@ def _free_port() -> int:
 
 def _model() -> ToyModel:
     torch.manual_seed(0)
-    return ToyModel(noise=0.0)  # no per-rank noise: the two runs must see identical inputs
+    return ToyModel(noise=0.0, blocks=2)  # no per-rank noise: the two runs must see identical inputs
 
 
-def _rank_main(rank: int, world: int, port: int, out_dir: str) -> None:
+def _rank_main(rank: int, world: int, port: int, out_dir: str, cfg: TrainConfig = CFG) -> None:
     torch.set_num_threads(1)
     env = {"RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": str(world),
            "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)}
@@ -39,17 +39,20 @@ def _rank_main(rank: int, world: int, port: int, out_dir: str) -> None:
         model = _model()
         if rank == 1:  # DDP broadcasts rank 0's initial weights; a different init here must not matter
             torch.nn.init.zeros_(model.net[0].weight)
-        train(model, ToyWindows(), ToyWindows(num=16, seed=1), CFG, out_dir, ctx=ctx, seed=4, meta=META,
+        train(model, ToyWindows(), ToyWindows(num=16, seed=1), cfg, out_dir, ctx=ctx, seed=4, meta=META,
               progress=False)
     finally:
         cleanup_distributed()
 
 
 
-def test_gloo_two_ranks_equal_one_process(tmp_path):
-    mp.spawn(_rank_main, args=(2, _free_port(), str(tmp_path / "ddp")), nprocs=2, join=True)
+@pytest.mark.parametrize("compiled", [False, True], ids=["eager", "compiled-blocks"])
+def test_gloo_two_ranks_equal_one_process(tmp_path, compiled):
+    # compiled: each rank compiles its model's blocks in place inside the DDP wrap (cfg.compile, scope "blocks")
+    cfg = TrainConfig(**{**CFG.__dict__, "compile": compiled})
+    mp.spawn(_rank_main, args=(2, _free_port(), str(tmp_path / "ddp"), cfg), nprocs=2, join=True)
     single = DistContext(rank=0, local_rank=0, world_size=1, device=torch.device("cpu"))
-    train(_model(), ToyWindows(), ToyWindows(num=16, seed=1), CFG, tmp_path / "one", ctx=single, seed=4, meta=META,
+    train(_model(), ToyWindows(), ToyWindows(num=16, seed=1), cfg, tmp_path / "one", ctx=single, seed=4, meta=META,
           progress=False)
     ddp, one = load_file(tmp_path / "ddp" / "last.pt"), load_file(tmp_path / "one" / "last.pt")
     for key in ("model", "ema"):
