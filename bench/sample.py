@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 
 from bench.provenance import git_commit, write_section  # noqa: E402
 from bench.synthetic import synthetic_windows  # noqa: E402
-from bench.train_profile import kernel_table, markdown_name  # noqa: E402
+from bench.train_profile import kernel_markdown, kernel_table  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
 from models.decoder import future_displacements  # noqa: E402
 from models.dit.flops import count_flops  # noqa: E402
@@ -59,10 +59,8 @@ def profiled_solve(model: ResidualDiT, batch, prior, mode: str, steps: int = 2) 
         torch.cuda.synchronize()
     nfe = 2 * steps
     rows, total_ms = kernel_table(prof, nfe, top=20)
-    lines = ["", f"Device time per network evaluation, `{mode}` ({nfe} evaluations profiled): {total_ms:.2f} ms", "",
-             "| kernel | calls/eval | ms/eval | share |", "|---|---:|---:|---:|"]
-    lines += [f"| `{markdown_name(k)}` | {calls} | {ms:.3f} | {100 * ms / total_ms:.1f}% |" for k, calls, ms in rows]
-    return lines
+    return ["", f"Device time per network evaluation, `{mode}` ({nfe} evaluations profiled): {total_ms:.2f} ms", "",
+            *kernel_markdown(rows, total_ms, "eval", digits=3)]
 
 
 def main() -> None:
@@ -107,7 +105,7 @@ def main() -> None:
     truth = future_displacements(batch["hist"], batch["future"])                   # (B, H, N, 3)
     noise = torch.randn(truth.shape, generator=torch.Generator().manual_seed(args.seed + 1)).to(device)
     prior = truth + 1e-3 * noise * (~batch["grasp_mask"])[:, None, :, None]
-    model.fit_scale(future_displacements(batch["hist"], batch["future"]) - prior, batch["grasp_mask"])
+    model.fit_scale(truth - prior, batch["grasp_mask"])
 
     one = {k: v[:1] for k, v in batch.items()}
     with torch.no_grad():

@@ -34,7 +34,7 @@ from models.dit.flops import count_flops  # noqa: E402
 from models.graph import MeshGraph  # noqa: E402
 from pipeline.config import load_config, make_template  # noqa: E402
 from pipeline.stages import build_model  # noqa: E402
-from pipeline.trainer import COMPILE_SCOPES, LossModule, compiled_blocks, make_optimizer  # noqa: E402
+from pipeline.trainer import COMPILE_SCOPES, LossModule, compiled_forward, make_optimizer  # noqa: E402
 
 # Dense bf16 tensor-core peaks (FLOP/s) by device-name fragment, for the utilisation column.
 BF16_PEAK = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
@@ -79,8 +79,8 @@ def bench_model(kind: str, cfg, graph, template, batch: int, steps: int, device:
     counted = min(batch, 4)
     few = {k: v[:counted] for k, v in data.items()}
     flops_per_step = count_flops(make_step(few, module)) * batch / counted
-    with compiled_blocks(model, compile_scope == "blocks"):
-        step = make_step(data, torch.compile(module) if compile_scope == "full" else module)
+    with compiled_forward(model, module, compile_scope) as forward:
+        step = make_step(data, forward)
         t_compile = time.perf_counter()
         for _ in range(2 + 2 * bool(compile_scope)):  # warm-up (allocator, cuBLAS heuristics, compiling)
             step()

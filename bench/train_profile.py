@@ -25,14 +25,18 @@ from bench.provenance import git_commit, write_section  # noqa: E402
 from bench.train import build_step, device_name  # noqa: E402
 from models.graph import MeshGraph  # noqa: E402
 from pipeline.config import load_config, make_template  # noqa: E402
-from pipeline.trainer import COMPILE_SCOPES, compiled_blocks  # noqa: E402
+from pipeline.trainer import COMPILE_SCOPES, compiled_forward  # noqa: E402
 
 TITLE = "# Training step: device time per kernel"
 
 
-def markdown_name(kernel: str, width: int = 100) -> str:
-    """A kernel name fit for a table cell: shortened, no pipes."""
-    return (kernel if len(kernel) <= width else kernel[:width - 3] + "...").replace("|", "/")
+def kernel_markdown(rows: list[tuple[str, int, float]], total_ms: float, per: str, digits: int = 2) -> list[str]:
+    """The markdown table of `kernel_table`'s rows, times per `per` (a step, an evaluation); names shortened."""
+    def cell(name: str, width: int = 100) -> str:
+        return (name if len(name) <= width else name[:width - 3] + "...").replace("|", "/")
+
+    return [f"| kernel | calls/{per} | ms/{per} | share |", "|---|---:|---:|---:|",
+            *[f"| `{cell(k)}` | {calls} | {ms:.{digits}f} | {100 * ms / total_ms:.1f}% |" for k, calls, ms in rows]]
 
 
 def kernel_table(prof, steps: int, top: int) -> tuple[list[tuple[str, int, float]], float]:
@@ -67,8 +71,8 @@ def main() -> int:
     template = make_template(cfg.template)
     graph = MeshGraph.from_template(template, device)
     model, module, data, make_step = build_step(args.model, cfg, graph, template, args.batch, device)
-    with compiled_blocks(model, args.compile == "blocks"):
-        step = make_step(data, torch.compile(module) if args.compile == "full" else module)
+    with compiled_forward(model, module, args.compile) as forward:
+        step = make_step(data, forward)
         for _ in range(3 + 2 * bool(args.compile)):
             step()
         torch.cuda.synchronize()
@@ -89,9 +93,7 @@ def main() -> int:
              f"- command: `python bench/train_profile.py {' '.join(sys.argv[1:])}`",
              f"- commit: {git_commit()}, torch {torch.__version__}",
              f"- step wall time {wall_ms:.1f} ms (unprofiled), kernels' device time {device_ms:.1f} ms per step "
-             f"({args.batch / wall_ms * 1e3:,.0f} samples/s)", "",
-             "| kernel | calls/step | ms/step | share |", "|---|---:|---:|---:|"]
-    lines += [f"| `{markdown_name(k)}` | {calls} | {ms:.2f} | {100 * ms / device_ms:.1f}% |" for k, calls, ms in rows]
+             f"({args.batch / wall_ms * 1e3:,.0f} samples/s)", "", *kernel_markdown(rows, device_ms, "step")]
     body = "\n".join(lines) + "\n"
     print(body)
     write_section(args.out, f"{name}: {args.model} {args.batch} {scope}", body, TITLE)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import warp as wp
 
 CONTACT_OMEGA = wp.constant(1.5)  # over-relaxation of the Jacobi contact pass (see contact_particle)
+ON_GROUND = wp.constant(1.0e-5)  # a particle this close above y = 0 rests on the floor (friction, contact pushes)
 
 
 @wp.func
@@ -65,7 +66,7 @@ def predict_particle(
     if count > 0.0:
         vi = vi + dv * (internal_damping / count)
     vi = (vi + wp.vec3(0.0, -gravity * dt, 0.0)) * drag_factor
-    if x[p][1] <= 1.0e-5:
+    if x[p][1] <= ON_GROUND:
         # On the ground: Coulomb friction with the weight as normal force removes up to mu * g * dt of sliding
         # speed. Acting on the velocity (before the constraints) it never undoes a constraint's pull.
         vt = wp.vec3(vi[0], 0.0, vi[2])
@@ -166,7 +167,7 @@ def contact_particle(
         if length < collision_distance and length > 1.0e-9:
             n = d / length
             w_other = inv_mass[other]
-            if xo[1] <= 1.0e-5 and n[1] > 0.0:
+            if xo[1] <= ON_GROUND and n[1] > 0.0:
                 # The other particle rests on the ground, which takes its half of the push (the clamp below undoes
                 # it): this one takes the whole push, or a layer sags into the one lying on the floor.
                 w_other = 0.0

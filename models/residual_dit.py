@@ -248,5 +248,5 @@ class ResidualDiT(nn.Module):
         """The backbone through torch.compile in `mode` (e.g. "max-autotune-no-cudagraphs", which searches fused
         matmul kernels at a longer compile); built once per mode, kept out of the state dict."""
         if mode not in self._compiled_nets:
-            self._compiled_nets[mode] = torch.compile(self.net, dynamic=False, mode=None if mode == "default" else mode)
+            self._compiled_nets[mode] = torch.compile(self.net, dynamic=False, mode=mode)
         return self._compiled_nets[mode]

@@ -340,8 +340,6 @@ def train(
     forward = loss_module
     if ctx.enabled:
         forward = DistributedDataParallel(loss_module, device_ids=[device] if device.type == "cuda" else None)
-    if cfg.compile and cfg.compile_scope == "full":  # after the DDP wrap, as torch documents; checkpoints keep
-        forward = torch.compile(forward)               # the plain module's names
     autocast = (partial(torch.autocast, "cuda", dtype=torch.bfloat16) if cfg.bf16 and device.type == "cuda"
                 else contextlib.nullcontext)
     params = [p for p in model.parameters() if p.requires_grad]
@@ -350,8 +348,9 @@ def train(
     train_loss, val_loss = float("nan"), None
     t_start = t_last = t_probe = time.perf_counter()
     step_last, step_first = step, step
-    blocks = cfg.compile and cfg.compile_scope == "blocks"
-    with _progress_bar(progress and ctx.is_main) as bar, compiled_blocks(model, blocks):
+    # After the DDP wrap, as torch documents; checkpoints keep the plain module's names.
+    scope = cfg.compile_scope if cfg.compile else None
+    with _progress_bar(progress and ctx.is_main) as bar, compiled_forward(model, forward, scope) as forward:
         task = bar.add_task(description, total=horizon["steps"], completed=step, loss="-", rate="-")
         while step < last_step:
             batch = batch_to_device(train_data.get_batch(sampler.indices(step)), device)
@@ -405,6 +404,17 @@ def train(
             bar.update(task, completed=step)
     log.close()
     return TrainResult(checkpoint=out_dir / "last.pt", step=step, train_loss=train_loss, val_loss=val_loss)
+
+
+@contextlib.contextmanager
+def compiled_forward(model: nn.Module, forward: Callable, scope: str | None):
+    """`forward` (the loss module of `model`, possibly DDP-wrapped) as training runs it in compile `scope`:
+    None eager, "full" through one torch.compile, "blocks" with `model`'s repeated blocks compiled in place."""
+    if scope == "full":
+        yield torch.compile(forward)
+        return
+    with compiled_blocks(model, scope == "blocks"):
+        yield forward
 
 
 @contextlib.contextmanager
