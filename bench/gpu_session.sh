@@ -6,6 +6,8 @@
 #   bash bench/gpu_session.sh sim-prior  # simulator benchmark; the prior's training: kernel profile, compiled blocks
 #   bash bench/gpu_session.sh dit        # the DiTs' training with compiled blocks, its profile; sampling profile
 #   bash bench/gpu_session.sh gathers    # the prior's training after the atomic-free gathers; DiT-B autotuned sampling
+#   bash bench/gpu_session.sh mfu        # simulator; DiT training: compile scope, SDPA kernel, size L (MFU)
+#   bash bench/gpu_session.sh dit-fused  # DiT-B sampling compiled whole (profile) and autotuned; autotuned training
 #   bash bench/gpu_session.sh all        # the whole h100 run in one call (MPD_TIMEOUT seconds, default 560)
 #   bash bench/gpu_session.sh short      # profile (simulator only) + a shortened run (--set overrides) + compiled benches
 #   bash bench/gpu_session.sh prior      # mpd run --config h100 up to 'train prior' (generate, split, prior)
@@ -23,7 +25,7 @@ mkdir -p "$OUT"
 run=(python3 cli.py run --config h100)
 
 # Each piece runs under `timeout` so that a hang still leaves time to pack what came back (the call's limit is 600 s).
-case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|prior|models|final|all|short}" in
+case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|mfu|dit-fused|prior|models|final|all|short}" in
   bench)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
     timeout 140 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"
@@ -88,6 +90,31 @@ case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|pr
       | tee "$OUT/profile-train.log"; pack
     timeout 180 python3 bench/sample.py --device cuda --batch 1024 --size B --modes compile --repeats 2 \
       --compile-mode max-autotune-no-cudagraphs 2>&1 | tee "$OUT/bench-sample.log"; pack
+    true ;;
+  mfu)  # packed after every piece
+    pack() { tar czf "$OUT/results-mfu.tgz" results; }
+    paper=(python3 bench/train.py --device cuda --config paper --batch 512 --steps 10 --out results/bench-train-paper.md)
+    large=(--set residual.backbone.hidden_dim=768 --set residual.backbone.depth=12 --set residual.backbone.num_heads=12)
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
+    timeout 70 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
+    timeout 90 "${paper[@]}" --compile blocks --models residual,ddpm 2>&1 | tee "$OUT/bench-train.log"; pack
+    timeout 90 "${paper[@]}" --compile full --models residual 2>&1 | tee -a "$OUT/bench-train.log"; pack
+    timeout 70 "${paper[@]}" --compile blocks --models residual --sdpa flash 2>&1 | tee -a "$OUT/bench-train.log"; pack
+    timeout 70 "${paper[@]}" --compile blocks --models residual --sdpa efficient 2>&1 | tee -a "$OUT/bench-train.log"; pack
+    timeout 100 "${paper[@]}" --compile blocks --models residual "${large[@]}" 2>&1 | tee -a "$OUT/bench-train.log"; pack
+    timeout 60 python3 bench/sample.py --device cuda --batch 1024 --size B --modes none,compile --repeats 2 --sdpa flash \
+      2>&1 | tee "$OUT/bench-sample.log"; pack
+    true ;;
+  dit-fused)  # packed after every piece
+    pack() { tar czf "$OUT/results-dit-fused.tgz" results; }
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
+    timeout 120 python3 bench/sample.py --device cuda --batch 1024 --size B --modes none,compile --repeats 2 --profile \
+      2>&1 | tee "$OUT/bench-sample.log"; pack
+    timeout 240 python3 bench/sample.py --device cuda --batch 1024 --size B --modes compile --repeats 2 \
+      --compile-mode max-autotune-no-cudagraphs 2>&1 | tee -a "$OUT/bench-sample.log"; pack
+    timeout 180 python3 bench/train.py --device cuda --config paper --batch 512 --steps 10 --compile blocks \
+      --compile-mode max-autotune-no-cudagraphs --models residual --out results/bench-train-paper.md 2>&1 \
+      | tee "$OUT/bench-train.log"; pack
     true ;;
   prior) timeout 560 "${run[@]}" --until "train prior" 2>&1 | tee "$OUT/run-prior.log" ;;
   models) timeout 560 "${run[@]}" --until "train ddpm" 2>&1 | tee "$OUT/run-models.log" ;;

@@ -25,6 +25,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from bench.provenance import git_commit, write_section  # noqa: E402
+from bench.sdpa import SDPA_BACKENDS, sdpa_backend  # noqa: E402
 from bench.synthetic import synthetic_windows  # noqa: E402
 from bench.train_profile import kernel_markdown, kernel_table  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
@@ -76,6 +77,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=0, help="CPU intra-op threads (0 = torch default)")
     parser.add_argument("--compile-mode", default="default",
                         help="torch.compile mode of the compile mode (default, max-autotune-no-cudagraphs, ...)")
+    parser.add_argument("--sdpa", default="auto", choices=sorted(SDPA_BACKENDS),
+                        help="pin scaled_dot_product_attention to one kernel (default: torch's choice)")
     parser.add_argument("--profile", action="store_true",
                         help="also record a 2-step solve of the last mode with torch.profiler: device time per kernel")
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "bench-sample.md")
@@ -116,18 +119,24 @@ def main() -> None:
     params = sum(p.numel() for p in model.parameters())
     tokens = model.net.num_patches * model.net.num_tubelets + ctx.cond_tokens.shape[1]
 
-    rows = []
-    for mode in modes:
-        times = timed_solves(model, batch, prior, args.steps, mode, args.repeats, cuda)
-        best = min(times)
-        rows.append(f"| {mode} | {batch_size} | {nfe} | {best:.3f} | {sum(times) / len(times):.3f} | "
-                    f"{batch_size / best:,.2f} | {flops_per_window * batch_size / best / 1e12:.2f} |")
-        print(rows[-1], flush=True)
+    rows, reference = [], None
+    with sdpa_backend(args.sdpa):
+        for mode in modes:
+            times = timed_solves(model, batch, prior, args.steps, mode, args.repeats, cuda)
+            best = min(times)
+            # The same noise through every mode: how far an accelerated sample is from the first mode's (bf16).
+            residual = model.sample(batch, prior, steps=args.steps, acceleration=mode,
+                                    generator=torch.Generator(device).manual_seed(args.seed + 2))
+            reference = residual if reference is None else reference
+            diff = float((residual - reference).abs().max() / reference.abs().max().clamp_min(1e-30))
+            rows.append(f"| {mode} | {batch_size} | {nfe} | {best:.3f} | {sum(times) / len(times):.3f} | "
+                        f"{batch_size / best:,.2f} | {flops_per_window * batch_size / best / 1e12:.2f} | {diff:.1e} |")
+            print(rows[-1], flush=True)
 
-    profile_lines = []
-    if args.profile and cuda:
-        profile_lines = profiled_solve(model, batch, prior, modes[-1])
-        print("\n".join(profile_lines), flush=True)
+        profile_lines = []
+        if args.profile and cuda:
+            profile_lines = profiled_solve(model, batch, prior, modes[-1])
+            print("\n".join(profile_lines), flush=True)
 
     commit = git_commit()
     device_name = torch.cuda.get_device_name(device) if cuda else f"CPU ({platform.processor() or platform.machine()}, " \
@@ -140,8 +149,10 @@ def main() -> None:
         f"- model FLOPs per window: {fwd_flops / 1e9:.2f} GFLOP per evaluation, {flops_per_window / 1e9:.1f} GFLOP "
         f"at NFE {nfe}" + (" (bf16 autocast)" if cuda else " (fp32)"),
         "",
-        "| mode | windows | NFE | best latency (s) | mean latency (s) | windows/s | achieved TFLOP/s |",
-        "|---|---|---|---|---|---|---|",
+        f"- max |sample - sample of `{modes[0]}`| / max |sample of `{modes[0]}`|, same noise: last column",
+        "",
+        "| mode | windows | NFE | best latency (s) | mean latency (s) | windows/s | achieved TFLOP/s | vs first |",
+        "|---|---|---|---|---|---|---|---|",
         *rows,
         *profile_lines,
         "",
@@ -153,7 +164,8 @@ def main() -> None:
         "</details>",
         "",
     ])
-    title = f"{device_name}, size {size}" + ("" if args.compile_mode == "default" else f", compile {args.compile_mode}")
+    title = f"{device_name}, size {size}" + ("" if args.compile_mode == "default" else f", compile {args.compile_mode}") \
+        + ("" if args.sdpa == "auto" else f", SDPA {args.sdpa}")
     write_section(args.out, title, f"## {title}\n\n{body}",
                   "# Residual DiT sampling benchmark")
     print(f"wrote {args.out}")

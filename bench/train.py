@@ -27,6 +27,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from bench.provenance import git_commit  # noqa: E402
+from bench.sdpa import SDPA_BACKENDS, sdpa_backend  # noqa: E402
 from bench.synthetic import synthetic_windows  # noqa: E402
 from dataset.io import write_text_atomic  # noqa: E402
 from models.decoder import future_displacements  # noqa: E402
@@ -34,7 +35,7 @@ from models.dit.flops import count_flops  # noqa: E402
 from models.graph import MeshGraph  # noqa: E402
 from pipeline.config import load_config, make_template  # noqa: E402
 from pipeline.stages import build_model  # noqa: E402
-from pipeline.trainer import COMPILE_SCOPES, LossModule, compiled_forward, make_optimizer  # noqa: E402
+from pipeline.trainer import COMPILE_MODES, COMPILE_SCOPES, LossModule, compiled_forward, make_optimizer  # noqa: E402
 
 # Dense bf16 tensor-core peaks (FLOP/s) by device-name fragment, for the utilisation column.
 BF16_PEAK = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
@@ -72,14 +73,14 @@ def build_step(kind: str, cfg, graph, template, batch: int, device: torch.device
 
 
 def bench_model(kind: str, cfg, graph, template, batch: int, steps: int, device: torch.device,
-                compile_scope: str | None = None) -> dict:
+                compile_scope: str | None = None, compile_mode: str = "default") -> dict:
     model, module, data, make_step = build_step(kind, cfg, graph, template, batch, device)
     # FLOPs grow linearly with the batch: count them eagerly on a few windows, so that a batch that only fits
     # compiled (the prior at 256 on an 80 GB card) can still be measured.
     counted = min(batch, 4)
     few = {k: v[:counted] for k, v in data.items()}
     flops_per_step = count_flops(make_step(few, module)) * batch / counted
-    with compiled_forward(model, module, compile_scope) as forward:
+    with compiled_forward(model, module, compile_scope, compile_mode) as forward:
         step = make_step(data, forward)
         t_compile = time.perf_counter()
         for _ in range(2 + 2 * bool(compile_scope)):  # warm-up (allocator, cuBLAS heuristics, compiling)
@@ -139,6 +140,11 @@ def main() -> None:
     parser.add_argument("--models", default="prior,residual,ddpm")
     parser.add_argument("--compile", nargs="?", const="blocks", default=None, choices=COMPILE_SCOPES,
                         help="time through torch.compile: each repeated block (default) or the whole loss")
+    parser.add_argument("--compile-mode", default="default", choices=COMPILE_MODES, help="torch.compile's mode")
+    parser.add_argument("--sdpa", default="auto", choices=sorted(SDPA_BACKENDS),
+                        help="pin scaled_dot_product_attention to one kernel (default: torch's choice)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="config override, e.g. residual.backbone.hidden_dim=768 (repeatable)")
     parser.add_argument("--out", default=str(ROOT / "results" / "bench-train.md"))
     args = parser.parse_args()
 
@@ -146,17 +152,21 @@ def main() -> None:
     cuda = device.type == "cuda"
     batches = args.batch or [256 if cuda else 4]
     steps = args.steps or (20 if cuda else 3)
-    cfg = load_config(args.config)
+    cfg = load_config(args.config, args.overrides)
     template = make_template(cfg.template)
     graph = MeshGraph.from_template(template, device)
     out = Path(args.out)
     store = out.with_suffix(".json")
     results = json.loads(store.read_text()) if store.exists() else {}
-    key = device_name(device) + (f", torch.compile ({args.compile})" if args.compile else "")
+    key = device_name(device) + (f", torch.compile ({args.compile}" + (f", {args.compile_mode})" if
+                                 args.compile_mode != "default" else ")") if args.compile else "")
+    key += "".join(f", {o}" for o in args.overrides) + ("" if args.sdpa == "auto" else f", SDPA {args.sdpa}")
     rows = []
     for kind in args.models.split(","):
         for batch in batches:
-            row = bench_model(kind, cfg, graph, template, batch, steps, device, compile_scope=args.compile)
+            with sdpa_backend(args.sdpa):
+                row = bench_model(kind, cfg, graph, template, batch, steps, device, compile_scope=args.compile,
+                                  compile_mode=args.compile_mode)
             print(json.dumps(row))
             rows.append(row)
             if device.type == "cuda":

@@ -17,6 +17,7 @@ Inputs to the backbone (all normalized by fixed scales from the config, translat
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
@@ -45,7 +46,7 @@ class ResidualDiTConfig:
     scale_quantile: S is, per coordinate, this quantile of |R*| over free vertices of the training residuals, so
     only a fraction 1 - scale_quantile of the targets is clipped by clip(R / S, -1, 1).
     sampler_acceleration: "cuda_graph" captures one velocity evaluation in a CUDA graph per sampling call,
-    "compile" runs the backbone through torch.compile in `compile_mode` ("default", or e.g.
+    "compile" runs each evaluation (frames, backbone, mask) through torch.compile in `compile_mode` ("default", or e.g.
     "max-autotune-no-cudagraphs": fused matmul kernels searched at a longer compile); both only on CUDA.
     """
 
@@ -118,7 +119,7 @@ class ResidualDiT(nn.Module):
         self.register_buffer("residual_scale", torch.ones(3))                      # S, set by fit_scale
         self.register_buffer("scale_fitted", torch.tensor(False))
         self.path = LinearPath()
-        self._compiled_nets: dict[str, nn.Module] = {}
+        self._compiled_velocity: dict[str, Callable[..., torch.Tensor]] = {}
         initialize_weights(self)
         nn.init.normal_(self.token_type, std=0.02)
 
@@ -184,14 +185,22 @@ class ResidualDiT(nn.Module):
         cond = torch.cat([action_tokens, prior_tokens], dim=1)                       # (B, H + P, D)
         return WindowContext(history=history, cond_tokens=cond, grasp=grasp_h, free=1.0 - grasp)
 
-    def velocity(self, x: torch.Tensor, tau: torch.Tensor, ctx: WindowContext, net: nn.Module | None = None
-                 ) -> torch.Tensor:
-        """Effective velocity F_H * v_phi(X_tau, tau | context): x (B, H, N, 3), tau (B,) -> (B, H, N, 3)."""
-        residual_frames = torch.cat([x.to(ctx.history.dtype), torch.zeros_like(x, dtype=ctx.history.dtype),
-                                     ctx.grasp], dim=-1)                            # (B, H, N, 7)
-        frames = torch.cat([ctx.history, residual_frames], dim=1)                    # (B, K + H, N, 7)
-        v = (self.net if net is None else net)(frames, ctx.cond_tokens, tau)  # (B, H, N, 3)
-        return v.float() * ctx.free[:, None, :, None]
+    def velocity(self, x: torch.Tensor, tau: torch.Tensor, ctx: WindowContext,
+                 evaluate: Callable[..., torch.Tensor] | None = None) -> torch.Tensor:
+        """Effective velocity F_H * v_phi(X_tau, tau | context): x (B, H, N, 3), tau (B,) -> (B, H, N, 3).
+        `evaluate` replaces `frames_velocity` (e.g. its torch.compile'd version, `compiled_velocity`)."""
+        evaluate = self.frames_velocity if evaluate is None else evaluate
+        return evaluate(x, tau, ctx.history, ctx.cond_tokens, ctx.grasp, ctx.free)
+
+    def frames_velocity(self, x: torch.Tensor, tau: torch.Tensor, history: torch.Tensor, cond_tokens: torch.Tensor,
+                        grasp: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
+        """`velocity` on the context's tensors (what gets compiled: the frame concatenation fuses into the patch
+        embedding's gather and the free-vertex mask into the output's)."""
+        residual_frames = torch.cat([x.to(history.dtype), torch.zeros_like(x, dtype=history.dtype), grasp],
+                                    dim=-1)                                          # (B, H, N, 7)
+        frames = torch.cat([history, residual_frames], dim=1)                        # (B, K + H, N, 7)
+        v = self.net(frames, cond_tokens, tau)                                       # (B, H, N, 3)
+        return v.float() * free[:, None, :, None]
 
     # ----------------------------------------------------------------------------------------------------------------
     #                                              Training loss
@@ -232,21 +241,21 @@ class ResidualDiT(nn.Module):
             ctx = self.context(batch, prior_disp.float())
         free4 = ctx.free[:, None, :, None].float()
         x0 = torch.randn(prior_disp.shape, device=prior_disp.device, generator=generator) * free4
-        net = self.compiled_net(self.config.compile_mode) if acceleration == "compile" and cuda else self.net
+        evaluate = self.compiled_velocity(self.config.compile_mode) if acceleration == "compile" and cuda else None
 
         def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
             # No autocast weight cache: its casts must not outlive a CUDA-graph capture.
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=cuda, cache_enabled=False):
-                return self.velocity(x, tau, ctx, net)
+                return self.velocity(x, tau, ctx, evaluate)
 
         if acceleration == "cuda_graph" and cuda:
             velocity = CUDAGraphVelocity(velocity, x0, torch.zeros(x0.shape[0], device=x0.device))
         x1 = heun_integrate(velocity, x0, steps, project=lambda z: z * free4)
         return x1 * self.residual_scale.to(x1.dtype)
 
-    def compiled_net(self, mode: str = "default") -> nn.Module:
-        """The backbone through torch.compile in `mode` (e.g. "max-autotune-no-cudagraphs", which searches fused
-        matmul kernels at a longer compile); built once per mode, kept out of the state dict."""
-        if mode not in self._compiled_nets:
-            self._compiled_nets[mode] = torch.compile(self.net, dynamic=False, mode=mode)
-        return self._compiled_nets[mode]
+    def compiled_velocity(self, mode: str = "default") -> Callable[..., torch.Tensor]:
+        """`frames_velocity` through torch.compile in `mode` (e.g. "max-autotune-no-cudagraphs", which searches
+        fused matmul kernels at a longer compile); built once per mode, kept out of the state dict."""
+        if mode not in self._compiled_velocity:
+            self._compiled_velocity[mode] = torch.compile(self.frames_velocity, dynamic=False, mode=mode)
+        return self._compiled_velocity[mode]

@@ -24,6 +24,7 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
 from dataset.io import write_text_atomic
+from models.residual_dit import COMPILE_MODES
 from pipeline.checkpoint import load_file, save_atomic, state_dict_to
 from pipeline.distributed import DistContext, all_gather_objects, all_reduce_mean, barrier, broadcast_object
 
@@ -72,6 +73,8 @@ class TrainConfig:
     compile: bool = False           # run the training forward (loss) through torch.compile; the weights are the same
     compile_scope: str = "blocks"   # "blocks": each block of the model's repeated stacks (compiled once, reused by
     #                                 every block: seconds, not minutes, for 15 GNN blocks); "full": the whole loss
+    compile_mode: str = "default"   # torch.compile's mode (COMPILE_MODES; "max-autotune-no-cudagraphs" searches
+    #                                 Triton matmuls with the pointwise work around them fused in: minutes of compiling)
 
     def validate(self) -> None:
         if self.steps < 1:
@@ -92,6 +95,8 @@ class TrainConfig:
             raise ValueError(f"train.time_budget_s must be >= 0, got {self.time_budget_s}")
         if self.compile_scope not in COMPILE_SCOPES:
             raise ValueError(f"train.compile_scope must be one of {COMPILE_SCOPES}, got {self.compile_scope!r}")
+        if self.compile_mode not in COMPILE_MODES:
+            raise ValueError(f"train.compile_mode must be one of {COMPILE_MODES}, got {self.compile_mode!r}")
         for name in ("log_every", "val_every", "val_batches", "ckpt_every", "scale_fit_batches"):
             if getattr(self, name) < 0:
                 raise ValueError(f"train.{name} must be >= 0, got {getattr(self, name)}")
@@ -350,7 +355,7 @@ def train(
     step_last, step_first = step, step
     # After the DDP wrap, as torch documents; checkpoints keep the plain module's names.
     scope = cfg.compile_scope if cfg.compile else None
-    with _progress_bar(progress and ctx.is_main) as bar, compiled_forward(model, forward, scope) as forward:
+    with _progress_bar(progress and ctx.is_main) as bar, compiled_forward(model, forward, scope, cfg.compile_mode) as forward:
         task = bar.add_task(description, total=horizon["steps"], completed=step, loss="-", rate="-")
         while step < last_step:
             batch = batch_to_device(train_data.get_batch(sampler.indices(step)), device)
@@ -407,18 +412,19 @@ def train(
 
 
 @contextlib.contextmanager
-def compiled_forward(model: nn.Module, forward: Callable, scope: str | None):
+def compiled_forward(model: nn.Module, forward: Callable, scope: str | None, mode: str = "default"):
     """`forward` (the loss module of `model`, possibly DDP-wrapped) as training runs it in compile `scope`:
-    None eager, "full" through one torch.compile, "blocks" with `model`'s repeated blocks compiled in place."""
+    None eager, "full" through one torch.compile, "blocks" with `model`'s repeated blocks compiled in place;
+    torch.compile's `mode` either way."""
     if scope == "full":
-        yield torch.compile(forward)
+        yield torch.compile(forward, mode=mode)
         return
-    with compiled_blocks(model, scope == "blocks"):
+    with compiled_blocks(model, scope == "blocks", mode):
         yield forward
 
 
 @contextlib.contextmanager
-def compiled_blocks(model: nn.Module, enabled: bool = True):
+def compiled_blocks(model: nn.Module, enabled: bool = True, mode: str = "default"):
     """torch.compile, in place, every block of the model's repeated stacks (the children of each nn.ModuleList:
     the prior's 15 GNN blocks, the DiTs' transformer blocks) for the duration of the context.
 
@@ -428,7 +434,7 @@ def compiled_blocks(model: nn.Module, enabled: bool = True):
     """
     blocks = [b for stack in model.modules() if isinstance(stack, nn.ModuleList) for b in stack] if enabled else []
     for block in blocks:
-        block.compile()
+        block.compile(mode=mode)
     try:
         yield blocks
     finally:

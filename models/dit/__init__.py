@@ -33,6 +33,7 @@ from models.dit.embed import (
     TimestepEmbedder,
     sincos_position_table,
     sinusoidal_features,
+    slot_incidence,
     unpatchify,
 )
 from models.dit.model import DIT_SIZES, DiTConfig, PatchDiT, build_patch_dit, initialize_weights
@@ -48,5 +49,5 @@ __all__ = [
     "DIT_SIZES", "DiTBlock", "DiTConfig", "FinalLayer", "Mlp", "PatchDiT", "PatchEmbed", "PatchLayout",
     "SelfAttention", "TimestepEmbedder", "build_patch_dit", "build_patch_layout", "farthest_point_sampling",
     "fps_patches", "grid_patches", "initialize_weights", "modulate", "sincos_position_table", "sinusoidal_features",
-    "unpatchify",
+    "slot_incidence", "unpatchify",
 ]

@@ -8,6 +8,7 @@ import torch
 from torch import nn
 
 from models.dit.patching import PatchLayout
+from models.graph import gather_rows, padded_incidence
 
 # --------------------------------------------------------------------------------------------------------------------
 #                                            Sinusoidal features
@@ -88,10 +89,22 @@ class PatchEmbed(nn.Module):
         return self.proj(x.reshape(b, tt, p, -1))                                   # (B, Tt, P, D)
 
 
-def unpatchify(values: torch.Tensor, vertex_slot: torch.Tensor, frames_per_token: int, slots: int) -> torch.Tensor:
-    """Token outputs (B, Tt, P, f * S * C) -> per-vertex frames (B, Tt * f, N, C) through the slot table."""
+def unpatchify(values: torch.Tensor, vertex_slot: torch.Tensor, frames_per_token: int, slots: int,
+               slot_vertex: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    """Token outputs (B, Tt, P, f * S * C) -> per-vertex frames (B, Tt * f, N, C) through the slot table.
+
+    slot_vertex = `slot_incidence(vertex_slot, P * S)`, when given, makes the backward a gather too (each slot
+    holds at most one vertex): autograd's backward of the plain gather is a sorted scatter, 2 % of a DiT-B step."""
     b, tt, p, width = values.shape
     c = width // (frames_per_token * slots)
     x = values.reshape(b, tt, p, frames_per_token, slots, c).permute(0, 1, 3, 2, 4, 5)  # (B, Tt, f, P, S, C)
     x = x.reshape(b, tt * frames_per_token, p * slots, c)
-    return x[:, :, vertex_slot]                                                     # (B, T, N, C)
+    if slot_vertex is None:
+        return x[:, :, vertex_slot]                                                 # (B, T, N, C)
+    return gather_rows(x, vertex_slot, *slot_vertex)                               # (B, T, N, C)
+
+
+def slot_incidence(vertex_slot: torch.Tensor, num_slots: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The (P * S, 1) vertex of each slot and its (P * S, 1, 1) mask (0 on padding slots), for `unpatchify`."""
+    incidence, mask = padded_incidence(vertex_slot.cpu().numpy(), num_slots)
+    return torch.from_numpy(incidence), torch.from_numpy(mask)

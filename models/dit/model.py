@@ -13,6 +13,7 @@ from models.dit.embed import (
     TimestepEmbedder,
     sincos_position_table,
     sinusoidal_features,
+    slot_incidence,
     unpatchify,
 )
 from models.dit.patching import PATCHING_METHODS, PatchLayout, build_patch_layout
@@ -94,6 +95,9 @@ class PatchDiT(nn.Module):
         self.blocks = nn.ModuleList(DiTBlock(d, config.num_heads, config.mlp_ratio) for _ in range(config.depth))
         self.final_layer = FinalLayer(d, self.out_frames_per_token * slots * out_channels)
         self.register_buffer("vertex_slot", layout.vertex_slot.clone(), persistent=False)
+        slot_vertex, slot_mask = slot_incidence(layout.vertex_slot, layout.num_patches * slots)
+        self.register_buffer("slot_vertex", slot_vertex, persistent=False)                      # (P*S, 1)
+        self.register_buffer("slot_mask", slot_mask, persistent=False)                          # (P*S, 1, 1)
         spatial = sincos_position_table(normalized_centres(layout.centres), d)                  # (P, D)
         temporal = sinusoidal_features(torch.arange(self.num_tubelets, dtype=torch.float32), d)  # (Tt, D)
         self.register_buffer("spatial_pos_embed", spatial, persistent=False)
@@ -122,7 +126,8 @@ class PatchDiT(nn.Module):
         out = self.final_layer(x[:, m:], c)                                         # (B, Tt*P, f*S*C)
         out = out.reshape(b, self.num_tubelets, self.num_patches, -1)
         slots = self.patch_embed.index.shape[1]
-        out = unpatchify(out, self.vertex_slot, self.out_frames_per_token, slots)  # (B, T', N, C)
+        out = unpatchify(out, self.vertex_slot, self.out_frames_per_token, slots,
+                         (self.slot_vertex, self.slot_mask))                   # (B, T', N, C)
         return out[:, -self.out_frames:]
 
 

@@ -11,6 +11,7 @@ from models.dit import (
     build_patch_dit,
     build_patch_layout,
     farthest_point_sampling,
+    slot_incidence,
     unpatchify,
 )
 from models.dit.patching import grid_patches
@@ -77,6 +78,27 @@ def test_patch_embed_unpatchify_round_trip():
     tokens = gathered.reshape(2, 2, 2, 6, s * 3).transpose(2, 3).reshape(2, 2, 6, -1)
     assert torch.equal(unpatchify(tokens, layout.vertex_slot, 2, s), frames)  # gather then scatter is the identity
     assert embed(frames).shape == (2, 2, 6, 4)
+
+
+def test_unpatchify_gather_backward_equals_autograd_index():
+    # The slot-incidence path (a gather in both directions) against autograd's own backward of the index, in
+    # float64 and with padding slots (57 vertices in 6 fps patches), which must get exactly zero gradient.
+    layout = build_patch_layout(irregular_uv(57), "fps", num_patches=6)
+    s = layout.patch_capacity
+    assert s * 6 > 57
+    values = torch.randn(2, 1, 6, 3 * s * 2, dtype=torch.float64, requires_grad=True)
+    weights = torch.randn(2, 3, 57, 2, dtype=torch.float64)
+    incidence = slot_incidence(layout.vertex_slot, 6 * s)
+    plain = unpatchify(values, layout.vertex_slot, 3, s)
+    gathered = unpatchify(values, layout.vertex_slot, 3, s, incidence)
+    assert torch.equal(plain, gathered)
+    (grad_plain,) = torch.autograd.grad((plain * weights).sum(), values)
+    (grad_gather,) = torch.autograd.grad((gathered * weights).sum(), values)
+    assert torch.equal(grad_plain, grad_gather)
+    padding = ~layout.valid.reshape(-1)
+    per_slot = grad_gather.reshape(2, 1, 6, 3, s, 2).permute(0, 1, 3, 2, 4, 5).reshape(2, 3, 6 * s, 2)
+    assert per_slot[:, :, padding].abs().max() == 0
+    assert torch.autograd.gradcheck(lambda v: unpatchify(v, layout.vertex_slot, 3, s, incidence), (values,))
 
 
 @pytest.mark.parametrize("frames_per_token", [0, 1])

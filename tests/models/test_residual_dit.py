@@ -61,12 +61,12 @@ def test_velocity_and_samples_exactly_zero_at_grasped_vertices():
     assert torch.all(sample[:, :, 0] == 0) and torch.all(sample[:, :, 1:] != 0)
 
 
-def test_velocity_through_a_compiled_backbone_equals_eager():
-    # sample(acceleration="compile") passes the torch.compile'd backbone; an OptimizedModule must be called, not
-    # tested for truth (it has no len()). The "eager" backend runs dynamo without inductor: quick on the CPU.
+def test_velocity_through_a_compiled_evaluation_equals_eager():
+    # sample(acceleration="compile") passes the torch.compile'd frames_velocity; the "eager" backend runs dynamo
+    # (the whole evaluation traced in one graph, no graph breaks) without inductor: quick on the CPU.
     model, _, _, ctx = fitted_context(2)
     x, tau = torch.randn(2, H, 16, 3), torch.rand(2)
-    compiled = torch.compile(model.net, backend="eager")
+    compiled = torch.compile(model.frames_velocity, backend="eager", fullgraph=True)
     torch.testing.assert_close(model.velocity(x, tau, ctx, compiled), model.velocity(x, tau, ctx))
 
 
