@@ -110,9 +110,11 @@ case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|mf
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
     timeout 120 python3 bench/sample.py --device cuda --batch 1024 --size B --modes none,compile --repeats 2 --profile \
       2>&1 | tee "$OUT/bench-sample.log"; pack
-    timeout 240 python3 bench/sample.py --device cuda --batch 1024 --size B --modes compile --repeats 2 \
+    timeout 60 python3 bench/sample.py --device cuda --batch 1024 --size B --modes none,compile --repeats 2 \
+      --prior-tokens summed 2>&1 | tee -a "$OUT/bench-sample.log"; pack
+    timeout 220 python3 bench/sample.py --device cuda --batch 1024 --size B --modes compile --repeats 2 \
       --compile-mode max-autotune-no-cudagraphs 2>&1 | tee -a "$OUT/bench-sample.log"; pack
-    timeout 180 python3 bench/train.py --device cuda --config paper --batch 512 --steps 10 --compile blocks \
+    timeout 150 python3 bench/train.py --device cuda --config paper --batch 512 --steps 10 --compile blocks \
       --compile-mode max-autotune-no-cudagraphs --models residual --out results/bench-train-paper.md 2>&1 \
       | tee "$OUT/bench-train.log"; pack
     true ;;

@@ -32,7 +32,7 @@ from clothsim.template import grid_template  # noqa: E402
 from models.decoder import future_displacements  # noqa: E402
 from models.dit.flops import count_flops  # noqa: E402
 from models.graph import MeshGraph  # noqa: E402
-from models.residual_dit import RESIDUAL_DIT_SIZES, ResidualDiT  # noqa: E402
+from models.residual_dit import PRIOR_TOKEN_LAYOUTS, RESIDUAL_DIT_SIZES, ResidualDiT  # noqa: E402
 
 
 def timed_solves(model: ResidualDiT, batch, prior, steps: int, mode: str, repeats: int, cuda: bool) -> list[float]:
@@ -77,6 +77,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=0, help="CPU intra-op threads (0 = torch default)")
     parser.add_argument("--compile-mode", default="default",
                         help="torch.compile mode of the compile mode (default, max-autotune-no-cudagraphs, ...)")
+    parser.add_argument("--prior-tokens", default="joint", choices=PRIOR_TOKEN_LAYOUTS,
+                        help="prior-token layout: own tokens (joint) or summed into the patch tokens")
     parser.add_argument("--sdpa", default="auto", choices=sorted(SDPA_BACKENDS),
                         help="pin scaled_dot_product_attention to one kernel (default: torch's choice)")
     parser.add_argument("--profile", action="store_true",
@@ -101,7 +103,8 @@ def main() -> None:
 
     template = grid_template(args.grid, args.grid)
     graph = MeshGraph.from_template(template, device)
-    config = dataclasses.replace(RESIDUAL_DIT_SIZES[size], compile_mode=args.compile_mode)
+    config = dataclasses.replace(RESIDUAL_DIT_SIZES[size], compile_mode=args.compile_mode,
+                                 prior_tokens=args.prior_tokens)
     model = ResidualDiT(config, graph).to(device).eval()
     batch = synthetic_windows(template, batch_size, device, args.seed)
     # A prior that is the truth minus a small residual at the free vertices.
@@ -165,7 +168,8 @@ def main() -> None:
         "",
     ])
     title = f"{device_name}, size {size}" + ("" if args.compile_mode == "default" else f", compile {args.compile_mode}") \
-        + ("" if args.sdpa == "auto" else f", SDPA {args.sdpa}")
+        + ("" if args.sdpa == "auto" else f", SDPA {args.sdpa}") \
+        + ("" if args.prior_tokens == "joint" else f", {args.prior_tokens} prior tokens")
     write_section(args.out, title, f"## {title}\n\n{body}",
                   "# Residual DiT sampling benchmark")
     print(f"wrote {args.out}")

@@ -12,6 +12,9 @@ Inputs to the backbone (all normalized by fixed scales from the config, translat
     action tokens   (B, H, D):    a_{t+h} / action_scale through a linear map + fixed sin-cos step embedding;
     prior tokens    (B, P, D):    per patch, over the H steps: prior increment and cumulative prior displacement
                                   (/ displacement_scale) and the grasp indicator, through a patch embedding.
+Prior-token layout (config `prior_tokens`): "joint" (default, the paper's wording) attends the P prior tokens jointly
+with the patch and action tokens; "summed" adds each patch's prior token to that patch's frame token(s) instead,
+so the transformer runs on P + H tokens rather than 2P + H (about half the FLOPs per evaluation).
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from models.flow import CUDAGraphVelocity, LinearPath, heun_integrate, masked_ve
 from models.graph import MeshGraph
 
 SAMPLER_ACCELERATIONS = ("none", "cuda_graph", "compile")
+PRIOR_TOKEN_LAYOUTS = ("joint", "summed")
 COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")  # torch.compile's
 FRAME_CHANNELS = 7       # 3 + 3 + grasp mask, for history and residual frames alike
 PRIOR_CHANNELS = 7       # increment (3) + cumulative (3) + grasp indicator
@@ -61,6 +65,7 @@ class ResidualDiTConfig:
     sample_steps: int = 50
     sampler_acceleration: str = "cuda_graph"
     compile_mode: str = "default"
+    prior_tokens: str = "joint"     # PRIOR_TOKEN_LAYOUTS: own tokens, or summed into the patch tokens
 
     def validate(self) -> None:
         self.backbone.validate()
@@ -75,6 +80,8 @@ class ResidualDiTConfig:
             raise ValueError(f"sample_steps must be >= 1, got {self.sample_steps}")
         if self.compile_mode not in COMPILE_MODES:
             raise ValueError(f"unknown compile_mode {self.compile_mode!r}; expected one of {COMPILE_MODES}")
+        if self.prior_tokens not in PRIOR_TOKEN_LAYOUTS:
+            raise ValueError(f"unknown prior_tokens {self.prior_tokens!r}; expected one of {PRIOR_TOKEN_LAYOUTS}")
         if self.sampler_acceleration not in SAMPLER_ACCELERATIONS:
             raise ValueError(f"unknown sampler_acceleration {self.sampler_acceleration!r}; "
                              f"expected one of {SAMPLER_ACCELERATIONS}")
@@ -89,7 +96,8 @@ class WindowContext:
     """What the velocity field is conditioned on, computed once per window batch (outside the ODE loop)."""
 
     history: torch.Tensor        # (B, K, N, 7)
-    cond_tokens: torch.Tensor    # (B, H + P, D)
+    cond_tokens: torch.Tensor    # (B, H + P, D) joint prior tokens, (B, H, D) summed
+    patch_cond: torch.Tensor | None  # (B, P, D) prior tokens summed into the patch tokens, or None (joint)
     grasp: torch.Tensor          # (B, H, N, 1) float, grasp mask broadcast over the residual frames
     free: torch.Tensor           # (B, N) float, F = 1 - M
 
@@ -178,28 +186,31 @@ class ResidualDiT(nn.Module):
         grasp_h = grasp[:, None, :, None].expand(b, h, n, 1)
         prior = torch.cat([prior_disp / cfg.displacement_scale,
                            torch.cumsum(prior_disp, dim=1) / cfg.displacement_scale, grasp_h], dim=-1)
-        spatial = self.net.spatial_pos_embed
-        prior_tokens = self.prior_embed(prior)[:, 0] + spatial + self.token_type[1]  # (B, P, D)
+        prior_tokens = self.prior_embed(prior)[:, 0] + self.token_type[1]            # (B, P, D)
         action_tokens = (self.action_embed(actions / cfg.action_scale) + self.action_pos_embed
                          + self.token_type[0])                                       # (B, H, D)
+        if cfg.prior_tokens == "summed":   # the patch tokens carry the positions already
+            return WindowContext(history=history, cond_tokens=action_tokens, patch_cond=prior_tokens, grasp=grasp_h,
+                                 free=1.0 - grasp)
+        prior_tokens = prior_tokens + self.net.spatial_pos_embed
         cond = torch.cat([action_tokens, prior_tokens], dim=1)                       # (B, H + P, D)
-        return WindowContext(history=history, cond_tokens=cond, grasp=grasp_h, free=1.0 - grasp)
+        return WindowContext(history=history, cond_tokens=cond, patch_cond=None, grasp=grasp_h, free=1.0 - grasp)
 
     def velocity(self, x: torch.Tensor, tau: torch.Tensor, ctx: WindowContext,
                  evaluate: Callable[..., torch.Tensor] | None = None) -> torch.Tensor:
         """Effective velocity F_H * v_phi(X_tau, tau | context): x (B, H, N, 3), tau (B,) -> (B, H, N, 3).
         `evaluate` replaces `frames_velocity` (e.g. its torch.compile'd version, `compiled_velocity`)."""
         evaluate = self.frames_velocity if evaluate is None else evaluate
-        return evaluate(x, tau, ctx.history, ctx.cond_tokens, ctx.grasp, ctx.free)
+        return evaluate(x, tau, ctx.history, ctx.cond_tokens, ctx.patch_cond, ctx.grasp, ctx.free)
 
     def frames_velocity(self, x: torch.Tensor, tau: torch.Tensor, history: torch.Tensor, cond_tokens: torch.Tensor,
-                        grasp: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
+                        patch_cond: torch.Tensor | None, grasp: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
         """`velocity` on the context's tensors (what gets compiled: the frame concatenation fuses into the patch
         embedding's gather and the free-vertex mask into the output's)."""
         residual_frames = torch.cat([x.to(history.dtype), torch.zeros_like(x, dtype=history.dtype), grasp],
                                     dim=-1)                                          # (B, H, N, 7)
         frames = torch.cat([history, residual_frames], dim=1)                        # (B, K + H, N, 7)
-        v = self.net(frames, cond_tokens, tau)                                       # (B, H, N, 3)
+        v = self.net(frames, cond_tokens, tau, patch_cond=patch_cond)                # (B, H, N, 3)
         return v.float() * free[:, None, :, None]
 
     # ----------------------------------------------------------------------------------------------------------------

@@ -8,11 +8,12 @@ Interface
                           in_channels=C_in, out_channels=C_out,
                           num_frames=T, out_frames=H,    # e.g. T = K + H = 8 input frames, H = 5 output frames
                           time_scale=1000.0)             # 1000 for flow time tau in [0, 1], 1 for integer DDPM steps
-    out = net(frames, cond_tokens, t, cond_vector=None)
+    out = net(frames, cond_tokens, t, cond_vector=None, patch_cond=None)
         frames       (B, T, N, C_in)  per-frame per-vertex input channels (normalized, translation-invariant)
         cond_tokens  (B, M, D) or None  extra tokens (actions, mesh-prior tokens) attended jointly with patch tokens
         t            (B,)             time, through the 256-frequency sinusoidal embedder of time_scale * t
         cond_vector  (B, D) or None   added to the time embedding before adaLN (global conditioning)
+        patch_cond   (B, P, D) or None  added to the tokens of each patch (per-patch conditioning, no extra tokens)
         out          (B, H, N, C_out) per-vertex outputs of the last H frames; exactly 0 at initialization
 
 Helpers for building conditioning tokens in the callers' own modules:

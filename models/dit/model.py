@@ -109,11 +109,13 @@ class PatchDiT(nn.Module):
         return self.spatial_pos_embed.shape[0]
 
     def forward(self, frames: torch.Tensor, cond_tokens: torch.Tensor | None, t: torch.Tensor,
-                cond_vector: torch.Tensor | None = None) -> torch.Tensor:
-        """frames (B, T, N, C_in), cond_tokens (B, M, D) or None, t (B,), cond_vector (B, D) or None
-        -> (B, out_frames, N, C_out)."""
+                cond_vector: torch.Tensor | None = None, patch_cond: torch.Tensor | None = None) -> torch.Tensor:
+        """frames (B, T, N, C_in), cond_tokens (B, M, D) or None, t (B,), cond_vector (B, D) or None,
+        patch_cond (B, P, D) or None (added to every tubelet's token of its patch) -> (B, out_frames, N, C_out)."""
         b = frames.shape[0]
         x = self.patch_embed(frames) + self.pos_embed                               # (B, Tt, P, D)
+        if patch_cond is not None:
+            x = x + patch_cond[:, None].to(x.dtype)
         x = x.reshape(b, -1, x.shape[-1])                                           # (B, Tt*P, D)
         m = 0 if cond_tokens is None else cond_tokens.shape[1]
         if m:

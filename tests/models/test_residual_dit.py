@@ -12,10 +12,10 @@ from models.residual_dit import RESIDUAL_DIT_SIZES, ResidualDiT, ResidualDiTConf
 K, H = 3, 5
 
 
-def tiny_model(seed: int = 0) -> ResidualDiT:
+def tiny_model(seed: int = 0, prior_tokens: str = "joint") -> ResidualDiT:
     torch.manual_seed(seed)
     graph = MeshGraph.from_template(grid_template(4, 4, 0.05))
-    return ResidualDiT(ResidualDiTConfig(backbone=DIT_SIZES["XS"], sample_steps=8), graph)
+    return ResidualDiT(ResidualDiTConfig(backbone=DIT_SIZES["XS"], sample_steps=8, prior_tokens=prior_tokens), graph)
 
 
 def windows(model: ResidualDiT, b: int, residual: torch.Tensor | None = None, seed: int = 0):
@@ -99,11 +99,29 @@ def test_loss_needs_scale_and_checks_shapes():
         ResidualDiTConfig(sampler_acceleration="tensorrt").validate()
     with pytest.raises(ValueError, match="compile_mode"):
         ResidualDiTConfig(compile_mode="fastest").validate()
+    with pytest.raises(ValueError, match="prior_tokens"):
+        ResidualDiTConfig(prior_tokens="interleaved").validate()
     assert {"XS", "S", "B"} <= set(RESIDUAL_DIT_SIZES)
 
 
-def test_loss_falls_on_a_handful_of_windows():
-    model = tiny_model()
+def test_summed_prior_tokens_condition_without_extra_tokens():
+    model = tiny_model(prior_tokens="summed")
+    batch, prior, r = windows(model, 3)
+    model.fit_scale(r, batch["grasp_mask"])
+    randomize(model)
+    ctx = model.context(batch, prior)
+    assert ctx.cond_tokens.shape == (3, H, 32) and ctx.patch_cond.shape == (3, model.net.num_patches, 32)
+    x, tau = torch.randn(3, H, 16, 3), torch.rand(3)
+    v = model.velocity(x, tau, ctx)
+    assert torch.all(v[:, :, 0] == 0) and torch.all(v[:, :, 1:] != 0)
+    # The prior reaches the output through the patch tokens: another prior, another velocity.
+    other = model.context(batch, prior + 0.01 * torch.randn_like(prior))
+    assert (model.velocity(x, tau, other) - v).abs().max() > 1e-4
+
+
+@pytest.mark.parametrize("prior_tokens", ["joint", "summed"])
+def test_loss_falls_on_a_handful_of_windows(prior_tokens):
+    model = tiny_model(prior_tokens=prior_tokens)
     batch, prior, r = windows(model, 6)
     model.fit_scale(r, batch["grasp_mask"])
     opt = torch.optim.AdamW(model.parameters(), lr=5e-3)
