@@ -34,6 +34,10 @@ class SimConfig:
     tethers: bool = True  # long-range attachments of every particle to every grasped vertex
     long_range_hops: tuple[int, ...] = (2, 4, 8)  # unilateral max-distance limits between vertices this many edges apart
     iterations: int = 1  # Gauss-Seidel sweeps over the distance constraints per substep
+    # Strain limiting (Provot 1995): after the tethers and before the contacts, a coloured Gauss-Seidel sweep over the
+    # mesh edges projects any edge outside [1 - s, 1 + s] x rest back to the band's edge (grasped vertices immovable).
+    strain_limit: float = 0.1
+    strain_limit_passes: int = 1  # sweeps of it per substep (0: off)
     episode_frames: int = 38  # frames per episode (3 observed + 35 predicted); actions = frames - 1
     # ---- material
     areal_density: float = 8.0  # kg/m^2 (SoftGym: ~0.5 kg over 0.25 m x 0.25 m)
@@ -54,9 +58,10 @@ class SimConfig:
     # ---- gripper
     grasp_radius: float = 0.01  # vertices within this material distance of the pick point are grasped (a pinch)
     # ---- validity (an episode violating any of these is rejected)
-    # Measured at the defaults (40 x 40, 9 episodes of all tasks): median |strain| < 1%, 99th percentile 6-11%, the
-    # worst single edge 0.27-0.33 in folds and 0.40-0.50 in vertical lifts, always in the ring of cloth around the rigid
-    # pinch; 0.6 rejects blow-ups only. Issue #2's "max < 10 %" is not met (tests/clothsim xfail it strictly).
+    # Measured at the defaults (40 x 40, seeds 3 and 5, all tasks): median |strain| < 1%, 99th percentile <= 9.6 %, the
+    # worst single edge 0.11-0.33 in folds and 0.24-0.30 in vertical lifts (0.24-0.75 / 0.42-0.45 without the strain
+    # limiting), next to the rigid pinch, where the contact pass (the last word of a substep) undoes the limit;
+    # 0.6 rejects blow-ups only. Issue #2's "max < 10 %" is not met (tests/clothsim xfail it strictly).
     max_strain: float = 0.6  # |l - L| / L of any material edge in any frame
     max_speed: float = 4.0  # m/s of any vertex between frames
     max_penetration: float = 1e-4  # m below the ground plane
@@ -95,6 +100,11 @@ class SimConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"sim config {name} must be >= 0, got {value!r}")
+        if not (isinstance(self.strain_limit, (int, float)) and 0 < self.strain_limit < 1):
+            raise ValueError(f"sim config strain_limit must be in (0, 1), got {self.strain_limit!r}")
+        if not isinstance(self.strain_limit_passes, int) or self.strain_limit_passes < 0:
+            raise ValueError("sim config strain_limit_passes must be an integer >= 0, "
+                             f"got {self.strain_limit_passes!r}")
         for name in ("substeps", "grid_rebuild_every", "max_contact_candidates"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:

@@ -112,35 +112,21 @@ def project_pair(
 
 
 @wp.func
-def contact_particle(
+def tether_particle(
     p: int,
-    x: wp.array(dtype=wp.vec3),  # (P,) positions at the start of the substep
-    x_pred: wp.array(dtype=wp.vec3),  # (P,) positions after the distance constraints
+    x_pred: wp.array(dtype=wp.vec3),  # (P,) updated in place (grasped vertices, the only ones read, never move)
     inv_mass: wp.array(dtype=wp.float32),  # (P,)
     uv: wp.array(dtype=wp.vec2),  # (N,) material coordinates
-    candidates: wp.array(dtype=wp.int32),  # (P * K,) contact candidates of each particle (collect_candidates)
-    candidate_count: wp.array(dtype=wp.int32),  # (P,) how many of its K slots are used
-    max_candidates: int,  # K
     num_vertices: int,
-    collision_distance: float,
-    self_friction: float,
     grasp_index: wp.array(dtype=wp.int32),  # (B * G,) particle index of each grasped vertex, -1 pads the row
     max_grasped: int,  # G
-    inv_dt: float,
-    x_out: wp.array(dtype=wp.vec3),  # (P,) solved positions
-    v_out: wp.array(dtype=wp.vec3),  # (P,) (x_out - x) / dt
 ):
-    b = p // num_vertices
-    xp = x_pred[p]
-    w = inv_mass[p]
-    if w == 0.0:
-        x_out[p] = xp
-        v_out[p] = (xp - x[p]) * inv_dt
+    if inv_mass[p] == 0.0:
         return
-    i = p - b * num_vertices
+    b = p // num_vertices
     base = b * num_vertices
-    ui = uv[i]
-
+    ui = uv[p - base]
+    xp = x_pred[p]
     # ---- long-range attachments (Kim et al. 2012) to EVERY grasped vertex: never farther from a pinch vertex than
     # the material distance. One tether to the nearest pinch vertex leaves the first rings around the pinch free to
     # stretch (they carry the whole cloth's weight and one Gauss-Seidel pass per substep cannot transmit it); the
@@ -155,6 +141,66 @@ def contact_particle(
         limit_sq = wp.dot(du, du)
         if length_sq > limit_sq:  # squared: the square root only for a taut tether
             xp = x_pred[a] + d * wp.sqrt(limit_sq / length_sq)
+    x_pred[p] = xp
+
+
+@wp.func
+def limit_strain_pair(
+    b: int,
+    c: int,
+    x_pred: wp.array(dtype=wp.vec3),  # (P,) updated in place
+    inv_mass: wp.array(dtype=wp.float32),  # (P,)
+    pair_i: wp.array(dtype=wp.int32),  # (E,) template vertex, mesh edges sorted by colour
+    pair_j: wp.array(dtype=wp.int32),  # (E,)
+    rest: wp.array(dtype=wp.float32),  # (E,) rest length
+    strain_limit: float,  # |l - L| / L allowed before the edge is projected back to the band's edge
+    num_vertices: int,
+):
+    base = b * num_vertices
+    i = base + pair_i[c]
+    j = base + pair_j[c]
+    wi = inv_mass[i]
+    wj = inv_mass[j]
+    if wi + wj == 0.0:
+        return
+    d = x_pred[i] - x_pred[j]
+    lo = rest[c] * (1.0 - strain_limit)
+    hi = rest[c] * (1.0 + strain_limit)
+    length_sq = wp.dot(d, d)
+    if length_sq <= hi * hi and length_sq >= lo * lo:
+        return  # inside the band (nearly every edge): no square root
+    length = wp.sqrt(length_sq)
+    if length < 1.0e-9:
+        return
+    target = wp.clamp(length, lo, hi)
+    dlambda = -(length - target) / (wi + wj)
+    n = d / length
+    x_pred[i] = x_pred[i] + n * (wi * dlambda)
+    x_pred[j] = x_pred[j] - n * (wj * dlambda)
+
+
+@wp.func
+def contact_particle(
+    p: int,
+    x: wp.array(dtype=wp.vec3),  # (P,) positions at the start of the substep
+    x_pred: wp.array(dtype=wp.vec3),  # (P,) positions after the distance constraints
+    inv_mass: wp.array(dtype=wp.float32),  # (P,)
+    candidates: wp.array(dtype=wp.int32),  # (P * K,) contact candidates of each particle (collect_candidates)
+    candidate_count: wp.array(dtype=wp.int32),  # (P,) how many of its K slots are used
+    max_candidates: int,  # K
+    collision_distance: float,
+    self_friction: float,
+    inv_dt: float,
+    x_out: wp.array(dtype=wp.vec3),  # (P,) solved positions
+    v_out: wp.array(dtype=wp.vec3),  # (P,) (x_out - x) / dt
+):
+    xp = x_pred[p]
+    w = inv_mass[p]
+    if w == 0.0:
+        x_out[p] = xp
+        v_out[p] = (xp - x[p]) * inv_dt
+        return
+
     # ---- self-collision against the non-neighbouring particles of the same episode found at the last grid
     # rebuild (a Verlet list: rest neighbours are already filtered out), Jacobi
     ccorr = wp.vec3(0.0)
@@ -400,15 +446,32 @@ def solve_distance_color(
 
 
 @wp.kernel
+def resolve_tethers(
+    x_pred: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), uv: wp.array(dtype=wp.vec2),
+    num_vertices: int, grasp_index: wp.array(dtype=wp.int32), max_grasped: int,
+):
+    tether_particle(wp.tid(), x_pred, inv_mass, uv, num_vertices, grasp_index, max_grasped)
+
+
+@wp.kernel
+def limit_strain_color(
+    x_pred: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), pair_i: wp.array(dtype=wp.int32),
+    pair_j: wp.array(dtype=wp.int32), rest: wp.array(dtype=wp.float32), strain_limit: float, first: int,
+    num_vertices: int,
+):
+    b, k = wp.tid()
+    limit_strain_pair(b, first + k, x_pred, inv_mass, pair_i, pair_j, rest, strain_limit, num_vertices)
+
+
+@wp.kernel
 def resolve_contacts(
     x: wp.array(dtype=wp.vec3), x_pred: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32),
-    uv: wp.array(dtype=wp.vec2), candidates: wp.array(dtype=wp.int32), candidate_count: wp.array(dtype=wp.int32),
-    max_candidates: int, num_vertices: int, collision_distance: float, self_friction: float,
-    grasp_index: wp.array(dtype=wp.int32), max_grasped: int, inv_dt: float, x_out: wp.array(dtype=wp.vec3),
+    candidates: wp.array(dtype=wp.int32), candidate_count: wp.array(dtype=wp.int32), max_candidates: int,
+    collision_distance: float, self_friction: float, inv_dt: float, x_out: wp.array(dtype=wp.vec3),
     v_out: wp.array(dtype=wp.vec3),
 ):
-    contact_particle(wp.tid(), x, x_pred, inv_mass, uv, candidates, candidate_count, max_candidates, num_vertices,
-                     collision_distance, self_friction, grasp_index, max_grasped, inv_dt, x_out, v_out)
+    contact_particle(wp.tid(), x, x_pred, inv_mass, candidates, candidate_count, max_candidates,
+                     collision_distance, self_friction, inv_dt, x_out, v_out)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -427,7 +490,9 @@ def substep_serial(
     long_alpha: wp.array(dtype=wp.float32), num_long: int, iterations: int,
     uv: wp.array(dtype=wp.vec2), candidates: wp.array(dtype=wp.int32), candidate_count: wp.array(dtype=wp.int32),
     max_candidates: int, collision_distance: float, self_friction: float, grasp_index: wp.array(dtype=wp.int32),
-    max_grasped: int, inv_dt: float, x_out: wp.array(dtype=wp.vec3), v_out: wp.array(dtype=wp.vec3),
+    max_grasped: int, edge_i: wp.array(dtype=wp.int32), edge_j: wp.array(dtype=wp.int32),
+    edge_rest: wp.array(dtype=wp.float32), num_edges: int, strain_limit: float, strain_passes: int, inv_dt: float,
+    x_out: wp.array(dtype=wp.vec3), v_out: wp.array(dtype=wp.vec3),
 ):
     # One thread = one episode's whole substep, in the parallel schedule's order (constraints sorted by colour).
     b = wp.tid()
@@ -441,5 +506,10 @@ def substep_serial(
         for c in range(num_long):
             project_pair(b, c, x_pred, inv_mass, long_i, long_j, long_max, long_alpha, num_vertices, 1)
     for p in range(first, first + num_vertices):
-        contact_particle(p, x, x_pred, inv_mass, uv, candidates, candidate_count, max_candidates, num_vertices,
-                         collision_distance, self_friction, grasp_index, max_grasped, inv_dt, x_out, v_out)
+        tether_particle(p, x_pred, inv_mass, uv, num_vertices, grasp_index, max_grasped)
+    for _pass in range(strain_passes):
+        for c in range(num_edges):
+            limit_strain_pair(b, c, x_pred, inv_mass, edge_i, edge_j, edge_rest, strain_limit, num_vertices)
+    for p in range(first, first + num_vertices):
+        contact_particle(p, x, x_pred, inv_mass, candidates, candidate_count, max_candidates,
+                         collision_distance, self_friction, inv_dt, x_out, v_out)

@@ -12,16 +12,30 @@ stretched by > 30% even at 80 substeps.) Gauss-Seidel still carries a pull only 
 of unilateral long-range limits keep the cloth from over-stretching at 40 sweeps per control step:
 - max-distance limits between vertices 2, 4 and 8 edges apart (hierarchical position-based dynamics, Mueller 2008),
   solved in the same coloured sweep: no cloth configuration is longer than the material distance;
-- tethers from every particle to EVERY grasped vertex (long-range attachments, Kim et al. 2012), in the contact pass.
-Measured at the defaults (40 x 40, all tasks): median |strain| < 1 %, 99th percentile 6-11 %, worst edge 0.27-0.5 in
-the ring around the pinch; without the limits the 99th percentile was 12-21 %. That worst edge is not a convergence
-limit (4 iterations or 120 substeps leave it at 0.2-0.4): around a rigid, flat pinch the draped cloth must crumple,
-and with the quads made rigid by the stiff shear pairs (alpha~ 0.25 against 1/m ~ 3200) and bending at ~93 % of a full
-projection per substep, that crumple costs edge strain; the hard tethers and the contact pass at the end of the
-substep then pin such states (a held cloth stays at 15 % for many frames). Tethers, collisions and the ground
-are one per-particle Jacobi pass at the end of the substep, in that order, so that the contacts have the last word
-over the tethers (the other way round, a tether pulled a draped layer back into the one beside it: 0.52-0.65
-collision distances in lifts). Its contact pushes are over-relaxed (sum x 1.5 / n, at most one push; plain averaging
+- tethers from every particle to EVERY grasped vertex (long-range attachments, Kim et al. 2012), after the sweep.
+Measured at the defaults (40 x 40, all tasks) before the strain limiting below: median |strain| < 1 %, 99th percentile
+6-11 %, worst edge 0.27-0.5 in the ring around the pinch; without the limits the 99th percentile was 12-21 %. That worst
+edge is not a convergence limit (4 iterations or 120 substeps leave it at 0.2-0.4): around a rigid, flat pinch the
+draped cloth must crumple, and with the quads made rigid by the stiff shear pairs (alpha~ 0.25 against 1/m ~ 3200) and
+bending at ~93 % of a full projection per substep, that crumple costs edge strain; the hard tethers and the contact
+pass at the end of the substep then pin such states (a held cloth stays at 15 % for many frames). Traced: in a lift
+the tether to a pinch vertex one quad diagonal away projected a ring vertex radially onto its sphere and compressed
+its edge to the next pinch vertex by 42 %; in a settled fold the contact pass pushed a flap vertex out of the layer
+below by ~1.4 mm (with a sideways part and friction) every substep, straining its edges by 20 %, and the next sweep
+pulled it back in: a limit cycle between the sweep and the contacts.
+Strain limiting (Provot 1995; `SimConfig.strain_limit`): after the tethers, one coloured Gauss-Seidel sweep over the
+mesh edges projects any edge outside +-10 % back to the band (grasped vertices immovable), then the contacts. On seeds
+3 and 5 (all tasks) the worst edge went 0.31 / 0.33 / 0.42 and 0.24 / 0.75 / 0.45 -> 0.21 / 0.11 / 0.24 and
+0.11 / 0.33 / 0.30, every episode valid, closest far pairs as before; ~free on the CPU. What it cannot fix is what the
+contact pass does after it. Tried and not kept (serial path only, patch in the strain-limit report): a second sweep
+after the contacts (+ ground clamp; folds <= 0.10-0.12 at a limit of 0.08, lifts still 0.15-0.21, lifts' closest
+pairs down to 0.62, ~30 % slower for 2-3 sweeps), weighting it follow-the-leader from the pinch (lifts 0.14-0.17),
+two or three contact rounds (lifts 0.13-0.22, ~25 % slower per extra round), no contacts with the pinch within
+3 collision distances (no change).
+Tethers (one per-particle pass, in place), the strain limiting, then collisions and the ground (one per-particle Jacobi
+pass) end the substep, in that order, so that the contacts have the last word over the tethers (the other way
+round, a tether pulled a draped layer back into the one beside it: 0.52-0.65 collision distances in lifts). Its
+contact pushes are over-relaxed (sum x 1.5 / n, at most one push; plain averaging
 left particles pressed by several others at 0.6 collision distances in folds), and a push against a particle lying
 on the ground goes whole to the particle above (the floor takes the other half, which the ground clamp undid:
 the upper layer sagged into the lower one). Over 30 episodes (seeds 100-109 x 3 tasks) the closest non-neighbours
@@ -278,6 +292,14 @@ class ClothSolver:
         self.long_max = wp.array(np.linalg.norm(uv64[long_pairs[:, 1]] - uv64[long_pairs[:, 0]], axis=1).astype(np.float32),
                                  dtype=wp.float32, device=dev)
         self.long_alpha = wp.zeros(len(long_pairs), dtype=wp.float32, device=dev)  # hard limits: no compliance
+        # Strain limiting (Provot 1995): the mesh edges again, coloured on their own, projected back to the band.
+        edges = template.edges.astype(np.int64)
+        edge_order, self.edge_ranges = colour_order(edges, n)
+        edges = edges[edge_order]
+        self.edge_i = wp.array(edges[:, 0].astype(np.int32), dtype=wp.int32, device=dev)
+        self.edge_j = wp.array(edges[:, 1].astype(np.int32), dtype=wp.int32, device=dev)
+        self.edge_rest = wp.array(np.linalg.norm(rest[edges[:, 1]] - rest[edges[:, 0]], axis=1).astype(np.float32),
+                                  dtype=wp.float32, device=dev)
         self.vertex_inv_mass = (1.0 / lumped_masses(template, config.areal_density)).astype(np.float32)
 
         zeros = np.zeros((p, 3), np.float32)
@@ -419,7 +441,8 @@ class ClothSolver:
                                        self.long_alpha, self.long_i.shape[0], cfg.iterations, self.uv,
                                        self.candidates, self.candidate_count, cfg.max_contact_candidates,
                                        cfg.collision_distance, cfg.self_friction, self.grasp_index,
-                                       self.max_grasped, 1.0 / dt],
+                                       self.max_grasped, self.edge_i, self.edge_j, self.edge_rest,
+                                       self.edge_i.shape[0], cfg.strain_limit, cfg.strain_limit_passes, 1.0 / dt],
                                       [x_b, self.v])
                 launch.set_param_at_index(SERIAL_FRAC_ARG, frac)
                 launch.launch()
@@ -439,10 +462,17 @@ class ClothSolver:
                     wp.launch(kernels.solve_distance_color, dim=(self.batch, count), device=dev,
                               inputs=[self.x_pred, self.inv_mass, self.long_i, self.long_j, self.long_max,
                                       self.long_alpha, first, self.num_vertices, 1])
+            wp.launch(kernels.resolve_tethers, dim=p, device=dev,
+                      inputs=[self.x_pred, self.inv_mass, self.uv, self.num_vertices, self.grasp_index,
+                              self.max_grasped])
+            for _ in range(cfg.strain_limit_passes):
+                for first, count in self.edge_ranges:
+                    wp.launch(kernels.limit_strain_color, dim=(self.batch, count), device=dev,
+                              inputs=[self.x_pred, self.inv_mass, self.edge_i, self.edge_j, self.edge_rest,
+                                      cfg.strain_limit, first, self.num_vertices])
             wp.launch(kernels.resolve_contacts, dim=p, device=dev,
-                      inputs=[x_a, self.x_pred, self.inv_mass, self.uv, self.candidates, self.candidate_count,
-                              cfg.max_contact_candidates, self.num_vertices, cfg.collision_distance,
-                              cfg.self_friction, self.grasp_index, self.max_grasped, 1.0 / dt],
+                      inputs=[x_a, self.x_pred, self.inv_mass, self.candidates, self.candidate_count,
+                              cfg.max_contact_candidates, cfg.collision_distance, cfg.self_friction, 1.0 / dt],
                       outputs=[x_b, self.v])
             x_a, x_b = x_b, x_a
         if x_a is not self.x:

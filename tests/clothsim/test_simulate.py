@@ -136,8 +136,9 @@ def _min_far_distance(q, template, config):
 
 
 def test_default_cloth_episodes_valid_and_bounded(default_episodes):
-    # Measured (seed 3, tasks 0/1/2): worst edge 0.31 / 0.33 / 0.42, 99th percentile 0.10 / 0.08 / 0.09, median
-    # under 1 %; non-neighbouring particles no closer than 0.95 / 0.98 / 0.81 collision distances.
+    # Measured (seed 3, tasks 0/1/2, with the strain limiting): worst edge 0.21 / 0.12 / 0.24 (0.31 / 0.33 / 0.42
+    # without), 99th percentile 0.10 / 0.08 / 0.08, median under 1 %; non-neighbouring particles no closer than
+    # 0.98 / 0.98 / 0.91 collision distances.
     strain = edge_strain(default_episodes.positions, grid_template())
     assert default_episodes.valid.all(), default_episodes.reject_reason
     assert np.median(strain) < 0.01
@@ -147,16 +148,18 @@ def test_default_cloth_episodes_valid_and_bounded(default_episodes):
         assert _min_far_distance(q, grid_template(), cfg) > 0.5 * cfg.collision_distance
 
 
-@pytest.mark.xfail(strict=True, reason="issue #2 not met: the worst edge next to the pinch reaches 0.3-0.5 "
-                                       "(see SimConfig.max_strain); strict so it fails loudly once fixed")
+@pytest.mark.xfail(strict=True, reason="issue #2 not met: the worst edge next to the pinch reaches 0.1-0.3 with the "
+                                       "strain limiting, 0.3-0.5 without (see SimConfig.max_strain); strict so it "
+                                       "fails loudly once fixed")
 def test_issue_2_max_edge_strain_under_10_percent(default_episodes):
     strain = edge_strain(default_episodes.positions, grid_template())  # (B, T, E)
     assert strain.max(axis=(1, 2)).max() < 0.10
 
 
 def test_issue_2_collision_distance_on_default_cloth(default_episodes):
-    # The default episodes (0.95 / 0.98 / 0.81 collision distances); over 30 episodes the folds stay >= 0.83 and
-    # the lifts' median is 0.93, but two of ten early lifts reach 0.56-0.69 (see clothsim/solver.py).
+    # The default episodes (0.98 / 0.98 / 0.91 collision distances with the strain limiting); over 30 episodes the
+    # folds stay >= 0.83 and the lifts' median is 0.93, but two of ten early lifts reach 0.56-0.69 (see
+    # clothsim/solver.py).
     cfg = SimConfig()
     closest = [_min_far_distance(q, grid_template(), cfg) / cfg.collision_distance for q in default_episodes.positions]
     # The same allowance as test_self_collision_keeps_layers_apart on the coarse cloth ...
