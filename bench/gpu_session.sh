@@ -106,6 +106,7 @@ case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|di
     timeout 50 "${sample[@]}" --modes compile --prior-tokens summed 2>&1 | tee -a "$OUT/bench-sample.log"; pack
     timeout 45 "${sample[@]}" --modes compile --sdpa flash 2>&1 | tee -a "$OUT/bench-sample.log"; pack
     timeout 50 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
+    timeout 60 python3 bench/sim_devices.py 2>&1 | tee "$OUT/sim-devices.log"; pack
     timeout 150 "${sample[@]}" --modes compile --compile-mode max-autotune-no-cudagraphs 2>&1 | tee -a "$OUT/bench-sample.log"; pack
     true ;;
   mfu)  # packed after every piece
