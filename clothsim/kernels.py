@@ -77,6 +77,37 @@ def predict_particle(
 
 
 @wp.func
+def project_to_band(
+    x_pred: wp.array(dtype=wp.vec3),  # (P,) updated in place
+    inv_mass: wp.array(dtype=wp.float32),  # (P,)
+    b: int,
+    num_vertices: int,
+    vi: int,  # template vertices of the pair in episode b
+    vj: int,
+    lo: float,  # the pair's distance is moved into [lo, hi]: lo = hi = rest (bilateral), lo = 0 (a max distance)
+    hi: float,
+    alpha: float,  # XPBD compliance / dt^2 (0 = a hard projection)
+):
+    i = b * num_vertices + vi
+    j = b * num_vertices + vj
+    wi = inv_mass[i]
+    wj = inv_mass[j]
+    if wi + wj == 0.0:
+        return
+    d = x_pred[i] - x_pred[j]
+    length_sq = wp.dot(d, d)
+    if length_sq <= hi * hi and length_sq >= lo * lo:
+        return  # inside the band (an inactive limit): no square root
+    length = wp.sqrt(length_sq)
+    if length < 1.0e-9:
+        return
+    dlambda = -(length - wp.clamp(length, lo, hi)) / (wi + wj + alpha)
+    n = d / length
+    x_pred[i] = x_pred[i] + n * (wi * dlambda)
+    x_pred[j] = x_pred[j] - n * (wj * dlambda)
+
+
+@wp.func
 def project_pair(
     b: int,
     c: int,
@@ -92,23 +123,10 @@ def project_pair(
     # One colour = constraints sharing no vertex, so each thread owns both of its particles: Gauss-Seidel across
     # colours, race-free within one, and deterministic. The unilateral long-range limits between vertices 2-8 edges
     # apart move a pull several edges per sweep, which keeps the cloth from over-stretching at few iterations.
-    base = b * num_vertices
-    i = base + pair_i[c]
-    j = base + pair_j[c]
-    wi = inv_mass[i]
-    wj = inv_mass[j]
-    if wi + wj == 0.0:
-        return
-    d = x_pred[i] - x_pred[j]
-    if unilateral == 1 and wp.dot(d, d) <= rest[c] * rest[c]:
-        return  # an inactive limit (most of them): no square root
-    length = wp.length(d)
-    if length < 1.0e-9:
-        return
-    dlambda = -(length - rest[c]) / (wi + wj + alpha[c])
-    n = d / length
-    x_pred[i] = x_pred[i] + n * (wi * dlambda)
-    x_pred[j] = x_pred[j] - n * (wj * dlambda)
+    lo = rest[c]
+    if unilateral == 1:
+        lo = 0.0
+    project_to_band(x_pred, inv_mass, b, num_vertices, pair_i[c], pair_j[c], lo, rest[c], alpha[c])
 
 
 @wp.func
@@ -156,27 +174,8 @@ def limit_strain_pair(
     strain_limit: float,  # |l - L| / L allowed before the edge is projected back to the band's edge
     num_vertices: int,
 ):
-    base = b * num_vertices
-    i = base + pair_i[c]
-    j = base + pair_j[c]
-    wi = inv_mass[i]
-    wj = inv_mass[j]
-    if wi + wj == 0.0:
-        return
-    d = x_pred[i] - x_pred[j]
-    lo = rest[c] * (1.0 - strain_limit)
-    hi = rest[c] * (1.0 + strain_limit)
-    length_sq = wp.dot(d, d)
-    if length_sq <= hi * hi and length_sq >= lo * lo:
-        return  # inside the band (nearly every edge): no square root
-    length = wp.sqrt(length_sq)
-    if length < 1.0e-9:
-        return
-    target = wp.clamp(length, lo, hi)
-    dlambda = -(length - target) / (wi + wj)
-    n = d / length
-    x_pred[i] = x_pred[i] + n * (wi * dlambda)
-    x_pred[j] = x_pred[j] - n * (wj * dlambda)
+    project_to_band(x_pred, inv_mass, b, num_vertices, pair_i[c], pair_j[c], rest[c] * (1.0 - strain_limit),
+                    rest[c] * (1.0 + strain_limit), 0.0)
 
 
 @wp.func
