@@ -20,6 +20,9 @@ from __future__ import annotations
 
 import warp as wp
 
+# No kernel here is differentiated: without the adjoint code a cold compile takes ~5 s instead of ~15 s on the CPU.
+wp.set_module_options({"enable_backward": False})
+
 CONTACT_OMEGA = wp.constant(1.5)  # over-relaxation of the Jacobi contact pass (see contact_particle)
 ON_GROUND = wp.constant(1.0e-5)  # a particle this close above y = 0 rests on the floor (friction, contact pushes)
 
