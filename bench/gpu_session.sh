@@ -6,8 +6,7 @@
 #   bash bench/gpu_session.sh sim-prior  # simulator benchmark; the prior's training: kernel profile, compiled blocks
 #   bash bench/gpu_session.sh dit        # the DiTs' training with compiled blocks, its profile; sampling profile
 #   bash bench/gpu_session.sh gathers    # the prior's training after the atomic-free gathers; DiT-B autotuned sampling
-#   bash bench/gpu_session.sh dit5       # mfu + dit-fused's most telling pieces in one call (short lease); needs
-#                                        # zarr only (the simulator pieces run where warp-lang is installed too)
+#   bash bench/gpu_session.sh dit5       # mfu + dit-fused's most telling pieces in one call (short lease)
 #   bash bench/gpu_session.sh mfu        # simulator; DiT training: compile scope, SDPA kernel, size L (MFU)
 #   bash bench/gpu_session.sh dit-fused  # DiT-B sampling compiled whole (profile) and autotuned; autotuned training
 #   bash bench/gpu_session.sh all        # the whole h100 run in one call (MPD_TIMEOUT seconds, default 560)
@@ -106,10 +105,8 @@ case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|di
     timeout 60 "${sample[@]}" --modes none,compile 2>&1 | tee "$OUT/bench-sample.log"; pack
     timeout 50 "${sample[@]}" --modes compile --prior-tokens summed 2>&1 | tee -a "$OUT/bench-sample.log"; pack
     timeout 45 "${sample[@]}" --modes compile --sdpa flash 2>&1 | tee -a "$OUT/bench-sample.log"; pack
-    if python3 -c "import warp" 2>/dev/null; then  # the simulator pieces only where warp-lang was installed
-      timeout 50 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
-      timeout 60 python3 bench/sim_devices.py 2>&1 | tee "$OUT/sim-devices.log"; pack
-    fi
+    timeout 50 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
+    timeout 60 python3 bench/sim_devices.py 2>&1 | tee "$OUT/sim-devices.log"; pack
     timeout 150 "${sample[@]}" --modes compile --compile-mode max-autotune-no-cudagraphs 2>&1 | tee -a "$OUT/bench-sample.log"; pack
     true ;;
   mfu)  # packed after every piece
