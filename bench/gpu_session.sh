@@ -6,6 +6,7 @@
 #   bash bench/gpu_session.sh sim-prior  # simulator benchmark; the prior's training: kernel profile, compiled blocks
 #   bash bench/gpu_session.sh dit        # the DiTs' training with compiled blocks, its profile; sampling profile
 #   bash bench/gpu_session.sh gathers    # the prior's training after the atomic-free gathers; DiT-B autotuned sampling
+#   bash bench/gpu_session.sh dit-min    # the least of dit5 (about 5 minutes): DiT-B / L training, sampling, simulator
 #   bash bench/gpu_session.sh dit5       # mfu + dit-fused's most telling pieces in one call (short lease)
 #   bash bench/gpu_session.sh mfu        # simulator; DiT training: compile scope, SDPA kernel, size L (MFU)
 #   bash bench/gpu_session.sh dit-fused  # DiT-B sampling compiled whole (profile) and autotuned; autotuned training
@@ -26,7 +27,7 @@ mkdir -p "$OUT"
 run=(python3 cli.py run --config h100)
 
 # Each piece runs under `timeout` so that a hang still leaves time to pack what came back (the call's limit is 600 s).
-case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|dit5|mfu|dit-fused|prior|models|final|all|short}" in
+case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|dit-min|dit5|mfu|dit-fused|prior|models|final|all|short}" in
   bench)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
     timeout 140 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"
@@ -91,6 +92,19 @@ case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|di
       | tee "$OUT/profile-train.log"; pack
     timeout 180 python3 bench/sample.py --device cuda --batch 1024 --size B --modes compile --repeats 2 \
       --compile-mode max-autotune-no-cudagraphs 2>&1 | tee "$OUT/bench-sample.log"; pack
+    true ;;
+  dit-min)  # packed after every piece
+    pack() { tar czf "$OUT/results-dit-min.tgz" results; }
+    paper=(python3 bench/train.py --device cuda --config paper --batch 512 --steps 10 --out results/bench-train-paper.md)
+    large=(--set residual.backbone.hidden_dim=768 --set residual.backbone.depth=12 --set residual.backbone.num_heads=12)
+    sample=(python3 bench/sample.py --device cuda --batch 1024 --size B --repeats 2)
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
+    timeout 45 "${sample[@]}" --modes none,compile 2>&1 | tee "$OUT/bench-sample.log"; pack
+    timeout 35 "${sample[@]}" --modes compile --prior-tokens summed 2>&1 | tee -a "$OUT/bench-sample.log"; pack
+    timeout 45 "${paper[@]}" --compile blocks --models residual 2>&1 | tee "$OUT/bench-train.log"; pack
+    timeout 55 "${paper[@]}" --compile blocks --models residual "${large[@]}" 2>&1 | tee -a "$OUT/bench-train.log"; pack
+    timeout 45 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
+    timeout 45 python3 bench/sim_devices.py 2>&1 | tee "$OUT/sim-devices.log"; pack
     true ;;
   dit5)  # packed after every piece
     pack() { tar czf "$OUT/results-dit5.tgz" results; }
