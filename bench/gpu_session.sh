@@ -93,18 +93,18 @@ case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|di
     timeout 180 python3 bench/sample.py --device cuda --batch 1024 --size B --modes compile --repeats 2 \
       --compile-mode max-autotune-no-cudagraphs 2>&1 | tee "$OUT/bench-sample.log"; pack
     true ;;
-  dit-min)  # packed after every piece
+  dit-min)  # packed after every piece, most telling first
     pack() { tar czf "$OUT/results-dit-min.tgz" results; }
     paper=(python3 bench/train.py --device cuda --config paper --batch 512 --steps 10 --out results/bench-train-paper.md)
     large=(--set residual.backbone.hidden_dim=768 --set residual.backbone.depth=12 --set residual.backbone.num_heads=12)
     sample=(python3 bench/sample.py --device cuda --batch 1024 --size B --repeats 2)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
+    timeout 45 python3 bench/sim_devices.py 2>&1 | tee "$OUT/sim-devices.log"; pack
     timeout 45 "${sample[@]}" --modes none,compile 2>&1 | tee "$OUT/bench-sample.log"; pack
     timeout 35 "${sample[@]}" --modes compile --prior-tokens summed 2>&1 | tee -a "$OUT/bench-sample.log"; pack
-    timeout 45 "${paper[@]}" --compile blocks --models residual 2>&1 | tee "$OUT/bench-train.log"; pack
-    timeout 55 "${paper[@]}" --compile blocks --models residual "${large[@]}" 2>&1 | tee -a "$OUT/bench-train.log"; pack
-    timeout 45 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
-    timeout 45 python3 bench/sim_devices.py 2>&1 | tee "$OUT/sim-devices.log"; pack
+    timeout 55 "${paper[@]}" --compile blocks --models residual "${large[@]}" 2>&1 | tee "$OUT/bench-train.log"; pack
+    timeout 40 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
+    timeout 45 "${paper[@]}" --compile blocks --models residual 2>&1 | tee -a "$OUT/bench-train.log"; pack
     true ;;
   dit5)  # packed after every piece
     pack() { tar czf "$OUT/results-dit5.tgz" results; }
