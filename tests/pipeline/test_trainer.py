@@ -11,7 +11,7 @@ from trainer_toy import ToyModel, ToyWindows
 
 from pipeline.checkpoint import load_file
 from pipeline.distributed import DistContext
-from pipeline.trainer import EMA, GlobalBatchSampler, TrainConfig, lr_factor, train
+from pipeline.trainer import EMA, GlobalBatchSampler, TrainConfig, compiled_forward, lr_factor, train
 
 CPU = DistContext(rank=0, local_rank=0, world_size=1, device=torch.device("cpu"))
 META = {"kind": "prior", "config": {"name": "toy"}, "template_hash": "abc123", "seed": 0}
@@ -145,9 +145,26 @@ def test_time_budget_shortens_run_and_schedule(tmp_path):
     assert lr_factor(probe, cfg) > 2 * cfg.min_lr_ratio  # (the configured 200-step cosine would not have)
 
 
-def test_compile_scope_is_checked():
+def test_compile_scope_and_mode_are_checked():
     with pytest.raises(ValueError, match="compile_scope"):
         TrainConfig(compile_scope="everything").validate()
+    with pytest.raises(ValueError, match="compile_mode"):
+        TrainConfig(compile_mode="fastest").validate()
+
+
+@pytest.mark.parametrize("scope", ["blocks", "full"])
+def test_compiled_forward_passes_the_compile_mode(monkeypatch, scope):
+    seen = []
+
+    def fake_compile(fn=None, **kwargs):
+        seen.append(kwargs.get("mode"))
+        return fn
+
+    monkeypatch.setattr(torch, "compile", fake_compile)
+    model = ToyModel(noise=0.0, blocks=2)
+    with compiled_forward(model, model, scope, "max-autotune-no-cudagraphs"):
+        pass
+    assert seen and set(seen) == {"max-autotune-no-cudagraphs"}, seen
 
 
 @pytest.mark.parametrize("scope", ["blocks", "full"])
