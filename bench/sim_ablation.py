@@ -1,0 +1,81 @@
+"""Where a CPU control step's time goes: the same mid-motion step with one solver stage switched off at a time.
+
+    python bench/sim_ablation.py            # one cloth, one thread; ~1 minute
+
+The CPU runs a whole substep in one serial kernel, so per-kernel timing (bench/sim_profile.py) cannot split it;
+instead each variant's SimConfig turns one stage off (or coarsens it) and the difference to the default is that
+stage's cost. Times are process CPU time (not wall time: this VM's steal time moves wall clocks by +-20 %), the
+median of --repeats rounds of --steps control steps, variants interleaved so drift hits all alike. A variant also
+changes the state it steps through (e.g. without the long-range limits the strain limiting works harder), so the
+differences are indicative, not additive. Results replace the CPU section of results/profile-sim.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from bench.provenance import cpu_model, git_commit, write_section  # noqa: E402
+from clothsim.bench import mid_motion_solver  # noqa: E402
+from clothsim.config import SimConfig  # noqa: E402
+from clothsim.template import grid_template  # noqa: E402
+
+VARIANTS: dict[str, dict] = {
+    "default": {},
+    "no strain limiting": {"strain_limit_passes": 0},
+    "no tethers": {"tethers": False},
+    "no long-range limits": {"long_range_hops": ()},
+    "no self-collision (no candidates)": {"collision_distance": 1e-5, "collision_skin": 0.0},
+    "candidate rebuild every 8 substeps": {"grid_rebuild_every": 8},
+    "20 substeps (rebuild every 2)": {"substeps": 20, "grid_rebuild_every": 2},
+}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=5, help="control steps per round")
+    parser.add_argument("--repeats", type=int, default=9, help="rounds (the median is reported)")
+    parser.add_argument("--out", type=Path, default=ROOT / "results" / "profile-sim.md")
+    args = parser.parse_args()
+
+    template = grid_template()
+    solvers = {name: mid_motion_solver(template, dataclasses.replace(SimConfig(), **overrides), 1, "cpu", 1)
+               for name, overrides in VARIANTS.items()}
+    for solver in solvers.values():
+        solver.step()  # warm-up (kernel load)
+    times: dict[str, list[float]] = {name: [] for name in solvers}
+    for _ in range(args.repeats):
+        for name, solver in solvers.items():
+            start = time.process_time()
+            for _ in range(args.steps):
+                solver.step()
+            times[name].append((time.process_time() - start) / args.steps)
+    base = statistics.median(times["default"])
+    rows = ["| variant | ms per control step | default minus variant (ms) |", "|---|---:|---:|"]
+    for name, values in times.items():
+        median = statistics.median(values)
+        rows.append(f"| {name} | {1000 * median:.2f} | {1000 * (base - median):+.2f} |")
+    print("\n".join(rows))
+    title = f"CPU ablation: {cpu_model()}, one cloth, one thread"
+    body = "\n".join([
+        f"## {title}", "",
+        f"- command: `{' '.join(['python bench/sim_ablation.py', *sys.argv[1:]])}`",
+        f"- commit: {git_commit()}; 40 x 40 cloth, mid-motion diagonal fold; process CPU time, median of "
+        f"{args.repeats} x {args.steps} control steps", "",
+        *rows, "",
+        f"At the default one control step costs {1000 * base:.1f} ms of CPU ({1 / base:.0f} env-steps/s per core, "
+        "before steal time).",
+    ])
+    write_section(args.out, title, body, "# Simulator profiles")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
