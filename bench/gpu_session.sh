@@ -7,9 +7,7 @@
 #   bash bench/gpu_session.sh dit        # the DiTs' training with compiled blocks, its profile; sampling profile
 #   bash bench/gpu_session.sh gathers    # the prior's training after the atomic-free gathers; DiT-B autotuned sampling
 #   bash bench/gpu_session.sh dit-min    # the least of dit5 (about 5 minutes): DiT-B / L training, sampling, simulator
-#   bash bench/gpu_session.sh dit5       # mfu + dit-fused's most telling pieces in one call (short lease)
-#   bash bench/gpu_session.sh mfu        # simulator; DiT training: compile scope, SDPA kernel, size L (MFU)
-#   bash bench/gpu_session.sh dit-fused  # DiT-B sampling compiled whole (profile) and autotuned; autotuned training
+#   bash bench/gpu_session.sh dit5       # dit-min + full-scope compile, SDPA kernels, sampling profile, autotuning
 #   bash bench/gpu_session.sh all        # the whole h100 run in one call (MPD_TIMEOUT seconds, default 560)
 #   bash bench/gpu_session.sh short      # profile (simulator only) + a shortened run (--set overrides) + compiled benches
 #   bash bench/gpu_session.sh prior      # mpd run --config h100 up to 'train prior' (generate, split, prior)
@@ -25,9 +23,13 @@ export WARP_CACHE_PATH=/tmp/warp-cache MPLBACKEND=Agg
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
 run=(python3 cli.py run --config h100)
+# The DiT pieces: paper-size training at batch 512, a 768 x 12 backbone for the MFU question, DiT-B sampling.
+paper=(python3 bench/train.py --device cuda --config paper --batch 512 --steps 10 --out results/bench-train-paper.md)
+large=(--set residual.backbone.hidden_dim=768 --set residual.backbone.depth=12 --set residual.backbone.num_heads=12)
+sample=(python3 bench/sample.py --device cuda --batch 1024 --size B --repeats 2)
 
 # Each piece runs under `timeout` so that a hang still leaves time to pack what came back (the call's limit is 600 s).
-case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|dit-min|dit5|mfu|dit-fused|prior|models|final|all|short}" in
+case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|dit-min|dit5|prior|models|final|all|short}" in
   bench)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
     timeout 140 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"
@@ -95,9 +97,6 @@ case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|di
     true ;;
   dit-min)  # packed after every piece, most telling first
     pack() { tar czf "$OUT/results-dit-min.tgz" results; }
-    paper=(python3 bench/train.py --device cuda --config paper --batch 512 --steps 10 --out results/bench-train-paper.md)
-    large=(--set residual.backbone.hidden_dim=768 --set residual.backbone.depth=12 --set residual.backbone.num_heads=12)
-    sample=(python3 bench/sample.py --device cuda --batch 1024 --size B --repeats 2)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
     timeout 45 python3 bench/sim_devices.py 2>&1 | tee "$OUT/sim-devices.log"; pack
     timeout 45 "${sample[@]}" --modes none,compile 2>&1 | tee "$OUT/bench-sample.log"; pack
@@ -106,49 +105,22 @@ case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|di
     timeout 40 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
     timeout 45 "${paper[@]}" --compile blocks --models residual 2>&1 | tee -a "$OUT/bench-train.log"; pack
     true ;;
-  dit5)  # packed after every piece
+  dit5)  # packed after every piece; the autotuned pieces last, as the whole may outrun one call's 10 minutes
     pack() { tar czf "$OUT/results-dit5.tgz" results; }
-    paper=(python3 bench/train.py --device cuda --config paper --batch 512 --steps 10 --out results/bench-train-paper.md)
-    large=(--set residual.backbone.hidden_dim=768 --set residual.backbone.depth=12 --set residual.backbone.num_heads=12)
-    sample=(python3 bench/sample.py --device cuda --batch 1024 --size B --repeats 2)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
     timeout 70 "${paper[@]}" --compile blocks --models residual,ddpm 2>&1 | tee "$OUT/bench-train.log"; pack
     timeout 70 "${paper[@]}" --compile full --models residual 2>&1 | tee -a "$OUT/bench-train.log"; pack
     timeout 50 "${paper[@]}" --compile blocks --models residual --sdpa flash 2>&1 | tee -a "$OUT/bench-train.log"; pack
+    timeout 50 "${paper[@]}" --compile blocks --models residual --sdpa efficient 2>&1 | tee -a "$OUT/bench-train.log"; pack
     timeout 70 "${paper[@]}" --compile blocks --models residual "${large[@]}" 2>&1 | tee -a "$OUT/bench-train.log"; pack
-    timeout 60 "${sample[@]}" --modes none,compile 2>&1 | tee "$OUT/bench-sample.log"; pack
+    timeout 60 "${sample[@]}" --modes none,compile --profile 2>&1 | tee "$OUT/bench-sample.log"; pack
     timeout 50 "${sample[@]}" --modes compile --prior-tokens summed 2>&1 | tee -a "$OUT/bench-sample.log"; pack
     timeout 45 "${sample[@]}" --modes compile --sdpa flash 2>&1 | tee -a "$OUT/bench-sample.log"; pack
     timeout 50 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
     timeout 60 python3 bench/sim_devices.py 2>&1 | tee "$OUT/sim-devices.log"; pack
     timeout 150 "${sample[@]}" --modes compile --compile-mode max-autotune-no-cudagraphs 2>&1 | tee -a "$OUT/bench-sample.log"; pack
-    true ;;
-  mfu)  # packed after every piece
-    pack() { tar czf "$OUT/results-mfu.tgz" results; }
-    paper=(python3 bench/train.py --device cuda --config paper --batch 512 --steps 10 --out results/bench-train-paper.md)
-    large=(--set residual.backbone.hidden_dim=768 --set residual.backbone.depth=12 --set residual.backbone.num_heads=12)
-    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
-    timeout 70 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
-    timeout 90 "${paper[@]}" --compile blocks --models residual,ddpm 2>&1 | tee "$OUT/bench-train.log"; pack
-    timeout 90 "${paper[@]}" --compile full --models residual 2>&1 | tee -a "$OUT/bench-train.log"; pack
-    timeout 70 "${paper[@]}" --compile blocks --models residual --sdpa flash 2>&1 | tee -a "$OUT/bench-train.log"; pack
-    timeout 70 "${paper[@]}" --compile blocks --models residual --sdpa efficient 2>&1 | tee -a "$OUT/bench-train.log"; pack
-    timeout 100 "${paper[@]}" --compile blocks --models residual "${large[@]}" 2>&1 | tee -a "$OUT/bench-train.log"; pack
-    timeout 60 python3 bench/sample.py --device cuda --batch 1024 --size B --modes none,compile --repeats 2 --sdpa flash \
-      2>&1 | tee "$OUT/bench-sample.log"; pack
-    true ;;
-  dit-fused)  # packed after every piece
-    pack() { tar czf "$OUT/results-dit-fused.tgz" results; }
-    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
-    timeout 120 python3 bench/sample.py --device cuda --batch 1024 --size B --modes none,compile --repeats 2 --profile \
-      2>&1 | tee "$OUT/bench-sample.log"; pack
-    timeout 60 python3 bench/sample.py --device cuda --batch 1024 --size B --modes none,compile --repeats 2 \
-      --prior-tokens summed 2>&1 | tee -a "$OUT/bench-sample.log"; pack
-    timeout 220 python3 bench/sample.py --device cuda --batch 1024 --size B --modes compile --repeats 2 \
-      --compile-mode max-autotune-no-cudagraphs 2>&1 | tee -a "$OUT/bench-sample.log"; pack
-    timeout 150 python3 bench/train.py --device cuda --config paper --batch 512 --steps 10 --compile blocks \
-      --compile-mode max-autotune-no-cudagraphs --models residual --out results/bench-train-paper.md 2>&1 \
-      | tee "$OUT/bench-train.log"; pack
+    timeout 150 "${paper[@]}" --compile blocks --compile-mode max-autotune-no-cudagraphs --models residual 2>&1 \
+      | tee -a "$OUT/bench-train.log"; pack
     true ;;
   prior) timeout 560 "${run[@]}" --until "train prior" 2>&1 | tee "$OUT/run-prior.log" ;;
   models) timeout 560 "${run[@]}" --until "train ddpm" 2>&1 | tee "$OUT/run-models.log" ;;
