@@ -32,7 +32,7 @@ from clothsim.template import grid_template  # noqa: E402
 from models.decoder import future_displacements  # noqa: E402
 from models.dit.flops import count_flops  # noqa: E402
 from models.graph import MeshGraph  # noqa: E402
-from models.residual_dit import PRIOR_TOKEN_LAYOUTS, RESIDUAL_DIT_SIZES, ResidualDiT  # noqa: E402
+from models.residual_dit import COMPILE_MODES, PRIOR_TOKEN_LAYOUTS, RESIDUAL_DIT_SIZES, ResidualDiT  # noqa: E402
 
 
 def timed_solves(model: ResidualDiT, batch, prior, steps: int, mode: str, repeats: int, cuda: bool) -> list[float]:
@@ -75,8 +75,8 @@ def main() -> None:
     parser.add_argument("--grid", type=int, default=40, help="cloth is grid x grid vertices")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=0, help="CPU intra-op threads (0 = torch default)")
-    parser.add_argument("--compile-mode", default="default",
-                        help="torch.compile mode of the compile mode (default, max-autotune-no-cudagraphs, ...)")
+    parser.add_argument("--compile-mode", default="default", choices=COMPILE_MODES,
+                        help="torch.compile's mode for the compile mode (e.g. max-autotune-no-cudagraphs)")
     parser.add_argument("--prior-tokens", default="joint", choices=PRIOR_TOKEN_LAYOUTS,
                         help="prior-token layout: own tokens (joint) or summed into the patch tokens")
     parser.add_argument("--sdpa", default="auto", choices=sorted(SDPA_BACKENDS),

@@ -189,12 +189,13 @@ class ResidualDiT(nn.Module):
         prior_tokens = self.prior_embed(prior)[:, 0] + self.token_type[1]            # (B, P, D)
         action_tokens = (self.action_embed(actions / cfg.action_scale) + self.action_pos_embed
                          + self.token_type[0])                                       # (B, H, D)
-        if cfg.prior_tokens == "summed":   # the patch tokens carry the positions already
-            return WindowContext(history=history, cond_tokens=action_tokens, patch_cond=prior_tokens, grasp=grasp_h,
-                                 free=1.0 - grasp)
-        prior_tokens = prior_tokens + self.net.spatial_pos_embed
-        cond = torch.cat([action_tokens, prior_tokens], dim=1)                       # (B, H + P, D)
-        return WindowContext(history=history, cond_tokens=cond, patch_cond=None, grasp=grasp_h, free=1.0 - grasp)
+        if cfg.prior_tokens == "summed":   # added to the patch tokens, which carry the positions already
+            cond, patch_cond = action_tokens, prior_tokens                           # (B, H, D), (B, P, D)
+        else:
+            cond = torch.cat([action_tokens, prior_tokens + self.net.spatial_pos_embed], dim=1)  # (B, H + P, D)
+            patch_cond = None
+        return WindowContext(history=history, cond_tokens=cond, patch_cond=patch_cond, grasp=grasp_h,
+                             free=1.0 - grasp)
 
     def velocity(self, x: torch.Tensor, tau: torch.Tensor, ctx: WindowContext,
                  evaluate: Callable[..., torch.Tensor] | None = None) -> torch.Tensor:
@@ -205,8 +206,8 @@ class ResidualDiT(nn.Module):
 
     def frames_velocity(self, x: torch.Tensor, tau: torch.Tensor, history: torch.Tensor, cond_tokens: torch.Tensor,
                         patch_cond: torch.Tensor | None, grasp: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
-        """`velocity` on the context's tensors (what gets compiled: the frame concatenation fuses into the patch
-        embedding's gather and the free-vertex mask into the output's)."""
+        """`velocity` on the context's tensors: what `compiled_velocity` compiles, so the frame concatenation and
+        the free-vertex mask are compiled with the backbone (eager, the concatenation was 5 % of an evaluation)."""
         residual_frames = torch.cat([x.to(history.dtype), torch.zeros_like(x, dtype=history.dtype), grasp],
                                     dim=-1)                                          # (B, H, N, 7)
         frames = torch.cat([history, residual_frames], dim=1)                        # (B, K + H, N, 7)
