@@ -17,17 +17,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from clothsim import SimConfig, simulate  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
+from clothsim.validity import closest_colliding_distance, edge_strain  # noqa: E402
 
 
 def figures(episodes, template, config) -> list[str]:
-    e = template.edges
-    rest = np.linalg.norm(template.rest_positions[e[:, 1]] - template.rest_positions[e[:, 0]], axis=1)
-    uv = template.uv.astype(np.float64)
-    far = np.linalg.norm(uv[:, None] - uv[None], axis=-1) >= config.rest_skip_factor * config.collision_distance
     rows = []
-    for b, q in enumerate(episodes.positions.astype(np.float64)):
-        strain = np.abs(np.linalg.norm(q[:, e[:, 1]] - q[:, e[:, 0]], axis=-1) / rest - 1)
-        closest = min(np.linalg.norm(x[:, None] - x[None], axis=-1)[far].min() for x in q) / config.collision_distance
+    for b, q in enumerate(episodes.positions):
+        strain = edge_strain(q, template)                                           # (T, E)
+        closest = closest_colliding_distance(q, template, config) / config.collision_distance
         rows.append(f"task {b}: valid {bool(episodes.valid[b])}, worst edge {strain.max():.3f}, "
                     f"p99 {np.quantile(strain, 0.99):.3f}, closest far pair {closest:.2f} collision distances")
     return rows

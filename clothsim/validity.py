@@ -17,6 +17,23 @@ def edge_strain(positions: np.ndarray, template: Template) -> np.ndarray:
     return np.abs(length - rest) / rest
 
 
+def colliding_pairs(template: Template, config: SimConfig) -> np.ndarray:
+    """(N, N) bool: the particle pairs self-collision must keep a collision distance apart (material distance >=
+    rest_skip_factor * collision_distance; closer pairs are rest neighbours, which the constraints space)."""
+    uv = template.uv.astype(np.float64)
+    return np.linalg.norm(uv[:, None] - uv[None], axis=-1) >= config.rest_skip_factor * config.collision_distance
+
+
+def closest_colliding_distance(positions: np.ndarray, template: Template, config: SimConfig) -> float:
+    """Smallest distance in metres over all frames between `colliding_pairs`: positions (T, N, 3) of one episode."""
+    pairs = colliding_pairs(template, config)
+    best = np.inf
+    for x in positions.astype(np.float64):
+        sq = (x * x).sum(1)
+        best = min(best, float((sq[:, None] + sq[None, :] - 2.0 * x @ x.T)[pairs].min()))
+    return float(np.sqrt(max(best, 0.0)))
+
+
 def reject_reason(positions: np.ndarray, template: Template, config: SimConfig) -> str:
     """positions (T, N, 3) of one episode -> "" if valid, else a one-line reason."""
     if not np.isfinite(positions).all():

@@ -17,7 +17,7 @@ from clothsim import (
     task_id,
 )
 from clothsim.solver import ClothSolver
-from clothsim.validity import edge_strain
+from clothsim.validity import closest_colliding_distance, colliding_pairs, edge_strain
 
 SMALL = grid_template(12, 12)
 COARSE = grid_template(20, 20, 0.0125)
@@ -108,31 +108,15 @@ def test_edge_strain_bounded_on_all_tasks(full_episodes):
 
 def test_self_collision_keeps_layers_apart(full_episodes):
     cfg = SimConfig()
-    uv_dist = np.linalg.norm(COARSE.uv[:, None] - COARSE.uv[None], axis=-1)
-    far = uv_dist >= cfg.rest_skip_factor * cfg.collision_distance  # pairs the constraints do not space
     for q in full_episodes.positions:
-        dist = np.linalg.norm(q[:, :, None] - q[:, None], axis=-1)  # (T, N, N)
         # One Jacobi contact pass per substep resolves most, not all, of an approach: allow 25 % of the distance.
-        assert dist[:, far].min() > 0.75 * cfg.collision_distance
+        assert closest_colliding_distance(q, COARSE, cfg) > 0.75 * cfg.collision_distance
 
 
 @pytest.fixture(scope="module")
 def default_episodes():
     """Issue #2's setting: all three tasks, full episodes, the default 40 x 40 cloth and default physics."""
     return simulate([0, 1, 2], seed=3, template=grid_template(), config=SimConfig())
-
-
-def _min_far_distance(q, template, config):
-    """Smallest distance over all frames between particles the self-collision must space (material distance >=
-    rest_skip_factor * collision_distance): q (T, N, 3) -> metres."""
-    uv = template.uv.astype(np.float64)
-    far = np.linalg.norm(uv[:, None] - uv[None], axis=-1) >= config.rest_skip_factor * config.collision_distance
-    best = np.inf
-    for x in q.astype(np.float64):
-        sq = (x * x).sum(1)
-        d2 = sq[:, None] + sq[None, :] - 2.0 * x @ x.T
-        best = min(best, float(d2[far].min()))
-    return float(np.sqrt(max(best, 0.0)))
 
 
 def test_default_cloth_episodes_valid_and_bounded(default_episodes):
@@ -145,7 +129,7 @@ def test_default_cloth_episodes_valid_and_bounded(default_episodes):
     assert strain.max() < SimConfig().max_strain
     cfg = SimConfig()
     for q in default_episodes.positions:
-        assert _min_far_distance(q, grid_template(), cfg) > 0.5 * cfg.collision_distance
+        assert closest_colliding_distance(q, grid_template(), cfg) > 0.5 * cfg.collision_distance
 
 
 @pytest.mark.xfail(strict=True, reason="issue #2 not met: the worst edge next to the pinch reaches 0.1-0.3 with the "
@@ -161,7 +145,7 @@ def test_issue_2_collision_distance_on_default_cloth(default_episodes):
     # folds stay >= 0.83 and the lifts' median is 0.93, but two of ten early lifts reach 0.56-0.69 (see
     # clothsim/solver.py).
     cfg = SimConfig()
-    closest = [_min_far_distance(q, grid_template(), cfg) / cfg.collision_distance for q in default_episodes.positions]
+    closest = [closest_colliding_distance(q, grid_template(), cfg) / cfg.collision_distance for q in default_episodes.positions]
     # The same allowance as test_self_collision_keeps_layers_apart on the coarse cloth ...
     assert min(closest) > 0.75, closest
     # ... and a folded layer resting on the one below (on the floor) keeps nearly the full distance: a push against
@@ -260,11 +244,8 @@ def test_grid_layouts_find_the_same_contacts():
     runs = [_run_plans(plans, cfg, serial=False, spread_grid=spread, episode_grids=False)  # CUDA's layout
             for spread in (False, True)]
     runs.append(_run_plans(plans, cfg, serial=False, episode_grids=True))  # the CPU's per-episode grids
-    uv = SMALL.uv.astype(np.float64)
-    far = np.linalg.norm(uv[:, None] - uv[None], axis=-1) >= cfg.rest_skip_factor * cfg.collision_distance
-    for b in range(3):
-        closest = min(np.linalg.norm(x[:, None] - x[None], axis=-1)[far].min() for x in runs[0][b])
-        assert closest < 1.5 * cfg.collision_distance, b  # the self-collision is acting in every episode
+    for b in range(3):  # the self-collision is acting in every episode
+        assert closest_colliding_distance(runs[0][b], SMALL, cfg) < 1.5 * cfg.collision_distance, b
     # Candidate lists are sorted, so the same contacts are summed in the same order: bit-identical.
     np.testing.assert_array_equal(runs[1], runs[0])
     np.testing.assert_array_equal(runs[2], runs[0])
@@ -296,8 +277,7 @@ def test_contact_candidates_are_the_particles_in_range(episode_grids, spread):
     n, k = SMALL.num_vertices, cfg.max_contact_candidates
     count = solver.candidate_count.numpy()
     cand = solver.candidates.numpy().reshape(-1, k)
-    uv = SMALL.uv.astype(np.float64)
-    far = np.linalg.norm(uv[:, None] - uv[None], axis=-1) >= cfg.rest_skip_factor * cfg.collision_distance
+    far = colliding_pairs(SMALL, cfg)
     radius = cfg.collision_distance + cfg.collision_skin
     total = 0
     for b in range(2):
