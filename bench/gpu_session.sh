@@ -6,8 +6,10 @@
 #   bash bench/gpu_session.sh sim-prior  # simulator benchmark; the prior's training: kernel profile, compiled blocks
 #   bash bench/gpu_session.sh dit        # the DiTs' training with compiled blocks, its profile; sampling profile
 #   bash bench/gpu_session.sh gathers    # the prior's training after the atomic-free gathers; DiT-B autotuned sampling
-#   bash bench/gpu_session.sh dit-min    # the least of dit5 (about 5 minutes): DiT-B / L training, sampling, simulator
+#   bash bench/gpu_session.sh dit-min    # the least of dit5 (about 9 minutes): DiT-B / L training, sampling, simulator
 #   bash bench/gpu_session.sh dit5       # dit-min + full-scope compile, SDPA kernels, sampling profile, autotuning
+#   bash bench/gpu_session.sh dit-sample # DiT-B sampling: eager, compiled, compiled with summed prior tokens
+#   bash bench/gpu_session.sh dit-mfu    # training MFU: full-scope compile, flash attention, 768 x 12 at batch 1024
 #   bash bench/gpu_session.sh all        # the whole h100 run in one call (MPD_TIMEOUT seconds, default 560)
 #   bash bench/gpu_session.sh short      # profile (simulator only) + a shortened run (--set overrides) + compiled benches
 #   bash bench/gpu_session.sh prior      # mpd run --config h100 up to 'train prior' (generate, split, prior)
@@ -29,7 +31,7 @@ large=(--set residual.backbone.hidden_dim=768 --set residual.backbone.depth=12 -
 sample=(python3 bench/sample.py --device cuda --batch 1024 --size B --repeats 2)
 
 # Each piece runs under `timeout` so that a hang still leaves time to pack what came back (the call's limit is 600 s).
-case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|dit-min|dit5|prior|models|final|all|short}" in
+case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|dit-min|dit-sample|dit-mfu|dit5|prior|models|final|all|short}" in
   bench)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
     timeout 140 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"
@@ -99,11 +101,26 @@ case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|di
     pack() { tar czf "$OUT/results-dit-min.tgz" results; }
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
     timeout 45 python3 bench/sim_devices.py 2>&1 | tee "$OUT/sim-devices.log"; pack
-    timeout 45 "${sample[@]}" --modes none,compile 2>&1 | tee "$OUT/bench-sample.log"; pack
-    timeout 35 "${sample[@]}" --modes compile --prior-tokens summed 2>&1 | tee -a "$OUT/bench-sample.log"; pack
+    # 45 s ended the first of these inside the compile (974e9fb, H200): compiling the evaluation takes about a minute
+    timeout 200 "${sample[@]}" --modes none,compile 2>&1 | tee "$OUT/bench-sample.log"; pack
+    timeout 150 "${sample[@]}" --modes compile --prior-tokens summed 2>&1 | tee -a "$OUT/bench-sample.log"; pack
     timeout 55 "${paper[@]}" --compile blocks --models residual "${large[@]}" 2>&1 | tee "$OUT/bench-train.log"; pack
     timeout 40 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
     timeout 45 "${paper[@]}" --compile blocks --models residual 2>&1 | tee -a "$OUT/bench-train.log"; pack
+    true ;;
+  dit-sample)  # DiT-B sampling, eager / compiled whole / compiled with summed prior tokens (compiling takes ~1 min)
+    pack() { tar czf "$OUT/results-dit-sample.tgz" results; }
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
+    timeout 240 "${sample[@]}" --modes none,compile 2>&1 | tee "$OUT/bench-sample.log"; pack
+    timeout 200 "${sample[@]}" --modes compile --prior-tokens summed 2>&1 | tee -a "$OUT/bench-sample.log"; pack
+    true ;;
+  dit-mfu)  # training MFU: whole-model compile and flash attention at both widths, the 768 x 12 DiT at batch 1024
+    pack() { tar czf "$OUT/results-dit-mfu.tgz" results; }
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
+    timeout 120 "${paper[@]}" --compile full --models residual "${large[@]}" 2>&1 | tee "$OUT/bench-train.log"; pack
+    timeout 90 "${paper[@]}" --compile blocks --models residual --sdpa flash "${large[@]}" 2>&1 | tee -a "$OUT/bench-train.log"; pack
+    timeout 120 "${paper[@]}" --compile full --models residual 2>&1 | tee -a "$OUT/bench-train.log"; pack
+    timeout 120 "${paper[@]/512/1024}" --compile blocks --models residual "${large[@]}" 2>&1 | tee -a "$OUT/bench-train.log"; pack
     true ;;
   dit5)  # packed after every piece; the autotuned pieces last, as the whole may outrun one call's 10 minutes
     pack() { tar czf "$OUT/results-dit5.tgz" results; }
