@@ -2,7 +2,7 @@
 
     python bench/sim_ablation.py            # one cloth, one thread; ~1 minute
 
-The CPU runs a whole substep in one serial kernel, so per-kernel timing (bench/sim_profile.py) cannot split it;
+The CPU runs a whole control step in one serial kernel, so per-kernel timing (bench/sim_profile.py) cannot split it;
 instead each variant's SimConfig turns one stage off (or coarsens it) and the difference to the default is that
 stage's cost. Times are process CPU time (not wall time: this VM's steal time moves wall clocks by +-20 %), the
 median of --repeats rounds of --steps control steps, variants interleaved so drift hits all alike. A variant also

@@ -3,10 +3,11 @@
 The physics lives in three `wp.func`s (`predict_particle`, `project_pair`, `contact_particle`) that two schedules
 share. On CUDA, one launch per stage and colour parallelises over B x (particles or constraints of a colour). On
 the CPU, where Warp runs a launch's threads one after another, the launch overhead of ~30 colour launches per substep
-dominated; `substep_serial` runs the whole substep of one episode in one thread, visiting particles and constraints
-in the same order, so it computes the same numbers with one launch per substep. Both take their self-collision
-candidates from lists rebuilt every few substeps (Verlet lists): `collect_candidates` from one grouped hash grid
-(CUDA), `collect_candidates_serial` from a dense grid per episode (CPU).
+dominated; `substep_episode` runs the whole substep of one episode in one thread, visiting particles and constraints
+in the same order, so it computes the same numbers, and `control_step_serial` runs all of a control step's substeps
+and candidate rebuilds in one launch (`substep_serial`, one launch per substep, remains for the CPU with a hash grid).
+Both take their self-collision candidates from lists rebuilt every few substeps (Verlet lists): `collect_candidates`
+from one grouped hash grid (CUDA), `collect_episode_candidates` from a dense grid per episode (CPU).
 
 All particle arrays are flat over the batch: particle p = b * N + i for episode b, template vertex i. Template
 data (constraint adjacency, material coordinates) is shared by every episode and indexed by i.
@@ -316,8 +317,9 @@ def collect_candidates(
     candidate_count[p] = count
 
 
-@wp.kernel
-def collect_candidates_serial(
+@wp.func
+def collect_episode_candidates(
+    b: int,  # the episode
     x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), uv: wp.array(dtype=wp.vec2),
     num_vertices: int, query_radius: float, rest_skip: float, max_candidates: int,
     grid_dim: int,  # D: at most D cells per axis over the episode's bounding box
@@ -331,7 +333,6 @@ def collect_candidates_serial(
     # The CPU's variant: one thread per episode counting-sorts its particles into a dense grid over its own bounding
     # box (cells >= query radius, so a query spans at most 3 per axis; as many per axis as the box needs, so a flat
     # cloth sorts into ~21 x 1 x 21 cells, not D^3) and scans the neighbour cells as plain array ranges.
-    b = wp.tid()
     n = num_vertices
     base = b * n
     lo = x[base]
@@ -415,6 +416,20 @@ def collect_candidates_serial(
         candidate_count[base + i] = count
 
 
+@wp.kernel
+def collect_candidates_serial(
+    x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), uv: wp.array(dtype=wp.vec2),
+    num_vertices: int, query_radius: float, rest_skip: float, max_candidates: int, grid_dim: int,
+    cell_start: wp.array(dtype=wp.int32), cell_fill: wp.array(dtype=wp.int32),
+    sorted_particle: wp.array(dtype=wp.int32), particle_cell: wp.array(dtype=wp.int32),
+    candidates: wp.array(dtype=wp.int32), candidate_count: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+):
+    collect_episode_candidates(wp.tid(), x, inv_mass, uv, num_vertices, query_radius, rest_skip, max_candidates,
+                               grid_dim, cell_start, cell_fill, sorted_particle, particle_cell, candidates,
+                               candidate_count, overflow)
+
+
 # ------------------------------------------------------------------------------------------------
 #                                      Parallel schedule (CUDA)
 # ------------------------------------------------------------------------------------------------
@@ -480,8 +495,9 @@ def resolve_contacts(
 #                                      Serial schedule (CPU)
 # ------------------------------------------------------------------------------------------------
 
-@wp.kernel
-def substep_serial(
+@wp.func
+def substep_episode(
+    b: int,  # the episode
     x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32),
     anchor: wp.array(dtype=wp.vec3), action: wp.array(dtype=wp.vec3), nbr_offsets: wp.array(dtype=wp.int32),
     nbr_index: wp.array(dtype=wp.int32), num_vertices: int, frac: float, dt: float, gravity: float,
@@ -496,8 +512,7 @@ def substep_serial(
     edge_rest: wp.array(dtype=wp.float32), num_edges: int, strain_limit: float, strain_passes: int, inv_dt: float,
     x_out: wp.array(dtype=wp.vec3), v_out: wp.array(dtype=wp.vec3),
 ):
-    # One thread = one episode's whole substep, in the parallel schedule's order (constraints sorted by colour).
-    b = wp.tid()
+    # One episode's whole substep, x -> x_out, in the parallel schedule's order (constraints sorted by colour).
     first = b * num_vertices
     for p in range(first, first + num_vertices):
         predict_particle(p, x, v, inv_mass, anchor, action, nbr_offsets, nbr_index, num_vertices, frac, dt,
@@ -515,3 +530,78 @@ def substep_serial(
     for p in range(first, first + num_vertices):
         contact_particle(p, x, x_pred, inv_mass, candidates, candidate_count, max_candidates,
                          collision_distance, self_friction, inv_dt, x_out, v_out)
+
+
+@wp.kernel
+def substep_serial(
+    x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32),
+    anchor: wp.array(dtype=wp.vec3), action: wp.array(dtype=wp.vec3), nbr_offsets: wp.array(dtype=wp.int32),
+    nbr_index: wp.array(dtype=wp.int32), num_vertices: int, frac: float, dt: float, gravity: float,
+    drag_factor: float, internal_damping: float, ground_friction: float, x_pred: wp.array(dtype=wp.vec3),
+    pair_i: wp.array(dtype=wp.int32), pair_j: wp.array(dtype=wp.int32), rest: wp.array(dtype=wp.float32),
+    alpha: wp.array(dtype=wp.float32), num_pairs: int,
+    long_i: wp.array(dtype=wp.int32), long_j: wp.array(dtype=wp.int32), long_max: wp.array(dtype=wp.float32),
+    long_alpha: wp.array(dtype=wp.float32), num_long: int, iterations: int,
+    uv: wp.array(dtype=wp.vec2), candidates: wp.array(dtype=wp.int32), candidate_count: wp.array(dtype=wp.int32),
+    max_candidates: int, collision_distance: float, self_friction: float, grasp_index: wp.array(dtype=wp.int32),
+    max_grasped: int, edge_i: wp.array(dtype=wp.int32), edge_j: wp.array(dtype=wp.int32),
+    edge_rest: wp.array(dtype=wp.float32), num_edges: int, strain_limit: float, strain_passes: int, inv_dt: float,
+    x_out: wp.array(dtype=wp.vec3), v_out: wp.array(dtype=wp.vec3),
+):
+    # One thread = one episode's substep: the serial schedule launched substep by substep (kept for the CPU with one
+    # grouped hash grid, whose build is a host call between substeps, and to check control_step_serial against).
+    substep_episode(wp.tid(), x, v, inv_mass, anchor, action, nbr_offsets, nbr_index, num_vertices, frac, dt, gravity,
+                    drag_factor, internal_damping, ground_friction, x_pred, pair_i, pair_j, rest, alpha, num_pairs,
+                    long_i, long_j, long_max, long_alpha, num_long, iterations, uv, candidates, candidate_count,
+                    max_candidates, collision_distance, self_friction, grasp_index, max_grasped, edge_i, edge_j,
+                    edge_rest, num_edges, strain_limit, strain_passes, inv_dt, x_out, v_out)
+
+
+@wp.kernel
+def control_step_serial(
+    x: wp.array(dtype=wp.vec3),  # (P,) in: positions at the start of the control step; out: at its end
+    v: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32),
+    anchor: wp.array(dtype=wp.vec3), action: wp.array(dtype=wp.vec3), nbr_offsets: wp.array(dtype=wp.int32),
+    nbr_index: wp.array(dtype=wp.int32), num_vertices: int,
+    substeps: int,  # frac = (k + 1) / substeps at substep k, as the substep-by-substep launches pass it
+    dt: float, gravity: float, drag_factor: float, internal_damping: float, ground_friction: float,
+    x_pred: wp.array(dtype=wp.vec3),
+    pair_i: wp.array(dtype=wp.int32), pair_j: wp.array(dtype=wp.int32), rest: wp.array(dtype=wp.float32),
+    alpha: wp.array(dtype=wp.float32), num_pairs: int,
+    long_i: wp.array(dtype=wp.int32), long_j: wp.array(dtype=wp.int32), long_max: wp.array(dtype=wp.float32),
+    long_alpha: wp.array(dtype=wp.float32), num_long: int, iterations: int,
+    uv: wp.array(dtype=wp.vec2), candidates: wp.array(dtype=wp.int32), candidate_count: wp.array(dtype=wp.int32),
+    max_candidates: int, collision_distance: float, self_friction: float, grasp_index: wp.array(dtype=wp.int32),
+    max_grasped: int, edge_i: wp.array(dtype=wp.int32), edge_j: wp.array(dtype=wp.int32),
+    edge_rest: wp.array(dtype=wp.float32), num_edges: int, strain_limit: float, strain_passes: int, inv_dt: float,
+    x_tmp: wp.array(dtype=wp.vec3),  # (P,) scratch: each substep's result before it is copied back into x
+    grid_rebuild_every: int, query_radius: float, rest_skip: float, grid_dim: int,
+    cell_start: wp.array(dtype=wp.int32), cell_fill: wp.array(dtype=wp.int32),
+    sorted_particle: wp.array(dtype=wp.int32), particle_cell: wp.array(dtype=wp.int32),
+    overflow: wp.array(dtype=wp.int32),
+):
+    # One thread = one episode's whole control step: the anchor copy, the candidate rebuilds and every substep of
+    # the substep-by-substep CPU schedule in its order, in one launch instead of ~50 (their overhead was ~0.5 ms per
+    # step, ~3 % of the 40 x 40 cloth's on one core; with several solver threads they also contended for the GIL).
+    b = wp.tid()
+    first = b * num_vertices
+    for p in range(first, first + num_vertices):
+        anchor[p] = x[p]
+    for k in range(substeps):
+        if k % grid_rebuild_every == 0:
+            collect_episode_candidates(b, x, inv_mass, uv, num_vertices, query_radius, rest_skip, max_candidates,
+                                       grid_dim, cell_start, cell_fill, sorted_particle, particle_cell, candidates,
+                                       candidate_count, overflow)
+        # float32 division of exact integers: the bits of Python's float64 quotient rounded to float32 (checked for
+        # every k < n <= 1024), so the pinch follows the same path.
+        frac = float(k + 1) / float(substeps)
+        substep_episode(b, x, v, inv_mass, anchor, action, nbr_offsets, nbr_index, num_vertices, frac, dt, gravity,
+                        drag_factor, internal_damping, ground_friction, x_pred, pair_i, pair_j, rest, alpha,
+                        num_pairs, long_i, long_j, long_max, long_alpha, num_long, iterations, uv, candidates,
+                        candidate_count, max_candidates, collision_distance, self_friction, grasp_index,
+                        max_grasped, edge_i, edge_j, edge_rest, num_edges, strain_limit, strain_passes, inv_dt,
+                        x_tmp, v)
+        # The substep reads its start positions while writing the new ones, so it cannot work in place; copying
+        # back (N vec3) keeps x the current state for the next substep and the rebuilds.
+        for p in range(first, first + num_vertices):
+            x[p] = x_tmp[p]

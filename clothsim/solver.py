@@ -62,7 +62,8 @@ a hash grid every substep, as before the lists, was half of a CPU substep.
 
 Grasped vertices have inverse mass 0 and sit on the commanded path: at substep k of n they are at
 anchor + action * (k / n), so at the end of the control step they are exactly anchor + action in float32.
-On CUDA the whole control step (grid rebuilds included) is captured once in a CUDA graph and replayed.
+On CUDA the whole control step (grid rebuilds included) is captured once in a CUDA graph and replayed; on the CPU it
+is one launch, one thread per episode (`kernels.control_step_serial`).
 """
 
 from __future__ import annotations
@@ -242,13 +243,17 @@ class ClothSolver:
     """State and launches for B episodes of one template. Allocates once; `step` allocates nothing."""
 
     def __init__(self, template: Template, config: SimConfig, batch: int, device: str = "cpu",
-                 spread_grid: bool | None = None, episode_grids: bool | None = None):
+                 spread_grid: bool | None = None, episode_grids: bool | None = None,
+                 fused_control_step: bool | None = None):
         """episode_grids: each episode sorts its own particles into a dense grid, one thread per episode
         (`kernels.collect_candidates_serial`), instead of one grouped `wp.HashGrid` for the batch; default on the
         CPU (~30 % cheaper than the hash grid there, and an episode is bit-identical whichever batch slot it runs in),
         off on CUDA (where one thread per episode would leave the GPU idle).
         spread_grid (one grouped grid only): shift each cloth to its own region of the grid (`grid_cloth_offsets`);
-        default on CUDA, where it makes the candidate query of a large batch several times cheaper."""
+        default on CUDA, where it makes the candidate query of a large batch several times cheaper.
+        fused_control_step (CPU with episode_grids only): the whole control step in one launch
+        (`kernels.control_step_serial`) instead of one per substep and rebuild; same numbers, default on. Off, or on
+        another schedule, the substeps are launched one by one."""
         config.validate()
         if batch < 1:
             raise ValueError(f"batch must be >= 1, got {batch}")
@@ -343,8 +348,10 @@ class ClothSolver:
         self.candidate_overflow = wp.zeros(p, dtype=wp.int32, device=dev)  # sticky until reset
         self._graph = None
         self._launches: dict = {}
-        # CPU: one launch per substep (kernels.substep_serial); CUDA: parallel launches per stage and colour.
+        # CPU: one launch per control step (kernels.control_step_serial; with one grouped hash grid, one per substep,
+        # kernels.substep_serial); CUDA: parallel launches per stage and colour.
         self.serial = not cuda
+        self.fused_control_step = True if fused_control_step is None else bool(fused_control_step)
 
     # --------------------------------------------------------------------------------------------
 
@@ -418,13 +425,33 @@ class ClothSolver:
                      [x_a, self.inv_mass, self.uv, self.grid.id, self.cloth_offset, self.num_vertices,
                       self.cell_size, skip, cfg.max_contact_candidates], outputs).launch()
 
+    def _serial_inputs(self, x_a: wp.array, frac_or_substeps) -> list:
+        """The arguments kernels.substep_serial and kernels.control_step_serial share, up to inv_dt (the latter takes
+        the substep count where the former takes frac, at the same position)."""
+        cfg, dt = self.config, self.config.substep_dt
+        return [x_a, self.v, self.inv_mass, self.anchor, self.action, self.nbr_offsets, self.nbr_index,
+                self.num_vertices, frac_or_substeps, dt, cfg.gravity, 1.0 / (1.0 + cfg.air_drag * dt),
+                cfg.internal_damping, cfg.ground_friction, self.x_pred, self.pair_i, self.pair_j, self.pair_rest,
+                self.pair_alpha, self.pair_i.shape[0], self.long_i, self.long_j, self.long_max, self.long_alpha,
+                self.long_i.shape[0], cfg.iterations, self.uv, self.candidates, self.candidate_count,
+                cfg.max_contact_candidates, cfg.collision_distance, cfg.self_friction, self.grasp_index,
+                self.max_grasped, self.edge_i, self.edge_j, self.edge_rest, self.edge_i.shape[0], cfg.strain_limit,
+                cfg.strain_limit_passes, 1.0 / dt]
+
     def _control_step(self) -> None:
         cfg = self.config
         n_sub, dt = cfg.substeps, cfg.substep_dt
         dev, p = self.device, self.num_particles
+        skip = cfg.rest_skip_factor * cfg.collision_distance
+        if self.serial and self.episode_grids and self.fused_control_step:
+            self._record(("control_step",), kernels.control_step_serial, self.batch,
+                         self._serial_inputs(self.x, n_sub)
+                         + [self.x_tmp, cfg.grid_rebuild_every, self.cell_size, skip, EPISODE_GRID_DIM,
+                            self.cell_start, self.cell_fill, self.sorted_particle, self.particle_cell,
+                            self.candidate_overflow]).launch()
+            return
         wp.copy(self.anchor, self.x)
         drag = 1.0 / (1.0 + cfg.air_drag * dt)
-        skip = cfg.rest_skip_factor * cfg.collision_distance
         x_a, x_b = self.x, self.x_tmp
         for k in range(n_sub):
             parity = k % 2  # x_a is self.x on even substeps, self.x_tmp on odd ones
@@ -433,17 +460,7 @@ class ClothSolver:
             frac = float(k + 1) / float(n_sub)
             if self.serial:
                 launch = self._record(("substep", parity), kernels.substep_serial, self.batch,
-                                      [x_a, self.v, self.inv_mass, self.anchor, self.action, self.nbr_offsets,
-                                       self.nbr_index, self.num_vertices, frac, dt, cfg.gravity, drag,
-                                       cfg.internal_damping, cfg.ground_friction, self.x_pred,
-                                       self.pair_i, self.pair_j, self.pair_rest, self.pair_alpha,
-                                       self.pair_i.shape[0], self.long_i, self.long_j, self.long_max,
-                                       self.long_alpha, self.long_i.shape[0], cfg.iterations, self.uv,
-                                       self.candidates, self.candidate_count, cfg.max_contact_candidates,
-                                       cfg.collision_distance, cfg.self_friction, self.grasp_index,
-                                       self.max_grasped, self.edge_i, self.edge_j, self.edge_rest,
-                                       self.edge_i.shape[0], cfg.strain_limit, cfg.strain_limit_passes, 1.0 / dt],
-                                      [x_b, self.v])
+                                      self._serial_inputs(x_a, frac), [x_b, self.v])
                 launch.set_param_at_index(SERIAL_FRAC_ARG, frac)
                 launch.launch()
                 x_a, x_b = x_b, x_a
