@@ -35,6 +35,19 @@ from models.graph import MeshGraph  # noqa: E402
 from models.residual_dit import COMPILE_MODES, PRIOR_TOKEN_LAYOUTS, RESIDUAL_DIT_SIZES, ResidualDiT  # noqa: E402
 
 
+def wake_zero_init(model: torch.nn.Module, seed: int, std: float = 0.02) -> None:
+    """Give every all-zero weight (DiT's zero-initialised adaLN modulation and output layers) N(0, std) values.
+
+    A freshly initialised DiT outputs exactly 0, so every sampler mode would return its starting noise unchanged and
+    the "vs first" column could never show an accelerated mode drifting; with these weights the sample depends on
+    every block, as a trained network's does. Timing and FLOPs are unaffected (same shapes, same kernels)."""
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for param in model.parameters():
+            if param.dim() > 1 and not bool(param.any()):
+                param.copy_(torch.randn(param.shape, generator=gen) * std)
+
+
 def timed_solves(model: ResidualDiT, batch, prior, steps: int, mode: str, repeats: int, cuda: bool) -> list[float]:
     model.sample(batch, prior, steps=steps, acceleration=mode)                      # warm-up: capture / compile
     times = []
@@ -106,6 +119,7 @@ def main() -> None:
     config = dataclasses.replace(RESIDUAL_DIT_SIZES[size], compile_mode=args.compile_mode,
                                  prior_tokens=args.prior_tokens)
     model = ResidualDiT(config, graph).to(device).eval()
+    wake_zero_init(model, args.seed + 3)
     batch = synthetic_windows(template, batch_size, device, args.seed)
     # A prior that is the truth minus a small residual at the free vertices.
     truth = future_displacements(batch["hist"], batch["future"])                   # (B, H, N, 3)
@@ -170,8 +184,7 @@ def main() -> None:
     title = f"{device_name}, size {size}" + ("" if args.compile_mode == "default" else f", compile {args.compile_mode}") \
         + ("" if args.sdpa == "auto" else f", SDPA {args.sdpa}") \
         + ("" if args.prior_tokens == "joint" else f", {args.prior_tokens} prior tokens")
-    write_section(args.out, title, f"## {title}\n\n{body}",
-                  "# Residual DiT sampling benchmark")
+    write_section(args.out, title, f"## {title}\n\n{body}", "# Residual DiT sampling benchmark")
     print(f"wrote {args.out}")
 
 
