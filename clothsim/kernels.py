@@ -5,7 +5,7 @@ share. On CUDA, one launch per stage and colour parallelises over B x (particles
 the CPU, where Warp runs a launch's threads one after another, the launch overhead of ~30 colour launches per substep
 dominated; `substep_episode` runs the whole substep of one episode in one thread, visiting particles and constraints
 in the same order, so it computes the same numbers, and `control_step_serial` runs all of a control step's substeps
-and candidate rebuilds in one launch (`substep_serial`, one launch per substep, remains for the CPU with a hash grid).
+and candidate rebuilds in one launch (with a hash grid, whose build is a host call, one launch per rebuild).
 Both take their self-collision candidates from lists rebuilt every few substeps (Verlet lists): `collect_candidates`
 from one grouped hash grid (CUDA), `collect_episode_candidates` from a dense grid per episode (CPU).
 
@@ -533,31 +533,6 @@ def substep_episode(
 
 
 @wp.kernel
-def substep_serial(
-    x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32),
-    anchor: wp.array(dtype=wp.vec3), action: wp.array(dtype=wp.vec3), nbr_offsets: wp.array(dtype=wp.int32),
-    nbr_index: wp.array(dtype=wp.int32), num_vertices: int, frac: float, dt: float, gravity: float,
-    drag_factor: float, internal_damping: float, ground_friction: float, x_pred: wp.array(dtype=wp.vec3),
-    pair_i: wp.array(dtype=wp.int32), pair_j: wp.array(dtype=wp.int32), rest: wp.array(dtype=wp.float32),
-    alpha: wp.array(dtype=wp.float32), num_pairs: int,
-    long_i: wp.array(dtype=wp.int32), long_j: wp.array(dtype=wp.int32), long_max: wp.array(dtype=wp.float32),
-    long_alpha: wp.array(dtype=wp.float32), num_long: int, iterations: int,
-    uv: wp.array(dtype=wp.vec2), candidates: wp.array(dtype=wp.int32), candidate_count: wp.array(dtype=wp.int32),
-    max_candidates: int, collision_distance: float, self_friction: float, grasp_index: wp.array(dtype=wp.int32),
-    max_grasped: int, edge_i: wp.array(dtype=wp.int32), edge_j: wp.array(dtype=wp.int32),
-    edge_rest: wp.array(dtype=wp.float32), num_edges: int, strain_limit: float, strain_passes: int, inv_dt: float,
-    x_out: wp.array(dtype=wp.vec3), v_out: wp.array(dtype=wp.vec3),
-):
-    # One thread = one episode's substep: the serial schedule launched substep by substep (kept for the CPU with one
-    # grouped hash grid, whose build is a host call between substeps, and to check control_step_serial against).
-    substep_episode(wp.tid(), x, v, inv_mass, anchor, action, nbr_offsets, nbr_index, num_vertices, frac, dt, gravity,
-                    drag_factor, internal_damping, ground_friction, x_pred, pair_i, pair_j, rest, alpha, num_pairs,
-                    long_i, long_j, long_max, long_alpha, num_long, iterations, uv, candidates, candidate_count,
-                    max_candidates, collision_distance, self_friction, grasp_index, max_grasped, edge_i, edge_j,
-                    edge_rest, num_edges, strain_limit, strain_passes, inv_dt, x_out, v_out)
-
-
-@wp.kernel
 def control_step_serial(
     x: wp.array(dtype=wp.vec3),  # (P,) in: positions at the start of the control step; out: at its end
     v: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32),
@@ -575,20 +550,26 @@ def control_step_serial(
     max_grasped: int, edge_i: wp.array(dtype=wp.int32), edge_j: wp.array(dtype=wp.int32),
     edge_rest: wp.array(dtype=wp.float32), num_edges: int, strain_limit: float, strain_passes: int, inv_dt: float,
     x_tmp: wp.array(dtype=wp.vec3),  # (P,) scratch: each substep's result before it is copied back into x
+    first_substep: int,  # this launch runs substeps [first_substep, first_substep + num_substeps) of `substeps`
+    num_substeps: int,
+    rebuild_candidates: int,  # 1: rebuild the candidate lists every grid_rebuild_every substeps here (dense
+    # per-episode grids); 0: the caller rebuilt them before this launch (one grouped hash grid, a host call)
     grid_rebuild_every: int, query_radius: float, rest_skip: float, grid_dim: int,
     cell_start: wp.array(dtype=wp.int32), cell_fill: wp.array(dtype=wp.int32),
     sorted_particle: wp.array(dtype=wp.int32), particle_cell: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
 ):
-    # One thread = one episode's whole control step: the anchor copy, the candidate rebuilds and every substep of
-    # the substep-by-substep CPU schedule in its order, in one launch instead of ~50 (their overhead was ~0.5 ms per
-    # step, ~3 % of the 40 x 40 cloth's on one core; with several solver threads they also contended for the GIL).
+    # One thread = one episode's control step (or, with a hash grid, the substeps between two rebuilds): the anchor
+    # copy, the candidate rebuilds and the substeps in the parallel schedule's order, in one launch instead of ~50
+    # (their overhead was ~0.5 ms per step, ~3 % of the 40 x 40 cloth's on one core; with several solver threads
+    # they also contended for the GIL).
     b = wp.tid()
     first = b * num_vertices
-    for p in range(first, first + num_vertices):
-        anchor[p] = x[p]
-    for k in range(substeps):
-        if k % grid_rebuild_every == 0:
+    if first_substep == 0:
+        for p in range(first, first + num_vertices):
+            anchor[p] = x[p]
+    for k in range(first_substep, first_substep + num_substeps):
+        if rebuild_candidates == 1 and k % grid_rebuild_every == 0:
             collect_episode_candidates(b, x, inv_mass, uv, num_vertices, query_radius, rest_skip, max_candidates,
                                        grid_dim, cell_start, cell_fill, sorted_particle, particle_cell, candidates,
                                        candidate_count, overflow)

@@ -80,7 +80,6 @@ from clothsim.template import Template
 # Most cells per axis of a per-episode grid: per axis, cell = max(query radius, bounding-box extent / 32), so a
 # 12 mm query keeps 12 mm cells while the cloth spans less than 0.38 m that way, and coarser ones only beyond.
 EPISODE_GRID_DIM = 32
-SERIAL_FRAC_ARG = [a.label for a in kernels.substep_serial.adj.args].index("frac")
 
 # ------------------------------------------------------------------------------------------------
 #                                      Device
@@ -243,17 +242,13 @@ class ClothSolver:
     """State and launches for B episodes of one template. Allocates once; `step` allocates nothing."""
 
     def __init__(self, template: Template, config: SimConfig, batch: int, device: str = "cpu",
-                 spread_grid: bool | None = None, episode_grids: bool | None = None,
-                 fused_control_step: bool | None = None):
+                 spread_grid: bool | None = None, episode_grids: bool | None = None):
         """episode_grids: each episode sorts its own particles into a dense grid, one thread per episode
         (`kernels.collect_candidates_serial`), instead of one grouped `wp.HashGrid` for the batch; default on the
         CPU (~30 % cheaper than the hash grid there, and an episode is bit-identical whichever batch slot it runs in),
         off on CUDA (where one thread per episode would leave the GPU idle).
         spread_grid (one grouped grid only): shift each cloth to its own region of the grid (`grid_cloth_offsets`);
-        default on CUDA, where it makes the candidate query of a large batch several times cheaper.
-        fused_control_step (CPU with episode_grids only): the whole control step in one launch
-        (`kernels.control_step_serial`) instead of one per substep and rebuild; same numbers, default on. Off, or on
-        another schedule, the substeps are launched one by one."""
+        default on CUDA, where it makes the candidate query of a large batch several times cheaper."""
         config.validate()
         if batch < 1:
             raise ValueError(f"batch must be >= 1, got {batch}")
@@ -338,6 +333,9 @@ class ClothSolver:
             self.grid.reserve(p, with_groups=True)
             self.grid_cells = dim**3
             self.grid_points = wp.zeros_like(self.x)  # x + cloth_offset, what the grid is built from
+            # kernels.control_step_serial's dense-grid scratch, unused here (the hash grid rebuilds on the host)
+            self.cell_start = self.cell_fill = self.sorted_particle = self.particle_cell = wp.zeros(
+                1, dtype=wp.int32, device=dev)
             self.groups = wp.array(np.repeat(np.arange(self.batch, dtype=np.int32), n), dtype=wp.int32, device=dev)
             offsets = (grid_cloth_offsets(self.batch, self.cell_size, (dim, dim, dim)) if self.spread_grid
                        else np.zeros((self.batch, 3), np.float32))
@@ -348,10 +346,9 @@ class ClothSolver:
         self.candidate_overflow = wp.zeros(p, dtype=wp.int32, device=dev)  # sticky until reset
         self._graph = None
         self._launches: dict = {}
-        # CPU: one launch per control step (kernels.control_step_serial; with one grouped hash grid, one per substep,
-        # kernels.substep_serial); CUDA: parallel launches per stage and colour.
+        # CPU: one launch per control step (kernels.control_step_serial; with one grouped hash grid, one per
+        # rebuild); CUDA: parallel launches per stage and colour.
         self.serial = not cuda
-        self.fused_control_step = True if fused_control_step is None else bool(fused_control_step)
 
     # --------------------------------------------------------------------------------------------
 
@@ -425,30 +422,36 @@ class ClothSolver:
                      [x_a, self.inv_mass, self.uv, self.grid.id, self.cloth_offset, self.num_vertices,
                       self.cell_size, skip, cfg.max_contact_candidates], outputs).launch()
 
-    def _serial_inputs(self, x_a: wp.array, frac_or_substeps) -> list:
-        """The arguments kernels.substep_serial and kernels.control_step_serial share, up to inv_dt (the latter takes
-        the substep count where the former takes frac, at the same position)."""
+    def _serial_step(self, skip: float) -> None:
+        """The control step through kernels.control_step_serial: one launch (dense per-episode grids, rebuilt inside
+        it), or one launch per rebuild interval after the host-side hash-grid rebuild. The kernel leaves every
+        substep's result in self.x, so the rebuilds always read self.x."""
         cfg, dt = self.config, self.config.substep_dt
-        return [x_a, self.v, self.inv_mass, self.anchor, self.action, self.nbr_offsets, self.nbr_index,
-                self.num_vertices, frac_or_substeps, dt, cfg.gravity, 1.0 / (1.0 + cfg.air_drag * dt),
-                cfg.internal_damping, cfg.ground_friction, self.x_pred, self.pair_i, self.pair_j, self.pair_rest,
-                self.pair_alpha, self.pair_i.shape[0], self.long_i, self.long_j, self.long_max, self.long_alpha,
-                self.long_i.shape[0], cfg.iterations, self.uv, self.candidates, self.candidate_count,
-                cfg.max_contact_candidates, cfg.collision_distance, cfg.self_friction, self.grasp_index,
-                self.max_grasped, self.edge_i, self.edge_j, self.edge_rest, self.edge_i.shape[0], cfg.strain_limit,
-                cfg.strain_limit_passes, 1.0 / dt]
+        n_sub, every = cfg.substeps, cfg.grid_rebuild_every
+        rebuild_inside = self.episode_grids
+        for k0 in range(0, n_sub, n_sub if rebuild_inside else every):
+            if not rebuild_inside:
+                self._collect_candidates(self.x, 0, skip)
+            count = n_sub - k0 if rebuild_inside else min(every, n_sub - k0)
+            self._record(("control_step", k0), kernels.control_step_serial, self.batch, [
+                self.x, self.v, self.inv_mass, self.anchor, self.action, self.nbr_offsets, self.nbr_index,
+                self.num_vertices, n_sub, dt, cfg.gravity, 1.0 / (1.0 + cfg.air_drag * dt), cfg.internal_damping,
+                cfg.ground_friction, self.x_pred, self.pair_i, self.pair_j, self.pair_rest, self.pair_alpha,
+                self.pair_i.shape[0], self.long_i, self.long_j, self.long_max, self.long_alpha, self.long_i.shape[0],
+                cfg.iterations, self.uv, self.candidates, self.candidate_count, cfg.max_contact_candidates,
+                cfg.collision_distance, cfg.self_friction, self.grasp_index, self.max_grasped, self.edge_i,
+                self.edge_j, self.edge_rest, self.edge_i.shape[0], cfg.strain_limit, cfg.strain_limit_passes, 1.0 / dt,
+                self.x_tmp, k0, count, int(rebuild_inside), every, self.cell_size, skip, EPISODE_GRID_DIM,
+                self.cell_start, self.cell_fill, self.sorted_particle, self.particle_cell,
+                self.candidate_overflow]).launch()
 
     def _control_step(self) -> None:
         cfg = self.config
         n_sub, dt = cfg.substeps, cfg.substep_dt
         dev, p = self.device, self.num_particles
         skip = cfg.rest_skip_factor * cfg.collision_distance
-        if self.serial and self.episode_grids and self.fused_control_step:
-            self._record(("control_step",), kernels.control_step_serial, self.batch,
-                         self._serial_inputs(self.x, n_sub)
-                         + [self.x_tmp, cfg.grid_rebuild_every, self.cell_size, skip, EPISODE_GRID_DIM,
-                            self.cell_start, self.cell_fill, self.sorted_particle, self.particle_cell,
-                            self.candidate_overflow]).launch()
+        if self.serial:
+            self._serial_step(skip)
             return
         wp.copy(self.anchor, self.x)
         drag = 1.0 / (1.0 + cfg.air_drag * dt)
@@ -458,13 +461,6 @@ class ClothSolver:
             if k % cfg.grid_rebuild_every == 0:
                 self._collect_candidates(x_a, parity, skip)
             frac = float(k + 1) / float(n_sub)
-            if self.serial:
-                launch = self._record(("substep", parity), kernels.substep_serial, self.batch,
-                                      self._serial_inputs(x_a, frac), [x_b, self.v])
-                launch.set_param_at_index(SERIAL_FRAC_ARG, frac)
-                launch.launch()
-                x_a, x_b = x_b, x_a
-                continue
             wp.launch(kernels.predict_positions, dim=p, device=dev,
                       inputs=[x_a, self.v, self.inv_mass, self.anchor, self.action, self.nbr_offsets,
                               self.nbr_index, self.num_vertices, frac, dt, cfg.gravity, drag, cfg.internal_damping,

@@ -203,11 +203,9 @@ def test_config_roundtrip():
     assert SimConfig.from_dict(dataclasses.asdict(cfg)) == cfg
 
 
-def _run_plans(plans, cfg: SimConfig, serial: bool, spread_grid: bool = False, episode_grids: bool = True,
-               fused_control_step: bool = True):
+def _run_plans(plans, cfg: SimConfig, serial: bool, spread_grid: bool = False, episode_grids: bool = True):
     """Step a ClothSolver through the planned episodes with the chosen schedule -> (B, T-1, N, 3) positions."""
-    solver = ClothSolver(SMALL, cfg, len(plans), spread_grid=spread_grid, episode_grids=episode_grids,
-                         fused_control_step=fused_control_step)
+    solver = ClothSolver(SMALL, cfg, len(plans), spread_grid=spread_grid, episode_grids=episode_grids)
     solver.serial = serial
     solver.reset(np.stack([p.initial_positions for p in plans]), np.stack([p.grasp_mask for p in plans]))
     actions = np.stack([p.actions for p in plans])  # (B, T-1, 3)
@@ -220,16 +218,16 @@ def _run_plans(plans, cfg: SimConfig, serial: bool, spread_grid: bool = False, e
 
 
 def test_serial_cpu_schedule_equals_parallel_schedule():
-    # The CPU runs each control step as one serial launch (or, unfused, one per substep); CUDA uses the per-colour
-    # parallel launches. All visit the same constraints in the same order, so on the CPU they agree bit for bit
-    # (this also runs CUDA's kernels).
+    # The CPU runs each control step as one serial launch (with one grouped hash grid, one per rebuild); CUDA uses
+    # the per-colour parallel launches. All visit the same constraints in the same order, so on the CPU they agree
+    # bit for bit (this also runs CUDA's kernels).
     from clothsim.tasks import plan_episode
 
     cfg = SimConfig(episode_frames=5)
 
     plans = [plan_episode(SMALL, cfg, 4, i, i % 3) for i in range(3)]
-    runs = [_run_plans(plans, cfg, serial=serial, fused_control_step=fused)
-            for serial, fused in ((True, True), (True, False), (False, False))]
+    runs = [_run_plans(plans, cfg, serial=serial, episode_grids=grids)
+            for serial, grids in ((True, True), (True, False), (False, True))]
     assert np.abs(runs[0][:, -1] - runs[0][:, 0]).max() > 1e-3  # the cloth moved
     np.testing.assert_array_equal(runs[0], runs[1])
     np.testing.assert_array_equal(runs[0], runs[2])
@@ -256,8 +254,8 @@ def test_grid_layouts_find_the_same_contacts():
     np.testing.assert_array_equal(runs[2], runs[0])
 
 
-def _crumpled_solver(batch: int, config: SimConfig, spread_grid: bool = False, episode_grids: bool = True,
-                     fused_control_step: bool = True) -> tuple[ClothSolver, np.ndarray]:
+def _crumpled_solver(batch: int, config: SimConfig, spread_grid: bool = False,
+                     episode_grids: bool = True) -> tuple[ClothSolver, np.ndarray]:
     """A solver holding `batch` copies of SMALL crumpled at random (many non-neighbours within contact range)."""
     rng = np.random.default_rng(7)
     pos = np.stack([SMALL.rest_positions * np.float32(0.35) + rng.uniform(0, 0.004, (SMALL.num_vertices, 3))
@@ -265,8 +263,7 @@ def _crumpled_solver(batch: int, config: SimConfig, spread_grid: bool = False, e
     pos[..., 1] += 0.01
     mask = np.zeros((batch, SMALL.num_vertices), bool)
     mask[:, 0] = True
-    solver = ClothSolver(SMALL, config, batch, spread_grid=spread_grid, episode_grids=episode_grids,
-                         fused_control_step=fused_control_step)
+    solver = ClothSolver(SMALL, config, batch, spread_grid=spread_grid, episode_grids=episode_grids)
     solver.reset(pos, mask)
     return solver, pos
 
@@ -274,25 +271,30 @@ def _crumpled_solver(batch: int, config: SimConfig, spread_grid: bool = False, e
 @pytest.mark.parametrize("substeps, rebuild_every", [(40, 4), (7, 3)])
 def test_one_launch_control_step_equals_substep_launches(substeps, rebuild_every):
     # The CPU launches a whole control step at once (kernels.control_step_serial): its per-substep frac, candidate
-    # rebuilds and substeps must give the substep-by-substep launches' numbers exactly, odd substep counts included.
-    # A crumpled cloth whose candidate lists overflow: self-contact is active from the first substep.
+    # rebuilds and substeps must give the parallel schedule's substep-by-substep launches (same per-episode grids)
+    # exactly, odd substep counts included; with one grouped hash grid it launches once per rebuild interval. A
+    # crumpled cloth whose candidate lists overflow: self-contact is active from the first substep. (Overflowing
+    # lists keep the first K candidates each grid finds, so only runs on the same grid kind are compared.)
     cfg = SimConfig(substeps=substeps, grid_rebuild_every=rebuild_every, max_contact_candidates=24)
     runs = []
-    for fused in (True, False):
-        solver, pos = _crumpled_solver(2, cfg, fused_control_step=fused)
+    for serial, grids in ((True, True), (False, True), (True, False), (False, False)):
+        solver, pos = _crumpled_solver(2, cfg, episode_grids=grids)
+        solver.serial = serial
         solver.set_action(wp.array([[0.0, 0.004, 0.002], [0.003, 0.001, -0.002]], dtype=wp.vec3))
         states = []
         for _ in range(3):
             solver.step()
             states.append([solver.positions(), solver.v.numpy().copy(), solver.candidates.numpy().copy(),
                            solver.candidate_count.numpy().copy(), solver.contact_overflow()])
-        assert (len(solver._launches) == 1) == fused  # one recorded launch per control step, or several
+        if serial and grids:
+            assert list(solver._launches) == [("control_step", 0)]  # the whole control step in one launch
         runs.append(states)
     assert runs[0][-1][3].sum() > 5 * SMALL.num_vertices and runs[0][-1][4].tolist() == [True, True]
     assert np.abs(runs[0][-1][0] - pos).max() > 1e-3  # the cloth moved
-    for fused_state, substep_state in zip(*runs, strict=True):
-        for a, b in zip(fused_state, substep_state, strict=True):
-            np.testing.assert_array_equal(a, b)
+    for serial_run, parallel_run in ((runs[0], runs[1]), (runs[2], runs[3])):
+        for serial_state, parallel_state in zip(serial_run, parallel_run, strict=True):
+            for a, b in zip(serial_state, parallel_state, strict=True):
+                np.testing.assert_array_equal(a, b)
 
 
 @pytest.mark.parametrize("episode_grids, spread", [(True, False), (False, False), (False, True)])
