@@ -1,27 +1,15 @@
 """bench/sample.py's model set-up: its accuracy column compares samples, so the benchmarked network must not be the
 zero-output DiT of a fresh initialization."""
 
-import importlib.util
-from pathlib import Path
-
 import torch
 
 from clothsim.template import grid_template
 from models.graph import MeshGraph
 from models.residual_dit import RESIDUAL_DIT_SIZES, ResidualDiT
 
-ROOT = Path(__file__).resolve().parents[1]
 
-
-def load_sample_script():
-    spec = importlib.util.spec_from_file_location("bench_sample", ROOT / "bench" / "sample.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_woken_model_moves_samples_away_from_their_noise():
-    bench = load_sample_script()  # also puts the repository root on sys.path, so the bench package imports
+def test_woken_model_moves_samples_away_from_their_noise(bench_script):
+    bench = bench_script("sample")
     from bench.synthetic import synthetic_windows
 
     template = grid_template(10, 10)

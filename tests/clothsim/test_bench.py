@@ -1,21 +1,9 @@
 """Simulator benchmark: rates from a real (tiny) run, the traffic model's scaling, the results file's sections."""
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 
 from clothsim import SimConfig, grid_template
 from clothsim.bench import run_benchmark, traffic_per_control_step
-
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def load_bench_script():
-    spec = importlib.util.spec_from_file_location("bench_sim", ROOT / "bench" / "sim.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_benchmark_reports_consistent_rates():
@@ -60,8 +48,8 @@ def test_traffic_model_scales_with_batch_substeps_and_sweeps():
     assert base["total"] == pytest.approx(sum(v for k, v in base.items() if k != "total"))
 
 
-def test_results_file_keeps_other_devices_sections(tmp_path):
-    sim = load_bench_script()  # puts the repository root on sys.path, so bench.provenance imports
+def test_results_file_keeps_other_devices_sections(tmp_path, bench_script):
+    sim = bench_script("sim")  # puts the repository root on sys.path, so bench.provenance imports
     from bench.provenance import write_section
 
     path = tmp_path / "bench-sim.md"
