@@ -3,9 +3,9 @@
 The physics lives in three `wp.func`s (`predict_particle`, `project_pair`, `contact_particle`) that two schedules
 share. On CUDA, one launch per stage and colour parallelises over B x (particles or constraints of a colour). On
 the CPU, where Warp runs a launch's threads one after another, the launch overhead of ~30 colour launches per substep
-dominated; `substep_episode` runs the whole substep of one episode in one thread, visiting particles and constraints
-in the same order, so it computes the same numbers, and `control_step_serial` runs all of a control step's substeps
-and candidate rebuilds in one launch (with a hash grid, whose build is a host call, one launch per rebuild).
+dominated; `control_step_serial` runs one episode's substeps in one thread, visiting particles and constraints in
+the same order, so it computes the same numbers, with all of a control step's substeps and candidate rebuilds in
+one launch (with a hash grid, whose build is a host call, one launch per rebuild interval).
 Both take their self-collision candidates from lists rebuilt every few substeps (Verlet lists): `collect_candidates`
 from one grouped hash grid (CUDA), `collect_episode_candidates` from a dense grid per episode (CPU).
 
@@ -495,43 +495,6 @@ def resolve_contacts(
 #                                      Serial schedule (CPU)
 # ------------------------------------------------------------------------------------------------
 
-@wp.func
-def substep_episode(
-    b: int,  # the episode
-    x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32),
-    anchor: wp.array(dtype=wp.vec3), action: wp.array(dtype=wp.vec3), nbr_offsets: wp.array(dtype=wp.int32),
-    nbr_index: wp.array(dtype=wp.int32), num_vertices: int, frac: float, dt: float, gravity: float,
-    drag_factor: float, internal_damping: float, ground_friction: float, x_pred: wp.array(dtype=wp.vec3),
-    pair_i: wp.array(dtype=wp.int32), pair_j: wp.array(dtype=wp.int32), rest: wp.array(dtype=wp.float32),
-    alpha: wp.array(dtype=wp.float32), num_pairs: int,
-    long_i: wp.array(dtype=wp.int32), long_j: wp.array(dtype=wp.int32), long_max: wp.array(dtype=wp.float32),
-    long_alpha: wp.array(dtype=wp.float32), num_long: int, iterations: int,
-    uv: wp.array(dtype=wp.vec2), candidates: wp.array(dtype=wp.int32), candidate_count: wp.array(dtype=wp.int32),
-    max_candidates: int, collision_distance: float, self_friction: float, grasp_index: wp.array(dtype=wp.int32),
-    max_grasped: int, edge_i: wp.array(dtype=wp.int32), edge_j: wp.array(dtype=wp.int32),
-    edge_rest: wp.array(dtype=wp.float32), num_edges: int, strain_limit: float, strain_passes: int, inv_dt: float,
-    x_out: wp.array(dtype=wp.vec3), v_out: wp.array(dtype=wp.vec3),
-):
-    # One episode's whole substep, x -> x_out, in the parallel schedule's order (constraints sorted by colour).
-    first = b * num_vertices
-    for p in range(first, first + num_vertices):
-        predict_particle(p, x, v, inv_mass, anchor, action, nbr_offsets, nbr_index, num_vertices, frac, dt,
-                         gravity, drag_factor, internal_damping, ground_friction, x_pred)
-    for _it in range(iterations):
-        for c in range(num_pairs):
-            project_pair(b, c, x_pred, inv_mass, pair_i, pair_j, rest, alpha, num_vertices, 0)
-        for c in range(num_long):
-            project_pair(b, c, x_pred, inv_mass, long_i, long_j, long_max, long_alpha, num_vertices, 1)
-    for p in range(first, first + num_vertices):
-        tether_particle(p, x_pred, inv_mass, uv, num_vertices, grasp_index, max_grasped)
-    for _pass in range(strain_passes):
-        for c in range(num_edges):
-            limit_strain_pair(b, c, x_pred, inv_mass, edge_i, edge_j, edge_rest, strain_limit, num_vertices)
-    for p in range(first, first + num_vertices):
-        contact_particle(p, x, x_pred, inv_mass, candidates, candidate_count, max_candidates,
-                         collision_distance, self_friction, inv_dt, x_out, v_out)
-
-
 @wp.kernel
 def control_step_serial(
     x: wp.array(dtype=wp.vec3),  # (P,) in: positions at the start of the control step; out: at its end
@@ -576,13 +539,24 @@ def control_step_serial(
         # float32 division of exact integers: the bits of Python's float64 quotient rounded to float32 (checked for
         # every k < n <= 1024), so the pinch follows the same path.
         frac = float(k + 1) / float(substeps)
-        substep_episode(b, x, v, inv_mass, anchor, action, nbr_offsets, nbr_index, num_vertices, frac, dt, gravity,
-                        drag_factor, internal_damping, ground_friction, x_pred, pair_i, pair_j, rest, alpha,
-                        num_pairs, long_i, long_j, long_max, long_alpha, num_long, iterations, uv, candidates,
-                        candidate_count, max_candidates, collision_distance, self_friction, grasp_index,
-                        max_grasped, edge_i, edge_j, edge_rest, num_edges, strain_limit, strain_passes, inv_dt,
-                        x_tmp, v)
-        # The substep reads its start positions while writing the new ones, so it cannot work in place; copying
-        # back (N vec3) keeps x the current state for the next substep and the rebuilds.
+        # ---- the substep, x -> x_tmp, in the parallel schedule's order (constraints sorted by colour)
+        for p in range(first, first + num_vertices):
+            predict_particle(p, x, v, inv_mass, anchor, action, nbr_offsets, nbr_index, num_vertices, frac, dt,
+                             gravity, drag_factor, internal_damping, ground_friction, x_pred)
+        for _it in range(iterations):
+            for c in range(num_pairs):
+                project_pair(b, c, x_pred, inv_mass, pair_i, pair_j, rest, alpha, num_vertices, 0)
+            for c in range(num_long):
+                project_pair(b, c, x_pred, inv_mass, long_i, long_j, long_max, long_alpha, num_vertices, 1)
+        for p in range(first, first + num_vertices):
+            tether_particle(p, x_pred, inv_mass, uv, num_vertices, grasp_index, max_grasped)
+        for _pass in range(strain_passes):
+            for c in range(num_edges):
+                limit_strain_pair(b, c, x_pred, inv_mass, edge_i, edge_j, edge_rest, strain_limit, num_vertices)
+        for p in range(first, first + num_vertices):
+            contact_particle(p, x, x_pred, inv_mass, candidates, candidate_count, max_candidates,
+                             collision_distance, self_friction, inv_dt, x_tmp, v)
+        # The contact pass reads the start positions while writing the new ones, so the substep cannot work in
+        # place; copying back (N vec3) keeps x the current state for the next substep and the rebuilds.
         for p in range(first, first + num_vertices):
             x[p] = x_tmp[p]
