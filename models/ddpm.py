@@ -200,8 +200,9 @@ class DiTDDPM(nn.Module):
     #                                  Training
     # --------------------------------------------------------------------------------------------
 
-    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
-        """Epsilon MSE over all vertices, frames and coordinates, t ~ U{0..999} per window."""
+    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Epsilon MSE over all vertices, frames and coordinates, t ~ U{0..999} per window; metrics are detached
+        0-d tensors (no host sync inside a training step)."""
         hist, actions, grasp_mask = self._unpack(batch)
         if "future" not in batch:
             raise ValueError("DiT-DDPM loss needs batch['future']")
@@ -214,8 +215,7 @@ class DiTDDPM(nn.Module):
         loss, _ = epsilon_loss(eps_model, self.schedule, x0)
         with torch.no_grad():
             clipped = (disp.abs() > self.config.disp_scale).float().mean()          # how often the 0.05 m clip bites
-            values = torch.stack([loss.detach(), clipped]).tolist()                 # one device sync
-        return loss, {"loss": values[0], "target_clip_frac": values[1]}
+        return loss, {"loss": loss.detach(), "target_clip_frac": clipped}
 
     # --------------------------------------------------------------------------------------------
     #                                  Sampling

@@ -240,8 +240,9 @@ class MeshPriorGNN(nn.Module):
     #                                  Training loss
     # --------------------------------------------------------------------------------------------
 
-    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
-        """Single-step normalized acceleration MSE over free vertices (paper's L_prior), with MGN training noise."""
+    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Single-step normalized acceleration MSE over free vertices (paper's L_prior), with MGN training noise;
+        metrics are detached 0-d tensors (no host sync inside a training step)."""
         for key in ("hist", "future", "actions", "grasp_mask"):
             if key not in batch:
                 raise ValueError(f"mesh prior loss needs batch[{key!r}]")
@@ -268,8 +269,7 @@ class MeshPriorGNN(nn.Module):
         with torch.no_grad():  # physical one-step position error of free vertices, metres
             accel_err = (pred - target_normalized) * self.target_normalizer.std
             rmse = ((accel_err**2).sum(-1) * free.squeeze(-1)).sum() / (3.0 * free_count.sum())
-            values = torch.stack([loss.detach(), rmse.sqrt()]).tolist()  # one device sync
-        return loss, {"loss": values[0], "step_rmse_m": values[1]}
+        return loss, {"loss": loss.detach(), "step_rmse_m": rmse.sqrt()}
 
     def _check_state(self, q_prev: torch.Tensor, q_cur: torch.Tensor, action_next: torch.Tensor,
                      grasp_mask: torch.Tensor) -> None:

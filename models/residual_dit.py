@@ -126,6 +126,8 @@ class ResidualDiT(nn.Module):
                              persistent=False)
         self.register_buffer("residual_scale", torch.ones(3))                      # S, set by fit_scale
         self.register_buffer("scale_fitted", torch.tensor(False))
+        self._scale_known_fitted = False  # host-side memo of scale_fitted == True (a state-dict load clears it)
+        self.register_load_state_dict_post_hook(lambda module, _keys: setattr(module, "_scale_known_fitted", False))
         self.path = LinearPath()
         self._compiled_velocity: dict[str, Callable[..., torch.Tensor]] = {}
         initialize_weights(self)
@@ -219,10 +221,13 @@ class ResidualDiT(nn.Module):
     # ----------------------------------------------------------------------------------------------------------------
 
     def loss(self, batch: dict[str, torch.Tensor], prior_disp: torch.Tensor,
-             generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:
-        """Flow-matching loss on a window batch given the frozen prior's displacements (B, H, N, 3)."""
-        if not bool(self.scale_fitted):
-            raise ValueError("ResidualDiT.fit_scale must be called before training (residual scale S is unset)")
+             generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Flow-matching loss on a window batch given the frozen prior's displacements (B, H, N, 3); metrics are
+        detached 0-d tensors (no host sync inside a training step: the trainer reads them when it logs)."""
+        if not self._scale_known_fitted:  # the buffer is read once (a host sync), not every step
+            if not bool(self.scale_fitted):
+                raise ValueError("ResidualDiT.fit_scale must be called before training (residual scale S is unset)")
+            self._scale_known_fitted = True
         prior_disp = prior_disp.detach()
         ctx = self.context(batch, prior_disp)                                        # validates shapes
         target = self.normalized_residual(batch, prior_disp)                         # (B, H, N, 3)
@@ -232,8 +237,7 @@ class ResidualDiT(nn.Module):
         point = self.path.sample(target, eps, tau)
         loss = masked_velocity_loss(self.velocity(point.x_tau, tau, ctx), point.dx_tau, ctx.free)
         clipped = ((target.abs() >= 1.0).float() * free4).sum() / (free4.sum() * target.shape[1] * 3)
-        loss_value, clip_value = torch.stack([loss.detach(), clipped]).tolist()     # one host sync
-        return loss, {"loss": loss_value, "clip_fraction": clip_value}
+        return loss, {"loss": loss.detach(), "clip_fraction": clipped.detach()}
 
     # ----------------------------------------------------------------------------------------------------------------
     #                                                 Sampling

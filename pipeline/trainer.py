@@ -29,7 +29,8 @@ from pipeline.checkpoint import load_file, save_atomic, state_dict_to
 from pipeline.distributed import DistContext, all_gather_objects, all_reduce_mean, barrier, broadcast_object
 
 Batch = dict[str, torch.Tensor]
-Objective = Callable[[nn.Module, Batch], tuple[torch.Tensor, dict[str, float]]]
+# metrics: detached 0-d tensors (or numbers), read by the loop only when it logs
+Objective = Callable[[nn.Module, Batch], tuple[torch.Tensor, dict[str, torch.Tensor | float]]]
 
 
 class WindowSource(Protocol):
@@ -206,7 +207,7 @@ class LossModule(nn.Module):
         self.model = model
         self.objective = objective
 
-    def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, float]]:
+    def forward(self, batch: Batch) -> tuple[torch.Tensor, dict[str, torch.Tensor | float]]:
         if self.objective is not None:
             return self.objective(self.model, batch)
         return self.model.loss(batch)
@@ -386,9 +387,11 @@ def train(
                 log.write({"step": step, "time_budget_s": cfg.time_budget_s, "scheduled_steps": horizon["steps"]})
 
             if cfg.log_every and (step % cfg.log_every == 0 or step == last_step):
-                keys = sorted(k for k, v in metrics.items() if isinstance(v, (int, float)))
-                values = torch.tensor([loss.item(), grad_norm.item(), *[float(metrics[k]) for k in keys]],
-                                      device=device, dtype=torch.float64)
+                # Metrics stay on the device between log steps (0-d tensors or numbers): one host sync here.
+                keys = sorted(k for k, v in metrics.items()
+                              if isinstance(v, (int, float)) or (torch.is_tensor(v) and v.numel() == 1))
+                values = torch.stack([torch.as_tensor(v, dtype=torch.float64, device=device).reshape(())
+                                      for v in (loss.detach(), grad_norm, *[metrics[k] for k in keys])])
                 values = all_reduce_mean(values, ctx).tolist()
                 now = time.perf_counter()
                 rate = (step - step_last) * cfg.batch_size / max(now - t_last, 1e-9)

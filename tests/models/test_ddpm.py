@@ -148,7 +148,7 @@ def test_epsilon_loss_falls_on_a_handful_of_windows(graph):
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
-    assert set(metrics) == {"loss", "target_clip_frac"} and metrics["target_clip_frac"] == 0.0
+    assert set(metrics) == {"loss", "target_clip_frac"} and float(metrics["target_clip_frac"]) == 0.0
     assert fixed_loss() < 0.25 * before
 
 

@@ -159,7 +159,8 @@ def test_loss_applies_mgn_noise_to_free_vertices_with_corrected_target():
         pred = model(q_prev, q_cur + noise, batch["actions"][:, 0], batch["grasp_mask"])
     per_window = (((pred - target / 1e-3) ** 2).sum(-1) * free[..., 0]).sum(-1) / free[..., 0].sum(-1)
     torch.testing.assert_close(loss.detach(), per_window.mean())
-    assert metrics["loss"] == pytest.approx(loss.item()) and metrics["step_rmse_m"] > 0
+    assert float(metrics["loss"]) == pytest.approx(loss.item()) and float(metrics["step_rmse_m"]) > 0
+    assert all(torch.is_tensor(v) and v.ndim == 0 and not v.requires_grad for v in metrics.values())  # no host sync
 
 
 def test_fit_normalizers_from_dataset_stats():

@@ -82,7 +82,8 @@ def test_fit_scale_quantile_ignores_grasped_vertices_and_clips_rarely():
     assert target.abs().max() <= 1.0 and torch.all(target[:, :, 0] == 0)
     assert torch.allclose(future_displacements(batch["hist"], batch["future"]) - prior, r, atol=1e-6)
     _, metrics = model.loss(batch, prior)
-    assert 0.0 < metrics["clip_fraction"] < 0.02
+    assert 0.0 < float(metrics["clip_fraction"]) < 0.02
+    assert all(torch.is_tensor(v) and v.ndim == 0 and not v.requires_grad for v in metrics.values())  # no host sync
     with pytest.raises(ValueError, match="fit_scale expects"):
         model.fit_scale(r[0], batch["grasp_mask"])
 
@@ -90,6 +91,12 @@ def test_fit_scale_quantile_ignores_grasped_vertices_and_clips_rarely():
 def test_loss_needs_scale_and_checks_shapes():
     model = tiny_model()
     batch, prior, _ = windows(model, 2)
+    with pytest.raises(ValueError, match="fit_scale"):
+        model.loss(batch, prior)
+    unfitted = {k: v.clone() for k, v in model.state_dict().items()}
+    model.fit_scale(prior, batch["grasp_mask"])
+    model.loss(batch, prior)  # fitted: the check passes (and is remembered on the host)
+    model.load_state_dict(unfitted)  # an unfitted state loaded afterwards is caught again
     with pytest.raises(ValueError, match="fit_scale"):
         model.loss(batch, prior)
     model.fit_scale(prior, batch["grasp_mask"])
@@ -132,7 +139,7 @@ def test_loss_falls_on_a_handful_of_windows(prior_tokens):
         opt.zero_grad()
         loss.backward()
         opt.step()
-        history.append(metrics["loss"])
+        history.append(float(metrics["loss"]))
     first, last = sum(history[:15]) / 15, sum(history[-15:]) / 15
     assert last < 0.7 * first, (first, last)
 

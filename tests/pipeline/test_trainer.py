@@ -36,6 +36,9 @@ def test_loss_falls_tenfold(tmp_path):
     losses = _losses(tmp_path / "metrics.jsonl")
     assert losses[300] < losses[10] / 10
     assert result.val_loss is not None and result.val_loss < losses[10] / 10
+    # The model's metrics (0-d tensors) are logged as numbers with the loss: rmse = sqrt(loss) at each step.
+    records = [r for r in map(json.loads, (tmp_path / "metrics.jsonl").read_text().splitlines()) if "loss" in r]
+    assert len(records) == 30 and all(r["rmse"] == pytest.approx(r["loss"] ** 0.5, rel=1e-6) for r in records)
 
 
 def test_resume_continues_exactly(tmp_path):

@@ -34,7 +34,7 @@ class ToyModel(nn.Module):
         self.noise = noise
         self.register_buffer("calls", torch.zeros((), dtype=torch.int64))
 
-    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+    def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         x = batch["x"]
         if self.training:
             x = x + self.noise * torch.randn_like(x)
@@ -42,7 +42,7 @@ class ToyModel(nn.Module):
         for block in self.blocks:
             x = block(x)
         err = (self.net(x) - batch["y"]).square().mean()
-        return err, {"rmse": err.detach().sqrt().item()}
+        return err, {"rmse": err.detach().sqrt()}  # a 0-d tensor, as the models' losses return them
 
 
 class ToyBlock(nn.Module):
