@@ -17,16 +17,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from clothsim import SimConfig, simulate  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
-from clothsim.validity import closest_colliding_distance, edge_strain  # noqa: E402
+from clothsim.validity import episode_figures  # noqa: E402
 
 
 def figures(episodes, template, config) -> list[str]:
     rows = []
     for b, q in enumerate(episodes.positions):
-        strain = edge_strain(q, template)                                           # (T, E)
-        closest = closest_colliding_distance(q, template, config) / config.collision_distance
-        rows.append(f"task {b}: valid {bool(episodes.valid[b])}, worst edge {strain.max():.3f}, "
-                    f"p99 {np.quantile(strain, 0.99):.3f}, closest far pair {closest:.2f} collision distances")
+        f = episode_figures(q, template, config)
+        rows.append(f"task {b}: valid {bool(episodes.valid[b])}, worst edge {f['worst_strain']:.3f}, "
+                    f"p99 {f['p99_strain']:.3f}, closest far pair {f['closest']:.2f} collision distances")
     return rows
 
 

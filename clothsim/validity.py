@@ -34,6 +34,15 @@ def closest_colliding_distance(positions: np.ndarray, template: Template, config
     return float(np.sqrt(max(best, 0.0)))
 
 
+def episode_figures(positions: np.ndarray, template: Template, config: SimConfig) -> dict[str, float]:
+    """Issue #2's physics figures of one episode, positions (T, N, 3): the worst |strain| of any edge in any frame,
+    its 99th percentile and median, and the closest colliding pair in collision distances."""
+    strain = edge_strain(positions, template)                                       # (T, E)
+    return {"worst_strain": float(strain.max()), "p99_strain": float(np.quantile(strain, 0.99)),
+            "median_strain": float(np.median(strain)),
+            "closest": closest_colliding_distance(positions, template, config) / config.collision_distance}
+
+
 def reject_reason(positions: np.ndarray, template: Template, config: SimConfig) -> str:
     """positions (T, N, 3) of one episode -> "" if valid, else a one-line reason."""
     if not np.isfinite(positions).all():
