@@ -139,6 +139,12 @@ def constraint_pairs(template: Template) -> tuple[np.ndarray, np.ndarray]:
     return pairs[first], kinds[first]
 
 
+def pair_distances(points: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """(M,) distance between the two points of each pair: points (N, D) (rest positions or material coordinates,
+    float64), pairs (M, 2) vertex indices."""
+    return np.linalg.norm(points[pairs[:, 1]] - points[pairs[:, 0]], axis=1)
+
+
 def colour_constraints(pairs: np.ndarray, num_vertices: int) -> np.ndarray:
     """Greedy colouring: (C, 2) pairs -> (C,) colour such that no two constraints of one colour share a vertex."""
     used = [set() for _ in range(num_vertices)]
@@ -262,7 +268,7 @@ class ClothSolver:
         order, self.colour_ranges = colour_order(pairs, n)
         pairs, kinds = pairs[order], kinds[order]
         rest = template.rest_positions.astype(np.float64)
-        rest_len = np.linalg.norm(rest[pairs[:, 1]] - rest[pairs[:, 0]], axis=1)
+        rest_len = pair_distances(rest, pairs)
         compliance = np.array([config.stretch_compliance, config.shear_compliance, config.bend_compliance])[kinds]
         self.constraint_kinds = kinds
         self.constraint_pairs = pairs
@@ -286,10 +292,9 @@ class ClothSolver:
         self.nbr_offsets = wp.array(np.cumsum(offsets).astype(np.int32), dtype=wp.int32, device=dev)
         self.nbr_index = wp.array(dst[csr].astype(np.int32), dtype=wp.int32, device=dev)
         self.uv = wp.array(template.uv, dtype=wp.vec2, device=dev)
-        uv64 = template.uv.astype(np.float64)
         self.long_i = wp.array(long_pairs[:, 0].astype(np.int32), dtype=wp.int32, device=dev)
         self.long_j = wp.array(long_pairs[:, 1].astype(np.int32), dtype=wp.int32, device=dev)
-        self.long_max = wp.array(np.linalg.norm(uv64[long_pairs[:, 1]] - uv64[long_pairs[:, 0]], axis=1).astype(np.float32),
+        self.long_max = wp.array(pair_distances(template.uv.astype(np.float64), long_pairs).astype(np.float32),
                                  dtype=wp.float32, device=dev)
         self.long_alpha = wp.zeros(len(long_pairs), dtype=wp.float32, device=dev)  # hard limits: no compliance
         # Strain limiting (Provot 1995): the mesh edges again, coloured on their own, projected back to the band.
@@ -298,8 +303,7 @@ class ClothSolver:
         edges = edges[edge_order]
         self.edge_i = wp.array(edges[:, 0].astype(np.int32), dtype=wp.int32, device=dev)
         self.edge_j = wp.array(edges[:, 1].astype(np.int32), dtype=wp.int32, device=dev)
-        self.edge_rest = wp.array(np.linalg.norm(rest[edges[:, 1]] - rest[edges[:, 0]], axis=1).astype(np.float32),
-                                  dtype=wp.float32, device=dev)
+        self.edge_rest = wp.array(pair_distances(rest, edges).astype(np.float32), dtype=wp.float32, device=dev)
         self.vertex_inv_mass = (1.0 / lumped_masses(template, config.areal_density)).astype(np.float32)
 
         zeros = np.zeros((p, 3), np.float32)
