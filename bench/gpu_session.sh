@@ -9,8 +9,8 @@
 #   bash bench/gpu_session.sh dit-min    # the least of dit5 (about 9 minutes): DiT-B / L training, sampling, simulator
 #   bash bench/gpu_session.sh dit5       # dit-min + full-scope compile, SDPA kernels, sampling profile, autotuning
 #   bash bench/gpu_session.sh dit-sample # DiT-B sampling: eager, compiled, compiled with summed prior tokens
-#   bash bench/gpu_session.sh dit-mfu    # training MFU: full-scope compile, flash attention, 768 x 12 at batch 1024,
-#                                         DDPM compiled whole, 768 x 12 compiled whole and autotuned (~8 min)
+#   bash bench/gpu_session.sh dit-mfu    # training MFU, compiled whole: both widths at batch 512 / 1024, DDPM, the
+#                                         paper width autotuned (~9 min)
 #   bash bench/gpu_session.sh all        # the whole h100 run in one call (MPD_TIMEOUT seconds, default 560)
 #   bash bench/gpu_session.sh short      # profile (simulator only) + a shortened run (--set overrides) + compiled benches
 #   bash bench/gpu_session.sh prior      # mpd run --config h100 up to 'train prior' (generate, split, prior)
@@ -115,17 +115,17 @@ case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|di
     timeout 240 "${sample[@]}" --modes none,compile 2>&1 | tee "$OUT/bench-sample.log"; pack
     timeout 200 "${sample[@]}" --modes compile --prior-tokens summed 2>&1 | tee -a "$OUT/bench-sample.log"; pack
     true ;;
-  dit-mfu)  # training MFU: whole-model compile and flash attention at both widths, the 768 x 12 DiT at batch 1024
+  dit-mfu)  # training MFU with the sync-free steps: both widths compiled whole at batch 512 and 1024, DDPM whole, the
+    # paper width compiled whole and autotuned last (autotuning the whole loss takes minutes); ~9 minutes
     pack() { tar czf "$OUT/results-dit-mfu.tgz" results; }
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
-    timeout 120 "${paper[@]}" --compile full --models residual "${large[@]}" 2>&1 | tee "$OUT/bench-train.log"; pack
-    timeout 90 "${paper[@]}" --compile blocks --models residual --sdpa flash "${large[@]}" 2>&1 | tee -a "$OUT/bench-train.log"; pack
-    timeout 120 "${paper[@]}" --compile full --models residual 2>&1 | tee -a "$OUT/bench-train.log"; pack
-    timeout 120 "${paper[@]/512/1024}" --compile blocks --models residual "${large[@]}" 2>&1 | tee -a "$OUT/bench-train.log"; pack
-    timeout 100 "${paper[@]}" --compile full --models ddpm 2>&1 | tee -a "$OUT/bench-train.log"; pack
-    # last, as autotuning the whole loss may take minutes
-    timeout 240 "${paper[@]}" --compile full --compile-mode max-autotune-no-cudagraphs --models residual "${large[@]}" \
-      2>&1 | tee -a "$OUT/bench-train.log"; pack
+    timeout 100 "${paper[@]}" --compile full --models residual "${large[@]}" 2>&1 | tee "$OUT/bench-train.log"; pack
+    timeout 100 "${paper[@]/512/1024}" --compile full --models residual "${large[@]}" 2>&1 | tee -a "$OUT/bench-train.log"; pack
+    timeout 80 "${paper[@]}" --compile full --models residual 2>&1 | tee -a "$OUT/bench-train.log"; pack
+    timeout 80 "${paper[@]/512/1024}" --compile full --models residual 2>&1 | tee -a "$OUT/bench-train.log"; pack
+    timeout 80 "${paper[@]}" --compile full --models ddpm 2>&1 | tee -a "$OUT/bench-train.log"; pack
+    timeout 230 "${paper[@]}" --compile full --compile-mode max-autotune-no-cudagraphs --models residual 2>&1 \
+      | tee -a "$OUT/bench-train.log"; pack
     true ;;
   dit5)  # packed after every piece; the autotuned pieces last, as the whole may outrun one call's 10 minutes
     pack() { tar czf "$OUT/results-dit5.tgz" results; }
