@@ -85,15 +85,15 @@ def sim_demo(
 def sim_bench(
     device: str = typer.Option("cpu", help="cpu | cuda | cuda:N"),
     batch: int = typer.Option(16, help="Cloths simulated in one launch."),
-    steps: int = typer.Option(20, help="Control steps (0.08 s each) to time."),
+    steps: int = typer.Option(0, help="Control steps (0.08 s each) of each scripted episode to time (0: all)."),
     threads: int = typer.Option(1, help="CPU threads, each stepping its share of the batch."),
 ):
     """Time the simulator: environment-steps/s and particle-substeps/s."""
     from clothsim.bench import run_benchmark
 
-    res = run_benchmark(device=device, batch=batch, steps=steps, threads=threads)
+    res = run_benchmark(device=device, batch=batch, steps=steps or None, threads=threads)
     typer.echo(
-        f"device={res['device']} batch={batch} threads={threads} steps={steps}: "
+        f"device={res['device']} batch={batch} threads={threads} steps={res['steps']}: "
         f"{res['env_steps_per_s']:.1f} env-steps/s, {res['particle_substeps_per_s']:.3e} particle-substeps/s"
     )
 

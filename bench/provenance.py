@@ -44,14 +44,14 @@ def cpu_model() -> str:
 def write_section(path: Path, key: str, body: str, preamble: str) -> None:
     """Set the section `key` of the markdown results file `path` to `body`, atomically; other sections are kept.
 
-    Sections sit between HTML-comment markers (so a body may hold its own headings); a new file starts with
-    `preamble`, a new section is appended.
+    Sections sit between HTML-comment markers (so a body may hold its own headings); the text before the first
+    section is replaced by `preamble` (the method as the script now describes it), a new section is appended.
     """
     begin, end = f"<!-- section: {key} -->", f"<!-- end section: {key} -->"
     block = f"{begin}\n{body.rstrip()}\n{end}"
     text = path.read_text() if path.is_file() else ""
-    if not text.strip():
-        text = preamble.rstrip() + "\n"
+    first = text.find("<!-- section: ")
+    text = preamble.rstrip() + "\n" + ("\n" + text[first:] if first >= 0 else "")
     pattern = re.compile(re.escape(begin) + r".*?" + re.escape(end), re.DOTALL)
     if pattern.search(text):
         text = pattern.sub(lambda _: block, text, count=1)

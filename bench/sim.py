@@ -4,7 +4,8 @@
     python bench/sim.py --device cuda --batch 1 1024 4096   # on the GPU machine
 
 Each batch size runs `clothsim.bench.run_benchmark`: one untimed warm-up control step (kernel load, CUDA graph
-capture), then `--steps` control steps timed `--repeats` times; the median is reported. The device's section of
+capture), then `--repeats` times: the batch's scripted episodes (tasks cycling over the three) reset to their start
+and their first `--steps` control steps (default: all 37) timed; the median is reported. The device's section of
 results/bench-sim.md (keyed by device kind and name) is replaced, so CPU and GPU sections live side by side.
 """
 
@@ -29,7 +30,9 @@ from clothsim.template import grid_template  # noqa: E402
 
 TITLE = "# Simulator throughput"
 INTRO = """\
-One environment step = one 0.08 s control step of one cloth (`ClothSolver.step`, a replayed CUDA graph on GPUs).
+One environment step = one 0.08 s control step of one cloth (`ClothSolver.step`, a replayed CUDA graph on GPUs), timed
+over whole scripted episodes (tasks cycling over the batch) as dataset generation runs them; sections measured up to
+commit 2dbac03 held one mid-motion action for every step instead, which drags the cloth across the floor.
 Warm-up (kernel load, CUDA graph capture) is excluded; each batch is timed `repeats` times, the median is shown
 (best in brackets). Memory traffic is the model in `clothsim/bench.py` (`traffic_per_control_step`): bytes of the
 per-particle and per-constraint arrays each launch reads and writes, every element once per launch; neighbour reads
@@ -133,7 +136,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
     parser.add_argument("--batch", type=int, nargs="+", default=None,
                         help="cloths per launch, several allowed (default: 1 2 8 on cpu, 1 256 1024 4096 on cuda)")
-    parser.add_argument("--steps", type=int, default=None, help="timed control steps (default 10 cpu, 50 cuda)")
+    parser.add_argument("--steps", type=int, default=None,
+                        help="timed control steps of each episode from its start (default: all of them, 37)")
     parser.add_argument("--repeats", type=int, default=3, help="timings per batch size; the median is reported")
     parser.add_argument("--threads", type=int, default=None,
                         help="CPU threads, each stepping its share of the batch (default: all cores on cpu, capped "
@@ -143,9 +147,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     cuda = args.device != "cpu"
     args.batch = args.batch or ([1, 256, 1024, 4096] if cuda else [1, 2, 8])
-    args.steps = args.steps or (50 if cuda else 10)
     args.threads = args.threads or (1 if cuda else os.cpu_count() or 1)
-    if min(args.batch) < 1 or args.steps < 1 or args.repeats < 1 or args.threads < 1:
+    if min(args.batch) < 1 or (args.steps is not None and args.steps < 1) or args.repeats < 1 or args.threads < 1:
         parser.error("--batch, --steps, --repeats and --threads must be positive")
     if cuda and args.threads > 1:
         parser.error("--threads splits a batch over CPU cores; on cuda raise --batch instead")

@@ -1,8 +1,10 @@
 """Simulator throughput: environment-steps/s, particle-substeps/s and an estimate of the achieved memory traffic.
 
 An environment step is one control step (0.08 s of simulated time) of one cloth. The timed loop is exactly what
-dataset generation runs per step (`ClothSolver.step`, a replayed CUDA graph on GPUs); the first step, which compiles
-or loads the kernels and captures the graph, is a warm-up and is not timed.
+dataset generation runs: scripted episodes of the three tasks stepped through their own actions (`ClothSolver.step`,
+a replayed CUDA graph on GPUs), so the still start, the carry, the landing and the hold each cost what they cost in
+the data (contact work varies several-fold between them). The first step, which compiles or loads the kernels and
+captures the graph, is a warm-up and is not timed.
 
 Memory traffic is a model, not a counter reading: `traffic_per_control_step` adds up, kernel by kernel, the bytes of
 the per-particle and per-constraint arrays each launch reads and writes, counting every element once per launch
@@ -38,23 +40,28 @@ RADIX_SORT_PASSES = 8  # (cell, group) keys are 64-bit, sorted 8 bits per pass, 
 # ------------------------------------------------------------------------------------------------
 
 def traffic_per_control_step(num_vertices: int, num_pairs: int, batch: int, config: SimConfig,
-                             grid_cells: int = 128**3, num_limit_pairs: int = 0) -> dict[str, float]:
+                             grid_cells: int = 128**3, num_limit_pairs: int = 0,
+                             num_edges: int = 0) -> dict[str, float]:
     """Bytes moved per control step of `batch` cloths, per kernel (see the module docstring for what is counted).
 
     num_pairs: distance constraints (stretch, shear, bend); num_limit_pairs: unilateral long-range limits, if the
-    solver has them (their writes counted as if every limit were active: an upper bound for that kernel).
+    solver has them (their writes counted as if every limit were active: an upper bound for that kernel);
+    num_edges: mesh edges, swept by the strain limiting (likewise an upper bound).
     """
     p = num_vertices * batch
     sub = config.substeps
     sweeps = sub * config.iterations  # Gauss-Seidel sweeps over all constraint colours
+    limit_sweeps = -(-sub // config.long_range_every) * config.iterations  # substeps 0, every, 2 every, ...
+    strain_sweeps = sub * (config.strain_limit_passes + config.strain_limit_post_passes)
     rebuilds = -(-sub // config.grid_rebuild_every)
     # predict_positions: read x, v, inv_mass; write x_pred (neighbours' x, v: cache hits).
     predict = p * (2 * VEC3 + F32 + VEC3)
     # solve_distance_color, one launch per colour: both endpoints read and written, both inverse masses; the
     # template's pair indices, rest lengths and compliances once per sweep for all cloths.
     solve = batch * num_pairs * (4 * VEC3 + 2 * F32) + num_pairs * (2 * I32 + 2 * F32)
-    # solve_max_distance_color: the same per pair; template data = indices and the limit.
+    # solve_max_distance_color: the same per pair; template data = indices and the limit. limit_strain_color too.
     limits = batch * num_limit_pairs * (4 * VEC3 + 2 * F32) + num_limit_pairs * (2 * I32 + F32)
+    strain = batch * num_edges * (4 * VEC3 + 2 * F32) + num_edges * (2 * I32 + F32)
     # resolve_contacts: read x_pred, x, inv_mass, the candidate count; write x_out, v (the candidates' indices and
     # positions and the pinch vertices' positions for the tethers: cache hits, most particles have none).
     contacts = p * (2 * VEC3 + F32 + I32 + 2 * VEC3)
@@ -69,7 +76,8 @@ def traffic_per_control_step(num_vertices: int, num_pairs: int, batch: int, conf
     items = {
         "predict_positions": sub * predict,
         "solve_distance": sweeps * solve,
-        "solve_max_distance": sweeps * limits,
+        "solve_max_distance": limit_sweeps * limits,
+        "limit_strain": strain_sweeps * strain,
         "resolve_contacts": sub * contacts,
         "hash_grid_build": rebuilds * grid,
         "collect_candidates": rebuilds * collect,
@@ -85,7 +93,9 @@ def traffic_per_control_step(num_vertices: int, num_pairs: int, batch: int, conf
 
 def mid_motion_solver(template: Template, config: SimConfig, batch: int, device: str, task: int = 1) -> ClothSolver:
     """A solver holding `batch` scripted episodes of `task` with a mid-motion action set (the gripper carrying the
-    cloth: contacts and stretch, rather than the still start): what the benchmark and the profiler time."""
+    cloth: contacts and stretch, rather than the still start): what bench/sim_profile.py profiles. Held for many
+    steps it drags the cloth across the floor, a state the scripted episodes never reach: the benchmark replays
+    those instead (`run_benchmark`)."""
     config.validate()
     solver = ClothSolver(template, config, batch, device)
     plans = [plan_episode(template, config, 0, i, task) for i in range(batch)]
@@ -95,56 +105,90 @@ def mid_motion_solver(template: Template, config: SimConfig, batch: int, device:
     return solver
 
 
-def run_benchmark(device: str = "cpu", batch: int = 16, steps: int = 20, template: Template | None = None,
-                  config: SimConfig = SimConfig(), repeats: int = 1, task: int = 1, threads: int = 1) -> dict:
-    """Time `steps` control steps of `batch` cloths (scripted episodes of `task`, default diagonal-fold).
+def episode_solver(template: Template, config: SimConfig, episode_ids, device: str) -> tuple[ClothSolver, list]:
+    """A solver for the scripted episodes `episode_ids` (task = id % 3, seed 0: what `simulate` and dataset generation
+    run), with their plans."""
+    config.validate()
+    plans = [plan_episode(template, config, 0, int(i), int(i) % 3) for i in episode_ids]
+    return ClothSolver(template, config, len(plans), device), plans
 
-    The warm-up step (kernel load, CUDA graph capture) is excluded. With repeats > 1 the `steps` are timed that many
-    times and the median is reported (robust on a shared machine), with the fastest and slowest alongside.
-    threads > 1 (CPU): the batch is split over that many solvers stepping in parallel threads, as
-    `clothsim.simulate(..., threads=)` runs it.
+
+def reset_episodes(solver: ClothSolver, plans: list) -> None:
+    """Put the plans' cloths back at their start (in place: a captured CUDA graph stays valid)."""
+    solver.reset(np.stack([p.initial_positions for p in plans]), np.stack([p.grasp_mask for p in plans]))
+
+
+def episode_actions(plans: list, device) -> wp.array:
+    """The plans' actions (B, T-1, 3) as one device array in (T-1, B) order, one control step's B rows after another."""
+    actions = np.stack([p.actions for p in plans]).transpose(1, 0, 2)
+    return wp.array(np.ascontiguousarray(actions).reshape(-1, 3), dtype=wp.vec3, device=device)
+
+
+def step_episodes(solver: ClothSolver, actions: wp.array, steps: int) -> None:
+    """Run the next `steps` scripted control steps from the start (actions from `episode_actions`)."""
+    for t in range(steps):
+        solver.set_action(actions, offset=t * solver.batch)
+        solver.step()
+
+
+def run_benchmark(device: str = "cpu", batch: int = 16, steps: int | None = None, template: Template | None = None,
+                  config: SimConfig = SimConfig(), repeats: int = 1, threads: int = 1) -> dict:
+    """Time `batch` scripted episodes (tasks cycling corner-to-side fold, diagonal fold, vertical lift, as dataset
+    generation runs them): each repeat resets them and times their first `steps` control steps (default: the whole
+    episode, config.num_actions), following their own actions, so the cost of every phase (still start, carry,
+    landing, hold) counts as often as it does in the data.
+
+    The warm-up (kernel load, CUDA graph capture: one control step) is excluded. With repeats > 1 the median is
+    reported, with the fastest and slowest alongside. threads > 1 (CPU): the batch is split over that many solvers
+    stepping in parallel threads, as `clothsim.simulate(..., threads=)` runs it.
     """
+    steps = config.num_actions if steps is None else steps
     if batch < 1 or steps < 1 or repeats < 1:
         raise ValueError(f"batch, steps and repeats must be positive, got batch={batch}, steps={steps}, "
                          f"repeats={repeats}")
+    if steps > config.num_actions:
+        raise ValueError(f"steps ({steps}) must not exceed an episode's {config.num_actions} control steps")
     check_cpu_threads(threads, device)
     if threads > batch:
         raise ValueError(f"threads ({threads}) must not exceed the batch ({batch}): each thread steps >= 1 cloth")
     template = grid_template() if template is None else template
-    solvers = [mid_motion_solver(template, config, len(rows), device, task)
-               for rows in np.array_split(np.arange(batch), threads)]
-    solver = solvers[0]
+    runs = [episode_solver(template, config, rows, device) for rows in np.array_split(np.arange(batch), threads)]
+    runs = [(solver, plans, episode_actions(plans, solver.device)) for solver, plans in runs]
+    solver = runs[0][0]
     pool = ThreadPoolExecutor(threads) if threads > 1 else None
 
     def step_all(n: int) -> None:
         if pool is None:
-            for _ in range(n):
-                solver.step()
+            step_episodes(solver, runs[0][2], n)
             return
-        list(pool.map(lambda s: [s.step() for _ in range(n)], solvers))
+        list(pool.map(lambda run: step_episodes(run[0], run[2], n), runs))
 
     start = time.perf_counter()
-    for s in solvers:  # warm-up: kernel compile/load and CUDA graph capture, one solver at a time
-        s.step()
+    for run_solver, plans, actions in runs:  # warm-up: kernel compile/load and CUDA graph capture, one at a time
+        reset_episodes(run_solver, plans)
+        step_episodes(run_solver, actions, 1)
     wp.synchronize_device(solver.device)
     warmup = time.perf_counter() - start
     times = []
     for _ in range(repeats):
+        for run_solver, plans, _actions in runs:  # untimed
+            reset_episodes(run_solver, plans)
+        wp.synchronize_device(solver.device)
         start = time.perf_counter()
         step_all(steps)
         wp.synchronize_device(solver.device)
         times.append(time.perf_counter() - start)
     if pool is not None:
         pool.shutdown()
-    if not all(np.isfinite(s.positions()).all() for s in solvers):
+    if not all(np.isfinite(run[0].positions()).all() for run in runs):
         raise RuntimeError("benchmark state went non-finite: the solver diverged")
     seconds = statistics.median(times)
 
     n = template.num_vertices
     num_limits = solver.long_i.shape[0]
     traffic = traffic_per_control_step(n, len(solver.constraint_pairs), batch, config,
-                                       grid_cells=sum(sv.grid_cells for sv in solvers),
-                                       num_limit_pairs=num_limits)
+                                       grid_cells=sum(run[0].grid_cells for run in runs),
+                                       num_limit_pairs=num_limits, num_edges=solver.edge_i.shape[0])
     env_steps = steps * batch
     return {
         "device": solver.device,

@@ -33,11 +33,14 @@ class SimConfig:
     substeps: int = 40  # XPBD substeps per control step, one Gauss-Seidel iteration each ("small steps")
     tethers: bool = True  # long-range attachments of every particle to every grasped vertex
     long_range_hops: tuple[int, ...] = (2, 4, 8)  # unilateral max-distance limits between vertices this many edges apart
+    long_range_every: int = 2  # substeps between sweeps of those limits (1: every substep)
     iterations: int = 1  # Gauss-Seidel sweeps over the distance constraints per substep
-    # Strain limiting (Provot 1995): after the tethers and before the contacts, a coloured Gauss-Seidel sweep over the
-    # mesh edges projects any edge outside [1 - s, 1 + s] x rest back to the band's edge (grasped vertices immovable).
+    # Strain limiting (Provot 1995): a coloured Gauss-Seidel sweep over the mesh edges projects any edge outside
+    # [1 - s, 1 + s] x rest back to the band's edge (grasped vertices immovable), after the tethers and again after
+    # the contacts (then the ground clamp; the substep's velocities come from the result).
     strain_limit: float = 0.1
-    strain_limit_passes: int = 1  # sweeps of it per substep (0: off)
+    strain_limit_passes: int = 1  # sweeps before the contacts, per substep (0: none)
+    strain_limit_post_passes: int = 2  # sweeps after the contacts per substep (0: the contacts have the last word)
     episode_frames: int = 38  # frames per episode (3 observed + 35 predicted); actions = frames - 1
     # ---- material
     areal_density: float = 8.0  # kg/m^2 (SoftGym: ~0.5 kg over 0.25 m x 0.25 m)
@@ -58,10 +61,10 @@ class SimConfig:
     # ---- gripper
     grasp_radius: float = 0.01  # vertices within this material distance of the pick point are grasped (a pinch)
     # ---- validity (an episode violating any of these is rejected)
-    # Measured at the defaults (40 x 40, seeds 3 and 5, all tasks): median |strain| < 1%, 99th percentile <= 9.6 %, the
-    # worst single edge 0.11-0.33 in folds and 0.24-0.30 in vertical lifts (0.24-0.75 / 0.42-0.45 without the strain
-    # limiting), next to the rigid pinch, where the contact pass (the last word of a substep) undoes the limit;
-    # 0.6 rejects blow-ups only. Issue #2's "max < 10 %" is not met (tests/clothsim xfail it strictly).
+    # Measured at the defaults (40 x 40, seeds 3, 5, 100-104, all tasks; results/sim-quality.md): median |strain| < 1 %,
+    # 99th percentile <= 10 %, the worst single edge 0.10-0.17 in folds and 0.16-0.23 in vertical lifts (0.24-0.75 /
+    # 0.42-0.45 without any strain limiting), within 1-3 edges of the rigid pinch; 0.6 rejects blow-ups only.
+    # Issue #2's "max < 10 %" is not met (tests/clothsim xfail it strictly).
     max_strain: float = 0.6  # |l - L| / L of any material edge in any frame
     max_speed: float = 4.0  # m/s of any vertex between frames
     max_penetration: float = 1e-4  # m below the ground plane
@@ -102,10 +105,11 @@ class SimConfig:
                 raise ValueError(f"sim config {name} must be >= 0, got {value!r}")
         if not (isinstance(self.strain_limit, (int, float)) and 0 < self.strain_limit < 1):
             raise ValueError(f"sim config strain_limit must be in (0, 1), got {self.strain_limit!r}")
-        if not isinstance(self.strain_limit_passes, int) or self.strain_limit_passes < 0:
-            raise ValueError("sim config strain_limit_passes must be an integer >= 0, "
-                             f"got {self.strain_limit_passes!r}")
-        for name in ("substeps", "grid_rebuild_every", "max_contact_candidates"):
+        for name in ("strain_limit_passes", "strain_limit_post_passes"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 0:
+                raise ValueError(f"sim config {name} must be an integer >= 0, got {value!r}")
+        for name in ("substeps", "grid_rebuild_every", "max_contact_candidates", "long_range_every"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"sim config {name} must be a positive integer, got {value!r}")

@@ -62,10 +62,10 @@ def predict_particle(
     for k in range(nbr_offsets[i], nbr_offsets[i + 1]):
         q = base + nbr_index[k]
         d = x[q] - x[p]
-        length = wp.length(d)
-        if length > 1.0e-9:
-            n = d / length
-            dv = dv + n * wp.dot(v[q] - vi, n)
+        length_sq = wp.dot(d, d)
+        if length_sq > 1.0e-18:
+            # the relative velocity's part along the edge, n (n . dv) = d (d . dv) / |d|^2: no square root
+            dv = dv + d * (wp.dot(v[q] - vi, d) / length_sq)
             count += 1.0
     if count > 0.0:
         vi = vi + dv * (internal_damping / count)
@@ -239,6 +239,25 @@ def contact_particle(
 
     out = xp + ccorr
     out = wp.vec3(out[0], wp.max(out[1], 0.0), out[2])  # ground plane y = 0
+    x_out[p] = out
+    v_out[p] = (out - x[p]) * inv_dt
+
+
+@wp.func
+def finish_particle(
+    p: int,
+    x: wp.array(dtype=wp.vec3),  # (P,) positions at the start of the substep
+    x_out: wp.array(dtype=wp.vec3),  # (P,) solved positions, clamped to the ground here
+    inv_mass: wp.array(dtype=wp.float32),  # (P,)
+    inv_dt: float,
+    v_out: wp.array(dtype=wp.vec3),  # (P,) (x_out - x) / dt
+):
+    # After the strain limiting that follows the contacts: the ground again (an edge pulled toward a particle on the
+    # floor may point below it) and the velocities of the substep's final positions.
+    if inv_mass[p] == 0.0:
+        return  # kinematic: exactly on the commanded path, its velocity set by the contact pass
+    out = x_out[p]
+    out = wp.vec3(out[0], wp.max(out[1], 0.0), out[2])
     x_out[p] = out
     v_out[p] = (out - x[p]) * inv_dt
 
@@ -481,6 +500,12 @@ def limit_strain_color(
 
 
 @wp.kernel
+def finish_substep(x: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32),
+                   inv_dt: float, v_out: wp.array(dtype=wp.vec3)):
+    finish_particle(wp.tid(), x, x_out, inv_mass, inv_dt, v_out)
+
+
+@wp.kernel
 def resolve_contacts(
     x: wp.array(dtype=wp.vec3), x_pred: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32),
     candidates: wp.array(dtype=wp.int32), candidate_count: wp.array(dtype=wp.int32), max_candidates: int,
@@ -511,7 +536,8 @@ def control_step_serial(
     uv: wp.array(dtype=wp.vec2), candidates: wp.array(dtype=wp.int32), candidate_count: wp.array(dtype=wp.int32),
     max_candidates: int, collision_distance: float, self_friction: float, grasp_index: wp.array(dtype=wp.int32),
     max_grasped: int, edge_i: wp.array(dtype=wp.int32), edge_j: wp.array(dtype=wp.int32),
-    edge_rest: wp.array(dtype=wp.float32), num_edges: int, strain_limit: float, strain_passes: int, inv_dt: float,
+    edge_rest: wp.array(dtype=wp.float32), num_edges: int, strain_limit: float, strain_passes: int,
+    strain_post_passes: int, long_every: int, inv_dt: float,
     x_tmp: wp.array(dtype=wp.vec3),  # (P,) scratch: each substep's result before it is copied back into x
     first_substep: int,  # this launch runs substeps [first_substep, first_substep + num_substeps) of `substeps`
     num_substeps: int,
@@ -546,8 +572,9 @@ def control_step_serial(
         for _it in range(iterations):
             for c in range(num_pairs):
                 project_pair(b, c, x_pred, inv_mass, pair_i, pair_j, rest, alpha, num_vertices, 0)
-            for c in range(num_long):
-                project_pair(b, c, x_pred, inv_mass, long_i, long_j, long_max, long_alpha, num_vertices, 1)
+            if k % long_every == 0:
+                for c in range(num_long):
+                    project_pair(b, c, x_pred, inv_mass, long_i, long_j, long_max, long_alpha, num_vertices, 1)
         for p in range(first, first + num_vertices):
             tether_particle(p, x_pred, inv_mass, uv, num_vertices, grasp_index, max_grasped)
         for _pass in range(strain_passes):
@@ -556,6 +583,12 @@ def control_step_serial(
         for p in range(first, first + num_vertices):
             contact_particle(p, x, x_pred, inv_mass, candidates, candidate_count, max_candidates,
                              collision_distance, self_friction, inv_dt, x_tmp, v)
+        if strain_post_passes > 0:
+            for _pass in range(strain_post_passes):
+                for c in range(num_edges):
+                    limit_strain_pair(b, c, x_tmp, inv_mass, edge_i, edge_j, edge_rest, strain_limit, num_vertices)
+            for p in range(first, first + num_vertices):
+                finish_particle(p, x, x_tmp, inv_mass, inv_dt, v)
         # The contact pass reads the start positions while writing the new ones, so the substep cannot work in
         # place; copying back (N vec3) keeps x the current state for the next substep and the rebuilds.
         for p in range(first, first + num_vertices):

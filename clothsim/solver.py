@@ -24,18 +24,30 @@ its edge to the next pinch vertex by 42 %; in a settled fold the contact pass pu
 below by ~1.4 mm (with a sideways part and friction) every substep, straining its edges by 20 %, and the next sweep
 pulled it back in: a limit cycle between the sweep and the contacts.
 Strain limiting (Provot 1995; `SimConfig.strain_limit`): after the tethers, one coloured Gauss-Seidel sweep over the
-mesh edges projects any edge outside +-10 % back to the band (grasped vertices immovable), then the contacts. On seeds
-3 and 5 (all tasks) the worst edge went 0.31 / 0.33 / 0.42 and 0.24 / 0.75 / 0.45 -> 0.21 / 0.11 / 0.24 and
-0.11 / 0.33 / 0.30, every episode valid, closest far pairs as before; ~free on the CPU. What it cannot fix is what the
-contact pass does after it. Tried and not kept (serial path only, patch in the strain-limit report): a second sweep
-after the contacts (+ ground clamp; folds <= 0.10-0.12 at a limit of 0.08, lifts still 0.15-0.21, lifts' closest
-pairs down to 0.62, ~30 % slower for 2-3 sweeps), weighting it follow-the-leader from the pinch (lifts 0.14-0.17),
-two or three contact rounds (lifts 0.13-0.22, ~25 % slower per extra round), no contacts with the pinch within
-3 collision distances (no change).
-Tethers (one per-particle pass, in place), the strain limiting, then collisions and the ground (one per-particle Jacobi
-pass) end the substep, in that order, so that the contacts have the last word over the tethers (the other way
-round, a tether pulled a draped layer back into the one beside it: 0.52-0.65 collision distances in lifts). Its
-contact pushes are over-relaxed (sum x 1.5 / n, at most one push; plain averaging
+mesh edges projects any edge outside +-10 % back to the band (grasped vertices immovable), then the contacts. On
+seeds 3 and 5 (all tasks) the worst edge went 0.31 / 0.33 / 0.42 and 0.24 / 0.75 / 0.45 -> 0.21 / 0.11 / 0.24 and
+0.11 / 0.33 / 0.30, every episode valid, closest far pairs as before; ~free on the CPU. What it could not fix is
+what the contact pass does after it, so two more sweeps follow the contacts (`strain_limit_post_passes`; then the
+ground clamp, and the substep's velocities from the result), and the long-range limits run every other substep
+(`long_range_every = 2`), which pays for those sweeps on the CPU (a replayed scripted episode takes the same CPU
+time) and lets fewer far pairs be pulled into contact. Over 21 episodes (seeds 3, 5, 100-104 x 3 tasks,
+`bench/sim_quality.py`): worst edge 0.102-0.326 -> 0.100-0.230 (median episode 0.198 -> 0.139; folds 0.100-0.174),
+closest far pair >= 0.75 collision distances in 19 -> 21 of them (minimum 0.58 -> 0.78); p99 0.060-0.096 ->
+0.075-0.100 (the bulk now sits at the band rather than inside it). Held out (seeds 106-112): worst 0.221 -> 0.129
+median, 0.61 -> 0.29 at most (that lift was rejected before). Alone, the two sweeps after the contacts cost ~14 % of
+the CPU's step and brought the lifts' closest pairs down to 0.59-0.62; the long-range limits every other substep
+alone kept the closest pairs >= 0.80 but left the worst edges a little higher (median episode 0.24). What stays
+above 10 % sits within 1-3 edges of the pinch: compressed, collinear rows that a distance projection cannot buckle,
+and, in lifts, the draped cloth crowding the rigid flat pinch. Tried and not kept: weighting the sweep
+follow-the-leader from the pinch (lifts 0.14-0.17), two or three contact rounds (lifts 0.13-0.22, ~25 % slower per extra
+round), no contacts with the pinch within 3 collision distances (no change); a stretch-only band (lifts' tension
+still 0.13-0.17 while compression reached 0.4), the tethers again after the contacts (worse), 8 sweeps after them
+(lifts still 0.13-0.14), softer shear (1e-4 / 1e-3: no change, diagonal folds worse), a one-vertex grasp (lifts
+still 0.12-0.13).
+Tethers (one per-particle pass, in place), the strain limiting, then collisions and the ground (one per-particle
+Jacobi pass) and the sweeps after them end the substep, in that order, so that the contacts have the last word over
+the tethers (the other way round, a tether pulled a draped layer back into the one beside it: 0.52-0.65 collision
+distances in lifts). Its contact pushes are over-relaxed (sum x 1.5 / n, at most one push; plain averaging
 left particles pressed by several others at 0.6 collision distances in folds), and a push against a particle lying
 on the ground goes whole to the particle above (the floor takes the other half, which the ground clamp undid:
 the upper layer sagged into the lower one). Over 30 episodes (seeds 100-109 x 3 tasks) the closest non-neighbours
@@ -367,6 +379,9 @@ class ClothSolver:
         self.inv_mass.assign(inv_mass)
         self.candidate_overflow.zero_()
         table = grasp_table(mask) if self.config.tethers else np.full((mask.shape[0], 1), -1, np.int32)
+        if table.shape[1] == self.max_grasped and self.grasp_index.shape[0] == table.size:
+            self.grasp_index.assign(table.ravel())  # in place: the captured graph and recorded launches stay valid
+            return
         self.grasp_index = wp.array(table.ravel(), dtype=wp.int32, device=self.device)
         self.max_grasped = table.shape[1]
         self._graph = None  # the captured graph holds the old grasp table
@@ -444,7 +459,8 @@ class ClothSolver:
                 self.pair_i.shape[0], self.long_i, self.long_j, self.long_max, self.long_alpha, self.long_i.shape[0],
                 cfg.iterations, self.uv, self.candidates, self.candidate_count, cfg.max_contact_candidates,
                 cfg.collision_distance, cfg.self_friction, self.grasp_index, self.max_grasped, self.edge_i,
-                self.edge_j, self.edge_rest, self.edge_i.shape[0], cfg.strain_limit, cfg.strain_limit_passes, 1.0 / dt,
+                self.edge_j, self.edge_rest, self.edge_i.shape[0], cfg.strain_limit, cfg.strain_limit_passes,
+                cfg.strain_limit_post_passes, cfg.long_range_every, 1.0 / dt,
                 self.x_tmp, k0, count, int(rebuild_inside), every, self.cell_size, skip, EPISODE_GRID_DIM,
                 self.cell_start, self.cell_fill, self.sorted_particle, self.particle_cell,
                 self.candidate_overflow]).launch()
@@ -475,7 +491,8 @@ class ClothSolver:
                     wp.launch(kernels.solve_distance_color, dim=(self.batch, count), device=dev,
                               inputs=[self.x_pred, self.inv_mass, self.pair_i, self.pair_j, self.pair_rest,
                                       self.pair_alpha, first, self.num_vertices, 0])
-                for first, count in self.long_ranges:
+                long_ranges = self.long_ranges if k % cfg.long_range_every == 0 else ()
+                for first, count in long_ranges:
                     wp.launch(kernels.solve_distance_color, dim=(self.batch, count), device=dev,
                               inputs=[self.x_pred, self.inv_mass, self.long_i, self.long_j, self.long_max,
                                       self.long_alpha, first, self.num_vertices, 1])
@@ -491,6 +508,14 @@ class ClothSolver:
                       inputs=[x_a, self.x_pred, self.inv_mass, self.candidates, self.candidate_count,
                               cfg.max_contact_candidates, cfg.collision_distance, cfg.self_friction, 1.0 / dt],
                       outputs=[x_b, self.v])
+            if cfg.strain_limit_post_passes > 0:
+                for _ in range(cfg.strain_limit_post_passes):
+                    for first, count in self.edge_ranges:
+                        wp.launch(kernels.limit_strain_color, dim=(self.batch, count), device=dev,
+                                  inputs=[x_b, self.inv_mass, self.edge_i, self.edge_j, self.edge_rest,
+                                          cfg.strain_limit, first, self.num_vertices])
+                wp.launch(kernels.finish_substep, dim=p, device=dev,
+                          inputs=[x_a, x_b, self.inv_mass, 1.0 / dt], outputs=[self.v])
             x_a, x_b = x_b, x_a
         if x_a is not self.x:
             wp.copy(self.x, x_a)

@@ -1,9 +1,17 @@
 """Simulator benchmark: rates from a real (tiny) run, the traffic model's scaling, the results file's sections."""
 
+import numpy as np
 import pytest
 
-from clothsim import SimConfig, grid_template
-from clothsim.bench import run_benchmark, traffic_per_control_step
+from clothsim import SimConfig, grid_template, simulate
+from clothsim.bench import (
+    episode_actions,
+    episode_solver,
+    reset_episodes,
+    run_benchmark,
+    step_episodes,
+    traffic_per_control_step,
+)
 
 
 def test_benchmark_reports_consistent_rates():
@@ -22,6 +30,30 @@ def test_benchmark_reports_consistent_rates():
         run_benchmark("cpu", batch=1, steps=1, threads=2)
     with pytest.raises(ValueError, match="device"):
         run_benchmark("tpu", batch=1, steps=1)
+    with pytest.raises(ValueError, match="must not exceed an episode"):
+        run_benchmark("cpu", batch=1, steps=config.num_actions + 1, template=grid_template(6, 6), config=config)
+
+
+def test_benchmark_replays_the_episodes_that_simulate_runs():
+    # The timed loop resets the episodes in place between repeats (the recorded launches, or the CUDA graph, stay
+    # valid) and steps them through their own actions: the same trajectories as clothsim.simulate, bit for bit.
+    template, config = grid_template(6, 6), SimConfig(substeps=4, episode_frames=6)
+    expected = simulate([0, 1, 2], seed=0, template=template, config=config).positions[:, -1]
+    solver, plans = episode_solver(template, config, [0, 1, 2], "cpu")
+    actions = episode_actions(plans, solver.device)
+    for _ in range(2):
+        reset_episodes(solver, plans)
+        step_episodes(solver, actions, config.num_actions)
+        assert solver._launches  # kept across the reset
+        np.testing.assert_array_equal(solver.positions(), expected)
+    # A grasp table of another width (a 6-vertex lift pinch after a 4-vertex corner) is replaced, not assigned.
+    single, (corner,) = episode_solver(template, config, [0], "cpu")
+    _, (lift,) = episode_solver(template, config, [2], "cpu")
+    assert lift.grasp_mask.sum() != corner.grasp_mask.sum()
+    for plan, episode in ((corner, 0), (lift, 2)):
+        reset_episodes(single, [plan])
+        step_episodes(single, episode_actions([plan], single.device), config.num_actions)
+        np.testing.assert_array_equal(single.positions()[0], expected[episode])
 
 
 def test_traffic_model_scales_with_batch_substeps_and_sweeps():
@@ -39,6 +71,13 @@ def test_traffic_model_scales_with_batch_substeps_and_sweeps():
     assert base["solve_max_distance"] == 0
     limited = traffic_per_control_step(50, 100, 1, SimConfig(), grid_cells=0, num_limit_pairs=100)
     assert limited["solve_max_distance"] > 0 and limited["total"] > base["total"]
+    # The long-range limits are swept every `long_range_every` substeps, the mesh edges by every strain-limit pass.
+    every = traffic_per_control_step(50, 100, 1, SimConfig(long_range_every=1), grid_cells=0, num_limit_pairs=100)
+    assert every["solve_max_distance"] == 2 * limited["solve_max_distance"]
+    assert base["limit_strain"] == 0
+    edges = traffic_per_control_step(50, 100, 1, SimConfig(), grid_cells=0, num_edges=80)
+    no_post = traffic_per_control_step(50, 100, 1, SimConfig(strain_limit_post_passes=0), grid_cells=0, num_edges=80)
+    assert edges["limit_strain"] == 3 * no_post["limit_strain"] > 0  # 1 + 2 sweeps against 1
     fine = traffic_per_control_step(50, 100, 1, SimConfig(substeps=2 * SimConfig().substeps), grid_cells=0)
     assert fine["predict_positions"] == 2 * base["predict_positions"]
     # Clearing the hash-grid tables costs the same whatever the batch.
@@ -61,5 +100,9 @@ def test_results_file_keeps_other_devices_sections(tmp_path, bench_script):
     assert "new" in text and "old" not in text and "fast" in text
     assert text.count("<!-- section: cpu: A -->") == 1
     assert text.index("## CPU A") < text.index("## H100")  # a replaced section stays where it was
+    write_section(path, "cuda: H100", "## H100\nfaster", "# Title\n\nthe method, as now described")
+    text = path.read_text()
+    assert text.startswith("# Title\n\nthe method, as now described\n\n<!-- section: cpu: A -->")  # preamble renewed
+    assert "new" in text and "faster" in text and sim.TITLE not in text
     assert sim.peak_bandwidth("NVIDIA H100 80GB HBM3") == 3.35e12
     assert sim.peak_bandwidth("NVIDIA H100 PCIe") == 2.0e12

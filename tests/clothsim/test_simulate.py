@@ -97,13 +97,14 @@ def full_episodes():
 
 
 def test_edge_strain_bounded_on_all_tasks(full_episodes):
-    # Measured at the defaults: 99th percentile 6-8 %, the worst single edge 0.25-0.5 (the crumpled ring around the
-    # pinch; see SimConfig.max_strain). The issue's "max < 10 %" is not met (xfail tests below); the bulk is.
+    # Measured at the defaults (seed 3): 99th percentile 6.7-9.3 %, the worst single edge 0.116 / 0.100 / 0.102
+    # (0.253 / 0.100 / 0.100 without the strain-limit sweeps after the contacts). On the 40 x 40 cloth the issue's
+    # "max < 10 %" is not met (xfail tests below); the bulk is.
     strain = edge_strain(full_episodes.positions, COARSE)  # (B, T, E)
     assert full_episodes.valid.all(), full_episodes.reject_reason
     assert np.quantile(strain, 0.99) < 0.10
     assert np.median(strain) < 0.01
-    assert strain.max() < SimConfig().max_strain
+    assert strain.max() < 0.15  # the +-10 % band, but for the corner fold's landing next to the pinch
 
 
 def test_self_collision_keeps_layers_apart(full_episodes):
@@ -120,9 +121,10 @@ def default_episodes():
 
 
 def test_default_cloth_episodes_valid_and_bounded(default_episodes):
-    # Measured (seed 3, tasks 0/1/2, with the strain limiting): worst edge 0.21 / 0.12 / 0.24 (0.31 / 0.33 / 0.42
-    # without), 99th percentile 0.10 / 0.08 / 0.08, median under 1 %; non-neighbouring particles no closer than
-    # 0.98 / 0.98 / 0.91 collision distances.
+    # Measured (seed 3, tasks 0/1/2, with the strain limiting before and after the contacts): worst edge
+    # 0.127 / 0.101 / 0.181 (0.21 / 0.12 / 0.24 with the sweep before them only, 0.31 / 0.33 / 0.42
+    # without), 99th percentile 0.100 / 0.081 / 0.098, median under 1 %; non-neighbouring particles no closer than
+    # 0.97 / 0.99 / 0.88 collision distances.
     strain = edge_strain(default_episodes.positions, grid_template())
     assert default_episodes.valid.all(), default_episodes.reject_reason
     assert np.median(strain) < 0.01
@@ -132,7 +134,7 @@ def test_default_cloth_episodes_valid_and_bounded(default_episodes):
         assert closest_colliding_distance(q, grid_template(), cfg) > 0.5 * cfg.collision_distance
 
 
-@pytest.mark.xfail(strict=True, reason="issue #2 not met: the worst edge next to the pinch reaches 0.1-0.3 with the "
+@pytest.mark.xfail(strict=True, reason="issue #2 not met: the worst edge next to the pinch reaches 0.1-0.23 with the "
                                        "strain limiting, 0.3-0.5 without (see SimConfig.max_strain); strict so it "
                                        "fails loudly once fixed")
 def test_issue_2_max_edge_strain_under_10_percent(default_episodes):
@@ -141,9 +143,8 @@ def test_issue_2_max_edge_strain_under_10_percent(default_episodes):
 
 
 def test_issue_2_collision_distance_on_default_cloth(default_episodes):
-    # The default episodes (0.98 / 0.98 / 0.91 collision distances with the strain limiting); over 30 episodes the
-    # folds stay >= 0.83 and the lifts' median is 0.93, but two of ten early lifts reach 0.56-0.69 (see
-    # clothsim/solver.py).
+    # The default episodes: 0.97 / 0.99 / 0.88 collision distances; over 21 episodes (results/sim-quality.md) all
+    # >= 0.78, but 4 of 21 held-out ones (seeds 106-112) reach 0.56-0.72 (see clothsim/solver.py).
     cfg = SimConfig()
     closest = [closest_colliding_distance(q, grid_template(), cfg) / cfg.collision_distance for q in default_episodes.positions]
     # The same allowance as test_self_collision_keeps_layers_apart on the coarse cloth ...
@@ -181,6 +182,8 @@ def test_task_names():
     (lambda: grid_template(1, 40), "at least 2 x 2"),
     (lambda: SimConfig(substeps=0).validate(), "substeps"),
     (lambda: SimConfig(episode_frames=1).validate(), "episode_frames"),
+    (lambda: SimConfig(long_range_every=0).validate(), "long_range_every must be a positive integer"),
+    (lambda: SimConfig(strain_limit_post_passes=-1).validate(), "strain_limit_post_passes must be an integer >= 0"),
     (lambda: simulate([0], 0, SMALL, SHORT, device="cuda"), "does not exist"),
     (lambda: simulate([0], 0, SMALL, SHORT, device="tpu"), "unknown device"),
     (lambda: simulate([], 0, SMALL, SHORT), "non-empty"),
