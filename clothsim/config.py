@@ -62,7 +62,7 @@ class SimConfig:
     grasp_radius: float = 0.01  # vertices within this material distance of the pick point are grasped (a pinch)
     # ---- validity (an episode violating any of these is rejected)
     # Measured at the defaults (40 x 40, seeds 3, 5, 100-104, all tasks; results/sim-quality.md): median |strain| < 1 %,
-    # 99th percentile <= 10 %, the worst single edge 0.10-0.17 in folds and 0.16-0.23 in vertical lifts (0.24-0.75 /
+    # 99th percentile <= 10 %, the worst single edge 0.10-0.18 in folds and 0.15-0.23 in vertical lifts (0.24-0.75 /
     # 0.42-0.45 without any strain limiting), within 1-3 edges of the rigid pinch; 0.6 rejects blow-ups only.
     # Issue #2's "max < 10 %" is not met (tests/clothsim xfail it strictly).
     max_strain: float = 0.6  # |l - L| / L of any material edge in any frame
