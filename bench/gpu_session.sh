@@ -134,10 +134,10 @@ case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|di
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
     timeout 80 python3 bench/sim_devices.py 2>&1 | tee "$OUT/sim-devices.log"; pack
     timeout 120 python3 bench/sim.py --device cuda --batch 1 1024 4096 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
-    timeout 60 python3 bench/sim_quality.py --device cuda 2>&1 | tee "$OUT/sim-quality.log"; pack
     long=(python3 bench/train.py --device cuda --config paper --steps 30 --out results/bench-train-paper.md
           --compile full --models residual "${large[@]}")
     timeout 110 "${long[@]}" --batch 1024 2>&1 | tee "$OUT/bench-train.log"; pack
+    timeout 60 python3 bench/sim_quality.py --device cuda 2>&1 | tee "$OUT/sim-quality.log"; pack
     timeout 90 "${long[@]}" --batch 512 2>&1 | tee -a "$OUT/bench-train.log"; pack
     true ;;
   dit5)  # packed after every piece; the autotuned pieces last, as the whole may outrun one call's 10 minutes
