@@ -29,7 +29,9 @@ from clothsim.template import grid_template  # noqa: E402
 
 VARIANTS: dict[str, dict] = {
     "default": {},
-    "no strain limiting": {"strain_limit_passes": 0},
+    "no strain limiting": {"strain_limit_passes": 0, "strain_limit_post_passes": 0},
+    "no strain-limit sweeps after the contacts": {"strain_limit_post_passes": 0},
+    "long-range limits every substep": {"long_range_every": 1},
     "no tethers": {"tethers": False},
     "no long-range limits": {"long_range_hops": ()},
     "no self-collision (no candidates)": {"collision_distance": 1e-5, "collision_skin": 0.0},
