@@ -30,8 +30,8 @@ seeds 3 and 5 (all tasks) the worst edge went 0.31 / 0.33 / 0.42 and 0.24 / 0.75
 what the contact pass does after it, so two more sweeps follow the contacts (`strain_limit_post_passes`; then the
 ground clamp, and the substep's velocities from the result), and the long-range limits run every other substep
 (`long_range_every = 2`), which pays for most of those sweeps on the CPU (a replayed scripted episode takes about
-the same CPU time, within ~6 %) and lets fewer far pairs be pulled into contact. Over 21 episodes (seeds 3, 5, 100-104 x 3 tasks,
-`bench/sim_quality.py`): worst edge 0.102-0.326 -> 0.100-0.231 (median episode 0.198 -> 0.140; folds 0.100-0.175),
+the same CPU time, within ~6 %) and lets fewer far pairs be pulled into contact. Over 21 episodes (seeds 3, 5,
+100-104 x 3 tasks, `bench/sim_quality.py`): worst edge 0.102-0.326 -> 0.100-0.231 (median episode 0.198 -> 0.140; folds 0.100-0.175),
 closest far pair >= 0.75 collision distances in 19 -> 21 of them (minimum 0.58 -> 0.78); p99 0.060-0.096 ->
 0.075-0.100 (the bulk now sits at the band rather than inside it). Held out (seeds 106-112): worst 0.221 -> 0.129
 median, 0.61 -> 0.29 at most (that lift was rejected before). Alone, the two sweeps after the contacts cost ~14 % of
