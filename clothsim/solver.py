@@ -31,19 +31,19 @@ what the contact pass does after it, so two more sweeps follow the contacts (`st
 ground clamp, and the substep's velocities from the result), and the long-range limits run every other substep
 (`long_range_every = 2`), which pays for most of those sweeps on the CPU (a replayed scripted episode takes about
 the same CPU time, within ~6 %) and lets fewer far pairs be pulled into contact. Over 21 episodes (seeds 3, 5,
-100-104 x 3 tasks, `bench/sim_quality.py`): worst edge 0.102-0.326 -> 0.100-0.231 (median episode 0.198 -> 0.140; folds 0.100-0.175),
-closest far pair >= 0.75 collision distances in 19 -> 21 of them (minimum 0.58 -> 0.78); p99 0.060-0.096 ->
-0.075-0.100 (the bulk now sits at the band rather than inside it). Held out (seeds 106-112): worst 0.221 -> 0.129
-median, 0.61 -> 0.29 at most (that lift was rejected before). Alone, the two sweeps after the contacts cost ~14 % of
-the CPU's step and brought the lifts' closest pairs down to 0.59-0.62; the long-range limits every other substep
-alone kept the closest pairs >= 0.80 but left the worst edges a little higher (median episode 0.24). What stays
-above 10 % sits within 1-3 edges of the pinch: compressed, collinear rows that a distance projection cannot buckle,
-and, in lifts, the draped cloth crowding the rigid flat pinch. Tried and not kept: weighting the sweep
-follow-the-leader from the pinch (lifts 0.14-0.17), two or three contact rounds (lifts 0.13-0.22, ~25 % slower per extra
-round), no contacts with the pinch within 3 collision distances (no change); a stretch-only band (lifts' tension
-still 0.13-0.17 while compression reached 0.4), the tethers again after the contacts (worse), 8 sweeps after them
-(lifts still 0.13-0.14), softer shear (1e-4 / 1e-3: no change, diagonal folds worse), a one-vertex grasp (lifts
-still 0.12-0.13).
+100-104 x 3 tasks, `bench/sim_quality.py`): worst edge 0.102-0.326 -> 0.100-0.231 (median episode 0.198 -> 0.140;
+folds 0.100-0.175), closest far pair >= 0.75 collision distances in 19 -> 21 of them (minimum 0.58 -> 0.78); p99
+0.060-0.096 -> 0.075-0.100 (the bulk now sits at the band rather than inside it). Held out (seeds 106-112): worst
+0.221 -> 0.129 median, 0.61 -> 0.29 at most (that lift was rejected before). Alone, the two sweeps after the
+contacts cost ~14 % of the CPU's step and brought the lifts' closest pairs down to 0.59-0.62; the long-range limits
+every other substep alone kept the closest pairs >= 0.80 but left the worst edges a little higher (median episode
+0.24). What stays above 10 % sits within 1-3 edges of the pinch: compressed, collinear rows that a distance
+projection cannot buckle, and, in lifts, the draped cloth crowding the rigid flat pinch. Tried and not kept:
+weighting the sweep follow-the-leader from the pinch (lifts 0.14-0.17), two or three contact rounds (lifts
+0.13-0.22, ~25 % slower per extra round), no contacts with the pinch within 3 collision distances (no change); a
+stretch-only band (lifts' tension still 0.13-0.17 while compression reached 0.4), the tethers again after the
+contacts (worse), 8 sweeps after them (lifts still 0.13-0.14), softer shear (1e-4 / 1e-3: no change, diagonal folds
+worse), a one-vertex grasp (lifts still 0.12-0.13).
 Tethers (one per-particle pass, in place), the strain limiting, then collisions and the ground (one per-particle
 Jacobi pass) and the sweeps after them end the substep, in that order, so that the contacts have the last word over
 the tethers (the other way round, a tether pulled a draped layer back into the one beside it: 0.52-0.65 collision
