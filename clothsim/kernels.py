@@ -1,4 +1,5 @@
-"""Warp kernels of the XPBD cloth solver. Per substep: predict, Gauss-Seidel over the constraint colours, contacts.
+"""Warp kernels of the XPBD cloth solver. Per substep: predict, Gauss-Seidel over the constraint colours, tethers,
+strain limiting, contacts, strain limiting again.
 
 The physics lives in three `wp.func`s (`predict_particle`, `project_pair`, `contact_particle`) that two schedules
 share. On CUDA, one launch per stage and colour parallelises over B x (particles or constraints of a colour). On
