@@ -36,7 +36,7 @@ sample=(python3 bench/sample.py --device cuda --batch 1024 --size B --repeats 2)
 case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|dit-min|dit-sample|dit-mfu|sim-mfu|dit5|prior|models|final|all|short}" in
   bench)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
-    timeout 140 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"
+    timeout 140 python3 bench/sim.py --device cuda --batch 1 1024 4096 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"
     timeout 120 python3 bench/data.py --device cuda --episodes 1024 --batch 1024 --loader-episodes 512 2>&1 | tee "$OUT/bench-data.log"
     timeout 90 python3 bench/train.py --device cuda --batch 256 --steps 10 2>&1 | tee "$OUT/bench-train.log"
     timeout 60 python3 bench/train.py --device cuda --config paper --models residual,ddpm --batch 64 --steps 10 \
@@ -47,7 +47,7 @@ case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|di
     # Packed after every piece: a call killed at the device's limit still returns what $OUT holds.
     pack() { tar czf "$OUT/results-profile.tgz" results; }
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
-    timeout 60 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
+    timeout 90 python3 bench/sim.py --device cuda --batch 1 1024 4096 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
     timeout 40 python3 bench/sim_profile.py --device cuda --batch 1 1024 --steps 3 2>&1 | tee "$OUT/profile-sim.log"; pack
     timeout 50 python3 bench/sample.py --device cuda --batch 1024 --size S --modes none,compile --repeats 2 2>&1 | tee "$OUT/bench-sample.log"; pack
     timeout 100 python3 bench/train.py --device cuda --compile --models prior --batch 64 256 1024 --steps 10 2>&1 | tee "$OUT/bench-train.log"; pack
@@ -67,7 +67,7 @@ case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|di
   sim-prior)  # packed after every piece
     pack() { tar czf "$OUT/results-sim-prior.tgz" results; }
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
-    timeout 60 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
+    timeout 90 python3 bench/sim.py --device cuda --batch 1 1024 4096 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
     timeout 60 python3 bench/train_profile.py --device cuda --model prior --batch 64 2>&1 | tee "$OUT/profile-train.log"; pack
     timeout 240 python3 bench/train.py --device cuda --compile blocks --models prior --batch 64 128 256 --steps 10 \
       2>&1 | tee "$OUT/bench-train.log"; pack
@@ -107,7 +107,7 @@ case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|di
     timeout 200 "${sample[@]}" --modes none,compile 2>&1 | tee "$OUT/bench-sample.log"; pack
     timeout 150 "${sample[@]}" --modes compile --prior-tokens summed 2>&1 | tee -a "$OUT/bench-sample.log"; pack
     timeout 55 "${paper[@]}" --compile blocks --models residual "${large[@]}" 2>&1 | tee "$OUT/bench-train.log"; pack
-    timeout 40 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
+    timeout 90 python3 bench/sim.py --device cuda --batch 1 1024 4096 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
     timeout 45 "${paper[@]}" --compile blocks --models residual 2>&1 | tee -a "$OUT/bench-train.log"; pack
     true ;;
   dit-sample)  # DiT-B sampling, eager / compiled whole / compiled with summed prior tokens (compiling takes ~1 min)
@@ -151,7 +151,7 @@ case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|di
     timeout 60 "${sample[@]}" --modes none,compile --profile 2>&1 | tee "$OUT/bench-sample.log"; pack
     timeout 50 "${sample[@]}" --modes compile --prior-tokens summed 2>&1 | tee -a "$OUT/bench-sample.log"; pack
     timeout 45 "${sample[@]}" --modes compile --sdpa flash 2>&1 | tee -a "$OUT/bench-sample.log"; pack
-    timeout 50 python3 bench/sim.py --device cuda --batch 1 1024 4096 --steps 20 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
+    timeout 90 python3 bench/sim.py --device cuda --batch 1 1024 4096 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
     timeout 60 python3 bench/sim_devices.py 2>&1 | tee "$OUT/sim-devices.log"; pack
     timeout 150 "${sample[@]}" --modes compile --compile-mode max-autotune-no-cudagraphs 2>&1 | tee -a "$OUT/bench-sample.log"; pack
     timeout 150 "${paper[@]}" --compile blocks --compile-mode max-autotune-no-cudagraphs --models residual 2>&1 \
