@@ -26,6 +26,7 @@ import numpy as np
 import warp as wp
 
 from clothsim.config import SimConfig
+from clothsim.simulate import episode_actions, reset_to_plans
 from clothsim.solver import ClothSolver, check_cpu_threads
 from clothsim.tasks import plan_episode
 from clothsim.template import Template, grid_template
@@ -99,7 +100,7 @@ def mid_motion_solver(template: Template, config: SimConfig, batch: int, device:
     config.validate()
     solver = ClothSolver(template, config, batch, device)
     plans = [plan_episode(template, config, 0, i, task) for i in range(batch)]
-    solver.reset(np.stack([p.initial_positions for p in plans]), np.stack([p.grasp_mask for p in plans]))
+    reset_to_plans(solver, plans)
     frame = min(config.num_actions - 1, config.tasks.start_delay[1] + config.tasks.move_steps[0] // 2)
     solver.set_action(wp.array(np.stack([p.actions[frame] for p in plans]), dtype=wp.vec3, device=solver.device))
     return solver
@@ -113,19 +114,8 @@ def episode_solver(template: Template, config: SimConfig, episode_ids, device: s
     return ClothSolver(template, config, len(plans), device), plans
 
 
-def reset_episodes(solver: ClothSolver, plans: list) -> None:
-    """Put the plans' cloths back at their start (in place: a captured CUDA graph stays valid)."""
-    solver.reset(np.stack([p.initial_positions for p in plans]), np.stack([p.grasp_mask for p in plans]))
-
-
-def episode_actions(plans: list, device) -> wp.array:
-    """The plans' actions (B, T-1, 3) as one device array in (T-1, B) order, one control step's B rows after another."""
-    actions = np.stack([p.actions for p in plans]).transpose(1, 0, 2)
-    return wp.array(np.ascontiguousarray(actions).reshape(-1, 3), dtype=wp.vec3, device=device)
-
-
 def step_episodes(solver: ClothSolver, actions: wp.array, steps: int) -> None:
-    """Run the next `steps` scripted control steps from the start (actions from `episode_actions`)."""
+    """Run the next `steps` scripted control steps from the start (actions from `simulate.episode_actions`)."""
     for t in range(steps):
         solver.set_action(actions, offset=t * solver.batch)
         solver.step()
@@ -165,14 +155,14 @@ def run_benchmark(device: str = "cpu", batch: int = 16, steps: int | None = None
 
     start = time.perf_counter()
     for run_solver, plans, actions in runs:  # warm-up: kernel compile/load and CUDA graph capture, one at a time
-        reset_episodes(run_solver, plans)
+        reset_to_plans(run_solver, plans)
         step_episodes(run_solver, actions, 1)
     wp.synchronize_device(solver.device)
     warmup = time.perf_counter() - start
     times = []
     for _ in range(repeats):
         for run_solver, plans, _actions in runs:  # untimed
-            reset_episodes(run_solver, plans)
+            reset_to_plans(run_solver, plans)
         wp.synchronize_device(solver.device)
         start = time.perf_counter()
         step_all(steps)

@@ -184,6 +184,26 @@ def limit_strain_pair(
 
 
 @wp.func
+def finish_particle(
+    p: int,
+    x: wp.array(dtype=wp.vec3),  # (P,) positions at the start of the substep
+    x_out: wp.array(dtype=wp.vec3),  # (P,) solved positions, clamped to the ground here
+    inv_mass: wp.array(dtype=wp.float32),  # (P,)
+    inv_dt: float,
+    v_out: wp.array(dtype=wp.vec3),  # (P,) (x_out - x) / dt
+):
+    # The end of a free particle's substep: the ground plane y = 0, after the contacts and again after the strain
+    # limiting that follows them (an edge pulled toward a particle on the floor may point below it), and the
+    # velocity of the final position.
+    if inv_mass[p] == 0.0:
+        return  # kinematic: exactly on the commanded path, its velocity set by the contact pass
+    out = x_out[p]
+    out = wp.vec3(out[0], wp.max(out[1], 0.0), out[2])
+    x_out[p] = out
+    v_out[p] = (out - x[p]) * inv_dt
+
+
+@wp.func
 def contact_particle(
     p: int,
     x: wp.array(dtype=wp.vec3),  # (P,) positions at the start of the substep
@@ -238,29 +258,8 @@ def contact_particle(
         # pressed by several others short of the collision distance (0.6 of it in folds).
         ccorr = ccorr * (CONTACT_OMEGA / wp.max(ccount, CONTACT_OMEGA))
 
-    out = xp + ccorr
-    out = wp.vec3(out[0], wp.max(out[1], 0.0), out[2])  # ground plane y = 0
-    x_out[p] = out
-    v_out[p] = (out - x[p]) * inv_dt
-
-
-@wp.func
-def finish_particle(
-    p: int,
-    x: wp.array(dtype=wp.vec3),  # (P,) positions at the start of the substep
-    x_out: wp.array(dtype=wp.vec3),  # (P,) solved positions, clamped to the ground here
-    inv_mass: wp.array(dtype=wp.float32),  # (P,)
-    inv_dt: float,
-    v_out: wp.array(dtype=wp.vec3),  # (P,) (x_out - x) / dt
-):
-    # After the strain limiting that follows the contacts: the ground again (an edge pulled toward a particle on the
-    # floor may point below it) and the velocities of the substep's final positions.
-    if inv_mass[p] == 0.0:
-        return  # kinematic: exactly on the commanded path, its velocity set by the contact pass
-    out = x_out[p]
-    out = wp.vec3(out[0], wp.max(out[1], 0.0), out[2])
-    x_out[p] = out
-    v_out[p] = (out - x[p]) * inv_dt
+    x_out[p] = xp + ccorr
+    finish_particle(p, x, x_out, inv_mass, inv_dt, v_out)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -39,14 +39,25 @@ class EpisodeBatch:
                             self.episode_id[rows], self.valid[rows], [self.reject_reason[i] for i in rows], self.seed)
 
 
+def reset_to_plans(solver: ClothSolver, plans: list) -> None:
+    """Put the solver's cloths at the plans' start (in place where it can: a captured CUDA graph stays valid)."""
+    solver.reset(np.stack([pl.initial_positions for pl in plans]), np.stack([pl.grasp_mask for pl in plans]))
+
+
+def episode_actions(plans: list, device) -> wp.array:
+    """The plans' actions (B, T-1, 3) as one device array in (T-1, B) order: control step t's B actions are rows
+    t * B ... (t + 1) * B - 1, what `ClothSolver.set_action(actions, offset=t * B)` takes."""
+    actions = np.stack([pl.actions for pl in plans]).transpose(1, 0, 2)
+    return wp.array(np.ascontiguousarray(actions).reshape(-1, 3), dtype=wp.vec3, device=device)
+
+
 def _run_episodes(plans: list, template: Template, config: SimConfig, device: str) -> tuple[np.ndarray, np.ndarray]:
     """Step one solver through the planned episodes -> positions (B, T, N, 3), contact-list overflow (B,)."""
     b, n, t_frames = len(plans), template.num_vertices, config.episode_frames
     solver = ClothSolver(template, config, b, device)
-    solver.reset(np.stack([pl.initial_positions for pl in plans]), np.stack([pl.grasp_mask for pl in plans]))
+    reset_to_plans(solver, plans)
     dev = solver.device
-    actions = np.stack([pl.actions for pl in plans])  # (B, T-1, 3)
-    actions_tb = wp.array(np.ascontiguousarray(actions.transpose(1, 0, 2)).reshape(-1, 3), dtype=wp.vec3, device=dev)
+    actions_tb = episode_actions(plans, dev)
     record = wp.empty(t_frames * b * n, dtype=wp.vec3, device=dev)  # (T, B, N) on device: one copy back at the end
     p = b * n
     wp.copy(record, solver.x, dest_offset=0, count=p)

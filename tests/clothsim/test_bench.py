@@ -4,14 +4,8 @@ import numpy as np
 import pytest
 
 from clothsim import SimConfig, grid_template, simulate
-from clothsim.bench import (
-    episode_actions,
-    episode_solver,
-    reset_episodes,
-    run_benchmark,
-    step_episodes,
-    traffic_per_control_step,
-)
+from clothsim.bench import episode_solver, run_benchmark, step_episodes, traffic_per_control_step
+from clothsim.simulate import episode_actions, reset_to_plans
 
 
 def test_benchmark_reports_consistent_rates():
@@ -42,7 +36,7 @@ def test_benchmark_replays_the_episodes_that_simulate_runs():
     solver, plans = episode_solver(template, config, [0, 1, 2], "cpu")
     actions = episode_actions(plans, solver.device)
     for _ in range(2):
-        reset_episodes(solver, plans)
+        reset_to_plans(solver, plans)
         step_episodes(solver, actions, config.num_actions)
         assert solver._launches  # kept across the reset
         np.testing.assert_array_equal(solver.positions(), expected)
@@ -51,7 +45,7 @@ def test_benchmark_replays_the_episodes_that_simulate_runs():
     _, (lift,) = episode_solver(template, config, [2], "cpu")
     assert lift.grasp_mask.sum() != corner.grasp_mask.sum()
     for plan, episode in ((corner, 0), (lift, 2)):
-        reset_episodes(single, [plan])
+        reset_to_plans(single, [plan])
         step_episodes(single, episode_actions([plan], single.device), config.num_actions)
         np.testing.assert_array_equal(single.positions()[0], expected[episode])
 
