@@ -36,7 +36,9 @@ commit 2dbac03 held one mid-motion action for every step instead, which drags th
 Warm-up (kernel load, CUDA graph capture) is excluded; each batch is timed `repeats` times, the median is shown
 (best in brackets). Memory traffic is the model in `clothsim/bench.py` (`traffic_per_control_step`): bytes of the
 per-particle and per-constraint arrays each launch reads and writes, every element once per launch; neighbour reads
-are counted as cache hits. It is an effective bandwidth, compared with the card's peak DRAM bandwidth.
+are counted as cache hits. It is an effective bandwidth, compared with the card's peak DRAM bandwidth. Candidate
+rebuilds: per cloth and control step (of 40 substeps), when the displacement since the last one spans the skin
+(`SimConfig.rebuild_when_moved`, from commit 9e627ab on; every 4 substeps before, i.e. 10).
 
 Targets (issue #2), default 40 x 40 cloth: >= 100 env-steps/s on the 2-core CPU (all its cores: `--threads`);
 >= 10,000 env-steps/s on one H100 with a batch >= 1,024. Reference: SoftGym (FleX) runs ~55 env-steps/s on an RTX 3080.
@@ -86,8 +88,8 @@ def format_section(results: list[dict], args: argparse.Namespace, command: str) 
            if load[0] > 2 else ""),
         "",
         "| batch | threads | steps x repeats | env-steps/s (best) | particle-substeps/s | est. traffic GB/s"
-        + (" | % of peak |" if peak else " |") + " warm-up s |",
-        "|---:|---:|---:|---:|---:|---:|" + ("---:|" if peak else "") + "---:|",
+        + (" | % of peak |" if peak else " |") + " candidate rebuilds per step | warm-up s |",
+        "|---:|---:|---:|---:|---:|---:|" + ("---:|" if peak else "") + "---:|---:|",
     ]
     for r in results:
         row = (f"| {r['batch']} | {r['threads']} | {r['steps']} x {r['repeats']} | {r['env_steps_per_s']:,.1f} "
@@ -95,7 +97,7 @@ def format_section(results: list[dict], args: argparse.Namespace, command: str) 
                f"{r['memory_traffic_gb_per_s']:.2f} |")
         if peak:
             row += f" {100 * r['memory_traffic_gb_per_s'] * 1e9 / peak:.1f} |"
-        lines.append(row + f" {r['warmup_seconds']:.2f} |")
+        lines.append(row + f" {r['rebuilds_per_step']:.2f} | {r['warmup_seconds']:.2f} |")
 
     lines += ["", target_line(results, device, (nx, ny))]
     biggest = max(results, key=lambda r: r["batch"])

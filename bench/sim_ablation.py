@@ -35,8 +35,9 @@ VARIANTS: dict[str, dict] = {
     "no tethers": {"tethers": False},
     "no long-range limits": {"long_range_hops": ()},
     "no self-collision (no candidates)": {"collision_distance": 1e-5, "collision_skin": 0.0},
-    "candidate rebuild every 8 substeps": {"grid_rebuild_every": 8},
-    "20 substeps (rebuild every 2)": {"substeps": 20, "grid_rebuild_every": 2},
+    "candidate rebuild every 4 substeps (fixed)": {"rebuild_when_moved": False},
+    "candidate skin 3 mm": {"collision_skin": 0.003},
+    "20 substeps": {"substeps": 20},
 }
 
 

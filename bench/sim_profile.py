@@ -57,7 +57,8 @@ def main() -> int:
     lines = ["# Simulator: device time per kernel", "",
              f"- command: `python bench/sim_profile.py {' '.join(sys.argv[1:])}`",
              f"- commit: {git_commit()}, warp {wp.__version__}, device: {wp.get_device(args.device).name}",
-             f"- 40 x 40 cloth, {config.substeps} substeps, grid rebuild every {config.grid_rebuild_every}; eager "
+             f"- 40 x 40 cloth, {config.substeps} substeps, candidate lists rebuilt "
+             f"{'when moved by the skin' if config.rebuild_when_moved else f'every {config.grid_rebuild_every}'}; eager "
              "launches (no graph); times summed over all launches of a kernel", ""]
     for batch in args.batch:
         rows, total = profile(args.device, batch, args.steps, config)

@@ -42,19 +42,24 @@ RADIX_SORT_PASSES = 8  # (cell, group) keys are 64-bit, sorted 8 bits per pass, 
 
 def traffic_per_control_step(num_vertices: int, num_pairs: int, batch: int, config: SimConfig,
                              grid_cells: int = 128**3, num_limit_pairs: int = 0,
-                             num_edges: int = 0) -> dict[str, float]:
+                             num_edges: int = 0, rebuilds: float | None = None) -> dict[str, float]:
     """Bytes moved per control step of `batch` cloths, per kernel (see the module docstring for what is counted).
 
     num_pairs: distance constraints (stretch, shear, bend); num_limit_pairs: unilateral long-range limits, if the
     solver has them (their writes counted as if every limit were active: an upper bound for that kernel);
-    num_edges: mesh edges, swept by the strain limiting (likewise an upper bound).
+    num_edges: mesh edges, swept by the strain limiting (likewise an upper bound); rebuilds: candidate-list rebuilds
+    per cloth and control step (measured: `ClothSolver.rebuild_counts`; None: every grid_rebuild_every substeps).
+    With config.rebuild_when_moved the parallel schedule bounds every cloth's displacement and builds the batch's
+    grid before every contact pass, and queries it for the cloths due.
     """
     p = num_vertices * batch
     sub = config.substeps
     sweeps = sub * config.iterations  # Gauss-Seidel sweeps over all constraint colours
     limit_sweeps = -(-sub // config.long_range_every) * config.iterations  # substeps 0, every, 2 every, ...
     strain_sweeps = sub * (config.strain_limit_passes + config.strain_limit_post_passes)
-    rebuilds = -(-sub // config.grid_rebuild_every)
+    scheduled = -(-sub // config.grid_rebuild_every)
+    rebuilds = scheduled if rebuilds is None else rebuilds
+    grid_builds = sub if config.rebuild_when_moved else scheduled
     # predict_positions: read x, v, inv_mass; write x_pred (neighbours' x, v: cache hits).
     predict = p * (2 * VEC3 + F32 + VEC3)
     # solve_distance_color, one launch per colour: both endpoints read and written, both inverse masses; the
@@ -74,13 +79,16 @@ def traffic_per_control_step(num_vertices: int, num_pairs: int, batch: int, conf
     per_point = 2 * VEC3 + (VEC3 + I32 + I64 + I32) + RADIX_SORT_PASSES * 2 * (I64 + I32) + (I64 + I32) + 3 * I32
     grid = p * per_point + 2 * grid_cells * I32
     anchor_copy = p * 2 * VEC3  # copy x -> anchor at the start of the control step
+    # displacement_partials + flag_rebuilds: read x_pred and x_ref (the per-lane bounds stay in cache)
+    check = p * 2 * VEC3 if config.rebuild_when_moved else 0
     items = {
         "predict_positions": sub * predict,
         "solve_distance": sweeps * solve,
         "solve_max_distance": limit_sweeps * limits,
         "limit_strain": strain_sweeps * strain,
         "resolve_contacts": sub * contacts,
-        "hash_grid_build": rebuilds * grid,
+        "rebuild_check": sub * check,
+        "hash_grid_build": grid_builds * grid,
         "collect_candidates": rebuilds * collect,
         "anchor_copy": anchor_copy,
     }
@@ -176,9 +184,12 @@ def run_benchmark(device: str = "cpu", batch: int = 16, steps: int | None = None
 
     n = template.num_vertices
     num_limits = solver.long_i.shape[0]
+    # the last repeat's rebuilds (every repeat replays the same episodes)
+    rebuilds = float(np.concatenate([run[0].rebuild_counts() for run in runs]).mean()) / steps
     traffic = traffic_per_control_step(n, len(solver.constraint_pairs), batch, config,
                                        grid_cells=sum(run[0].grid_cells for run in runs),
-                                       num_limit_pairs=num_limits, num_edges=solver.edge_i.shape[0])
+                                       num_limit_pairs=num_limits, num_edges=solver.edge_i.shape[0],
+                                       rebuilds=rebuilds)
     env_steps = steps * batch
     return {
         "device": solver.device,
@@ -192,6 +203,7 @@ def run_benchmark(device: str = "cpu", batch: int = 16, steps: int | None = None
         "num_limit_pairs": num_limits,
         "substeps": config.substeps,
         "iterations": config.iterations,
+        "rebuilds_per_step": rebuilds,
         "warmup_seconds": warmup,
         "seconds": seconds,
         "seconds_min": min(times),

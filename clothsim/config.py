@@ -55,7 +55,11 @@ class SimConfig:
     collision_distance: float = 0.006  # self-collision: min distance between non-neighbouring particles (m)
     rest_skip_factor: float = 2.0  # pairs closer than factor * collision_distance in material space never collide
     collision_skin: float = 0.006  # contact candidates reach this much past the collision distance (m)
-    grid_rebuild_every: int = 4  # substeps between hash-grid rebuilds (and contact-candidate lists)
+    # Verlet-list rebuilds: an episode's contact candidates are rebuilt once the displacement of its particles since
+    # the last rebuild spans more than the skin (then no pair within collision distance can be missing from them);
+    # False: every grid_rebuild_every substeps, whatever moved.
+    rebuild_when_moved: bool = True
+    grid_rebuild_every: int = 4  # substeps between rebuilds when rebuild_when_moved is False
     max_contact_candidates: int = 64  # per particle and rebuild (default episodes need <= ~25); more is rejected
     self_friction: float = 0.3  # friction between cloth layers in contact
     # ---- gripper
@@ -113,6 +117,8 @@ class SimConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"sim config {name} must be a positive integer, got {value!r}")
+        if not isinstance(self.rebuild_when_moved, bool):
+            raise ValueError(f"sim config rebuild_when_moved must be true or false, got {self.rebuild_when_moved!r}")
         if not isinstance(self.episode_frames, int) or self.episode_frames < 2:
             raise ValueError(f"sim config episode_frames must be an integer >= 2, got {self.episode_frames!r}")
         if self.internal_damping >= 1:

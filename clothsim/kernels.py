@@ -1,14 +1,15 @@
 """Warp kernels of the XPBD cloth solver. Per substep: predict, Gauss-Seidel over the constraint colours, tethers,
-strain limiting, contacts, strain limiting again.
+strain limiting, the candidate-list rebuilds that are due, contacts, strain limiting again.
 
 The physics lives in three `wp.func`s (`predict_particle`, `project_pair`, `contact_particle`) that two schedules
 share. On CUDA, one launch per stage and colour parallelises over B x (particles or constraints of a colour). On
 the CPU, where Warp runs a launch's threads one after another, the launch overhead of ~30 colour launches per substep
 dominated; `control_step_serial` runs one episode's substeps in one thread, visiting particles and constraints in
 the same order, so it computes the same numbers, with all of a control step's substeps and candidate rebuilds in
-one launch (with a hash grid, whose build is a host call, one launch per rebuild interval).
-Both take their self-collision candidates from lists rebuilt every few substeps (Verlet lists): `collect_candidates`
-from one grouped hash grid (CUDA), `collect_episode_candidates` from a dense grid per episode (CPU).
+one launch (on per-episode dense grids; a grouped hash grid, whose build is a host call, runs the parallel schedule).
+Both take their self-collision candidates from Verlet lists rebuilt when an episode has moved by the skin
+(`rebuild_due`): `collect_candidates` from one grouped hash grid (CUDA), `collect_episode_candidates` from a dense
+grid per episode (CPU).
 
 All particle arrays are flat over the batch: particle p = b * N + i for episode b, template vertex i. Template
 data (constraint adjacency, material coordinates) is shared by every episode and indexed by i.
@@ -95,21 +96,21 @@ def project_to_band(
 ):
     i = b * num_vertices + vi
     j = b * num_vertices + vj
+    d = x_pred[i] - x_pred[j]
+    length_sq = wp.dot(d, d)
+    if length_sq <= hi * hi and length_sq >= lo * lo:
+        return  # inside the band (an inactive limit): no square root, no masses read
     wi = inv_mass[i]
     wj = inv_mass[j]
     if wi + wj == 0.0:
         return
-    d = x_pred[i] - x_pred[j]
-    length_sq = wp.dot(d, d)
-    if length_sq <= hi * hi and length_sq >= lo * lo:
-        return  # inside the band (an inactive limit): no square root
     length = wp.sqrt(length_sq)
     if length < 1.0e-9:
         return
-    dlambda = -(length - wp.clamp(length, lo, hi)) / (wi + wj + alpha)
-    n = d / length
-    x_pred[i] = x_pred[i] + n * (wi * dlambda)
-    x_pred[j] = x_pred[j] - n * (wj * dlambda)
+    # x_i += n wi dlambda with n = d / length, dlambda = -(length - target) / (wi + wj + alpha): one division
+    scale = (wp.clamp(length, lo, hi) - length) / (length * (wi + wj + alpha))
+    x_pred[i] = x_pred[i] + d * (wi * scale)
+    x_pred[j] = x_pred[j] - d * (wj * scale)
 
 
 @wp.func
@@ -311,6 +312,8 @@ def collect_candidates(
     query_radius: float,  # collision distance + skin
     rest_skip: float,
     max_candidates: int,  # K
+    rebuild_flag: wp.array(dtype=wp.int32),  # (B,) 1: this episode's lists are rebuilt now (flag_rebuilds)
+    x_ref: wp.array(dtype=wp.vec3),  # (P,) out: the positions the lists were built from
     candidates: wp.array(dtype=wp.int32),  # (P * K,) out
     candidate_count: wp.array(dtype=wp.int32),  # (P,) out
     overflow: wp.array(dtype=wp.int32),  # (P,) set to 1 (never cleared here) when more than K were in range
@@ -319,7 +322,10 @@ def collect_candidates(
     # rebuild, and the substeps in between only test the particles it found within collision distance + skin.
     p = wp.tid()
     b = p // num_vertices
+    if rebuild_flag[b] == 0:
+        return  # this episode keeps its lists
     base = b * num_vertices
+    x_ref[p] = x[p]
     count = wp.int32(0)  # dynamic loop variable
     if inv_mass[p] > 0.0:  # grasped vertices are kinematic and never pushed
         xp = x[p]
@@ -346,6 +352,7 @@ def collect_episode_candidates(
     cell_fill: wp.array(dtype=wp.int32),  # (B * D^3,) scratch: next free slot of each cell while sorting
     sorted_particle: wp.array(dtype=wp.int32),  # (P,) scratch: the episode's vertices ordered by cell
     particle_cell: wp.array(dtype=wp.int32),  # (P,) scratch
+    x_ref: wp.array(dtype=wp.vec3),  # (P,) out: the positions the lists were built from
     candidates: wp.array(dtype=wp.int32), candidate_count: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
 ):
@@ -386,12 +393,14 @@ def collect_episode_candidates(
         cell_fill[cf + c] = cell_fill[cf + c] + 1
 
     # Each pair once, stored in the list of each of its free particles: a particle scans its own cell for higher
-    # vertices and, of the neighbour cells its query box touches, only the 13 "forward" ones (lexicographically
-    # greater offsets); a pair in two cells is then met from the lower cell only. Half the visits of a full query.
+    # vertices and, of its neighbour cells, only the 13 "forward" ones (lexicographically greater offsets); a pair in
+    # two cells is then met from the lower cell only. Half the visits of a full query. A cell is skipped when it lies
+    # farther than the query radius from the particle (its gap per axis, summed in squares): ~10 % of a rebuild.
     radius_sq = query_radius * query_radius
     skip_sq = rest_skip * rest_skip
     for i in range(n):
         candidate_count[base + i] = 0
+        x_ref[base + i] = x[base + i]
     for i in range(n):
         p = base + i
         xp = x[p]
@@ -401,34 +410,46 @@ def collect_episode_candidates(
         cz0 = c0 % nz
         cy0 = (c0 // nz) % ny
         cx0 = c0 // (ny * nz)
-        r0 = wp.cw_mul(xp - lo - wp.vec3(query_radius), inv_cell)
-        r1 = wp.cw_mul(xp - lo + wp.vec3(query_radius), inv_cell)
+        rel = wp.cw_mul(xp - lo, inv_cell)  # the particle in cell units
         for dx in range(0, 2):
-            for dy in range(-1, 2):
-                for dz in range(-1, 2):
-                    forward = dx > 0 or dy > 0 or (dy == 0 and dz >= 0)
-                    cx = cx0 + dx
+            cx = cx0 + dx
+            gx = wp.float32(0.0)
+            if dx == 1:
+                gx = (float(cx) - rel[0]) * cell[0]
+            if cx < nx and gx * gx < radius_sq:
+                for dy in range(-1, 2):
                     cy = cy0 + dy
-                    cz = cz0 + dz
-                    if forward and cx < nx and cy >= 0 and cy < ny and cz >= 0 and cz < nz:
-                        # skip cells the query box misses (cells >= radius: the box spans at most 3 per axis)
-                        if float(cx) <= r1[0] and float(cy + 1) > r0[1] and float(cy) <= r1[1] \
-                                and float(cz + 1) > r0[2] and float(cz) <= r1[2]:
-                            own = dx == 0 and dy == 0 and dz == 0
-                            c = (cx * ny + cy) * nz + cz
-                            for k in range(cell_start[cs + c], cell_start[cs + c + 1]):
-                                j = sorted_particle[base + k]
-                                if (j > i or not own) and in_contact_range(xp, x[base + j], ui, uv[j], radius_sq,
-                                                                           skip_sq):
-                                    q = base + j
-                                    if free_i:
-                                        candidate_count[p] = store_candidate(p, q, max_candidates,
-                                                                             candidate_count[p], candidates,
-                                                                             overflow)
-                                    if inv_mass[q] > 0.0:
-                                        candidate_count[q] = store_candidate(q, p, max_candidates,
-                                                                             candidate_count[q], candidates,
-                                                                             overflow)
+                    gy = wp.float32(0.0)
+                    if dy == 1:
+                        gy = (float(cy) - rel[1]) * cell[1]
+                    if dy == -1:
+                        gy = (rel[1] - float(cy0)) * cell[1]
+                    gxy = gx * gx + gy * gy
+                    if cy >= 0 and cy < ny and gxy < radius_sq:
+                        for dz in range(-1, 2):
+                            cz = cz0 + dz
+                            gz = wp.float32(0.0)
+                            if dz == 1:
+                                gz = (float(cz) - rel[2]) * cell[2]
+                            if dz == -1:
+                                gz = (rel[2] - float(cz0)) * cell[2]
+                            forward = dx > 0 or dy > 0 or (dy == 0 and dz >= 0)
+                            if forward and cz >= 0 and cz < nz and gxy + gz * gz < radius_sq:
+                                own = dx == 0 and dy == 0 and dz == 0
+                                c = (cx * ny + cy) * nz + cz
+                                for k in range(cell_start[cs + c], cell_start[cs + c + 1]):
+                                    j = sorted_particle[base + k]
+                                    if (j > i or not own) and in_contact_range(xp, x[base + j], ui, uv[j], radius_sq,
+                                                                               skip_sq):
+                                        q = base + j
+                                        if free_i:
+                                            candidate_count[p] = store_candidate(p, q, max_candidates,
+                                                                                 candidate_count[p], candidates,
+                                                                                 overflow)
+                                        if inv_mass[q] > 0.0:
+                                            candidate_count[q] = store_candidate(q, p, max_candidates,
+                                                                                 candidate_count[q], candidates,
+                                                                                 overflow)
     for i in range(n):
         count = wp.min(candidate_count[base + i], max_candidates)
         sort_candidates(base + i, count, max_candidates, candidates)
@@ -441,12 +462,80 @@ def collect_candidates_serial(
     num_vertices: int, query_radius: float, rest_skip: float, max_candidates: int, grid_dim: int,
     cell_start: wp.array(dtype=wp.int32), cell_fill: wp.array(dtype=wp.int32),
     sorted_particle: wp.array(dtype=wp.int32), particle_cell: wp.array(dtype=wp.int32),
+    rebuild_flag: wp.array(dtype=wp.int32), x_ref: wp.array(dtype=wp.vec3),
     candidates: wp.array(dtype=wp.int32), candidate_count: wp.array(dtype=wp.int32),
     overflow: wp.array(dtype=wp.int32),
 ):
-    collect_episode_candidates(wp.tid(), x, inv_mass, uv, num_vertices, query_radius, rest_skip, max_candidates,
-                               grid_dim, cell_start, cell_fill, sorted_particle, particle_cell, candidates,
-                               candidate_count, overflow)
+    b = wp.tid()
+    if rebuild_flag[b] == 1:
+        collect_episode_candidates(b, x, inv_mass, uv, num_vertices, query_radius, rest_skip, max_candidates,
+                                   grid_dim, cell_start, cell_fill, sorted_particle, particle_cell, x_ref,
+                                   candidates, candidate_count, overflow)
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      When to rebuild (both schedules, before each contact pass)
+# ------------------------------------------------------------------------------------------------
+
+@wp.func
+def displacement_bounds(x: wp.array(dtype=wp.vec3), x_ref: wp.array(dtype=wp.vec3), first: int, stop: int,
+                        stride: int):
+    """Per-axis min and max of x - x_ref over particles first, first + stride, ... < stop."""
+    lo = wp.vec3(1.0e30)
+    hi = wp.vec3(-1.0e30)
+    for p in range(first, stop, stride):
+        d = x[p] - x_ref[p]
+        lo = wp.min(lo, d)
+        hi = wp.max(hi, d)
+    return lo, hi
+
+
+@wp.func
+def rebuild_due(moved: int, scheduled: int, stale: int, lo: wp.vec3, hi: wp.vec3, skin: float) -> int:
+    """1 if an episode's candidate lists must be rebuilt before this contact pass, else 0.
+
+    moved = 1 (SimConfig.rebuild_when_moved): when the displacements since the last rebuild span more than the skin
+    (|max - min| per axis, as a vector), or the lists predate the episode (stale, set by reset). Any two particles'
+    relative displacement is at most that span, so a pair now closer than the collision distance was within
+    collision distance + skin at the last rebuild: the lists hold every contact, and, sorted, sum them in the same
+    order as lists rebuilt this substep would (bit-identical trajectories, with far fewer rebuilds in still or rigidly
+    carried phases). moved = 0: when `scheduled` (every grid_rebuild_every substeps)."""
+    if moved == 0:
+        return scheduled
+    span = hi - lo
+    if stale == 1 or wp.dot(span, span) > skin * skin:
+        return 1
+    return 0
+
+
+@wp.kernel
+def displacement_partials(x: wp.array(dtype=wp.vec3), x_ref: wp.array(dtype=wp.vec3), num_vertices: int,
+                          lanes: int, lo_out: wp.array(dtype=wp.vec3), hi_out: wp.array(dtype=wp.vec3)):
+    # (B, lanes) threads: lane s of episode b bounds its particles s, s + lanes, ... (coalesced on a GPU).
+    b, s = wp.tid()
+    first = b * num_vertices
+    lo, hi = displacement_bounds(x, x_ref, first + s, first + num_vertices, lanes)
+    lo_out[b * lanes + s] = lo
+    hi_out[b * lanes + s] = hi
+
+
+@wp.kernel
+def flag_rebuilds(lo_part: wp.array(dtype=wp.vec3), hi_part: wp.array(dtype=wp.vec3), lanes: int, moved: int,
+                  scheduled: int, skin: float, stale: wp.array(dtype=wp.int32), rebuild_flag: wp.array(dtype=wp.int32),
+                  rebuild_count: wp.array(dtype=wp.int32)):
+    # One thread per episode: min / max are exact, so the lanes' bounds combine to the serial schedule's bits.
+    b = wp.tid()
+    lo = wp.vec3(1.0e30)
+    hi = wp.vec3(-1.0e30)
+    if moved == 1:
+        for s in range(lanes):
+            lo = wp.min(lo, lo_part[b * lanes + s])
+            hi = wp.max(hi, hi_part[b * lanes + s])
+    due = rebuild_due(moved, scheduled, stale[b], lo, hi, skin)
+    rebuild_flag[b] = due
+    if due == 1:
+        stale[b] = 0
+        rebuild_count[b] = rebuild_count[b] + 1
 
 
 # ------------------------------------------------------------------------------------------------
@@ -539,34 +628,28 @@ def control_step_serial(
     edge_rest: wp.array(dtype=wp.float32), num_edges: int, strain_limit: float, strain_passes: int,
     strain_post_passes: int, long_every: int, inv_dt: float,
     x_tmp: wp.array(dtype=wp.vec3),  # (P,) scratch: each substep's result before it is copied back into x
-    first_substep: int,  # this launch runs substeps [first_substep, first_substep + num_substeps) of `substeps`
-    num_substeps: int,
-    rebuild_candidates: int,  # 1: rebuild the candidate lists every grid_rebuild_every substeps here (dense
-    # per-episode grids); 0: the caller rebuilt them before this launch (one grouped hash grid, a host call)
-    grid_rebuild_every: int, query_radius: float, rest_skip: float, grid_dim: int,
-    cell_start: wp.array(dtype=wp.int32), cell_fill: wp.array(dtype=wp.int32),
+    rebuild_when_moved: int, grid_rebuild_every: int, skin: float, query_radius: float, rest_skip: float,
+    grid_dim: int, cell_start: wp.array(dtype=wp.int32), cell_fill: wp.array(dtype=wp.int32),
     sorted_particle: wp.array(dtype=wp.int32), particle_cell: wp.array(dtype=wp.int32),
+    x_ref: wp.array(dtype=wp.vec3),  # (P,) the positions the candidate lists were built from
+    stale: wp.array(dtype=wp.int32),  # (B,) 1 until the episode's first rebuild after a reset
+    rebuild_count: wp.array(dtype=wp.int32),  # (B,) rebuilds since the reset
     overflow: wp.array(dtype=wp.int32),
 ):
-    # One thread = one episode's control step (or, with a hash grid, the substeps between two rebuilds): the anchor
-    # copy, the candidate rebuilds and the substeps in the parallel schedule's order, in one launch instead of ~50
-    # (their overhead was ~0.5 ms per step, ~3 % of the 40 x 40 cloth's on one core; with several solver threads
-    # they also contended for the GIL).
+    # One thread = one episode's control step: the anchor copy, the candidate rebuilds (dense per-episode grids) and
+    # the substeps in the parallel schedule's order, in one launch instead of ~50 (their overhead was ~0.5 ms per
+    # step, ~3 % of the 40 x 40 cloth's on one core; with several solver threads they also contended for the GIL).
     b = wp.tid()
     first = b * num_vertices
-    if first_substep == 0:
-        for p in range(first, first + num_vertices):
-            anchor[p] = x[p]
-    for k in range(first_substep, first_substep + num_substeps):
-        if rebuild_candidates == 1 and k % grid_rebuild_every == 0:
-            collect_episode_candidates(b, x, inv_mass, uv, num_vertices, query_radius, rest_skip, max_candidates,
-                                       grid_dim, cell_start, cell_fill, sorted_particle, particle_cell, candidates,
-                                       candidate_count, overflow)
+    stop = first + num_vertices
+    for p in range(first, stop):
+        anchor[p] = x[p]
+    for k in range(substeps):
         # float32 division of exact integers: the bits of Python's float64 quotient rounded to float32 (checked for
         # every k < n <= 1024), so the pinch follows the same path.
         frac = float(k + 1) / float(substeps)
         # ---- the substep, x -> x_tmp, in the parallel schedule's order (constraints sorted by colour)
-        for p in range(first, first + num_vertices):
+        for p in range(first, stop):
             predict_particle(p, x, v, inv_mass, anchor, action, nbr_offsets, nbr_index, num_vertices, frac, dt,
                              gravity, drag_factor, internal_damping, ground_friction, x_pred)
         for _it in range(iterations):
@@ -575,21 +658,32 @@ def control_step_serial(
             if k % long_every == 0:
                 for c in range(num_long):
                     project_pair(b, c, x_pred, inv_mass, long_i, long_j, long_max, long_alpha, num_vertices, 1)
-        for p in range(first, first + num_vertices):
+        for p in range(first, stop):
             tether_particle(p, x_pred, inv_mass, uv, num_vertices, grasp_index, max_grasped)
         for _pass in range(strain_passes):
             for c in range(num_edges):
                 limit_strain_pair(b, c, x_pred, inv_mass, edge_i, edge_j, edge_rest, strain_limit, num_vertices)
-        for p in range(first, first + num_vertices):
+        lo = wp.vec3(0.0)
+        hi = wp.vec3(0.0)
+        if rebuild_when_moved == 1:
+            lo, hi = displacement_bounds(x_pred, x_ref, first, stop, 1)
+        scheduled = wp.where(k % grid_rebuild_every == 0, 1, 0)
+        if rebuild_due(rebuild_when_moved, scheduled, stale[b], lo, hi, skin) == 1:
+            collect_episode_candidates(b, x_pred, inv_mass, uv, num_vertices, query_radius, rest_skip,
+                                       max_candidates, grid_dim, cell_start, cell_fill, sorted_particle,
+                                       particle_cell, x_ref, candidates, candidate_count, overflow)
+            stale[b] = 0
+            rebuild_count[b] = rebuild_count[b] + 1
+        for p in range(first, stop):
             contact_particle(p, x, x_pred, inv_mass, candidates, candidate_count, max_candidates,
                              collision_distance, self_friction, inv_dt, x_tmp, v)
         if strain_post_passes > 0:
             for _pass in range(strain_post_passes):
                 for c in range(num_edges):
                     limit_strain_pair(b, c, x_tmp, inv_mass, edge_i, edge_j, edge_rest, strain_limit, num_vertices)
-            for p in range(first, first + num_vertices):
+            for p in range(first, stop):
                 finish_particle(p, x, x_tmp, inv_mass, inv_dt, v)
         # The contact pass reads the start positions while writing the new ones, so the substep cannot work in
         # place; copying back (N vec3) keeps x the current state for the next substep and the rebuilds.
-        for p in range(first, first + num_vertices):
+        for p in range(first, stop):
             x[p] = x_tmp[p]

@@ -62,20 +62,25 @@ Constraints, derived from the triangle topology so any template works:
 - bend: the opposite vertices across every other interior edge (soft, so the cloth folds).
 Contact: ground plane y = 0 with Coulomb friction (position based), and particle-particle self-collision between
 particles of the same episode whose material distance is at least `rest_skip_factor * collision_distance` (closer
-ones are rest neighbours, which the constraints already space). Every `grid_rebuild_every` substeps a spatial grid
-gives each free particle the particles within collision distance + `collision_skin` as its contact candidates (a
-Verlet list, at most `max_contact_candidates`; an episode that overflows it is rejected), and the substeps until the
-next rebuild test only those. A pair approaching by less than the skin between rebuilds is still found: at the
-default 40 substeps and rebuild every 4, 0.75 m/s of relative speed (a 3 mm skin let the swinging layers of a vertical
-lift through on a coarse cloth). The grid: on CUDA one grouped `wp.HashGrid` (group = episode), each cloth shifted by
-whole cells to its own region of the periodic grid (`grid_cloth_offsets`) so a large batch does not pile every cloth
-into the same cells; on the CPU a dense grid per episode, counting-sorted by one thread (`episode_grids`). Querying
+ones are rest neighbours, which the constraints already space). A spatial grid gives each free particle the
+particles within collision distance + `collision_skin` as its contact candidates (a Verlet list, at most
+`max_contact_candidates`; an episode that overflows it is rejected), and the contact passes test only those. An
+episode's lists are rebuilt, from the positions the contact pass is about to test, once the displacements of its
+particles since the last rebuild span more than the skin (`SimConfig.rebuild_when_moved`, `kernels.rebuild_due`): no
+two particles can then have closed in by more than the skin, so the lists hold every pair within collision distance
+and the trajectories are bit-identical to lists rebuilt before every contact pass. Over the scripted episodes that
+takes ~3-4 rebuilds per control step in folds and ~10 in lifts (the draped and the lying parts move apart), against
+10 for the fixed cadence of every 4 substeps used before, which missed contacts in lifts (swinging layers closing
+faster than 0.75 m/s) and still rebuilt a cloth lying still. The grid: on CUDA one grouped `wp.HashGrid` (group =
+episode), built before every contact pass and queried for the episodes due, each cloth shifted by whole cells to its
+own region of the periodic grid (`grid_cloth_offsets`) so a large batch does not pile every cloth into the same
+cells; on the CPU a dense grid per episode, counting-sorted by one thread (`episode_grids`). Querying
 a hash grid every substep, as before the lists, was half of a CPU substep.
 
 Grasped vertices have inverse mass 0 and sit on the commanded path: at substep k of n they are at
 anchor + action * (k / n), so at the end of the control step they are exactly anchor + action in float32.
-On CUDA the whole control step (grid rebuilds included) is captured once in a CUDA graph and replayed; on the CPU it
-is one launch, one thread per episode (`kernels.control_step_serial`).
+On CUDA the whole control step (rebuild decisions and grid rebuilds included) is captured once in a CUDA graph and
+replayed; on the CPU it is one launch, one thread per episode (`kernels.control_step_serial`).
 """
 
 from __future__ import annotations
@@ -92,6 +97,8 @@ from clothsim.template import Template
 # Most cells per axis of a per-episode grid: per axis, cell = max(query radius, bounding-box extent / 32), so a
 # 12 mm query keeps 12 mm cells while the cloth spans less than 0.38 m that way, and coarser ones only beyond.
 EPISODE_GRID_DIM = 32
+# Threads per episode bounding the displacements since the last rebuild in the parallel schedule.
+DISPLACEMENT_LANES = 32
 
 # ------------------------------------------------------------------------------------------------
 #                                      Device
@@ -360,11 +367,17 @@ class ClothSolver:
         self.candidates = wp.zeros(p * k, dtype=wp.int32, device=dev)  # (P, K) flat
         self.candidate_count = wp.zeros(p, dtype=wp.int32, device=dev)
         self.candidate_overflow = wp.zeros(p, dtype=wp.int32, device=dev)  # sticky until reset
+        self.x_ref = wp.zeros_like(self.x)  # the positions each episode's lists were built from
+        self.stale = wp.ones(self.batch, dtype=wp.int32, device=dev)  # lists predating the episode: rebuild first
+        self.rebuild_count = wp.zeros(self.batch, dtype=wp.int32, device=dev)
+        self.rebuild_flag = wp.zeros(self.batch, dtype=wp.int32, device=dev)  # parallel schedule: rebuild now
+        self.bound_lo = wp.zeros(self.batch * DISPLACEMENT_LANES, dtype=wp.vec3, device=dev)
+        self.bound_hi = wp.zeros_like(self.bound_lo)
         self._graph = None
         self._launches: dict = {}
-        # CPU: one launch per control step (kernels.control_step_serial; with one grouped hash grid, one per
-        # rebuild); CUDA: parallel launches per stage and colour.
-        self.serial = not cuda
+        # CPU: one launch per control step (kernels.control_step_serial, dense per-episode grids); CUDA (or one
+        # grouped hash grid): parallel launches per stage and colour.
+        self.serial = not cuda and self.episode_grids
 
     # --------------------------------------------------------------------------------------------
 
@@ -378,6 +391,8 @@ class ClothSolver:
         self.v.zero_()
         self.inv_mass.assign(inv_mass)
         self.candidate_overflow.zero_()
+        self.stale.fill_(1)
+        self.rebuild_count.zero_()
         table = grasp_table(mask) if self.config.tethers else np.full((mask.shape[0], 1), -1, np.int32)
         if table.shape[1] == self.max_grasped and self.grasp_index.shape[0] == table.size:
             self.grasp_index.assign(table.ravel())  # in place: the captured graph and recorded launches stay valid
@@ -391,6 +406,10 @@ class ClothSolver:
         """(B,) bool: an episode had a particle with more than `max_contact_candidates` candidates at some rebuild
         since `reset` (its extra contacts were not resolved)."""
         return self.candidate_overflow.numpy().reshape(self.batch, self.num_vertices).any(axis=1)
+
+    def rebuild_counts(self) -> np.ndarray:
+        """(B,) candidate-list rebuilds of each episode since `reset`."""
+        return self.rebuild_count.numpy().copy()
 
     def set_action(self, action: wp.array, offset: int = 0) -> None:
         """Copy this control step's (B,) vec3 gripper displacement from `action[offset : offset + B]`."""
@@ -424,46 +443,51 @@ class ClothSolver:
             self._launches[key] = launch
         return launch
 
-    def _collect_candidates(self, x_a: wp.array, parity: int, skip: float) -> None:
-        """Rebuild the hash grid(s) from x_a and each free particle's list of contact candidates."""
-        cfg, p = self.config, self.num_particles
-        outputs = [self.candidates, self.candidate_count, self.candidate_overflow]
-        if self.episode_grids:
-            self._record(("collect", parity), kernels.collect_candidates_serial, self.batch,
-                         [x_a, self.inv_mass, self.uv, self.num_vertices, self.cell_size, skip,
-                          cfg.max_contact_candidates, EPISODE_GRID_DIM, self.cell_start, self.cell_fill,
-                          self.sorted_particle, self.particle_cell], outputs).launch()
+    def _rebuild_candidates(self, k: int, skip: float) -> None:
+        """Parallel schedule, before substep k's contact pass: flag the episodes whose lists are due
+        (`kernels.rebuild_due`) and rebuild theirs from x_pred."""
+        cfg, dev, p = self.config, self.device, self.num_particles
+        moved = int(cfg.rebuild_when_moved)
+        scheduled = int(k % cfg.grid_rebuild_every == 0)
+        if moved:
+            wp.launch(kernels.displacement_partials, dim=(self.batch, DISPLACEMENT_LANES), device=dev,
+                      inputs=[self.x_pred, self.x_ref, self.num_vertices, DISPLACEMENT_LANES],
+                      outputs=[self.bound_lo, self.bound_hi])
+        elif not scheduled:
             return
-        self._record(("offset", parity), kernels.offset_grid_points, p,
-                     [x_a, self.cloth_offset, self.num_vertices], [self.grid_points]).launch()
+        wp.launch(kernels.flag_rebuilds, dim=self.batch, device=dev,
+                  inputs=[self.bound_lo, self.bound_hi, DISPLACEMENT_LANES, moved, scheduled, cfg.collision_skin,
+                          self.stale], outputs=[self.rebuild_flag, self.rebuild_count])
+        outputs = [self.x_ref, self.candidates, self.candidate_count, self.candidate_overflow]
+        if self.episode_grids:
+            wp.launch(kernels.collect_candidates_serial, dim=self.batch, device=dev,
+                      inputs=[self.x_pred, self.inv_mass, self.uv, self.num_vertices, self.cell_size, skip,
+                              cfg.max_contact_candidates, EPISODE_GRID_DIM, self.cell_start, self.cell_fill,
+                              self.sorted_particle, self.particle_cell, self.rebuild_flag], outputs=outputs)
+            return
+        # One grid for the batch, built whenever any episode may need it (on a GPU a fraction of a rebuild's query).
+        wp.launch(kernels.offset_grid_points, dim=p, device=dev,
+                  inputs=[self.x_pred, self.cloth_offset, self.num_vertices], outputs=[self.grid_points])
         self.grid.build(self.grid_points, self.cell_size, groups=self.groups)
-        self._record(("collect", parity), kernels.collect_candidates, p,
-                     [x_a, self.inv_mass, self.uv, self.grid.id, self.cloth_offset, self.num_vertices,
-                      self.cell_size, skip, cfg.max_contact_candidates], outputs).launch()
+        wp.launch(kernels.collect_candidates, dim=p, device=dev,
+                  inputs=[self.x_pred, self.inv_mass, self.uv, self.grid.id, self.cloth_offset, self.num_vertices,
+                          self.cell_size, skip, cfg.max_contact_candidates, self.rebuild_flag], outputs=outputs)
 
     def _serial_step(self, skip: float) -> None:
-        """The control step through kernels.control_step_serial: one launch (dense per-episode grids, rebuilt inside
-        it), or one launch per rebuild interval after the host-side hash-grid rebuild. The kernel leaves every
-        substep's result in self.x, so the rebuilds always read self.x."""
+        """The control step through kernels.control_step_serial: one launch, candidate rebuilds inside it."""
         cfg, dt = self.config, self.config.substep_dt
-        n_sub, every = cfg.substeps, cfg.grid_rebuild_every
-        rebuild_inside = self.episode_grids
-        for k0 in range(0, n_sub, n_sub if rebuild_inside else every):
-            if not rebuild_inside:
-                self._collect_candidates(self.x, 0, skip)
-            count = n_sub - k0 if rebuild_inside else min(every, n_sub - k0)
-            self._record(("control_step", k0), kernels.control_step_serial, self.batch, [
-                self.x, self.v, self.inv_mass, self.anchor, self.action, self.nbr_offsets, self.nbr_index,
-                self.num_vertices, n_sub, dt, cfg.gravity, 1.0 / (1.0 + cfg.air_drag * dt), cfg.internal_damping,
-                cfg.ground_friction, self.x_pred, self.pair_i, self.pair_j, self.pair_rest, self.pair_alpha,
-                self.pair_i.shape[0], self.long_i, self.long_j, self.long_max, self.long_alpha, self.long_i.shape[0],
-                cfg.iterations, self.uv, self.candidates, self.candidate_count, cfg.max_contact_candidates,
-                cfg.collision_distance, cfg.self_friction, self.grasp_index, self.max_grasped, self.edge_i,
-                self.edge_j, self.edge_rest, self.edge_i.shape[0], cfg.strain_limit, cfg.strain_limit_passes,
-                cfg.strain_limit_post_passes, cfg.long_range_every, 1.0 / dt,
-                self.x_tmp, k0, count, int(rebuild_inside), every, self.cell_size, skip, EPISODE_GRID_DIM,
-                self.cell_start, self.cell_fill, self.sorted_particle, self.particle_cell,
-                self.candidate_overflow]).launch()
+        self._record("control_step", kernels.control_step_serial, self.batch, [
+            self.x, self.v, self.inv_mass, self.anchor, self.action, self.nbr_offsets, self.nbr_index,
+            self.num_vertices, cfg.substeps, dt, cfg.gravity, 1.0 / (1.0 + cfg.air_drag * dt), cfg.internal_damping,
+            cfg.ground_friction, self.x_pred, self.pair_i, self.pair_j, self.pair_rest, self.pair_alpha,
+            self.pair_i.shape[0], self.long_i, self.long_j, self.long_max, self.long_alpha, self.long_i.shape[0],
+            cfg.iterations, self.uv, self.candidates, self.candidate_count, cfg.max_contact_candidates,
+            cfg.collision_distance, cfg.self_friction, self.grasp_index, self.max_grasped, self.edge_i,
+            self.edge_j, self.edge_rest, self.edge_i.shape[0], cfg.strain_limit, cfg.strain_limit_passes,
+            cfg.strain_limit_post_passes, cfg.long_range_every, 1.0 / dt, self.x_tmp, int(cfg.rebuild_when_moved),
+            cfg.grid_rebuild_every, cfg.collision_skin, self.cell_size, skip, EPISODE_GRID_DIM, self.cell_start,
+            self.cell_fill, self.sorted_particle, self.particle_cell, self.x_ref, self.stale, self.rebuild_count,
+            self.candidate_overflow]).launch()
 
     def _control_step(self) -> None:
         cfg = self.config
@@ -471,15 +495,15 @@ class ClothSolver:
         dev, p = self.device, self.num_particles
         skip = cfg.rest_skip_factor * cfg.collision_distance
         if self.serial:
+            if not self.episode_grids:
+                raise ValueError("the serial CPU schedule rebuilds its candidate lists on per-episode grids: "
+                                 "episode_grids=False needs the parallel schedule")
             self._serial_step(skip)
             return
         wp.copy(self.anchor, self.x)
         drag = 1.0 / (1.0 + cfg.air_drag * dt)
         x_a, x_b = self.x, self.x_tmp
         for k in range(n_sub):
-            parity = k % 2  # x_a is self.x on even substeps, self.x_tmp on odd ones
-            if k % cfg.grid_rebuild_every == 0:
-                self._collect_candidates(x_a, parity, skip)
             frac = float(k + 1) / float(n_sub)
             wp.launch(kernels.predict_positions, dim=p, device=dev,
                       inputs=[x_a, self.v, self.inv_mass, self.anchor, self.action, self.nbr_offsets,
@@ -504,6 +528,7 @@ class ClothSolver:
                     wp.launch(kernels.limit_strain_color, dim=(self.batch, count), device=dev,
                               inputs=[self.x_pred, self.inv_mass, self.edge_i, self.edge_j, self.edge_rest,
                                       cfg.strain_limit, first, self.num_vertices])
+            self._rebuild_candidates(k, skip)
             wp.launch(kernels.resolve_contacts, dim=p, device=dev,
                       inputs=[x_a, self.x_pred, self.inv_mass, self.candidates, self.candidate_count,
                               cfg.max_contact_candidates, cfg.collision_distance, cfg.self_friction, 1.0 / dt],

@@ -15,6 +15,7 @@ def test_benchmark_reports_consistent_rates():
     assert r["seconds_min"] <= r["seconds"] <= r["seconds_max"]
     assert r["env_steps_per_s"] == pytest.approx(2 * 2 / r["seconds"])
     assert r["particle_substeps_per_s"] == pytest.approx(r["env_steps_per_s"] * 4 * 36)
+    assert 0 < r["rebuilds_per_step"] <= 4  # measured: at most one per substep
     assert r["memory_traffic_gb_per_s"] == pytest.approx(2 * r["bytes_per_control_step"]["total"] / r["seconds"] / 1e9)
     threaded = run_benchmark("cpu", batch=3, steps=2, template=grid_template(6, 6), config=config, threads=2)
     assert threaded["threads"] == 2 and threaded["env_steps_per_s"] == pytest.approx(3 * 2 / threaded["seconds"])
@@ -75,9 +76,18 @@ def test_traffic_model_scales_with_batch_substeps_and_sweeps():
     fine = traffic_per_control_step(50, 100, 1, SimConfig(substeps=2 * SimConfig().substeps), grid_cells=0)
     assert fine["predict_positions"] == 2 * base["predict_positions"]
     # Clearing the hash-grid tables costs the same whatever the batch.
+    # Clearing the hash-grid tables costs the same whatever the batch; with rebuild_when_moved the grid is built
+    # before every contact pass, on the fixed cadence every grid_rebuild_every substeps.
     cleared = traffic_per_control_step(50, 100, 1, SimConfig(), grid_cells=1000)
-    rebuilds = -(-SimConfig().substeps // SimConfig().grid_rebuild_every)
-    assert cleared["hash_grid_build"] - base["hash_grid_build"] == rebuilds * 2 * 1000 * 4
+    assert cleared["hash_grid_build"] - base["hash_grid_build"] == SimConfig().substeps * 2 * 1000 * 4
+    fixed = SimConfig(rebuild_when_moved=False)
+    cleared = traffic_per_control_step(50, 100, 1, fixed, grid_cells=1000)
+    rebuilds = -(-fixed.substeps // fixed.grid_rebuild_every)
+    assert cleared["hash_grid_build"] - traffic_per_control_step(50, 100, 1, fixed, grid_cells=0)["hash_grid_build"] \
+        == rebuilds * 2 * 1000 * 4
+    # The candidate queries follow the measured rebuilds.
+    assert traffic_per_control_step(50, 100, 1, SimConfig(), grid_cells=0, rebuilds=2.0)["collect_candidates"] \
+        == pytest.approx(0.2 * traffic_per_control_step(50, 100, 1, fixed, grid_cells=0)["collect_candidates"])
     assert base["total"] == pytest.approx(sum(v for k, v in base.items() if k != "total"))
 
 

@@ -221,19 +221,52 @@ def _run_plans(plans, cfg: SimConfig, serial: bool, spread_grid: bool = False, e
 
 
 def test_serial_cpu_schedule_equals_parallel_schedule():
-    # The CPU runs each control step as one serial launch (with one grouped hash grid, one per rebuild); CUDA uses
-    # the per-colour parallel launches. All visit the same constraints in the same order, so on the CPU they agree
-    # bit for bit (this also runs CUDA's kernels).
+    # The CPU runs each control step as one serial launch (per-episode grids); CUDA uses the per-colour parallel
+    # launches (with one grouped hash grid). All visit the same constraints in the same order and find the same
+    # contacts, so on the CPU they agree bit for bit (this also runs CUDA's kernels).
     from clothsim.tasks import plan_episode
 
     cfg = SimConfig(episode_frames=5)
 
     plans = [plan_episode(SMALL, cfg, 4, i, i % 3) for i in range(3)]
     runs = [_run_plans(plans, cfg, serial=serial, episode_grids=grids)
-            for serial, grids in ((True, True), (True, False), (False, True))]
+            for serial, grids in ((True, True), (False, True), (False, False))]
     assert np.abs(runs[0][:, -1] - runs[0][:, 0]).max() > 1e-3  # the cloth moved
     np.testing.assert_array_equal(runs[0], runs[1])
     np.testing.assert_array_equal(runs[0], runs[2])
+    with pytest.raises(ValueError, match="episode_grids=False needs the parallel schedule"):
+        _run_plans(plans, cfg, serial=True, episode_grids=False)
+
+
+def test_rebuild_when_moved_finds_every_contact_with_fewer_rebuilds():
+    # Candidate lists rebuilt only once an episode's displacements since the last rebuild span the skin hold every
+    # pair within collision distance, so the contacts (sorted lists) and the trajectories are those of lists rebuilt
+    # before every contact pass, bit for bit, at a fraction of their rebuilds.
+    from clothsim.tasks import plan_episode
+
+    cfg = SimConfig(episode_frames=12)
+    plans = [plan_episode(SMALL, cfg, 5, i, i % 3) for i in range(3)]
+    counts = {}
+    runs = {}
+    for name, changes in (("moved", {}), ("every", dict(rebuild_when_moved=False, grid_rebuild_every=1)),
+                          ("fixed", dict(rebuild_when_moved=False))):
+        run_cfg = dataclasses.replace(cfg, **changes)
+        solver = ClothSolver(SMALL, run_cfg, len(plans))
+        solver.reset(np.stack([p.initial_positions for p in plans]), np.stack([p.grasp_mask for p in plans]))
+        frames = []
+        for t in range(cfg.num_actions):
+            solver.set_action(wp.array(np.stack([p.actions[t] for p in plans]), dtype=wp.vec3))
+            solver.step()
+            frames.append(solver.positions())
+        runs[name], counts[name] = np.stack(frames, 1), solver.rebuild_counts()
+    for b in range(2):  # the folds bring their layers into contact
+        assert closest_colliding_distance(runs["every"][b], SMALL, cfg) < 1.5 * cfg.collision_distance, b
+    np.testing.assert_array_equal(runs["moved"], runs["every"])
+    steps = cfg.num_actions
+    assert counts["every"].tolist() == [steps * cfg.substeps] * 3
+    assert counts["fixed"].tolist() == [steps * cfg.substeps // cfg.grid_rebuild_every] * 3
+    # (a 7.5 cm cloth folded in 9 steps moves fast: here the fixed cadence's 110 would be too few)
+    assert (counts["moved"] >= 1).all() and (counts["moved"] < counts["every"] // 3).all(), counts["moved"]
 
 
 def test_grid_layouts_find_the_same_contacts():
@@ -271,16 +304,17 @@ def _crumpled_solver(batch: int, config: SimConfig, spread_grid: bool = False,
     return solver, pos
 
 
-@pytest.mark.parametrize("substeps, rebuild_every", [(40, 4), (7, 3)])
-def test_one_launch_control_step_equals_substep_launches(substeps, rebuild_every):
-    # The CPU launches a whole control step at once (kernels.control_step_serial): its per-substep frac, candidate
-    # rebuilds and substeps must give the parallel schedule's substep-by-substep launches (same per-episode grids)
-    # exactly, odd substep counts included; with one grouped hash grid it launches once per rebuild interval. A
-    # crumpled cloth whose candidate lists overflow: self-contact is active from the first substep. (Overflowing
-    # lists keep the first K candidates each grid finds, so only runs on the same grid kind are compared.)
-    cfg = SimConfig(substeps=substeps, grid_rebuild_every=rebuild_every, max_contact_candidates=24)
+@pytest.mark.parametrize("substeps, moved, rebuild_every", [(40, True, 4), (7, False, 3)])
+def test_one_launch_control_step_equals_substep_launches(substeps, moved, rebuild_every):
+    # The CPU launches a whole control step at once (kernels.control_step_serial): its per-substep frac, rebuild
+    # decisions, candidate rebuilds and substeps must give the parallel schedule's substep-by-substep launches (same
+    # per-episode grids) exactly, odd substep counts included. A crumpled cloth whose candidate lists overflow:
+    # self-contact is active from the first substep. (Overflowing lists keep the first K candidates each grid finds,
+    # so the grouped hash grid is compared on its own: parallel launches against themselves after a reset.)
+    cfg = SimConfig(substeps=substeps, rebuild_when_moved=moved, grid_rebuild_every=rebuild_every,
+                    max_contact_candidates=24)
     runs = []
-    for serial, grids in ((True, True), (False, True), (True, False), (False, False)):
+    for serial, grids in ((True, True), (False, True), (False, False), (False, False)):
         solver, pos = _crumpled_solver(2, cfg, episode_grids=grids)
         solver.serial = serial
         solver.set_action(wp.array([[0.0, 0.004, 0.002], [0.003, 0.001, -0.002]], dtype=wp.vec3))
@@ -288,12 +322,14 @@ def test_one_launch_control_step_equals_substep_launches(substeps, rebuild_every
         for _ in range(3):
             solver.step()
             states.append([solver.positions(), solver.v.numpy().copy(), solver.candidates.numpy().copy(),
-                           solver.candidate_count.numpy().copy(), solver.contact_overflow()])
-        if serial and grids:
-            assert list(solver._launches) == [("control_step", 0)]  # the whole control step in one launch
+                           solver.candidate_count.numpy().copy(), solver.contact_overflow(),
+                           solver.rebuild_counts()])
+        if serial:
+            assert list(solver._launches) == ["control_step"]  # the whole control step in one launch
         runs.append(states)
-    assert runs[0][-1][3].sum() > 5 * SMALL.num_vertices and runs[0][-1][4].tolist() == [True, True]
+    assert runs[0][0][3].sum() > 2 * SMALL.num_vertices and runs[0][-1][4].tolist() == [True, True]
     assert np.abs(runs[0][-1][0] - pos).max() > 1e-3  # the cloth moved
+    assert 1 <= runs[0][-1][5].min() < 3 * substeps
     for serial_run, parallel_run in ((runs[0], runs[1]), (runs[2], runs[3])):
         for serial_state, parallel_state in zip(serial_run, parallel_run, strict=True):
             for a, b in zip(serial_state, parallel_state, strict=True):
@@ -306,9 +342,11 @@ def test_contact_candidates_are_the_particles_in_range(episode_grids, spread):
     # episode within collision distance + skin: what the substeps between rebuilds test. Per-episode grids (CPU),
     # one grouped grid (CUDA), and the grouped grid with every cloth shifted to its own cells.
     cfg = SimConfig(max_contact_candidates=256, substeps=1)
-    solver, pos = _crumpled_solver(2, cfg, spread_grid=spread, episode_grids=episode_grids)
+    solver, _ = _crumpled_solver(2, cfg, spread_grid=spread, episode_grids=episode_grids)
     assert solver.episode_grids == episode_grids
-    solver.step()  # one substep: the only rebuild is from the reset positions
+    solver.step()  # one substep: the only rebuild is before its contact pass, from the positions kept in x_ref
+    assert solver.rebuild_counts().tolist() == [1, 1]
+    pos = solver.x_ref.numpy().reshape(2, SMALL.num_vertices, 3)
     n, k = SMALL.num_vertices, cfg.max_contact_candidates
     count = solver.candidate_count.numpy()
     cand = solver.candidates.numpy().reshape(-1, k)
