@@ -128,16 +128,17 @@ case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|di
     timeout 230 "${paper[@]}" --compile full --compile-mode max-autotune-no-cudagraphs --models residual 2>&1 \
       | tee -a "$OUT/bench-train.log"; pack
     true ;;
-  sim-mfu)  # the simulator with the strain sweeps after the contacts (both schedules; throughput over whole scripted
-    # episodes; issue #2's figures on CUDA), then the 768 x 12 DiT's MFU compiled whole over 30 steps; ~5 minutes
+  sim-mfu)  # the simulator (both schedules; throughput over whole scripted episodes; issue #2's figures on CUDA; the
+    # per-kernel profile), then the 768 x 12 DiT's MFU compiled whole over 30 steps; ~6 minutes
     pack() { tar czf "$OUT/results-sim-mfu.tgz" results; }
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
     timeout 80 python3 bench/sim_devices.py 2>&1 | tee "$OUT/sim-devices.log"; pack
     timeout 120 python3 bench/sim.py --device cuda --batch 1 1024 4096 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
     long=(python3 bench/train.py --device cuda --config paper --steps 30 --out results/bench-train-paper.md
           --compile full --models residual "${large[@]}")
-    timeout 110 "${long[@]}" --batch 1024 2>&1 | tee "$OUT/bench-train.log"; pack
     timeout 60 python3 bench/sim_quality.py --device cuda 2>&1 | tee "$OUT/sim-quality.log"; pack
+    timeout 40 python3 bench/sim_profile.py --device cuda --batch 1 1024 --steps 3 2>&1 | tee "$OUT/profile-sim.log"; pack
+    timeout 110 "${long[@]}" --batch 1024 2>&1 | tee "$OUT/bench-train.log"; pack
     timeout 90 "${long[@]}" --batch 512 2>&1 | tee -a "$OUT/bench-train.log"; pack
     true ;;
   dit5)  # packed after every piece; the autotuned pieces last, as the whole may outrun one call's 10 minutes
