@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import warp as wp
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -73,7 +74,7 @@ def main() -> None:
         raise SystemExit(f"error: {exc}") from None
     body = render(rows)
     print(body)
-    device = cpu_model() if args.device == "cpu" else args.device
+    device = cpu_model() if args.device == "cpu" else wp.get_device(args.device).name  # the card, by name
     command = "python bench/sim_quality.py " + " ".join(sys.argv[1:])
     write_section(args.out, f"{args.device}: {device}", f"## {args.device}: {device}\n\n- command: `{command.strip()}`\n"
                   f"- commit: {git_commit()}\n\n{body}", PREAMBLE)
