@@ -31,6 +31,26 @@ def git_commit() -> str:
     return head + ("+dirty" if dirty else "")
 
 
+def cpu_jiffies() -> tuple[int, int] | None:
+    """(steal, total) CPU time of the whole machine since boot from /proc/stat, in clock ticks; None off Linux.
+    Steal is time the hypervisor ran someone else on this VM's cores: a benchmark's wall clock counts it."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()
+    except (OSError, IndexError):
+        return None
+    if fields[0] != "cpu" or len(fields) < 9:
+        return None
+    ticks = [int(f) for f in fields[1:9]]  # user nice system idle iowait irq softirq steal
+    return ticks[7], sum(ticks)
+
+
+def steal_share(before: tuple[int, int] | None, after: tuple[int, int] | None) -> float | None:
+    """Fraction of the machine's CPU time stolen between two `cpu_jiffies` readings (None if unknown)."""
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    return (after[0] - before[0]) / (after[1] - before[1])
+
+
 def cpu_model() -> str:
     """The CPU's model name and logical core count."""
     try:

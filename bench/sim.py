@@ -23,7 +23,7 @@ sys.path.insert(0, str(ROOT))
 
 import warp as wp  # noqa: E402
 
-from bench.provenance import cpu_model, git_commit, write_section  # noqa: E402
+from bench.provenance import cpu_jiffies, cpu_model, git_commit, steal_share, write_section  # noqa: E402
 from clothsim.bench import run_benchmark  # noqa: E402
 from clothsim.config import SimConfig  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
@@ -38,7 +38,9 @@ Warm-up (kernel load, CUDA graph capture) is excluded; each batch is timed `repe
 per-particle and per-constraint arrays each launch reads and writes, every element once per launch; neighbour reads
 are counted as cache hits. It is an effective bandwidth, compared with the card's peak DRAM bandwidth. Candidate
 rebuilds: per cloth and control step (of 40 substeps), when the displacement since the last one spans the skin
-(`SimConfig.rebuild_when_moved`, from commit 9e627ab on; every 4 substeps before, i.e. 10).
+(`SimConfig.rebuild_when_moved`, from commit 9e627ab on; every 4 substeps before, i.e. 10). CPU steal: the share
+of the machine's CPU time the hypervisor gave to other guests while the batch ran (/proc/stat); on a shared VM the
+same code's rates vary run to run by tens of percent, and more so with steal.
 
 Targets (issue #2), default 40 x 40 cloth: >= 100 env-steps/s on the 2-core CPU (all its cores: `--threads`);
 >= 10,000 env-steps/s on one H100 with a batch >= 1,024. Reference: SoftGym (FleX) runs ~55 env-steps/s on an RTX 3080.
@@ -88,8 +90,8 @@ def format_section(results: list[dict], args: argparse.Namespace, command: str) 
            if load[0] > 2 else ""),
         "",
         "| batch | threads | steps x repeats | env-steps/s (best) | particle-substeps/s | est. traffic GB/s"
-        + (" | % of peak |" if peak else " |") + " candidate rebuilds per step | warm-up s |",
-        "|---:|---:|---:|---:|---:|---:|" + ("---:|" if peak else "") + "---:|---:|",
+        + (" | % of peak |" if peak else " |") + " candidate rebuilds per step | CPU steal % | warm-up s |",
+        "|---:|---:|---:|---:|---:|---:|" + ("---:|" if peak else "") + "---:|---:|---:|",
     ]
     for r in results:
         row = (f"| {r['batch']} | {r['threads']} | {r['steps']} x {r['repeats']} | {r['env_steps_per_s']:,.1f} "
@@ -97,7 +99,8 @@ def format_section(results: list[dict], args: argparse.Namespace, command: str) 
                f"{r['memory_traffic_gb_per_s']:.2f} |")
         if peak:
             row += f" {100 * r['memory_traffic_gb_per_s'] * 1e9 / peak:.1f} |"
-        lines.append(row + f" {r['rebuilds_per_step']:.2f} | {r['warmup_seconds']:.2f} |")
+        steal = "n/a" if r["cpu_steal"] is None else f"{100 * r['cpu_steal']:.1f}"
+        lines.append(row + f" {r['rebuilds_per_step']:.2f} | {steal} | {r['warmup_seconds']:.2f} |")
 
     lines += ["", target_line(results, device, (nx, ny))]
     biggest = max(results, key=lambda r: r["batch"])
@@ -163,12 +166,14 @@ def main(argv: list[str] | None = None) -> int:
     template = grid_template(*args.grid)
     results = []
     for batch in args.batch:
+        jiffies = cpu_jiffies()
         try:
             r = run_benchmark(args.device, batch, args.steps, template=template, config=SimConfig(),
                               repeats=args.repeats, threads=min(args.threads, batch))
         except ValueError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
+        r["cpu_steal"] = steal_share(jiffies, cpu_jiffies())
         results.append(r)
         print(f"{r['device']} batch {batch:>5} x{r['threads']} threads: {r['env_steps_per_s']:>10,.1f} env-steps/s  "
               f"{r['particle_substeps_per_s']:.3e} particle-substeps/s  "

@@ -110,3 +110,15 @@ def test_results_file_keeps_other_devices_sections(tmp_path, bench_script):
     assert "new" in text and "faster" in text and sim.TITLE not in text
     assert sim.peak_bandwidth("NVIDIA H100 80GB HBM3") == 3.35e12
     assert sim.peak_bandwidth("NVIDIA H100 PCIe") == 2.0e12
+
+
+def test_steal_share_from_proc_stat_readings(bench_script):
+    bench_script("sim")  # puts the repository root on sys.path
+    from bench.provenance import cpu_jiffies, steal_share
+
+    assert steal_share((10, 1000), (15, 1100)) == 0.05
+    assert steal_share(None, (15, 1100)) is None and steal_share((10, 1000), (10, 1000)) is None
+    reading = cpu_jiffies()
+    if reading is not None:  # Linux
+        steal, total = reading
+        assert 0 <= steal <= total
