@@ -31,6 +31,7 @@ VARIANTS: dict[str, dict] = {
     "default": {},
     "no strain limiting": {"strain_limit_passes": 0, "strain_limit_post_passes": 0},
     "no strain-limit sweeps after the contacts": {"strain_limit_post_passes": 0},
+    "no settle iterations": {"settle_iterations": 0},
     "long-range limits every substep": {"long_range_every": 1},
     "no tethers": {"tethers": False},
     "no long-range limits": {"long_range_hops": ()},

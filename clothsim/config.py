@@ -41,6 +41,12 @@ class SimConfig:
     strain_limit: float = 0.1
     strain_limit_passes: int = 1  # sweeps before the contacts, per substep (0: none)
     strain_limit_post_passes: int = 2  # sweeps after the contacts per substep (0: the contacts have the last word)
+    # Settle (positions only, velocities untouched): each control step ends with iterations of a contact pass, a strain
+    # band sweep (over-relaxed, the band a hair inside strain_limit so that rounding cannot read above it) and the
+    # ground, until one moves nothing; the last iterations skip the contacts, so the band has the last word.
+    settle_iterations: int = 40
+    settle_contact_iterations: int = 20
+    settle_omega: float = 1.6
     episode_frames: int = 38  # frames per episode (3 observed + 35 predicted); actions = frames - 1
     # ---- material
     areal_density: float = 8.0  # kg/m^2 (SoftGym: ~0.5 kg over 0.25 m x 0.25 m)
@@ -65,10 +71,9 @@ class SimConfig:
     # ---- gripper
     grasp_radius: float = 0.01  # vertices within this material distance of the pick point are grasped (a pinch)
     # ---- validity (an episode violating any of these is rejected)
-    # Measured at the defaults (40 x 40, seeds 3, 5, 100-104, all tasks; results/sim-quality.md): median |strain| < 1 %,
-    # 99th percentile <= 10 %, the worst single edge 0.10-0.18 in folds and 0.15-0.23 in vertical lifts (0.24-0.75 /
-    # 0.42-0.45 without any strain limiting), within 1-3 edges of the rigid pinch; 0.6 rejects blow-ups only.
-    # Issue #2's "max < 10 %" is not met (tests/clothsim xfail it strictly).
+    # Measured at the defaults (40 x 40, seeds 3, 5, 100-104 and 106-112, all tasks; results/sim-quality.md): median
+    # |strain| < 1 %, every edge of every frame < 10 % (the settle iterations; 0.10-0.23 before them, 0.24-0.75
+    # without any strain limiting); 0.6 rejects blow-ups only.
     max_strain: float = 0.6  # |l - L| / L of any material edge in any frame
     max_speed: float = 4.0  # m/s of any vertex between frames
     max_penetration: float = 1e-4  # m below the ground plane
@@ -109,7 +114,10 @@ class SimConfig:
                 raise ValueError(f"sim config {name} must be >= 0, got {value!r}")
         if not (isinstance(self.strain_limit, (int, float)) and 0 < self.strain_limit < 1):
             raise ValueError(f"sim config strain_limit must be in (0, 1), got {self.strain_limit!r}")
-        for name in ("strain_limit_passes", "strain_limit_post_passes"):
+        if not (isinstance(self.settle_omega, (int, float)) and 0 < self.settle_omega < 2):
+            raise ValueError(f"sim config settle_omega must be in (0, 2), got {self.settle_omega!r}")
+        for name in ("strain_limit_passes", "strain_limit_post_passes", "settle_iterations",
+                     "settle_contact_iterations"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 0:
                 raise ValueError(f"sim config {name} must be an integer >= 0, got {value!r}")

@@ -1,5 +1,6 @@
 """Warp kernels of the XPBD cloth solver. Per substep: predict, Gauss-Seidel over the constraint colours, tethers,
-strain limiting, the candidate-list rebuilds that are due, contacts, strain limiting again.
+strain limiting, the candidate-list rebuilds that are due, contacts, strain limiting again; per control step, after
+the last substep, the settle iterations (positions only: contacts, the strain band over-relaxed, the ground).
 
 The physics lives in three `wp.func`s (`predict_particle`, `project_pair`, `contact_particle`) that two schedules
 share. On CUDA, one launch per stage and colour parallelises over B x (particles or constraints of a colour). On
@@ -93,24 +94,27 @@ def project_to_band(
     lo: float,  # the pair's distance is moved into [lo, hi]: lo = hi = rest (bilateral), lo = 0 (a max distance)
     hi: float,
     alpha: float,  # XPBD compliance / dt^2 (0 = a hard projection)
-):
+    omega: float,  # relaxation: 1 projects onto the band's edge, > 1 past it into the band (SOR)
+) -> int:
+    # 1 if the pair was moved, else 0.
     i = b * num_vertices + vi
     j = b * num_vertices + vj
     d = x_pred[i] - x_pred[j]
     length_sq = wp.dot(d, d)
     if length_sq <= hi * hi and length_sq >= lo * lo:
-        return  # inside the band (an inactive limit): no square root, no masses read
+        return 0  # inside the band (an inactive limit): no square root, no masses read
     wi = inv_mass[i]
     wj = inv_mass[j]
     if wi + wj == 0.0:
-        return
+        return 0
     length = wp.sqrt(length_sq)
     if length < 1.0e-9:
-        return
+        return 0
     # x_i += n wi dlambda with n = d / length, dlambda = -(length - target) / (wi + wj + alpha): one division
-    scale = (wp.clamp(length, lo, hi) - length) / (length * (wi + wj + alpha))
+    scale = omega * (wp.clamp(length, lo, hi) - length) / (length * (wi + wj + alpha))
     x_pred[i] = x_pred[i] + d * (wi * scale)
     x_pred[j] = x_pred[j] - d * (wj * scale)
+    return 1
 
 
 @wp.func
@@ -132,7 +136,7 @@ def project_pair(
     lo = rest[c]
     if unilateral == 1:
         lo = 0.0
-    project_to_band(x_pred, inv_mass, b, num_vertices, pair_i[c], pair_j[c], lo, rest[c], alpha[c])
+    project_to_band(x_pred, inv_mass, b, num_vertices, pair_i[c], pair_j[c], lo, rest[c], alpha[c], 1.0)
 
 
 @wp.func
@@ -178,10 +182,11 @@ def limit_strain_pair(
     pair_j: wp.array(dtype=wp.int32),  # (E,)
     rest: wp.array(dtype=wp.float32),  # (E,) rest length
     strain_limit: float,  # |l - L| / L allowed before the edge is projected back to the band's edge
+    omega: float,  # 1: onto the band's edge; > 1: over-relaxed, into the band
     num_vertices: int,
-):
-    project_to_band(x_pred, inv_mass, b, num_vertices, pair_i[c], pair_j[c], rest[c] * (1.0 - strain_limit),
-                    rest[c] * (1.0 + strain_limit), 0.0)
+) -> int:
+    return project_to_band(x_pred, inv_mass, b, num_vertices, pair_i[c], pair_j[c], rest[c] * (1.0 - strain_limit),
+                           rest[c] * (1.0 + strain_limit), 0.0, omega)
 
 
 @wp.func
@@ -202,6 +207,56 @@ def finish_particle(
     out = wp.vec3(out[0], wp.max(out[1], 0.0), out[2])
     x_out[p] = out
     v_out[p] = (out - x[p]) * inv_dt
+
+
+@wp.func
+def contact_correction(
+    p: int,
+    xp: wp.vec3,  # the free particle's position
+    x: wp.array(dtype=wp.vec3),  # (P,) positions at the start of the substep (friction)
+    x_pos: wp.array(dtype=wp.vec3),  # (P,) the positions being separated
+    inv_mass: wp.array(dtype=wp.float32),
+    candidates: wp.array(dtype=wp.int32),  # (P * K,) contact candidates of each particle (collect_candidates)
+    candidate_count: wp.array(dtype=wp.int32),  # (P,) how many of its K slots are used
+    max_candidates: int,  # K
+    collision_distance: float,
+    self_friction: float,  # 0: no friction (x is not read)
+) -> wp.vec3:
+    # ---- self-collision against the non-neighbouring particles of the same episode found at the last grid
+    # rebuild (a Verlet list: rest neighbours are already filtered out), Jacobi: this particle's share of the pushes
+    w = inv_mass[p]
+    ccorr = wp.vec3(0.0)
+    ccount = wp.float32(0.0)
+    for k in range(candidate_count[p]):
+        other = candidates[p * max_candidates + k]
+        xo = x_pos[other]
+        d = xp - xo
+        length = wp.length(d)
+        if length < collision_distance and length > 1.0e-9:
+            n = d / length
+            w_other = inv_mass[other]
+            if xo[1] <= ON_GROUND and n[1] > 0.0:
+                # The other particle rests on the ground, which takes its half of the push (the clamp below undoes
+                # it): this one takes the whole push, or a layer sags into the one lying on the floor.
+                w_other = 0.0
+            share = w / (w + w_other)
+            push = n * ((collision_distance - length) * share)
+            if self_friction > 0.0:
+                # Friction between layers: cancel part of the tangential relative motion over the substep.
+                rel = (xp - x[p]) - (xo - x[other])
+                tang = rel - n * wp.dot(rel, n)
+                tang_len = wp.length(tang)
+                limit = self_friction * (collision_distance - length)
+                if tang_len > 1.0e-12:
+                    push = push - tang * (wp.min(tang_len, limit) / tang_len * share)
+            ccorr = ccorr + push
+            ccount += 1.0
+    if ccount > 0.0:
+        # Jacobi over the contacts with over-relaxation (Macklin et al. 2014): the summed pushes scaled by
+        # omega / n, never beyond one push's own size (omega = 1.5). Plain averaging (1 / n) left a particle
+        # pressed by several others short of the collision distance (0.6 of it in folds).
+        ccorr = ccorr * (CONTACT_OMEGA / wp.max(ccount, CONTACT_OMEGA))
+    return ccorr
 
 
 @wp.func
@@ -226,41 +281,38 @@ def contact_particle(
         v_out[p] = (xp - x[p]) * inv_dt
         return
 
-    # ---- self-collision against the non-neighbouring particles of the same episode found at the last grid
-    # rebuild (a Verlet list: rest neighbours are already filtered out), Jacobi
-    ccorr = wp.vec3(0.0)
-    ccount = wp.float32(0.0)
-    for k in range(candidate_count[p]):
-        other = candidates[p * max_candidates + k]
-        xo = x_pred[other]
-        d = xp - xo
-        length = wp.length(d)
-        if length < collision_distance and length > 1.0e-9:
-            n = d / length
-            w_other = inv_mass[other]
-            if xo[1] <= ON_GROUND and n[1] > 0.0:
-                # The other particle rests on the ground, which takes its half of the push (the clamp below undoes
-                # it): this one takes the whole push, or a layer sags into the one lying on the floor.
-                w_other = 0.0
-            share = w / (w + w_other)
-            push = n * ((collision_distance - length) * share)
-            # Friction between layers: cancel part of the tangential relative motion over the substep.
-            rel = (xp - x[p]) - (xo - x[other])
-            tang = rel - n * wp.dot(rel, n)
-            tang_len = wp.length(tang)
-            limit = self_friction * (collision_distance - length)
-            if tang_len > 1.0e-12:
-                push = push - tang * (wp.min(tang_len, limit) / tang_len * share)
-            ccorr = ccorr + push
-            ccount += 1.0
-    if ccount > 0.0:
-        # Jacobi over the contacts with over-relaxation (Macklin et al. 2014): the summed pushes scaled by
-        # omega / n, never beyond one push's own size (omega = 1.5). Plain averaging (1 / n) left a particle
-        # pressed by several others short of the collision distance (0.6 of it in folds).
-        ccorr = ccorr * (CONTACT_OMEGA / wp.max(ccount, CONTACT_OMEGA))
-
-    x_out[p] = xp + ccorr
+    x_out[p] = xp + contact_correction(p, xp, x, x_pred, inv_mass, candidates, candidate_count, max_candidates,
+                                       collision_distance, self_friction)
     finish_particle(p, x, x_out, inv_mass, inv_dt, v_out)
+
+
+@wp.func
+def separate_particle(
+    p: int,
+    x: wp.array(dtype=wp.vec3),  # (P,) positions
+    inv_mass: wp.array(dtype=wp.float32),
+    candidates: wp.array(dtype=wp.int32), candidate_count: wp.array(dtype=wp.int32), max_candidates: int,
+    collision_distance: float,
+    x_out: wp.array(dtype=wp.vec3),  # (P,) out: x pushed out of contact (Jacobi), no friction
+) -> int:
+    # The settle iterations' contact pass (positions only); 1 if the particle was pushed.
+    xp = x[p]
+    x_out[p] = xp
+    if inv_mass[p] == 0.0:
+        return 0
+    ccorr = contact_correction(p, xp, x, x, inv_mass, candidates, candidate_count, max_candidates,
+                               collision_distance, 0.0)
+    x_out[p] = xp + ccorr
+    if ccorr[0] == 0.0 and ccorr[1] == 0.0 and ccorr[2] == 0.0:
+        return 0
+    return 1
+
+
+@wp.func
+def clamp_to_ground(p: int, x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32)):
+    if inv_mass[p] > 0.0:
+        xp = x[p]
+        x[p] = wp.vec3(xp[0], wp.max(xp[1], 0.0), xp[2])
 
 
 # ------------------------------------------------------------------------------------------------
@@ -581,11 +633,25 @@ def resolve_tethers(
 @wp.kernel
 def limit_strain_color(
     x_pred: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), pair_i: wp.array(dtype=wp.int32),
-    pair_j: wp.array(dtype=wp.int32), rest: wp.array(dtype=wp.float32), strain_limit: float, first: int,
-    num_vertices: int,
+    pair_j: wp.array(dtype=wp.int32), rest: wp.array(dtype=wp.float32), strain_limit: float, omega: float,
+    first: int, num_vertices: int,
 ):
     b, k = wp.tid()
-    limit_strain_pair(b, first + k, x_pred, inv_mass, pair_i, pair_j, rest, strain_limit, num_vertices)
+    limit_strain_pair(b, first + k, x_pred, inv_mass, pair_i, pair_j, rest, strain_limit, omega, num_vertices)
+
+
+@wp.kernel
+def separate_particles(
+    x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), candidates: wp.array(dtype=wp.int32),
+    candidate_count: wp.array(dtype=wp.int32), max_candidates: int, collision_distance: float,
+    x_out: wp.array(dtype=wp.vec3),
+):
+    separate_particle(wp.tid(), x, inv_mass, candidates, candidate_count, max_candidates, collision_distance, x_out)
+
+
+@wp.kernel
+def clamp_particles_to_ground(x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32)):
+    clamp_to_ground(wp.tid(), x, inv_mass)
 
 
 @wp.kernel
@@ -635,6 +701,7 @@ def control_step_serial(
     stale: wp.array(dtype=wp.int32),  # (B,) 1 until the episode's first rebuild after a reset
     rebuild_count: wp.array(dtype=wp.int32),  # (B,) rebuilds since the reset
     overflow: wp.array(dtype=wp.int32),
+    settle_iterations: int, settle_contact_iterations: int, settle_strain_limit: float, settle_omega: float,
 ):
     # One thread = one episode's control step: the anchor copy, the candidate rebuilds (dense per-episode grids) and
     # the substeps in the parallel schedule's order, in one launch instead of ~50 (their overhead was ~0.5 ms per
@@ -662,7 +729,7 @@ def control_step_serial(
             tether_particle(p, x_pred, inv_mass, uv, num_vertices, grasp_index, max_grasped)
         for _pass in range(strain_passes):
             for c in range(num_edges):
-                limit_strain_pair(b, c, x_pred, inv_mass, edge_i, edge_j, edge_rest, strain_limit, num_vertices)
+                limit_strain_pair(b, c, x_pred, inv_mass, edge_i, edge_j, edge_rest, strain_limit, 1.0, num_vertices)
         lo = wp.vec3(0.0)
         hi = wp.vec3(0.0)
         if rebuild_when_moved == 1:
@@ -680,10 +747,38 @@ def control_step_serial(
         if strain_post_passes > 0:
             for _pass in range(strain_post_passes):
                 for c in range(num_edges):
-                    limit_strain_pair(b, c, x_tmp, inv_mass, edge_i, edge_j, edge_rest, strain_limit, num_vertices)
+                    limit_strain_pair(b, c, x_tmp, inv_mass, edge_i, edge_j, edge_rest, strain_limit, 1.0,
+                                      num_vertices)
             for p in range(first, stop):
                 finish_particle(p, x, x_tmp, inv_mass, inv_dt, v)
         # The contact pass reads the start positions while writing the new ones, so the substep cannot work in
         # place; copying back (N vec3) keeps x the current state for the next substep and the rebuilds.
         for p in range(first, stop):
             x[p] = x_tmp[p]
+    # ---- settle (positions only): contacts and the strain band iterated to rest, ending the control step
+    if settle_iterations > 0:
+        lo = wp.vec3(0.0)
+        hi = wp.vec3(0.0)
+        if rebuild_when_moved == 1:
+            lo, hi = displacement_bounds(x, x_ref, first, stop, 1)
+        if rebuild_due(rebuild_when_moved, 0, stale[b], lo, hi, skin) == 1:
+            collect_episode_candidates(b, x, inv_mass, uv, num_vertices, query_radius, rest_skip,
+                                       max_candidates, grid_dim, cell_start, cell_fill, sorted_particle,
+                                       particle_cell, x_ref, candidates, candidate_count, overflow)
+            stale[b] = 0
+            rebuild_count[b] = rebuild_count[b] + 1
+    for r in range(settle_iterations):
+        moved = wp.int32(0)  # dynamic loop variable
+        if r < settle_contact_iterations:
+            for p in range(first, stop):
+                moved += separate_particle(p, x, inv_mass, candidates, candidate_count, max_candidates,
+                                           collision_distance, x_tmp)
+            for p in range(first, stop):
+                x[p] = x_tmp[p]
+        for c in range(num_edges):
+            moved += limit_strain_pair(b, c, x, inv_mass, edge_i, edge_j, edge_rest, settle_strain_limit,
+                                       settle_omega, num_vertices)
+        for p in range(first, stop):
+            clamp_to_ground(p, x, inv_mass)
+        if moved == 0:
+            break  # at rest: the remaining iterations would move nothing (the parallel schedule runs them)

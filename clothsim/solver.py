@@ -37,13 +37,27 @@ folds 0.100-0.175), closest far pair >= 0.75 collision distances in 19 -> 21 of 
 0.221 -> 0.129 median, 0.61 -> 0.29 at most (that lift was rejected before). Alone, the two sweeps after the
 contacts cost ~14 % of the CPU's step and brought the lifts' closest pairs down to 0.59-0.62; the long-range limits
 every other substep alone kept the closest pairs >= 0.80 but left the worst edges a little higher (median episode
-0.24). What stays above 10 % sits within 1-3 edges of the pinch: compressed, collinear rows that a distance
-projection cannot buckle, and, in lifts, the draped cloth crowding the rigid flat pinch. Tried and not kept:
+0.24). What stayed above 10 % (0.10-0.23) sat within 1-3 edges of the pinch, 30-70 edges at a time in a lift: rows
+jammed at the band's edges, where one Gauss-Seidel projection pushes the next edge out and a sweep gains ~1 % (a lift's
+frame alone needs ~30-100 sweeps of the band, moving particles < 1 mm; more sweeps per substep only meet new
+violations from the tethers and contacts). Tried and not kept:
 weighting the sweep follow-the-leader from the pinch (lifts 0.14-0.17), two or three contact rounds (lifts
 0.13-0.22, ~25 % slower per extra round), no contacts with the pinch within 3 collision distances (no change); a
 stretch-only band (lifts' tension still 0.13-0.17 while compression reached 0.4), the tethers again after the
 contacts (worse), 8 sweeps after them (lifts still 0.13-0.14), softer shear (1e-4 / 1e-3: no change, diagonal folds
-worse), a one-vertex grasp (lifts still 0.12-0.13).
+worse), a one-vertex grasp (lifts still 0.12-0.13), slack tethers (1.05 / 1.1 x the material distance: lifts
+0.22-0.52), no tethers within 1-2 edges of the pinch (mixed), softer bending (2e-3 -> 1e-2), a 4.5 mm collision
+distance (worse).
+Settle (`SimConfig.settle_iterations`): every control step ends with position-only iterations, after its last
+substep has set the velocities: a Jacobi contact pass (the first `settle_contact_iterations` only), one sweep of the
+strain band over-relaxed by `settle_omega` = 1.6 (which lands a jammed edge inside the band rather than on its edge,
+so the jam opens in ~10 sweeps instead of ~50), then the ground; the band is a hair inside `strain_limit` (0.0999,
+so that rounding cannot read above 10 %), the iterations stop at the first that moves nothing, and the last ones
+skip the contacts so that the band has the last word. Over the 21 episodes: worst edge 0.100-0.233 -> 0.0999 in all
+(42 of 42 with the held-out seeds 106-112, whose worst was 0.27), closest far pair 0.76-0.99 -> 0.99-1.00 (held
+out: 20 -> 19 of 21 >= 0.75, minimum 0.56 -> 0.60); on the CPU ~4 iterations per step in folds and 16-21 in lifts,
+~3 % of a step. The band alone (no contacts) left a held-out lift's closest pair at 0.34; 10 contact iterations of
+30, 0.52; the velocities are left alone because folding ~1 mm corrections into them kicked particles at ~0.5 m/s.
 Tethers (one per-particle pass, in place), the strain limiting, then collisions and the ground (one per-particle
 Jacobi pass) and the sweeps after them end the substep, in that order, so that the contacts have the last word over
 the tethers (the other way round, a tether pulled a draped layer back into the one beside it: 0.52-0.65 collision
@@ -99,6 +113,9 @@ from clothsim.template import Template
 EPISODE_GRID_DIM = 32
 # Threads per episode bounding the displacements since the last rebuild in the parallel schedule.
 DISPLACEMENT_LANES = 32
+# The settle iterations' strain band, as a fraction of SimConfig.strain_limit: a hair inside it, so that an edge
+# left on the band's edge reads below the limit after float rounding of its length.
+SETTLE_BAND = 0.999
 
 # ------------------------------------------------------------------------------------------------
 #                                      Device
@@ -443,15 +460,14 @@ class ClothSolver:
             self._launches[key] = launch
         return launch
 
-    def _rebuild_candidates(self, k: int, skip: float) -> None:
-        """Parallel schedule, before substep k's contact pass: flag the episodes whose lists are due
-        (`kernels.rebuild_due`) and rebuild theirs from x_pred."""
+    def _rebuild_candidates(self, positions: wp.array, scheduled: int, skip: float) -> None:
+        """Parallel schedule, before a contact pass on `positions`: flag the episodes whose lists are due
+        (`kernels.rebuild_due`; `scheduled`: on the fixed cadence) and rebuild theirs from `positions`."""
         cfg, dev, p = self.config, self.device, self.num_particles
         moved = int(cfg.rebuild_when_moved)
-        scheduled = int(k % cfg.grid_rebuild_every == 0)
         if moved:
             wp.launch(kernels.displacement_partials, dim=(self.batch, DISPLACEMENT_LANES), device=dev,
-                      inputs=[self.x_pred, self.x_ref, self.num_vertices, DISPLACEMENT_LANES],
+                      inputs=[positions, self.x_ref, self.num_vertices, DISPLACEMENT_LANES],
                       outputs=[self.bound_lo, self.bound_hi])
         elif not scheduled:
             return
@@ -461,16 +477,16 @@ class ClothSolver:
         outputs = [self.x_ref, self.candidates, self.candidate_count, self.candidate_overflow]
         if self.episode_grids:
             wp.launch(kernels.collect_candidates_serial, dim=self.batch, device=dev,
-                      inputs=[self.x_pred, self.inv_mass, self.uv, self.num_vertices, self.cell_size, skip,
+                      inputs=[positions, self.inv_mass, self.uv, self.num_vertices, self.cell_size, skip,
                               cfg.max_contact_candidates, EPISODE_GRID_DIM, self.cell_start, self.cell_fill,
                               self.sorted_particle, self.particle_cell, self.rebuild_flag], outputs=outputs)
             return
         # One grid for the batch, built whenever any episode may need it (on a GPU a fraction of a rebuild's query).
         wp.launch(kernels.offset_grid_points, dim=p, device=dev,
-                  inputs=[self.x_pred, self.cloth_offset, self.num_vertices], outputs=[self.grid_points])
+                  inputs=[positions, self.cloth_offset, self.num_vertices], outputs=[self.grid_points])
         self.grid.build(self.grid_points, self.cell_size, groups=self.groups)
         wp.launch(kernels.collect_candidates, dim=p, device=dev,
-                  inputs=[self.x_pred, self.inv_mass, self.uv, self.grid.id, self.cloth_offset, self.num_vertices,
+                  inputs=[positions, self.inv_mass, self.uv, self.grid.id, self.cloth_offset, self.num_vertices,
                           self.cell_size, skip, cfg.max_contact_candidates, self.rebuild_flag], outputs=outputs)
 
     def _serial_step(self, skip: float) -> None:
@@ -487,7 +503,8 @@ class ClothSolver:
             cfg.strain_limit_post_passes, cfg.long_range_every, 1.0 / dt, self.x_tmp, int(cfg.rebuild_when_moved),
             cfg.grid_rebuild_every, cfg.collision_skin, self.cell_size, skip, EPISODE_GRID_DIM, self.cell_start,
             self.cell_fill, self.sorted_particle, self.particle_cell, self.x_ref, self.stale, self.rebuild_count,
-            self.candidate_overflow]).launch()
+            self.candidate_overflow, cfg.settle_iterations, cfg.settle_contact_iterations,
+            cfg.strain_limit * SETTLE_BAND, cfg.settle_omega]).launch()
 
     def _control_step(self) -> None:
         cfg = self.config
@@ -527,8 +544,8 @@ class ClothSolver:
                 for first, count in self.edge_ranges:
                     wp.launch(kernels.limit_strain_color, dim=(self.batch, count), device=dev,
                               inputs=[self.x_pred, self.inv_mass, self.edge_i, self.edge_j, self.edge_rest,
-                                      cfg.strain_limit, first, self.num_vertices])
-            self._rebuild_candidates(k, skip)
+                                      cfg.strain_limit, 1.0, first, self.num_vertices])
+            self._rebuild_candidates(self.x_pred, int(k % cfg.grid_rebuild_every == 0), skip)
             wp.launch(kernels.resolve_contacts, dim=p, device=dev,
                       inputs=[x_a, self.x_pred, self.inv_mass, self.candidates, self.candidate_count,
                               cfg.max_contact_candidates, cfg.collision_distance, cfg.self_friction, 1.0 / dt],
@@ -538,12 +555,32 @@ class ClothSolver:
                     for first, count in self.edge_ranges:
                         wp.launch(kernels.limit_strain_color, dim=(self.batch, count), device=dev,
                                   inputs=[x_b, self.inv_mass, self.edge_i, self.edge_j, self.edge_rest,
-                                          cfg.strain_limit, first, self.num_vertices])
+                                          cfg.strain_limit, 1.0, first, self.num_vertices])
                 wp.launch(kernels.finish_substep, dim=p, device=dev,
                           inputs=[x_a, x_b, self.inv_mass, 1.0 / dt], outputs=[self.v])
             x_a, x_b = x_b, x_a
         if x_a is not self.x:
             wp.copy(self.x, x_a)
+        self._settle(skip)
+
+    def _settle(self, skip: float) -> None:
+        """Parallel schedule: the settle iterations on self.x (all of them: an iteration after the one that moved
+        nothing moves nothing, so this equals the serial schedule's early stop)."""
+        cfg, dev, p = self.config, self.device, self.num_particles
+        if cfg.settle_iterations == 0:
+            return
+        self._rebuild_candidates(self.x, 0, skip)
+        for r in range(cfg.settle_iterations):
+            if r < cfg.settle_contact_iterations:
+                wp.launch(kernels.separate_particles, dim=p, device=dev,
+                          inputs=[self.x, self.inv_mass, self.candidates, self.candidate_count,
+                                  cfg.max_contact_candidates, cfg.collision_distance], outputs=[self.x_tmp])
+                wp.copy(self.x, self.x_tmp)
+            for first, count in self.edge_ranges:
+                wp.launch(kernels.limit_strain_color, dim=(self.batch, count), device=dev,
+                          inputs=[self.x, self.inv_mass, self.edge_i, self.edge_j, self.edge_rest,
+                                  cfg.strain_limit * SETTLE_BAND, cfg.settle_omega, first, self.num_vertices])
+            wp.launch(kernels.clamp_particles_to_ground, dim=p, device=dev, inputs=[self.x, self.inv_mass])
 
     def positions(self) -> np.ndarray:
         return self.x.numpy().reshape(self.batch, self.num_vertices, 3).copy()  # numpy() aliases CPU memory

@@ -97,14 +97,32 @@ def full_episodes():
 
 
 def test_edge_strain_bounded_on_all_tasks(full_episodes):
-    # Measured at the defaults (seed 3): 99th percentile 6.7-9.3 %, the worst single edge 0.116 / 0.100 / 0.102
-    # (0.253 / 0.100 / 0.100 without the strain-limit sweeps after the contacts). On the 40 x 40 cloth the issue's
-    # "max < 10 %" is not met (xfail tests below); the bulk is.
+    # Measured at the defaults (seed 3): every edge of every frame within the settle's band (0.0999), 99th
+    # percentile 8.6 %, median 0.3 % (before the settle iterations: worst edge 0.116 / 0.100 / 0.102).
     strain = edge_strain(full_episodes.positions, COARSE)  # (B, T, E)
     assert full_episodes.valid.all(), full_episodes.reject_reason
-    assert np.quantile(strain, 0.99) < 0.10
+    assert np.quantile(strain, 0.99) < 0.095
     assert np.median(strain) < 0.01
-    assert strain.max() < 0.15  # the +-10 % band, but for the corner fold's landing next to the pinch
+    assert strain.max() < 0.10
+
+
+def test_settle_iterations_move_positions_only():
+    # The settle iterations end a control step after its last substep has set the velocities: they move positions
+    # (here a crumpled cloth's, pressed together and stretched) into the strain band and out of contact, and leave
+    # the velocities as the substeps made them.
+    runs = {}
+    for name, iterations in (("settle", 40), ("none", 0)):
+        cfg = SimConfig(substeps=4, settle_iterations=iterations, max_contact_candidates=128)
+        solver, _ = _crumpled_solver(1, cfg)
+        solver.set_action(wp.zeros(1, dtype=wp.vec3))
+        solver.step()
+        runs[name] = solver.positions()[0], solver.v.numpy().copy()
+    np.testing.assert_array_equal(runs["settle"][1], runs["none"][1])
+    strain = {name: edge_strain(q[None, None], SMALL).max() for name, (q, _) in runs.items()}
+    assert strain["none"] > 0.15 and strain["settle"] < 0.10, strain
+    cfg = SimConfig()
+    closest = {name: closest_colliding_distance(q[None], SMALL, cfg) for name, (q, _) in runs.items()}
+    assert closest["settle"] > closest["none"], closest
 
 
 def test_self_collision_keeps_layers_apart(full_episodes):
@@ -121,10 +139,9 @@ def default_episodes():
 
 
 def test_default_cloth_episodes_valid_and_bounded(default_episodes):
-    # Measured (seed 3, tasks 0/1/2, with the strain limiting before and after the contacts): worst edge
-    # 0.127 / 0.101 / 0.181 (0.21 / 0.12 / 0.24 with the sweep before them only, 0.31 / 0.33 / 0.42
-    # without), 99th percentile 0.100 / 0.081 / 0.098, median under 1 %; non-neighbouring particles no closer than
-    # 0.97 / 0.99 / 0.88 collision distances.
+    # Measured (seed 3, tasks 0/1/2, with the settle iterations): worst edge 0.0999 in all three (0.127 / 0.101 /
+    # 0.199 without them; 0.31 / 0.33 / 0.42 without any strain limiting), 99th percentile 0.100 / 0.081 / 0.098,
+    # median under 1 %; non-neighbouring particles no closer than 1.00 / 1.00 / 0.995 collision distances.
     strain = edge_strain(default_episodes.positions, grid_template())
     assert default_episodes.valid.all(), default_episodes.reject_reason
     assert np.median(strain) < 0.01
@@ -134,17 +151,15 @@ def test_default_cloth_episodes_valid_and_bounded(default_episodes):
         assert closest_colliding_distance(q, grid_template(), cfg) > 0.5 * cfg.collision_distance
 
 
-@pytest.mark.xfail(strict=True, reason="issue #2 not met: the worst edge next to the pinch reaches 0.1-0.23 with the "
-                                       "strain limiting, 0.3-0.5 without (see SimConfig.max_strain); strict so it "
-                                       "fails loudly once fixed")
 def test_issue_2_max_edge_strain_under_10_percent(default_episodes):
+    # The settle iterations end every control step with all edges inside a band a hair within 10 % (0.0999).
     strain = edge_strain(default_episodes.positions, grid_template())  # (B, T, E)
     assert strain.max(axis=(1, 2)).max() < 0.10
 
 
 def test_issue_2_collision_distance_on_default_cloth(default_episodes):
-    # The default episodes: 0.97 / 0.99 / 0.88 collision distances; over 21 episodes (results/sim-quality.md) all
-    # >= 0.78, but 4 of 21 held-out ones (seeds 106-112) reach 0.56-0.72 (see clothsim/solver.py).
+    # The default episodes: 1.00 / 1.00 / 0.995 collision distances; over 21 episodes (results/sim-quality.md) all
+    # >= 0.99, but 2 of 21 held-out lifts (seeds 106-112) reach 0.60 / 0.72 (see clothsim/solver.py).
     cfg = SimConfig()
     closest = [closest_colliding_distance(q, grid_template(), cfg) / cfg.collision_distance for q in default_episodes.positions]
     # The same allowance as test_self_collision_keeps_layers_apart on the coarse cloth ...
@@ -341,7 +356,7 @@ def test_contact_candidates_are_the_particles_in_range(episode_grids, spread):
     # The Verlet list built at each grid rebuild must hold exactly the free particle's non-neighbours of its own
     # episode within collision distance + skin: what the substeps between rebuilds test. Per-episode grids (CPU),
     # one grouped grid (CUDA), and the grouped grid with every cloth shifted to its own cells.
-    cfg = SimConfig(max_contact_candidates=256, substeps=1)
+    cfg = SimConfig(max_contact_candidates=256, substeps=1, settle_iterations=0)
     solver, _ = _crumpled_solver(2, cfg, spread_grid=spread, episode_grids=episode_grids)
     assert solver.episode_grids == episode_grids
     solver.step()  # one substep: the only rebuild is before its contact pass, from the positions kept in x_ref
