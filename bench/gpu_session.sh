@@ -12,6 +12,7 @@
 #   bash bench/gpu_session.sh dit-mfu    # training MFU, compiled whole: both widths at batch 512 / 1024, DDPM, the
 #                                         paper width autotuned (~9 min)
 #   bash bench/gpu_session.sh sim-mfu    # simulator on both schedules (throughput, figures), 768 x 12 MFU over 30 steps
+#   bash bench/gpu_session.sh sim        # the simulator only: CPU vs CUDA, throughput, quality (two seed sets), profile
 #   bash bench/gpu_session.sh all        # the whole h100 run in one call (MPD_TIMEOUT seconds, default 560)
 #   bash bench/gpu_session.sh short      # profile (simulator only) + a shortened run (--set overrides) + compiled benches
 #   bash bench/gpu_session.sh prior      # mpd run --config h100 up to 'train prior' (generate, split, prior)
@@ -33,7 +34,7 @@ large=(--set residual.backbone.hidden_dim=768 --set residual.backbone.depth=12 -
 sample=(python3 bench/sample.py --device cuda --batch 1024 --size B --repeats 2)
 
 # Each piece runs under `timeout` so that a hang still leaves time to pack what came back (the call's limit is 600 s).
-case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|dit-min|dit-sample|dit-mfu|sim-mfu|dit5|prior|models|final|all|short}" in
+case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|dit-min|dit-sample|dit-mfu|sim-mfu|sim|dit5|prior|models|final|all|short}" in
   bench)
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
     timeout 140 python3 bench/sim.py --device cuda --batch 1 1024 4096 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"
@@ -140,6 +141,16 @@ case "${1:?usage: gpu_session.sh bench|profile|compiled|sim-prior|dit|gathers|di
     timeout 40 python3 bench/sim_profile.py --device cuda --batch 1 1024 --steps 3 2>&1 | tee "$OUT/profile-sim.log"; pack
     timeout 110 "${long[@]}" --batch 1024 2>&1 | tee "$OUT/bench-train.log"; pack
     timeout 90 "${long[@]}" --batch 512 2>&1 | tee -a "$OUT/bench-train.log"; pack
+    true ;;
+  sim)  # the simulator only: CPU vs CUDA, throughput, issue #2's figures on CUDA (both seed sets), kernel profile
+    pack() { tar czf "$OUT/results-sim.tgz" results; }
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
+    timeout 80 python3 bench/sim_devices.py 2>&1 | tee "$OUT/sim-devices.log"; pack
+    timeout 120 python3 bench/sim.py --device cuda --batch 1 1024 4096 --repeats 2 2>&1 | tee "$OUT/bench-sim.log"; pack
+    timeout 60 python3 bench/sim_quality.py --device cuda 2>&1 | tee "$OUT/sim-quality.log"; pack
+    timeout 60 python3 bench/sim_quality.py --device cuda --seeds 106 107 108 109 110 111 112 \
+      --out results/sim-quality-heldout.md 2>&1 | tee -a "$OUT/sim-quality.log"; pack
+    timeout 40 python3 bench/sim_profile.py --device cuda --batch 1 1024 --steps 3 2>&1 | tee "$OUT/profile-sim.log"; pack
     true ;;
   dit5)  # packed after every piece; the autotuned pieces last, as the whole may outrun one call's 10 minutes
     pack() { tar czf "$OUT/results-dit5.tgz" results; }

@@ -50,12 +50,12 @@ def render(rows: list[dict]) -> str:
     lines = ["| seed | task | valid | worst strain | p99 | median | closest pair |", "|---:|---|---|---:|---:|---:|---:|"]
     for r in rows:
         valid = "yes" if r["valid"] else f"no: {r['reason']}"
-        lines.append(f"| {r['seed']} | {r['task']} | {valid} | {r['worst_strain']:.3f} | {r['p99_strain']:.3f} | "
+        lines.append(f"| {r['seed']} | {r['task']} | {valid} | {r['worst_strain']:.4f} | {r['p99_strain']:.3f} | "
                      f"{r['median_strain']:.4f} | {r['closest']:.2f} |")
     worst = np.array([r["worst_strain"] for r in rows])
     closest = np.array([r["closest"] for r in rows])
     lines += ["", f"Worst strain < 10 %: {int((worst < 0.10).sum())} of {len(rows)} episodes (worst of all "
-              f"{worst.max():.3f}, median episode {np.median(worst):.3f}); closest pair >= 0.75 collision distances: "
+              f"{worst.max():.4f}, median episode {np.median(worst):.4f}); closest pair >= 0.75 collision distances: "
               f"{int((closest >= 0.75).sum())} of {len(rows)}; valid: {sum(r['valid'] for r in rows)} of {len(rows)}."]
     return "\n".join(lines)
 
