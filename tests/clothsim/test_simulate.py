@@ -159,7 +159,7 @@ def test_issue_2_max_edge_strain_under_10_percent(default_episodes):
 
 def test_issue_2_collision_distance_on_default_cloth(default_episodes):
     # The default episodes: 1.00 / 1.00 / 0.995 collision distances; over 21 episodes (results/sim-quality.md) all
-    # >= 0.99, but 2 of 21 held-out lifts (seeds 106-112) reach 0.60 / 0.72 (see clothsim/solver.py).
+    # >= 0.99, but a held-out lift and corner fold (seeds 106-112) reach 0.72 / 0.60 (see clothsim/solver.py).
     cfg = SimConfig()
     closest = [closest_colliding_distance(q, grid_template(), cfg) / cfg.collision_distance for q in default_episodes.positions]
     # The same allowance as test_self_collision_keeps_layers_apart on the coarse cloth ...
