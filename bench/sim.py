@@ -117,7 +117,9 @@ def target_line(results: list[dict], device: str, grid: tuple[int, int]) -> str:
     if tuple(grid) != (40, 40):
         return "Targets apply to the default 40 x 40 cloth; not assessed for this template."
     if device == "cpu":
-        best = max(results, key=lambda r: r["env_steps_per_s"])
+        # Judged on batches holding all three tasks (tasks cycle over the batch: a batch of 2 has no lift).
+        mixed = [r for r in results if r["batch"] >= 3] or results
+        best = max(mixed, key=lambda r: r["env_steps_per_s"])
         verdict = "met" if best["env_steps_per_s"] >= CPU_TARGET else "NOT met"
         line = (f"CPU target >= {CPU_TARGET:.0f} env-steps/s on this machine: {verdict} "
                 f"({best['env_steps_per_s']:,.1f} at batch {best['batch']} on {best['threads']} thread(s)")

@@ -42,7 +42,8 @@ RADIX_SORT_PASSES = 8  # (cell, group) keys are 64-bit, sorted 8 bits per pass, 
 
 def traffic_per_control_step(num_vertices: int, num_pairs: int, batch: int, config: SimConfig,
                              grid_cells: int = 128**3, num_limit_pairs: int = 0,
-                             num_edges: int = 0, rebuilds: float | None = None) -> dict[str, float]:
+                             num_edges: int = 0, rebuilds: float | None = None,
+                             episode_grids: bool = False) -> dict[str, float]:
     """Bytes moved per control step of `batch` cloths, per kernel (see the module docstring for what is counted).
 
     num_pairs: distance constraints (stretch, shear, bend); num_limit_pairs: unilateral long-range limits, if the
@@ -50,7 +51,8 @@ def traffic_per_control_step(num_vertices: int, num_pairs: int, batch: int, conf
     num_edges: mesh edges, swept by the strain limiting (likewise an upper bound); rebuilds: candidate-list rebuilds
     per cloth and control step (measured: `ClothSolver.rebuild_counts`; None: every grid_rebuild_every substeps).
     With config.rebuild_when_moved the parallel schedule bounds every cloth's displacement and builds the batch's
-    grid before every contact pass, and queries it for the cloths due.
+    grid before every contact pass, and queries it for the cloths due; episode_grids (the CPU's per-episode dense
+    grids) are sorted only at an episode's own rebuilds.
     """
     p = num_vertices * batch
     sub = config.substeps
@@ -59,7 +61,7 @@ def traffic_per_control_step(num_vertices: int, num_pairs: int, batch: int, conf
     strain_sweeps = sub * (config.strain_limit_passes + config.strain_limit_post_passes)
     scheduled = -(-sub // config.grid_rebuild_every)
     rebuilds = scheduled if rebuilds is None else rebuilds
-    grid_builds = sub if config.rebuild_when_moved else scheduled
+    grid_builds = rebuilds if episode_grids else (sub if config.rebuild_when_moved else scheduled)
     # predict_positions: read x, v, inv_mass; write x_pred (neighbours' x, v: cache hits).
     predict = p * (2 * VEC3 + F32 + VEC3)
     # solve_distance_color, one launch per colour: both endpoints read and written, both inverse masses; the
@@ -189,7 +191,7 @@ def run_benchmark(device: str = "cpu", batch: int = 16, steps: int | None = None
     traffic = traffic_per_control_step(n, len(solver.constraint_pairs), batch, config,
                                        grid_cells=sum(run[0].grid_cells for run in runs),
                                        num_limit_pairs=num_limits, num_edges=solver.edge_i.shape[0],
-                                       rebuilds=rebuilds)
+                                       rebuilds=rebuilds, episode_grids=solver.episode_grids)
     env_steps = steps * batch
     return {
         "device": solver.device,

@@ -85,6 +85,10 @@ def test_traffic_model_scales_with_batch_substeps_and_sweeps():
     rebuilds = -(-fixed.substeps // fixed.grid_rebuild_every)
     assert cleared["hash_grid_build"] - traffic_per_control_step(50, 100, 1, fixed, grid_cells=0)["hash_grid_build"] \
         == rebuilds * 2 * 1000 * 4
+    # Per-episode dense grids (the CPU) are sorted at an episode's own rebuilds only.
+    dense = traffic_per_control_step(50, 100, 1, SimConfig(), grid_cells=1000, rebuilds=2.0, episode_grids=True)
+    every = traffic_per_control_step(50, 100, 1, SimConfig(), grid_cells=1000, rebuilds=2.0)  # one grid per substep
+    assert dense["hash_grid_build"] == pytest.approx(2.0 / SimConfig().substeps * every["hash_grid_build"])
     # The candidate queries follow the measured rebuilds.
     assert traffic_per_control_step(50, 100, 1, SimConfig(), grid_cells=0, rebuilds=2.0)["collect_candidates"] \
         == pytest.approx(0.2 * traffic_per_control_step(50, 100, 1, fixed, grid_cells=0)["collect_candidates"])
@@ -122,3 +126,14 @@ def test_steal_share_from_proc_stat_readings(bench_script):
     if reading is not None:  # Linux
         steal, total = reading
         assert 0 <= steal <= total
+
+
+def test_cpu_target_is_judged_on_batches_with_every_task(bench_script):
+    # Tasks cycle over a batch, so a batch of 2 has no vertical lift (the dearest task): the verdict uses batches >= 3.
+    sim = bench_script("sim")
+    rows = [{"batch": 1, "threads": 1, "env_steps_per_s": 60.0}, {"batch": 2, "threads": 2, "env_steps_per_s": 120.0},
+            {"batch": 8, "threads": 2, "env_steps_per_s": 95.0}]
+    line = sim.target_line(rows, "cpu", (40, 40))
+    assert "NOT met (95.0 at batch 8" in line and "one cloth alone: 60.0" in line
+    rows[2]["env_steps_per_s"] = 101.0
+    assert "met (101.0 at batch 8" in sim.target_line(rows, "cpu", (40, 40))
