@@ -395,6 +395,17 @@ def collect_candidates(
 
 
 @wp.func
+def cell_gap(offset: int, home: int, rel: float, size: float) -> float:
+    """Along one axis, the distance from a particle at `rel` (in cell units) of cell `home` to cell home + offset
+    (offset -1, 0 or 1; 0 for its own cell)."""
+    if offset == 1:
+        return (float(home + 1) - rel) * size
+    if offset == -1:
+        return (rel - float(home)) * size
+    return 0.0
+
+
+@wp.func
 def collect_episode_candidates(
     b: int,  # the episode
     x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), uv: wp.array(dtype=wp.vec2),
@@ -465,26 +476,16 @@ def collect_episode_candidates(
         rel = wp.cw_mul(xp - lo, inv_cell)  # the particle in cell units
         for dx in range(0, 2):
             cx = cx0 + dx
-            gx = wp.float32(0.0)
-            if dx == 1:
-                gx = (float(cx) - rel[0]) * cell[0]
+            gx = cell_gap(dx, cx0, rel[0], cell[0])
             if cx < nx and gx * gx < radius_sq:
                 for dy in range(-1, 2):
                     cy = cy0 + dy
-                    gy = wp.float32(0.0)
-                    if dy == 1:
-                        gy = (float(cy) - rel[1]) * cell[1]
-                    if dy == -1:
-                        gy = (rel[1] - float(cy0)) * cell[1]
+                    gy = cell_gap(dy, cy0, rel[1], cell[1])
                     gxy = gx * gx + gy * gy
                     if cy >= 0 and cy < ny and gxy < radius_sq:
                         for dz in range(-1, 2):
                             cz = cz0 + dz
-                            gz = wp.float32(0.0)
-                            if dz == 1:
-                                gz = (float(cz) - rel[2]) * cell[2]
-                            if dz == -1:
-                                gz = (rel[2] - float(cz0)) * cell[2]
+                            gz = cell_gap(dz, cz0, rel[2], cell[2])
                             forward = dx > 0 or dy > 0 or (dy == 0 and dz >= 0)
                             if forward and cz >= 0 and cz < nz and gxy + gz * gz < radius_sq:
                                 own = dx == 0 and dy == 0 and dz == 0
