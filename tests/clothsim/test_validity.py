@@ -30,5 +30,5 @@ def test_quality_table_counts_the_criteria(bench_script):
             {"seed": 3, "task": "vertical-lift", "valid": False, "reason": "edge strain 0.7 exceeds 0.6",
              "worst_strain": 0.7, "p99_strain": 0.2, "median_strain": 0.01, "closest": 0.5}]
     text = bench.render(rows)
-    assert "| 3 | vertical-lift | no: edge strain 0.7 exceeds 0.6 | 0.700 |" in text
-    assert "Worst strain < 10 %: 1 of 2 episodes" in text and "collision distances: 1 of 2; valid: 1 of 2." in text
+    assert "| 3 | vertical-lift | no: edge strain 0.7 exceeds 0.6 | 0.7000 |" in text
+    assert "Worst strain < 10 %: 1 of 2 episodes (worst of all 0.7000" in text and "collision distances: 1 of 2; valid: 1 of 2." in text
