@@ -128,8 +128,9 @@ def test_settle_iterations_move_positions_only():
 def test_self_collision_keeps_layers_apart(full_episodes):
     cfg = SimConfig()
     for q in full_episodes.positions:
-        # One Jacobi contact pass per substep resolves most, not all, of an approach: allow 25 % of the distance.
-        assert closest_colliding_distance(q, COARSE, cfg) > 0.75 * cfg.collision_distance
+        # One Jacobi contact pass per substep resolves most, not all, of an approach; the settle iterations at the
+        # end of each control step separate the rest: measured 1.00 / 1.00 / 1.00 collision distances (seed 3).
+        assert closest_colliding_distance(q, COARSE, cfg) > 0.95 * cfg.collision_distance
 
 
 @pytest.fixture(scope="module")
@@ -162,11 +163,10 @@ def test_issue_2_collision_distance_on_default_cloth(default_episodes):
     # >= 0.99, but a held-out lift and corner fold (seeds 106-112) reach 0.72 / 0.60 (see clothsim/solver.py).
     cfg = SimConfig()
     closest = [closest_colliding_distance(q, grid_template(), cfg) / cfg.collision_distance for q in default_episodes.positions]
-    # The same allowance as test_self_collision_keeps_layers_apart on the coarse cloth ...
-    assert min(closest) > 0.75, closest
-    # ... and a folded layer resting on the one below (on the floor) keeps nearly the full distance: a push against
-    # a particle lying on the ground goes whole to the one above (half of it was lost to the ground clamp: 0.73).
-    assert min(closest[:2]) > 0.9, closest
+    # The same allowance as test_self_collision_keeps_layers_apart on the coarse cloth; a folded layer resting on
+    # the one below (on the floor) keeps the full distance: a push against a particle lying on the ground goes whole
+    # to the one above (half of it was lost to the ground clamp: 0.73).
+    assert min(closest) > 0.95, closest
 
 
 def test_template_grid_and_roundtrips(tmp_path):
