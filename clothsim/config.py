@@ -33,7 +33,7 @@ class SimConfig:
     substeps: int = 40  # XPBD substeps per control step, one Gauss-Seidel iteration each ("small steps")
     tethers: bool = True  # long-range attachments of every particle to every grasped vertex
     long_range_hops: tuple[int, ...] = (2, 4, 8)  # unilateral max-distance limits between vertices this many edges apart
-    long_range_every: int = 2  # substeps between sweeps of those limits (1: every substep)
+    long_range_every: int = 3  # substeps between sweeps of those limits (1: every substep)
     iterations: int = 1  # Gauss-Seidel sweeps over the distance constraints per substep
     # Strain limiting (Provot 1995): a coloured Gauss-Seidel sweep over the mesh edges projects any edge outside
     # [1 - s, 1 + s] x rest back to the band's edge (grasped vertices immovable), after the tethers and again after

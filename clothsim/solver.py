@@ -29,7 +29,7 @@ seeds 3 and 5 (all tasks) the worst edge went 0.31 / 0.33 / 0.42 and 0.24 / 0.75
 0.11 / 0.33 / 0.30, every episode valid, closest far pairs as before; ~free on the CPU. What it could not fix is
 what the contact pass does after it, so two more sweeps follow the contacts (`strain_limit_post_passes`; then the
 ground clamp, and the substep's velocities from the result), and the long-range limits run every other substep
-(`long_range_every = 2`), which pays for most of those sweeps on the CPU (a replayed scripted episode takes about
+(`long_range_every = 2` then; 3 since the settle iterations, below), which pays for most of those sweeps on the CPU (a replayed scripted episode takes about
 the same CPU time, within ~6 %) and lets fewer far pairs be pulled into contact. Over 21 episodes (seeds 3, 5,
 100-104 x 3 tasks, `bench/sim_quality.py`): worst edge 0.102-0.326 -> 0.100-0.231 (median episode 0.198 -> 0.140;
 folds 0.100-0.175), closest far pair >= 0.75 collision distances in 19 -> 21 of them (minimum 0.58 -> 0.78); p99
@@ -58,6 +58,9 @@ skip the contacts so that the band has the last word. Over the 21 episodes: wors
 out: 20 -> 19 of 21 >= 0.75, minimum 0.56 -> 0.60); on the CPU ~4 iterations per step in folds and 16-21 in lifts,
 ~3 % of a step. The band alone (no contacts) left a held-out lift's closest pair at 0.34; 10 contact iterations of
 30, 0.52; the velocities are left alone because folding ~1 mm corrections into them kicked particles at ~0.5 m/s.
+With the settle iterations the long-range limits run every third substep (`long_range_every = 3`, ~4 % less CPU):
+over 63 episodes (seeds 3, 5, 100-104, 106-112, 200-206) every edge stays < 10 % either way, and the closest far
+pair's minimum goes 0.60 -> 0.78 (all 63 >= 0.75 against 61; every fourth substep: 0.55).
 Tethers (one per-particle pass, in place), the strain limiting, then collisions and the ground (one per-particle
 Jacobi pass) and the sweeps after them end the substep, in that order, so that the contacts have the last word over
 the tethers (the other way round, a tether pulled a draped layer back into the one beside it: 0.52-0.65 collision

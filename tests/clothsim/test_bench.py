@@ -68,7 +68,8 @@ def test_traffic_model_scales_with_batch_substeps_and_sweeps():
     assert limited["solve_max_distance"] > 0 and limited["total"] > base["total"]
     # The long-range limits are swept every `long_range_every` substeps, the mesh edges by every strain-limit pass.
     every = traffic_per_control_step(50, 100, 1, SimConfig(long_range_every=1), grid_cells=0, num_limit_pairs=100)
-    assert every["solve_max_distance"] == 2 * limited["solve_max_distance"]
+    other = traffic_per_control_step(50, 100, 1, SimConfig(long_range_every=2), grid_cells=0, num_limit_pairs=100)
+    assert every["solve_max_distance"] == 2 * other["solve_max_distance"]
     assert base["limit_strain"] == 0
     edges = traffic_per_control_step(50, 100, 1, SimConfig(), grid_cells=0, num_edges=80)
     no_post = traffic_per_control_step(50, 100, 1, SimConfig(strain_limit_post_passes=0), grid_cells=0, num_edges=80)
