@@ -38,7 +38,7 @@ Warm-up (kernel load, CUDA graph capture) is excluded; each batch is timed `repe
 per-particle and per-constraint arrays each launch reads and writes, every element once per launch; neighbour reads
 are counted as cache hits. It is an effective bandwidth, compared with the card's peak DRAM bandwidth. Candidate
 rebuilds: per cloth and control step (of 40 substeps), when the displacement since the last one spans the skin
-(`SimConfig.rebuild_when_moved`, from commit 9e627ab on; every 4 substeps before, i.e. 10). CPU steal: the share
+(`SimConfig.rebuild_when_moved`, from commit 0a42bd5 on; every 4 substeps before, i.e. 10). CPU steal: the share
 of the machine's CPU time the hypervisor gave to other guests while the batch ran (/proc/stat); on a shared VM the
 same code's rates vary run to run by tens of percent, and more so with steal.
 
