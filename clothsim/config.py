@@ -42,7 +42,7 @@ class SimConfig:
     strain_limit_passes: int = 1  # sweeps before the contacts, per substep (0: none)
     strain_limit_post_passes: int = 2  # sweeps after the contacts per substep (0: the contacts have the last word)
     # Settle (positions only, velocities untouched): each control step ends with iterations of a contact pass, a strain
-    # band sweep (over-relaxed, the band a hair inside strain_limit so that rounding cannot read above it) and the
+    # band sweep (over-relaxed, the band 1 % inside strain_limit: solver.SETTLE_BAND) and the
     # ground, until one moves nothing; the last iterations skip the contacts, so the band has the last word.
     settle_iterations: int = 40
     settle_contact_iterations: int = 20

@@ -51,8 +51,8 @@ distance (worse).
 Settle (`SimConfig.settle_iterations`): every control step ends with position-only iterations, after its last
 substep has set the velocities: a Jacobi contact pass (the first `settle_contact_iterations` only), one sweep of the
 strain band over-relaxed by `settle_omega` = 1.6 (which lands a jammed edge inside the band rather than on its edge,
-so the jam opens in ~10 sweeps instead of ~50), then the ground; the band is a hair inside `strain_limit` (0.0999,
-so that rounding cannot read above 10 %), the iterations stop at the first that moves nothing, and the last ones
+so the jam opens in ~10 sweeps instead of ~50), then the ground; the band is 1 % inside `strain_limit` (0.099,
+`SETTLE_BAND`), the iterations stop at the first that moves nothing, and the last ones
 skip the contacts so that the band has the last word. Over the 21 episodes: worst edge 0.100-0.233 -> 0.0999 in all
 (42 of 42 with the held-out seeds 106-112, whose worst was 0.27), closest far pair 0.76-0.99 -> 0.99-1.00 (held
 out: 20 -> 19 of 21 >= 0.75, minimum 0.56 -> 0.60); on the CPU ~4 iterations per step in folds and 16-21 in lifts,
@@ -60,7 +60,8 @@ out: 20 -> 19 of 21 >= 0.75, minimum 0.56 -> 0.60); on the CPU ~4 iterations per
 30, 0.52; the velocities are left alone because folding ~1 mm corrections into them kicked particles at ~0.5 m/s.
 With the settle iterations the long-range limits run every third substep (`long_range_every = 3`, ~4 % less CPU):
 over 63 episodes (seeds 3, 5, 100-104, 106-112, 200-206) every edge stays < 10 % either way, and the closest far
-pair's minimum goes 0.60 -> 0.78 (all 63 >= 0.75 against 61; every fourth substep: 0.55).
+pair's minimum goes 0.60 -> 0.78 (all 63 >= 0.75 against 61; every fourth substep: 0.55). With the band at 0.099
+(was 0.0999) the worst edge over the 63 is 0.0991, the closest pairs as before.
 Tethers (one per-particle pass, in place), the strain limiting, then collisions and the ground (one per-particle
 Jacobi pass) and the sweeps after them end the substep, in that order, so that the contacts have the last word over
 the tethers (the other way round, a tether pulled a draped layer back into the one beside it: 0.52-0.65 collision
@@ -116,9 +117,10 @@ from clothsim.template import Template
 EPISODE_GRID_DIM = 32
 # Threads per episode bounding the displacements since the last rebuild in the parallel schedule.
 DISPLACEMENT_LANES = 32
-# The settle iterations' strain band, as a fraction of SimConfig.strain_limit: a hair inside it, so that an edge
-# left on the band's edge reads below the limit after float rounding of its length.
-SETTLE_BAND = 0.999
+# The settle iterations' strain band, as a fraction of SimConfig.strain_limit: 1 % inside it, so that a step that
+# reaches the iteration cap with a jam not quite open still reads under the limit (at 0.999 x, a held-out CUDA lift
+# ended at 0.1003), and float rounding of a length on the band's edge never does.
+SETTLE_BAND = 0.99
 
 # ------------------------------------------------------------------------------------------------
 #                                      Device
