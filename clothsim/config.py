@@ -43,7 +43,8 @@ class SimConfig:
     strain_limit_post_passes: int = 2  # sweeps after the contacts per substep (0: the contacts have the last word)
     # Settle (positions only, velocities untouched): each control step ends with iterations of a contact pass, a strain
     # band sweep (over-relaxed, the band 1 % inside strain_limit: solver.SETTLE_BAND) and the
-    # ground, until one moves nothing; the last iterations skip the contacts, so the band has the last word.
+    # ground, until one moves nothing (within a small tolerance: solver.SETTLE_*); the last iterations skip the
+    # contacts, so the band has the last word.
     settle_iterations: int = 40
     settle_contact_iterations: int = 20
     settle_omega: float = 1.6

@@ -95,13 +95,14 @@ def project_to_band(
     hi: float,
     alpha: float,  # XPBD compliance / dt^2 (0 = a hard projection)
     omega: float,  # relaxation: 1 projects onto the band's edge, > 1 past it into the band (SOR)
+    dead: float,  # the pair is left alone within [lo - dead, hi + dead] (a tolerance; 0: none)
 ) -> int:
     # 1 if the pair was moved, else 0.
     i = b * num_vertices + vi
     j = b * num_vertices + vj
     d = x_pred[i] - x_pred[j]
     length_sq = wp.dot(d, d)
-    if length_sq <= hi * hi and length_sq >= lo * lo:
+    if length_sq <= (hi + dead) * (hi + dead) and length_sq >= (lo - dead) * (lo - dead):
         return 0  # inside the band (an inactive limit): no square root, no masses read
     wi = inv_mass[i]
     wj = inv_mass[j]
@@ -136,7 +137,7 @@ def project_pair(
     lo = rest[c]
     if unilateral == 1:
         lo = 0.0
-    project_to_band(x_pred, inv_mass, b, num_vertices, pair_i[c], pair_j[c], lo, rest[c], alpha[c], 1.0)
+    project_to_band(x_pred, inv_mass, b, num_vertices, pair_i[c], pair_j[c], lo, rest[c], alpha[c], 1.0, 0.0)
 
 
 @wp.func
@@ -183,10 +184,11 @@ def limit_strain_pair(
     rest: wp.array(dtype=wp.float32),  # (E,) rest length
     strain_limit: float,  # |l - L| / L allowed before the edge is projected back to the band's edge
     omega: float,  # 1: onto the band's edge; > 1: over-relaxed, into the band
+    tolerance: float,  # strain beyond the band left alone (0: none)
     num_vertices: int,
 ) -> int:
     return project_to_band(x_pred, inv_mass, b, num_vertices, pair_i[c], pair_j[c], rest[c] * (1.0 - strain_limit),
-                           rest[c] * (1.0 + strain_limit), 0.0, omega)
+                           rest[c] * (1.0 + strain_limit), 0.0, omega, rest[c] * tolerance)
 
 
 @wp.func
@@ -221,6 +223,7 @@ def contact_correction(
     max_candidates: int,  # K
     collision_distance: float,
     self_friction: float,  # 0: no friction (x is not read)
+    activation: float,  # a pair closer than this is pushed apart to the collision distance (<= collision_distance)
 ) -> wp.vec3:
     # ---- self-collision against the non-neighbouring particles of the same episode found at the last grid
     # rebuild (a Verlet list: rest neighbours are already filtered out), Jacobi: this particle's share of the pushes
@@ -232,7 +235,7 @@ def contact_correction(
         xo = x_pos[other]
         d = xp - xo
         length = wp.length(d)
-        if length < collision_distance and length > 1.0e-9:
+        if length < activation and length > 1.0e-9:
             n = d / length
             w_other = inv_mass[other]
             if xo[1] <= ON_GROUND and n[1] > 0.0:
@@ -282,7 +285,7 @@ def contact_particle(
         return
 
     x_out[p] = xp + contact_correction(p, xp, x, x_pred, inv_mass, candidates, candidate_count, max_candidates,
-                                       collision_distance, self_friction)
+                                       collision_distance, self_friction, collision_distance)
     finish_particle(p, x, x_out, inv_mass, inv_dt, v_out)
 
 
@@ -293,6 +296,7 @@ def separate_particle(
     inv_mass: wp.array(dtype=wp.float32),
     candidates: wp.array(dtype=wp.int32), candidate_count: wp.array(dtype=wp.int32), max_candidates: int,
     collision_distance: float,
+    activation: float,  # pairs closer than this are pushed to the collision distance
     x_out: wp.array(dtype=wp.vec3),  # (P,) out: x pushed out of contact (Jacobi), no friction
 ) -> int:
     # The settle iterations' contact pass (positions only); 1 if the particle was pushed.
@@ -301,7 +305,7 @@ def separate_particle(
     if inv_mass[p] == 0.0:
         return 0
     ccorr = contact_correction(p, xp, x, x, inv_mass, candidates, candidate_count, max_candidates,
-                               collision_distance, 0.0)
+                               collision_distance, 0.0, activation)
     x_out[p] = xp + ccorr
     if ccorr[0] == 0.0 and ccorr[1] == 0.0 and ccorr[2] == 0.0:
         return 0
@@ -635,19 +639,21 @@ def resolve_tethers(
 def limit_strain_color(
     x_pred: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), pair_i: wp.array(dtype=wp.int32),
     pair_j: wp.array(dtype=wp.int32), rest: wp.array(dtype=wp.float32), strain_limit: float, omega: float,
-    first: int, num_vertices: int,
+    tolerance: float, first: int, num_vertices: int,
 ):
     b, k = wp.tid()
-    limit_strain_pair(b, first + k, x_pred, inv_mass, pair_i, pair_j, rest, strain_limit, omega, num_vertices)
+    limit_strain_pair(b, first + k, x_pred, inv_mass, pair_i, pair_j, rest, strain_limit, omega, tolerance,
+                      num_vertices)
 
 
 @wp.kernel
 def separate_particles(
     x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), candidates: wp.array(dtype=wp.int32),
-    candidate_count: wp.array(dtype=wp.int32), max_candidates: int, collision_distance: float,
+    candidate_count: wp.array(dtype=wp.int32), max_candidates: int, collision_distance: float, activation: float,
     x_out: wp.array(dtype=wp.vec3),
 ):
-    separate_particle(wp.tid(), x, inv_mass, candidates, candidate_count, max_candidates, collision_distance, x_out)
+    separate_particle(wp.tid(), x, inv_mass, candidates, candidate_count, max_candidates, collision_distance,
+                      activation, x_out)
 
 
 @wp.kernel
@@ -703,6 +709,7 @@ def control_step_serial(
     rebuild_count: wp.array(dtype=wp.int32),  # (B,) rebuilds since the reset
     overflow: wp.array(dtype=wp.int32),
     settle_iterations: int, settle_contact_iterations: int, settle_strain_limit: float, settle_omega: float,
+    settle_strain_tolerance: float, settle_contact_activation: float,
 ):
     # One thread = one episode's control step: the anchor copy, the candidate rebuilds (dense per-episode grids) and
     # the substeps in the parallel schedule's order, in one launch instead of ~50 (their overhead was ~0.5 ms per
@@ -730,7 +737,8 @@ def control_step_serial(
             tether_particle(p, x_pred, inv_mass, uv, num_vertices, grasp_index, max_grasped)
         for _pass in range(strain_passes):
             for c in range(num_edges):
-                limit_strain_pair(b, c, x_pred, inv_mass, edge_i, edge_j, edge_rest, strain_limit, 1.0, num_vertices)
+                limit_strain_pair(b, c, x_pred, inv_mass, edge_i, edge_j, edge_rest, strain_limit, 1.0, 0.0,
+                                  num_vertices)
         lo = wp.vec3(0.0)
         hi = wp.vec3(0.0)
         if rebuild_when_moved == 1:
@@ -748,7 +756,7 @@ def control_step_serial(
         if strain_post_passes > 0:
             for _pass in range(strain_post_passes):
                 for c in range(num_edges):
-                    limit_strain_pair(b, c, x_tmp, inv_mass, edge_i, edge_j, edge_rest, strain_limit, 1.0,
+                    limit_strain_pair(b, c, x_tmp, inv_mass, edge_i, edge_j, edge_rest, strain_limit, 1.0, 0.0,
                                       num_vertices)
             for p in range(first, stop):
                 finish_particle(p, x, x_tmp, inv_mass, inv_dt, v)
@@ -773,12 +781,12 @@ def control_step_serial(
         if r < settle_contact_iterations:
             for p in range(first, stop):
                 moved += separate_particle(p, x, inv_mass, candidates, candidate_count, max_candidates,
-                                           collision_distance, x_tmp)
+                                           collision_distance, settle_contact_activation, x_tmp)
             for p in range(first, stop):
                 x[p] = x_tmp[p]
         for c in range(num_edges):
             moved += limit_strain_pair(b, c, x, inv_mass, edge_i, edge_j, edge_rest, settle_strain_limit,
-                                       settle_omega, num_vertices)
+                                       settle_omega, settle_strain_tolerance, num_vertices)
         for p in range(first, stop):
             clamp_to_ground(p, x, inv_mass)
         if moved == 0:

@@ -52,16 +52,18 @@ Settle (`SimConfig.settle_iterations`): every control step ends with position-on
 substep has set the velocities: a Jacobi contact pass (the first `settle_contact_iterations` only), one sweep of the
 strain band over-relaxed by `settle_omega` = 1.6 (which lands a jammed edge inside the band rather than on its edge,
 so the jam opens in ~10 sweeps instead of ~50), then the ground; the band is 1 % inside `strain_limit` (0.099,
-`SETTLE_BAND`), the iterations stop at the first that moves nothing, and the last ones
-skip the contacts so that the band has the last word. Over the 21 episodes: worst edge 0.100-0.233 -> 0.0999 in all
+`SETTLE_BAND`), the iterations stop at the first that moves nothing (edges within 0.05 % of strain beyond the band
+and pairs within 1 % of the collision distance count as done: without that tolerance they traded ever smaller moves
+until the cap in 20 of a corner fold's 37 steps), and the last ones skip the contacts so that the band has the last
+word. Over the 21 episodes: worst edge 0.100-0.233 -> 0.0999 in all
 (42 of 42 with the held-out seeds 106-112, whose worst was 0.27), closest far pair 0.76-0.99 -> 0.99-1.00 (held
-out: 20 -> 19 of 21 >= 0.75, minimum 0.56 -> 0.60); on the CPU ~4 iterations per step in folds and 16-21 in lifts,
-~3 % of a step. The band alone (no contacts) left a held-out lift's closest pair at 0.34; 10 contact iterations of
+out: 20 -> 19 of 21 >= 0.75, minimum 0.56 -> 0.60); on the CPU 2-2.5 iterations per step in folds and 5-8 in lifts
+(with the tolerance; 4 and 17-27 without), ~1-2 % of a step. The band alone (no contacts) left a held-out lift's closest pair at 0.34; 10 contact iterations of
 30, 0.52; the velocities are left alone because folding ~1 mm corrections into them kicked particles at ~0.5 m/s.
 With the settle iterations the long-range limits run every third substep (`long_range_every = 3`, ~4 % less CPU):
 over 63 episodes (seeds 3, 5, 100-104, 106-112, 200-206) every edge stays < 10 % either way, and the closest far
 pair's minimum goes 0.60 -> 0.78 (all 63 >= 0.75 against 61; every fourth substep: 0.55). With the band at 0.099
-(was 0.0999) the worst edge over the 63 is 0.0991, the closest pairs as before.
+(was 0.0999) and the tolerance, the worst edge over the 63 is 0.0995, the closest pairs as before.
 Tethers (one per-particle pass, in place), the strain limiting, then collisions and the ground (one per-particle
 Jacobi pass) and the sweeps after them end the substep, in that order, so that the contacts have the last word over
 the tethers (the other way round, a tether pulled a draped layer back into the one beside it: 0.52-0.65 collision
@@ -121,6 +123,11 @@ DISPLACEMENT_LANES = 32
 # reaches the iteration cap with a jam not quite open still reads under the limit (at 0.999 x, a held-out CUDA lift
 # ended at 0.1003), and float rounding of a length on the band's edge never does.
 SETTLE_BAND = 0.99
+# The settle iterations leave alone what is this close to done, so that they stop (instead of trading ever smaller
+# moves between the contacts and the band until the cap): edges within SETTLE_STRAIN_TOLERANCE of strain beyond the
+# band, pairs within this fraction of the collision distance short of it.
+SETTLE_STRAIN_TOLERANCE = 0.0005
+SETTLE_CONTACT_TOLERANCE = 0.01
 
 # ------------------------------------------------------------------------------------------------
 #                                      Device
@@ -509,7 +516,8 @@ class ClothSolver:
             cfg.grid_rebuild_every, cfg.collision_skin, self.cell_size, skip, EPISODE_GRID_DIM, self.cell_start,
             self.cell_fill, self.sorted_particle, self.particle_cell, self.x_ref, self.stale, self.rebuild_count,
             self.candidate_overflow, cfg.settle_iterations, cfg.settle_contact_iterations,
-            cfg.strain_limit * SETTLE_BAND, cfg.settle_omega]).launch()
+            cfg.strain_limit * SETTLE_BAND, cfg.settle_omega, SETTLE_STRAIN_TOLERANCE,
+            cfg.collision_distance * (1.0 - SETTLE_CONTACT_TOLERANCE)]).launch()
 
     def _control_step(self) -> None:
         cfg = self.config
@@ -549,7 +557,7 @@ class ClothSolver:
                 for first, count in self.edge_ranges:
                     wp.launch(kernels.limit_strain_color, dim=(self.batch, count), device=dev,
                               inputs=[self.x_pred, self.inv_mass, self.edge_i, self.edge_j, self.edge_rest,
-                                      cfg.strain_limit, 1.0, first, self.num_vertices])
+                                      cfg.strain_limit, 1.0, 0.0, first, self.num_vertices])
             self._rebuild_candidates(self.x_pred, int(k % cfg.grid_rebuild_every == 0), skip)
             wp.launch(kernels.resolve_contacts, dim=p, device=dev,
                       inputs=[x_a, self.x_pred, self.inv_mass, self.candidates, self.candidate_count,
@@ -560,7 +568,7 @@ class ClothSolver:
                     for first, count in self.edge_ranges:
                         wp.launch(kernels.limit_strain_color, dim=(self.batch, count), device=dev,
                                   inputs=[x_b, self.inv_mass, self.edge_i, self.edge_j, self.edge_rest,
-                                          cfg.strain_limit, 1.0, first, self.num_vertices])
+                                          cfg.strain_limit, 1.0, 0.0, first, self.num_vertices])
                 wp.launch(kernels.finish_substep, dim=p, device=dev,
                           inputs=[x_a, x_b, self.inv_mass, 1.0 / dt], outputs=[self.v])
             x_a, x_b = x_b, x_a
@@ -579,12 +587,14 @@ class ClothSolver:
             if r < cfg.settle_contact_iterations:
                 wp.launch(kernels.separate_particles, dim=p, device=dev,
                           inputs=[self.x, self.inv_mass, self.candidates, self.candidate_count,
-                                  cfg.max_contact_candidates, cfg.collision_distance], outputs=[self.x_tmp])
+                                  cfg.max_contact_candidates, cfg.collision_distance,
+                                  cfg.collision_distance * (1.0 - SETTLE_CONTACT_TOLERANCE)], outputs=[self.x_tmp])
                 wp.copy(self.x, self.x_tmp)
             for first, count in self.edge_ranges:
                 wp.launch(kernels.limit_strain_color, dim=(self.batch, count), device=dev,
                           inputs=[self.x, self.inv_mass, self.edge_i, self.edge_j, self.edge_rest,
-                                  cfg.strain_limit * SETTLE_BAND, cfg.settle_omega, first, self.num_vertices])
+                                  cfg.strain_limit * SETTLE_BAND, cfg.settle_omega, SETTLE_STRAIN_TOLERANCE, first,
+                                  self.num_vertices])
             wp.launch(kernels.clamp_particles_to_ground, dim=p, device=dev, inputs=[self.x, self.inv_mass])
 
     def positions(self) -> np.ndarray:

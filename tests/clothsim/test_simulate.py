@@ -97,7 +97,7 @@ def full_episodes():
 
 
 def test_edge_strain_bounded_on_all_tasks(full_episodes):
-    # Measured at the defaults (seed 3): every edge of every frame within the settle's band (0.099), 99th
+    # Measured at the defaults (seed 3): every edge of every frame within the settle's band (<= 0.0995), 99th
     # percentile 8.6 %, median 0.3 % (before the settle iterations: worst edge 0.116 / 0.100 / 0.102).
     strain = edge_strain(full_episodes.positions, COARSE)  # (B, T, E)
     assert full_episodes.valid.all(), full_episodes.reject_reason
@@ -140,7 +140,7 @@ def default_episodes():
 
 
 def test_default_cloth_episodes_valid_and_bounded(default_episodes):
-    # Measured (seed 3, tasks 0/1/2, with the settle iterations): worst edge 0.099 in all three (0.127 / 0.101 /
+    # Measured (seed 3, tasks 0/1/2, with the settle iterations): worst edge <= 0.0995 in all three (0.127 / 0.101 /
     # 0.199 without them; 0.31 / 0.33 / 0.42 without any strain limiting), median under 1 %; non-neighbouring
     # particles no closer than 1.00 / 1.00 / 0.91 collision distances.
     strain = edge_strain(default_episodes.positions, grid_template())
@@ -153,7 +153,7 @@ def test_default_cloth_episodes_valid_and_bounded(default_episodes):
 
 
 def test_issue_2_max_edge_strain_under_10_percent(default_episodes):
-    # The settle iterations end every control step with all edges inside a band 1 % within 10 % (0.099).
+    # The settle iterations end every control step with all edges inside a band 1 % within 10 % (0.099, give or take 0.0005).
     strain = edge_strain(default_episodes.positions, grid_template())  # (B, T, E)
     assert strain.max(axis=(1, 2)).max() < 0.10
 
