@@ -192,6 +192,13 @@ def limit_strain_pair(
 
 
 @wp.func
+def clamp_to_ground(p: int, x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32)):
+    if inv_mass[p] > 0.0:
+        xp = x[p]
+        x[p] = wp.vec3(xp[0], wp.max(xp[1], 0.0), xp[2])
+
+
+@wp.func
 def finish_particle(
     p: int,
     x: wp.array(dtype=wp.vec3),  # (P,) positions at the start of the substep
@@ -205,10 +212,8 @@ def finish_particle(
     # velocity of the final position.
     if inv_mass[p] == 0.0:
         return  # kinematic: exactly on the commanded path, its velocity set by the contact pass
-    out = x_out[p]
-    out = wp.vec3(out[0], wp.max(out[1], 0.0), out[2])
-    x_out[p] = out
-    v_out[p] = (out - x[p]) * inv_dt
+    clamp_to_ground(p, x_out, inv_mass)
+    v_out[p] = (x_out[p] - x[p]) * inv_dt
 
 
 @wp.func
@@ -310,13 +315,6 @@ def separate_particle(
     if ccorr[0] == 0.0 and ccorr[1] == 0.0 and ccorr[2] == 0.0:
         return 0
     return 1
-
-
-@wp.func
-def clamp_to_ground(p: int, x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32)):
-    if inv_mass[p] > 0.0:
-        xp = x[p]
-        x[p] = wp.vec3(xp[0], wp.max(xp[1], 0.0), xp[2])
 
 
 # ------------------------------------------------------------------------------------------------
@@ -565,6 +563,31 @@ def rebuild_due(moved: int, scheduled: int, stale: int, lo: wp.vec3, hi: wp.vec3
     return 0
 
 
+@wp.func
+def rebuild_episode_if_due(
+    b: int, positions: wp.array(dtype=wp.vec3), moved: int, scheduled: int, skin: float,
+    inv_mass: wp.array(dtype=wp.float32), uv: wp.array(dtype=wp.vec2), num_vertices: int, query_radius: float,
+    rest_skip: float, max_candidates: int, grid_dim: int, cell_start: wp.array(dtype=wp.int32),
+    cell_fill: wp.array(dtype=wp.int32), sorted_particle: wp.array(dtype=wp.int32),
+    particle_cell: wp.array(dtype=wp.int32), x_ref: wp.array(dtype=wp.vec3), stale: wp.array(dtype=wp.int32),
+    rebuild_count: wp.array(dtype=wp.int32), candidates: wp.array(dtype=wp.int32),
+    candidate_count: wp.array(dtype=wp.int32), overflow: wp.array(dtype=wp.int32),
+):
+    # The serial schedule's rebuild (one thread per episode): the decision of `rebuild_due` on `positions`, then the
+    # dense-grid rebuild from them.
+    first = b * num_vertices
+    lo = wp.vec3(0.0)
+    hi = wp.vec3(0.0)
+    if moved == 1:
+        lo, hi = displacement_bounds(positions, x_ref, first, first + num_vertices, 1)
+    if rebuild_due(moved, scheduled, stale[b], lo, hi, skin) == 1:
+        collect_episode_candidates(b, positions, inv_mass, uv, num_vertices, query_radius, rest_skip, max_candidates,
+                                   grid_dim, cell_start, cell_fill, sorted_particle, particle_cell, x_ref, candidates,
+                                   candidate_count, overflow)
+        stale[b] = 0
+        rebuild_count[b] = rebuild_count[b] + 1
+
+
 @wp.kernel
 def displacement_partials(x: wp.array(dtype=wp.vec3), x_ref: wp.array(dtype=wp.vec3), num_vertices: int,
                           lanes: int, lo_out: wp.array(dtype=wp.vec3), hi_out: wp.array(dtype=wp.vec3)):
@@ -739,17 +762,10 @@ def control_step_serial(
             for c in range(num_edges):
                 limit_strain_pair(b, c, x_pred, inv_mass, edge_i, edge_j, edge_rest, strain_limit, 1.0, 0.0,
                                   num_vertices)
-        lo = wp.vec3(0.0)
-        hi = wp.vec3(0.0)
-        if rebuild_when_moved == 1:
-            lo, hi = displacement_bounds(x_pred, x_ref, first, stop, 1)
-        scheduled = wp.where(k % grid_rebuild_every == 0, 1, 0)
-        if rebuild_due(rebuild_when_moved, scheduled, stale[b], lo, hi, skin) == 1:
-            collect_episode_candidates(b, x_pred, inv_mass, uv, num_vertices, query_radius, rest_skip,
-                                       max_candidates, grid_dim, cell_start, cell_fill, sorted_particle,
-                                       particle_cell, x_ref, candidates, candidate_count, overflow)
-            stale[b] = 0
-            rebuild_count[b] = rebuild_count[b] + 1
+        rebuild_episode_if_due(b, x_pred, rebuild_when_moved, wp.where(k % grid_rebuild_every == 0, 1, 0), skin,
+                               inv_mass, uv, num_vertices, query_radius, rest_skip, max_candidates, grid_dim,
+                               cell_start, cell_fill, sorted_particle, particle_cell, x_ref, stale, rebuild_count,
+                               candidates, candidate_count, overflow)
         for p in range(first, stop):
             contact_particle(p, x, x_pred, inv_mass, candidates, candidate_count, max_candidates,
                              collision_distance, self_friction, inv_dt, x_tmp, v)
@@ -766,16 +782,9 @@ def control_step_serial(
             x[p] = x_tmp[p]
     # ---- settle (positions only): contacts and the strain band iterated to rest, ending the control step
     if settle_iterations > 0:
-        lo = wp.vec3(0.0)
-        hi = wp.vec3(0.0)
-        if rebuild_when_moved == 1:
-            lo, hi = displacement_bounds(x, x_ref, first, stop, 1)
-        if rebuild_due(rebuild_when_moved, 0, stale[b], lo, hi, skin) == 1:
-            collect_episode_candidates(b, x, inv_mass, uv, num_vertices, query_radius, rest_skip,
-                                       max_candidates, grid_dim, cell_start, cell_fill, sorted_particle,
-                                       particle_cell, x_ref, candidates, candidate_count, overflow)
-            stale[b] = 0
-            rebuild_count[b] = rebuild_count[b] + 1
+        rebuild_episode_if_due(b, x, rebuild_when_moved, 0, skin, inv_mass, uv, num_vertices, query_radius, rest_skip,
+                               max_candidates, grid_dim, cell_start, cell_fill, sorted_particle, particle_cell, x_ref,
+                               stale, rebuild_count, candidates, candidate_count, overflow)
     for r in range(settle_iterations):
         moved = wp.int32(0)  # dynamic loop variable
         if r < settle_contact_iterations:

@@ -396,6 +396,9 @@ class ClothSolver:
         self.candidates = wp.zeros(p * k, dtype=wp.int32, device=dev)  # (P, K) flat
         self.candidate_count = wp.zeros(p, dtype=wp.int32, device=dev)
         self.candidate_overflow = wp.zeros(p, dtype=wp.int32, device=dev)  # sticky until reset
+        # The settle iterations' band and contact activation (SETTLE_*), derived once for both schedules.
+        self.settle_strain_limit = config.strain_limit * SETTLE_BAND
+        self.settle_contact_activation = config.collision_distance * (1.0 - SETTLE_CONTACT_TOLERANCE)
         self.x_ref = wp.zeros_like(self.x)  # the positions each episode's lists were built from
         self.stale = wp.ones(self.batch, dtype=wp.int32, device=dev)  # lists predating the episode: rebuild first
         self.rebuild_count = wp.zeros(self.batch, dtype=wp.int32, device=dev)
@@ -516,8 +519,8 @@ class ClothSolver:
             cfg.grid_rebuild_every, cfg.collision_skin, self.cell_size, skip, EPISODE_GRID_DIM, self.cell_start,
             self.cell_fill, self.sorted_particle, self.particle_cell, self.x_ref, self.stale, self.rebuild_count,
             self.candidate_overflow, cfg.settle_iterations, cfg.settle_contact_iterations,
-            cfg.strain_limit * SETTLE_BAND, cfg.settle_omega, SETTLE_STRAIN_TOLERANCE,
-            cfg.collision_distance * (1.0 - SETTLE_CONTACT_TOLERANCE)]).launch()
+            self.settle_strain_limit, cfg.settle_omega, SETTLE_STRAIN_TOLERANCE,
+            self.settle_contact_activation]).launch()
 
     def _control_step(self) -> None:
         cfg = self.config
@@ -588,12 +591,12 @@ class ClothSolver:
                 wp.launch(kernels.separate_particles, dim=p, device=dev,
                           inputs=[self.x, self.inv_mass, self.candidates, self.candidate_count,
                                   cfg.max_contact_candidates, cfg.collision_distance,
-                                  cfg.collision_distance * (1.0 - SETTLE_CONTACT_TOLERANCE)], outputs=[self.x_tmp])
+                                  self.settle_contact_activation], outputs=[self.x_tmp])
                 wp.copy(self.x, self.x_tmp)
             for first, count in self.edge_ranges:
                 wp.launch(kernels.limit_strain_color, dim=(self.batch, count), device=dev,
                           inputs=[self.x, self.inv_mass, self.edge_i, self.edge_j, self.edge_rest,
-                                  cfg.strain_limit * SETTLE_BAND, cfg.settle_omega, SETTLE_STRAIN_TOLERANCE, first,
+                                  self.settle_strain_limit, cfg.settle_omega, SETTLE_STRAIN_TOLERANCE, first,
                                   self.num_vertices])
             wp.launch(kernels.clamp_particles_to_ground, dim=p, device=dev, inputs=[self.x, self.inv_mass])
 

@@ -228,6 +228,11 @@ def _run_plans(plans, cfg: SimConfig, serial: bool, spread_grid: bool = False, e
     """Step a ClothSolver through the planned episodes with the chosen schedule -> (B, T-1, N, 3) positions."""
     solver = ClothSolver(SMALL, cfg, len(plans), spread_grid=spread_grid, episode_grids=episode_grids)
     solver.serial = serial
+    return _step_plans(solver, plans, cfg)
+
+
+def _step_plans(solver: ClothSolver, plans, cfg: SimConfig) -> np.ndarray:
+    """Reset `solver` to the planned episodes and step it through their actions -> (B, T-1, N, 3) positions."""
     solver.reset(np.stack([p.initial_positions for p in plans]), np.stack([p.grasp_mask for p in plans]))
     actions = np.stack([p.actions for p in plans])  # (B, T-1, 3)
     frames = []
@@ -270,13 +275,7 @@ def test_rebuild_when_moved_finds_every_contact_with_fewer_rebuilds():
                           ("fixed", dict(rebuild_when_moved=False))):
         run_cfg = dataclasses.replace(cfg, **changes)
         solver = ClothSolver(SMALL, run_cfg, len(plans))
-        solver.reset(np.stack([p.initial_positions for p in plans]), np.stack([p.grasp_mask for p in plans]))
-        frames = []
-        for t in range(cfg.num_actions):
-            solver.set_action(wp.array(np.stack([p.actions[t] for p in plans]), dtype=wp.vec3))
-            solver.step()
-            frames.append(solver.positions())
-        runs[name], counts[name] = np.stack(frames, 1), solver.rebuild_counts()
+        runs[name], counts[name] = _step_plans(solver, plans, run_cfg), solver.rebuild_counts()
     for b in range(2):  # the folds bring their layers into contact
         assert closest_colliding_distance(runs["every"][b], SMALL, cfg) < 1.5 * cfg.collision_distance, b
     np.testing.assert_array_equal(runs["moved"], runs["every"])
