@@ -71,8 +71,9 @@ def traffic_per_control_step(num_vertices: int, num_pairs: int, batch: int, conf
     limits = batch * num_limit_pairs * (4 * VEC3 + 2 * F32) + num_limit_pairs * (2 * I32 + F32)
     strain = batch * num_edges * (4 * VEC3 + 2 * F32) + num_edges * (2 * I32 + F32)
     # resolve_contacts: read x_pred, x, inv_mass, the candidate count; write x_out, v (the candidates' indices and
-    # positions and the pinch vertices' positions for the tethers: cache hits, most particles have none).
-    contacts = p * (2 * VEC3 + F32 + I32 + 2 * VEC3)
+    # positions and the pinch vertices' positions for the tethers: cache hits, most particles have none); plus each
+    # particle's tether reach (resolve_tethers).
+    contacts = p * (2 * VEC3 + F32 + I32 + 2 * VEC3 + F32)
     # collect_candidates, once per rebuild: read x, inv_mass and the hash-grid cell ranges of the 3 x 3 x 3 block;
     # write the count and the overflow flag.
     collect = p * (VEC3 + F32 + HASH_GRID_CELLS_VISITED * 2 * I32 + 2 * I32)

@@ -25,7 +25,8 @@ from __future__ import annotations
 import warp as wp
 
 # No kernel here is differentiated: without the adjoint code a cold compile takes ~5 s instead of ~15 s on the CPU.
-wp.set_module_options({"enable_backward": False})
+# -O3 on the CPU too (Warp's default there is -O2; CUDA builds use -O3): ~4 % off a CPU control step.
+wp.set_module_options({"enable_backward": False, "optimization_level": 3})
 
 CONTACT_OMEGA = wp.constant(1.5)  # over-relaxation of the Jacobi contact pass (see contact_particle)
 ON_GROUND = wp.constant(1.0e-5)  # a particle this close above y = 0 rests on the floor (friction, contact pushes)
@@ -34,6 +35,7 @@ ON_GROUND = wp.constant(1.0e-5)  # a particle this close above y = 0 rests on th
 @wp.func
 def predict_particle(
     p: int,
+    b: int,  # p's episode, p // num_vertices (the callers know it: no integer division per particle)
     x: wp.array(dtype=wp.vec3),  # (P,) positions at the start of the substep
     v: wp.array(dtype=wp.vec3),  # (P,) velocities from the previous substep
     inv_mass: wp.array(dtype=wp.float32),  # (P,) 0 = grasped (kinematic)
@@ -50,7 +52,6 @@ def predict_particle(
     ground_friction: float,
     x_pred: wp.array(dtype=wp.vec3),  # (P,) out
 ):
-    b = p // num_vertices
     if inv_mass[p] == 0.0:
         # Kinematic: the pinch is exactly on the commanded path (frac = 1 on the last substep gives anchor + action).
         x_pred[p] = anchor[p] + action[b] * frac
@@ -119,6 +120,32 @@ def project_to_band(
 
 
 @wp.func
+def project_distance(
+    x_pred: wp.array(dtype=wp.vec3),  # (P,) updated in place
+    inv_mass: wp.array(dtype=wp.float32),  # (P,)
+    i: int,  # the pair's particles
+    j: int,
+    rest: float,
+    alpha: float,  # XPBD compliance / dt^2
+):
+    # A bilateral distance constraint: `project_to_band` with lo = hi = rest, omega = 1, no dead zone, bit for bit
+    # (its band test only catches length_sq == rest^2, where sqrt gives rest back and the step is 0) without the band
+    # test and the clamp: ~half of a CPU substep is these, and they are always active.
+    d = x_pred[i] - x_pred[j]
+    wi = inv_mass[i]
+    wj = inv_mass[j]
+    w = wi + wj
+    if w == 0.0:
+        return
+    length = wp.sqrt(wp.dot(d, d))
+    if length < 1.0e-9:
+        return
+    scale = (rest - length) / (length * (w + alpha))
+    x_pred[i] = x_pred[i] + d * (wi * scale)
+    x_pred[j] = x_pred[j] - d * (wj * scale)
+
+
+@wp.func
 def project_pair(
     b: int,
     c: int,
@@ -134,28 +161,40 @@ def project_pair(
     # One colour = constraints sharing no vertex, so each thread owns both of its particles: Gauss-Seidel across
     # colours, race-free within one, and deterministic. The unilateral long-range limits between vertices 2-8 edges
     # apart move a pull several edges per sweep, which keeps the cloth from over-stretching at few iterations.
-    lo = rest[c]
     if unilateral == 1:
-        lo = 0.0
-    project_to_band(x_pred, inv_mass, b, num_vertices, pair_i[c], pair_j[c], lo, rest[c], alpha[c], 1.0, 0.0)
+        project_to_band(x_pred, inv_mass, b, num_vertices, pair_i[c], pair_j[c], 0.0, rest[c], alpha[c], 1.0, 0.0)
+    else:
+        base = b * num_vertices
+        project_distance(x_pred, inv_mass, base + pair_i[c], base + pair_j[c], rest[c], alpha[c])
 
 
 @wp.func
 def tether_particle(
     p: int,
+    b: int,  # p's episode
     x_pred: wp.array(dtype=wp.vec3),  # (P,) updated in place (grasped vertices, the only ones read, never move)
     inv_mass: wp.array(dtype=wp.float32),  # (P,)
     uv: wp.array(dtype=wp.vec2),  # (N,) material coordinates
     num_vertices: int,
     grasp_index: wp.array(dtype=wp.int32),  # (B * G,) particle index of each grasped vertex, -1 pads the row
     max_grasped: int,  # G
+    pinch_offset: wp.array(dtype=wp.vec3),  # (B,) the pinch's centre minus its first vertex (it moves rigidly)
+    tether_reach: wp.array(dtype=wp.float32),  # (P,) squared distance from the pinch centre within which all slack
 ):
     if inv_mass[p] == 0.0:
         return
-    b = p // num_vertices
+    first = grasp_index[b * max_grasped]
+    if first < 0:
+        return  # nothing grasped
+    xp = x_pred[p]
+    # Every tether of p is slack while p is nearer the pinch centre than its reach (`tether_reach`: the material
+    # distance to the nearest pinch vertex less the pinch's radius, by the triangle inequality): one distance instead
+    # of G, and the same result (nothing below would move p).
+    centre = xp - (x_pred[first] + pinch_offset[b])
+    if wp.dot(centre, centre) < tether_reach[p]:
+        return
     base = b * num_vertices
     ui = uv[p - base]
-    xp = x_pred[p]
     # ---- long-range attachments (Kim et al. 2012) to EVERY grasped vertex: never farther from a pinch vertex than
     # the material distance. One tether to the nearest pinch vertex leaves the first rings around the pinch free to
     # stretch (they carry the whole cloth's weight and one Gauss-Seidel pass per substep cannot transmit it); the
@@ -189,6 +228,21 @@ def limit_strain_pair(
 ) -> int:
     return project_to_band(x_pred, inv_mass, b, num_vertices, pair_i[c], pair_j[c], rest[c] * (1.0 - strain_limit),
                            rest[c] * (1.0 + strain_limit), 0.0, omega, rest[c] * tolerance)
+
+
+@wp.func
+def strain_sweep(
+    b: int, x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), edge_i: wp.array(dtype=wp.int32),
+    edge_j: wp.array(dtype=wp.int32), edge_rest: wp.array(dtype=wp.float32), num_edges: int, strain_limit: float,
+    omega: float, tolerance: float, num_vertices: int,
+) -> int:
+    """The serial schedule's Gauss-Seidel sweep of `limit_strain_pair` over an episode's edges (in colour order);
+    how many edges it moved. A sweep that moved none left every edge in the band: another would move none either."""
+    moved = wp.int32(0)  # dynamic loop variable
+    for c in range(num_edges):
+        moved += limit_strain_pair(b, c, x, inv_mass, edge_i, edge_j, edge_rest, strain_limit, omega, tolerance,
+                                   num_vertices)
+    return moved
 
 
 @wp.func
@@ -235,11 +289,17 @@ def contact_correction(
     w = inv_mass[p]
     ccorr = wp.vec3(0.0)
     ccount = wp.float32(0.0)
+    # Most candidates are not in contact: a squared-distance test against a bound a hair above the activation
+    # distance spares their square roots, and the exact test below decides (so the result is the same bits).
+    reach_sq = activation * activation * 1.0001
     for k in range(candidate_count[p]):
         other = candidates[p * max_candidates + k]
         xo = x_pos[other]
         d = xp - xo
-        length = wp.length(d)
+        length_sq = wp.dot(d, d)
+        if length_sq >= reach_sq:
+            continue
+        length = wp.sqrt(length_sq)
         if length < activation and length > 1.0e-9:
             n = d / length
             w_other = inv_mass[other]
@@ -324,10 +384,11 @@ def separate_particle(
 @wp.func
 def in_contact_range(xi: wp.vec3, xj: wp.vec3, ui: wp.vec2, uj: wp.vec2, radius_sq: float, rest_skip_sq: float) -> bool:
     """A candidate pair: far apart on the cloth (rest neighbours are the constraints' business) and within the query
-    radius in space (a grid query returns whole cells, not a sphere). Squared distances: no square roots."""
+    radius in space (a grid query returns whole cells, not a sphere). Squared distances: no square roots; one select,
+    not two branches (most pairs tested are rest neighbours, whose rejection a branch per test mispredicts)."""
     du = uj - ui
     dx = xj - xi
-    return wp.dot(du, du) >= rest_skip_sq and wp.dot(dx, dx) < radius_sq
+    return wp.where(wp.dot(du, du) >= rest_skip_sq, wp.dot(dx, dx) < radius_sq, False)
 
 
 @wp.func
@@ -457,16 +518,20 @@ def collect_episode_candidates(
         sorted_particle[base + cell_fill[cf + c]] = i
         cell_fill[cf + c] = cell_fill[cf + c] + 1
 
-    # Each pair once, stored in the list of each of its free particles: a particle scans its own cell for higher
-    # vertices and, of its neighbour cells, only the 13 "forward" ones (lexicographically greater offsets); a pair in
-    # two cells is then met from the lower cell only. Half the visits of a full query. A cell is skipped when it lies
-    # farther than the query radius from the particle (its gap per axis, summed in squares): ~10 % of a rebuild.
+    # Each pair once, stored in the list of each of its free particles: a particle scans its own cell for later
+    # vertices (a cell lists its vertices ascending) and, of its neighbour cells, only the 13 "forward" ones
+    # (lexicographically greater offsets); a pair in two cells is then met from the lower cell only. Cells are
+    # numbered z fastest, so the (up to) 3 cells of a neighbour row along z are one range of sorted slots: 5 ranges
+    # per particle, not 14 cells (an inner loop over a cell of ~4 vertices cost more in its exit than in its tests).
+    # A row, and a row's end cell along z, is skipped when it lies farther than the query radius from the particle
+    # (its gap per axis, summed in squares).
     radius_sq = query_radius * query_radius
     skip_sq = rest_skip * rest_skip
     for i in range(n):
         candidate_count[base + i] = 0
         x_ref[base + i] = x[base + i]
-    for i in range(n):
+    for ka in range(n):  # in sorted order: the own cell's later vertices are the slots after ka
+        i = sorted_particle[base + ka]
         p = base + i
         xp = x[p]
         ui = uv[i]
@@ -476,6 +541,8 @@ def collect_episode_candidates(
         cy0 = (c0 // nz) % ny
         cx0 = c0 // (ny * nz)
         rel = wp.cw_mul(xp - lo, inv_cell)  # the particle in cell units
+        gz_lo = cell_gap(-1, cz0, rel[2], cell[2])
+        gz_hi = cell_gap(1, cz0, rel[2], cell[2])
         for dx in range(0, 2):
             cx = cx0 + dx
             gx = cell_gap(dx, cx0, rel[0], cell[0])
@@ -484,27 +551,27 @@ def collect_episode_candidates(
                     cy = cy0 + dy
                     gy = cell_gap(dy, cy0, rel[1], cell[1])
                     gxy = gx * gx + gy * gy
-                    if cy >= 0 and cy < ny and gxy < radius_sq:
-                        for dz in range(-1, 2):
-                            cz = cz0 + dz
-                            gz = cell_gap(dz, cz0, rel[2], cell[2])
-                            forward = dx > 0 or dy > 0 or (dy == 0 and dz >= 0)
-                            if forward and cz >= 0 and cz < nz and gxy + gz * gz < radius_sq:
-                                own = dx == 0 and dy == 0 and dz == 0
-                                c = (cx * ny + cy) * nz + cz
-                                for k in range(cell_start[cs + c], cell_start[cs + c + 1]):
-                                    j = sorted_particle[base + k]
-                                    if (j > i or not own) and in_contact_range(xp, x[base + j], ui, uv[j], radius_sq,
-                                                                               skip_sq):
-                                        q = base + j
-                                        if free_i:
-                                            candidate_count[p] = store_candidate(p, q, max_candidates,
-                                                                                 candidate_count[p], candidates,
-                                                                                 overflow)
-                                        if inv_mass[q] > 0.0:
-                                            candidate_count[q] = store_candidate(q, p, max_candidates,
-                                                                                 candidate_count[q], candidates,
-                                                                                 overflow)
+                    if (dx > 0 or dy >= 0) and cy >= 0 and cy < ny and gxy < radius_sq:
+                        row = cs + (cx * ny + cy) * nz  # cell_start of the row's cell z = 0
+                        z_hi = cz0
+                        if cz0 + 1 < nz and gxy + gz_hi * gz_hi < radius_sq:
+                            z_hi = cz0 + 1
+                        k_first = ka + 1  # the own row: the own cell's later slots, then z + 1 (forward)
+                        if dx > 0 or dy > 0:
+                            z_lo = cz0
+                            if cz0 > 0 and gxy + gz_lo * gz_lo < radius_sq:
+                                z_lo = cz0 - 1
+                            k_first = cell_start[row + z_lo]
+                        for kb in range(k_first, cell_start[row + z_hi + 1]):
+                            j = sorted_particle[base + kb]
+                            if in_contact_range(xp, x[base + j], ui, uv[j], radius_sq, skip_sq):
+                                q = base + j
+                                if free_i:
+                                    candidate_count[p] = store_candidate(p, q, max_candidates, candidate_count[p],
+                                                                         candidates, overflow)
+                                if inv_mass[q] > 0.0:
+                                    candidate_count[q] = store_candidate(q, p, max_candidates, candidate_count[q],
+                                                                         candidates, overflow)
     for i in range(n):
         count = wp.min(candidate_count[base + i], max_candidates)
         sort_candidates(base + i, count, max_candidates, candidates)
@@ -629,8 +696,9 @@ def predict_positions(
     nbr_index: wp.array(dtype=wp.int32), num_vertices: int, frac: float, dt: float, gravity: float,
     drag_factor: float, internal_damping: float, ground_friction: float, x_pred: wp.array(dtype=wp.vec3),
 ):
-    predict_particle(wp.tid(), x, v, inv_mass, anchor, action, nbr_offsets, nbr_index, num_vertices, frac, dt,
-                     gravity, drag_factor, internal_damping, ground_friction, x_pred)
+    p = wp.tid()
+    predict_particle(p, p // num_vertices, x, v, inv_mass, anchor, action, nbr_offsets, nbr_index, num_vertices,
+                     frac, dt, gravity, drag_factor, internal_damping, ground_friction, x_pred)
 
 
 @wp.kernel
@@ -654,8 +722,11 @@ def solve_distance_color(
 def resolve_tethers(
     x_pred: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), uv: wp.array(dtype=wp.vec2),
     num_vertices: int, grasp_index: wp.array(dtype=wp.int32), max_grasped: int,
+    pinch_offset: wp.array(dtype=wp.vec3), tether_reach: wp.array(dtype=wp.float32),
 ):
-    tether_particle(wp.tid(), x_pred, inv_mass, uv, num_vertices, grasp_index, max_grasped)
+    p = wp.tid()
+    tether_particle(p, p // num_vertices, x_pred, inv_mass, uv, num_vertices, grasp_index, max_grasped,
+                    pinch_offset, tether_reach)
 
 
 @wp.kernel
@@ -720,7 +791,8 @@ def control_step_serial(
     long_alpha: wp.array(dtype=wp.float32), num_long: int, iterations: int,
     uv: wp.array(dtype=wp.vec2), candidates: wp.array(dtype=wp.int32), candidate_count: wp.array(dtype=wp.int32),
     max_candidates: int, collision_distance: float, self_friction: float, grasp_index: wp.array(dtype=wp.int32),
-    max_grasped: int, edge_i: wp.array(dtype=wp.int32), edge_j: wp.array(dtype=wp.int32),
+    max_grasped: int, pinch_offset: wp.array(dtype=wp.vec3), tether_reach: wp.array(dtype=wp.float32),
+    edge_i: wp.array(dtype=wp.int32), edge_j: wp.array(dtype=wp.int32),
     edge_rest: wp.array(dtype=wp.float32), num_edges: int, strain_limit: float, strain_passes: int,
     strain_post_passes: int, long_every: int, inv_dt: float,
     x_tmp: wp.array(dtype=wp.vec3),  # (P,) scratch: each substep's result before it is copied back into x
@@ -748,7 +820,7 @@ def control_step_serial(
         frac = float(k + 1) / float(substeps)
         # ---- the substep, x -> x_tmp, in the parallel schedule's order (constraints sorted by colour)
         for p in range(first, stop):
-            predict_particle(p, x, v, inv_mass, anchor, action, nbr_offsets, nbr_index, num_vertices, frac, dt,
+            predict_particle(p, b, x, v, inv_mass, anchor, action, nbr_offsets, nbr_index, num_vertices, frac, dt,
                              gravity, drag_factor, internal_damping, ground_friction, x_pred)
         for _it in range(iterations):
             for c in range(num_pairs):
@@ -757,11 +829,15 @@ def control_step_serial(
                 for c in range(num_long):
                     project_pair(b, c, x_pred, inv_mass, long_i, long_j, long_max, long_alpha, num_vertices, 1)
         for p in range(first, stop):
-            tether_particle(p, x_pred, inv_mass, uv, num_vertices, grasp_index, max_grasped)
+            tether_particle(p, b, x_pred, inv_mass, uv, num_vertices, grasp_index, max_grasped, pinch_offset,
+                            tether_reach)
+        # A sweep after one that moved no edge would move none either, and is skipped (10-20 % of the second sweeps
+        # after the contacts); so is the second finish when no sweep after the contacts moved anything.
+        swept = wp.int32(1)  # edges the last sweep moved (1: not known to be in the band)
         for _pass in range(strain_passes):
-            for c in range(num_edges):
-                limit_strain_pair(b, c, x_pred, inv_mass, edge_i, edge_j, edge_rest, strain_limit, 1.0, 0.0,
-                                  num_vertices)
+            if swept > 0:
+                swept = strain_sweep(b, x_pred, inv_mass, edge_i, edge_j, edge_rest, num_edges, strain_limit, 1.0,
+                                     0.0, num_vertices)
         rebuild_episode_if_due(b, x_pred, rebuild_when_moved, wp.where(k % grid_rebuild_every == 0, 1, 0), skin,
                                inv_mass, uv, num_vertices, query_radius, rest_skip, max_candidates, grid_dim,
                                cell_start, cell_fill, sorted_particle, particle_cell, x_ref, stale, rebuild_count,
@@ -769,11 +845,14 @@ def control_step_serial(
         for p in range(first, stop):
             contact_particle(p, x, x_pred, inv_mass, candidates, candidate_count, max_candidates,
                              collision_distance, self_friction, inv_dt, x_tmp, v)
-        if strain_post_passes > 0:
-            for _pass in range(strain_post_passes):
-                for c in range(num_edges):
-                    limit_strain_pair(b, c, x_tmp, inv_mass, edge_i, edge_j, edge_rest, strain_limit, 1.0, 0.0,
-                                      num_vertices)
+        swept = wp.int32(1)  # the contacts and the ground clamp (each substep, for a cloth on the floor) moved some
+        moved_any = wp.int32(0)  # dynamic loop variable
+        for _pass in range(strain_post_passes):
+            if swept > 0:
+                swept = strain_sweep(b, x_tmp, inv_mass, edge_i, edge_j, edge_rest, num_edges, strain_limit, 1.0,
+                                     0.0, num_vertices)
+                moved_any += swept
+        if moved_any > 0:
             for p in range(first, stop):
                 finish_particle(p, x, x_tmp, inv_mass, inv_dt, v)
         # The contact pass reads the start positions while writing the new ones, so the substep cannot work in
@@ -793,9 +872,8 @@ def control_step_serial(
                                            collision_distance, settle_contact_activation, x_tmp)
             for p in range(first, stop):
                 x[p] = x_tmp[p]
-        for c in range(num_edges):
-            moved += limit_strain_pair(b, c, x, inv_mass, edge_i, edge_j, edge_rest, settle_strain_limit,
-                                       settle_omega, settle_strain_tolerance, num_vertices)
+        moved += strain_sweep(b, x, inv_mass, edge_i, edge_j, edge_rest, num_edges, settle_strain_limit, settle_omega,
+                              settle_strain_tolerance, num_vertices)
         for p in range(first, stop):
             clamp_to_ground(p, x, inv_mass)
         if moved == 0:

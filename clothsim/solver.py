@@ -276,6 +276,32 @@ def grid_cloth_offsets(batch: int, cell: float, dims: tuple[int, int, int]) -> n
     return (cells * cell).astype(np.float32)
 
 
+def tether_bounds(positions: np.ndarray, uv: np.ndarray, table: np.ndarray, num_vertices: int,
+                  margin: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
+    """What lets `kernels.tether_particle` skip a particle whose tethers are all slack, from the positions at the
+    grasp (the pinch only translates after it): per episode the pinch centre minus its first vertex (B, 3), and per
+    particle (B * N,) the squared reach: its material distance to the nearest pinch vertex less the pinch's radius
+    and `margin` metres (float32 rounding of positions, and of the pinch's per-vertex sums of actions, is ~1e-7 m),
+    0 where that is not positive. A particle nearer the centre than its reach is
+    nearer every pinch vertex than their material distance (triangle inequality), so no tether of it is taut."""
+    b, n = table.shape[0], num_vertices
+    positions = np.asarray(positions, np.float64).reshape(b, n, 3)
+    offset = np.zeros((b, 3), np.float32)
+    reach = np.zeros((b, n), np.float32)
+    for k in range(b):
+        held = table[k][table[k] >= 0] - k * n
+        if held.size == 0:
+            continue
+        pinch = positions[k, held]
+        centre = pinch.mean(axis=0)
+        offset[k] = centre - pinch[0]
+        radius = np.linalg.norm(pinch - centre, axis=1).max()
+        material = np.linalg.norm(uv[:, None, :] - uv[held][None, :, :], axis=2).min(axis=1)  # (N,)
+        slack = np.maximum(material - radius - margin, 0.0)
+        reach[k] = slack**2
+    return offset, reach.ravel()
+
+
 def grasp_table(grasp_mask: np.ndarray) -> np.ndarray:
     """(B, N) bool -> (B, G) int32 flat particle indices of each episode's grasped vertices in vertex order, padded
     with -1 (G = the largest pinch in the batch; kernels stop at the first -1, so padding never changes a result)."""
@@ -363,6 +389,8 @@ class ClothSolver:
         self.inv_mass = wp.zeros(p, dtype=wp.float32, device=dev)
         self.grasp_index = wp.full(self.batch, -1, dtype=wp.int32, device=dev)
         self.max_grasped = 1
+        self.pinch_offset = wp.zeros(self.batch, dtype=wp.vec3, device=dev)  # see tether_bounds
+        self.tether_reach = wp.zeros(p, dtype=wp.float32, device=dev)
         self.action = wp.zeros(self.batch, dtype=wp.vec3, device=dev)
         self.cell_size = config.collision_distance + config.collision_skin
         cuda = wp.get_device(dev).is_cuda
@@ -426,6 +454,9 @@ class ClothSolver:
         self.stale.fill_(1)
         self.rebuild_count.zero_()
         table = grasp_table(mask) if self.config.tethers else np.full((mask.shape[0], 1), -1, np.int32)
+        offset, reach = tether_bounds(positions, self.template.uv, table, n)
+        self.pinch_offset.assign(offset)
+        self.tether_reach.assign(reach)
         if table.shape[1] == self.max_grasped and self.grasp_index.shape[0] == table.size:
             self.grasp_index.assign(table.ravel())  # in place: the captured graph and recorded launches stay valid
             return
@@ -513,7 +544,8 @@ class ClothSolver:
             cfg.ground_friction, self.x_pred, self.pair_i, self.pair_j, self.pair_rest, self.pair_alpha,
             self.pair_i.shape[0], self.long_i, self.long_j, self.long_max, self.long_alpha, self.long_i.shape[0],
             cfg.iterations, self.uv, self.candidates, self.candidate_count, cfg.max_contact_candidates,
-            cfg.collision_distance, cfg.self_friction, self.grasp_index, self.max_grasped, self.edge_i,
+            cfg.collision_distance, cfg.self_friction, self.grasp_index, self.max_grasped, self.pinch_offset,
+            self.tether_reach, self.edge_i,
             self.edge_j, self.edge_rest, self.edge_i.shape[0], cfg.strain_limit, cfg.strain_limit_passes,
             cfg.strain_limit_post_passes, cfg.long_range_every, 1.0 / dt, self.x_tmp, int(cfg.rebuild_when_moved),
             cfg.grid_rebuild_every, cfg.collision_skin, self.cell_size, skip, EPISODE_GRID_DIM, self.cell_start,
@@ -555,7 +587,7 @@ class ClothSolver:
                                       self.long_alpha, first, self.num_vertices, 1])
             wp.launch(kernels.resolve_tethers, dim=p, device=dev,
                       inputs=[self.x_pred, self.inv_mass, self.uv, self.num_vertices, self.grasp_index,
-                              self.max_grasped])
+                              self.max_grasped, self.pinch_offset, self.tether_reach])
             for _ in range(cfg.strain_limit_passes):
                 for first, count in self.edge_ranges:
                     wp.launch(kernels.limit_strain_color, dim=(self.batch, count), device=dev,

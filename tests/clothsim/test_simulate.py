@@ -286,6 +286,48 @@ def test_rebuild_when_moved_finds_every_contact_with_fewer_rebuilds():
     assert (counts["moved"] >= 1).all() and (counts["moved"] < counts["every"] // 3).all(), counts["moved"]
 
 
+def test_tether_bound_skips_only_slack_particles():
+    # kernels.tether_particle skips a particle nearer the pinch centre than its reach (solver.tether_bounds): every
+    # tether of it is then slack. The bound holds for any position of such a particle and any pinch translation, it
+    # skips most of a flat cloth, and episodes run with it are those run without it (reach 0), bit for bit.
+    from clothsim.solver import grasp_table, tether_bounds
+    from clothsim.tasks import plan_episode
+
+    cfg = SimConfig(episode_frames=8)
+    plans = [plan_episode(SMALL, cfg, 6, i, i % 3) for i in range(3)]
+    mask = np.stack([p.grasp_mask for p in plans])
+    positions = np.stack([p.initial_positions for p in plans])
+    table = grasp_table(mask)
+    n = SMALL.num_vertices
+    offset, reach = tether_bounds(positions, SMALL.uv, table, n)
+    reach = reach.reshape(3, n)
+    rng = np.random.default_rng(0)
+    for b in range(3):
+        held = table[b][table[b] >= 0] - b * n
+        assert held.size > 1 and (reach[b, held] == 0).all()
+        pinch = positions[b, held] + rng.normal(0, 0.05, 3)  # the pinch carried anywhere, rigidly
+        centre = pinch[0] + offset[b]
+        free = np.flatnonzero(reach[b] > 0)
+        assert free.size > 0.5 * n  # a flat cloth: most particles are slack
+        direction = rng.normal(size=(free.size, 3))
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        x = centre + direction * np.sqrt(reach[b, free])[:, None] * 0.999  # just inside the reach
+        material = np.linalg.norm(SMALL.uv[free, None] - SMALL.uv[held][None], axis=2)
+        assert (np.linalg.norm(x[:, None] - pinch[None], axis=2) < material).all()
+    runs = []
+    for skip in (True, False):
+        solver = ClothSolver(SMALL, cfg, len(plans))
+        reset = solver.reset
+
+        def reset_without_skip(pos, grasp, reset=reset, solver=solver, skip=skip):
+            reset(pos, grasp)
+            if not skip:
+                solver.tether_reach.zero_()
+        solver.reset = reset_without_skip
+        runs.append(_step_plans(solver, plans, cfg))
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
 def test_grid_layouts_find_the_same_contacts():
     # CUDA uses one grouped hash grid with every cloth shifted to its own region (solver.grid_cloth_offsets) so that
     # a big batch's cells are not shared by all cloths; the CPU a dense grid per episode. The contacts found must
