@@ -40,7 +40,7 @@ class SimConfig:
     # the contacts (then the ground clamp; the substep's velocities come from the result).
     strain_limit: float = 0.1
     strain_limit_passes: int = 1  # sweeps before the contacts, per substep (0: none)
-    strain_limit_post_passes: int = 2  # sweeps after the contacts per substep (0: the contacts have the last word)
+    strain_limit_post_passes: int = 1  # sweeps after the contacts per substep (0: the contacts have the last word)
     # Settle (positions only, velocities untouched): each control step ends with iterations of a contact pass, a strain
     # band sweep (over-relaxed, the band 1 % inside strain_limit: solver.SETTLE_BAND) and the
     # ground, until one moves nothing (within a small tolerance: solver.SETTLE_*); the last iterations skip the
@@ -55,7 +55,7 @@ class SimConfig:
     shear_compliance: float = 1e-6  # m/N, the other quad diagonal
     bend_compliance: float = 2e-3  # m/N, opposite vertices across non-diagonal edges: soft, folds easily
     air_drag: float = 0.3  # 1/s, linear drag on absolute velocity
-    internal_damping: float = 0.02  # fraction of constraint-aligned relative velocity removed per substep
+    internal_damping: float = 0.02  # fraction of edge-aligned relative velocity removed per substep (rest-length units)
     gravity: float = 9.8
     # ---- contact
     ground_friction: float = 0.75  # Coulomb, position-based (static = dynamic)

@@ -43,12 +43,13 @@ def predict_particle(
     action: wp.array(dtype=wp.vec3),  # (B,) gripper displacement of this control step
     nbr_offsets: wp.array(dtype=wp.int32),  # (N+1,) CSR over template vertices: their mesh-edge neighbours
     nbr_index: wp.array(dtype=wp.int32),  # (M,) neighbour template vertex
+    nbr_inv_rest_sq: wp.array(dtype=wp.float32),  # (M,) 1 / rest length^2 of that edge
+    damping_share: wp.array(dtype=wp.float32),  # (N,) internal damping / the vertex's edge count
     num_vertices: int,
     frac: float,  # fraction of the control step reached at the end of this substep
     dt: float,
     gravity: float,
     drag_factor: float,  # 1 / (1 + air_drag * dt): implicit linear drag
-    internal_damping: float,
     ground_friction: float,
     x_pred: wp.array(dtype=wp.vec3),  # (P,) out
 ):
@@ -58,30 +59,26 @@ def predict_particle(
         return
     i = p - b * num_vertices
     base = b * num_vertices
+    xi = x[p]
     vi = v[p]
     # Internal damping: remove part of the relative velocity along each mesh edge (kills stretch jitter, leaves
-    # rigid motion and free fall untouched).
+    # rigid motion and free fall untouched): the mean over the edges of d (d . dv) / L^2, the relative velocity's
+    # part along the edge with the rest length L for |d| (edges stay within 10 % of it): no division per edge.
     dv = wp.vec3(0.0)
-    count = wp.float32(0.0)  # dynamic loop variable
     for k in range(nbr_offsets[i], nbr_offsets[i + 1]):
         q = base + nbr_index[k]
-        d = x[q] - x[p]
-        length_sq = wp.dot(d, d)
-        if length_sq > 1.0e-18:
-            # the relative velocity's part along the edge, n (n . dv) = d (d . dv) / |d|^2: no square root
-            dv = dv + d * (wp.dot(v[q] - vi, d) / length_sq)
-            count += 1.0
-    if count > 0.0:
-        vi = vi + dv * (internal_damping / count)
+        d = x[q] - xi
+        dv = dv + d * (wp.dot(v[q] - vi, d) * nbr_inv_rest_sq[k])
+    vi = vi + dv * damping_share[i]
     vi = (vi + wp.vec3(0.0, -gravity * dt, 0.0)) * drag_factor
-    if x[p][1] <= ON_GROUND:
+    if xi[1] <= ON_GROUND:
         # On the ground: Coulomb friction with the weight as normal force removes up to mu * g * dt of sliding
         # speed. Acting on the velocity (before the constraints) it never undoes a constraint's pull.
         vt = wp.vec3(vi[0], 0.0, vi[2])
         speed = wp.length(vt)
         if speed > 0.0:
             vi = vi - vt * (wp.min(speed, ground_friction * gravity * dt) / speed)
-    x_pred[p] = x[p] + vi * dt
+    x_pred[p] = xi + vi * dt
 
 
 @wp.func
@@ -693,12 +690,13 @@ def flag_rebuilds(lo_part: wp.array(dtype=wp.vec3), hi_part: wp.array(dtype=wp.v
 def predict_positions(
     x: wp.array(dtype=wp.vec3), v: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32),
     anchor: wp.array(dtype=wp.vec3), action: wp.array(dtype=wp.vec3), nbr_offsets: wp.array(dtype=wp.int32),
-    nbr_index: wp.array(dtype=wp.int32), num_vertices: int, frac: float, dt: float, gravity: float,
-    drag_factor: float, internal_damping: float, ground_friction: float, x_pred: wp.array(dtype=wp.vec3),
+    nbr_index: wp.array(dtype=wp.int32), nbr_inv_rest_sq: wp.array(dtype=wp.float32),
+    damping_share: wp.array(dtype=wp.float32), num_vertices: int, frac: float, dt: float, gravity: float,
+    drag_factor: float, ground_friction: float, x_pred: wp.array(dtype=wp.vec3),
 ):
     p = wp.tid()
-    predict_particle(p, p // num_vertices, x, v, inv_mass, anchor, action, nbr_offsets, nbr_index, num_vertices,
-                     frac, dt, gravity, drag_factor, internal_damping, ground_friction, x_pred)
+    predict_particle(p, p // num_vertices, x, v, inv_mass, anchor, action, nbr_offsets, nbr_index, nbr_inv_rest_sq,
+                     damping_share, num_vertices, frac, dt, gravity, drag_factor, ground_friction, x_pred)
 
 
 @wp.kernel
@@ -781,9 +779,10 @@ def control_step_serial(
     x: wp.array(dtype=wp.vec3),  # (P,) in: positions at the start of the control step; out: at its end
     v: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32),
     anchor: wp.array(dtype=wp.vec3), action: wp.array(dtype=wp.vec3), nbr_offsets: wp.array(dtype=wp.int32),
-    nbr_index: wp.array(dtype=wp.int32), num_vertices: int,
+    nbr_index: wp.array(dtype=wp.int32), nbr_inv_rest_sq: wp.array(dtype=wp.float32),
+    damping_share: wp.array(dtype=wp.float32), num_vertices: int,
     substeps: int,  # frac = (k + 1) / substeps at substep k, as the substep-by-substep launches pass it
-    dt: float, gravity: float, drag_factor: float, internal_damping: float, ground_friction: float,
+    dt: float, gravity: float, drag_factor: float, ground_friction: float,
     x_pred: wp.array(dtype=wp.vec3),
     pair_i: wp.array(dtype=wp.int32), pair_j: wp.array(dtype=wp.int32), rest: wp.array(dtype=wp.float32),
     alpha: wp.array(dtype=wp.float32), num_pairs: int,
@@ -820,8 +819,8 @@ def control_step_serial(
         frac = float(k + 1) / float(substeps)
         # ---- the substep, x -> x_tmp, in the parallel schedule's order (constraints sorted by colour)
         for p in range(first, stop):
-            predict_particle(p, b, x, v, inv_mass, anchor, action, nbr_offsets, nbr_index, num_vertices, frac, dt,
-                             gravity, drag_factor, internal_damping, ground_friction, x_pred)
+            predict_particle(p, b, x, v, inv_mass, anchor, action, nbr_offsets, nbr_index, nbr_inv_rest_sq,
+                             damping_share, num_vertices, frac, dt, gravity, drag_factor, ground_friction, x_pred)
         for _it in range(iterations):
             for c in range(num_pairs):
                 project_pair(b, c, x_pred, inv_mass, pair_i, pair_j, rest, alpha, num_vertices, 0)

@@ -27,10 +27,10 @@ Strain limiting (Provot 1995; `SimConfig.strain_limit`): after the tethers, one 
 mesh edges projects any edge outside +-10 % back to the band (grasped vertices immovable), then the contacts. On
 seeds 3 and 5 (all tasks) the worst edge went 0.31 / 0.33 / 0.42 and 0.24 / 0.75 / 0.45 -> 0.21 / 0.11 / 0.24 and
 0.11 / 0.33 / 0.30, every episode valid, closest far pairs as before; ~free on the CPU. What it could not fix is
-what the contact pass does after it, so two more sweeps follow the contacts (`strain_limit_post_passes`; then the
-ground clamp, and the substep's velocities from the result), and the long-range limits run every other substep
-(`long_range_every = 2` then; 3 since the settle iterations, below), which pays for most of those sweeps on the CPU (a replayed scripted episode takes about
-the same CPU time, within ~6 %) and lets fewer far pairs be pulled into contact. Over 21 episodes (seeds 3, 5,
+what the contact pass does after it, so two more sweeps follow the contacts (`strain_limit_post_passes`; one since
+the settle iterations, below; then the ground clamp, and the substep's velocities from the result), and the
+long-range limits run every other substep (`long_range_every = 2` then; 3 since the settle iterations), which pays
+for most of those sweeps on the CPU (a replayed scripted episode takes about the same CPU time, within ~6 %) and lets fewer far pairs be pulled into contact. Over 21 episodes (seeds 3, 5,
 100-104 x 3 tasks, `bench/sim_quality.py`): worst edge 0.102-0.326 -> 0.100-0.231 (median episode 0.198 -> 0.140;
 folds 0.100-0.175), closest far pair >= 0.75 collision distances in 19 -> 21 of them (minimum 0.58 -> 0.78); p99
 0.060-0.096 -> 0.075-0.100 (the bulk now sits at the band rather than inside it). Held out (seeds 106-112): worst
@@ -64,6 +64,11 @@ With the settle iterations the long-range limits run every third substep (`long_
 over 63 episodes (seeds 3, 5, 100-104, 106-112, 200-206) every edge stays < 10 % either way, and the closest far
 pair's minimum goes 0.60 -> 0.78 (all 63 >= 0.75 against 61; every fourth substep: 0.55). With the band at 0.099
 (was 0.0999) and the tolerance, the worst edge over the 63 is 0.0995, the closest pairs as before.
+With the settle, one sweep after the contacts does what two did (`strain_limit_post_passes = 1`, ~5 % less CPU):
+over the same 63 episodes every edge < 10 % (worst 0.0995), the closest far pair >= 0.77 in all (none: one held-out
+edge at 0.106; no sweep before the contacts with one after: 0.110 and a fold's closest pair at 0.67; one after and
+long-range limits every fourth substep: 0.101, closest 0.58). The internal damping divides each edge's share by its
+rest length squared, not its current length squared (edges stay within 10 % of it; no division per edge).
 Tethers (one per-particle pass, in place), the strain limiting, then collisions and the ground (one per-particle
 Jacobi pass) and the sweeps after them end the substep, in that order, so that the contacts have the last word over
 the tethers (the other way round, a tether pulled a draped layer back into the one beside it: 0.52-0.65 collision
@@ -357,6 +362,7 @@ class ClothSolver:
         self.pair_alpha = wp.array((compliance / dt**2).astype(np.float32), dtype=wp.float32, device=dev)
         # Mesh-edge adjacency (CSR over template vertices, both directions) for the internal damping: the stretch
         # edges span every in-plane direction; adding the shear and bend pairs doubled the cost for the same strain.
+        # Per entry 1 / rest length^2, per vertex the damping over its edge count (kernels.predict_particle).
         edge_pairs = pairs[kinds == 0]
         src = np.concatenate([edge_pairs[:, 0], edge_pairs[:, 1]])
         dst = np.concatenate([edge_pairs[:, 1], edge_pairs[:, 0]])
@@ -365,6 +371,12 @@ class ClothSolver:
         np.add.at(offsets, src + 1, 1)
         self.nbr_offsets = wp.array(np.cumsum(offsets).astype(np.int32), dtype=wp.int32, device=dev)
         self.nbr_index = wp.array(dst[csr].astype(np.int32), dtype=wp.int32, device=dev)
+        edge_rest = rest_len[kinds == 0]
+        self.nbr_inv_rest_sq = wp.array((1.0 / np.concatenate([edge_rest, edge_rest])[csr] ** 2).astype(np.float32),
+                                        dtype=wp.float32, device=dev)
+        degree = np.diff(offsets.cumsum())
+        share = np.where(degree > 0, config.internal_damping / np.maximum(degree, 1), 0.0)
+        self.damping_share = wp.array(share.astype(np.float32), dtype=wp.float32, device=dev)
         self.uv = wp.array(template.uv, dtype=wp.vec2, device=dev)
         self.long_i = wp.array(long_pairs[:, 0].astype(np.int32), dtype=wp.int32, device=dev)
         self.long_j = wp.array(long_pairs[:, 1].astype(np.int32), dtype=wp.int32, device=dev)
@@ -540,8 +552,8 @@ class ClothSolver:
         cfg, dt = self.config, self.config.substep_dt
         self._record("control_step", kernels.control_step_serial, self.batch, [
             self.x, self.v, self.inv_mass, self.anchor, self.action, self.nbr_offsets, self.nbr_index,
-            self.num_vertices, cfg.substeps, dt, cfg.gravity, 1.0 / (1.0 + cfg.air_drag * dt), cfg.internal_damping,
-            cfg.ground_friction, self.x_pred, self.pair_i, self.pair_j, self.pair_rest, self.pair_alpha,
+            self.nbr_inv_rest_sq, self.damping_share, self.num_vertices, cfg.substeps, dt, cfg.gravity,
+            1.0 / (1.0 + cfg.air_drag * dt), cfg.ground_friction, self.x_pred, self.pair_i, self.pair_j, self.pair_rest, self.pair_alpha,
             self.pair_i.shape[0], self.long_i, self.long_j, self.long_max, self.long_alpha, self.long_i.shape[0],
             cfg.iterations, self.uv, self.candidates, self.candidate_count, cfg.max_contact_candidates,
             cfg.collision_distance, cfg.self_friction, self.grasp_index, self.max_grasped, self.pinch_offset,
@@ -572,8 +584,8 @@ class ClothSolver:
             frac = float(k + 1) / float(n_sub)
             wp.launch(kernels.predict_positions, dim=p, device=dev,
                       inputs=[x_a, self.v, self.inv_mass, self.anchor, self.action, self.nbr_offsets,
-                              self.nbr_index, self.num_vertices, frac, dt, cfg.gravity, drag, cfg.internal_damping,
-                              cfg.ground_friction],
+                              self.nbr_index, self.nbr_inv_rest_sq, self.damping_share, self.num_vertices, frac, dt,
+                              cfg.gravity, drag, cfg.ground_friction],
                       outputs=[self.x_pred])
             for _ in range(cfg.iterations):
                 for first, count in self.colour_ranges:

@@ -73,10 +73,9 @@ def test_traffic_model_scales_with_batch_substeps_and_sweeps():
     assert base["limit_strain"] == 0
     edges = traffic_per_control_step(50, 100, 1, SimConfig(), grid_cells=0, num_edges=80)
     no_post = traffic_per_control_step(50, 100, 1, SimConfig(strain_limit_post_passes=0), grid_cells=0, num_edges=80)
-    assert edges["limit_strain"] == 3 * no_post["limit_strain"] > 0  # 1 + 2 sweeps against 1
+    assert edges["limit_strain"] == 2 * no_post["limit_strain"] > 0  # 1 + 1 sweeps against 1
     fine = traffic_per_control_step(50, 100, 1, SimConfig(substeps=2 * SimConfig().substeps), grid_cells=0)
     assert fine["predict_positions"] == 2 * base["predict_positions"]
-    # Clearing the hash-grid tables costs the same whatever the batch.
     # Clearing the hash-grid tables costs the same whatever the batch; with rebuild_when_moved the grid is built
     # before every contact pass, on the fixed cadence every grid_rebuild_every substeps.
     cleared = traffic_per_control_step(50, 100, 1, SimConfig(), grid_cells=1000)
