@@ -67,7 +67,7 @@ def traffic_per_control_step(num_vertices: int, num_pairs: int, batch: int, conf
     # solve_distance_color, one launch per colour: both endpoints read and written, both inverse masses; the
     # template's pair indices, rest lengths and compliances once per sweep for all cloths.
     solve = batch * num_pairs * (4 * VEC3 + 2 * F32) + num_pairs * (2 * I32 + 2 * F32)
-    # solve_max_distance_color: the same per pair; template data = indices and the limit. limit_strain_color too.
+    # solve_limit_color: the same per pair; template data = indices and the limit. limit_strain_color too.
     limits = batch * num_limit_pairs * (4 * VEC3 + 2 * F32) + num_limit_pairs * (2 * I32 + F32)
     strain = batch * num_edges * (4 * VEC3 + 2 * F32) + num_edges * (2 * I32 + F32)
     # resolve_contacts: read x_pred, x, inv_mass, the candidate count; write x_out, v (the candidates' indices and

@@ -153,16 +153,46 @@ def project_pair(
     rest: wp.array(dtype=wp.float32),  # (C,) rest distance
     alpha: wp.array(dtype=wp.float32),  # (C,) compliance / dt^2 (XPBD alpha tilde)
     num_vertices: int,
-    unilateral: int,  # 1: a limit that only acts when longer than `rest` (the long-range max-distance limits)
 ):
     # One colour = constraints sharing no vertex, so each thread owns both of its particles: Gauss-Seidel across
-    # colours, race-free within one, and deterministic. The unilateral long-range limits between vertices 2-8 edges
-    # apart move a pull several edges per sweep, which keeps the cloth from over-stretching at few iterations.
-    if unilateral == 1:
-        project_to_band(x_pred, inv_mass, b, num_vertices, pair_i[c], pair_j[c], 0.0, rest[c], alpha[c], 1.0, 0.0)
-    else:
-        base = b * num_vertices
-        project_distance(x_pred, inv_mass, base + pair_i[c], base + pair_j[c], rest[c], alpha[c])
+    # colours, race-free within one, and deterministic.
+    base = b * num_vertices
+    project_distance(x_pred, inv_mass, base + pair_i[c], base + pair_j[c], rest[c], alpha[c])
+
+
+@wp.func
+def project_limit(
+    b: int,
+    c: int,
+    x_pred: wp.array(dtype=wp.vec3),  # (P,) updated in place
+    inv_mass: wp.array(dtype=wp.float32),  # (P,)
+    pair_i: wp.array(dtype=wp.int32),  # (L,) template vertex, limits sorted by colour
+    pair_j: wp.array(dtype=wp.int32),  # (L,)
+    max_distance: wp.array(dtype=wp.float32),  # (L,) the material distance
+    num_vertices: int,
+):
+    # A hard unilateral limit |x_i - x_j| <= max_distance (the long-range limits between vertices 2-8 edges apart,
+    # which move a pull several edges per sweep and keep the cloth from over-stretching at few iterations):
+    # `project_to_band` with lo = 0, no compliance, omega = 1, bit for bit, one comparison for an inactive limit.
+    base = b * num_vertices
+    i = base + pair_i[c]
+    j = base + pair_j[c]
+    d = x_pred[i] - x_pred[j]
+    length_sq = wp.dot(d, d)
+    hi = max_distance[c]
+    if length_sq <= hi * hi:
+        return
+    wi = inv_mass[i]
+    wj = inv_mass[j]
+    w = wi + wj
+    if w == 0.0:
+        return
+    length = wp.sqrt(length_sq)
+    if length < 1.0e-9:
+        return
+    scale = (hi - length) / (length * w)
+    x_pred[i] = x_pred[i] + d * (wi * scale)
+    x_pred[j] = x_pred[j] - d * (wj * scale)
 
 
 @wp.func
@@ -710,10 +740,19 @@ def offset_grid_points(x: wp.array(dtype=wp.vec3), cloth_offset: wp.array(dtype=
 def solve_distance_color(
     x_pred: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), pair_i: wp.array(dtype=wp.int32),
     pair_j: wp.array(dtype=wp.int32), rest: wp.array(dtype=wp.float32), alpha: wp.array(dtype=wp.float32),
-    first: int, num_vertices: int, unilateral: int,
+    first: int, num_vertices: int,
 ):
     b, k = wp.tid()
-    project_pair(b, first + k, x_pred, inv_mass, pair_i, pair_j, rest, alpha, num_vertices, unilateral)
+    project_pair(b, first + k, x_pred, inv_mass, pair_i, pair_j, rest, alpha, num_vertices)
+
+
+@wp.kernel
+def solve_limit_color(
+    x_pred: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), pair_i: wp.array(dtype=wp.int32),
+    pair_j: wp.array(dtype=wp.int32), max_distance: wp.array(dtype=wp.float32), first: int, num_vertices: int,
+):
+    b, k = wp.tid()
+    project_limit(b, first + k, x_pred, inv_mass, pair_i, pair_j, max_distance, num_vertices)
 
 
 @wp.kernel
@@ -787,7 +826,7 @@ def control_step_serial(
     pair_i: wp.array(dtype=wp.int32), pair_j: wp.array(dtype=wp.int32), rest: wp.array(dtype=wp.float32),
     alpha: wp.array(dtype=wp.float32), num_pairs: int,
     long_i: wp.array(dtype=wp.int32), long_j: wp.array(dtype=wp.int32), long_max: wp.array(dtype=wp.float32),
-    long_alpha: wp.array(dtype=wp.float32), num_long: int, iterations: int,
+    num_long: int, iterations: int,
     uv: wp.array(dtype=wp.vec2), candidates: wp.array(dtype=wp.int32), candidate_count: wp.array(dtype=wp.int32),
     max_candidates: int, collision_distance: float, self_friction: float, grasp_index: wp.array(dtype=wp.int32),
     max_grasped: int, pinch_offset: wp.array(dtype=wp.vec3), tether_reach: wp.array(dtype=wp.float32),
@@ -823,10 +862,10 @@ def control_step_serial(
                              damping_share, num_vertices, frac, dt, gravity, drag_factor, ground_friction, x_pred)
         for _it in range(iterations):
             for c in range(num_pairs):
-                project_pair(b, c, x_pred, inv_mass, pair_i, pair_j, rest, alpha, num_vertices, 0)
+                project_pair(b, c, x_pred, inv_mass, pair_i, pair_j, rest, alpha, num_vertices)
             if k % long_every == 0:
                 for c in range(num_long):
-                    project_pair(b, c, x_pred, inv_mass, long_i, long_j, long_max, long_alpha, num_vertices, 1)
+                    project_limit(b, c, x_pred, inv_mass, long_i, long_j, long_max, num_vertices)
         for p in range(first, stop):
             tether_particle(p, b, x_pred, inv_mass, uv, num_vertices, grasp_index, max_grasped, pinch_offset,
                             tether_reach)

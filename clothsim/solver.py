@@ -382,7 +382,6 @@ class ClothSolver:
         self.long_j = wp.array(long_pairs[:, 1].astype(np.int32), dtype=wp.int32, device=dev)
         self.long_max = wp.array(pair_distances(template.uv.astype(np.float64), long_pairs).astype(np.float32),
                                  dtype=wp.float32, device=dev)
-        self.long_alpha = wp.zeros(len(long_pairs), dtype=wp.float32, device=dev)  # hard limits: no compliance
         # Strain limiting (Provot 1995): the mesh edges again, coloured on their own, projected back to the band.
         edges = template.edges.astype(np.int64)
         edge_order, self.edge_ranges = colour_order(edges, n)
@@ -554,7 +553,7 @@ class ClothSolver:
             self.x, self.v, self.inv_mass, self.anchor, self.action, self.nbr_offsets, self.nbr_index,
             self.nbr_inv_rest_sq, self.damping_share, self.num_vertices, cfg.substeps, dt, cfg.gravity,
             1.0 / (1.0 + cfg.air_drag * dt), cfg.ground_friction, self.x_pred, self.pair_i, self.pair_j, self.pair_rest, self.pair_alpha,
-            self.pair_i.shape[0], self.long_i, self.long_j, self.long_max, self.long_alpha, self.long_i.shape[0],
+            self.pair_i.shape[0], self.long_i, self.long_j, self.long_max, self.long_i.shape[0],
             cfg.iterations, self.uv, self.candidates, self.candidate_count, cfg.max_contact_candidates,
             cfg.collision_distance, cfg.self_friction, self.grasp_index, self.max_grasped, self.pinch_offset,
             self.tether_reach, self.edge_i,
@@ -591,12 +590,12 @@ class ClothSolver:
                 for first, count in self.colour_ranges:
                     wp.launch(kernels.solve_distance_color, dim=(self.batch, count), device=dev,
                               inputs=[self.x_pred, self.inv_mass, self.pair_i, self.pair_j, self.pair_rest,
-                                      self.pair_alpha, first, self.num_vertices, 0])
+                                      self.pair_alpha, first, self.num_vertices])
                 long_ranges = self.long_ranges if k % cfg.long_range_every == 0 else ()
                 for first, count in long_ranges:
-                    wp.launch(kernels.solve_distance_color, dim=(self.batch, count), device=dev,
-                              inputs=[self.x_pred, self.inv_mass, self.long_i, self.long_j, self.long_max,
-                                      self.long_alpha, first, self.num_vertices, 1])
+                    wp.launch(kernels.solve_limit_color, dim=(self.batch, count), device=dev,
+                              inputs=[self.x_pred, self.inv_mass, self.long_i, self.long_j, self.long_max, first,
+                                      self.num_vertices])
             wp.launch(kernels.resolve_tethers, dim=p, device=dev,
                       inputs=[self.x_pred, self.inv_mass, self.uv, self.num_vertices, self.grasp_index,
                               self.max_grasped, self.pinch_offset, self.tether_reach])
