@@ -75,9 +75,14 @@ def predict_particle(
         # On the ground: Coulomb friction with the weight as normal force removes up to mu * g * dt of sliding
         # speed. Acting on the velocity (before the constraints) it never undoes a constraint's pull.
         vt = wp.vec3(vi[0], 0.0, vi[2])
-        speed = wp.length(vt)
-        if speed > 0.0:
-            vi = vi - vt * (wp.min(speed, ground_friction * gravity * dt) / speed)
+        limit = ground_friction * gravity * dt
+        speed_sq = wp.dot(vt, vt)
+        if speed_sq < limit * limit * 0.9999:
+            vi = vi - vt  # sticks (min(speed, limit) / speed = 1 exactly): no square root, no division
+        else:
+            speed = wp.sqrt(speed_sq)
+            if speed > 0.0:
+                vi = vi - vt * (wp.min(speed, limit) / speed)
     x_pred[p] = xi + vi * dt
 
 
