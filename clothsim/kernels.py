@@ -278,10 +278,15 @@ def strain_sweep(
 
 
 @wp.func
+def above_ground(xp: wp.vec3) -> wp.vec3:
+    # The ground plane y = 0.
+    return wp.vec3(xp[0], wp.max(xp[1], 0.0), xp[2])
+
+
+@wp.func
 def clamp_to_ground(p: int, x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32)):
     if inv_mass[p] > 0.0:
-        xp = x[p]
-        x[p] = wp.vec3(xp[0], wp.max(xp[1], 0.0), xp[2])
+        x[p] = above_ground(x[p])
 
 
 @wp.func
@@ -298,8 +303,9 @@ def finish_particle(
     # velocity of the final position.
     if inv_mass[p] == 0.0:
         return  # kinematic: exactly on the commanded path, its velocity set by the contact pass
-    clamp_to_ground(p, x_out, inv_mass)
-    v_out[p] = (x_out[p] - x[p]) * inv_dt
+    xo = above_ground(x_out[p])
+    x_out[p] = xo
+    v_out[p] = (xo - x[p]) * inv_dt
 
 
 @wp.func
@@ -381,9 +387,11 @@ def contact_particle(
         v_out[p] = (xp - x[p]) * inv_dt
         return
 
-    x_out[p] = xp + contact_correction(p, xp, x, x_pred, inv_mass, candidates, candidate_count, max_candidates,
-                                       collision_distance, self_friction, collision_distance)
-    finish_particle(p, x, x_out, inv_mass, inv_dt, v_out)
+    # finish_particle's ground clamp and velocity, on the value in hand
+    xo = above_ground(xp + contact_correction(p, xp, x, x_pred, inv_mass, candidates, candidate_count,
+                                              max_candidates, collision_distance, self_friction, collision_distance))
+    x_out[p] = xo
+    v_out[p] = (xo - x[p]) * inv_dt
 
 
 @wp.func
