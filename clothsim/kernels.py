@@ -244,6 +244,55 @@ def tether_particle(
     x_pred[p] = xp
 
 
+@wp.kernel
+def tether_bounds(
+    x: wp.array(dtype=wp.vec3),  # (P,) positions at the grasp (the pinch only translates after it)
+    uv: wp.array(dtype=wp.vec2),  # (N,)
+    grasp_index: wp.array(dtype=wp.int32),  # (B * G,) as tether_particle's
+    max_grasped: int,
+    num_vertices: int,
+    margin: float,  # metres off each reach: float32 rounding of positions and of the pinch's summed actions
+    pinch_offset: wp.array(dtype=wp.vec3),  # (B,) out: the pinch centre minus its first vertex
+    tether_reach: wp.array(dtype=wp.float32),  # (P,) out: squared reach (0: never skipped)
+):
+    # What lets tether_particle skip a particle whose tethers are all slack: its material distance to the nearest
+    # pinch vertex less the pinch's radius about its centre (and the margin). A particle nearer the centre than that
+    # is nearer every pinch vertex than their material distance (triangle inequality): no tether of it is taut.
+    p = wp.tid()
+    b = p // num_vertices
+    base = b * num_vertices
+    tether_reach[p] = 0.0
+    first = grasp_index[b * max_grasped]
+    if first < 0:  # nothing grasped (or no tethers)
+        if p == base:
+            pinch_offset[b] = wp.vec3(0.0)
+        return
+    centre = wp.vec3(0.0)
+    count = wp.float32(0.0)  # dynamic loop variable
+    for g in range(max_grasped):
+        a = grasp_index[b * max_grasped + g]
+        if a < 0:
+            break
+        centre = centre + x[a]
+        count += 1.0
+    centre = centre / count
+    if p == base:
+        pinch_offset[b] = centre - x[first]
+    ui = uv[p - base]
+    radius = wp.float32(0.0)  # dynamic loop variable
+    nearest_sq = wp.float32(1.0e30)  # dynamic loop variable
+    for g in range(max_grasped):
+        a = grasp_index[b * max_grasped + g]
+        if a < 0:
+            break
+        radius = wp.max(radius, wp.length(x[a] - centre))
+        du = uv[a - base] - ui
+        nearest_sq = wp.min(nearest_sq, wp.dot(du, du))
+    slack = wp.sqrt(nearest_sq) - radius - margin
+    if slack > 0.0:
+        tether_reach[p] = slack * slack
+
+
 @wp.func
 def limit_strain_pair(
     b: int,

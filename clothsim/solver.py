@@ -122,6 +122,9 @@ from clothsim.template import Template
 # Most cells per axis of a per-episode grid: per axis, cell = max(query radius, bounding-box extent / 32), so a
 # 12 mm query keeps 12 mm cells while the cloth spans less than 0.38 m that way, and coarser ones only beyond.
 EPISODE_GRID_DIM = 32
+# Metres taken off each particle's tether reach (kernels.tether_bounds) for float32 rounding of the positions and of
+# the pinch's per-vertex sums of actions (~1e-7 m over an episode).
+TETHER_REACH_MARGIN = 1e-5
 # Threads per episode bounding the displacements since the last rebuild in the parallel schedule.
 DISPLACEMENT_LANES = 32
 # The settle iterations' strain band, as a fraction of SimConfig.strain_limit: 1 % inside it, so that a step that
@@ -281,32 +284,6 @@ def grid_cloth_offsets(batch: int, cell: float, dims: tuple[int, int, int]) -> n
     return (cells * cell).astype(np.float32)
 
 
-def tether_bounds(positions: np.ndarray, uv: np.ndarray, table: np.ndarray, num_vertices: int,
-                  margin: float = 1e-5) -> tuple[np.ndarray, np.ndarray]:
-    """What lets `kernels.tether_particle` skip a particle whose tethers are all slack, from the positions at the
-    grasp (the pinch only translates after it): per episode the pinch centre minus its first vertex (B, 3), and per
-    particle (B * N,) the squared reach: its material distance to the nearest pinch vertex less the pinch's radius
-    and `margin` metres (float32 rounding of positions, and of the pinch's per-vertex sums of actions, is ~1e-7 m),
-    0 where that is not positive. A particle nearer the centre than its reach is
-    nearer every pinch vertex than their material distance (triangle inequality), so no tether of it is taut."""
-    b, n = table.shape[0], num_vertices
-    positions = np.asarray(positions, np.float64).reshape(b, n, 3)
-    offset = np.zeros((b, 3), np.float32)
-    reach = np.zeros((b, n), np.float32)
-    for k in range(b):
-        held = table[k][table[k] >= 0] - k * n
-        if held.size == 0:
-            continue
-        pinch = positions[k, held]
-        centre = pinch.mean(axis=0)
-        offset[k] = centre - pinch[0]
-        radius = np.linalg.norm(pinch - centre, axis=1).max()
-        material = np.linalg.norm(uv[:, None, :] - uv[held][None, :, :], axis=2).min(axis=1)  # (N,)
-        slack = np.maximum(material - radius - margin, 0.0)
-        reach[k] = slack**2
-    return offset, reach.ravel()
-
-
 def grasp_table(grasp_mask: np.ndarray) -> np.ndarray:
     """(B, N) bool -> (B, G) int32 flat particle indices of each episode's grasped vertices in vertex order, padded
     with -1 (G = the largest pinch in the batch; kernels stop at the first -1, so padding never changes a result)."""
@@ -400,7 +377,7 @@ class ClothSolver:
         self.inv_mass = wp.zeros(p, dtype=wp.float32, device=dev)
         self.grasp_index = wp.full(self.batch, -1, dtype=wp.int32, device=dev)
         self.max_grasped = 1
-        self.pinch_offset = wp.zeros(self.batch, dtype=wp.vec3, device=dev)  # see tether_bounds
+        self.pinch_offset = wp.zeros(self.batch, dtype=wp.vec3, device=dev)  # kernels.tether_bounds, at reset
         self.tether_reach = wp.zeros(p, dtype=wp.float32, device=dev)
         self.action = wp.zeros(self.batch, dtype=wp.vec3, device=dev)
         self.cell_size = config.collision_distance + config.collision_skin
@@ -465,16 +442,16 @@ class ClothSolver:
         self.stale.fill_(1)
         self.rebuild_count.zero_()
         table = grasp_table(mask) if self.config.tethers else np.full((mask.shape[0], 1), -1, np.int32)
-        offset, reach = tether_bounds(positions, self.template.uv, table, n)
-        self.pinch_offset.assign(offset)
-        self.tether_reach.assign(reach)
         if table.shape[1] == self.max_grasped and self.grasp_index.shape[0] == table.size:
             self.grasp_index.assign(table.ravel())  # in place: the captured graph and recorded launches stay valid
-            return
-        self.grasp_index = wp.array(table.ravel(), dtype=wp.int32, device=self.device)
-        self.max_grasped = table.shape[1]
-        self._graph = None  # the captured graph holds the old grasp table
-        self._launches = {}  # so do the recorded launches
+        else:
+            self.grasp_index = wp.array(table.ravel(), dtype=wp.int32, device=self.device)
+            self.max_grasped = table.shape[1]
+            self._graph = None  # the captured graph holds the old grasp table
+            self._launches = {}  # so do the recorded launches
+        wp.launch(kernels.tether_bounds, dim=self.num_particles, device=self.device,
+                  inputs=[self.x, self.uv, self.grasp_index, self.max_grasped, n, TETHER_REACH_MARGIN],
+                  outputs=[self.pinch_offset, self.tether_reach])
 
     def contact_overflow(self) -> np.ndarray:
         """(B,) bool: an episode had a particle with more than `max_contact_candidates` candidates at some rebuild

@@ -287,20 +287,22 @@ def test_rebuild_when_moved_finds_every_contact_with_fewer_rebuilds():
 
 
 def test_tether_bound_skips_only_slack_particles():
-    # kernels.tether_particle skips a particle nearer the pinch centre than its reach (solver.tether_bounds): every
-    # tether of it is then slack. The bound holds for any position of such a particle and any pinch translation, it
-    # skips most of a flat cloth, and episodes run with it are those run without it (reach 0), bit for bit.
-    from clothsim.solver import grasp_table, tether_bounds
+    # kernels.tether_particle skips a particle nearer the pinch centre than its reach (kernels.tether_bounds, at
+    # reset): every tether of it is then slack. The bound holds for any position of such a particle and any pinch
+    # translation, it skips most of a flat cloth, and episodes run with it are those run without it (reach 0), bit
+    # for bit.
+    from clothsim.solver import grasp_table
     from clothsim.tasks import plan_episode
 
     cfg = SimConfig(episode_frames=8)
     plans = [plan_episode(SMALL, cfg, 6, i, i % 3) for i in range(3)]
     mask = np.stack([p.grasp_mask for p in plans])
     positions = np.stack([p.initial_positions for p in plans])
+    solver = ClothSolver(SMALL, cfg, len(plans))
+    solver.reset(positions, mask)
     table = grasp_table(mask)
     n = SMALL.num_vertices
-    offset, reach = tether_bounds(positions, SMALL.uv, table, n)
-    reach = reach.reshape(3, n)
+    offset, reach = solver.pinch_offset.numpy(), solver.tether_reach.numpy().reshape(3, n)
     rng = np.random.default_rng(0)
     for b in range(3):
         held = table[b][table[b] >= 0] - b * n
@@ -326,6 +328,9 @@ def test_tether_bound_skips_only_slack_particles():
         solver.reset = reset_without_skip
         runs.append(_step_plans(solver, plans, cfg))
     np.testing.assert_array_equal(runs[0], runs[1])
+    # nothing grasped: nothing skipped, no offset
+    solver.reset(positions, np.zeros_like(mask))
+    assert not solver.tether_reach.numpy().any() and not solver.pinch_offset.numpy().any()
 
 
 def test_grid_layouts_find_the_same_contacts():
