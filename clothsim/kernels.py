@@ -625,6 +625,7 @@ def collect_episode_candidates(
         xp = x[p]
         ui = uv[i]
         free_i = inv_mass[p] > 0.0
+        count_i = candidate_count[p]  # in a register while p scans: no other pair appends to p's list meanwhile
         c0 = particle_cell[p]
         cz0 = c0 % nz
         cy0 = (c0 // nz) % ny
@@ -656,11 +657,11 @@ def collect_episode_candidates(
                             if in_contact_range(xp, x[base + j], ui, uv[j], radius_sq, skip_sq):
                                 q = base + j
                                 if free_i:
-                                    candidate_count[p] = store_candidate(p, q, max_candidates, candidate_count[p],
-                                                                         candidates, overflow)
+                                    count_i = store_candidate(p, q, max_candidates, count_i, candidates, overflow)
                                 if inv_mass[q] > 0.0:
                                     candidate_count[q] = store_candidate(q, p, max_candidates, candidate_count[q],
                                                                          candidates, overflow)
+        candidate_count[p] = count_i
     for i in range(n):
         count = wp.min(candidate_count[base + i], max_candidates)
         sort_candidates(base + i, count, max_candidates, candidates)
