@@ -178,26 +178,15 @@ def project_limit(
 ):
     # A hard unilateral limit |x_i - x_j| <= max_distance (the long-range limits between vertices 2-8 edges apart,
     # which move a pull several edges per sweep and keep the cloth from over-stretching at few iterations):
-    # `project_to_band` with lo = 0, no compliance, omega = 1, bit for bit, one comparison for an inactive limit.
+    # `project_to_band` with lo = 0, no compliance, omega = 1, bit for bit (w + 0 = w), one comparison for an
+    # inactive limit.
     base = b * num_vertices
     i = base + pair_i[c]
     j = base + pair_j[c]
     d = x_pred[i] - x_pred[j]
-    length_sq = wp.dot(d, d)
     hi = max_distance[c]
-    if length_sq <= hi * hi:
-        return
-    wi = inv_mass[i]
-    wj = inv_mass[j]
-    w = wi + wj
-    if w == 0.0:
-        return
-    length = wp.sqrt(length_sq)
-    if length < 1.0e-9:
-        return
-    scale = (hi - length) / (length * w)
-    x_pred[i] = x_pred[i] + d * (wi * scale)
-    x_pred[j] = x_pred[j] - d * (wj * scale)
+    if wp.dot(d, d) > hi * hi:
+        project_distance(x_pred, inv_mass, i, j, hi, 0.0)
 
 
 @wp.func
