@@ -8,6 +8,7 @@ User mistakes (ValueError / FileNotFoundError from any layer) become one line on
 from __future__ import annotations
 
 import functools
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -86,11 +87,14 @@ def sim_bench(
     device: str = typer.Option("cpu", help="cpu | cuda | cuda:N"),
     batch: int = typer.Option(16, help="Cloths simulated in one launch."),
     steps: int = typer.Option(0, help="Control steps (0.08 s each) of each scripted episode to time (0: all)."),
-    threads: int = typer.Option(1, help="CPU threads, each stepping its share of the batch."),
+    threads: int = typer.Option(0, help="CPU threads, each stepping its share of the batch (0: every core, at most "
+                                "the batch; 1 off the CPU)."),
 ):
     """Time the simulator: environment-steps/s and particle-substeps/s."""
     from clothsim.bench import run_benchmark
 
+    if threads == 0:
+        threads = min(os.cpu_count() or 1, max(batch, 1)) if device.strip().lower() == "cpu" else 1
     res = run_benchmark(device=device, batch=batch, steps=steps or None, threads=threads)
     typer.echo(
         f"device={res['device']} batch={batch} threads={threads} steps={res['steps']}: "

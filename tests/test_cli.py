@@ -51,3 +51,19 @@ def test_missing_run_artifacts_are_named(tmp_path):
     assert "mpd split" in result.stderr and str(tmp_path) in result.stderr
     result = runner.invoke(app, ["report", "--run-dir", str(tmp_path)])
     assert result.exit_code == 2 and "mpd evaluate" in result.stderr
+
+
+def test_sim_bench_uses_every_core_by_default():
+    # `mpd sim bench` on the CPU splits the batch over all cores unless told otherwise (what issue #2's CPU target
+    # and bench/sim.py measure); a bad thread count is one error line.
+    import os
+
+    result = runner.invoke(app, ["sim", "bench", "--device", "cpu", "--batch", "2", "--steps", "1"])
+    assert result.exit_code == 0, result.output
+    assert f"threads={min(os.cpu_count() or 1, 2)} " in result.output and "env-steps/s" in result.output
+    one = runner.invoke(app, ["sim", "bench", "--device", "cpu", "--batch", "2", "--steps", "1", "--threads", "1"])
+    assert one.exit_code == 0 and "threads=1 " in one.output
+    bad = runner.invoke(app, ["sim", "bench", "--device", "cpu", "--batch", "2", "--threads", "-1"])
+    assert bad.exit_code == 2
+    lines = _error_lines(bad)
+    assert len(lines) == 1 and "threads must be a positive integer" in lines[0]
