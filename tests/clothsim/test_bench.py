@@ -137,3 +137,22 @@ def test_cpu_target_is_judged_on_batches_with_every_task(bench_script):
     assert "NOT met (95.0 at batch 8" in line and "one cloth alone: 60.0" in line
     rows[2]["env_steps_per_s"] = 101.0
     assert "met (101.0 at batch 8" in sim.target_line(rows, "cpu", (40, 40))
+
+
+def test_stage_profiler_finds_every_stage_of_the_serial_kernel(bench_script):
+    # bench/sim_stages.py instruments a copy of the serial kernel by inserting stamps before fixed lines: each must
+    # still be there (else the script would stop), every stage opened is closed, and the copy is valid Python.
+    import ast
+    import re
+    from pathlib import Path
+
+    stages = bench_script("sim_stages")
+    names, instrumented_kernels = stages.STAGES, stages.instrumented_kernels
+    source = (Path(__file__).resolve().parents[2] / "clothsim" / "kernels.py").read_text()
+    staged = instrumented_kernels(source)
+    ast.parse(staged)
+    stamps = re.findall(r"stamp\(prof, b \* \d+ \+ (\d+), (-?1)\)", staged)
+    for stage in range(len(names)):
+        assert (str(stage), "-1") in stamps and (str(stage), "1") in stamps, names[stage]
+    with pytest.raises(SystemExit, match="no longer has the line"):
+        instrumented_kernels(source.replace("    # ---- settle", "    # settle"))
