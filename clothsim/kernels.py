@@ -94,9 +94,8 @@ def project_to_band(
     num_vertices: int,
     vi: int,  # template vertices of the pair in episode b
     vj: int,
-    lo: float,  # the pair's distance is moved into [lo, hi]: lo = hi = rest (bilateral), lo = 0 (a max distance)
+    lo: float,  # the pair's distance is moved into [lo, hi] (a hard projection: the strain band)
     hi: float,
-    alpha: float,  # XPBD compliance / dt^2 (0 = a hard projection)
     omega: float,  # relaxation: 1 projects onto the band's edge, > 1 past it into the band (SOR)
     dead: float,  # the pair is left alone within [lo - dead, hi + dead] (a tolerance; 0: none)
 ) -> int:
@@ -114,8 +113,8 @@ def project_to_band(
     length = wp.sqrt(length_sq)
     if length < 1.0e-9:
         return 0
-    # x_i += n wi dlambda with n = d / length, dlambda = -(length - target) / (wi + wj + alpha): one division
-    scale = omega * (wp.clamp(length, lo, hi) - length) / (length * (wi + wj + alpha))
+    # x_i += n wi dlambda with n = d / length, dlambda = -(length - target) / (wi + wj): one division
+    scale = omega * (wp.clamp(length, lo, hi) - length) / (length * (wi + wj))
     x_pred[i] = x_pred[i] + d * (wi * scale)
     x_pred[j] = x_pred[j] - d * (wj * scale)
     return 1
@@ -130,9 +129,8 @@ def project_distance(
     rest: float,
     alpha: float,  # XPBD compliance / dt^2
 ):
-    # A bilateral distance constraint: `project_to_band` with lo = hi = rest, omega = 1, no dead zone, bit for bit
-    # (its band test only catches length_sq == rest^2, where sqrt gives rest back and the step is 0) without the band
-    # test and the clamp: ~half of a CPU substep is these, and they are always active.
+    # A bilateral XPBD distance constraint, always active (~half of a CPU substep is these): no band test and no
+    # clamp, unlike `project_to_band`.
     d = x_pred[i] - x_pred[j]
     wi = inv_mass[i]
     wj = inv_mass[j]
@@ -178,8 +176,7 @@ def project_limit(
 ):
     # A hard unilateral limit |x_i - x_j| <= max_distance (the long-range limits between vertices 2-8 edges apart,
     # which move a pull several edges per sweep and keep the cloth from over-stretching at few iterations):
-    # `project_to_band` with lo = 0, no compliance, omega = 1, bit for bit (w + 0 = w), one comparison for an
-    # inactive limit.
+    # one comparison for an inactive limit, an active one projected onto the limit without compliance.
     base = b * num_vertices
     i = base + pair_i[c]
     j = base + pair_j[c]
@@ -211,8 +208,8 @@ def tether_particle(
     # Every tether of p is slack while p is nearer the pinch centre than its reach (`tether_reach`: the material
     # distance to the nearest pinch vertex less the pinch's radius, by the triangle inequality): one distance instead
     # of G, and the same result (nothing below would move p).
-    centre = xp - (x_pred[first] + pinch_offset[b])
-    if wp.dot(centre, centre) < tether_reach[p]:
+    from_centre = xp - (x_pred[first] + pinch_offset[b])
+    if wp.dot(from_centre, from_centre) < tether_reach[p]:
         return
     base = b * num_vertices
     ui = uv[p - base]
@@ -297,7 +294,7 @@ def limit_strain_pair(
     num_vertices: int,
 ) -> int:
     return project_to_band(x_pred, inv_mass, b, num_vertices, pair_i[c], pair_j[c], rest[c] * (1.0 - strain_limit),
-                           rest[c] * (1.0 + strain_limit), 0.0, omega, rest[c] * tolerance)
+                           rest[c] * (1.0 + strain_limit), omega, rest[c] * tolerance)
 
 
 @wp.func
@@ -341,7 +338,14 @@ def finish_particle(
     # velocity of the final position.
     if inv_mass[p] == 0.0:
         return  # kinematic: exactly on the commanded path, its velocity set by the contact pass
-    xo = above_ground(x_out[p])
+    finish_at(p, x_out[p], x, inv_dt, x_out, v_out)
+
+
+@wp.func
+def finish_at(p: int, xp: wp.vec3, x: wp.array(dtype=wp.vec3), inv_dt: float, x_out: wp.array(dtype=wp.vec3),
+              v_out: wp.array(dtype=wp.vec3)):
+    # finish_particle on a free particle's solved position xp in hand: the ground, then the velocity.
+    xo = above_ground(xp)
     x_out[p] = xo
     v_out[p] = (xo - x[p]) * inv_dt
 
@@ -425,11 +429,9 @@ def contact_particle(
         v_out[p] = (xp - x[p]) * inv_dt
         return
 
-    # finish_particle's ground clamp and velocity, on the value in hand
-    xo = above_ground(xp + contact_correction(p, xp, x, x_pred, inv_mass, candidates, candidate_count,
-                                              max_candidates, collision_distance, self_friction, collision_distance))
-    x_out[p] = xo
-    v_out[p] = (xo - x[p]) * inv_dt
+    finish_at(p, xp + contact_correction(p, xp, x, x_pred, inv_mass, candidates, candidate_count, max_candidates,
+                                         collision_distance, self_friction, collision_distance),
+              x, inv_dt, x_out, v_out)
 
 
 @wp.func

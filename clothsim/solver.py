@@ -30,7 +30,8 @@ seeds 3 and 5 (all tasks) the worst edge went 0.31 / 0.33 / 0.42 and 0.24 / 0.75
 what the contact pass does after it, so two more sweeps follow the contacts (`strain_limit_post_passes`; one since
 the settle iterations, below; then the ground clamp, and the substep's velocities from the result), and the
 long-range limits run every other substep (`long_range_every = 2` then; 3 since the settle iterations), which pays
-for most of those sweeps on the CPU (a replayed scripted episode takes about the same CPU time, within ~6 %) and lets fewer far pairs be pulled into contact. Over 21 episodes (seeds 3, 5,
+for most of those sweeps on the CPU (a replayed scripted episode takes about the same CPU time, within ~6 %) and
+lets fewer far pairs be pulled into contact. Over 21 episodes (seeds 3, 5,
 100-104 x 3 tasks, `bench/sim_quality.py`): worst edge 0.102-0.326 -> 0.100-0.231 (median episode 0.198 -> 0.140;
 folds 0.100-0.175), closest far pair >= 0.75 collision distances in 19 -> 21 of them (minimum 0.58 -> 0.78); p99
 0.060-0.096 -> 0.075-0.100 (the bulk now sits at the band rather than inside it). Held out (seeds 106-112): worst
@@ -351,7 +352,7 @@ class ClothSolver:
         edge_rest = rest_len[kinds == 0]
         self.nbr_inv_rest_sq = wp.array((1.0 / np.concatenate([edge_rest, edge_rest])[csr] ** 2).astype(np.float32),
                                         dtype=wp.float32, device=dev)
-        degree = np.diff(offsets.cumsum())
+        degree = offsets[1:]  # edges per vertex
         share = np.where(degree > 0, config.internal_damping / np.maximum(degree, 1), 0.0)
         self.damping_share = wp.array(share.astype(np.float32), dtype=wp.float32, device=dev)
         self.uv = wp.array(template.uv, dtype=wp.vec2, device=dev)
@@ -529,12 +530,11 @@ class ClothSolver:
         self._record("control_step", kernels.control_step_serial, self.batch, [
             self.x, self.v, self.inv_mass, self.anchor, self.action, self.nbr_offsets, self.nbr_index,
             self.nbr_inv_rest_sq, self.damping_share, self.num_vertices, cfg.substeps, dt, cfg.gravity,
-            1.0 / (1.0 + cfg.air_drag * dt), cfg.ground_friction, self.x_pred, self.pair_i, self.pair_j, self.pair_rest, self.pair_alpha,
-            self.pair_i.shape[0], self.long_i, self.long_j, self.long_max, self.long_i.shape[0],
-            cfg.iterations, self.uv, self.candidates, self.candidate_count, cfg.max_contact_candidates,
-            cfg.collision_distance, cfg.self_friction, self.grasp_index, self.max_grasped, self.pinch_offset,
-            self.tether_reach, self.edge_i,
-            self.edge_j, self.edge_rest, self.edge_i.shape[0], cfg.strain_limit, cfg.strain_limit_passes,
+            1.0 / (1.0 + cfg.air_drag * dt), cfg.ground_friction, self.x_pred, self.pair_i, self.pair_j,
+            self.pair_rest, self.pair_alpha, self.pair_i.shape[0], self.long_i, self.long_j, self.long_max,
+            self.long_i.shape[0], cfg.iterations, self.uv, self.candidates, self.candidate_count,
+            cfg.max_contact_candidates, cfg.collision_distance, cfg.self_friction, self.grasp_index, self.max_grasped,
+            self.pinch_offset, self.tether_reach, self.edge_i, self.edge_j, self.edge_rest, self.edge_i.shape[0], cfg.strain_limit, cfg.strain_limit_passes,
             cfg.strain_limit_post_passes, cfg.long_range_every, 1.0 / dt, self.x_tmp, int(cfg.rebuild_when_moved),
             cfg.grid_rebuild_every, cfg.collision_skin, self.cell_size, skip, EPISODE_GRID_DIM, self.cell_start,
             self.cell_fill, self.sorted_particle, self.particle_cell, self.x_ref, self.stale, self.rebuild_count,
