@@ -186,9 +186,11 @@ def data_check(path: Path = typer.Argument(..., help="Raw or split dataset direc
 # ------------------------------------------------------------------------------------------------
 
 def _train(kind: str, config: str, overrides: list[str], run_dir: Path | None, gpus: int, nnodes: int,
-           node_rank: int, master_addr: str, master_port: int, resume: bool, extra: dict | None = None) -> None:
+           node_rank: int, master_addr: str, master_port: int, resume: bool, extra: dict | None = None,
+           init_from: Path | None = None, stop_after: float = 0.0) -> None:
     from pipeline.launch import train_command
 
+    extra = {**(extra or {}), "init_from": init_from, "stop_after_s": stop_after}
     ckpt = train_command(
         kind=kind, config=config, overrides=overrides, run_dir=run_dir, gpus=gpus, nnodes=nnodes,
         node_rank=node_rank, master_addr=master_addr, master_port=master_port, resume=resume, extra=extra or {},
@@ -207,15 +209,21 @@ _NODE_RANK = typer.Option(0, help="This node's rank (multi-node).")
 _ADDR = typer.Option("127.0.0.1", help="Rendezvous host (multi-node).")
 _PORT = typer.Option(29500, help="Rendezvous port.")
 _RESUME = typer.Option(False, help="Continue from the last checkpoint exactly.")
+_INIT = typer.Option(None, help="Start from the weights of this checkpoint (same kind and template) with a fresh "
+                                "optimizer and schedule (a warm start; --resume continues a run exactly).")
+_STOP = typer.Option(0.0, "--stop-after", help="Seconds after which this invocation stops with a checkpoint; "
+                                               "--resume continues (a run longer than one job). 0 = run to the end.")
 
 
 @train_app.command("prior")
 @user_errors
 def train_prior(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN, gpus: int = _GPUS,
                 nnodes: int = _NNODES, node_rank: int = _NODE_RANK, master_addr: str = _ADDR,
-                master_port: int = _PORT, resume: bool = _RESUME):
+                master_port: int = _PORT, resume: bool = _RESUME, init_from: Path | None = _INIT,
+                stop_after: float = _STOP):
     """Train the action-conditioned mesh-prior GNN (the paper's GNN-Only)."""
-    _train("prior", config, set_, run_dir, gpus, nnodes, node_rank, master_addr, master_port, resume)
+    _train("prior", config, set_, run_dir, gpus, nnodes, node_rank, master_addr, master_port, resume,
+           init_from=init_from, stop_after=stop_after)
 
 
 @train_app.command("residual")
@@ -223,19 +231,22 @@ def train_prior(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | N
 def train_residual(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN, gpus: int = _GPUS,
                    nnodes: int = _NNODES, node_rank: int = _NODE_RANK, master_addr: str = _ADDR,
                    master_port: int = _PORT, resume: bool = _RESUME,
-                   cache_prior: bool = typer.Option(False, help="Compute the frozen prior's rollouts once per window.")):
+                   cache_prior: bool = typer.Option(False, help="Compute the frozen prior's rollouts once per window."),
+                   init_from: Path | None = _INIT, stop_after: float = _STOP):
     """Train the Residual DiT (conditional flow matching) on top of the frozen prior."""
     _train("residual", config, set_, run_dir, gpus, nnodes, node_rank, master_addr, master_port, resume,
-           extra={"cache_prior": cache_prior})
+           extra={"cache_prior": cache_prior}, init_from=init_from, stop_after=stop_after)
 
 
 @train_app.command("ddpm")
 @user_errors
 def train_ddpm(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN, gpus: int = _GPUS,
                nnodes: int = _NNODES, node_rank: int = _NODE_RANK, master_addr: str = _ADDR,
-               master_port: int = _PORT, resume: bool = _RESUME):
+               master_port: int = _PORT, resume: bool = _RESUME, init_from: Path | None = _INIT,
+               stop_after: float = _STOP):
     """Train the DiT-DDPM baseline (UniClothDiff reproduction)."""
-    _train("ddpm", config, set_, run_dir, gpus, nnodes, node_rank, master_addr, master_port, resume)
+    _train("ddpm", config, set_, run_dir, gpus, nnodes, node_rank, master_addr, master_port, resume,
+           init_from=init_from, stop_after=stop_after)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -291,6 +302,24 @@ def sweep_cmd(
     from pipeline.run import sweep_command
 
     path = sweep_command(split=split, config=config, overrides=set_, run_dir=run_dir, device=device)
+    typer.echo(f"wrote {path}")
+
+
+@app.command("nfe")
+@user_errors
+def nfe_cmd(
+    split: str = typer.Option("test", help="val | test"),
+    horizon: int = typer.Option(35, help="Rollout length; scored at 15 steps and at this horizon."),
+    max_episodes: int | None = typer.Option(None, help="Task-balanced episodes (default eval.nfe_max_episodes; "
+                                                       "0 = the whole split)."),
+    config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN,
+    device: str = typer.Option("cpu", help="cpu | cuda"),
+):
+    """Accuracy against sampling cost: Residual DiT rollouts at NFE 2..100, Heun and Euler, with wall times."""
+    from pipeline.run import nfe_command
+
+    path = nfe_command(split=split, horizon=horizon, max_episodes=max_episodes, config=config, overrides=set_,
+                       run_dir=run_dir, device=device)
     typer.echo(f"wrote {path}")
 
 

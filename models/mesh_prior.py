@@ -266,10 +266,19 @@ class MeshPriorGNN(nn.Module):
         free_count = free.squeeze(-1).sum(-1).clamp_min(1.0)  # (B,)
         loss = ((sq_err * free.squeeze(-1)).sum(-1) / free_count).mean()
 
-        with torch.no_grad():  # physical one-step position error of free vertices, metres
-            accel_err = (pred - target_normalized) * self.target_normalizer.std
-            rmse = ((accel_err**2).sum(-1) * free.squeeze(-1)).sum() / (3.0 * free_count.sum())
-        return loss, {"loss": loss.detach(), "step_rmse_m": rmse.sqrt()}
+        with torch.no_grad():  # one-step position RMSE of free vertices (metres): the model beside two floors
+            def rmse(err: torch.Tensor) -> torch.Tensor:  # (B, N, 3) -> ()
+                return (((err**2).sum(-1) * free.squeeze(-1)).sum() / (3.0 * free_count.sum())).sqrt()
+
+            clean_next = batch["future"][:, 0].float()
+            clean_cur = hist[:, -1].float()
+            metrics = {
+                "loss": loss.detach(),
+                "step_rmse_m": rmse((pred - target_normalized) * self.target_normalizer.std),
+                "hold_step_rmse_m": rmse(clean_next - clean_cur),                   # free vertices stay put
+                "cv_step_rmse_m": rmse(clean_next - 2.0 * clean_cur + q_prev),     # constant velocity
+            }
+        return loss, metrics
 
     def _check_state(self, q_prev: torch.Tensor, q_cur: torch.Tensor, action_next: torch.Tensor,
                      grasp_mask: torch.Tensor) -> None:

@@ -29,7 +29,7 @@ from torch import nn
 from models.decoder import future_displacements
 from models.dit import DIT_SIZES, DiTConfig, PatchDiT, PatchEmbed, build_patch_layout, initialize_weights
 from models.dit.embed import sinusoidal_features
-from models.flow import CUDAGraphVelocity, LinearPath, heun_integrate, masked_velocity_loss
+from models.flow import SOLVERS, CUDAGraphVelocity, LinearPath, masked_velocity_loss
 from models.graph import MeshGraph
 
 SAMPLER_ACCELERATIONS = ("none", "cuda_graph", "compile")
@@ -245,10 +245,14 @@ class ResidualDiT(nn.Module):
 
     @torch.no_grad()
     def sample(self, batch: dict[str, torch.Tensor], prior_disp: torch.Tensor, steps: int | None = None,
-               generator: torch.Generator | None = None, acceleration: str | None = None) -> torch.Tensor:
-        """Heun-integrate from X_0 = F_H * eps0 to X_1; returns the physical residual S * X_1 (B, H, N, 3),
-        exactly zero at grasped vertices. steps Heun steps = 2 * steps network evaluations (default 50 = NFE 100)."""
+               generator: torch.Generator | None = None, acceleration: str | None = None,
+               solver: str = "heun") -> torch.Tensor:
+        """Integrate from X_0 = F_H * eps0 to X_1; returns the physical residual S * X_1 (B, H, N, 3), exactly zero
+        at grasped vertices. `steps` steps of `solver`: Heun (the paper's) spends 2 network evaluations per step
+        (default 50 = NFE 100), Euler 1."""
         steps = self.config.sample_steps if steps is None else steps
+        if solver not in SOLVERS:
+            raise ValueError(f"unknown ODE solver {solver!r}; expected one of {', '.join(SOLVERS)}")
         acceleration = self.config.sampler_acceleration if acceleration is None else acceleration
         if acceleration not in SAMPLER_ACCELERATIONS:
             raise ValueError(f"unknown acceleration {acceleration!r}; expected one of {SAMPLER_ACCELERATIONS}")
@@ -266,7 +270,7 @@ class ResidualDiT(nn.Module):
 
         if acceleration == "cuda_graph" and cuda:
             velocity = CUDAGraphVelocity(velocity, x0, torch.zeros(x0.shape[0], device=x0.device))
-        x1 = heun_integrate(velocity, x0, steps, project=lambda z: z * free4)
+        x1 = SOLVERS[solver](velocity, x0, steps, project=lambda z: z * free4)
         return x1 * self.residual_scale.to(x1.dtype)
 
     def compiled_velocity(self, mode: str = "default") -> Callable[..., torch.Tensor]:

@@ -31,7 +31,10 @@ METRIC_DEFINITIONS = {
                 "episodes; reported in units of 1e-3.",
 }
 # Table 1 order; keys of `methods` in the results JSON.
-METHOD_ORDER = ("DiT-DDPM", "GNN-Only", "MeshPriorDiT-Balanced", "MeshPriorDiT-MinMSE", "Oracle")
+METHOD_ORDER = ("DiT-DDPM", "GNN-Only", "MeshPriorDiT-Balanced", "MeshPriorDiT-MinMSE", "Hold-still",
+                "Constant-velocity", "Oracle")
+# Rows that need no trained model: the floors every learned row is read against (pipeline.predictors).
+BASELINE_SPECS = (("Hold-still", "hold"), ("Constant-velocity", "cv"))
 
 
 @dataclass(frozen=True)
@@ -111,7 +114,8 @@ def operating_points(results_dir: Path, eval_cfg: EvalConfig) -> dict:
 
 
 def method_specs(kinds: set[str], points: dict) -> list[MethodSpec]:
-    """The table rows the trained checkpoints allow, in Table 1 order."""
+    """The table rows the trained checkpoints allow, in Table 1 order, then the Hold-still and Constant-velocity
+    baselines (always; at least one trained model is required)."""
     specs = []
     if "ddpm" in kinds:
         specs.append(MethodSpec("DiT-DDPM", "ddpm"))
@@ -123,7 +127,7 @@ def method_specs(kinds: set[str], points: dict) -> list[MethodSpec]:
     if not specs:
         raise FileNotFoundError("no trained model found (checkpoints/{prior,residual,ddpm}/last.pt); "
                                 "run `mpd train prior` first")
-    return specs
+    return specs + [MethodSpec(label, model) for label, model in BASELINE_SPECS]
 
 
 def improvements(methods: dict[str, dict], horizons: Sequence[int]) -> dict:

@@ -34,6 +34,9 @@ class EvalConfig:
     balanced_lambda: float = 0.8
     minmse_gamma: float = 1.0
     minmse_lambda: float = 0.8
+    # --- accuracy against sampling cost (pipeline/nfe.py; beyond the paper) --------------------------
+    nfe_max_episodes: int = 0                        # episodes of the NFE study; 0 = no study in `mpd run`
+    nfe_grid: tuple[int, ...] = (2, 4, 10, 20, 50, 100)
     # --- report figures (Figures 2 and 4) -------------------------------------------------------------
     figure_episodes_per_task: int = 1
     snapshots: int = 6
@@ -45,7 +48,9 @@ class EvalConfig:
                 raise ValueError(f"eval.{name} must be one of {', '.join(SPLITS)}, got {getattr(self, name)!r}")
         if not self.horizons or any(h <= 0 for h in self.horizons) or list(self.horizons) != sorted(set(self.horizons)):
             raise ValueError(f"eval.horizons must be increasing positive integers, got {self.horizons}")
-        for name in ("max_episodes", "sweep_max_episodes", "start_frame"):
+        if not self.nfe_grid or any(n < 1 for n in self.nfe_grid):
+            raise ValueError(f"eval.nfe_grid must hold positive NFE counts, got {self.nfe_grid}")
+        for name in ("max_episodes", "sweep_max_episodes", "start_frame", "nfe_max_episodes"):
             if getattr(self, name) < 0:
                 raise ValueError(f"eval.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("batch_size", "residual_steps", "ddpm_steps", "sweep_horizon", "snapshots"):

@@ -22,7 +22,8 @@ CHILD_ENV = {"NCCL_NVLS_ENABLE": "0"}
 
 def torchrun_argv(kind: str, config: str, overrides: list[str], run_dir: str | Path, gpus: int, nnodes: int = 1,
                   node_rank: int = 0, master_addr: str = "127.0.0.1", master_port: int = 29500,
-                  resume: bool = False, cache_prior: bool = False, python: str = sys.executable) -> list[str]:
+                  resume: bool = False, cache_prior: bool = False, python: str = sys.executable,
+                  init_from: str | Path | None = None, stop_after_s: float = 0.0) -> list[str]:
     """The torchrun command line for `gpus` GPUs in total over `nnodes` nodes (pure: no side effects)."""
     if kind not in MODEL_KINDS:
         raise ValueError(f"unknown model kind {kind!r}; expected one of {', '.join(MODEL_KINDS)}")
@@ -46,6 +47,10 @@ def torchrun_argv(kind: str, config: str, overrides: list[str], run_dir: str | P
         argv.append("--resume")
     if cache_prior:
         argv.append("--cache-prior")
+    if init_from is not None:
+        argv += ["--init-from", str(Path(init_from).resolve())]
+    if stop_after_s:
+        argv += ["--stop-after", repr(float(stop_after_s))]
     return argv
 
 
@@ -62,6 +67,8 @@ def train_command(kind: str, config: str, overrides: list[str], run_dir: Path | 
 
     extra = dict(extra or {})
     cache_prior = bool(extra.pop("cache_prior", False))
+    init_from = extra.pop("init_from", None)
+    stop_after_s = float(extra.pop("stop_after_s", 0.0) or 0.0)
     if extra:
         raise ValueError(f"unknown training options: {', '.join(sorted(extra))}")
     if gpus < 0:
@@ -74,13 +81,15 @@ def train_command(kind: str, config: str, overrides: list[str], run_dir: Path | 
 
     if gpus > 1 or nnodes > 1:
         argv = torchrun_argv(kind, config, overrides, run, gpus, nnodes, node_rank, master_addr, master_port,
-                             resume=resume, cache_prior=cache_prior)
+                             resume=resume, cache_prior=cache_prior, init_from=init_from,
+                             stop_after_s=stop_after_s)
         rc = subprocess.run(argv, env={**os.environ, **CHILD_ENV}).returncode
         if rc != 0:
             raise SystemExit(rc)
         ckpt = checkpoint_path(run, kind)
         return ckpt if ckpt.exists() else None
-    return train_stage(cfg, run, kind, resume=resume, cache_prior=cache_prior)
+    return train_stage(cfg, run, kind, resume=resume, cache_prior=cache_prior, init_from=init_from,
+                       stop_after_s=stop_after_s)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -95,6 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--run-dir", required=True)
     parser.add_argument("--resume", action="store_true")
     parser.add_argument("--cache-prior", action="store_true")
+    parser.add_argument("--init-from", default=None)
+    parser.add_argument("--stop-after", type=float, default=0.0)
     args = parser.parse_args(argv)
 
     from pipeline.config import load_config
@@ -102,7 +113,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         cfg = load_config(args.config, args.overrides)
-        train_stage(cfg, Path(args.run_dir), args.kind, resume=args.resume, cache_prior=args.cache_prior)
+        train_stage(cfg, Path(args.run_dir), args.kind, resume=args.resume, cache_prior=args.cache_prior,
+                    init_from=args.init_from, stop_after_s=args.stop_after)
     except (ValueError, FileNotFoundError) as exc:
         print(f"error: {str(exc).strip().splitlines()[0]}", file=sys.stderr)
         return 2

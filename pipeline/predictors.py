@@ -3,6 +3,10 @@
 `gnn` is the mesh prior alone (MeshPriorDiT at gamma = 0), `meshpriordit` composes prior and Residual DiT at any
 (gamma, lambda) through models.decoder.compose, `ddpm` integrates the DiT-DDPM baseline's displacements, and `oracle`
 returns ground truth (a check of the rollout and metrics: it must score exactly zero).
+
+`hold` and `cv` are the floors a learned model must clear, with nothing learned: Hold-still keeps every free vertex
+at its last observed position, Constant-velocity moves it on with its last observed velocity q_t - q_{t-1}; grasped
+vertices follow the command in both, as in every predictor.
 """
 
 from __future__ import annotations
@@ -15,9 +19,11 @@ from torch import nn
 from dataset.windows import H_FUTURE, K_HIST
 from models.decoder import commanded_positions, compose, integrate_displacements
 
-MODEL_NAMES = ("gnn", "meshpriordit", "ddpm", "oracle")
+MODEL_NAMES = ("gnn", "meshpriordit", "ddpm", "oracle", "hold", "cv")
+BASELINE_MODELS = ("hold", "cv")  # need no checkpoint and no ground truth
 # Checkpoint kinds (pipeline.stages) each predictor needs.
-REQUIRED_CHECKPOINTS = {"gnn": ("prior",), "meshpriordit": ("prior", "residual"), "ddpm": ("ddpm",), "oracle": ()}
+REQUIRED_CHECKPOINTS = {"gnn": ("prior",), "meshpriordit": ("prior", "residual"), "ddpm": ("ddpm",), "oracle": (),
+                        "hold": (), "cv": ()}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -40,6 +46,23 @@ class OraclePredictor:
         return self.positions[rows[:, None], frames].float()             # (B, H, N, 3)
 
 
+class KinematicPredictor:
+    """Hold-still (`velocity_gain` 0) or Constant-velocity (1): q_{t+h} = q_t + gain * h * (q_t - q_{t-1}) at free
+    vertices, the commanded trajectory at grasped ones."""
+
+    def __init__(self, velocity_gain: float):
+        self.velocity_gain = float(velocity_gain)
+
+    def predict(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        hist, actions, grasp_mask = batch["hist"].float(), batch["actions"], batch["grasp_mask"]
+        q_t = hist[:, -1]                                                # (B, N, 3)
+        velocity = (q_t - hist[:, -2]) * self.velocity_gain             # (B, N, 3)
+        steps = torch.arange(1, actions.shape[1] + 1, device=q_t.device, dtype=q_t.dtype)  # (H,)
+        free_positions = q_t[:, None] + steps[None, :, None, None] * velocity[:, None]     # (B, H, N, 3)
+        commanded = commanded_positions(q_t, actions.float(), grasp_mask)
+        return torch.where(grasp_mask[:, None, :, None], commanded, free_positions)
+
+
 class MeshPriorDiTPredictor:
     """Mesh-prior rollout -> Residual DiT sample -> topology-aware composition (gamma, lambda).
 
@@ -47,11 +70,12 @@ class MeshPriorDiTPredictor:
     """
 
     def __init__(self, prior: nn.Module, residual_dit: nn.Module | None, graph, gamma: float, lam: float,
-                 residual_steps: int = 50):
+                 residual_steps: int = 50, solver: str = "heun", acceleration: str | None = None):
         if gamma != 0.0 and residual_dit is None:
             raise ValueError(f"meshpriordit at gamma={gamma} needs a trained Residual DiT")
         self.prior, self.residual_dit, self.graph = prior, residual_dit, graph
         self.gamma, self.lam, self.residual_steps = float(gamma), float(lam), int(residual_steps)
+        self.solver, self.acceleration = solver, acceleration  # acceleration None: the DiT config's
 
     def predict(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
         hist, actions, grasp_mask = batch["hist"], batch["actions"], batch["grasp_mask"]
@@ -59,7 +83,8 @@ class MeshPriorDiTPredictor:
         if self.gamma == 0.0:
             residual = torch.zeros_like(prior_disp)
         else:
-            residual = self.residual_dit.sample(batch, prior_disp, steps=self.residual_steps)  # (B, H, N, 3)
+            residual = self.residual_dit.sample(batch, prior_disp, steps=self.residual_steps, solver=self.solver,
+                                                acceleration=self.acceleration)  # (B, H, N, 3)
         return compose(hist[:, -1], prior_disp, residual, actions, grasp_mask, self.gamma, self.lam, self.graph)
 
 
@@ -122,7 +147,9 @@ class ModelCache:
 def build_predictor(model: str, models: ModelCache | None, graph, *, gamma: float | None = None,
                     lam: float | None = None, residual_steps: int = 50, ddpm_steps: int = 100,
                     episodes: dict[str, torch.Tensor] | None = None):
-    """Predictor `model` (gnn | meshpriordit | ddpm | oracle); meshpriordit needs gamma and lam."""
+    """Predictor `model` (gnn | meshpriordit | ddpm | oracle | hold | cv); meshpriordit needs gamma and lam."""
+    if model in BASELINE_MODELS:
+        return KinematicPredictor(0.0 if model == "hold" else 1.0)
     if model == "oracle":
         if episodes is None:
             raise ValueError("the oracle needs the episode tensors")

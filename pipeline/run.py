@@ -243,6 +243,28 @@ def sweep_command(split: str, config: str, overrides: list[str], run_dir: Path |
 
 
 # ------------------------------------------------------------------------------------------------
+#                                      mpd nfe
+# ------------------------------------------------------------------------------------------------
+
+def nfe_run(ctx: RunContext, split: str, horizon: int, max_episodes: int | None = None) -> Path:
+    """The accuracy-against-sampling-cost study (pipeline/nfe.py) at the configured NFE grid."""
+    from pipeline.nfe import NFE_SOLVERS, nfe_study
+
+    ev = ctx.cfg.eval
+    if horizon <= 0 or horizon % H_FUTURE:
+        raise ValueError(f"--horizon must be a positive multiple of H={H_FUTURE}, got {horizon}")
+    ctx.split_path(split)
+    horizons = [h for h in reported_horizons(ev.horizons, horizon) if h == 15 or h == horizon]
+    episodes = ev.nfe_max_episodes if max_episodes is None else max_episodes
+    return nfe_study(ctx, split, horizons, episodes, ev.nfe_grid, NFE_SOLVERS)
+
+
+def nfe_command(split: str, horizon: int, max_episodes: int | None, config: str, overrides: list[str],
+                run_dir: Path | None, device: str) -> Path:
+    return nfe_run(open_run(config, overrides, run_dir, device), split, horizon, max_episodes)
+
+
+# ------------------------------------------------------------------------------------------------
 #                                      mpd report
 # ------------------------------------------------------------------------------------------------
 
@@ -366,8 +388,12 @@ def pipeline_stages(ctx: RunContext) -> list[Stage]:
         Stage("sweep", lambda: (results / "sweep.json").is_file(), lambda: sweep_run(ctx, ev.sweep_split),
               results / "sweep.json"),
         Stage("evaluate", evaluation.is_file, lambda: evaluate_run(ctx, ev.split, max(ev.horizons)), evaluation),
-        Stage("report", lambda: (results / "report.md").is_file(), lambda: _report(ctx), results / "report.md"),
     ]
+    if ev.nfe_max_episodes:
+        nfe = results / f"nfe_{ev.split}.json"
+        stages.append(Stage("nfe", nfe.is_file, lambda: nfe_run(ctx, ev.split, max(ev.horizons)), nfe))
+    stages.append(Stage("report", lambda: (results / "report.md").is_file(), lambda: _report(ctx),
+                        results / "report.md"))
     return stages
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -92,25 +93,45 @@ def load_trained(run_dir: str | Path, kind: str, device: str | torch.device = "c
     return model.to(device).eval().requires_grad_(False)
 
 
+def warm_start(model: nn.Module, path: str | Path, kind: str, template_hash: str) -> None:
+    """Load the weights (EMA where kept) of a `kind` checkpoint of this template into `model`, in float32."""
+    ckpt = load_model_checkpoint(path, kind, template_hash)
+    weights = ckpt["ema"] if ckpt.get("ema") is not None else ckpt.get("model")
+    if weights is None:
+        raise ValueError(f"checkpoint {path} holds no weights")
+    reference = model.state_dict()
+    try:
+        model.load_state_dict({k: v.to(reference[k].dtype) if k in reference else v for k, v in weights.items()})
+    except RuntimeError as exc:  # another model size: name it in one line
+        raise ValueError(f"--init-from {path} does not fit this {kind} model (another size?): "
+                         f"{str(exc).splitlines()[0]}") from None
+
+
 # ------------------------------------------------------------------------------------------------
 #                                      The frozen prior inside the residual stage
 # ------------------------------------------------------------------------------------------------
 
 @torch.no_grad()
-def prior_rollout(prior: MeshPriorGNN, batch: Batch) -> torch.Tensor:
-    """P^G (B, H, N, 3) of the frozen prior, always float32 (the same numbers cached or on the fly)."""
-    with torch.autocast(batch["hist"].device.type, enabled=False):
-        return prior.rollout(batch["hist"].float(), batch["actions"].float(), batch["grasp_mask"])
+def prior_rollout(prior: MeshPriorGNN, batch: Batch, bf16: bool = False) -> torch.Tensor:
+    """P^G (B, H, N, 3) of the frozen prior: the network in bf16 autocast on CUDA when `bf16` (as the training step
+    runs it; the integration stays float32 inside MeshPriorGNN.step), else float32. Cached and on-the-fly rollouts
+    of one stage use the same setting, so they give the same numbers."""
+    cuda = batch["hist"].device.type == "cuda"
+    with torch.autocast("cuda", dtype=torch.bfloat16, enabled=bf16 and cuda):
+        return prior.rollout(batch["hist"].float(), batch["actions"].float(), batch["grasp_mask"]).float()
 
 
 class PriorCachedWindows:
     """A window dataset whose batches also carry `prior_disp`, computed once per window (`--cache-prior`).
 
     Holds W x H x N x 3 float32 on the data's device (400k paper windows of a 1,600-vertex cloth would be 38 GB:
-    use the on-the-fly prior there).
+    use the on-the-fly prior there). On CUDA the prior's blocks are compiled while the cache is filled.
     """
 
-    def __init__(self, data: WindowDataset, prior: MeshPriorGNN, batch_size: int, progress: bool = False):
+    def __init__(self, data: WindowDataset, prior: MeshPriorGNN, batch_size: int, progress: bool = False,
+                 bf16: bool = False):
+        from pipeline.trainer import compiled_blocks
+
         self.data = data
         first = data.get_batch(torch.arange(1))
         h, n = first["future"].shape[1], first["future"].shape[2]
@@ -123,10 +144,11 @@ class PriorCachedWindows:
                                  f"{free / 2**30:.1f} GiB are free; train without --cache-prior")
         self.prior_disp = torch.empty(len(data), h, n, 3, device=device)  # (W, H, N, 3)
         prior_device = next(prior.parameters()).device
-        for start in range(0, len(data), batch_size):
-            idx = torch.arange(start, min(start + batch_size, len(data)), device=device)
-            batch = data.get_batch(idx)
-            self.prior_disp[idx] = prior_rollout(prior, batch_to_device(batch, prior_device)).to(device)
+        with compiled_blocks(prior, enabled=prior_device.type == "cuda"):
+            for start in range(0, len(data), batch_size):
+                idx = torch.arange(start, min(start + batch_size, len(data)), device=device)
+                batch = data.get_batch(idx)
+                self.prior_disp[idx] = prior_rollout(prior, batch_to_device(batch, prior_device), bf16).to(device)
 
     def __len__(self) -> int:
         return len(self.data)
@@ -137,31 +159,74 @@ class PriorCachedWindows:
         return {**batch, "prior_disp": self.prior_disp.index_select(0, idx)}
 
 
-def batch_prior_disp(prior: MeshPriorGNN, batch: Batch) -> torch.Tensor:
+def batch_prior_disp(prior: MeshPriorGNN, batch: Batch, bf16: bool = False) -> torch.Tensor:
     """P^G of a batch: from the cache (`PriorCachedWindows`) when the batch carries it, else rolled out now."""
-    return batch["prior_disp"] if "prior_disp" in batch else prior_rollout(prior, batch)
+    return batch["prior_disp"] if "prior_disp" in batch else prior_rollout(prior, batch, bf16)
 
 
-def residual_objective(prior: MeshPriorGNN):
+def residual_objective(prior: MeshPriorGNN, bf16: bool = False):
     """loss(dit, batch) with the prior's displacements taken from the cache or rolled out on the fly."""
 
     def objective(dit: ResidualDiT, batch: Batch):
-        return dit.loss(batch, batch_prior_disp(prior, batch))
+        return dit.loss(batch, batch_prior_disp(prior, batch, bf16))
 
     return objective
 
 
 @torch.no_grad()
 def fit_residual_scale(dit: ResidualDiT, prior: MeshPriorGNN, data, batch_size: int, batches: int, seed: int,
-                       device: torch.device) -> torch.Tensor:
+                       device: torch.device, bf16: bool = False) -> torch.Tensor:
     """S from R* = dQ* - P^G over `batches` seeded training batches (the same on every rank). Returns S (3,)."""
     sampler = GlobalBatchSampler(len(data), batch_size, seed)
     residuals, masks = [], []
     for i in range(max(1, batches)):
         batch = batch_to_device(data.get_batch(sampler.indices(i)), device)
-        residuals.append(future_displacements(batch["hist"], batch["future"]) - batch_prior_disp(prior, batch))
+        residuals.append(future_displacements(batch["hist"], batch["future"]) - batch_prior_disp(prior, batch, bf16))
         masks.append(batch["grasp_mask"])
     return dit.fit_scale(torch.cat(residuals), torch.cat(masks))
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      The rollout probe (learning curves in rollout error)
+# ------------------------------------------------------------------------------------------------
+
+def rollout_probe(exp_cfg: ExperimentConfig, splits: Path, kind: str, graph: MeshGraph, device: torch.device,
+                  seed: int, prior: MeshPriorGNN | None = None):
+    """probe(model) -> {"rollout<h>_mse": ..., "hold_rollout<h>_mse": ...}: the model's h-step Global MSE over a
+    fixed task-balanced set of validation episodes, rolled out as `mpd evaluate` does (the residual at gamma = 1,
+    lambda = 0; samplers at the evaluation's steps, without CUDA graphs), beside Hold-still's on the same episodes."""
+    from clothsim.tasks import TASK_NAMES
+    from dataset.loader import EpisodeDataset
+    from pipeline.evaluate import score_predictor
+    from pipeline.predictors import DDPMPredictor, KinematicPredictor, MeshPriorDiTPredictor
+    from pipeline.rollout import select_episodes
+
+    tcfg, ev = exp_cfg.train_config(kind), exp_cfg.eval
+    data = EpisodeDataset(splits / "val.zarr")
+    tasks = np.asarray([int(t) for t in data._group["task"][:]])
+    episodes = data.as_tensors(device, rows=select_episodes(tasks, tcfg.probe_episodes, len(TASK_NAMES)))
+    horizon = min(tcfg.probe_horizon, (episodes["positions"].shape[1] - ev.start_frame - 3) // 5 * 5)
+    if horizon < 5:
+        raise ValueError(f"validation episodes are too short for a rollout probe of {tcfg.probe_horizon} steps")
+    edges, rest = graph.mesh_edges.to(device), graph.rest_lengths.to(device)
+
+    def score(predictor) -> float:
+        summary = score_predictor(predictor, episodes, edges, rest, horizon, [horizon], TASK_NAMES,
+                                  ev.batch_size, ev.start_frame, seed)
+        return summary["overall"]["global_mse"][str(horizon)]
+
+    hold = score(KinematicPredictor(0.0))
+
+    def probe(model: nn.Module) -> dict[str, float]:
+        if kind == "prior":
+            predictor = MeshPriorDiTPredictor(model, None, graph, 0.0, 0.0)
+        elif kind == "residual":
+            predictor = MeshPriorDiTPredictor(prior, model, graph, 1.0, 0.0, ev.residual_steps, acceleration="none")
+        else:
+            predictor = DDPMPredictor(model, ev.ddpm_steps)
+        return {f"rollout{horizon}_mse": score(predictor), f"hold_rollout{horizon}_mse": hold}
+
+    return probe
 
 
 # ------------------------------------------------------------------------------------------------
@@ -169,10 +234,14 @@ def fit_residual_scale(dit: ResidualDiT, prior: MeshPriorGNN, data, batch_size: 
 # ------------------------------------------------------------------------------------------------
 
 def train_stage(exp_cfg: ExperimentConfig, run_dir: str | Path, kind: str, resume: bool = False,
-                cache_prior: bool = False, progress: bool = True) -> Path:
+                cache_prior: bool = False, progress: bool = True, init_from: str | Path | None = None,
+                stop_after_s: float = 0.0) -> Path:
     """Train one stage of a run and return its exported checkpoint <run>/checkpoints/<kind>/last.pt.
 
-    Joins the process group when a launcher (torchrun, srun) started this process as one of several ranks.
+    init_from: start from the weights (EMA where kept) of another checkpoint of this kind and template, with a fresh
+    optimizer and schedule (a warm start; `resume` instead continues a run exactly). stop_after_s: end this
+    invocation with a checkpoint after that many seconds; `resume` continues it. Joins the process group when a
+    launcher (torchrun, srun) started this process as one of several ranks.
     """
     if kind not in MODEL_KINDS:
         raise ValueError(f"unknown model kind {kind!r}; expected one of {', '.join(MODEL_KINDS)}")
@@ -183,15 +252,23 @@ def train_stage(exp_cfg: ExperimentConfig, run_dir: str | Path, kind: str, resum
     out_dir = checkpoint_dir(run_dir, kind)
     if resume and not (out_dir / "resume.pt").is_file():
         raise FileNotFoundError(f"nothing to resume: {out_dir / 'resume.pt'} does not exist")
+    if resume and init_from is not None:
+        raise ValueError("--resume continues a run exactly and --init-from starts a new one from weights: pick one")
+    if init_from is not None and not Path(init_from).is_file():
+        raise FileNotFoundError(f"--init-from checkpoint not found: {init_from}")
+    if stop_after_s < 0:
+        raise ValueError(f"--stop-after must be >= 0 seconds, got {stop_after_s}")
     ctx = init_distributed(exp_cfg.device)
     try:
-        return _train_stage(exp_cfg, run_dir, splits, out_dir, kind, resume, cache_prior, progress, ctx)
+        return _train_stage(exp_cfg, run_dir, splits, out_dir, kind, resume, cache_prior, progress, ctx,
+                            init_from, stop_after_s)
     finally:
         cleanup_distributed()
 
 
 def _train_stage(exp_cfg: ExperimentConfig, run_dir: Path, splits: Path, out_dir: Path, kind: str, resume: bool,
-                 cache_prior: bool, progress: bool, ctx: DistContext) -> Path:
+                 cache_prior: bool, progress: bool, ctx: DistContext, init_from: str | Path | None = None,
+                 stop_after_s: float = 0.0) -> Path:
     device = ctx.device
     tcfg = exp_cfg.train_config(kind)
     seed = exp_cfg.seed + STAGE_SEED_OFFSET[kind]
@@ -204,22 +281,30 @@ def _train_stage(exp_cfg: ExperimentConfig, run_dir: Path, splits: Path, out_dir
     objective = None
     if kind == "prior":
         model.fit_normalizers(load_stats(splits))
+    if init_from is not None:
+        warm_start(model, init_from, kind, graph.template_hash)
     elif kind == "residual":
         prior = load_trained(run_dir, "prior", device, ema=True, graph=graph)
+        bf16 = tcfg.bf16 and device.type == "cuda"
         if cache_prior or tcfg.cache_prior:
-            train_data = PriorCachedWindows(train_data, prior, tcfg.batch_size)
-            val_data = PriorCachedWindows(val_data, prior, tcfg.batch_size)
-        if not resume:  # on resume S comes back with the weights
-            fit_residual_scale(model, prior, train_data, tcfg.batch_size, tcfg.scale_fit_batches, seed, device)
-        objective = residual_objective(prior)
+            train_data = PriorCachedWindows(train_data, prior, tcfg.batch_size, bf16=bf16)
+            val_data = PriorCachedWindows(val_data, prior, tcfg.batch_size, bf16=bf16)
+        if not resume and init_from is None:  # on resume or a warm start S comes back with the weights
+            fit_residual_scale(model, prior, train_data, tcfg.batch_size, tcfg.scale_fit_batches, seed, device,
+                               bf16)
+        objective = residual_objective(prior, bf16)
 
+    probe = rollout_probe(exp_cfg, splits, kind, graph, device, seed, prior if kind == "residual" else None) \
+        if tcfg.probe_episodes and tcfg.val_every else None
     meta = {
         "kind": kind,
         "config": config_to_dict(exp_cfg),
         "template_hash": graph.template_hash,
         "seed": seed,
         "world_size": ctx.world_size,
+        "init_from": None if init_from is None else str(init_from),
     }
     result = train(model, train_data, val_data, tcfg, out_dir, ctx=ctx, seed=seed, meta=meta, objective=objective,
-                   resume=resume, progress=progress, description=f"train {kind}")
+                   resume=resume, progress=progress, stop_after_s=stop_after_s, probe=probe,
+                   description=f"train {kind}")
     return result.checkpoint

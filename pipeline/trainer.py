@@ -31,6 +31,8 @@ from pipeline.distributed import DistContext, all_gather_objects, all_reduce_mea
 Batch = dict[str, torch.Tensor]
 # metrics: detached 0-d tensors (or numbers), read by the loop only when it logs
 Objective = Callable[[nn.Module, Batch], tuple[torch.Tensor, dict[str, torch.Tensor | float]]]
+# rollout probe: the (EMA) model in eval mode -> metrics of an autoregressive rollout (pipeline.stages builds it)
+Probe = Callable[[nn.Module], dict[str, float]]
 
 
 class WindowSource(Protocol):
@@ -76,6 +78,9 @@ class TrainConfig:
     #                                 every block: seconds, not minutes, for 15 GNN blocks); "full": the whole loss
     compile_mode: str = "default"   # torch.compile's mode (COMPILE_MODES; "max-autotune-no-cudagraphs" searches
     #                                 Triton matmuls with the pointwise work around them fused in: minutes of compiling)
+    probe_episodes: int = 0         # > 0: at every validation, roll this many val episodes out autoregressively with
+    probe_horizon: int = 15         # the (EMA) model and log their probe_horizon-step Global MSE (the learning curve
+    #                                 in the metric that matters, beside hold-still's); 0 = off
 
     def validate(self) -> None:
         if self.steps < 1:
@@ -98,7 +103,9 @@ class TrainConfig:
             raise ValueError(f"train.compile_scope must be one of {COMPILE_SCOPES}, got {self.compile_scope!r}")
         if self.compile_mode not in COMPILE_MODES:
             raise ValueError(f"train.compile_mode must be one of {COMPILE_MODES}, got {self.compile_mode!r}")
-        for name in ("log_every", "val_every", "val_batches", "ckpt_every", "scale_fit_batches"):
+        if self.probe_horizon < 5 or self.probe_horizon % 5:
+            raise ValueError(f"train.probe_horizon must be a positive multiple of 5, got {self.probe_horizon}")
+        for name in ("log_every", "val_every", "val_batches", "ckpt_every", "scale_fit_batches", "probe_episodes"):
             if getattr(self, name) < 0:
                 raise ValueError(f"train.{name} must be >= 0, got {getattr(self, name)}")
 
@@ -144,12 +151,25 @@ class GlobalBatchSampler:
         return out
 
 
+BUDGET_WARMUP_FRACTION = 0.05  # a run shortened by its time budget warms up over at most this share of its steps
+
+
+def warmup_steps(cfg: TrainConfig, total: int | None = None) -> int:
+    """The warmup of a run `total` steps long: the configured one, or at most 5 % of a run that a time budget made
+    shorter than configured (a 300-step warmup must not eat a 317-step run)."""
+    total = cfg.steps if total is None else total
+    if total >= cfg.steps:
+        return cfg.warmup_steps
+    return min(cfg.warmup_steps, max(1, round(BUDGET_WARMUP_FRACTION * total)))
+
+
 def lr_factor(step: int, cfg: TrainConfig, total: int | None = None) -> float:
     """Linear warmup to 1, then cosine from 1 to `min_lr_ratio` at `total` (default `cfg.steps`)."""
     total = cfg.steps if total is None else total
-    if step < cfg.warmup_steps:
-        return (step + 1) / cfg.warmup_steps
-    progress = min(1.0, (step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps))
+    warmup = warmup_steps(cfg, total)
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
     return cfg.min_lr_ratio + (1.0 - cfg.min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
@@ -308,12 +328,16 @@ def train(
     resume: bool = False,
     progress: bool = True,
     stop_at: int | None = None,
+    stop_after_s: float = 0.0,
+    probe: Probe | None = None,
     description: str = "train",
 ) -> TrainResult:
     """Train `model` for `cfg.steps` global batches and write `out_dir/{last,resume}.pt` and `metrics.jsonl`.
 
     meta: stored in every exported checkpoint (`kind`, `config`, `template_hash`, ...). `stop_at` ends the run
-    early at that step with a checkpoint, as an interrupted job would (the schedule still spans `cfg.steps`).
+    early at that step with a checkpoint, as an interrupted job would (the schedule still spans `cfg.steps`);
+    `stop_after_s` does the same after that many seconds of this invocation (checked at log steps), so a run longer
+    than one job's wall-clock limit continues exactly with `resume` in the next job.
     With `cfg.time_budget_s`, the first steps are timed once and the run (and its cosine) is shortened to end in
     the budget; the shortened length is saved, so a resume continues the same schedule.
     """
@@ -327,11 +351,14 @@ def train(
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, cfg, horizon["steps"]))
     sampler = GlobalBatchSampler(len(train_data), cfg.batch_size, seed, ctx.rank, ctx.world_size)
 
+    if stop_after_s < 0:
+        raise ValueError(f"stop_after_s must be >= 0, got {stop_after_s}")
     step = 0
     budget_pending = cfg.time_budget_s > 0
     budgeted: int | None = None  # the run's length once a time budget has set it
+    clock = TrainClock()  # training seconds over every invocation of this run (resumes add to it)
     if resume:
-        step, budgeted = _load_resume(out_dir / "resume.pt", model, ema, optimizer, scheduler, ctx, seed)
+        step, budgeted = _load_resume(out_dir / "resume.pt", model, ema, optimizer, scheduler, ctx, seed, clock)
         # A run shortened by its time budget keeps that schedule; otherwise the (possibly longer) config decides.
         horizon["steps"] = budgeted if budgeted is not None else cfg.steps
         budget_pending = False
@@ -353,6 +380,7 @@ def train(
     last_step = horizon["steps"] if stop_at is None else min(stop_at, horizon["steps"])
     train_loss, val_loss = float("nan"), None
     t_start = t_last = t_probe = time.perf_counter()
+    clock.start()
     step_last, step_first = step, step
     # After the DDP wrap, as torch documents; checkpoints keep the plain module's names.
     scope = cfg.compile_scope if cfg.compile else None
@@ -386,6 +414,11 @@ def train(
                 bar.update(task, total=horizon["steps"])
                 log.write({"step": step, "time_budget_s": cfg.time_budget_s, "scheduled_steps": horizon["steps"]})
 
+            log_step = step % (cfg.log_every or STOP_CHECK_EVERY) == 0
+            if stop_after_s and log_step and step < last_step:
+                # Every rank stops at the same step: rank 0's clock decides.
+                if broadcast_object(time.perf_counter() - t_start >= stop_after_s, ctx):
+                    last_step = step
             if cfg.log_every and (step % cfg.log_every == 0 or step == last_step):
                 # Metrics stay on the device between log steps (0-d tensors or numbers): one host sync here.
                 keys = sorted(k for k, v in metrics.items()
@@ -398,17 +431,25 @@ def train(
                 t_last, step_last = now, step
                 train_loss = values[0]
                 log.write({"step": step, "loss": values[0], "grad_norm": values[1], "lr": scheduler.get_last_lr()[0],
-                           "samples_per_s": rate, **dict(zip(keys, values[2:], strict=True))})
+                           "samples_per_s": rate, "train_s": clock.seconds(),
+                           **dict(zip(keys, values[2:], strict=True))})
                 bar.update(task, loss=f"{train_loss:.4g}", rate=f"{rate:,.0f}")
-            if val_data is not None and cfg.val_every and (step % cfg.val_every == 0 or step == horizon["steps"]):
-                val = {"val_loss": validate(model, val_data, cfg, ctx, seed, objective, autocast)}
-                if ema is not None:
-                    val["val_loss_ema"] = validate(ema.model, val_data, cfg, ctx, seed, objective, autocast)
+            if val_data is not None and cfg.val_every and (step % cfg.val_every == 0 or step == horizon["steps"]
+                                                           or step == last_step):
+                with clock.paused():  # validation is not training time
+                    val = {f"val_{k}": v for k, v in validate(model, val_data, cfg, ctx, seed, objective,
+                                                               autocast).items()}
+                    if ema is not None:
+                        val.update({f"val_{k}_ema": v for k, v in validate(ema.model, val_data, cfg, ctx, seed,
+                                                                           objective, autocast).items()})
+                    if probe is not None and ctx.is_main:  # rank 0 only: a rollout is not a collective
+                        val.update({f"probe_{k}": v for k, v in run_probe(probe, ema.model if ema else model).items()})
                 val_loss = val.get("val_loss_ema", val["val_loss"])
-                log.write({"step": step, **val})
+                log.write({"step": step, "train_s": clock.seconds(), **val})
             if (cfg.ckpt_every and step % cfg.ckpt_every == 0) or step == last_step:
-                _save(out_dir, model, ema, optimizer, scheduler, ctx, cfg, step, meta, horizon["steps"],
-                      budgeted)
+                with clock.paused():
+                    _save(out_dir, model, ema, optimizer, scheduler, ctx, cfg, step, meta, horizon["steps"],
+                          budgeted, clock)
             bar.update(task, completed=step)
     log.close()
     return TrainResult(checkpoint=out_dir / "last.pt", step=step, train_loss=train_loss, val_loss=val_loss)
@@ -447,23 +488,72 @@ def compiled_blocks(model: nn.Module, enabled: bool = True, mode: str = "default
 
 @torch.no_grad()
 def validate(model: nn.Module, data: WindowSource, cfg: TrainConfig, ctx: DistContext, seed: int,
-             objective: Objective | None = None, autocast=contextlib.nullcontext) -> float:
-    """Mean loss over `cfg.val_batches` fixed global batches, with a fixed RNG (noise, flow times) so that the
-    numbers are comparable across steps, and without disturbing the training RNG."""
+             objective: Objective | None = None, autocast=contextlib.nullcontext) -> dict[str, float]:
+    """Mean loss and scalar metrics over `cfg.val_batches` fixed global batches, with a fixed RNG (noise, flow
+    times) so that the numbers are comparable across steps, and without disturbing the training RNG."""
     was_training = model.training
     model.eval()
     sampler = GlobalBatchSampler(len(data), cfg.batch_size, seed + 1, ctx.rank, ctx.world_size)
     module = LossModule(model, objective)
     devices = [ctx.device] if ctx.device.type == "cuda" else []
-    total = torch.zeros((), device=ctx.device, dtype=torch.float64)
+    totals: dict[str, torch.Tensor] = {}
+    batches = max(1, cfg.val_batches)
     with torch.random.fork_rng(devices=devices):
         torch.manual_seed(seed * 1_000_003 + 11 + ctx.rank)
-        for i in range(max(1, cfg.val_batches)):
+        for i in range(batches):
             with autocast():
-                loss, _ = module(batch_to_device(data.get_batch(sampler.indices(i)), ctx.device))
-            total += loss.double()
+                loss, metrics = module(batch_to_device(data.get_batch(sampler.indices(i)), ctx.device))
+            scalars = {"loss": loss, **{k: v for k, v in metrics.items() if k != "loss"
+                                        and (isinstance(v, (int, float)) or (torch.is_tensor(v) and v.numel() == 1))}}
+            for k, v in scalars.items():
+                value = torch.as_tensor(v, dtype=torch.float64, device=ctx.device).reshape(())
+                totals[k] = totals.get(k, torch.zeros((), dtype=torch.float64, device=ctx.device)) + value
     model.train(was_training)
-    return all_reduce_mean(total / max(1, cfg.val_batches), ctx).item()
+    keys = sorted(totals)
+    means = all_reduce_mean(torch.stack([totals[k] for k in keys]) / batches, ctx).tolist()
+    return dict(zip(keys, means, strict=True))
+
+
+@torch.no_grad()
+def run_probe(probe: Probe, model: nn.Module) -> dict[str, float]:
+    """The probe on `model` in eval mode, with the training RNG untouched (sampling draws its own noise)."""
+    was_training = model.training
+    model.eval()
+    devices = [torch.cuda.current_device()] if torch.cuda.is_available() else []
+    try:
+        with torch.random.fork_rng(devices=devices):
+            return probe(model)
+    finally:
+        model.train(was_training)
+
+
+class TrainClock:
+    """Seconds spent training a run, summed over every invocation (kept in resume.pt), validation and checkpoints
+    left out: the x axis of the learning curves against training time."""
+
+    def __init__(self) -> None:
+        self.before = 0.0          # seconds of earlier invocations
+        self._since: float | None = None
+        self._paused = 0.0
+
+    def start(self) -> None:
+        self._since = time.perf_counter()
+
+    def seconds(self) -> float:
+        if self._since is None:
+            return self.before
+        return self.before + time.perf_counter() - self._since - self._paused
+
+    @contextlib.contextmanager
+    def paused(self):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self._paused += time.perf_counter() - t0
+
+
+STOP_CHECK_EVERY = 50  # steps between wall-clock checks of `stop_after_s` when logging is off
 
 
 def _sync(device: torch.device) -> None:
@@ -487,7 +577,8 @@ def _rng_state(device: torch.device) -> dict[str, torch.Tensor]:
 
 
 def _save(out_dir: Path, model: nn.Module, ema: EMA | None, optimizer, scheduler, ctx: DistContext,
-          cfg: TrainConfig, step: int, meta: dict[str, Any], total: int, budgeted: int | None) -> None:
+          cfg: TrainConfig, step: int, meta: dict[str, Any], total: int, budgeted: int | None,
+          clock: TrainClock) -> None:
     rng = all_gather_objects(_rng_state(ctx.device), ctx)  # collective: every rank takes part
     if ctx.is_main:
         normalizers = model.normalizer_state() if hasattr(model, "normalizer_state") else {}
@@ -502,6 +593,7 @@ def _save(out_dir: Path, model: nn.Module, ema: EMA | None, optimizer, scheduler
             "step": step,
             "finished": step >= total,
             "scheduled_steps": total,
+            "train_seconds": clock.seconds(),
             "train_config": asdict(cfg),
         }
         if ema is not None:
@@ -510,6 +602,7 @@ def _save(out_dir: Path, model: nn.Module, ema: EMA | None, optimizer, scheduler
             "kind": meta.get("kind"),
             "step": step,
             "budgeted_steps": budgeted,
+            "train_seconds": clock.seconds(),
             "model": state_dict_to(model.state_dict(), None),
             "ema": ema.state_dict() if ema is not None else None,
             "optimizer": optimizer.state_dict(),
@@ -523,7 +616,7 @@ def _save(out_dir: Path, model: nn.Module, ema: EMA | None, optimizer, scheduler
 
 
 def _load_resume(path: Path, model: nn.Module, ema: EMA | None, optimizer, scheduler, ctx: DistContext,
-                 seed: int) -> tuple[int, int | None]:
+                 seed: int, clock: TrainClock) -> tuple[int, int | None]:
     """Restore everything and return (the step to continue from, the length a time budget set, if any)."""
     state = load_file(path, map_location="cpu")
     model.load_state_dict(state["model"])
@@ -542,4 +635,5 @@ def _load_resume(path: Path, model: nn.Module, ema: EMA | None, optimizer, sched
     else:  # a different number of ranks cannot continue the old per-rank streams: start fresh ones
         torch.manual_seed(seed * 1_000_003 + 7 + ctx.rank + 7919 * step)
     budgeted = state.get("budgeted_steps")
+    clock.before = float(state.get("train_seconds", 0.0))
     return step, None if budgeted is None else int(budgeted)

@@ -1,4 +1,5 @@
-"""Fixed-grid Heun (explicit trapezoid) ODE solver with optional projection, and a CUDA-graph velocity wrapper."""
+"""Fixed-grid ODE solvers (Heun = explicit trapezoid, and Euler) with optional projection, and a CUDA-graph
+velocity wrapper."""
 
 from __future__ import annotations
 
@@ -30,6 +31,35 @@ def heun_integrate(velocity: VelocityFn, x0: torch.Tensor, steps: int, t0: float
         k2 = proj(velocity(x_pred, grid[n + 1].expand(b)))
         x = proj(x + (0.5 * dt) * (k1 + k2))
     return x
+
+
+def euler_integrate(velocity: VelocityFn, x0: torch.Tensor, steps: int, t0: float = 0.0, t1: float = 1.0,
+                    project: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:
+    """Forward Euler on the same uniform grid as `heun_integrate`: x_{n+1} = x_n + dt v(x_n, t_n) (NFE = steps)."""
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    proj = project if project is not None else (lambda z: z)
+    b = x0.shape[0]
+    grid = torch.linspace(t0, t1, steps + 1, device=x0.device, dtype=x0.dtype)
+    dt = (t1 - t0) / steps
+    x = proj(x0)
+    for n in range(steps):
+        x = proj(x + dt * proj(velocity(x, grid[n].expand(b))))
+    return x
+
+
+SOLVERS: dict[str, Callable[..., torch.Tensor]] = {"heun": heun_integrate, "euler": euler_integrate}
+EVALS_PER_STEP = {"heun": 2, "euler": 1}  # network evaluations (NFE) per solver step
+
+
+def solver_steps(solver: str, nfe: int) -> int:
+    """Steps of `solver` that spend exactly `nfe` network evaluations (ValueError if none does)."""
+    if solver not in SOLVERS:
+        raise ValueError(f"unknown ODE solver {solver!r}; expected one of {', '.join(SOLVERS)}")
+    per_step = EVALS_PER_STEP[solver]
+    if nfe < per_step or nfe % per_step:
+        raise ValueError(f"{solver} spends {per_step} evaluations per step: NFE {nfe} is not a positive multiple")
+    return nfe // per_step
 
 
 class CUDAGraphVelocity:

@@ -69,3 +69,24 @@ def test_masked_velocity_loss_normalization_and_mask():
 def test_cuda_graph_velocity_refuses_cpu_tensors():
     with pytest.raises(ValueError, match="CUDA"):
         CUDAGraphVelocity(analytic_field, torch.zeros(2, 3), torch.zeros(2))
+
+
+def test_euler_is_first_order_and_projected():
+    """Euler on dx/dt = -x: x1 = (1 - 1/n)^n x0 exactly, error ~1/n (Heun's ~1/n^2 on the same grid)."""
+    from models.flow import euler_integrate, solver_steps
+
+    x0 = torch.randn(4, 3, dtype=torch.float64)
+    for n in (1, 4, 10):
+        torch.testing.assert_close(euler_integrate(lambda x, t: -x, x0, n), (1 - 1 / n) ** n * x0)
+    exact = x0 * math.exp(-1.0)
+    euler = [(euler_integrate(lambda x, t: -x, x0, n) - exact).abs().max().item() for n in (10, 20, 40)]
+    assert 1.8 < euler[0] / euler[1] < 2.2 and 1.8 < euler[1] / euler[2] < 2.2
+    heun = (heun_integrate(lambda x, t: -x, x0, 10) - exact).abs().max().item()
+    assert heun < euler[0] / 10
+    mask = torch.tensor([1.0, 0.0, 1.0])
+    assert (euler_integrate(lambda x, t: torch.ones_like(x) + x, x0, 5, project=lambda z: z * mask)[:, 1] == 0).all()
+    assert solver_steps("heun", 100) == 50 and solver_steps("euler", 100) == 100
+    with pytest.raises(ValueError, match="not a positive multiple"):
+        solver_steps("heun", 3)
+    with pytest.raises(ValueError, match="unknown ODE solver"):
+        solver_steps("rk4", 4)

@@ -82,10 +82,12 @@ def test_method_specs_follow_trained_checkpoints_and_operating_points(tmp_path):
     points = operating_points(tmp_path, EvalConfig())
     assert points["source"] == "sweep.json" and points["minmse"] == {"gamma": 1.0, "lambda": 0.4}
     labels = [s.label for s in method_specs({"prior", "residual", "ddpm"}, points)]
-    assert labels == ["DiT-DDPM", "GNN-Only", "MeshPriorDiT-Balanced", "MeshPriorDiT-MinMSE"]
+    assert labels == ["DiT-DDPM", "GNN-Only", "MeshPriorDiT-Balanced", "MeshPriorDiT-MinMSE", "Hold-still",
+                      "Constant-velocity"]
     bal = method_specs({"prior", "residual"}, points)[1]
     assert (bal.model, bal.gamma, bal.lam) == ("meshpriordit", 0.25, 0.6)
-    assert [s.label for s in method_specs({"prior"}, points)] == ["GNN-Only"]
+    assert [s.label for s in method_specs({"prior"}, points)] == ["GNN-Only", "Hold-still", "Constant-velocity"]
+    assert [s.model for s in method_specs({"prior"}, points)][1:] == ["hold", "cv"]
     with pytest.raises(FileNotFoundError, match="no trained model"):
         method_specs(set(), points)
 

@@ -129,3 +129,36 @@ def test_bad_predictor_requests_raise(graph, models):
     with pytest.raises(ValueError, match="oracle was asked"):
         episodes = make_episodes(graph)
         OraclePredictor(episodes).predict({"episode": torch.tensor([99]), "start": torch.tensor([0])})
+
+
+def test_hold_still_and_constant_velocity_baselines(graph):
+    """Hold-still keeps free vertices at q_t; Constant-velocity continues q_t - q_{t-1}; both follow the command at
+    grasped vertices; over an autoregressive rollout each is exact on motion of its own kind."""
+    episodes = make_episodes(graph)
+    pos, mask, actions = episodes["positions"], episodes["grasp_mask"], episodes["actions"]
+    batch = {"hist": pos[:, :K_HIST], "actions": actions[:, K_HIST - 1:K_HIST + 4], "grasp_mask": mask,
+             "task": episodes["task"], "episode": episodes["episode"], "start": torch.zeros(3, dtype=torch.long)}
+    q_t, v = pos[:, K_HIST - 1], pos[:, K_HIST - 1] - pos[:, K_HIST - 2]
+    commanded = q_t[:, None, 0] + torch.cumsum(batch["actions"], 1)                      # (B, H, 3)
+    for name, gain in (("hold", 0.0), ("cv", 1.0)):
+        out = build_predictor(name, None, graph).predict(batch)                         # (B, H, N, 3)
+        assert out.shape == (3, 5, graph.num_vertices, 3)
+        torch.testing.assert_close(out[:, :, 0], commanded)                            # grasped on the command
+        for h in range(5):
+            torch.testing.assert_close(out[:, h, 1:], q_t[:, 1:] + gain * (h + 1) * v[:, 1:])
+    # A cloth in uniform motion (every free vertex at one constant velocity) is predicted exactly by cv over a
+    # multi-window rollout, and a cloth at rest exactly by hold: the history of later windows is the prediction.
+    T = K_HIST + 10
+    drift = torch.tensor([0.002, -0.001, 0.0005])
+    moving = graph.rest_positions + torch.arange(T)[None, :, None, None] * drift             # (1, T, N, 3)
+    still = graph.rest_positions.expand(1, T, -1, -1)
+    for name, positions in (("cv", moving), ("hold", still)):
+        eps = {"positions": positions.contiguous(), "actions": (positions[:, 1:, 0] - positions[:, :-1, 0]).contiguous(),
+               "grasp_mask": mask[:1], "task": torch.tensor([0]), "episode": torch.tensor([3])}
+        pred, target = rollout_episodes(build_predictor(name, None, graph), eps, 10)
+        torch.testing.assert_close(pred, target, atol=1e-6, rtol=0)
+    # and neither is exact on the other's motion
+    eps = {"positions": moving.contiguous(), "actions": (moving[:, 1:, 0] - moving[:, :-1, 0]).contiguous(),
+           "grasp_mask": mask[:1], "task": torch.tensor([0]), "episode": torch.tensor([3])}
+    pred, target = rollout_episodes(build_predictor("hold", None, graph), eps, 10)
+    assert (pred - target).abs().max() > 1e-3

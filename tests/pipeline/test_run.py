@@ -16,7 +16,7 @@ TINY = [
     "train_residual.scale_fit_batches=1",
     "eval.max_episodes=3", "eval.sweep_max_episodes=3", "eval.batch_size=3", "eval.horizons=[5, 10]",
     "eval.sweep_horizon=5", "eval.gammas=[0.0, 1.0]", "eval.lambdas=[0.0, 0.5]", "eval.residual_steps=2",
-    "eval.ddpm_steps=2", "eval.snapshots=2",
+    "eval.ddpm_steps=2", "eval.snapshots=2", "eval.nfe_max_episodes=3", "eval.nfe_grid=[2]",
 ]
 
 
@@ -77,8 +77,15 @@ def test_run_all_end_to_end_on_a_tiny_config(tiny_run):
     run_dir, report = tiny_run
     assert report == run_dir / "results" / "report.md" and report.is_file()
     results = json.loads((run_dir / "results" / "evaluation_test.json").read_text())
-    assert set(results["methods"]) == {"DiT-DDPM", "GNN-Only", "MeshPriorDiT-Balanced", "MeshPriorDiT-MinMSE"}
+    assert set(results["methods"]) == {"DiT-DDPM", "GNN-Only", "MeshPriorDiT-Balanced", "MeshPriorDiT-MinMSE",
+                                       "Hold-still", "Constant-velocity"}
     assert results["seed"] == 0 and results["config"]["template"]["nx"] == 5
+    # The NFE study: the prior-only row is GNN-Only on the same episodes, to the last bit; Heun and Euler at NFE 2.
+    nfe = json.loads((run_dir / "results" / "nfe_test.json").read_text())
+    assert [(r["solver"], r["nfe"]) for r in nfe["rows"]] == [("none", 0), ("heun", 2), ("euler", 2)]
+    assert nfe["episode_ids"] == results["episode_ids"] and nfe["horizons"] == [10]
+    assert nfe["rows"][0]["global_mse"]["10"] == results["methods"]["GNN-Only"]["metrics"]["overall"]["global_mse"]["10"]
+    assert all(r["seconds"] > 0 for r in nfe["rows"])
     sweep = json.loads((run_dir / "results" / "sweep.json").read_text())
     assert sweep["split"] == "val" and len(sweep["global_mse"]) == 2
     # Evaluation uses the sweep's operating points.

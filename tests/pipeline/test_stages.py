@@ -116,3 +116,37 @@ def test_missing_data_is_a_clear_error(tmp_path):
         train_stage(load_config("smoke"), tmp_path, "prior", progress=False)
     with pytest.raises(ValueError, match="unknown model kind"):
         train_stage(load_config("smoke"), tmp_path, "gnn", progress=False)
+
+
+def test_warm_start_and_rollout_probe(run, tmp_path):
+    """--init-from starts from another run's (EMA) weights with a fresh schedule; the rollout probe logs the
+    model's and Hold-still's rollout error on validation episodes at every validation."""
+    import json
+
+    cfg, run_dir = run
+    source = tmp_path / "source"
+    shutil.copytree(splits_dir(run_dir), splits_dir(source))
+    train_stage(cfg, source, "prior", progress=False)
+    warm = tmp_path / "warm"
+    shutil.copytree(splits_dir(run_dir), splits_dir(warm))
+    still = load_config("smoke", [*TINY, "train_prior.lr=1e-12", "train_prior.steps=3", "train_prior.val_every=3",
+                                  "train_prior.probe_episodes=2", "train_prior.probe_horizon=5"])
+    train_stage(still, warm, "prior", progress=False, init_from=checkpoint_path(source, "prior"))
+    before, after = load_file(checkpoint_path(source, "prior")), load_file(checkpoint_path(warm, "prior"))
+    assert after["init_from"] == str(checkpoint_path(source, "prior"))
+    weights = [k for k in before["ema"] if "normalizer" not in k]  # (the edge statistics keep accumulating)
+    assert len(weights) > 10
+    for k in weights:  # lr ~ 0: the warm-started weights are the source's
+        torch.testing.assert_close(after["ema"][k].float(), before["ema"][k].float(), atol=1e-6, rtol=0)
+    records = [json.loads(line) for line in (checkpoint_path(warm, "prior").parent / "metrics.jsonl").open()]
+    probes = [r for r in records if "probe_rollout5_mse" in r]
+    assert [r["step"] for r in probes] == [3]
+    assert probes[0]["probe_rollout5_mse"] > 0 and probes[0]["probe_hold_rollout5_mse"] > 0
+    assert "val_hold_step_rmse_m_ema" in probes[0] and "val_cv_step_rmse_m" in probes[0]
+    with pytest.raises(ValueError, match="pick one"):
+        train_stage(still, warm, "prior", resume=True, init_from=checkpoint_path(source, "prior"), progress=False)
+    narrow = load_config("smoke", [*TINY, "prior.hidden=16"])
+    with pytest.raises(ValueError, match="does not fit"):
+        train_stage(narrow, tmp_path / "warm", "prior", init_from=checkpoint_path(source, "prior"), progress=False)
+    with pytest.raises(FileNotFoundError, match="--init-from"):
+        train_stage(cfg, warm, "prior", init_from=tmp_path / "none.pt", progress=False)

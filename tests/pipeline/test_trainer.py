@@ -201,3 +201,64 @@ def test_compiled_forward_trains_like_eager(tmp_path, scope):
     assert set(compiled_state) == set(eager_state)  # no "_orig_mod." prefixes in what gets saved
     for key, value in eager_state.items():
         torch.testing.assert_close(compiled_state[key], value, rtol=1e-4, atol=1e-5)
+
+
+def test_a_budget_shortened_run_scales_its_warmup():
+    """The run that issue #19 found: steps 40,000 with a 300-step warmup, cut by its time budget to 317 steps, must
+    warm up over ~5 % of them and spend the rest on the cosine (not peak at step 300 and decay in 17)."""
+    from pipeline.trainer import warmup_steps
+
+    cfg = TrainConfig(steps=40_000, warmup_steps=300, min_lr_ratio=0.05)
+    assert warmup_steps(cfg) == 300 and warmup_steps(cfg, 40_000) == 300  # the configured run keeps its warmup
+    assert warmup_steps(cfg, 317) == 16 and warmup_steps(cfg, 10_000) == 300 and warmup_steps(cfg, 3) == 1
+    assert lr_factor(15, cfg, 317) == pytest.approx(1.0)
+    factors = [lr_factor(s, cfg, 317) for s in range(16, 318)]
+    assert all(a >= b for a, b in zip(factors, factors[1:], strict=False))
+    assert factors[0] == pytest.approx(1.0) and factors[-1] == pytest.approx(0.05)
+    assert lr_factor(158, cfg, 317) == pytest.approx(0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * 142 / 301)))
+
+
+def test_stop_after_ends_with_a_checkpoint_that_resumes_exactly(tmp_path):
+    """A run cut by `stop_after_s` (a job's wall-clock limit) and resumed equals the uninterrupted run; the
+    training clock carries over and the metrics log records it."""
+    cfg = _cfg(steps=12, log_every=2)
+    torch.manual_seed(0)
+    full = ToyModel()
+    train(full, ToyWindows(), ToyWindows(num=16, seed=1), cfg, tmp_path / "full", ctx=CPU, seed=3, meta=META,
+          progress=False)
+    torch.manual_seed(0)
+    part = ToyModel()
+    first = train(part, ToyWindows(), ToyWindows(num=16, seed=1), cfg, tmp_path / "part", ctx=CPU, seed=3,
+                  meta=META, progress=False, stop_after_s=1e-9)
+    assert first.step == 2  # the first wall-clock check (a log step) stops it
+    stopped = load_file(tmp_path / "part" / "last.pt")
+    assert not stopped["finished"] and stopped["step"] == 2 and stopped["train_seconds"] > 0
+    resumed = ToyModel()
+    train(resumed, ToyWindows(), ToyWindows(num=16, seed=1), cfg, tmp_path / "part", ctx=CPU, seed=3, meta=META,
+          progress=False, resume=True)
+    for a, b in zip(full.state_dict().values(), resumed.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    records = [json.loads(line) for line in (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()]
+    clock = [r["train_s"] for r in records if "loss" in r]
+    assert clock == sorted(clock) and clock[0] > 0 and load_file(tmp_path / "part" / "last.pt")["finished"]
+    assert [r["step"] for r in records if "val_loss" in r] == [2, 4, 8, 12]  # a stop also validates
+    with pytest.raises(ValueError, match="stop_after_s"):
+        train(ToyModel(), ToyWindows(), None, cfg, tmp_path / "bad", ctx=CPU, seed=0, meta=META, progress=False,
+              stop_after_s=-1.0)
+
+
+def test_validation_logs_every_metric_and_the_probe(tmp_path):
+    calls = []
+
+    def probe(model):
+        calls.append(model.training)
+        return {"rollout15_mse": 0.5}
+
+    cfg = _cfg(steps=8, val_every=4, ema_decay=0.9)
+    train(ToyModel(), ToyWindows(), ToyWindows(num=16, seed=1), cfg, tmp_path, ctx=CPU, seed=0, meta=META,
+          progress=False, probe=probe)
+    vals = [r for r in map(json.loads, (tmp_path / "metrics.jsonl").read_text().splitlines()) if "val_loss" in r]
+    assert [r["step"] for r in vals] == [4, 8] and calls == [False, False]  # the probe sees the model in eval mode
+    for r in vals:
+        assert r["val_rmse"] == pytest.approx(r["val_loss"] ** 0.5, rel=0.2) and "val_rmse_ema" in r
+        assert r["probe_rollout15_mse"] == 0.5 and r["train_s"] > 0
