@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import io
 from pathlib import Path
 
@@ -28,6 +29,30 @@ def _kind(path: Path) -> str:
     if (path / SPLIT_JSON).is_file():
         return "split"
     raise ValueError(f"{path} is neither a raw dataset ({MANIFEST}) nor a split directory ({SPLIT_JSON})")
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      fingerprint
+# ------------------------------------------------------------------------------------------------
+
+FINGERPRINT_ARRAYS = ("episode_id", "task", "grasp_mask", "actions", "positions")
+
+
+def fingerprint(split_dir: Path) -> str:
+    """BLAKE2b of every split store's episode arrays, in split and row order (the decoded values, so it does not
+    depend on compression settings): two data sets with this hash hold the same episodes, bit for bit."""
+    from dataset.loader import open_split_store
+
+    digest = hashlib.blake2b(digest_size=16)
+    for name in SPLITS:
+        g = open_split_store(split_store(Path(split_dir), name))
+        num = g["positions"].shape[0]
+        for array in FINGERPRINT_ARRAYS:
+            stored = g[array]
+            digest.update(f"{name}/{array}{tuple(stored.shape)}{stored.dtype}".encode())
+            for lo in range(0, num, _CHECK_ROWS):
+                digest.update(np.ascontiguousarray(stored[lo:lo + _CHECK_ROWS]).tobytes())
+    return digest.hexdigest()
 
 
 # ------------------------------------------------------------------------------------------------
@@ -69,7 +94,8 @@ def info(path: Path) -> str:
                           "x".join(map(str, g["positions"].shape[1:])), f"{store_bytes(split_store(path, name)) / 1e6:.1f}")
         p = meta["params"]
         lines = [f"fractions {p['fractions']}, stride {p['stride']}, seed {p['seed']}, K={p['K']} H={p['H']}",
-                 f"template {meta['template_hash'][:16]}, source {meta.get('source', '?')}"]
+                 f"template {meta['template_hash'][:16]}, source {meta.get('source', '?')}",
+                 f"content fingerprint {fingerprint(path)}"]
     buf = io.StringIO()
     console = Console(file=buf, width=80, force_terminal=False)
     console.print(table)

@@ -151,3 +151,12 @@ def broadcast_object(obj: Any, ctx: DistContext) -> Any:
 def barrier(ctx: DistContext) -> None:
     if ctx.enabled:
         dist.barrier()
+
+
+def device_name(device: torch.device) -> str:
+    """What a figure's card line says: the GPU's name, or the CPU and the threads torch uses."""
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    import platform
+
+    return f"CPU {platform.machine()} x{torch.get_num_threads()} threads"

@@ -153,17 +153,24 @@ def improvements(methods: dict[str, dict], horizons: Sequence[int]) -> dict:
 # ------------------------------------------------------------------------------------------------
 
 def _ranked(values: list[float], decimals: int) -> list[str]:
-    """Format a column: the best value in bold, the second best in italics (ties by rounded value)."""
+    """Format a column: the best value in bold, the second best in italics, compared as printed. Tied values share
+    their mark, and a tie for the best leaves no second best (the next value is third, not second)."""
     texts = [f"{v:.{decimals}f}" if math.isfinite(v) else "nan" for v in values]
-    distinct = sorted({round(v, decimals) for v in values if math.isfinite(v)})
-    for i, v in enumerate(values):
-        if not math.isfinite(v) or len(distinct) < 2:
-            continue
-        if round(v, decimals) == distinct[0]:
+    rounded = [round(v, decimals) if math.isfinite(v) else None for v in values]
+    distinct = sorted({r for r in rounded if r is not None})
+    if len(distinct) < 2:
+        return texts
+    best_count = rounded.count(distinct[0])
+    for i, r in enumerate(rounded):
+        if r == distinct[0]:
             texts[i] = f"**{texts[i]}**"
-        elif round(v, decimals) == distinct[1] and len(values) > 2:
+        elif r == distinct[1] and best_count == 1 and len(values) > 2:
             texts[i] = f"_{texts[i]}_"
     return texts
+
+
+RANK_LEGEND = ("best in bold, second best in italics, compared as printed; tied values share the mark and a tie for "
+               "the best leaves no second best")
 
 
 def format_table(methods: dict[str, dict], horizons: Sequence[int], group: str = "overall", decimals: int = 3) -> str:
@@ -204,8 +211,8 @@ def format_improvements(improv: dict, horizons: Sequence[int]) -> str:
 def table_markdown(results: dict) -> str:
     horizons = results["horizons"]
     parts = [f"# Table 1 ({results['split']} split, {results['episodes']} episodes)\n",
-             "Global MSE in units of 1e-5, Edge-strain MSE in units of 1e-3; lower is better; best in bold, second "
-             "in italics.\n", format_table(results["methods"], horizons)]
+             f"Global MSE in units of 1e-5, Edge-strain MSE in units of 1e-3; lower is better; {RANK_LEGEND}.\n",
+             format_table(results["methods"], horizons)]
     for task in results["task_names"]:
         if any(task in m["metrics"]["per_task"] for m in results["methods"].values()):
             parts += [f"\n## {task}\n", format_table(results["methods"], horizons, group=task)]

@@ -1,5 +1,6 @@
 """The report's figures (matplotlib Agg, PNG): per-step curves (Fig 3), sweep heatmaps (Fig 5), qualitative
-snapshots (Fig 2) and per-vertex error maps before/after the residual correction (Fig 4)."""
+snapshots (Fig 2), per-vertex error maps before/after the residual correction (Fig 4), learning curves and the
+accuracy-against-sampling-cost curves."""
 
 from __future__ import annotations
 
@@ -14,14 +15,16 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
 from matplotlib.tri import Triangulation  # noqa: E402
-from mpl_toolkits.mplot3d.art3d import Line3DCollection  # noqa: E402
+from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
 
 from clothsim.fileio import write_atomically  # noqa: E402
-from clothsim.render import boundary_edges, to_plot_coords  # noqa: E402
+from clothsim.render import to_plot_coords  # noqa: E402
 from pipeline.metrics import EDGE_UNIT, GLOBAL_UNIT  # noqa: E402
 
 METHOD_COLORS = {"DiT-DDPM": "tab:purple", "GNN-Only": "tab:orange", "MeshPriorDiT-Balanced": "tab:blue",
-                 "MeshPriorDiT-MinMSE": "tab:green", "Oracle": "black"}
+                 "MeshPriorDiT-MinMSE": "tab:green", "Hold-still": "0.45", "Constant-velocity": "tab:brown",
+                 "Oracle": "black"}
+BASELINE_STYLE = {"Hold-still": "--", "Constant-velocity": ":"}  # the floors, drawn apart from learned models
 
 
 def save_figure(fig, path: Path) -> Path:
@@ -46,7 +49,8 @@ def per_step_curves(methods: dict[str, dict], task_names: Sequence[str], out_pat
             if node is None:
                 continue
             curve = np.asarray(node["per_step_mse"]) / GLOBAL_UNIT
-            ax.plot(np.arange(1, len(curve) + 1), curve, marker=".", label=label, color=METHOD_COLORS.get(label))
+            ax.plot(np.arange(1, len(curve) + 1), curve, marker="." if label not in BASELINE_STYLE else None,
+                    ls=BASELINE_STYLE.get(label, "-"), label=label, color=METHOD_COLORS.get(label))
         n = (methods[next(iter(methods))]["metrics"]["overall"] if group == "overall"
              else next(m["metrics"]["per_task"][group] for m in methods.values()
                        if group in m["metrics"]["per_task"]))["episodes"]
@@ -89,25 +93,29 @@ def sweep_heatmaps(global_mse: np.ndarray, edge_mse: np.ndarray, gammas: Sequenc
     return save_figure(fig, out_path)
 
 
-def residual_smoothing(base: np.ndarray, e_raw: np.ndarray, e_topo: np.ndarray, grasp_mask: np.ndarray,
-                       stats: dict[str, tuple[float, float]], lam: float, title: str, out_path: Path,
-                       magnify: float = 4.0) -> Path:
-    """Figure 5, top row: the raw position residual and its topology-aware counterpart at one step, drawn as arrows
-    from the prior's vertex positions projected on the x-z plane (magnified), with raw -> smoothed statistics."""
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6), layout="constrained", sharex=True, sharey=True)
-    free = ~grasp_mask
-    scale = magnify
-    summary = ", ".join(f"{name} {a:.3g} -> {b:.3g}" for name, (a, b) in stats.items())
-    for ax, e, label in ((axes[0], e_raw, "raw residual (lambda = 0)"),
-                         (axes[1], e_topo, f"topology-aware (lambda = {lam:g})")):
-        ax.quiver(base[free, 0], base[free, 2], e[free, 0] * scale, e[free, 2] * scale, angles="xy",
-                  scale_units="xy", scale=1.0, width=0.002, color="tab:green")
-        ax.scatter(base[grasp_mask, 0], base[grasp_mask, 2], color="red", s=12, label="grasped")
+def residual_smoothing(uv: np.ndarray, faces: np.ndarray, e_raw: np.ndarray, e_topo: np.ndarray,
+                       grasp_mask: np.ndarray, stats: dict[str, tuple[float, float]], lam: float, title: str,
+                       out_path: Path) -> Path:
+    """Figure 5, top row: the magnitude (mm) of the raw position residual and of its topology-aware counterpart at
+    one step, on the material layout with one colour scale, and the difference the smoothing made; raw -> smoothed
+    statistics in the title. On the layout, a residual that varies from vertex to vertex reads as speckle."""
+    tri = Triangulation(uv[:, 0], uv[:, 1], faces)
+    raw, topo = 1e3 * np.linalg.norm(e_raw, axis=-1), 1e3 * np.linalg.norm(e_topo, axis=-1)
+    change = 1e3 * np.linalg.norm(e_topo - e_raw, axis=-1)
+    top = float(max(raw.max(), topo.max(), 1e-6))
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.8), layout="constrained")
+    panels = ((raw, "raw residual |e_raw| (lambda = 0)", top, "magma"),
+              (topo, f"topology-aware |e_topo| (lambda = {lam:g})", top, "magma"),
+              (change, "|e_topo - e_raw|", float(max(change.max(), 1e-6)), "viridis"))
+    for ax, (values, text, vmax, cmap) in zip(axes, panels, strict=True):
+        im = ax.tripcolor(tri, values, shading="gouraud", cmap=cmap, vmin=0.0, vmax=vmax)
+        ax.scatter(uv[grasp_mask, 0], uv[grasp_mask, 1], color="cyan", s=10)
         ax.set_aspect("equal")
-        ax.set_xlabel("x (m)")
-        ax.set_title(f"{label}, x{magnify:g}", fontsize=9)
-    axes[0].set_ylabel("z (m)")
-    axes[0].legend(fontsize=8, loc="upper right")
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_title(text, fontsize=9)
+        fig.colorbar(im, ax=ax, fraction=0.046, label="mm")
+    summary = ", ".join(f"{name} {a:.3g} -> {b:.3g}" for name, (a, b) in stats.items())
     fig.suptitle(f"{title}\n{summary}", fontsize=9)
     return save_figure(fig, out_path)
 
@@ -128,36 +136,53 @@ class SnapshotRow:
     grasp_mask: np.ndarray       # (N,) bool
 
 
+def _shaded_mesh(ax, positions: np.ndarray, faces: np.ndarray, color: str, light: np.ndarray) -> None:
+    """One mesh as a Lambert-shaded surface (two-sided: cloth has no inside)."""
+    tris = to_plot_coords(positions)[faces]                                           # (F, 3, 3)
+    normals = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True).clip(1e-12)
+    shade = 0.35 + 0.65 * np.abs(normals @ light)                                     # (F,)
+    base = np.asarray(matplotlib.colors.to_rgb(color))
+    ax.add_collection3d(Poly3DCollection(tris, facecolors=shade[:, None] * base, edgecolors="none"))
+
+
 def rollout_snapshots(rows: Sequence[SnapshotRow], faces: np.ndarray, snapshots: int, out_path: Path) -> Path:
-    """Rows = tasks, columns = snapshots: predicted (blue) vs ground-truth (gray) boundary, grasped vertices (red),
-    planned gripper path (orange)."""
-    boundary = boundary_edges(faces)
+    """Per task two rows, prediction (blue) above ground truth (gray), as shaded surfaces at the same snapshots and
+    the same view; grasped vertices red, the planned gripper path orange."""
     cols = max(1, snapshots)
-    fig = plt.figure(figsize=(2.6 * cols, 2.6 * len(rows)))
+    faces = np.asarray(faces)
+    light = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    fig = plt.figure(figsize=(2.5 * cols, 2.4 * 2 * len(rows)))
     for r, row in enumerate(rows):
         T = row.prediction.shape[0]
         steps = np.unique(np.linspace(1, T, cols).round().astype(int))
         all_pts = to_plot_coords(np.concatenate([row.prediction, row.target, row.observed_last[None]]).reshape(-1, 3))
         lo, hi = all_pts.min(0), all_pts.max(0)
-        grasp_path = row.observed_last[row.grasp_mask].mean(0) + np.concatenate(
-            [np.zeros((1, 3)), np.cumsum(row.actions, axis=0)])            # (T+1, 3)
-        for c, step in enumerate(steps):
-            ax = fig.add_subplot(len(rows), cols, r * cols + c + 1, projection="3d")
-            for positions, color, lw in ((row.target[step - 1], "0.55", 1.2), (row.prediction[step - 1], "tab:blue", 1.4)):
-                segs = to_plot_coords(positions[boundary])                       # (B, 2, 3)
-                ax.add_collection3d(Line3DCollection(segs, colors=color, linewidths=lw))
-            path = to_plot_coords(grasp_path)
-            ax.plot(path[:, 0], path[:, 1], path[:, 2], color="tab:orange", lw=1.2)
-            g = to_plot_coords(row.prediction[step - 1][row.grasp_mask])
-            ax.scatter(g[:, 0], g[:, 1], g[:, 2], color="red", s=8, depthshade=False)
-            ax.set_xlim(lo[0], hi[0])
-            ax.set_ylim(lo[1], hi[1])
-            ax.set_zlim(lo[2], hi[2])
-            ax.set_xticks([])
-            ax.set_yticks([])
-            ax.set_zticks([])
-            ax.set_title(f"{row.title}  step {step}" if c == 0 else f"step {step}", fontsize=8)
-    fig.suptitle("blue: prediction, gray: ground truth, red: grasped vertices, orange: planned actions", fontsize=9)
+        centre, half = 0.5 * (lo + hi), 0.5 * float((hi - lo).max())
+        grasp_path = to_plot_coords(row.observed_last[row.grasp_mask].mean(0) + np.concatenate(
+            [np.zeros((1, 3)), np.cumsum(row.actions, axis=0)]))                     # (T+1, 3)
+        for k, (frames, color, name) in enumerate(((row.prediction, "tab:blue", "prediction"),
+                                                   (row.target, "0.6", "ground truth"))):
+            for c, step in enumerate(steps):
+                # Fixed draw order (mesh, path, grasped vertices): matplotlib's per-artist depth sort would hide
+                # the path and the grasped vertices behind the surface.
+                ax = fig.add_subplot(2 * len(rows), cols, (2 * r + k) * cols + c + 1, projection="3d",
+                                     computed_zorder=False)
+                _shaded_mesh(ax, frames[step - 1], faces, color, light)
+                ax.plot(grasp_path[:, 0], grasp_path[:, 1], grasp_path[:, 2], color="tab:orange", lw=1.0, zorder=2)
+                g = to_plot_coords(frames[step - 1][row.grasp_mask])
+                ax.scatter(g[:, 0], g[:, 1], g[:, 2], color="red", s=6, depthshade=False, zorder=3)
+                for axis, set_lim in enumerate((ax.set_xlim, ax.set_ylim, ax.set_zlim)):
+                    set_lim(centre[axis] - half, centre[axis] + half)
+                ax.set_box_aspect((1, 1, 1))
+                ax.view_init(elev=28, azim=-60)
+                ax.set_xticks([])
+                ax.set_yticks([])
+                ax.set_zticks([])
+                head = f"{row.title}: {name}" if c == 0 else ""
+                ax.set_title(f"{head}\nstep {step}" if head else f"step {step}", fontsize=7)
+    fig.suptitle("blue: prediction, gray: ground truth (same steps, same view); red: grasped vertices; orange: "
+                 "planned gripper path", fontsize=9)
     return save_figure(fig, out_path)
 
 
@@ -166,21 +191,140 @@ def rollout_snapshots(rows: Sequence[SnapshotRow], faces: np.ndarray, snapshots:
 # ------------------------------------------------------------------------------------------------
 
 def error_maps(uv: np.ndarray, faces: np.ndarray, error_prior: np.ndarray, error_final: np.ndarray,
-               correction: np.ndarray, grasp_mask: np.ndarray, title: str, out_path: Path) -> Path:
-    """Per-vertex position error (mm) of GNN-Only and MeshPriorDiT on the material layout, plus |correction|."""
+               correction: np.ndarray, grasp_mask: np.ndarray, title: str, out_path: Path,
+               label: str = "MeshPriorDiT") -> Path:
+    """Per-vertex position error (mm) of GNN-Only and MeshPriorDiT on the material layout (one colour scale), plus
+    the magnitude of the correction between them (its own scale, from 0)."""
     tri = Triangulation(uv[:, 0], uv[:, 1], faces)
-    vmax = float(max(error_prior.max(), error_final.max(), 1e-12)) * 1e3
+    vmax = float(max(error_prior.max(), error_final.max(), 1e-9)) * 1e3
+    corr_max = float(correction.max()) * 1e3
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.8))
     panels = ((error_prior * 1e3, f"(a) GNN-Only error, mean {error_prior.mean() * 1e3:.2f} mm", vmax, "magma"),
-              (error_final * 1e3, f"(b) MeshPriorDiT error, mean {error_final.mean() * 1e3:.2f} mm", vmax, "magma"),
-              (correction * 1e3, "(c) |MeshPriorDiT - GNN-Only| (mm)", None, "viridis"))
-    for ax, (values, label, top, cmap) in zip(axes, panels, strict=True):
+              (error_final * 1e3, f"(b) {label} error, mean {error_final.mean() * 1e3:.2f} mm", vmax, "magma"),
+              (correction * 1e3, f"(c) |{label} - GNN-Only|, max {corr_max:.2f} mm", max(corr_max, 1e-6),
+               "viridis"))
+    for ax, (values, text, top, cmap) in zip(axes, panels, strict=True):
         im = ax.tripcolor(tri, values, shading="gouraud", cmap=cmap, vmin=0.0, vmax=top)
         ax.scatter(uv[grasp_mask, 0], uv[grasp_mask, 1], color="cyan", s=10, label="grasped")
         ax.set_aspect("equal")
         ax.set_xticks([])
         ax.set_yticks([])
-        ax.set_title(label, fontsize=9)
-        fig.colorbar(im, ax=ax, fraction=0.046)
+        ax.set_title(text, fontsize=9)
+        fig.colorbar(im, ax=ax, fraction=0.046, label="mm")
     fig.suptitle(title, fontsize=10)
+    return save_figure(fig, out_path)
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Learning curves
+# ------------------------------------------------------------------------------------------------
+
+def _smooth(values: np.ndarray, window: int = 5) -> np.ndarray:
+    if len(values) < window:
+        return values
+    kernel = np.ones(window) / window
+    return np.convolve(np.pad(values, (window // 2, window - 1 - window // 2), mode="edge"), kernel, mode="valid")
+
+
+def learning_curves(curves: dict, out_path: Path) -> Path:
+    """Rows = models; columns: loss against step (training, smoothed, and validation), validation loss against
+    training minutes, rollout-probe error against training minutes beside Hold-still's."""
+    kinds = list(curves)
+    fig, axes = plt.subplots(len(kinds), 3, figsize=(14, 3.3 * len(kinds)), squeeze=False, layout="constrained")
+    for row, kind in zip(axes, kinds, strict=True):
+        c = curves[kind]
+        label = {"prior": "mesh prior (GNN-Only)", "residual": "Residual DiT", "ddpm": "DiT-DDPM"}[kind]
+        steps = np.array([r["step"] for r in c.train])
+        loss = np.array([r["loss"] for r in c.train])
+        key = c.val_key()
+        vsteps = np.array([r["step"] for r in c.val])
+        vloss = np.array([r[key] for r in c.val])
+        vmin = np.array([r.get("train_s", np.nan) for r in c.val]) / 60.0
+        row[0].plot(steps, loss, color="0.75", lw=0.8, label="train (per log step)")
+        row[0].plot(steps, _smooth(loss), color="tab:blue", lw=1.2, label="train (smoothed)")
+        if len(vsteps):
+            row[0].plot(vsteps, vloss, "o-", color="tab:red", ms=3, label=f"validation ({key})")
+        row[0].set_xlabel("step")
+        row[0].set_ylabel("loss")
+        row[0].set_title(f"{label}: loss against step", fontsize=9)
+        row[0].set_yscale("log")
+        row[0].legend(fontsize=7)
+        if len(vsteps):
+            row[1].plot(vmin, vloss, "o-", color="tab:red", ms=3)
+        row[1].set_xlabel("training minutes")
+        row[1].set_ylabel(key)
+        row[1].set_yscale("log")
+        row[1].set_title(f"{label}: validation loss against training time", fontsize=9)
+        probe = c.probe_key()
+        if probe is not None:
+            model = np.array([r.get(probe, np.nan) for r in c.val]) / GLOBAL_UNIT
+            hold = np.array([r.get(probe.replace("probe_", "probe_hold_"), np.nan) for r in c.val]) / GLOBAL_UNIT
+            row[2].plot(vmin, model, "o-", color="tab:blue", ms=3, label=label)
+            row[2].plot(vmin, hold, "--", color="0.45", label="Hold-still")
+            row[2].set_yscale("log")
+            row[2].legend(fontsize=7)
+            horizon = probe.removeprefix("probe_rollout").removesuffix("_mse")
+            row[2].set_ylabel(f"{horizon}-step Global MSE (1e-5)")
+            row[2].set_title(f"{label}: validation rollouts against training time", fontsize=9)
+        else:
+            row[2].text(0.5, 0.5, "no rollout probe logged", ha="center", va="center", transform=row[2].transAxes)
+        row[2].set_xlabel("training minutes")
+        for ax in row:
+            ax.grid(alpha=0.3)
+    return save_figure(fig, out_path)
+
+
+def prior_step_error(curve, out_path: Path) -> Path:
+    """The prior's one-step position RMSE (mm, free vertices, validation) against training minutes, beside the
+    one-step error of Hold-still and Constant-velocity on the same windows."""
+    sfx = "_ema" if curve.val and "val_step_rmse_m_ema" in curve.val[-1] else ""
+    minutes = np.array([r.get("train_s", np.nan) for r in curve.val]) / 60.0
+    fig, ax = plt.subplots(figsize=(6, 3.6), layout="constrained")
+    for key, label, style, color in ((f"val_step_rmse_m{sfx}", "mesh prior", "o-", "tab:orange"),
+                                     (f"val_hold_step_rmse_m{sfx}", "Hold-still", "--", "0.45"),
+                                     (f"val_cv_step_rmse_m{sfx}", "Constant-velocity", ":", "tab:brown")):
+        ax.plot(minutes, [1e3 * r.get(key, np.nan) for r in curve.val], style, color=color, ms=3, label=label)
+    ax.set_xlabel("training minutes")
+    ax.set_ylabel("one-step RMSE, free vertices (mm)")
+    ax.set_title("prior: one-step error on validation windows", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return save_figure(fig, out_path)
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Accuracy against sampling cost
+# ------------------------------------------------------------------------------------------------
+
+def nfe_curves(result: dict, out_path: Path) -> Path:
+    """Global MSE at each horizon against NFE (log), Heun and Euler, the prior alone as a line; wall time beside."""
+    horizons = result["horizons"]
+    rows = result["rows"]
+    prior = next((r for r in rows if r["nfe"] == 0), None)
+    fig, axes = plt.subplots(1, len(horizons) + 1, figsize=(4.4 * (len(horizons) + 1), 3.5), layout="constrained")
+    for ax, h in zip(axes, horizons, strict=False):
+        for solver, marker in (("heun", "o-"), ("euler", "s--")):
+            pts = sorted((r["nfe"], r["global_mse"][str(h)] / GLOBAL_UNIT) for r in rows if r["solver"] == solver)
+            if pts:
+                ax.plot(*zip(*pts, strict=True), marker, ms=4, label=solver)
+        if prior is not None:
+            ax.axhline(prior["global_mse"][str(h)] / GLOBAL_UNIT, color="tab:orange", ls=":", label="prior alone")
+        ax.set_xscale("log")
+        ax.set_xlabel("NFE per window")
+        ax.set_ylabel(f"{h}-step Global MSE (1e-5)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    ax = axes[-1]
+    for solver, marker in (("heun", "o-"), ("euler", "s--")):
+        pts = sorted((r["nfe"], r["ms_per_window"]) for r in rows if r["solver"] == solver)
+        if pts:
+            ax.plot(*zip(*pts, strict=True), marker, ms=4, label=solver)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("NFE per window")
+    ax.set_ylabel(f"ms per window ({result['device']})")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.suptitle(f"MeshPriorDiT at gamma={result['gamma']:g}, lambda={result['lambda']:g}: accuracy against sampling "
+                 f"cost ({result['split']}, {result['episodes']} episodes)", fontsize=9)
     return save_figure(fig, out_path)

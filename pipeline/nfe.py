@@ -18,6 +18,7 @@ import torch
 from clothsim.tasks import TASK_NAMES
 from dataset.io import write_json_atomic, write_text_atomic
 from models.flow import solver_steps
+from pipeline.distributed import device_name
 from pipeline.evaluate import operating_points, score_predictor
 from pipeline.metrics import EDGE_UNIT, GLOBAL_UNIT
 from pipeline.predictors import MeshPriorDiTPredictor
@@ -132,11 +133,3 @@ def nfe_study(ctx: RunContext, split: str, horizons: Sequence[int], max_episodes
     md = results_dir / f"nfe_{split}.md"
     write_text_atomic(md, nfe_markdown(result))
     return md
-
-
-def device_name(device: torch.device) -> str:
-    if device.type == "cuda":
-        return torch.cuda.get_device_name(device)
-    import platform
-
-    return f"CPU {platform.machine()} x{torch.get_num_threads()} threads"

@@ -20,7 +20,7 @@ from clothsim.fileio import write_atomically
 from clothsim.tasks import TASK_NAMES
 from dataset.windows import H_FUTURE, K_HIST
 from pipeline.config import ExperimentConfig, config_to_dict, load_config, make_template, run_dir_for
-from pipeline.distributed import use_tensor_cores
+from pipeline.distributed import device_name, use_tensor_cores
 from pipeline.evaluate import (
     METRIC_DEFINITIONS,
     evaluate_methods,
@@ -123,7 +123,8 @@ class RunContext:
     def provenance(self) -> dict:
         """What every artifact records: config (as a dict), seed, where and when."""
         return {"config": config_to_dict(self.cfg), "config_name": self.cfg.name, "seed": self.cfg.seed,
-                "run_dir": str(self.run_dir), "device": str(self.device), "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
+                "run_dir": str(self.run_dir), "device": str(self.device), "device_name": device_name(self.device),
+                "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
 
 
 def resolve_device(device: str | None, cfg: ExperimentConfig) -> torch.device:

@@ -97,3 +97,18 @@ def test_corrupted_manifest_is_one_fault(raw_copy):
     faults = check(raw_copy)
     assert len(faults) == 1 and "corrupted" in faults[0]
     json.loads((raw_copy / "shards" / "shard-00000.zarr" / "zarr.json").read_text())  # shards untouched
+
+
+def test_fingerprint_names_the_content(split_dir, split_copy):
+    """The same episodes give the same fingerprint (a copy, or another compression of them); one changed
+    coordinate, or one episode moved to another split, gives another."""
+    from dataset.inspect import fingerprint
+
+    base = fingerprint(split_dir)
+    assert len(base) == 32 and fingerprint(split_copy) == base and f"content fingerprint {base}" in info(split_dir)
+    positions = zarr.open_group(split_store(split_copy, "val"), mode="r+")["positions"]
+    value = positions[0, 3, 5]
+    positions[0, 3, 5] = value + np.float32(1e-6)
+    assert fingerprint(split_copy) != base
+    positions[0, 3, 5] = value
+    assert fingerprint(split_copy) == base

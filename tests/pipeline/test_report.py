@@ -92,3 +92,62 @@ def test_report_without_evaluation_is_a_clear_error(tmp_path):
 def test_boundary_edges_of_a_square():
     faces = np.array([[0, 1, 2], [0, 2, 3]])
     assert boundary_edges(faces).tolist() == [[0, 1], [0, 3], [1, 2], [2, 3]]
+
+
+def test_ranking_marks_ties_honestly():
+    from pipeline.evaluate import _ranked
+
+    # three rows tied for the best: all bold, and the next value is not "second best"
+    assert _ranked([1.0, 1.0, 1.0, 2.0], 3) == ["**1.000**", "**1.000**", "**1.000**", "2.000"]
+    # one best, two tied seconds
+    assert _ranked([3.0, 2.0, 1.0, 2.0], 3) == ["3.000", "_2.000_", "**1.000**", "_2.000_"]
+    assert _ranked([1.0, 1.0], 3) == ["1.000", "1.000"]  # nothing to rank
+
+
+def _learning_files(ctx, kind, val_losses, minutes):
+    """A metrics.jsonl and last.pt as the trainer writes them (train records, validations with the probe)."""
+    import json
+
+    d = ctx.run_dir / "checkpoints" / kind
+    d.mkdir(parents=True)
+    records = []
+    for i, (v, m) in enumerate(zip(val_losses, minutes, strict=True)):
+        step = 100 * (i + 1)
+        records.append({"step": step, "loss": v * 1.1, "grad_norm": 1.0, "lr": 1e-3, "samples_per_s": 10.0,
+                        "train_s": 60 * m})
+        records.append({"step": step, "train_s": 60 * m, "val_loss": v, "val_loss_ema": v,
+                        "val_step_rmse_m_ema": 1e-3 * v, "val_hold_step_rmse_m_ema": 8e-3, "val_cv_step_rmse_m_ema": 4e-3,
+                        "probe_rollout15_mse": 2e-5 * v, "probe_hold_rollout15_mse": 3e-4})
+    (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    torch.save({"kind": kind, "step": 100 * len(val_losses), "scheduled_steps": 100 * len(val_losses),
+                "finished": True, "train_seconds": 60 * minutes[-1], "train_config": {"batch_size": 64}},
+               d / "last.pt")
+
+
+def test_report_states_targets_learning_and_unselected_residual(run):
+    ctx, methods = run
+    rng = np.random.default_rng(1)
+    evaluation = __import__("json").loads((ctx.results_dir / "evaluation_test.json").read_text())
+    evaluation["methods"]["Hold-still"] = {"model": "hold", "gamma": None, "lambda": None,
+                                           "metrics": fake_metrics(3e-5, rng)}
+    evaluation["methods"]["Constant-velocity"] = {"model": "cv", "gamma": None, "lambda": None,
+                                                  "metrics": fake_metrics(5e-5, rng)}
+    evaluation["operating_points"]["balanced"] = {"gamma": 0.0, "lambda": 0.0}
+    write_json_atomic(ctx.results_dir / "evaluation_test.json", evaluation)
+    _learning_files(ctx, "prior", [3.0, 1.0, 0.5, 0.45, 0.44], [1, 2, 3, 4, 5])   # flat at the end
+    _learning_files(ctx, "residual", [1.0, 0.8, 0.6, 0.4, 0.2], [1, 2, 3, 4, 5])  # still falling
+    text = build_report(ctx, with_rollouts=False).read_text()
+    table = parse_first_table(text)
+    assert list(table)[-2:] == ["Hold-still", "Constant-velocity"]
+    assert "**The sweep did not select the residual for Balanced** (gamma = 0)" in text
+    # GNN-Only (2e-5 per step) is below Hold-still (3e-5) but not 0.3 x it; the plateau rows say which is flat.
+    assert "| GNN-Only below Hold-still at every horizon on every task | met |" in text
+    assert "| GNN-Only <= 0.3 x Hold-still at 15 steps | **not met** |" in text
+    assert "| GNN-Only (mesh prior): validation loss flat over the last fifth | met |" in text
+    assert "| Residual DiT: validation loss flat over the last fifth | **not met** | -50.0 % from step 400" in text
+    assert "still falling" in text and "## Learning" in text and "0.44 mm, against 8.00 mm for Hold-still" in text
+    assert (ctx.results_dir / "figures" / "learning_curves.png").is_file()
+    assert (ctx.results_dir / "figures" / "prior_step_error.png").is_file()
+    assert '"balanced_gamma": 0.0' in text  # the config dump shows the operating point used, not the fallback
+    for link in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text):
+        assert (ctx.results_dir / link).is_file(), link
