@@ -80,15 +80,19 @@ class Call:
     # ---- 1. data -------------------------------------------------------------------------------------------------
 
     def data(self) -> bool:
+        """Make sure the run's data are there; data made in this call must match the recorded fingerprint (data
+        that were already on this machine were checked by the call that made them)."""
         from dataset.inspect import fingerprint
 
         splits = self.run_dir / "data" / "splits"
-        if not (splits / "split.json").is_file():
-            t = time.monotonic()
-            rc = mpd("run", "--config", self.config, "--until", "split")
-            self.stage("data", seconds=round(time.monotonic() - t, 1), rc=rc, episodes=self.cfg.generate.episodes)
-            if rc != 0:
-                return False
+        if (splits / "split.json").is_file():
+            self.stage("data", reused=True)
+            return True
+        t = time.monotonic()
+        rc = mpd("run", "--config", self.config, "--until", "split")
+        self.stage("data", seconds=round(time.monotonic() - t, 1), rc=rc, episodes=self.cfg.generate.episodes)
+        if rc != 0:
+            return False
         t = time.monotonic()
         digest = fingerprint(splits)
         expected_path = self.results_dir / "data-fingerprint.json"

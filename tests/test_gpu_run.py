@@ -1,0 +1,58 @@
+"""bench/gpu_run.py and bench/gpu_collect.py: what one GPU call packs comes back whole and lands where the next call
+and the repository expect it; optimizer states of finished stages stay behind."""
+
+import argparse
+import json
+
+import torch
+
+
+def _fake_run(tmp_path):
+    run_dir = tmp_path / "run"
+    config = tmp_path / "tiny.toml"
+    config.write_text(f'name = "tiny"\nrun_dir = "{run_dir}"\n')
+    for kind, finished in (("prior", True), ("residual", False)):
+        d = run_dir / "checkpoints" / kind
+        d.mkdir(parents=True)
+        torch.save({"kind": kind, "step": 7, "finished": finished, "ema": {"w": torch.ones(3)}}, d / "last.pt")
+        torch.save({"step": 7, "optimizer": torch.randn(1000)}, d / "resume.pt")
+        (d / "metrics.jsonl").write_text(json.dumps({"step": 7, "loss": 1.0}) + "\n")
+    (run_dir / "results" / "figures").mkdir(parents=True)
+    (run_dir / "results" / "report.md").write_text("# report\n")
+    (run_dir / "results" / "figures" / "f.png").write_bytes(b"png")
+    return run_dir, config
+
+
+def test_pack_then_collect_round_trip(tmp_path, bench_script, monkeypatch):
+    gpu_run, gpu_collect = bench_script("gpu_run"), bench_script("gpu_collect")
+    run_dir, config = _fake_run(tmp_path)
+    monkeypatch.setattr(gpu_run, "PART_BYTES", 2048)  # several parts, as a large state would need
+    args = argparse.Namespace(deadline=10.0, config=str(config), device="cpu", state=str(tmp_path / "in"))
+    call = gpu_run.Call(args)
+    call.record["data_fingerprint"] = "ab" * 16
+    call.pack(tmp_path / "out")
+    parts = sorted((tmp_path / "out").glob("state.tgz.*"))
+    assert len(parts) > 1 and all(p.stat().st_size <= 2048 for p in parts)
+    state, results = tmp_path / "state", tmp_path / "results"
+    record = gpu_collect.collect(tmp_path / "out", "tiny", state, results, str(config))
+    assert record["config"] == str(config) and (results / "calls.jsonl").read_text().count("\n") == 1
+    # a finished stage travels without its optimizer state, an unfinished one with it (it is small here)
+    assert not (state / "checkpoints" / "prior" / "resume.pt").exists()
+    assert (state / "checkpoints" / "residual" / "resume.pt").is_file()
+    assert (state / "results" / "report.md").read_text() == "# report\n"
+    # the repository gets the report, the finished weights and every metrics log, and the first fingerprint
+    assert (results / "report.md").is_file() and (results / "figures" / "f.png").is_file()
+    assert (results / "checkpoints" / "prior.pt").is_file() and not (results / "checkpoints" / "residual.pt").exists()
+    assert sorted(p.name for p in (results / "metrics").iterdir()) == ["prior.jsonl", "residual.jsonl"]
+    assert json.loads((results / "data-fingerprint.json").read_text())["fingerprint"] == "ab" * 16
+    gpu_collect.collect(tmp_path / "out", "tiny", state, results, str(config))  # a second call appends
+    assert (results / "calls.jsonl").read_text().count("\n") == 2
+    # the next call on a fresh machine restores what travelled, never over this machine's newer files
+    fresh = gpu_run.Call(argparse.Namespace(deadline=10.0, config=str(config), device="cpu", state=str(state)))
+    for d in (run_dir / "checkpoints").iterdir():
+        for f in d.iterdir():
+            f.unlink()
+    (run_dir / "checkpoints" / "prior").rmdir()
+    fresh.restore()
+    assert (run_dir / "checkpoints" / "prior" / "last.pt").is_file()
+    assert (run_dir / "checkpoints" / "residual" / "resume.pt").is_file()
