@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -9,12 +11,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from clothsim import kernels
+from clothsim import kernels, validity
 from clothsim.config import SimConfig
-from clothsim.solver import ClothSolver, check_cpu_threads
-from clothsim.tasks import check_task_ids, plan_episode
+from clothsim.solver import ClothSolver, check_cpu_threads, resolve_device
+from clothsim.tasks import TaskGeometry, check_task_ids, plan_episode
 from clothsim.template import Template, grid_template
-from clothsim.validity import reject_reason
+from clothsim.validity import EpisodeChecker, reject_reasons
 
 
 @dataclass
@@ -51,22 +53,120 @@ def episode_actions(plans: list, device) -> wp.array:
     return wp.array(np.ascontiguousarray(actions).reshape(-1, 3), dtype=wp.vec3, device=device)
 
 
-def _run_episodes(plans: list, template: Template, config: SimConfig, device: str) -> tuple[np.ndarray, np.ndarray]:
-    """Step one solver through the planned episodes -> positions (B, T, N, 3), contact-list overflow (B,)."""
-    b, n, t_frames = len(plans), template.num_vertices, config.episode_frames
-    solver = ClothSolver(template, config, b, device)
-    reset_to_plans(solver, plans)
-    dev = solver.device
-    actions_tb = episode_actions(plans, dev)
-    record = wp.empty(t_frames * b * n, dtype=wp.vec3, device=dev)  # (T, B, N) on device: one copy back at the end
-    p = b * n
-    wp.copy(record, solver.x, dest_offset=0, count=p)
-    for t in range(t_frames - 1):
-        solver.set_action(actions_tb, offset=t * b)
-        solver.step()
-        wp.copy(record, solver.x, dest_offset=(t + 1) * p, count=p)
-    positions = record.numpy().reshape(t_frames, b, n, 3).transpose(1, 0, 2, 3).copy()  # (B, T, N, 3)
-    return positions, solver.contact_overflow()
+@wp.kernel
+def record_frame(x: wp.array(dtype=wp.vec3), frame: int, num_frames: int, num_vertices: int,
+                 record: wp.array(dtype=wp.vec3)):
+    """Copy the solver's positions (B * N,) into frame `frame` of the episode-major record (B * T * N,)."""
+    p = wp.tid()
+    b = p // num_vertices
+    record[(b * num_frames + frame) * num_vertices + p - b * num_vertices] = x[p]
+
+
+@dataclass(frozen=True)
+class PlannedBatch:
+    """A batch ready to launch: the episodes' plans and what identifies them."""
+
+    plans: list  # clothsim.tasks.EpisodePlan, one per episode
+    episode_ids: np.ndarray  # (B,) int64
+    tasks: np.ndarray  # (B,) int64
+    seed: int
+
+
+class _SizedBuffers:
+    """Everything a batch of one size needs, allocated once: the solver, the device record of the episodes' frames,
+    two host buffers it is copied to in turn (pinned on CUDA, so the copy is one fast asynchronous transfer; on the
+    CPU the records are host memory already: two of them), and the validity checker."""
+
+    def __init__(self, template: Template, config: SimConfig, batch: int, device: str) -> None:
+        self.solver = ClothSolver(template, config, batch, device)
+        size = batch * config.episode_frames * template.num_vertices
+        if wp.get_device(device).is_cuda:
+            self.device_records = [wp.empty(size, dtype=wp.vec3, device=device)]
+            self.host_records = [wp.empty(size, dtype=wp.vec3, device="cpu", pinned=True) for _ in range(2)]
+        else:
+            self.device_records = [wp.empty(size, dtype=wp.vec3, device=device) for _ in range(2)]
+            self.host_records = self.device_records
+        self.checker = EpisodeChecker(template, config, batch, device)
+        self.turn = 0
+
+
+class EpisodeRunner:
+    """Simulates batches of planned episodes on one device, one batch in flight at a time, reusing from batch to
+    batch the solver (and its captured CUDA graph), the device record and the host buffers of each batch size.
+
+    `launch` enqueues a batch (reset, the control steps, the validity check, the copy of its frames to the host) and
+    returns; on CUDA it returns while the GPU works, so the caller can plan the next batch meanwhile (on the CPU the
+    work is done by then). `collect` waits for it. A collected batch's positions are a view of a host buffer that
+    the batch after next of the same size overwrites: copy what must outlive it. `seconds` accumulates the host's
+    time in `launch` and blocked in `collect`.
+    """
+
+    def __init__(self, template: Template, config: SimConfig, device: str = "cpu") -> None:
+        self.template, self.config = template, config.validate()
+        self.device = resolve_device(device)
+        self.geometry = TaskGeometry(template, config.grasp_radius)
+        self._sized: dict[int, _SizedBuffers] = {}
+        self._pending: tuple | None = None
+        self.seconds = {"launch": 0.0, "wait": 0.0}
+
+    def buffers(self, batch: int) -> _SizedBuffers:
+        if batch not in self._sized:
+            self._sized[batch] = _SizedBuffers(self.template, self.config, batch, self.device)
+        return self._sized[batch]
+
+    def plan(self, episode_ids, tasks, seed: int) -> PlannedBatch:
+        """The scripted plans of episodes `episode_ids` (tasks `tasks`, one each) of `seed`."""
+        ids, tasks = np.asarray(episode_ids, np.int64), np.asarray(tasks, np.int64)
+        plans = [plan_episode(self.template, self.config, int(seed), int(i), int(t), self.geometry)
+                 for i, t in zip(ids, tasks, strict=True)]
+        return PlannedBatch(plans, ids, tasks, int(seed))
+
+    def launch(self, batch: PlannedBatch) -> None:
+        if self._pending is not None:
+            raise RuntimeError("collect the launched batch before launching another")
+        start = time.perf_counter()
+        plans = batch.plans
+        b, n, t_frames = len(plans), self.template.num_vertices, self.config.episode_frames
+        buf = self.buffers(b)
+        solver, dev = buf.solver, self.device
+        reset_to_plans(solver, plans)
+        actions_tb = episode_actions(plans, dev)
+        record = buf.device_records[buf.turn % len(buf.device_records)]
+        host = buf.host_records[buf.turn % len(buf.host_records)]
+        buf.turn += 1
+        for t in range(t_frames):
+            if t > 0:
+                solver.set_action(actions_tb, offset=(t - 1) * b)
+                solver.step()
+            wp.launch(record_frame, dim=b * n, device=dev, inputs=[solver.x, t, t_frames, n], outputs=[record])
+        buf.checker.launch(record, t_frames, solver.candidate_overflow)
+        if host is not record:
+            wp.copy(host, record)  # device -> pinned host: asynchronous
+        self._pending = (buf, host, batch)
+        self.seconds["launch"] += time.perf_counter() - start
+
+    def collect(self) -> EpisodeBatch:
+        if self._pending is None:
+            raise RuntimeError("no batch was launched")
+        buf, host, batch = self._pending
+        self._pending = None
+        plans = batch.plans
+        start = time.perf_counter()
+        wp.synchronize_device(self.device)
+        extremes = buf.checker.extremes()
+        self.seconds["wait"] += time.perf_counter() - start
+        reasons = reject_reasons(extremes, self.config)
+        b, n, t_frames = len(plans), self.template.num_vertices, self.config.episode_frames
+        return EpisodeBatch(
+            positions=host.numpy().reshape(b, t_frames, n, 3),  # (B, T, N, 3) view of the host buffer
+            actions=np.stack([pl.actions for pl in plans]), grasp_mask=np.stack([pl.grasp_mask for pl in plans]),
+            task=batch.tasks, episode_id=batch.episode_ids, valid=np.array([r == "" for r in reasons]),
+            reject_reason=reasons, seed=batch.seed)
+
+    def run(self, episode_ids, tasks, seed: int) -> EpisodeBatch:
+        """Plan, simulate and check one batch (waits for it)."""
+        self.launch(self.plan(episode_ids, tasks, seed))
+        return self.collect()
 
 
 def simulate(
@@ -104,27 +204,24 @@ def simulate(
     task_arr = check_task_ids(task_arr)
     check_cpu_threads(threads, device)
 
-    plans = [plan_episode(template, config, int(seed), int(i), int(t)) for i, t in zip(ids, task_arr, strict=True)]
-    mask = np.stack([pl.grasp_mask for pl in plans])  # (B, N)
-    actions = np.stack([pl.actions for pl in plans])  # (B, T-1, 3)
-    chunks = np.array_split(np.arange(len(plans)), min(threads, len(plans)))
-    if len(chunks) == 1:
-        positions, overflow = _run_episodes(plans, template, config, device)
-    else:
-        # Warp's CPU launches release the GIL, so each thread's solver runs on its own core. On the CPU an episode
-        # is bit-identical whatever batch it runs in, so the split does not change the result. The kernels are
-        # loaded here first so that no two threads compile or load the module at once.
-        wp.load_module(kernels, device="cpu")
-        with ThreadPoolExecutor(len(chunks)) as pool:
-            parts = list(pool.map(lambda rows: _run_episodes([plans[r] for r in rows], template, config, device),
-                                  chunks))
-        positions = np.concatenate([q for q, _ in parts])
-        overflow = np.concatenate([o for _, o in parts])
+    chunks = np.array_split(np.arange(len(ids)), min(threads, len(ids)))
 
-    reasons = [f"more than {config.max_contact_candidates} self-contact candidates for one particle "
-               "(raise max_contact_candidates)" if overflow[k] else reject_reason(positions[k], template, config)
-               for k in range(len(plans))]
+    def run(rows: np.ndarray) -> EpisodeBatch:
+        out = EpisodeRunner(template, config, device).run(ids[rows], task_arr[rows], int(seed))
+        out.positions = out.positions.copy()  # owned, not a view of the runner's buffer
+        return out
+
+    if len(chunks) == 1:
+        return run(chunks[0])
+    # Warp's CPU launches release the GIL, so each thread's solver runs on its own core. On the CPU an episode is
+    # bit-identical whatever batch it runs in, so the split does not change the result. The kernels are loaded here
+    # first so that no two threads compile or load a module at once.
+    for module in (kernels, validity, sys.modules[__name__]):
+        wp.load_module(module, device="cpu")
+    with ThreadPoolExecutor(len(chunks)) as pool:
+        parts = list(pool.map(run, chunks))
     return EpisodeBatch(
-        positions=positions, actions=actions, grasp_mask=mask, task=task_arr, episode_id=ids,
-        valid=np.array([r == "" for r in reasons]), reject_reason=reasons, seed=int(seed),
-    )
+        positions=np.concatenate([q.positions for q in parts]), actions=np.concatenate([q.actions for q in parts]),
+        grasp_mask=np.concatenate([q.grasp_mask for q in parts]), task=task_arr, episode_id=ids,
+        valid=np.concatenate([q.valid for q in parts]), reject_reason=[r for q in parts for r in q.reject_reason],
+        seed=int(seed))

@@ -57,28 +57,64 @@ def episode_rng(seed: int, episode_id: int, task: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed), int(episode_id), int(task)]))
 
 
-def plan_episode(template: Template, config: SimConfig, seed: int, episode_id: int, task: int) -> EpisodePlan:
+ANCHOR_SIGNS = ((-1, -1), (1, -1), (1, 1), (-1, 1), (0, -1), (1, 0), (0, 1), (-1, 0))  # corners, edge midpoints
+
+
+class TaskGeometry:
+    """What every plan reads off the template, computed once for a batch of plans (it was ~4/5 of a plan's time):
+    the material frame, the rest shape about its centre, the vertices at the corners and edge midpoints of the uv
+    box, and each such pick vertex's pinch. Plans made with it are bit-identical to plans made without."""
+
+    def __init__(self, template: Template, grasp_radius: float) -> None:
+        self.uv = template.uv.astype(np.float64)
+        uv_lo, uv_hi = self.uv.min(0), self.uv.max(0)
+        self.uv_mid, self.uv_half = (uv_lo + uv_hi) / 2, (uv_hi - uv_lo) / 2
+        rest = template.rest_positions.astype(np.float64)
+        self.rest_centred = rest - (rest.min(0) + rest.max(0)) / 2
+        self.grasp_radius = grasp_radius
+        self._anchors = {signs: self.nearest_vertex(self.uv_mid + np.array(signs) * self.uv_half)
+                         for signs in ANCHOR_SIGNS}
+        self._pinches: dict[int, np.ndarray] = {}
+
+    def nearest_vertex(self, point_uv: np.ndarray) -> int:
+        return int(np.argmin(((self.uv - point_uv) ** 2).sum(1)))
+
+    def vertex_at(self, sign_u: float, sign_v: float) -> int:
+        return self._anchors[(int(sign_u), int(sign_v))]
+
+    def pinch(self, pick: int) -> np.ndarray:
+        """(N,) bool: the vertices within the grasp radius of `pick` in material space (a fresh array)."""
+        if pick not in self._pinches:
+            grasp = np.sqrt(((self.uv - self.uv[pick]) ** 2).sum(1)) <= self.grasp_radius
+            grasp[pick] = True
+            self._pinches[pick] = grasp
+        return self._pinches[pick].copy()
+
+
+def plan_episodes(template: Template, config: SimConfig, seed: int, episode_ids, tasks) -> list[EpisodePlan]:
+    """The plans of episodes `episode_ids` with tasks `tasks` (one each), sharing one TaskGeometry."""
+    geometry = TaskGeometry(template, config.grasp_radius)
+    return [plan_episode(template, config, seed, int(i), int(t), geometry)
+            for i, t in zip(episode_ids, tasks, strict=True)]
+
+
+def plan_episode(template: Template, config: SimConfig, seed: int, episode_id: int, task: int,
+                 geometry: TaskGeometry | None = None) -> EpisodePlan:
+    geometry = TaskGeometry(template, config.grasp_radius) if geometry is None else geometry
     rng = episode_rng(seed, episode_id, task)
     r = config.tasks
-    uv = template.uv.astype(np.float64)
-    uv_lo, uv_hi = uv.min(0), uv.max(0)
-    uv_mid, uv_half = (uv_lo + uv_hi) / 2, (uv_hi - uv_lo) / 2
+    uv_mid, uv_half = geometry.uv_mid, geometry.uv_half
 
     # Placement: in-plane rotation about the cloth centre, then a shift; resting on the ground.
     theta = rng.uniform(*r.rotation)
     offset = rng.uniform(-r.offset, r.offset, size=2)
-    rest = template.rest_positions.astype(np.float64)
-    centre = (rest.min(0) + rest.max(0)) / 2
     c, s = math.cos(theta), math.sin(theta)
     rot = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-    placed = (rest - centre) @ rot.T + np.array([offset[0], 0.0, offset[1]])
+    placed = geometry.rest_centred @ rot.T + np.array([offset[0], 0.0, offset[1]])
     placed[:, 1] -= placed[:, 1].min()
     initial = placed.astype(np.float32)
 
-    def vertex_at(sign_u: float, sign_v: float) -> int:
-        point = uv_mid + np.array([sign_u, sign_v]) * uv_half
-        return int(np.argmin(((uv - point) ** 2).sum(1)))
-
+    vertex_at = geometry.vertex_at
     corner = np.array([(-1, -1), (1, -1), (1, 1), (-1, 1)][rng.integers(4)], dtype=np.float64)
     lift = 0.0
     if task == 0:  # corner-to-side-fold: land on the side opposite along one axis, somewhere along it
@@ -89,13 +125,12 @@ def plan_episode(template: Template, config: SimConfig, seed: int, episode_id: i
         tgt[1 - axis] = corner[1 - axis] * (1 - 2 * frac)
         pick = vertex_at(*corner)
         target_uv = uv_mid + tgt * uv_half
-        target_vertex = int(np.argmin(((uv - target_uv) ** 2).sum(1)))
+        target_vertex = geometry.nearest_vertex(target_uv)
     elif task == 1:  # diagonal-fold: onto the opposite corner
         pick = vertex_at(*corner)
         target_vertex = vertex_at(*(-corner))
     elif task == 2:  # vertical-lift: a corner or an edge midpoint straight up
-        choices = [(-1, -1), (1, -1), (1, 1), (-1, 1), (0, -1), (1, 0), (0, 1), (-1, 0)]
-        pick = vertex_at(*choices[rng.integers(len(choices))])
+        pick = vertex_at(*ANCHOR_SIGNS[rng.integers(len(ANCHOR_SIGNS))])
         target_vertex = pick
         lift = rng.uniform(*r.lift_height)
     else:
@@ -128,6 +163,4 @@ def plan_episode(template: Template, config: SimConfig, seed: int, episode_id: i
     path = start + s_profile[:, None] * (target - start) + (4 * arc * s_profile * (1 - s_profile))[:, None] * UP
     actions = np.diff(path, axis=0).astype(np.float32)  # (T-1, 3)
 
-    grasp = np.sqrt(((uv - uv[pick]) ** 2).sum(1)) <= config.grasp_radius
-    grasp[pick] = True
-    return EpisodePlan(initial, grasp, actions, pick, target)
+    return EpisodePlan(initial, geometry.pinch(pick), actions, pick, target)
