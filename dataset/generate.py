@@ -9,6 +9,7 @@ in the shard's attributes, the manifest summary and the returned summary.
 from __future__ import annotations
 
 import hashlib
+import importlib
 import json
 import multiprocessing as mp
 import numbers
@@ -18,7 +19,8 @@ import shutil
 import time
 from collections import deque
 from collections.abc import Callable
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -64,18 +66,45 @@ class _Job:
     device: str
     batch: int
     plan: EpisodePlan
+    writers: int = 1
     shard_attrs: dict = field(default_factory=dict)
 
 
-@dataclass
 class _ShardBuffer:
-    """Outcomes of one shard's slots while they are being simulated."""
+    """One shard's slots while they are simulated: each accepted episode is copied into its slot's row of arrays
+    allocated for the whole shard (so the batch's host buffer can be reused and the write needs no stacking)."""
 
-    index: int
-    slots: range
-    accepted: dict = field(default_factory=dict)      # slot -> (positions, actions, grasp_mask, task, episode_id)
-    rejected: list = field(default_factory=list)      # {"slot", "episode_id", "reason"}
-    shortfall: list = field(default_factory=list)     # slots that failed every attempt
+    def __init__(self, index: int, slots: range, num_frames: int, num_vertices: int) -> None:
+        self.index, self.slots = index, slots
+        self.shape = (len(slots), num_frames, num_vertices)
+        self.episodes: Episodes | None = None  # allocated at the first accepted episode
+        self.accepted: list[int] = []  # slots
+        self.rejected: list[dict] = []  # {"slot", "episode_id", "reason"}
+        self.shortfall: list[int] = []  # slots that failed every attempt
+
+    def accept(self, slot: int, out, j: int) -> None:
+        """Copy episode j of the simulator's batch `out` into `slot`'s row."""
+        if self.episodes is None:
+            s, t, n = self.shape
+            self.episodes = Episodes(positions=np.empty((s, t, n, 3), np.float32),
+                                     actions=np.empty((s, t - 1, 3), np.float32), grasp_mask=np.empty((s, n), bool),
+                                     task=np.empty(s, np.int64), episode_id=np.empty(s, np.int64))
+        row = slot - self.slots.start
+        e = self.episodes
+        e.positions[row], e.actions[row], e.grasp_mask[row] = out.positions[j], out.actions[j], out.grasp_mask[j]
+        e.task[row], e.episode_id[row] = out.task[j], out.episode_id[j]
+        self.accepted.append(slot)
+
+    def written(self) -> Episodes:
+        """The accepted episodes in slot order (the shard's rows)."""
+        s, t, n = self.shape
+        if self.episodes is None:
+            return Episodes(positions=np.zeros((0, t, n, 3), np.float32), actions=np.zeros((0, t - 1, 3), np.float32),
+                            grasp_mask=np.zeros((0, n), bool), task=np.zeros(0, np.int64),
+                            episode_id=np.zeros(0, np.int64))
+        if len(self.accepted) == s:
+            return self.episodes
+        return self.episodes.select(np.sort(np.asarray(self.accepted)) - self.slots.start)
 
     @property
     def done(self) -> bool:
@@ -102,10 +131,13 @@ def generation_key(params: dict) -> str:
 
 def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", batch: int = 64, workers: int = 1,
              tasks=None, shard_size: int = 256, shard_index: int = 0, num_shards: int = 1, sim_config=None,
-             template=None, progress: bool = True, max_attempts: int = 3) -> dict:
+             template=None, progress: bool = True, max_attempts: int = 3, writers: int | None = None) -> dict:
     """Simulate episode slots 0..episodes-1 (this job's shards) into `out_dir`; skip shards already complete.
 
-    Returns {written, rejected, shortfall, skipped, bytes, shards_written, seconds, episodes_per_s, out_dir}.
+    writers: threads writing finished shards beside the simulation (default: min(4, cores) in one process, 1 per
+    worker process); like batch and workers, it never changes the data.
+    Returns {written, rejected, shortfall, skipped, bytes, shards_written, seconds, episodes_per_s, out_dir,
+    stages} (stages: seconds per generation stage, see _Stages).
     """
     from clothsim.config import SimConfig
     from clothsim.template import grid_template
@@ -118,6 +150,8 @@ def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", b
         raise ValueError(f"shard_index must be in 0..{num_shards - 1}, got {shard_index!r}")
     if workers > 1 and not str(device).startswith("cpu"):
         raise ValueError(f"workers > 1 runs CPU processes; on {device} raise --batch instead")
+    writers = (1 if workers > 1 else min(4, os.cpu_count() or 1)) if writers is None else positive_int("writers",
+                                                                                                       writers)
     sim_config = SimConfig() if sim_config is None else sim_config
     sim_config.validate()
     if sim_config.episode_frames < WINDOW_FRAMES:
@@ -141,7 +175,7 @@ def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", b
         remove_stale_temps(raw.shards_dir, shard_name(k))
 
     job = _Job(out_dir=str(out_dir), seed=int(seed), template=template, sim_config=sim_config, device=str(device),
-               batch=int(batch), plan=plan,
+               batch=int(batch), plan=plan, writers=writers,
                shard_attrs={"kind": SHARD_KIND, "generation_key": key, "seed": int(seed), "tasks": list(tasks),
                             "sim_config": params["sim_config"], "template_hash": params["template_hash"],
                             "versions": package_versions()})
@@ -149,7 +183,7 @@ def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", b
                "bytes": 0, "shards_written": 0}
     log = _JsonlLog(out_dir / "generate.jsonl")
     log.write(event="start", shard_index=shard_index, num_shards=num_shards, todo_shards=len(todo),
-              device=str(device), batch=batch, workers=workers, params=params)
+              device=str(device), batch=batch, workers=workers, writers=writers, params=params)
     total_slots = sum(len(plan.shard_slots(k)) for k in todo)
     t0 = time.perf_counter()
 
@@ -159,16 +193,17 @@ def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", b
         summary["shards_written"] += 1
         log.write(event="shard", **result)
 
+    stages = _Stages()
     with episode_progress(f"generate {out_dir.name}", total_slots, enabled=progress) as advance:
         if workers == 1 or len(todo) <= 1:
-            for result in _simulate_shards(job, todo, advance):
+            for result in _simulate_shards(job, todo, advance, stages):
                 on_shard(result)
         else:
-            _run_workers(job, todo, workers, advance, on_shard)
+            _run_workers(job, todo, workers, advance, on_shard, stages)
 
     seconds = time.perf_counter() - t0
     summary.update(seconds=seconds, episodes_per_s=(summary["written"] + summary["shortfall"]) / max(seconds, 1e-9),
-                   out_dir=str(out_dir))
+                   out_dir=str(out_dir), stages=stages.seconds)
     log.write(event="end", **summary)
     refresh_manifest_summary(out_dir)
     return summary
@@ -250,56 +285,156 @@ class _JsonlLog:
 #                                      Simulation loop (one process)
 # ------------------------------------------------------------------------------------------------
 
-def _simulate_shards(job: _Job, shards: list[int], advance: Callable[[int], None]):
-    """Simulate the slots of `shards` in batches of `job.batch` (batches may span shards, to keep a GPU full);
-    yield each shard's write result as soon as all its slots are resolved."""
-    from clothsim.simulate import simulate
+STAGES = ("plan", "launch", "wait", "sort", "write", "write_wait")  # generation stages (seconds; see _Stages)
 
-    plan = job.plan
-    buffers = {k: _ShardBuffer(k, plan.shard_slots(k)) for k in shards}
+
+class _Stages:
+    """Seconds spent per generation stage. plan: scripting the episodes (host); launch: reset and enqueueing the
+    control steps (on the CPU this is the simulation itself); wait: blocked until the device finished (simulation,
+    validity check, copy to the host); sort: copying accepted episodes into their shards; write: shard writes
+    (compression, checksums, files; summed over the writer threads, which run beside the rest); write_wait: the
+    simulation loop blocked on the writers (too many shards queued, or the last ones at the end)."""
+
+    def __init__(self) -> None:
+        self.seconds = dict.fromkeys(STAGES, 0.0)
+
+    @contextmanager
+    def timed(self, stage: str):
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[stage] += time.perf_counter() - start
+
+    def add(self, other: dict) -> None:
+        for stage, sec in other.items():
+            self.seconds[stage] += sec
+
+
+def _simulate_shards(job: _Job, shards: list[int], advance: Callable[[int], None], stages: _Stages):
+    """Simulate the slots of `shards` in batches of `job.batch` (batches may span shards, to keep a GPU full);
+    yield each shard's write result once it is written. The next batch is planned while the device simulates the
+    current one, and the device simulates it while the current one is sorted into shards; finished shards are
+    written by `job.writers` threads meanwhile. A rejected slot's retry joins a later batch (its outcome depends
+    only on (seed, slot, attempt), never on the batch)."""
+    sim = importlib.import_module("clothsim.simulate")  # looked up at run time (tests swap its EpisodeRunner)
+
+    plan, t, n = job.plan, int(job.sim_config.episode_frames), int(job.template.num_vertices)
+    runner = sim.EpisodeRunner(job.template, job.sim_config, job.device)
+    buffers = {k: _ShardBuffer(k, plan.shard_slots(k), t, n) for k in shards}
     pending: deque[tuple[int, int]] = deque((slot, 0) for k in shards for slot in plan.shard_slots(k))
-    while pending:
+    per_batch = -(-job.batch // plan.shard_size) + 1
+    writer = _ShardWriters(job, max_queued=max(2 * job.writers, 2 * per_batch), stages=stages)
+
+    def next_batch():
+        if not pending:
+            return None
         take = [pending.popleft() for _ in range(min(job.batch, len(pending)))]
-        ids = np.array([plan.episode_id(slot, attempt) for slot, attempt in take], dtype=np.int64)
-        tasks = np.array([plan.task_of(slot) for slot, _ in take], dtype=np.int64)
-        out = simulate(ids, job.seed, job.template, config=job.sim_config, device=job.device, tasks=tasks)
-        retry, resolved = [], 0
-        for j, (slot, attempt) in enumerate(take):
-            buf = buffers[slot // plan.shard_size]
-            if bool(out.valid[j]):
-                buf.accepted[slot] = (out.positions[j], out.actions[j], out.grasp_mask[j], int(out.task[j]),
-                                      int(out.episode_id[j]))
-                resolved += 1
-                continue
-            buf.rejected.append({"slot": slot, "episode_id": int(ids[j]), "reason": out.reject_reason[j] or "invalid"})
-            if attempt + 1 < plan.max_attempts:
-                retry.append((slot, attempt + 1))
-            else:
-                buf.shortfall.append(slot)
-                resolved += 1
-        pending.extendleft(reversed(retry))  # retries first, so their shard completes early
-        advance(resolved)
-        for k in [k for k, b in buffers.items() if b.done]:
-            yield _write_shard(job, buffers.pop(k))
+        with stages.timed("plan"):
+            planned = runner.plan([plan.episode_id(slot, attempt) for slot, attempt in take],
+                                  [plan.task_of(slot) for slot, _ in take], job.seed)
+        return take, planned
+
+    def launch(batch) -> None:
+        with stages.timed("launch"):
+            runner.launch(batch[1])
+
+    with writer:
+        current = next_batch()
+        if current is not None:
+            launch(current)
+        while current is not None:
+            upcoming = next_batch()  # planned while the device runs `current`
+            out = runner.collect()
+            if upcoming is not None:
+                launch(upcoming)  # on CUDA: simulated while `current` is sorted and written
+            with stages.timed("sort"):
+                retry, resolved = _sort_outcomes(plan, buffers, current[0], out)
+            pending.extendleft(reversed(retry))  # retries first, so their shard completes early
+            advance(resolved)
+            for k in [k for k, b in buffers.items() if b.done]:
+                writer.submit(buffers.pop(k))
+            yield from writer.finished()
+            current = upcoming
+            if current is None and pending:  # retries of the last batch: one more
+                current = next_batch()
+                launch(current)
+        yield from writer.drain()
+    stages.seconds["wait"] += runner.seconds["wait"]
+
+
+def _sort_outcomes(plan: EpisodePlan, buffers: dict, take: list[tuple[int, int]], out) -> tuple[list, int]:
+    """Copy a collected batch's accepted episodes into their shards, record its rejections; return the retries
+    [(slot, attempt)] and how many slots were resolved (accepted, or rejected on their last attempt)."""
+    retry, resolved = [], 0
+    for j, (slot, attempt) in enumerate(take):
+        buf = buffers[slot // plan.shard_size]
+        if bool(out.valid[j]):
+            buf.accept(slot, out, j)
+            resolved += 1
+            continue
+        buf.rejected.append({"slot": slot, "episode_id": int(out.episode_id[j]),
+                             "reason": out.reject_reason[j] or "invalid"})
+        if attempt + 1 < plan.max_attempts:
+            retry.append((slot, attempt + 1))
+        else:
+            buf.shortfall.append(slot)
+            resolved += 1
+    return retry, resolved
+
+
+class _ShardWriters:
+    """Writes finished shards on `job.writers` threads while simulation goes on (zarr's compression and file writes
+    release the GIL), at most `max_queued` at a time (each holds its shard's episodes in memory). Every write is
+    atomic on its own; on an error in the simulation loop the shards already handed over are still written."""
+
+    def __init__(self, job: _Job, max_queued: int, stages: _Stages) -> None:
+        self.job, self.max_queued, self.stages = job, max_queued, stages
+        self.pool = ThreadPoolExecutor(max_workers=job.writers, thread_name_prefix="shard-writer")
+        self.futures: deque = deque()  # in submission order
+        self.results: list[dict] = []  # collected, not yet handed out
+
+    def __enter__(self) -> _ShardWriters:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.pool.shutdown(wait=True)
+
+    def submit(self, buf: _ShardBuffer) -> None:
+        with self.stages.timed("write_wait"):
+            while len(self.futures) >= self.max_queued:
+                self._collect_oldest()
+        self.futures.append(self.pool.submit(_write_shard, self.job, buf))
+
+    def finished(self) -> list[dict]:
+        """Results of the writes finished so far, oldest first (does not wait)."""
+        while self.futures and self.futures[0].done():
+            self._collect_oldest()
+        results, self.results = self.results, []
+        return results
+
+    def drain(self) -> list[dict]:
+        """Wait for every write; their results."""
+        with self.stages.timed("write_wait"):
+            while self.futures:
+                self._collect_oldest()
+        return self.finished()
+
+    def _collect_oldest(self) -> None:
+        result = self.futures.popleft().result()  # re-raises a failed write
+        self.stages.seconds["write"] += result.pop("seconds")
+        self.results.append(result)
 
 
 def _write_shard(job: _Job, buf: _ShardBuffer) -> dict:
-    t, n = int(job.sim_config.episode_frames), int(job.template.num_vertices)
-    slots = sorted(buf.accepted)
-    rows = [buf.accepted[s] for s in slots]
-    episodes = Episodes(
-        positions=np.stack([r[0] for r in rows]).astype(np.float32) if rows else np.zeros((0, t, n, 3), np.float32),
-        actions=np.stack([r[1] for r in rows]).astype(np.float32) if rows else np.zeros((0, t - 1, 3), np.float32),
-        grasp_mask=np.stack([r[2] for r in rows]).astype(bool) if rows else np.zeros((0, n), bool),
-        task=np.array([r[3] for r in rows], dtype=np.int64),
-        episode_id=np.array([r[4] for r in rows], dtype=np.int64),
-    )
+    start = time.perf_counter()
+    episodes = buf.written()
     path = Path(job.out_dir) / SHARDS_DIR / shard_name(buf.index)
     attrs = {**job.shard_attrs, "shard": buf.index, "slot_range": [buf.slots.start, buf.slots.stop],
              "num_episodes": len(episodes), "rejected": buf.rejected, "shortfall_slots": sorted(buf.shortfall)}
     write_episode_group(path, episodes, attrs)
     return {"shard": buf.index, "written": len(episodes), "rejected": len(buf.rejected),
-            "shortfall": len(buf.shortfall), "bytes": store_bytes(path)}
+            "shortfall": len(buf.shortfall), "bytes": store_bytes(path), "seconds": time.perf_counter() - start}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -314,12 +449,13 @@ def _init_worker(progress_queue) -> None:
     _progress_queue = progress_queue
 
 
-def _worker_shard(job: _Job, shard: int) -> dict:
-    results = list(_simulate_shards(job, [shard], _progress_queue.put))
-    return results[0]
+def _worker_shard(job: _Job, shard: int) -> tuple[dict, dict]:
+    stages = _Stages()
+    results = list(_simulate_shards(job, [shard], _progress_queue.put, stages))
+    return results[0], stages.seconds
 
 
-def _run_workers(job: _Job, shards: list[int], workers: int, advance, on_shard) -> None:
+def _run_workers(job: _Job, shards: list[int], workers: int, advance, on_shard, stages: _Stages) -> None:
     """One spawned process per worker; each takes whole shards (dynamic load balancing), reports per batch."""
     ctx = mp.get_context("spawn")  # never fork a process that holds warp/zarr/torch threads
     progress_queue = ctx.Queue()
@@ -331,7 +467,9 @@ def _run_workers(job: _Job, shards: list[int], workers: int, advance, on_shard) 
                 finished, futures = wait(futures, timeout=0.2, return_when=FIRST_COMPLETED)
                 _drain(progress_queue, advance)
                 for fut in finished:
-                    on_shard(fut.result())
+                    result, seconds = fut.result()
+                    stages.add(seconds)
+                    on_shard(result)
         except BaseException:  # a failed worker or Ctrl-C: finish nothing new (finished shards stay valid)
             pool.shutdown(wait=True, cancel_futures=True)
             raise

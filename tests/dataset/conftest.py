@@ -5,15 +5,15 @@ from __future__ import annotations
 import importlib
 
 import pytest
-from dataset_fakes import fake_simulate, generate_fake
+from dataset_fakes import fake_runner, generate_fake
 
 
 @pytest.fixture
 def fake_sim(monkeypatch):
-    """Route generate() through fake_simulate; returns a setter for the rejection rule."""
+    """Route generate() through the fake simulator; returns a setter for the rejection rule."""
     sim = importlib.import_module("clothsim.simulate")
     rule = {"reject": lambda e: False}
-    monkeypatch.setattr(sim, "simulate", lambda *a, **k: fake_simulate(*a, **k, reject=rule["reject"]))
+    monkeypatch.setattr(sim, "EpisodeRunner", fake_runner(lambda e: rule["reject"](e)))
 
     def set_reject(fn):
         rule["reject"] = fn
@@ -27,12 +27,12 @@ def raw_dir(tmp_path_factory):
     sim = importlib.import_module("clothsim.simulate")
 
     path = tmp_path_factory.mktemp("raw") / "raw"
-    original = sim.simulate
-    sim.simulate = fake_simulate
+    original = sim.EpisodeRunner
+    sim.EpisodeRunner = fake_runner()
     try:
         generate_fake(path, 60, seed=3)
     finally:
-        sim.simulate = original
+        sim.EpisodeRunner = original
     return path
 
 

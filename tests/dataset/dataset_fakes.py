@@ -1,6 +1,6 @@
 """Helpers of the dataset tests: a tiny cloth, a fast fake simulator, small generation runs.
 
-The fake simulator honours the simulator's contract (each episode a function of (seed, episode_id, task) only,
+The fake simulator (fake_simulate, or FakeRunner in generation) honours the simulator's contract (each episode a function of (seed, episode_id, task) only,
 grasped vertices moved exactly by the actions in float32, a validity flag with reasons) at a fraction of the cost,
 so split / loader / stats tests stay fast; generation tests also run the real Warp simulator.
 """
@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from clothsim.config import SimConfig
-from clothsim.simulate import EpisodeBatch
+from clothsim.simulate import EpisodeBatch, PlannedBatch
 from clothsim.template import grid_template
 
 FRAMES = 12
@@ -45,6 +45,35 @@ def fake_simulate(episode_ids, seed, template=None, config=SimConfig(), device="
     valid = np.array([not reject(int(e)) for e in ids])
     reasons = ["" if v else f"fake rejection of episode {int(e)}" for v, e in zip(valid, ids, strict=True)]
     return EpisodeBatch(pos, act, mask, tasks, ids, valid, reasons, int(seed))
+
+
+class FakeRunner:
+    """clothsim.simulate.EpisodeRunner's interface (plan, launch, collect, seconds) over fake_simulate; episodes
+    whose id `reject(id)` holds come back invalid. Plans are not needed: a PlannedBatch carries ids only."""
+
+    reject = staticmethod(lambda episode_id: False)
+
+    def __init__(self, template, config, device="cpu"):
+        self.template, self.config = template, config
+        self.seconds = {"launch": 0.0, "wait": 0.0}
+        self._pending = None
+
+    def plan(self, episode_ids, tasks, seed):
+        return PlannedBatch([], np.asarray(episode_ids, np.int64), np.asarray(tasks, np.int64), int(seed))
+
+    def launch(self, batch):
+        assert self._pending is None, "one batch in flight"
+        self._pending = batch
+
+    def collect(self):
+        batch, self._pending = self._pending, None
+        return fake_simulate(batch.episode_ids, batch.seed, self.template, self.config, tasks=batch.tasks,
+                             reject=self.reject)
+
+
+def fake_runner(reject=lambda episode_id: False):
+    """A FakeRunner class with this rejection rule (what the tests patch clothsim.simulate.EpisodeRunner with)."""
+    return type("RejectingFakeRunner", (FakeRunner,), {"reject": staticmethod(reject)})
 
 
 def generate_fake(out_dir, episodes: int, **kwargs) -> dict:

@@ -77,10 +77,12 @@ def test_episodes_do_not_depend_on_batch_workers_or_job_split(reference, tmp_pat
     assert_same_dataset(ref, tmp_path / "jobs")
 
 
-def test_kill_minus_nine_then_rerun_equals_uninterrupted_run(reference, tmp_path):
+@pytest.mark.parametrize("writers", [1, 3])
+def test_kill_minus_nine_then_rerun_equals_uninterrupted_run(reference, tmp_path, writers):
     ref, _ = reference
     out = tmp_path / "raw"
-    # The child dies by SIGKILL while its second shard is fully written but not yet renamed into place.
+    # The child dies by SIGKILL while its second shard is fully written but not yet renamed into place (one writer
+    # thread: the first is published by then; three: the first may still be in flight).
     script = textwrap.dedent(f"""
         import os, signal, sys
         sys.path[:0] = [{str(REPO)!r}, {str(HERE)!r}]
@@ -94,19 +96,24 @@ def test_kill_minus_nine_then_rerun_equals_uninterrupted_run(reference, tmp_path
                 os.kill(os.getpid(), signal.SIGKILL)
             original(group)
         shards.mark_complete = mark_then_die
-        real_generate({str(out)!r}, batch=2)
+        real_generate({str(out)!r}, batch=2, writers={writers})
     """)
     env = {**os.environ, "CUDA_VISIBLE_DEVICES": ""}
     proc = subprocess.run([sys.executable, "-c", script], env=env, cwd=REPO, capture_output=True, timeout=120)
     assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()[-2000:]
     shards_dir = out / "shards"
-    assert sorted(p.name for p in shards_dir.glob("shard-*")) == ["shard-00000.zarr"]
-    assert len(list(shards_dir.glob(".tmp-*"))) == 1  # the half-published shard stayed invisible
+    published = sorted(p.name for p in shards_dir.glob("shard-*"))
+    if writers == 1:
+        assert published == ["shard-00000.zarr"]
+        assert len(list(shards_dir.glob(".tmp-*"))) == 1  # the half-published shard stayed invisible
+    assert len(published) <= 1 and list(shards_dir.glob(".tmp-*"))
+    for k in RawDataset(out).present_shards():
+        RawDataset(out).open_shard(k)  # whatever is visible is complete
     with pytest.raises(ValueError, match="incomplete"):
         RawDataset(out).require_complete()
 
-    summary = real_generate(out, batch=2)
-    assert summary["skipped"] == 2 and summary["written"] == 4
+    summary = real_generate(out, batch=2, writers=writers)
+    assert summary["skipped"] == 2 * len(published) and summary["written"] == 6 - 2 * len(published)
     assert not list(shards_dir.glob(".tmp-*"))
     assert_same_dataset(ref, out)
     again = real_generate(out, batch=2)  # a finished job reruns as a no-op
@@ -228,24 +235,25 @@ def test_a_shard_from_another_generation_is_refused(fake_sim, tmp_path):
 def test_failure_mid_run_then_rerun_equals_uninterrupted_run(monkeypatch, tmp_path):
     import importlib
 
-    from dataset_fakes import fake_simulate
+    from dataset_fakes import FakeRunner
 
     sim = importlib.import_module("clothsim.simulate")
     calls = []
 
-    def failing(*args, **kwargs):
-        calls.append(1)
-        if len(calls) == 4:
-            raise RuntimeError("injected simulator crash")
-        return fake_simulate(*args, **kwargs)
+    class FailingRunner(FakeRunner):
+        def collect(self):
+            calls.append(1)
+            if len(calls) == 4:
+                raise RuntimeError("injected simulator crash")
+            return super().collect()
 
-    monkeypatch.setattr(sim, "simulate", fake_simulate)
+    monkeypatch.setattr(sim, "EpisodeRunner", FakeRunner)
     generate_fake(tmp_path / "ref", 20, shard_size=6, batch=4)
-    monkeypatch.setattr(sim, "simulate", failing)
+    monkeypatch.setattr(sim, "EpisodeRunner", FailingRunner)
     with pytest.raises(RuntimeError, match="injected"):
         generate_fake(tmp_path / "raw", 20, shard_size=6, batch=4)
     assert len(list((tmp_path / "raw" / "shards").glob("shard-*"))) == 2  # 12 slots done before the crash
-    monkeypatch.setattr(sim, "simulate", fake_simulate)
+    monkeypatch.setattr(sim, "EpisodeRunner", FakeRunner)
     summary = generate_fake(tmp_path / "raw", 20, shard_size=6, batch=4)
     assert summary["skipped"] == 12 and summary["written"] == 8
     assert_same_dataset(tmp_path / "ref", tmp_path / "raw")
