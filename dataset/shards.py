@@ -40,7 +40,11 @@ _ROWS_PER_CHUNK = 256  # small per-episode arrays: one chunk covers this many ep
 
 
 def _compressors() -> list:
-    return [BloscCodec(cname="zstd", clevel=3, shuffle="shuffle"), Crc32cCodec()]
+    # LZ4 over byte-shuffled float32: one 40 x 40 episode (730 kB) encodes in ~2 ms and decodes in ~0.9 ms on one
+    # core for 556 kB, against zstd level 3's ~13 ms / 3 ms for 493 kB (the format until commit 81d1e5e, still read:
+    # zarr decodes whatever codec a store's metadata names). At the paper's scale that is ~7 CPU-minutes of
+    # compression less per pass over the data for 13 % more disk (17 GB instead of 15 GB).
+    return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"), Crc32cCodec()]
 
 
 def package_versions() -> dict[str, str]:
