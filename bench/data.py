@@ -1,7 +1,16 @@
-"""Dataset benchmark: generation episodes/s, bytes per episode, loader windows/s (memory and stream modes).
+"""Dataset benchmark: generation episodes/s stage by stage, split episodes/s, loader load time and windows/s.
 
-    python bench/data.py --device cpu      # CPU part (committed)
-    python bench/data.py --device cuda     # one GPU (H100): paper-scale generation time, GPU-resident loader
+    python bench/data.py --device cpu                    # CPU (committed): stages at 1,024 replayed episodes
+    python bench/data.py --device cuda --episodes 31034  # one GPU (H100): the paper's data set end to end
+
+Generation is measured twice. (1) `generate` end to end with the simulator, on the default 40 x 40 cloth and 38
+frames, with the seconds of every stage (dataset.generate._Stages: plan, launch, wait, sort, write, write_wait).
+(2) The same `generate` with the physics replaced by a replay of a few recorded episodes tiled over the batch
+(`ReplayRunner`): every other stage is the real one (planning, reset, the device record, the validity kernel, the
+copy to the host, sorting into shards, compression and writing), so its rate is the ceiling the rest of the
+pipeline puts on generation, at a realistic volume on any machine. The replayed data set is then split
+(`dataset.split`) and its train store loaded into memory (`dataset.loader.WindowDataset`, on --device) and read
+in random batches, as training reads it.
 
 Each run replaces its device's section of results/bench-data.md (raw numbers in results/bench-data.json).
 """
@@ -9,6 +18,7 @@ Each run replaces its device's section of results/bench-data.md (raw numbers in 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shlex
@@ -22,23 +32,25 @@ sys.path.insert(0, str(REPO))
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+import warp as wp  # noqa: E402
 
-from bench.provenance import cpu_model, git_commit  # noqa: E402
-from dataset.generate import generate  # noqa: E402
-from dataset.io import write_text_atomic  # noqa: E402
-from dataset.shards import (  # noqa: E402
-    Episodes,
-    create_array,
-    create_episode_group,
-    mark_complete,
-    package_versions,
-    store_bytes,
-    write_rows,
-)
-from dataset.split import SPLIT_KIND  # noqa: E402
-from dataset.windows import window_index  # noqa: E402
+from bench.provenance import cpu_model, git_commit, write_section  # noqa: E402
+from clothsim import simulate as sim  # noqa: E402
+from clothsim.template import grid_template  # noqa: E402
+from dataset.generate import STAGES, generate  # noqa: E402
+from dataset.shards import package_versions  # noqa: E402
+from dataset.split import split, split_store  # noqa: E402
 
 PAPER_EPISODES = 31034
+TITLE = "# Dataset benchmark"
+STAGE_NOTES = {
+    "plan": "scripting the episodes (host; overlaps the device's previous batch)",
+    "launch": "reset + enqueueing the control steps (on the CPU: the simulation itself)",
+    "wait": "host blocked until the device is done (simulation, validity kernel, copy to host)",
+    "sort": "accepted episodes copied into their shards (overlaps the device's next batch)",
+    "write": "shard compression + checksums + files, summed over writer threads (overlap everything)",
+    "write_wait": "simulation loop blocked on the writers (queue full, or the last shards)",
+}
 
 
 def device_name(device: str) -> str:
@@ -56,69 +68,90 @@ def sync(device: str) -> None:
 #                                      Generation
 # ------------------------------------------------------------------------------------------------
 
-def bench_generation(device: str, episodes: int, batch: int, workers: int, tmp: Path) -> dict:
-    """End-to-end `generate` (simulate + validity + zarr writes) on the default 40x40 cloth, 38 frames."""
-    generate(tmp / "warmup", min(batch, 2), device=device, batch=min(batch, 2), progress=False,
-             max_attempts=1)  # compiles / loads kernels outside the timing
-    shard_size = -(-episodes // workers) if workers > 1 else 256  # one shard per worker process
-    s = generate(tmp / "raw", episodes, device=device, batch=batch, workers=workers, shard_size=shard_size,
-                 progress=False, max_attempts=1)
+class ReplayRunner(sim.EpisodeRunner):
+    """An EpisodeRunner whose physics is a replay: every batch's record is filled from `library` (L recorded
+    episodes, tiled over the batch) by one device copy instead of stepping the solver; planning, the reset, the
+    validity check, the copy to the host and everything after are the real ones."""
+
+    library: np.ndarray  # (L, T, N, 3) float32, set by `replayed_physics`
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._tiled: dict[int, wp.array] = {}  # batch size -> the library tiled over it, on the device
+
+    def _record_episodes(self, solver, plans, record) -> None:
+        b = len(plans)
+        if b not in self._tiled:
+            frames = np.tile(self.library, (-(-b // len(self.library)), 1, 1, 1))[:b]  # (B, T, N, 3)
+            self._tiled[b] = wp.array(np.ascontiguousarray(frames).reshape(-1, 3), dtype=wp.vec3, device=self.device)
+        wp.copy(record, self._tiled[b])
+
+
+@contextlib.contextmanager
+def replayed_physics(library: np.ndarray):
+    """`generate` runs ReplayRunner over `library` inside the block."""
+    original = sim.EpisodeRunner
+    sim.EpisodeRunner = type("LibraryReplayRunner", (ReplayRunner,), {"library": library})
+    try:
+        yield
+    finally:
+        sim.EpisodeRunner = original
+
+
+def bench_generation(out: Path, device: str, episodes: int, batch: int, workers: int, writers: int | None) -> dict:
+    """End-to-end `generate` on the default 40x40 cloth, 38 frames; its seconds per stage."""
+    s = generate(out, episodes, device=device, batch=batch, workers=workers, writers=writers, progress=False,
+                 max_attempts=1)
     simulated = s["written"] + s["rejected"]
     rate = simulated / s["seconds"]
-    return {"episodes": episodes, "batch": batch, "workers": workers, "seconds": s["seconds"],
+    return {"episodes": episodes, "batch": batch, "workers": workers, "writers": writers, "seconds": s["seconds"],
             "written": s["written"], "rejected": s["rejected"], "episodes_per_s": rate,
-            "paper_scale_minutes": PAPER_EPISODES / rate / 60.0,
+            "paper_scale_minutes": PAPER_EPISODES / rate / 60.0, "stages": s["stages"],
             "bytes_per_episode": s["bytes"] / s["written"] if s["written"] else None}
 
 
+def warm_up(tmp: Path, device: str) -> None:
+    """Compile / load the kernels outside every timing (a two-episode data set)."""
+    generate(tmp / "warmup", 2, device=device, batch=2, progress=False, max_attempts=1)
+
+
 # ------------------------------------------------------------------------------------------------
-#                                      Loader
+#                                      Split and loader
 # ------------------------------------------------------------------------------------------------
 
-def build_loader_store(path: Path, episodes: int, device: str) -> dict:
-    """A split store of `episodes` simulated trajectories (a few simulated ones tiled, ids made unique), written
-    with the dataset's own writer, so loader throughput is measured on real shapes and real compression."""
-    from clothsim.simulate import simulate
-    from clothsim.template import grid_template
-
-    template = grid_template()
-    sim = simulate(list(range(4)), seed=0, template=template, device=device)
-    reps = int(np.ceil(episodes / 4))
-    eps = Episodes(positions=np.tile(sim.positions, (reps, 1, 1, 1))[:episodes],
-                   actions=np.tile(sim.actions, (reps, 1, 1))[:episodes],
-                   grasp_mask=np.tile(sim.grasp_mask, (reps, 1))[:episodes],
-                   task=np.tile(sim.task, reps)[:episodes], episode_id=np.arange(episodes, dtype=np.int64))
-    _, t, n, _ = eps.positions.shape
-    group = create_episode_group(path, episodes, t, n, {"kind": SPLIT_KIND, "template_hash": template.template_hash(),
-                                                        "split": "bench", "versions": package_versions()})
-    write_rows(group, 0, eps)
-    windows = window_index(episodes, t, 2)
-    create_array(group, "windows", windows.shape, (len(windows), 2), "int64")[:] = windows
-    mark_complete(group)
-    return {"episodes": episodes, "windows": len(windows), "bytes_per_episode": store_bytes(path) / episodes,
-            "raw_bytes_per_episode": eps.positions[0].nbytes + eps.actions[0].nbytes + eps.grasp_mask[0].nbytes}
+def bench_split(raw: Path, out: Path) -> dict:
+    start = time.perf_counter()
+    s = split(raw, out, progress=False)
+    sec = time.perf_counter() - start
+    return {"episodes": s["episodes"], "seconds": sec, "episodes_per_s": s["episodes"] / sec,
+            "paper_scale_minutes": PAPER_EPISODES / (s["episodes"] / sec) / 60.0, "train": s["train"],
+            "train_windows": s["train_windows"]}
 
 
 def bench_memory(path: Path, device: str, batch: int, iters: int) -> dict:
+    """Load a split store into memory on `device`, then gather random batches of windows (`get_batch`)."""
     from dataset.loader import WindowDataset
 
-    t0 = time.perf_counter()
+    start = time.perf_counter()
     ds = WindowDataset(path, mode="memory", device=device)
     sync(device)
-    load_s = time.perf_counter() - t0
+    load_s = time.perf_counter() - start
     gen = torch.Generator(device=device).manual_seed(0)
     idx = [torch.randint(len(ds), (batch,), device=device, generator=gen) for _ in range(iters)]
     for i in idx[:3]:
         ds.get_batch(i)
     sync(device)
-    t0 = time.perf_counter()
+    start = time.perf_counter()
     for i in idx:
         b = ds.get_batch(i)
         b["hist"].sum()  # touch the result so lazy views cannot skip work
     sync(device)
-    sec = time.perf_counter() - t0
+    sec = time.perf_counter() - start
+    episodes = int(ds.window_rows.max()) + 1
     return {"batch": batch, "windows_per_s": batch * iters / sec, "ms_per_batch": 1e3 * sec / iters,
-            "load_seconds": load_s}
+            "load_seconds": load_s, "episodes": episodes, "windows": len(ds),
+            "load_episodes_per_s": episodes / load_s,
+            "bytes_on_device": int(ds.positions.numel() * ds.positions.element_size())}
 
 
 def bench_stream(path: Path, batch: int, workers: int, max_batches: int, grouped: bool) -> dict:
@@ -132,10 +165,10 @@ def bench_stream(path: Path, batch: int, workers: int, max_batches: int, grouped
     loader = torch.utils.data.DataLoader(ds, batch_size=batch, sampler=order.tolist(), num_workers=workers)
     it = iter(loader)
     next(it)  # worker start-up outside the timing
-    t0, seen = time.perf_counter(), 0
+    start, seen = time.perf_counter(), 0
     for _, b in zip(range(max_batches), it, strict=False):
         seen += len(b["start"])
-    sec = time.perf_counter() - t0
+    sec = time.perf_counter() - start
     return {"batch": batch, "workers": workers, "order": "grouped" if grouped else "shuffled",
             "windows_per_s": seen / sec, "ms_per_batch": 1e3 * sec * batch / seen}
 
@@ -144,29 +177,51 @@ def bench_stream(path: Path, batch: int, workers: int, max_batches: int, grouped
 #                                      Report
 # ------------------------------------------------------------------------------------------------
 
+def stage_rows(g: dict) -> list[str]:
+    """One table row per generation stage: seconds, ms per simulated episode, share of the wall time."""
+    simulated = g["written"] + g["rejected"]
+    rows = []
+    for stage in STAGES:
+        sec = g["stages"][stage]
+        rows.append(f"| {stage} | {sec:.2f} | {1e3 * sec / simulated:.2f} | {100 * sec / g['seconds']:.0f} % | "
+                    f"{STAGE_NOTES[stage]} |")
+    rows.append(f"| **wall** | {g['seconds']:.2f} | {1e3 * g['seconds'] / simulated:.2f} | 100 % | "
+                f"{g['episodes_per_s']:.1f} episodes/s |")
+    return rows
+
+
 def render_section(r: dict) -> str:
-    g, ls, m = r["generation"], r["loader_store"], r["memory"]
-    bpe = g["bytes_per_episode"] or ls["bytes_per_episode"]
+    g, rp, sp, m = r["generation"], r["replay"], r["split"], r["memory"]
     lines = [
-        f"## {r['device']} — {r['device_name']}",
+        f"## {r['device']}: {r['device_name']}",
         "",
         f"- command: `{r['command']}`",
-        f"- git commit: `{r['commit']}`, {r['date']}, torch {r['versions']['torch']}, warp {r['versions']['warp-lang']}, "
-        f"zarr {r['versions']['zarr']}",
+        f"- commit: `{r['commit']}`, {r['date']}, torch {r['versions']['torch']}, warp {r['versions']['warp-lang']}, "
+        f"zarr {r['versions']['zarr']}, {os.cpu_count()} CPU cores, load average {r['load_average']}",
         "",
         "| measurement | value |",
         "|---|---|",
-        f"| generation (40x40 cloth, 38 frames; simulate + checks + zarr write) | {g['episodes_per_s']:.2f} episodes/s "
-        f"(batch {g['batch']}, workers {g['workers']}, {g['episodes']} episodes, {g['rejected']} rejected) |",
+        f"| generation (40x40 cloth, 38 frames; simulate + checks + zarr write) | **{g['episodes_per_s']:.2f} "
+        f"episodes/s** (batch {g['batch']}, workers {g['workers']}, {g['episodes']} episodes, {g['rejected']} "
+        f"rejected) |",
         f"| paper scale (31,034 episodes) at that rate | {g['paper_scale_minutes']:.1f} min |",
-        f"| bytes per episode on disk | {bpe / 1e3:.0f} kB ({ls['raw_bytes_per_episode'] / 1e3:.0f} kB raw; "
-        f"{'generated shards' if g['bytes_per_episode'] else 'loader store'}) |",
-        f"| loader, memory mode (`get_batch`, batch {m['batch']}) | {m['windows_per_s']:,.0f} windows/s "
-        f"({m['ms_per_batch']:.2f} ms/batch; load {ls['episodes']} episodes in {m['load_seconds']:.2f} s) |",
+        f"| generation with replayed physics (every stage but the simulator) | {rp['episodes_per_s']:.1f} episodes/s "
+        f"(batch {rp['batch']}, {rp['episodes']} episodes, {rp['writers']} writer threads) |",
+        f"| bytes per episode on disk | {rp['bytes_per_episode'] / 1e3:.0f} kB |",
+        f"| split (read, check, statistics, write) | {sp['episodes_per_s']:.1f} episodes/s ({sp['episodes']} "
+        f"episodes in {sp['seconds']:.1f} s; paper scale {sp['paper_scale_minutes']:.1f} min) |",
+        f"| loader, memory mode: load | {m['load_episodes_per_s']:.0f} episodes/s ({m['episodes']} train episodes, "
+        f"{m['bytes_on_device'] / 2**30:.2f} GiB of positions on {r['device']}, {m['load_seconds']:.1f} s) |",
+        f"| loader, memory mode: `get_batch` (batch {m['batch']}) | **{m['windows_per_s']:,.0f} windows/s** "
+        f"({m['ms_per_batch']:.2f} ms/batch) |",
     ]
     for st in (r["stream"], r["stream_grouped"]):
         lines.append(f"| loader, stream mode (DataLoader, batch {st['batch']}, {st['workers']} workers, {st['order']}) "
                      f"| {st['windows_per_s']:,.0f} windows/s ({st['ms_per_batch']:.1f} ms/batch) |")
+    for title, run in (("Generation with the simulator", g), ("Generation with replayed physics", rp)):
+        lines += ["", f"{title}, by stage ({run['written'] + run['rejected']} episodes, batch {run['batch']}):", "",
+                  "| stage | seconds | ms / episode | of wall | what |", "|---|---:|---:|---:|---|",
+                  *stage_rows(run)]
     lines.append("")
     return "\n".join(lines)
 
@@ -176,12 +231,13 @@ def write_report(result: dict) -> Path:
     out_dir.mkdir(exist_ok=True)
     raw_path = out_dir / "bench-data.json"
     runs = json.loads(raw_path.read_text()) if raw_path.is_file() else {}
-    runs[result["device"]] = result
-    write_text_atomic(raw_path, json.dumps(runs, indent=2) + "\n")
-    body = ["# Dataset benchmark", "", "Written by `bench/data.py`; one section per device (rerun replaces it).", ""]
-    body += [render_section(runs[d]) for d in sorted(runs)]
+    key = f"{result['device']}: {result['device_name']}"
+    runs[key] = result
+    raw_path.write_text(json.dumps(runs, indent=2) + "\n")
     md = out_dir / "bench-data.md"
-    write_text_atomic(md, "\n".join(body))
+    preamble = "\n".join([TITLE, "", "Written by `bench/data.py` (see its docstring for what each row measures); one "
+                          "section per device, replaced by a rerun.", ""])
+    write_section(md, key, render_section(result), preamble)
     return md
 
 
@@ -189,9 +245,11 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cpu")
     p.add_argument("--episodes", type=int, default=None, help="generation episodes (cpu 8, cuda 4096)")
-    p.add_argument("--batch", type=int, default=None, help="simulation batch (cpu 4, cuda 1024)")
+    p.add_argument("--batch", type=int, default=None, help="simulation batch (cpu 4, cuda 4096)")
     p.add_argument("--workers", type=int, default=None, help="CPU generation processes (cpu: all cores)")
-    p.add_argument("--loader-episodes", type=int, default=None, help="episodes in the loader store (cpu 128, cuda 2048)")
+    p.add_argument("--writers", type=int, default=None, help="shard writer threads (default: generate's)")
+    p.add_argument("--replay-episodes", type=int, default=None, help="replayed episodes (cpu 1024, cuda 8192)")
+    p.add_argument("--replay-batch", type=int, default=None, help="replay batch (cpu 256, cuda: --batch)")
     p.add_argument("--loader-batch", type=int, default=256)
     p.add_argument("--stream-workers", type=int, default=min(8, os.cpu_count() or 1))
     args = p.parse_args()
@@ -199,23 +257,30 @@ def main() -> None:
     if cuda and not torch.cuda.is_available():
         raise SystemExit("error: --device cuda but no CUDA device is visible")
     episodes = args.episodes or (4096 if cuda else 8)
-    batch = args.batch or (1024 if cuda else 4)
+    batch = args.batch or (4096 if cuda else 4)
     workers = args.workers or (1 if cuda else min(os.cpu_count() or 1, max(1, episodes // batch)))
-    loader_episodes = args.loader_episodes or (2048 if cuda else 128)
+    replay_episodes = args.replay_episodes or (8192 if cuda else 1024)
+    replay_batch = args.replay_batch or (batch if cuda else 256)
 
     with tempfile.TemporaryDirectory(prefix="bench-data-") as tmp:
         tmp = Path(tmp)
-        gen = bench_generation(args.device, episodes, batch, workers, tmp)
-        store = tmp / "bench.zarr"
-        ls = build_loader_store(store, loader_episodes, args.device)
-        mem = bench_memory(store, args.device, args.loader_batch, iters=200 if cuda else 50)
-        stream = bench_stream(store, args.loader_batch, args.stream_workers, max_batches=10, grouped=False)
-        grouped = bench_stream(store, args.loader_batch, args.stream_workers, max_batches=10, grouped=True)
+        warm_up(tmp, args.device)
+        gen = bench_generation(tmp / "raw", args.device, episodes, batch, workers, args.writers)
+        library = sim.simulate(list(range(6)), seed=0, template=grid_template(), device=args.device,
+                               threads=1 if cuda else min(6, os.cpu_count() or 1)).positions  # (6, T, N, 3)
+        with replayed_physics(library):
+            replay = bench_generation(tmp / "replay", args.device, replay_episodes, replay_batch, 1, args.writers)
+        sp = bench_split(tmp / "replay", tmp / "splits")
+        train = split_store(tmp / "splits", "train")
+        mem = bench_memory(train, args.device, args.loader_batch, iters=200 if cuda else 50)
+        stream = bench_stream(train, args.loader_batch, args.stream_workers, max_batches=10, grouped=False)
+        grouped = bench_stream(train, args.loader_batch, args.stream_workers, max_batches=10, grouped=True)
+    load = os.getloadavg()
     result = {"device": "cuda" if cuda else "cpu", "device_name": device_name(args.device),
               "command": "python " + " ".join(shlex.quote(a) for a in ["bench/data.py", *sys.argv[1:]]),
               "commit": git_commit(), "date": time.strftime("%Y-%m-%d %H:%M"), "versions": package_versions(),
-              "generation": gen, "loader_store": ls, "memory": mem, "stream": stream,
-              "stream_grouped": grouped}
+              "load_average": f"{load[0]:.2f}", "generation": gen, "replay": replay, "split": sp, "memory": mem,
+              "stream": stream, "stream_grouped": grouped}
     path = write_report(result)
     print(render_section(result))
     print(f"wrote {path}")

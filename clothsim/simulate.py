@@ -126,24 +126,28 @@ class EpisodeRunner:
             raise RuntimeError("collect the launched batch before launching another")
         start = time.perf_counter()
         plans = batch.plans
-        b, n, t_frames = len(plans), self.template.num_vertices, self.config.episode_frames
-        buf = self.buffers(b)
-        solver, dev = buf.solver, self.device
+        buf = self.buffers(len(plans))
+        solver, t_frames = buf.solver, self.config.episode_frames
         reset_to_plans(solver, plans)
-        actions_tb = episode_actions(plans, dev)
         record = buf.device_records[buf.turn % len(buf.device_records)]
         host = buf.host_records[buf.turn % len(buf.host_records)]
         buf.turn += 1
-        for t in range(t_frames):
-            if t > 0:
-                solver.set_action(actions_tb, offset=(t - 1) * b)
-                solver.step()
-            wp.launch(record_frame, dim=b * n, device=dev, inputs=[solver.x, t, t_frames, n], outputs=[record])
+        self._record_episodes(solver, plans, record)
         buf.checker.launch(record, t_frames, solver.candidate_overflow)
         if host is not record:
             wp.copy(host, record)  # device -> pinned host: asynchronous
         self._pending = (buf, host, batch)
         self.seconds["launch"] += time.perf_counter() - start
+
+    def _record_episodes(self, solver: ClothSolver, plans: list, record: wp.array) -> None:
+        """Step the reset solver through the plans' actions, every frame into `record` (B * T * N, episode-major)."""
+        b, n, t_frames, dev = len(plans), self.template.num_vertices, self.config.episode_frames, self.device
+        actions_tb = episode_actions(plans, dev)
+        for t in range(t_frames):
+            if t > 0:
+                solver.set_action(actions_tb, offset=(t - 1) * b)
+                solver.step()
+            wp.launch(record_frame, dim=b * n, device=dev, inputs=[solver.x, t, t_frames, n], outputs=[record])
 
     def collect(self) -> EpisodeBatch:
         if self._pending is None:
