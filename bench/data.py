@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib
 import json
 import os
 import shlex
@@ -35,7 +36,7 @@ import torch  # noqa: E402
 import warp as wp  # noqa: E402
 
 from bench.provenance import cpu_model, git_commit, write_section  # noqa: E402
-from clothsim import simulate as sim  # noqa: E402
+from clothsim.simulate import EpisodeRunner, simulate  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
 from dataset.generate import STAGES, generate  # noqa: E402
 from dataset.shards import package_versions  # noqa: E402
@@ -68,7 +69,7 @@ def sync(device: str) -> None:
 #                                      Generation
 # ------------------------------------------------------------------------------------------------
 
-class ReplayRunner(sim.EpisodeRunner):
+class ReplayRunner(EpisodeRunner):
     """An EpisodeRunner whose physics is a replay: every batch's record is filled from `library` (L recorded
     episodes, tiled over the batch) by one device copy instead of stepping the solver; planning, the reset, the
     validity check, the copy to the host and everything after are the real ones."""
@@ -90,6 +91,7 @@ class ReplayRunner(sim.EpisodeRunner):
 @contextlib.contextmanager
 def replayed_physics(library: np.ndarray):
     """`generate` runs ReplayRunner over `library` inside the block."""
+    sim = importlib.import_module("clothsim.simulate")  # the module (the package exports the function `simulate`)
     original = sim.EpisodeRunner
     sim.EpisodeRunner = type("LibraryReplayRunner", (ReplayRunner,), {"library": library})
     try:
@@ -266,7 +268,7 @@ def main() -> None:
         tmp = Path(tmp)
         warm_up(tmp, args.device)
         gen = bench_generation(tmp / "raw", args.device, episodes, batch, workers, args.writers)
-        library = sim.simulate(list(range(6)), seed=0, template=grid_template(), device=args.device,
+        library = simulate(list(range(6)), seed=0, template=grid_template(), device=args.device,
                                threads=1 if cuda else min(6, os.cpu_count() or 1)).positions  # (6, T, N, 3)
         with replayed_physics(library):
             replay = bench_generation(tmp / "replay", args.device, replay_episodes, replay_batch, 1, args.writers)

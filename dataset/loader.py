@@ -9,6 +9,7 @@ same windows, bit for bit.
 from __future__ import annotations
 
 import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,8 @@ from dataset.stats import NormStats
 from dataset.windows import H_FUTURE, K_HIST, WINDOW_FRAMES
 
 MODES = ("memory", "stream")
-_LOAD_ROWS = 256  # episodes copied to the device at a time in memory mode
+_LOAD_ROWS = 64  # episodes decoded and copied to the device at a time in memory mode, by each of
+_LOAD_THREADS = min(16, os.cpu_count() or 1)  # these threads
 
 
 def open_split_store(split_path: Path) -> zarr.Group:
@@ -90,8 +92,13 @@ class WindowDataset(torch.utils.data.Dataset):
         stored = group["positions"]  # one lookup: each re-reads the array's metadata
         e, t, n, _ = stored.shape
         positions = torch.empty((e, t, n, 3), dtype=torch.float32, device=dev)  # (E, T, N, 3)
-        for lo in range(0, e, _LOAD_ROWS):  # block by block: no second full copy in host memory
+
+        def load(lo: int) -> None:  # decompression and the copy release the GIL: blocks load in parallel
             positions[lo:lo + _LOAD_ROWS] = torch.from_numpy(np.asarray(stored[lo:lo + _LOAD_ROWS]))
+
+        # Block by block (at most `_LOAD_THREADS` blocks in host memory at once, never a second full copy).
+        with ThreadPoolExecutor(max_workers=_LOAD_THREADS, thread_name_prefix="load") as pool:
+            list(pool.map(load, range(0, e, _LOAD_ROWS)))
         self.positions = positions.view(e * t, n, 3)                               # (E*T, N, 3) frames
         self.actions = torch.from_numpy(self._actions).to(dev).reshape(-1, 3)      # (E*(T-1), 3)
         self.grasp_mask = torch.from_numpy(self._grasp).to(dev)                    # (E, N)
@@ -117,8 +124,8 @@ class WindowDataset(torch.utils.data.Dataset):
         b, n = len(idx), self.num_vertices
         frames = (rows * self.num_frames + starts)[:, None] + self._frame_offsets  # (B, K+H) flat frame ids
         # Two gathers rather than one sliced clip, so hist and future come out contiguous.
-        hist = self.positions.index_select(0, frames[:, :K_HIST].reshape(-1)).view(b, K_HIST, n, 3)
-        future = self.positions.index_select(0, frames[:, K_HIST:].reshape(-1)).view(b, H_FUTURE, n, 3)
+        hist = self._frames(frames[:, :K_HIST].reshape(-1)).view(b, K_HIST, n, 3)
+        future = self._frames(frames[:, K_HIST:].reshape(-1)).view(b, H_FUTURE, n, 3)
         steps = (rows * (self.num_frames - 1) + starts)[:, None] + self._action_offsets  # (B, H)
         return {
             "hist": hist,                                                        # (B, K, N, 3)
@@ -129,6 +136,13 @@ class WindowDataset(torch.utils.data.Dataset):
             "episode": self.episode.index_select(0, rows),                       # (B,)
             "start": starts,                                                     # (B,)
         }
+
+    def _frames(self, frame_ids: torch.Tensor) -> torch.Tensor:
+        """positions[frame_ids] (F, N, 3): on the CPU through numpy's take (~4x torch's index_select there, measured
+        on 40 x 40 frames), on a GPU by index_select."""
+        if self.device.type == "cpu":
+            return torch.from_numpy(np.take(self.positions.numpy(), frame_ids.numpy(), axis=0))
+        return self.positions.index_select(0, frame_ids)
 
     def grouped_order(self, generator: torch.Generator | None = None) -> torch.Tensor:
         """A random order of all windows that keeps each episode's windows together (episodes shuffled, windows

@@ -120,13 +120,17 @@ def create_array(group: zarr.Group, name: str, shape: tuple, chunks: tuple, dtyp
                               fill_value=0, config={"write_empty_chunks": True})
 
 
+def writable(array: zarr.Array) -> zarr.Array:
+    """`array` told to write every chunk, all-zero ones too. Array config is not stored in metadata, so a reopened
+    array must be told again; per array rather than through zarr's global config, which threads would share."""
+    return array.with_config({"write_empty_chunks": True})
+
+
 def write_rows(group: zarr.Group, offset: int, episodes: Episodes) -> None:
     """Write `episodes` into rows [offset, offset + len) of every episode array."""
     end = offset + len(episodes)
-    # Array config is not stored in metadata: reopened arrays must be told again to write all-zero chunks too.
-    with zarr.config.set({"array.write_empty_chunks": True}):
-        for name, arr in episodes.arrays().items():
-            group[name][offset:end] = arr
+    for name, arr in episodes.arrays().items():
+        writable(group[name])[offset:end] = arr
 
 
 def write_episode_group(path: Path, episodes: Episodes, attrs: dict[str, Any]) -> None:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import os
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +34,7 @@ from dataset.shards import (
     remove_stale_temps,
     store_bytes,
     temp_path,
-    write_rows,
+    writable,
 )
 from dataset.stats import StatsAccumulator
 from dataset.windows import H_FUTURE, K_HIST, window_index
@@ -42,7 +43,8 @@ SPLITS = ("train", "val", "test")
 SPLIT_KIND = "split"
 SPLIT_JSON = "split.json"
 STATS_JSON = "stats.json"
-_READ_ROWS = 64  # episodes read from a raw shard at a time
+_READ_ROWS = 64  # episodes read from a raw shard at a time (by each thread)
+SMALL_ARRAYS = ("actions", "grasp_mask", "task", "episode_id")  # gathered in memory, written once per store
 
 
 def split_store(split_dir: Path, name: str) -> Path:
@@ -83,10 +85,13 @@ def assign_splits(episode_ids: np.ndarray, tasks: np.ndarray, fractions, seed: i
 # ------------------------------------------------------------------------------------------------
 
 def split(raw_dir: Path, out_dir: Path, fractions=(0.8, 0.1, 0.1), stride: int = 2, seed: int = 0,
-          progress: bool = True) -> dict:
-    """Write SPLITDIR (see module docstring) atomically; an identical finished split is kept (skipped=True)."""
+          progress: bool = True, workers: int | None = None) -> dict:
+    """Write SPLITDIR (see module docstring) atomically; an identical finished split is kept (skipped=True).
+
+    workers: threads copying raw shards (default min(16, cores)); the result does not depend on it."""
     fractions = validate_fractions(fractions)
     positive_int("stride", stride)
+    workers = min(16, os.cpu_count() or 1) if workers is None else positive_int("workers", workers)
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise ValueError(f"seed must be an integer, got {seed!r}")
     raw = RawDataset(raw_dir)
@@ -123,8 +128,9 @@ def split(raw_dir: Path, out_dir: Path, fractions=(0.8, 0.1, 0.1), stride: int =
     tmp = temp_path(out_dir)
     tmp.mkdir()
     try:
-        summary = _write_splits(raw, tmp, shards, assignment, all_ids, all_tasks, counts, num_frames, params,
-                                progress)
+        sizes = [g["episode_id"].shape[0] for g in groups]
+        summary = _write_splits(raw, tmp, shards, sizes, assignment, all_ids, all_tasks, counts, num_frames, params,
+                                progress, workers)
         if out_dir.exists():
             out_dir.rmdir()  # _existing_split allowed only an empty directory
         os.rename(tmp, out_dir)
@@ -152,42 +158,41 @@ def _existing_split(out_dir: Path, params: dict) -> dict | None:
     return None
 
 
-def _write_splits(raw: RawDataset, tmp: Path, shards: list[int], assignment: np.ndarray, all_ids: np.ndarray,
-                  all_tasks: np.ndarray, counts: np.ndarray, num_frames: int, params: dict, progress: bool) -> dict:
+def _write_splits(raw: RawDataset, tmp: Path, shards: list[int], sizes: list[int], assignment: np.ndarray,
+                  all_ids: np.ndarray, all_tasks: np.ndarray, counts: np.ndarray, num_frames: int, params: dict,
+                  progress: bool, workers: int) -> dict:
     num_vertices = int(raw.params["num_vertices"])
     attrs = {"kind": SPLIT_KIND, "template_hash": raw.template_hash, "seed": raw.params["seed"],
              "sim_config": raw.params["sim_config"], "split_params": params, "versions": package_versions()}
     groups = {name: create_episode_group(tmp / f"{name}.zarr", int(counts[i]), num_frames, num_vertices,
                                          {**attrs, "split": name, "num_episodes": int(counts[i])})
               for i, name in enumerate(SPLITS)}
-    offsets = dict.fromkeys(SPLITS, 0)
+    # Store rows follow raw order, so each shard's episodes of a split fill one row range known in advance: the
+    # shards are processed in parallel, each writing its own positions chunks (one per episode). The small arrays,
+    # whose chunks span many episodes, are gathered here and written once; the train statistics of each shard are
+    # merged in shard order, so the result does not depend on which thread finished first.
+    starts = np.concatenate([[0], np.cumsum(sizes)])
+    per_shard = np.stack([np.bincount(assignment[starts[j]:starts[j + 1]], minlength=3) for j in range(len(shards))])
+    offsets = np.concatenate([np.zeros((1, 3), np.int64), np.cumsum(per_shard, axis=0)])  # (shards + 1, 3)
+    small = {name: {"actions": np.empty((int(counts[i]), num_frames - 1, 3), np.float32),
+                    "grasp_mask": np.empty((int(counts[i]), num_vertices), bool),
+                    "task": np.empty(int(counts[i]), np.int64), "episode_id": np.empty(int(counts[i]), np.int64)}
+             for i, name in enumerate(SPLITS)}
     stats = StatsAccumulator()
-    cursor = 0
-    with episode_progress(f"split {raw.path.name}", len(all_ids), enabled=progress) as advance:
-        for k in shards:
-            shard = raw.open_shard(k)
-            num = shard["episode_id"].shape[0]
-            for lo in range(0, num, _READ_ROWS):
-                hi = min(lo + _READ_ROWS, num)
-                try:
-                    block = Episodes.from_group(shard, slice(lo, hi))
-                except Exception as exc:  # CRC / codec failures come as several exception types
-                    raise ValueError(f"{raw.shard_path(k)} is corrupted (episodes {lo}..{hi - 1}): "
-                                     f"{str(exc).splitlines()[0]}; run `mpd data check`") from exc
-                where = assignment[cursor + lo:cursor + hi]
-                for i, name in enumerate(SPLITS):
-                    rows = np.flatnonzero(where == i)
-                    if len(rows) == 0:
-                        continue
-                    part = block.select(rows)
-                    if not all(np.isfinite(a).all() for a in (part.positions, part.actions)):
-                        raise ValueError(f"{raw.shard_path(k)} holds non-finite values; run `mpd data check`")
-                    write_rows(groups[name], offsets[name], part)
-                    offsets[name] += len(part)
-                    if name == "train":
-                        stats.update(part)
-                advance(hi - lo)
-            cursor += num
+    with episode_progress(f"split {raw.path.name}", len(all_ids), enabled=progress) as advance, \
+            ThreadPoolExecutor(max_workers=workers, thread_name_prefix="split") as pool:
+        futures = [pool.submit(_copy_shard, raw, k, groups, assignment[starts[j]:starts[j + 1]], offsets[j],
+                               advance) for j, k in enumerate(shards)]
+        for j, fut in enumerate(futures):
+            parts, shard_stats = fut.result()
+            stats.merge(shard_stats)
+            for i, name in enumerate(SPLITS):
+                rows = slice(int(offsets[j, i]), int(offsets[j + 1, i]))
+                for field, values in parts[name].items():
+                    small[name][field][rows] = values
+    for name in SPLITS:
+        for field, values in small[name].items():
+            writable(groups[name][field])[:] = values
 
     summary: dict = {"episodes": int(len(all_ids))}
     split_ids = {}
@@ -212,3 +217,39 @@ def _write_splits(raw: RawDataset, tmp: Path, shards: list[int], assignment: np.
                                          "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                                          "versions": package_versions()})
     return summary
+
+
+def _copy_shard(raw: RawDataset, k: int, groups: dict, where: np.ndarray, offsets: np.ndarray,
+                advance) -> tuple[dict, StatsAccumulator]:
+    """Copy raw shard k's episodes of split i into rows offsets[i]... of its store (positions written here, chunk by
+    chunk; the small arrays returned: {split: {array: values}}), checking them, with the statistics of its train
+    episodes."""
+    shard = raw.open_shard(k)
+    num = shard["episode_id"].shape[0]
+    stats = StatsAccumulator()
+    small: dict[str, dict[str, list]] = {name: {field: [] for field in SMALL_ARRAYS} for name in SPLITS}
+    filled = [int(o) for o in offsets]
+    positions = {name: writable(groups[name]["positions"]) for name in SPLITS}
+    for lo in range(0, num, _READ_ROWS):
+        hi = min(lo + _READ_ROWS, num)
+        try:
+            block = Episodes.from_group(shard, slice(lo, hi))
+        except Exception as exc:  # CRC / codec failures come as several exception types
+            raise ValueError(f"{raw.shard_path(k)} is corrupted (episodes {lo}..{hi - 1}): "
+                             f"{str(exc).splitlines()[0]}; run `mpd data check`") from exc
+        for i, name in enumerate(SPLITS):
+            rows = np.flatnonzero(where[lo:hi] == i)
+            if len(rows) == 0:
+                continue
+            part = block.select(rows)
+            if not all(np.isfinite(a).all() for a in (part.positions, part.actions)):
+                raise ValueError(f"{raw.shard_path(k)} holds non-finite values; run `mpd data check`")
+            positions[name][filled[i]:filled[i] + len(part)] = part.positions
+            filled[i] += len(part)
+            for field in SMALL_ARRAYS:
+                small[name][field].append(getattr(part, field))
+            if name == "train":
+                stats.update(part)
+        advance(hi - lo)
+    return {name: {field: np.concatenate(v) for field, v in arrays.items() if v}
+            for name, arrays in small.items()}, stats

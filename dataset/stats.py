@@ -90,7 +90,14 @@ class MomentAccumulator:
         if m == 0:
             return
         batch_mean = x.mean(axis=0)
-        batch_m2 = ((x - batch_mean) ** 2).sum(axis=0)
+        self._combine(m, batch_mean, ((x - batch_mean) ** 2).sum(axis=0))
+
+    def merge(self, other: MomentAccumulator) -> None:
+        """Fold in another accumulator's moments, as if its values had come through `update` as one batch."""
+        if other.count:
+            self._combine(other.count, other.mean, other.m2)
+
+    def _combine(self, m: int, batch_mean: np.ndarray, batch_m2: np.ndarray) -> None:
         total = self.count + m
         delta = batch_mean - self.mean
         self.mean = self.mean + delta * (m / total)
@@ -130,6 +137,12 @@ class StatsAccumulator:
             for term, values in terms.items():
                 self.moments[term].update(values)
         self.num_episodes += len(episodes)
+
+    def merge(self, other: StatsAccumulator) -> None:
+        """Fold in the episodes another accumulator has seen (split feeds one per raw shard, merged in order)."""
+        for term, acc in self.moments.items():
+            acc.merge(other.moments[term])
+        self.num_episodes += other.num_episodes
 
     def result(self) -> NormStats:
         kwargs = {"num_episodes": self.num_episodes}

@@ -87,6 +87,21 @@ def test_streaming_moments_do_not_depend_on_chunking():
     np.testing.assert_allclose(acc.std(), x.std(0), rtol=1e-12)
 
 
+def test_merged_moments_equal_one_pass_over_all_values():
+    x = np.random.default_rng(1).normal(-1.0, 0.5, (900, 3))
+    parts = []
+    for lo, hi in [(0, 300), (300, 301), (301, 900)]:
+        acc = MomentAccumulator()
+        acc.update(x[lo:hi])
+        parts.append(acc)
+    total = MomentAccumulator()
+    for acc in [MomentAccumulator(), *parts]:  # an empty one merges as nothing
+        total.merge(acc)
+    assert total.count == 900
+    np.testing.assert_allclose(total.mean, x.mean(0), rtol=1e-12)
+    np.testing.assert_allclose(total.std(), x.std(0), rtol=1e-12)
+
+
 def test_split_is_deterministic_and_an_identical_rerun_is_skipped(raw_dir, split_dir, tmp_path):
     again = tmp_path / "again"
     s = split(raw_dir, again, fractions=(0.6, 0.2, 0.2), stride=2, seed=1, progress=False)
@@ -100,6 +115,18 @@ def test_split_is_deterministic_and_an_identical_rerun_is_skipped(raw_dir, split
     with pytest.raises(ValueError, match=r"different parameters \(stride\)"):
         split(raw_dir, again, fractions=(0.6, 0.2, 0.2), stride=3, seed=1, progress=False)
     assert (again / "split.json").stat().st_mtime_ns == mtime
+
+
+def test_split_does_not_depend_on_its_threads(raw_dir, split_dir, tmp_path):
+    # split_dir was split with the default threads (each raw shard in its own); one thread must write the same.
+    serial = tmp_path / "serial"
+    split(raw_dir, serial, fractions=(0.6, 0.2, 0.2), stride=2, seed=1, progress=False, workers=1)
+    assert (split_dir / "stats.json").read_text() == (serial / "stats.json").read_text()
+    for name in ("train", "val", "test"):
+        a, b = zarr.open_group(str(split_dir / f"{name}.zarr"), mode="r"), zarr.open_group(str(serial / f"{name}.zarr"),
+                                                                                           mode="r")
+        for array in ("positions", "actions", "grasp_mask", "task", "episode_id", "windows"):
+            np.testing.assert_array_equal(a[array][:], b[array][:], err_msg=f"{name}/{array}")
 
 
 # ------------------------------------------------------------------------------------------------
