@@ -115,6 +115,7 @@ def generate_cmd(
     batch: int = typer.Option(64, help="Episodes simulated together in one launch."),
     seed: int = typer.Option(0, help="Dataset seed: episode i depends only on (seed, i)."),
     workers: int = typer.Option(1, help="Parallel simulator processes (CPU)."),
+    writers: int | None = typer.Option(None, help="Threads writing shards beside the simulation (default: up to 4)."),
     tasks: list[str] | None = typer.Option(None, help="Subset of tasks (repeat or comma-separate)."),
     shard_size: int = typer.Option(256, help="Episodes per zarr shard."),
     shard_index: int = typer.Option(0, help="This job's part when the job is split (0-based)."),
@@ -131,7 +132,7 @@ def generate_cmd(
         cfg = load_config(config)
         kwargs.update(sim_config=cfg.sim, template=make_template(cfg.template), max_attempts=cfg.generate.max_attempts)
     summary = generate(
-        out_dir=out, episodes=episodes, seed=seed, device=device, batch=batch, workers=workers,
+        out_dir=out, episodes=episodes, seed=seed, device=device, batch=batch, workers=workers, writers=writers,
         tasks=_parse_tasks(tasks), shard_size=shard_size, shard_index=shard_index, num_shards=num_shards, **kwargs,
     )
     typer.echo(

@@ -47,6 +47,7 @@ TITLE = "# Dataset benchmark"
 STAGE_NOTES = {
     "plan": "scripting the episodes (host; overlaps the device's previous batch)",
     "launch": "reset + enqueueing the control steps (on the CPU: the simulation itself)",
+    "check": "launching the validity kernel (on the CPU: the check itself; on a GPU it runs in `wait`)",
     "wait": "host blocked until the device is done (simulation, validity kernel, copy to host)",
     "sort": "accepted episodes copied into their shards (overlaps the device's next batch)",
     "write": "shard compression + checksums + files, summed over writer threads (overlap everything)",
@@ -106,7 +107,7 @@ def bench_generation(out: Path, device: str, episodes: int, batch: int, workers:
                  max_attempts=1)
     simulated = s["written"] + s["rejected"]
     rate = simulated / s["seconds"]
-    return {"episodes": episodes, "batch": batch, "workers": workers, "writers": writers, "seconds": s["seconds"],
+    return {"episodes": episodes, "batch": batch, "workers": workers, "writers": s["writers"], "seconds": s["seconds"],
             "written": s["written"], "rejected": s["rejected"], "episodes_per_s": rate,
             "paper_scale_minutes": PAPER_EPISODES / rate / 60.0, "stages": s["stages"],
             "bytes_per_episode": s["bytes"] / s["written"] if s["written"] else None}

@@ -98,7 +98,8 @@ class EpisodeRunner:
     returns; on CUDA it returns while the GPU works, so the caller can plan the next batch meanwhile (on the CPU the
     work is done by then). `collect` waits for it. A collected batch's positions are a view of a host buffer that
     the batch after next of the same size overwrites: copy what must outlive it. `seconds` accumulates the host's
-    time in `launch` and blocked in `collect`.
+    time in `launch` (reset and stepping; on the CPU the simulation itself), in launching the validity check (on the
+    CPU: the check itself) and blocked in `collect`.
     """
 
     def __init__(self, template: Template, config: SimConfig, device: str = "cpu") -> None:
@@ -107,7 +108,7 @@ class EpisodeRunner:
         self.geometry = TaskGeometry(template, config.grasp_radius)
         self._sized: dict[int, _SizedBuffers] = {}
         self._pending: tuple | None = None
-        self.seconds = {"launch": 0.0, "wait": 0.0}
+        self.seconds = {"launch": 0.0, "check": 0.0, "wait": 0.0}
 
     def buffers(self, batch: int) -> _SizedBuffers:
         if batch not in self._sized:
@@ -133,11 +134,13 @@ class EpisodeRunner:
         host = buf.host_records[buf.turn % len(buf.host_records)]
         buf.turn += 1
         self._record_episodes(solver, plans, record)
+        checked = time.perf_counter()
         buf.checker.launch(record, t_frames, solver.candidate_overflow)
+        self.seconds["check"] += time.perf_counter() - checked
         if host is not record:
             wp.copy(host, record)  # device -> pinned host: asynchronous
         self._pending = (buf, host, batch)
-        self.seconds["launch"] += time.perf_counter() - start
+        self.seconds["launch"] += checked - start
 
     def _record_episodes(self, solver: ClothSolver, plans: list, record: wp.array) -> None:
         """Step the reset solver through the plans' actions, every frame into `record` (B * T * N, episode-major)."""

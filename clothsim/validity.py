@@ -17,9 +17,12 @@ import warp as wp
 from clothsim.config import SimConfig
 from clothsim.template import Template
 
-wp.set_module_options({"enable_backward": False})
+wp.set_module_options({"enable_backward": False, "optimization_level": 3})
 
-CHECK_LANES = 64  # threads per episode scanning its frames; each keeps its own extremes, the host takes the max
+# Threads per episode scanning its frames (each keeps its own extremes, the host takes the max: the same numbers for
+# any count): many on a GPU; one on the CPU, where a launch's threads run one after another and one thread reads
+# each frame in order (5x faster than 64 lanes striding through it).
+CUDA_CHECK_LANES = 64
 NON_FINITE = wp.constant(1)  # bits of an episode's flags
 CONTACT_OVERFLOW = wp.constant(2)
 
@@ -79,34 +82,27 @@ def episode_extremes(
 ):
     b, lane = wp.tid()
     n = num_vertices
-    base = b * num_frames * n
+    num_edges = edge_i.shape[0]
     move = wp.float32(0.0)  # dynamic loop variables
     depth = wp.float32(-1.0e30)
-    bad = wp.int32(0)
-    k = lane
-    while k < num_frames * n:  # every vertex of every frame
-        x = record[base + k]
-        if not wp.isfinite(x):
-            bad = bad | NON_FINITE
-        depth = wp.max(depth, -x[1])
-        if k >= n:
-            move = wp.max(move, wp.length(x - record[base + k - n]))
-        k += lanes
-    num_edges = edge_i.shape[0]
     strain = wp.float32(0.0)
-    k = lane
-    while k < num_frames * num_edges:  # every edge of every frame
-        t = k // num_edges
-        e = k - t * num_edges
-        frame = base + t * n
-        rest = edge_rest[e]
-        strain = wp.max(strain, wp.abs(wp.length(record[frame + edge_j[e]] - record[frame + edge_i[e]]) - rest) / rest)
-        k += lanes
-    k = lane
-    while k < n:
-        if overflow[b * n + k] != 0:
+    bad = wp.int32(0)
+    for t in range(num_frames):
+        frame = (b * num_frames + t) * n
+        for i in range(lane, n, lanes):  # every vertex of the frame
+            x = record[frame + i]
+            if not wp.isfinite(x):
+                bad = bad | NON_FINITE
+            depth = wp.max(depth, -x[1])
+            if t > 0:
+                move = wp.max(move, wp.length(x - record[frame - n + i]))
+        for e in range(lane, num_edges, lanes):  # every edge of the frame
+            rest = edge_rest[e]
+            length = wp.length(record[frame + edge_j[e]] - record[frame + edge_i[e]])
+            strain = wp.max(strain, wp.abs(length - rest) / rest)
+    for i in range(lane, n, lanes):
+        if overflow[b * n + i] != 0:
             bad = bad | CONTACT_OVERFLOW
-        k += lanes
     out = b * lanes + lane
     worst_strain[out] = strain
     worst_move[out] = move
@@ -130,11 +126,12 @@ class EpisodeChecker:
 
     def __init__(self, template: Template, config: SimConfig, batch: int, device: str) -> None:
         self.config, self.batch, self.device = config, int(batch), device
+        self.lanes = CUDA_CHECK_LANES if wp.get_device(device).is_cuda else 1
         self.num_vertices = template.num_vertices
         self.edge_i = wp.array(template.edges[:, 0].astype(np.int32), dtype=wp.int32, device=device)
         self.edge_j = wp.array(template.edges[:, 1].astype(np.int32), dtype=wp.int32, device=device)
         self.edge_rest = wp.array(template.rest_lengths, dtype=wp.float32, device=device)
-        size = self.batch * CHECK_LANES
+        size = self.batch * self.lanes
         self.worst_strain = wp.zeros(size, dtype=wp.float32, device=device)
         self.worst_move = wp.zeros(size, dtype=wp.float32, device=device)
         self.worst_depth = wp.zeros(size, dtype=wp.float32, device=device)
@@ -142,15 +139,15 @@ class EpisodeChecker:
 
     def launch(self, record: wp.array, num_frames: int, overflow: wp.array) -> None:
         """Enqueue the scan of `record` (B * T * N vec3, episode-major) and the solver's overflow flags."""
-        wp.launch(episode_extremes, dim=(self.batch, CHECK_LANES), device=self.device,
+        wp.launch(episode_extremes, dim=(self.batch, self.lanes), device=self.device,
                   inputs=[record, num_frames, self.num_vertices, self.edge_i, self.edge_j, self.edge_rest, overflow,
-                          CHECK_LANES],
+                          self.lanes],
                   outputs=[self.worst_strain, self.worst_move, self.worst_depth, self.flags])
 
     def extremes(self) -> EpisodeExtremes:
         """The launched scan's result (waits for it)."""
         def per_episode(arr: wp.array) -> np.ndarray:
-            return arr.numpy().reshape(self.batch, CHECK_LANES)
+            return arr.numpy().reshape(self.batch, self.lanes)
 
         flags = np.bitwise_or.reduce(per_episode(self.flags), axis=1)
         return EpisodeExtremes(worst_strain=per_episode(self.worst_strain).max(1),

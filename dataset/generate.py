@@ -137,7 +137,7 @@ def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", b
     writers: threads writing finished shards beside the simulation (default: min(4, cores) in one process, 1 per
     worker process); like batch and workers, it never changes the data.
     Returns {written, rejected, shortfall, skipped, bytes, shards_written, seconds, episodes_per_s, out_dir,
-    stages} (stages: seconds per generation stage, see _Stages).
+    writers, stages} (stages: seconds per generation stage, see _Stages).
     """
     from clothsim.config import SimConfig
     from clothsim.template import grid_template
@@ -203,7 +203,7 @@ def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", b
 
     seconds = time.perf_counter() - t0
     summary.update(seconds=seconds, episodes_per_s=(summary["written"] + summary["shortfall"]) / max(seconds, 1e-9),
-                   out_dir=str(out_dir), stages=stages.seconds)
+                   out_dir=str(out_dir), writers=writers, stages=stages.seconds)
     log.write(event="end", **summary)
     refresh_manifest_summary(out_dir)
     return summary
@@ -285,13 +285,14 @@ class _JsonlLog:
 #                                      Simulation loop (one process)
 # ------------------------------------------------------------------------------------------------
 
-STAGES = ("plan", "launch", "wait", "sort", "write", "write_wait")  # generation stages (seconds; see _Stages)
+STAGES = ("plan", "launch", "check", "wait", "sort", "write", "write_wait")  # generation stages (see _Stages)
 
 
 class _Stages:
     """Seconds spent per generation stage. plan: scripting the episodes (host); launch: reset and enqueueing the
-    control steps (on the CPU this is the simulation itself); wait: blocked until the device finished (simulation,
-    validity check, copy to the host); sort: copying accepted episodes into their shards; write: shard writes
+    control steps (on the CPU this is the simulation itself); check: launching the validity check (on the CPU, the
+    check itself); wait: blocked until the device finished (simulation, validity check, copy to the host); sort:
+    copying accepted episodes into their shards; write: shard writes
     (compression, checksums, files; summed over the writer threads, which run beside the rest); write_wait: the
     simulation loop blocked on the writers (too many shards queued, or the last ones at the end)."""
 
@@ -336,8 +337,7 @@ def _simulate_shards(job: _Job, shards: list[int], advance: Callable[[int], None
         return take, planned
 
     def launch(batch) -> None:
-        with stages.timed("launch"):
-            runner.launch(batch[1])
+        runner.launch(batch[1])
 
     with writer:
         current = next_batch()
@@ -360,7 +360,7 @@ def _simulate_shards(job: _Job, shards: list[int], advance: Callable[[int], None
                 current = next_batch()
                 launch(current)
         yield from writer.drain()
-    stages.seconds["wait"] += runner.seconds["wait"]
+    stages.add(runner.seconds)
 
 
 def _sort_outcomes(plan: EpisodePlan, buffers: dict, take: list[tuple[int, int]], out) -> tuple[list, int]:

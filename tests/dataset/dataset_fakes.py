@@ -55,7 +55,7 @@ class FakeRunner:
 
     def __init__(self, template, config, device="cpu"):
         self.template, self.config = template, config
-        self.seconds = {"launch": 0.0, "wait": 0.0}
+        self.seconds = {"launch": 0.0, "check": 0.0, "wait": 0.0}
         self._pending = None
 
     def plan(self, episode_ids, tasks, seed):

@@ -180,6 +180,7 @@ def _shifted(t):
     ({"batch": 0}, "batch must be"),
     ({"shard_size": -1}, "shard_size must be"),
     ({"workers": 0}, "workers must be"),
+    ({"writers": 0}, "writers must be a positive integer"),
     ({"shard_index": 2, "num_shards": 2}, "shard_index must be in 0..1"),
     ({"num_shards": 0}, "num_shards must be"),
     ({"seed": -1}, "seed must be a non-negative integer"),
