@@ -257,6 +257,18 @@ def long_range_pairs(template: Template, hops: tuple[int, ...]) -> np.ndarray:
     return np.array(sorted(pairs), np.int64).reshape(-1, 2)
 
 
+_LONG_RANGE_PAIRS: dict[tuple[str, tuple[int, ...]], np.ndarray] = {}
+
+
+def template_long_range_pairs(template: Template, hops: tuple[int, ...]) -> np.ndarray:
+    """`long_range_pairs`, computed once per template and hops in a process (~1.5 s of Python loops for the 40 x 40
+    cloth: a generation run builds a solver for every batch size it meets)."""
+    key = (template.template_hash(), hops)
+    if key not in _LONG_RANGE_PAIRS:
+        _LONG_RANGE_PAIRS[key] = long_range_pairs(template, hops)
+    return _LONG_RANGE_PAIRS[key].copy()
+
+
 def lumped_masses(template: Template, areal_density: float) -> np.ndarray:
     """(N,) vertex masses: a third of each adjacent triangle's area times the areal density."""
     p = template.rest_positions.astype(np.float64)
@@ -329,7 +341,7 @@ class ClothSolver:
         compliance = np.array([config.stretch_compliance, config.shear_compliance, config.bend_compliance])[kinds]
         self.constraint_kinds = kinds
         self.constraint_pairs = pairs
-        long_pairs = long_range_pairs(template, config.long_range_hops)
+        long_pairs = template_long_range_pairs(template, tuple(config.long_range_hops))
         long_order, self.long_ranges = colour_order(long_pairs, n)
         long_pairs = long_pairs[long_order]
 
