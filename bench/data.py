@@ -239,7 +239,7 @@ def write_report(result: dict) -> Path:
     raw_path.write_text(json.dumps(runs, indent=2) + "\n")
     md = out_dir / "bench-data.md"
     preamble = "\n".join([TITLE, "", "Written by `bench/data.py` (see its docstring for what each row measures); one "
-                          "section per device, replaced by a rerun.", ""])
+                          "section per device, replaced by a rerun (the analysis section is written by hand).", ""])
     write_section(md, key, render_section(result), preamble)
     return md
 
