@@ -292,9 +292,9 @@ class _Stages:
     """Seconds spent per generation stage. plan: scripting the episodes (host); launch: reset and enqueueing the
     control steps (on the CPU this is the simulation itself); check: launching the validity check (on the CPU, the
     check itself); wait: blocked until the device finished (simulation, validity check, copy to the host); sort:
-    copying accepted episodes into their shards; write: shard writes
-    (compression, checksums, files; summed over the writer threads, which run beside the rest); write_wait: the
-    simulation loop blocked on the writers (too many shards queued, or the last ones at the end)."""
+    copying accepted episodes into their shards; write: shard writes (compression, checksums, files; summed over
+    the writer threads, which run beside the rest); write_wait: the simulation loop blocked on the writers (too many
+    shards queued, or the last ones at the end)."""
 
     def __init__(self) -> None:
         self.seconds = dict.fromkeys(STAGES, 0.0)
@@ -336,18 +336,15 @@ def _simulate_shards(job: _Job, shards: list[int], advance: Callable[[int], None
                                   [plan.task_of(slot) for slot, _ in take], job.seed)
         return take, planned
 
-    def launch(batch) -> None:
-        runner.launch(batch[1])
-
     with writer:
-        current = next_batch()
+        current = next_batch()  # (slots with their attempt, PlannedBatch)
         if current is not None:
-            launch(current)
+            runner.launch(current[1])
         while current is not None:
             upcoming = next_batch()  # planned while the device runs `current`
             out = runner.collect()
             if upcoming is not None:
-                launch(upcoming)  # on CUDA: simulated while `current` is sorted and written
+                runner.launch(upcoming[1])  # on CUDA: simulated while `current` is sorted and written
             with stages.timed("sort"):
                 retry, resolved = _sort_outcomes(plan, buffers, current[0], out)
             pending.extendleft(reversed(retry))  # retries first, so their shard completes early
@@ -358,7 +355,7 @@ def _simulate_shards(job: _Job, shards: list[int], advance: Callable[[int], None
             current = upcoming
             if current is None and pending:  # retries of the last batch: one more
                 current = next_batch()
-                launch(current)
+                runner.launch(current[1])
         yield from writer.drain()
     stages.add(runner.seconds)
 
