@@ -40,7 +40,11 @@ _ROWS_PER_CHUNK = 256  # small per-episode arrays: one chunk covers this many ep
 
 
 def _compressors() -> list:
-    return [BloscCodec(cname="zstd", clevel=3, shuffle="shuffle"), Crc32cCodec()]
+    # LZ4 over byte-shuffled float32: one 40 x 40 episode (730 kB) encodes in ~2 ms and decodes in ~0.9 ms on one
+    # core for 556 kB, against zstd level 3's ~13 ms / 3 ms for 493 kB (the format until commit 81d1e5e, still read:
+    # zarr decodes whatever codec a store's metadata names). At the paper's scale that is ~7 CPU-minutes of
+    # compression less per pass over the data for 13 % more disk (17 GB instead of 15 GB).
+    return [BloscCodec(cname="lz4", clevel=5, shuffle="shuffle"), Crc32cCodec()]
 
 
 def package_versions() -> dict[str, str]:
@@ -116,13 +120,17 @@ def create_array(group: zarr.Group, name: str, shape: tuple, chunks: tuple, dtyp
                               fill_value=0, config={"write_empty_chunks": True})
 
 
+def writable(array: zarr.Array) -> zarr.Array:
+    """`array` told to write every chunk, all-zero ones too. Array config is not stored in metadata, so a reopened
+    array must be told again; per array rather than through zarr's global config, which threads would share."""
+    return array.with_config({"write_empty_chunks": True})
+
+
 def write_rows(group: zarr.Group, offset: int, episodes: Episodes) -> None:
     """Write `episodes` into rows [offset, offset + len) of every episode array."""
     end = offset + len(episodes)
-    # Array config is not stored in metadata: reopened arrays must be told again to write all-zero chunks too.
-    with zarr.config.set({"array.write_empty_chunks": True}):
-        for name, arr in episodes.arrays().items():
-            group[name][offset:end] = arr
+    for name, arr in episodes.arrays().items():
+        writable(group[name])[offset:end] = arr
 
 
 def write_episode_group(path: Path, episodes: Episodes, attrs: dict[str, Any]) -> None:
