@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# On the GPU machine, after the three staging calls of bench/gpu_wheels.sh copied their parts into /tmp/wp:
+# On the GPU machine, after the staging calls of bench/gpu_wheels.sh copied their parts into /tmp/wp:
 # check warp's parts against their sha256, unpack warp-lang into /tmp/site, pip-install the other wheels there.
 # Idempotent: a second run on the same machine does nothing. Use with `export PYTHONPATH=/tmp/site:$PWD`.
 set -euo pipefail
@@ -7,7 +7,7 @@ if python3 -c "import sys; sys.path.insert(0, '/tmp/site'); import warp, zarr" 2
   echo "gpu_install: /tmp/site already holds warp and zarr"; exit 0
 fi
 cd /tmp/wp
-cat warp.part00 warp.part01 warp.part02 > warp.tar.xz
+cat warp.part* > warp.tar.xz
 sha256sum -c warp.sha256
 mkdir -p /tmp/site
 python3 -c "import tarfile; tarfile.open('warp.tar.xz').extractall('/tmp/site')"
