@@ -32,9 +32,11 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 TRAIN_KINDS = ("prior", "residual", "ddpm")
-# Seconds each evaluation stage took at the h100 config (with margin): started only when that much time is left.
-STAGE_SECONDS = {"sweep": 150, "evaluate": 170, "nfe": 120, "report": 90}
-MIN_TRAIN_SECONDS = 75       # a training stage is not started with less time left than this
+# Seconds each evaluation stage is expected to take at the h100 config (with margin): started only when that much
+# time is left, so that the call still packs its state before the device tool's limit.
+STAGE_SECONDS = {"sweep": 90, "evaluate": 100, "nfe": 70, "report": 70}
+# A training stage is not started with less time left: the Residual DiT first fills its prior cache (~1 minute).
+MIN_TRAIN_SECONDS = {"prior": 75, "residual": 150, "ddpm": 75}
 EXIT_MARGIN_S = 35           # what a stopping training stage needs to validate, checkpoint and exit
 PART_BYTES = 15 * 2**20      # the device tool brings back files of at most 16 MiB
 MAX_RESUME_BYTES = 40 * 2**20  # a larger optimizer state stays behind (the next machine warm-starts instead)
@@ -134,7 +136,7 @@ class Call:
         if ckpt is not None and ckpt.get("finished"):
             return True
         left = self.left()
-        if left < MIN_TRAIN_SECONDS:
+        if left < MIN_TRAIN_SECONDS[kind]:
             return False
         ckpt_dir = self.run_dir / "checkpoints" / kind
         args = ["train", kind, "--config", self.config, "--stop-after", f"{left - EXIT_MARGIN_S:.0f}"]
