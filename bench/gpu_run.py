@@ -170,9 +170,11 @@ class Call:
         return rc == 0 and artifact.is_file()
 
     def stages(self) -> None:
-        for kind in TRAIN_KINDS:
-            if not self.train(kind):
-                return
+        # A stage that does not fit what is left of this call does not stop the next one from using it (the
+        # DiT-DDPM baseline needs neither of the others).
+        finished = [self.train(kind) for kind in TRAIN_KINDS]
+        if not all(finished):
+            return
         res, ev = self.run_dir / "results", self.cfg.eval
         chain = [("sweep", res / "sweep.json", ("sweep", "--split", ev.sweep_split)),
                  ("evaluate", res / f"evaluation_{ev.split}.json",
