@@ -172,8 +172,11 @@ class Call:
     def stages(self) -> None:
         # A stage that does not fit what is left of this call does not stop the next one from using it (the
         # DiT-DDPM baseline needs neither of the others).
-        finished = [self.train(kind) for kind in TRAIN_KINDS]
-        if not all(finished):
+        finished = {}
+        for kind in TRAIN_KINDS:
+            needs_prior = kind == "residual" and not finished["prior"]  # it trains on the finished prior
+            finished[kind] = False if needs_prior else self.train(kind)
+        if not all(finished.values()):
             return
         res, ev = self.run_dir / "results", self.cfg.eval
         chain = [("sweep", res / "sweep.json", ("sweep", "--split", ev.sweep_split)),
