@@ -35,8 +35,11 @@ TRAIN_KINDS = ("prior", "residual", "ddpm")
 # Seconds each evaluation stage is expected to take at the h100 config (with margin): started only when that much
 # time is left, so that the call still packs its state before the device tool's limit.
 STAGE_SECONDS = {"sweep": 90, "evaluate": 100, "nfe": 70, "report": 70}
-# A training stage is not started with less time left: the Residual DiT first fills its prior cache (~1 minute).
-MIN_TRAIN_SECONDS = {"prior": 75, "residual": 150, "ddpm": 75}
+# A stage that has not started yet starts only when its whole time budget and these seconds (compilation, the
+# Residual DiT's prior cache, validations and checkpoints) fit what is left, so that it need not span calls (a
+# resumed Residual DiT would fill its cache again); one that has started continues when MIN_RESUME_SECONDS are left.
+START_EXTRA_SECONDS = {"prior": 40, "residual": 90, "ddpm": 40}
+MIN_RESUME_SECONDS = {"prior": 60, "residual": 120, "ddpm": 60}
 EXIT_MARGIN_S = 35           # what a stopping training stage needs to validate, checkpoint and exit
 PART_BYTES = 15 * 2**20      # the device tool brings back files of at most 16 MiB
 MAX_RESUME_BYTES = 40 * 2**20  # a larger optimizer state stays behind (the next machine warm-starts instead)
@@ -136,7 +139,11 @@ class Call:
         if ckpt is not None and ckpt.get("finished"):
             return True
         left = self.left()
-        if left < MIN_TRAIN_SECONDS[kind]:
+        started = ckpt is not None or (self.run_dir / "checkpoints" / kind / "resume.pt").is_file()
+        need = (MIN_RESUME_SECONDS[kind] if started
+                else self.cfg.train_config(kind).time_budget_s + START_EXTRA_SECONDS[kind])
+        if left < need:
+            self.stage(f"train {kind}", skipped=f"{left:.0f} s left, {need:.0f} s needed")
             return False
         ckpt_dir = self.run_dir / "checkpoints" / kind
         args = ["train", kind, "--config", self.config, "--stop-after", f"{left - EXIT_MARGIN_S:.0f}"]
