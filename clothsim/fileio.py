@@ -3,21 +3,21 @@
 from __future__ import annotations
 
 import os
-import tempfile
+import secrets
 from collections.abc import Callable
 from pathlib import Path
 
 
 def write_atomically(path: str | os.PathLike, write: Callable[[Path], object]) -> Path:
-    """Call write(tmp) on a private temporary sibling of `path`, then rename it over `path`.
+    """Call write(tmp) on a temporary sibling of `path`, then rename it over `path`.
 
     The temporary file keeps `path`'s suffix, so writers that pick the format from the extension (savefig, imageio,
-    torch.save) behave as for `path` itself; on any failure it is removed and the exception propagates."""
+    torch.save) behave as for `path` itself; on any failure it is removed and the exception propagates. It is
+    created with the mode an ordinary `open(path, "w")` gives (0666 less the umask), so the renamed file is as
+    readable by others as any other output (mkstemp's private 0600 would not be)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".tmp-{path.stem}-", suffix=path.suffix)
-    os.close(fd)
-    tmp = Path(name)
+    tmp = _create_sibling(path)
     try:
         write(tmp)
         os.replace(tmp, path)
@@ -25,3 +25,15 @@ def write_atomically(path: str | os.PathLike, write: Callable[[Path], object]) -
         tmp.unlink(missing_ok=True)
         raise
     return path
+
+
+def _create_sibling(path: Path) -> Path:
+    """A new empty file `.tmp-<stem>-<random><suffix>` beside `path` (O_EXCL: never someone else's file)."""
+    for _ in range(100):
+        tmp = path.parent / f".tmp-{path.stem}-{secrets.token_hex(4)}{path.suffix}"
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))  # the umask applies, as for open()
+        except FileExistsError:
+            continue
+        return tmp
+    raise FileExistsError(f"could not create a temporary file beside {path}")

@@ -10,7 +10,7 @@ from clothsim.fileio import write_atomically
 
 
 def write_text_atomic(path: Path, text: str) -> None:
-    """Write text to a private temporary file beside `path`, then rename it over `path`."""
+    """Write text to a temporary file beside `path`, then rename it over `path` (mode as for open(): the umask)."""
     write_atomically(path, lambda tmp: tmp.write_text(text))
 
 
