@@ -10,6 +10,7 @@ Two files per stage in `runs/<name>/checkpoints/<kind>/`:
 from __future__ import annotations
 
 import pickle
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -26,16 +27,29 @@ def save_atomic(obj: Any, path: str | Path) -> Path:
 
 
 def load_file(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
-    """torch.load with weights_only=True (no pickled code runs); FileNotFoundError names the path."""
+    """torch.load with weights_only=True (no pickled code runs); every failure is one line naming the path."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
+    size = path.stat().st_size
+    if size == 0:
+        raise ValueError(f"{path} is empty (0 bytes): not a checkpoint")
+    if not zipfile.is_zipfile(path):  # torch.save writes a zip archive; anything else is not one of ours
+        with open(path, "rb") as fh:
+            zip_start = fh.read(4) == b"PK\x03\x04"
+        if zip_start:  # the archive's directory sits at its end: a cut-off write loses it
+            raise ValueError(f"checkpoint {path} is unreadable: truncated or damaged ({size:,} bytes)")
+        raise ValueError(f"{path} is not a checkpoint (not a torch.save archive; {size:,} bytes)")
     try:
-        return torch.load(path, map_location=map_location, weights_only=True)
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError:  # weights_only refused an object that is not tensors / plain containers
         raise ValueError(f"checkpoint {path} holds objects other than weights; refusing to unpickle it") from None
-    except (RuntimeError, EOFError) as exc:  # truncated or not a torch file
-        raise ValueError(f"checkpoint {path} is unreadable: {str(exc).splitlines()[0]}") from None
+    except (RuntimeError, EOFError, zipfile.BadZipFile) as exc:  # truncated or damaged archive
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"checkpoint {path} is unreadable: {reason}") from None
+    if not isinstance(ckpt, dict):
+        raise ValueError(f"{path} is not a checkpoint (holds a {type(ckpt).__name__}, not a dict)")
+    return ckpt
 
 
 def check_checkpoint(ckpt: dict, path: str | Path, kind: str, template_hash: str | None) -> None:

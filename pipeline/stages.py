@@ -17,7 +17,7 @@ from models.decoder import future_displacements
 from models.graph import MeshGraph
 from models.mesh_prior import MeshPriorGNN
 from models.residual_dit import ResidualDiT
-from pipeline.checkpoint import MODEL_KINDS, load_model_checkpoint
+from pipeline.checkpoint import MODEL_KINDS, load_file, load_model_checkpoint
 from pipeline.config import ExperimentConfig, config_to_dict, dataclass_from_dict
 from pipeline.distributed import DistContext, cleanup_distributed, init_distributed
 from pipeline.trainer import Batch, GlobalBatchSampler, batch_to_device, train
@@ -47,7 +47,7 @@ def is_trained(run_dir: str | Path, kind: str) -> bool:
     path = checkpoint_path(run_dir, kind)
     if not path.is_file():
         return False
-    return bool(torch.load(path, map_location="cpu", weights_only=True).get("finished", False))
+    return bool(load_file(path).get("finished", False))
 
 
 def _require_splits(run_dir: Path) -> Path:

@@ -66,3 +66,29 @@ def test_bf16_export_keeps_buffers_exact():
     out = state_dict_to(model.state_dict(), torch.bfloat16, params)
     assert out["weight"].dtype == torch.bfloat16 and out["bias"].dtype == torch.bfloat16
     assert torch.equal(out["norm_mean"], model.norm_mean) and torch.equal(out["norm_sum"], model.norm_sum)
+
+
+@pytest.mark.parametrize("content, message", [
+    (b"", r"is empty \(0 bytes\): not a checkpoint"),
+    (bytes(range(256)) * 16, r"is not a checkpoint \(not a torch.save archive; 4,096 bytes\)"),
+    (b"PK\x03\x04" + b"\0" * 60, r"is unreadable: truncated or damaged \(64 bytes\)"),
+])
+def test_files_that_are_not_checkpoints_say_so(tmp_path, content, message):
+    path = tmp_path / "last.pt"
+    path.write_bytes(content)
+    with pytest.raises(ValueError, match=message) as info:
+        load_file(path)
+    assert str(path) in str(info.value) and "\n" not in str(info.value)
+
+
+def test_is_trained_reads_through_the_same_checks(tmp_path):
+    # `mpd run` asks whether a stage is trained before loading anything: an empty last.pt is a clear error there too.
+    from pipeline.stages import checkpoint_path, is_trained
+
+    ckpt = checkpoint_path(tmp_path, "prior")
+    ckpt.parent.mkdir(parents=True)
+    ckpt.write_bytes(b"")
+    with pytest.raises(ValueError, match="is empty"):
+        is_trained(tmp_path, "prior")
+    save_atomic({**_ckpt(), "finished": True}, ckpt)
+    assert is_trained(tmp_path, "prior")
