@@ -75,12 +75,26 @@ def train_command(kind: str, config: str, overrides: list[str], run_dir: Path | 
     if gpus > 1 or nnodes > 1:
         argv = torchrun_argv(kind, config, overrides, run, gpus, nnodes, node_rank, master_addr, master_port,
                              resume=resume, cache_prior=cache_prior)
+        require_gpus(gpus // nnodes, gpus, nnodes)  # before torchrun: its failure is a page of tracebacks per rank
         rc = subprocess.run(argv, env={**os.environ, **CHILD_ENV}).returncode
         if rc != 0:
             raise SystemExit(rc)
         ckpt = checkpoint_path(run, kind)
         return ckpt if ckpt.exists() else None
+    if gpus == 1:
+        require_gpus(1, gpus, nnodes)
     return train_stage(cfg, run, kind, resume=resume, cache_prior=cache_prior)
+
+
+def require_gpus(per_node: int, gpus: int, nnodes: int) -> None:
+    """ValueError (one line) unless this node has `per_node` CUDA devices visible."""
+    import torch
+
+    visible = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    if visible < per_node:
+        where = "this machine" if nnodes == 1 else f"each of the {nnodes} nodes (--gpus is the total)"
+        have = "CUDA is not available" if visible == 0 else f"only {visible} GPU{'s' * (visible != 1)} visible"
+        raise ValueError(f"--gpus {gpus} needs {per_node} GPU{'s' * (per_node != 1)} on {where}, but {have} here")
 
 
 # ------------------------------------------------------------------------------------------------

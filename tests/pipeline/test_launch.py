@@ -40,7 +40,33 @@ def test_bad_gpu_layouts_are_rejected():
         torchrun_argv("prior", "smoke", [], "r", gpus=0, nnodes=2)
 
 
-def test_train_command_relaunches_through_torchrun(monkeypatch, tmp_path):
+@pytest.fixture
+def gpus_visible(monkeypatch):
+    """Pretend this machine has `n` GPUs (the launcher only counts them before starting torchrun)."""
+    import torch
+
+    def set_count(n: int) -> None:
+        monkeypatch.setattr(torch.cuda, "is_available", lambda: n > 0)
+        monkeypatch.setattr(torch.cuda, "device_count", lambda: n)
+
+    return set_count
+
+
+@pytest.mark.parametrize("visible, gpus, nnodes, message", [
+    (0, 2, 1, "--gpus 2 needs 2 GPUs on this machine, but CUDA is not available here"),
+    (1, 2, 1, "--gpus 2 needs 2 GPUs on this machine, but only 1 GPU visible here"),
+    (4, 16, 2, r"--gpus 16 needs 8 GPUs on each of the 2 nodes \(--gpus is the total\), but only 4 GPUs visible"),
+    (0, 1, 1, "--gpus 1 needs 1 GPU on this machine, but CUDA is not available here"),
+])
+def test_too_few_gpus_is_refused_before_torchrun(monkeypatch, tmp_path, gpus_visible, visible, gpus, nnodes, message):
+    gpus_visible(visible)
+    monkeypatch.setattr(launch.subprocess, "run", lambda *a, **k: pytest.fail("torchrun started without the GPUs"))
+    with pytest.raises(ValueError, match=message):
+        train_command("prior", "smoke", [], tmp_path, gpus=gpus, nnodes=nnodes)
+
+
+def test_train_command_relaunches_through_torchrun(monkeypatch, tmp_path, gpus_visible):
+    gpus_visible(8)
     calls = []
 
     def fake_run(argv, env):
@@ -65,7 +91,8 @@ def test_train_command_checks_config_before_launching(monkeypatch, tmp_path):
         train_command("prior", "smoke", [], tmp_path, gpus=2, extra={"bogus": 1})
 
 
-def test_failed_ranks_propagate_the_exit_code(monkeypatch, tmp_path):
+def test_failed_ranks_propagate_the_exit_code(monkeypatch, tmp_path, gpus_visible):
+    gpus_visible(4)
     monkeypatch.setattr(launch.subprocess, "run", lambda argv, env: subprocess.CompletedProcess(argv, 3))
     with pytest.raises(SystemExit) as info:
         train_command("prior", "smoke", [], tmp_path, gpus=4)
