@@ -72,7 +72,9 @@ def sim_demo(
     import warnings
 
     from clothsim.demo import run_demo
+    from pipeline.outputs import check_output_file
 
+    check_output_file(out, "--out", (".gif",))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         path = run_demo(task=task, seed=seed, out=out, device=device, mesh=mesh)
@@ -123,7 +125,9 @@ def generate_cmd(
 ):
     """Simulate scripted episodes into trajectory-complete zarr shards (resumable, crash-safe)."""
     from dataset.generate import generate
+    from pipeline.outputs import check_output_dir
 
+    check_output_dir(out, "--out")
     kwargs = {}
     if config is not None:
         from pipeline.config import load_config, make_template
@@ -151,7 +155,9 @@ def split_cmd(
 ):
     """Trajectory-disjoint, task-balanced train/val/test splits with a window index and statistics."""
     from dataset.split import split
+    from pipeline.outputs import check_output_dir
 
+    check_output_dir(out, "--out")
     summary = split(raw_dir=raw_dir, out_dir=out, fractions=tuple(fractions), stride=stride, seed=seed)
     typer.echo(" ".join(f"{k}={v}" for k, v in summary.items() if not isinstance(v, (dict, list))))
 

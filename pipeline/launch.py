@@ -58,6 +58,7 @@ def train_command(kind: str, config: str, overrides: list[str], run_dir: Path | 
     on cuda; gpus > 1 or nnodes > 1: torchrun with gpus / nnodes processes per node.
     """
     from pipeline.config import load_config, run_dir_for
+    from pipeline.outputs import check_output_dir
     from pipeline.stages import checkpoint_path, train_stage
 
     extra = dict(extra or {})
@@ -70,7 +71,7 @@ def train_command(kind: str, config: str, overrides: list[str], run_dir: Path | 
     if gpus == 1 and nnodes == 1:
         overrides.append('device="cuda"')
     cfg = load_config(config, overrides)  # fail on a bad config before starting any rank
-    run = run_dir_for(cfg, run_dir).resolve()
+    run = check_output_dir(run_dir_for(cfg, run_dir), "--run-dir").resolve()
 
     if gpus > 1 or nnodes > 1:
         argv = torchrun_argv(kind, config, overrides, run, gpus, nnodes, node_rank, master_addr, master_port,

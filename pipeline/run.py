@@ -261,9 +261,13 @@ def rollout_command(model: str, episode: int, out: Path, config: str, overrides:
                     device: str) -> Path:
     """Roll episode row `episode` of `split` out and render it beside ground truth; optionally export meshes."""
     from dataset.loader import EpisodeDataset
+    from pipeline.outputs import check_output_dir, check_output_file
 
     if model not in MODEL_NAMES:
         raise ValueError(f"unknown model {model!r}; choose one of {', '.join(MODEL_NAMES)}")
+    out = check_output_file(out, "--out", (".gif",))  # both outputs checked before any rollout or rendering
+    if export is not None:
+        export = check_output_dir(export, "--export")
     ctx = open_run(config, overrides, run_dir, device)
     if model == "meshpriordit" and (gamma is None or lam is None):
         points = operating_points(ctx.results_dir, ctx.cfg.eval)["balanced"]
@@ -288,13 +292,15 @@ def rollout_command(model: str, episode: int, out: Path, config: str, overrides:
     actions = episodes["actions"][0, start : start + K_HIST + horizon - 1].cpu().numpy()    # (K+T-1, 3)
     from clothsim.render import render_gif
 
+    episode_id = int(episodes["episode"][0])
     label = model if model != "meshpriordit" else f"meshpriordit (gamma={gamma:g}, lambda={lam:g})"
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    render_gif([(label, pred_frames), ("ground truth", true_frames)], ctx.template,
-               episodes["grasp_mask"][0].cpu().numpy(), out, actions=actions)
+    title = f"{split} episode {episode_id}"
+    metadata = {"model": model, "gamma": gamma, "lambda": lam, "split": split, "row": episode,
+                "episode_id": episode_id, "horizon": horizon, "start_frame": start, **ctx.provenance()}
+    render_gif([(f"{label}, {title}", pred_frames), (f"ground truth, {title}", true_frames)], ctx.template,
+               episodes["grasp_mask"][0].cpu().numpy(), out, actions=actions, metadata=metadata)
     if export is not None:
-        export_meshes(pred_frames, ctx.template.faces, Path(export), ctx.cfg.eval.export_format)
+        export_meshes(pred_frames, ctx.template.faces, export, ctx.cfg.eval.export_format)
     return out
 
 
@@ -383,12 +389,15 @@ def run_all(config: str, overrides: list[str], run_dir: Path | None, device: str
     the artifact of the `until` stage."""
     from rich.console import Console
 
+    from pipeline.outputs import check_output_dir
+
     console = Console(stderr=True)
     cfg = load_config(config, list(overrides))
     if device is not None:
         # Training reads the device from the config: keep every stage on the device asked for.
         cfg = replace(cfg, device=device)
     ctx = open_run(cfg, run_dir=run_dir)
+    check_output_dir(ctx.run_dir, "--run-dir")
     ctx.run_dir.mkdir(parents=True, exist_ok=True)
     ran_upstream = False
     stages = pipeline_stages(ctx)

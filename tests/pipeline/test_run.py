@@ -109,13 +109,25 @@ def test_export_meshes_round_trip(tmp_path):
 
 
 @pytest.mark.slow
-def test_rollout_command_renders_and_exports(tiny_run, tmp_path):
-    pytest.importorskip("clothsim.render")
+def test_rollout_command_renders_and_exports(tiny_run, tmp_path, monkeypatch):
+    render = pytest.importorskip("clothsim.render")
+    from PIL import Image
+
+    from dataset.loader import EpisodeDataset
+
+    titles = []
+    original = render.render_gif
+    monkeypatch.setattr(render, "render_gif", lambda panels, *a, **k: (titles.extend(t for t, _ in panels),
+                                                                        original(panels, *a, **k))[1])
     run_dir, _ = tiny_run
     out = run_module.rollout_command(model="gnn", episode=0, out=tmp_path / "r.gif", config="smoke", overrides=TINY,
                                      run_dir=run_dir, split="test", horizon=10, gamma=None, lam=None,
                                      export=tmp_path / "meshes", device="cpu")
     assert out.is_file() and out.stat().st_size > 0
+    episode_id = int(EpisodeDataset(run_dir / "data" / "splits" / "test.zarr").episode_ids[0])
+    assert titles == [f"gnn, test episode {episode_id}", f"ground truth, test episode {episode_id}"]
+    comment = json.loads(Image.open(out).info["comment"])
+    assert comment["episode_id"] == episode_id and comment["seed"] == 0 and comment["config"]["template"]["nx"] == 5
     assert len(list((tmp_path / "meshes").glob("frame_*.obj"))) == 3 + 10
     with pytest.raises(ValueError, match="out of range"):
         run_module.rollout_command(model="oracle", episode=99, out=tmp_path / "o.gif", config="smoke", overrides=TINY,
