@@ -20,6 +20,7 @@ from clothsim.fileio import write_atomically
 from clothsim.tasks import TASK_NAMES
 from dataset.windows import H_FUTURE, K_HIST
 from pipeline.config import ExperimentConfig, config_to_dict, load_config, make_template, run_dir_for
+from pipeline.damaged_data import naming_damaged_chunks
 from pipeline.distributed import use_tensor_cores
 from pipeline.evaluate import (
     METRIC_DEFINITIONS,
@@ -95,23 +96,29 @@ class RunContext:
         """(E,) task id of every episode row of the split, read without loading positions."""
         from dataset.loader import open_split_store
 
-        return np.asarray(open_split_store(self.split_path(split))["task"][:], dtype=np.int64)
+        path = self.split_path(split)
+        with naming_damaged_chunks(path):
+            return np.asarray(open_split_store(path)["task"][:], dtype=np.int64)
 
     def split_episode_ids(self, split: str) -> np.ndarray:
         from dataset.loader import open_split_store
 
-        return np.asarray(open_split_store(self.split_path(split))["episode_id"][:], dtype=np.int64)
+        path = self.split_path(split)
+        with naming_damaged_chunks(path):
+            return np.asarray(open_split_store(path)["episode_id"][:], dtype=np.int64)
 
     def episodes(self, split: str, max_episodes: int = 0, rows=None) -> dict[str, torch.Tensor]:
         """Episode `rows` of the split (default: a task-balanced subset of `max_episodes`, 0 = all) on the device."""
         from dataset.loader import EpisodeDataset
 
-        dataset = EpisodeDataset(self.split_path(split))
-        if len(dataset) == 0:
-            raise ValueError(f"the {split} split has no episodes")
-        if rows is None and max_episodes:
-            rows = select_episodes(self.split_tasks(split), max_episodes, len(TASK_NAMES))
-        return dataset.as_tensors(self.device, rows=rows)
+        path = self.split_path(split)
+        with naming_damaged_chunks(path):
+            dataset = EpisodeDataset(path)
+            if len(dataset) == 0:
+                raise ValueError(f"the {split} split has no episodes")
+            if rows is None and max_episodes:
+                rows = select_episodes(self.split_tasks(split), max_episodes, len(TASK_NAMES))
+            return dataset.as_tensors(self.device, rows=rows)
 
     def predictor(self, model: str, gamma: float | None = None, lam: float | None = None,
                   episodes: dict[str, torch.Tensor] | None = None):
@@ -281,7 +288,7 @@ def rollout_command(model: str, episode: int, out: Path, config: str, overrides:
         raise ValueError(f"episode {episode} is out of range: the {split} split has {len(dataset)} episodes "
                          f"(0..{len(dataset) - 1})")
     start = ctx.cfg.eval.start_frame
-    episodes = dataset.as_tensors(ctx.device, rows=[episode])
+    episodes = ctx.episodes(split, rows=[episode])
     check_horizon(horizon, start, episodes["positions"].shape[1])
     predictor = ctx.predictor(model, gamma, lam, episodes=episodes)
     torch.manual_seed(ctx.cfg.seed)

@@ -19,6 +19,7 @@ from models.mesh_prior import MeshPriorGNN
 from models.residual_dit import ResidualDiT
 from pipeline.checkpoint import MODEL_KINDS, load_file, load_model_checkpoint
 from pipeline.config import ExperimentConfig, config_to_dict, dataclass_from_dict
+from pipeline.damaged_data import naming_damaged_chunks
 from pipeline.distributed import DistContext, cleanup_distributed, init_distributed
 from pipeline.trainer import Batch, GlobalBatchSampler, batch_to_device, train
 
@@ -196,8 +197,10 @@ def _train_stage(exp_cfg: ExperimentConfig, run_dir: Path, splits: Path, out_dir
     tcfg = exp_cfg.train_config(kind)
     seed = exp_cfg.seed + STAGE_SEED_OFFSET[kind]
     graph = MeshGraph.from_template(load_split_template(splits), device)
-    train_data = WindowDataset(splits / "train.zarr", mode="memory", device=device)
-    val_data = WindowDataset(splits / "val.zarr", mode="memory", device=device)
+    with naming_damaged_chunks(splits / "train.zarr"):
+        train_data = WindowDataset(splits / "train.zarr", mode="memory", device=device)
+    with naming_damaged_chunks(splits / "val.zarr"):
+        val_data = WindowDataset(splits / "val.zarr", mode="memory", device=device)
 
     torch.manual_seed(seed)  # identical initial weights on every rank (DDP also broadcasts rank 0's)
     model = build_model(kind, exp_cfg, graph).to(device)
