@@ -192,12 +192,14 @@ def data_check(path: Path = typer.Argument(..., help="Raw or split dataset direc
 # ------------------------------------------------------------------------------------------------
 
 def _train(kind: str, config: str, overrides: list[str], run_dir: Path | None, gpus: int, nnodes: int,
-           node_rank: int, master_addr: str, master_port: int, resume: bool, extra: dict | None = None) -> None:
+           node_rank: int, master_addr: str, master_port: int, resume: bool, force: bool,
+           extra: dict | None = None) -> None:
     from pipeline.launch import train_command
 
     ckpt = train_command(
         kind=kind, config=config, overrides=overrides, run_dir=run_dir, gpus=gpus, nnodes=nnodes,
         node_rank=node_rank, master_addr=master_addr, master_port=master_port, resume=resume, extra=extra or {},
+        force=force,
     )
     if ckpt is not None:
         typer.echo(f"checkpoint {ckpt}")
@@ -213,25 +215,26 @@ _NODE_RANK = typer.Option(0, help="This node's rank (multi-node).")
 _ADDR = typer.Option("127.0.0.1", help="Rendezvous host (multi-node).")
 _PORT = typer.Option(29500, help="Rendezvous port.")
 _RESUME = typer.Option(False, help="Continue from the last checkpoint exactly.")
+_FORCE = typer.Option(False, help="Replace the stage's existing checkpoints (without it, an existing run is refused).")
 
 
 @train_app.command("prior")
 @user_errors
 def train_prior(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN, gpus: int = _GPUS,
                 nnodes: int = _NNODES, node_rank: int = _NODE_RANK, master_addr: str = _ADDR,
-                master_port: int = _PORT, resume: bool = _RESUME):
+                master_port: int = _PORT, resume: bool = _RESUME, force: bool = _FORCE):
     """Train the action-conditioned mesh-prior GNN (the paper's GNN-Only)."""
-    _train("prior", config, set_, run_dir, gpus, nnodes, node_rank, master_addr, master_port, resume)
+    _train("prior", config, set_, run_dir, gpus, nnodes, node_rank, master_addr, master_port, resume, force)
 
 
 @train_app.command("residual")
 @user_errors
 def train_residual(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN, gpus: int = _GPUS,
                    nnodes: int = _NNODES, node_rank: int = _NODE_RANK, master_addr: str = _ADDR,
-                   master_port: int = _PORT, resume: bool = _RESUME,
+                   master_port: int = _PORT, resume: bool = _RESUME, force: bool = _FORCE,
                    cache_prior: bool = typer.Option(False, help="Compute the frozen prior's rollouts once per window.")):
     """Train the Residual DiT (conditional flow matching) on top of the frozen prior."""
-    _train("residual", config, set_, run_dir, gpus, nnodes, node_rank, master_addr, master_port, resume,
+    _train("residual", config, set_, run_dir, gpus, nnodes, node_rank, master_addr, master_port, resume, force,
            extra={"cache_prior": cache_prior})
 
 
@@ -239,9 +242,9 @@ def train_residual(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path 
 @user_errors
 def train_ddpm(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN, gpus: int = _GPUS,
                nnodes: int = _NNODES, node_rank: int = _NODE_RANK, master_addr: str = _ADDR,
-               master_port: int = _PORT, resume: bool = _RESUME):
+               master_port: int = _PORT, resume: bool = _RESUME, force: bool = _FORCE):
     """Train the DiT-DDPM baseline (UniClothDiff reproduction)."""
-    _train("ddpm", config, set_, run_dir, gpus, nnodes, node_rank, master_addr, master_port, resume)
+    _train("ddpm", config, set_, run_dir, gpus, nnodes, node_rank, master_addr, master_port, resume, force)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -315,11 +318,14 @@ def report_cmd(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | No
 @user_errors
 def run_cmd(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN,
             device: str | None = typer.Option(None, help="Override the config's device."),
-            until: str | None = typer.Option(None, help="Stop after this stage (e.g. 'train prior').")):
-    """generate -> split -> train prior/residual/ddpm -> sweep -> evaluate -> report, skipping finished stages."""
-    from pipeline.run import run_all
+            until: str | None = typer.Option(None, help="Stop after this stage (e.g. 'train prior')."),
+            force: bool = typer.Option(False, help="Redo the dataset, split or checkpoints that were made with other "
+                                       "settings (without it they are refused; results are always redone).")):
+    """generate -> split -> train prior/residual/ddpm -> sweep -> evaluate -> report, skipping stages whose
+    artifacts were made from this config."""
+    from pipeline.chain import run_all
 
-    path = run_all(config=config, overrides=set_, run_dir=run_dir, device=device, until=until)
+    path = run_all(config=config, overrides=set_, run_dir=run_dir, device=device, until=until, force=force)
     typer.echo(f"done: {path}")
 
 

@@ -1,7 +1,8 @@
 """Evaluation: batched autoregressive rollouts of every trained model, scored overall and per task (Table 1).
 
 Writes `<run>/results/evaluation_<split>.json` (unrounded metrics, per-step curves, operating points, config, seed)
-and `<run>/results/table1_<split>.md`. MeshPriorDiT is evaluated at the Balanced and MinMSE operating points chosen by
+and `<run>/results/table1_<split>.md` at the config's longest horizon, `..._<split>_h<H>.*` at any other (so an
+evaluation at another horizon never replaces the one the report reads). MeshPriorDiT is evaluated at the Balanced and MinMSE operating points chosen by
 the validation sweep (`results/sweep.json`) when one exists, else at the config's defaults (recorded as such).
 """
 
@@ -210,11 +211,17 @@ def table_markdown(results: dict) -> str:
     return "\n".join(parts)
 
 
-def write_results(results_dir: Path, results: dict) -> tuple[Path, Path]:
+def result_paths(results_dir: Path, split: str, horizon: int, default_horizon: int | None = None) -> tuple[Path, Path]:
+    """(JSON, markdown) of an evaluation of `split` up to `horizon`: named by split alone at `default_horizon` (the
+    config's longest, what `mpd run` and the report use), by split and horizon otherwise."""
+    tag = split if default_horizon is None or horizon == default_horizon else f"{split}_h{horizon}"
+    return Path(results_dir) / f"evaluation_{tag}.json", Path(results_dir) / f"table1_{tag}.md"
+
+
+def write_results(results_dir: Path, results: dict, default_horizon: int | None = None) -> tuple[Path, Path]:
     results_dir = Path(results_dir)
     results_dir.mkdir(parents=True, exist_ok=True)
-    json_path = results_dir / f"evaluation_{results['split']}.json"
-    md_path = results_dir / f"table1_{results['split']}.md"
+    json_path, md_path = result_paths(results_dir, results["split"], max(results["horizons"]), default_horizon)
     write_json_atomic(json_path, results)
     write_text_atomic(md_path, table_markdown(results))
     return json_path, md_path

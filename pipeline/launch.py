@@ -51,15 +51,16 @@ def torchrun_argv(kind: str, config: str, overrides: list[str], run_dir: str | P
 
 def train_command(kind: str, config: str, overrides: list[str], run_dir: Path | None = None, gpus: int = 0,
                   nnodes: int = 1, node_rank: int = 0, master_addr: str = "127.0.0.1", master_port: int = 29500,
-                  resume: bool = False, extra: dict | None = None) -> Path | None:
+                  resume: bool = False, extra: dict | None = None, force: bool = False) -> Path | None:
     """Train one stage; returns the exported checkpoint (None on a node that does not hold it).
 
     gpus = 0: this process on the config's device (or the ranks a cluster launcher started); gpus = 1: this process
-    on cuda; gpus > 1 or nnodes > 1: torchrun with gpus / nnodes processes per node.
+    on cuda; gpus > 1 or nnodes > 1: torchrun with gpus / nnodes processes per node. An existing run of the stage
+    is continued with `resume`, replaced with `force`, else refused (before any rank starts).
     """
     from pipeline.config import load_config, run_dir_for
     from pipeline.outputs import check_output_dir
-    from pipeline.stages import checkpoint_path, train_stage
+    from pipeline.stages import checkpoint_dir, checkpoint_path, claim_checkpoint_dir, train_stage
 
     extra = dict(extra or {})
     cache_prior = bool(extra.pop("cache_prior", False))
@@ -77,6 +78,7 @@ def train_command(kind: str, config: str, overrides: list[str], run_dir: Path | 
         argv = torchrun_argv(kind, config, overrides, run, gpus, nnodes, node_rank, master_addr, master_port,
                              resume=resume, cache_prior=cache_prior)
         require_gpus(gpus // nnodes, gpus, nnodes)  # before torchrun: its failure is a page of tracebacks per rank
+        claim_checkpoint_dir(checkpoint_dir(run, kind), kind, resume, force)  # here: the ranks never see --force
         rc = subprocess.run(argv, env={**os.environ, **CHILD_ENV}).returncode
         if rc != 0:
             raise SystemExit(rc)
@@ -84,7 +86,7 @@ def train_command(kind: str, config: str, overrides: list[str], run_dir: Path | 
         return ckpt if ckpt.exists() else None
     if gpus == 1:
         require_gpus(1, gpus, nnodes)
-    return train_stage(cfg, run, kind, resume=resume, cache_prior=cache_prior)
+    return train_stage(cfg, run, kind, resume=resume, cache_prior=cache_prior, force=force)
 
 
 def require_gpus(per_node: int, gpus: int, nnodes: int) -> None:

@@ -102,10 +102,11 @@ def require_checkpoints(run_dir: Path, model: str) -> None:
 
 
 class ModelCache:
-    """Loads each trained model of a run once; pipeline.stages.load_trained refuses another kind or template."""
+    """Loads each trained model of a run once. pipeline.stages.load_trained refuses another kind, template or split,
+    a residual of another prior, and (given `config`) a checkpoint trained with other settings than it."""
 
-    def __init__(self, run_dir: Path, device: str | torch.device, graph):
-        self.run_dir, self.device, self.graph = Path(run_dir), torch.device(device), graph
+    def __init__(self, run_dir: Path, device: str | torch.device, graph, config=None):
+        self.run_dir, self.device, self.graph, self.config = Path(run_dir), torch.device(device), graph, config
         self._models: dict[str, nn.Module] = {}
 
     def get(self, kind: str) -> nn.Module:
@@ -115,7 +116,8 @@ class ModelCache:
             path = checkpoint_path(self.run_dir, kind)
             if not path.is_file():
                 raise FileNotFoundError(f"no {kind} checkpoint at {path}; run `mpd train {kind}` first")
-            self._models[kind] = load_trained(self.run_dir, kind, self.device, ema=True, graph=self.graph)
+            self._models[kind] = load_trained(self.run_dir, kind, self.device, ema=True, graph=self.graph,
+                                              config=self.config)
         return self._models[kind]
 
 
@@ -136,6 +138,8 @@ def build_predictor(model: str, models: ModelCache | None, graph, *, gamma: floa
     if model == "meshpriordit":
         if gamma is None or lam is None:
             raise ValueError("meshpriordit needs both gamma and lambda")
-        dit = models.get("residual") if gamma != 0.0 else None
+        # Loaded (and so checked) even at gamma = 0, where it is never sampled: a row labelled MeshPriorDiT must
+        # stand for a real Residual DiT of this prior, not for whatever file sits at checkpoints/residual/.
+        dit = models.get("residual")
         return MeshPriorDiTPredictor(models.get("prior"), dit, graph, gamma, lam, residual_steps)
     return DDPMPredictor(models.get("ddpm"), ddpm_steps)

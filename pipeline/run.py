@@ -1,16 +1,14 @@
-"""The evaluation commands behind `mpd rollout | evaluate | sweep | report | run`, on one run directory.
+"""The evaluation commands behind `mpd rollout | evaluate | sweep | report`, on one run directory.
 
-Run directory (DESIGN.md "Workspace"): data/raw, data/splits, checkpoints/<kind>/, results/. `run_all` chains
-generate -> split -> train prior -> train residual -> train ddpm -> sweep -> evaluate -> report; a stage whose
-artifact exists is skipped, unless an earlier stage ran in this invocation (its artifact would then be stale), and
-a stage that ran without leaving its artifact stops the chain with an error.
+Run directory (DESIGN.md "Workspace"): data/raw, data/splits, checkpoints/<kind>/, results/. The sweep, the
+evaluation and the report each record a fingerprint (pipeline.fingerprint: the settings they read and the digests of
+the checkpoints and results they were made from), which `mpd run` (pipeline.chain) compares before skipping them.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +17,7 @@ import torch
 from clothsim.fileio import write_atomically
 from clothsim.tasks import TASK_NAMES
 from dataset.windows import H_FUTURE, K_HIST
-from pipeline.config import ExperimentConfig, config_to_dict, load_config, make_template, run_dir_for
+from pipeline.config import ExperimentConfig, config_to_dict, load_config, run_dir_for
 from pipeline.damaged_data import naming_damaged_chunks
 from pipeline.distributed import use_tensor_cores
 from pipeline.evaluate import (
@@ -30,6 +28,7 @@ from pipeline.evaluate import (
     operating_points,
     write_results,
 )
+from pipeline.fingerprint import check_template, eval_settings, file_digest, split_key
 from pipeline.predictors import MODEL_NAMES, ModelCache, build_predictor, require_checkpoints, trained_kinds
 from pipeline.rollout import check_horizon, rollout_episodes, select_episodes
 from pipeline.sweep import BALANCED_RULE, select_operating_points, sweep_grid
@@ -75,7 +74,9 @@ class RunContext:
 
             if not self.split_dir.is_dir():
                 raise FileNotFoundError(f"no split directory {self.split_dir}; run `mpd split` (or `mpd run`) first")
-            self._template = load_split_template(self.split_dir)
+            template = load_split_template(self.split_dir)
+            check_template(self.cfg.template, template, self.split_dir)
+            self._template = template
         return self._template
 
     @property
@@ -89,7 +90,7 @@ class RunContext:
     @property
     def models(self) -> ModelCache:
         if self._models is None:
-            self._models = ModelCache(self.run_dir, self.device, self.graph)
+            self._models = ModelCache(self.run_dir, self.device, self.graph, self.cfg)
         return self._models
 
     def split_tasks(self, split: str) -> np.ndarray:
@@ -126,6 +127,24 @@ class RunContext:
         return build_predictor(model, self.models, self.graph, gamma=gamma, lam=lam,
                                residual_steps=self.cfg.eval.residual_steps, ddpm_steps=self.cfg.eval.ddpm_steps,
                                episodes=episodes)
+
+    def fingerprint(self, stage: str, **extra_settings) -> dict:
+        """What the sweep / evaluation / report of this run is made from (pipeline.fingerprint): its settings, the
+        split's key, the sha256 of each checkpoint it reads, and for the report those of the results it shows."""
+        from pipeline.stages import checkpoint_path
+
+        settings = {**eval_settings(config_to_dict(self.cfg), stage), **extra_settings}
+        if stage == "report":
+            sweep = self.results_dir / "sweep.json"
+            inputs = {"evaluation": file_digest(self.results_dir / f"evaluation_{self.cfg.eval.split}.json"),
+                      "sweep": file_digest(sweep) if sweep.is_file() else None}
+        else:
+            kinds = ("prior", "residual") if stage == "sweep" else sorted(trained_kinds(self.run_dir))
+            inputs = {"split": split_key(self.split_dir), **{k: file_digest(checkpoint_path(self.run_dir, k))
+                                                             for k in kinds}}
+            if stage == "evaluate":
+                inputs["operating_points"] = operating_points(self.results_dir, self.cfg.eval)
+        return {"settings": settings, "inputs": inputs}
 
     def provenance(self) -> dict:
         """What every artifact records: config (as a dict), seed, where and when."""
@@ -186,9 +205,10 @@ def evaluate_run(ctx: RunContext, split: str, horizon: int, progress: bool = Tru
         "task_names": list(TASK_NAMES), "definitions": METRIC_DEFINITIONS,
         "units": {"global_mse": "m^2 (tables: 1e-5)", "edge_mse": "strain^2 (tables: 1e-3)"},
         "operating_points": points, "methods": methods,
-        "relative_improvements": improvements(methods, horizons), **ctx.provenance(),
+        "relative_improvements": improvements(methods, horizons),
+        "fingerprint": ctx.fingerprint("evaluate", horizon=horizon), **ctx.provenance(),
     }
-    _, md_path = write_results(ctx.results_dir, results)
+    _, md_path = write_results(ctx.results_dir, results, default_horizon=max(ev.horizons))
     return md_path
 
 
@@ -240,7 +260,8 @@ def sweep_run(ctx: RunContext, split: str, progress: bool = True) -> Path:
         "split": split, "horizon": ev.sweep_horizon, "episodes": int(episodes["positions"].shape[0]),
         "gammas": list(ev.gammas), "lambdas": list(ev.lambdas), "global_mse": grid["global_mse"].tolist(),
         "edge_mse": grid["edge_mse"].tolist(), "per_task": grid["per_task"], "selected": selected,
-        "balanced_rule": rule, "figure": str(figure.relative_to(ctx.results_dir)), **ctx.provenance(),
+        "balanced_rule": rule, "figure": str(figure.relative_to(ctx.results_dir)),
+        "fingerprint": ctx.fingerprint("sweep"), **ctx.provenance(),
     })
     return out
 
@@ -253,10 +274,19 @@ def sweep_command(split: str, config: str, overrides: list[str], run_dir: Path |
 #                                      mpd report
 # ------------------------------------------------------------------------------------------------
 
-def report_command(config: str, overrides: list[str], run_dir: Path | None, device: str) -> Path:
+def report_run(ctx: RunContext) -> Path:
+    """results/report.md, and beside it report.json: the fingerprint of what the report shows (`mpd run` reads it)."""
+    from dataset.io import write_json_atomic
     from pipeline.report import build_report
 
-    return build_report(open_run(config, overrides, run_dir, device))
+    path = build_report(ctx)
+    write_json_atomic(ctx.results_dir / "report.json", {"report": path.name, "fingerprint": ctx.fingerprint("report"),
+                                                        **ctx.provenance()})
+    return path
+
+
+def report_command(config: str, overrides: list[str], run_dir: Path | None, device: str) -> Path:
+    return report_run(open_run(config, overrides, run_dir, device))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -322,106 +352,3 @@ def export_meshes(frames: np.ndarray, faces: np.ndarray, out_dir: Path, fmt: str
         paths.append(write_atomically(out_dir / f"frame_{i:03d}.{fmt}",
                                       lambda tmp, mesh=mesh: mesh.export(tmp, file_type=fmt)))
     return paths
-
-
-# ------------------------------------------------------------------------------------------------
-#                                      mpd run
-# ------------------------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class Stage:
-    name: str
-    done: Callable[[], bool]      # is the stage's artifact there (and complete)?
-    run: Callable[[], object]
-    artifact: Path
-
-
-def pipeline_stages(ctx: RunContext) -> list[Stage]:
-    from dataset.generate import generate
-    from dataset.split import split
-    from pipeline.stages import is_trained, train_stage
-
-    cfg, run_dir = ctx.cfg, ctx.run_dir
-    raw, splits, results = run_dir / "data" / "raw", ctx.split_dir, ctx.results_dir
-    device = str(ctx.device)
-
-    def raw_complete() -> bool:
-        from dataset.raw import RawDataset
-
-        if not (raw / "manifest.json").is_file():
-            return False
-        try:
-            RawDataset(raw).require_complete()
-        except ValueError:
-            return False
-        return True
-
-    def train(kind: str) -> Callable[[], object]:
-        resume = (run_dir / "checkpoints" / kind / "resume.pt").is_file()
-        return lambda: train_stage(cfg, run_dir, kind, resume=resume)
-
-    g = cfg.generate
-    stages = [
-        Stage("generate", raw_complete, lambda: generate(
-            out_dir=raw, episodes=g.episodes, seed=g.seed, device=device, batch=g.batch, workers=g.workers,
-            tasks=list(g.tasks) or None, shard_size=g.shard_size, sim_config=cfg.sim,
-            template=make_template(cfg.template), max_attempts=g.max_attempts), raw / "manifest.json"),
-        Stage("split", lambda: (splits / "split.json").is_file(), lambda: split(
-            raw_dir=raw, out_dir=splits, fractions=tuple(cfg.split.fractions), stride=cfg.split.stride,
-            seed=cfg.split.seed), splits / "split.json"),
-    ]
-    for kind in ("prior", "residual", "ddpm"):
-        ckpt = run_dir / "checkpoints" / kind / "last.pt"
-        stages.append(Stage(f"train {kind}", lambda k=kind: is_trained(run_dir, k), train(kind), ckpt))
-    ev = cfg.eval
-    evaluation = results / f"evaluation_{ev.split}.json"
-    stages += [
-        Stage("sweep", lambda: (results / "sweep.json").is_file(), lambda: sweep_run(ctx, ev.sweep_split),
-              results / "sweep.json"),
-        Stage("evaluate", evaluation.is_file, lambda: evaluate_run(ctx, ev.split, max(ev.horizons)), evaluation),
-        Stage("report", lambda: (results / "report.md").is_file(), lambda: _report(ctx), results / "report.md"),
-    ]
-    return stages
-
-
-def _report(ctx: RunContext) -> Path:
-    from pipeline.report import build_report
-
-    return build_report(ctx)
-
-
-def run_all(config: str, overrides: list[str], run_dir: Path | None, device: str | None,
-            until: str | None = None) -> Path:
-    """Every stage in order (or up to and including `until`), skipping finished ones; returns the report path, or
-    the artifact of the `until` stage."""
-    from rich.console import Console
-
-    from pipeline.outputs import check_output_dir
-
-    console = Console(stderr=True)
-    cfg = load_config(config, list(overrides))
-    if device is not None:
-        # Training reads the device from the config: keep every stage on the device asked for.
-        cfg = replace(cfg, device=device)
-    ctx = open_run(cfg, run_dir=run_dir)
-    check_output_dir(ctx.run_dir, "--run-dir")
-    ctx.run_dir.mkdir(parents=True, exist_ok=True)
-    ran_upstream = False
-    stages = pipeline_stages(ctx)
-    names = [stage.name for stage in stages]
-    if until is not None and until not in names:
-        raise ValueError(f"unknown stage {until!r} for --until; expected one of: {', '.join(names)}")
-    if until is not None:
-        stages = stages[: names.index(until) + 1]
-    for stage in stages:
-        if not ran_upstream and stage.done():
-            console.print(f"[green]skip[/green] {stage.name}: {stage.artifact} exists")
-            continue
-        console.rule(f"[bold]{stage.name}")
-        t0 = time.perf_counter()
-        stage.run()
-        if not stage.done():
-            raise RuntimeError(f"stage {stage.name!r} finished without its artifact {stage.artifact}")
-        console.print(f"[green]done[/green] {stage.name} in {time.perf_counter() - t0:.1f} s -> {stage.artifact}")
-        ran_upstream = True
-    return stages[-1].artifact if until is not None else ctx.results_dir / "report.md"

@@ -21,6 +21,14 @@ from pipeline.checkpoint import MODEL_KINDS, load_file, load_model_checkpoint
 from pipeline.config import ExperimentConfig, config_to_dict, dataclass_from_dict
 from pipeline.damaged_data import naming_damaged_chunks
 from pipeline.distributed import DistContext, cleanup_distributed, init_distributed
+from pipeline.fingerprint import (
+    check_checkpoint_inputs,
+    check_template,
+    digest,
+    file_digest,
+    split_key,
+    train_settings,
+)
 from pipeline.trainer import Batch, GlobalBatchSampler, batch_to_device, train
 
 STAGE_SEED_OFFSET = {"prior": 0, "residual": 1, "ddpm": 2}  # distinct data order / noise streams per stage
@@ -75,15 +83,26 @@ def build_model(kind: str, exp_cfg: ExperimentConfig, graph: MeshGraph) -> nn.Mo
     raise ValueError(f"unknown model kind {kind!r}; expected one of {', '.join(MODEL_KINDS)}")
 
 
+def stage_inputs(run_dir: str | Path, kind: str) -> dict[str, str]:
+    """What a `kind` model is trained on: the split's key, and for the residual the sha256 of the prior's file."""
+    inputs = {"split": split_key(splits_dir(run_dir))}
+    if kind == "residual":
+        inputs["prior"] = file_digest(checkpoint_path(run_dir, "prior"))
+    return inputs
+
+
 def load_trained(run_dir: str | Path, kind: str, device: str | torch.device = "cpu", ema: bool = True,
-                 graph: MeshGraph | None = None) -> nn.Module:
+                 graph: MeshGraph | None = None, config: ExperimentConfig | None = None) -> nn.Module:
     """The trained `kind` model of a run in eval mode (EMA weights when kept and `ema`), built from the config
-    stored in its checkpoint; refuses a checkpoint of another kind or of another template than the run's split."""
+    stored in its checkpoint. Refuses a checkpoint of another kind, of another template or split than the run's, a
+    residual trained on another prior than the run's, and (given `config`) one trained with other settings."""
     run_dir = Path(run_dir)
     if graph is None:
         graph = MeshGraph.from_template(load_split_template(splits_dir(run_dir)), device)
     path = checkpoint_path(run_dir, kind)
     ckpt = load_model_checkpoint(path, kind, graph.template_hash)
+    inputs = stage_inputs(run_dir, kind)
+    check_checkpoint_inputs(ckpt, path, kind, inputs, None if config is None else config_to_dict(config))
     cfg = dataclass_from_dict(ExperimentConfig, ckpt["config"])
     model = build_model(kind, cfg, graph.to(device))
     weights = ckpt["ema"] if ema and ckpt.get("ema") is not None else ckpt.get("model")
@@ -170,9 +189,10 @@ def fit_residual_scale(dit: ResidualDiT, prior: MeshPriorGNN, data, batch_size: 
 # ------------------------------------------------------------------------------------------------
 
 def train_stage(exp_cfg: ExperimentConfig, run_dir: str | Path, kind: str, resume: bool = False,
-                cache_prior: bool = False, progress: bool = True) -> Path:
+                cache_prior: bool = False, progress: bool = True, force: bool = False) -> Path:
     """Train one stage of a run and return its exported checkpoint <run>/checkpoints/<kind>/last.pt.
 
+    An existing run of the stage is continued only with `resume` and replaced only with `force`; otherwise refused.
     Joins the process group when a launcher (torchrun, srun) started this process as one of several ranks.
     """
     if kind not in MODEL_KINDS:
@@ -182,8 +202,7 @@ def train_stage(exp_cfg: ExperimentConfig, run_dir: str | Path, kind: str, resum
     run_dir = Path(run_dir)
     splits = _require_splits(run_dir)
     out_dir = checkpoint_dir(run_dir, kind)
-    if resume and not (out_dir / "resume.pt").is_file():
-        raise FileNotFoundError(f"nothing to resume: {out_dir / 'resume.pt'} does not exist")
+    claim_checkpoint_dir(out_dir, kind, resume, force)
     ctx = init_distributed(exp_cfg.device)
     try:
         return _train_stage(exp_cfg, run_dir, splits, out_dir, kind, resume, cache_prior, progress, ctx)
@@ -191,12 +210,34 @@ def train_stage(exp_cfg: ExperimentConfig, run_dir: str | Path, kind: str, resum
         cleanup_distributed()
 
 
+def claim_checkpoint_dir(out_dir: Path, kind: str, resume: bool, force: bool) -> None:
+    """Refuse to overwrite a stage's checkpoints unless resuming them (`resume`) or replacing them (`force`, which
+    removes them first, so a later --resume can never continue the replaced run)."""
+    if resume and force:
+        raise ValueError("--resume continues the existing run and --force replaces it: pass one of them")
+    existing = [out_dir / name for name in ("last.pt", "resume.pt") if (out_dir / name).is_file()]
+    if resume:
+        if not (out_dir / "resume.pt").is_file():
+            raise FileNotFoundError(f"nothing to resume: {out_dir / 'resume.pt'} does not exist")
+        return
+    if existing and not force:
+        raise ValueError(f"{out_dir} already holds a {kind} run ({', '.join(p.name for p in existing)}); pass "
+                         f"--resume to continue it or --force to replace it (models trained on it are then refused)")
+    for path in existing:
+        path.unlink()
+
+
 def _train_stage(exp_cfg: ExperimentConfig, run_dir: Path, splits: Path, out_dir: Path, kind: str, resume: bool,
                  cache_prior: bool, progress: bool, ctx: DistContext) -> Path:
     device = ctx.device
     tcfg = exp_cfg.train_config(kind)
     seed = exp_cfg.seed + STAGE_SEED_OFFSET[kind]
-    graph = MeshGraph.from_template(load_split_template(splits), device)
+    template = load_split_template(splits)
+    check_template(exp_cfg.template, template, splits)
+    inputs = stage_inputs(run_dir, kind)
+    if resume and (out_dir / "last.pt").is_file():  # the run continued must have these inputs (split, frozen prior)
+        check_checkpoint_inputs(load_file(out_dir / "last.pt"), out_dir / "last.pt", kind, inputs)
+    graph = MeshGraph.from_template(template, device)
     with naming_damaged_chunks(splits / "train.zarr"):
         train_data = WindowDataset(splits / "train.zarr", mode="memory", device=device)
     with naming_damaged_chunks(splits / "val.zarr"):
@@ -208,7 +249,7 @@ def _train_stage(exp_cfg: ExperimentConfig, run_dir: Path, splits: Path, out_dir
     if kind == "prior":
         model.fit_normalizers(load_stats(splits))
     elif kind == "residual":
-        prior = load_trained(run_dir, "prior", device, ema=True, graph=graph)
+        prior = load_trained(run_dir, "prior", device, ema=True, graph=graph, config=exp_cfg)
         if cache_prior or tcfg.cache_prior:
             train_data = PriorCachedWindows(train_data, prior, tcfg.batch_size)
             val_data = PriorCachedWindows(val_data, prior, tcfg.batch_size)
@@ -220,6 +261,8 @@ def _train_stage(exp_cfg: ExperimentConfig, run_dir: Path, splits: Path, out_dir
         "kind": kind,
         "config": config_to_dict(exp_cfg),
         "template_hash": graph.template_hash,
+        "inputs": inputs,                        # what it was trained on (pipeline.fingerprint)
+        "settings_hash": digest(train_settings(config_to_dict(exp_cfg), kind)),
         "seed": seed,
         "world_size": ctx.world_size,
     }

@@ -5,8 +5,9 @@ import time
 
 import pytest
 
+import pipeline.chain as chain
 import pipeline.run as run_module
-from pipeline.run import Stage, run_all
+from pipeline.chain import Stage, run_all
 
 TINY = [
     "template.nx=5", "template.ny=5", "sim.max_strain=5.0", "sim.episode_frames=18",
@@ -20,50 +21,93 @@ TINY = [
 ]
 
 
-def fake_stages(tmp_path, calls, broken=None):
-    def make(name):
+NAMES = ("generate", "split", "train prior", "sweep", "evaluate", "report")
+PRECIOUS = {"generate", "split", "train prior"}
+
+
+def fake_stages(tmp_path, calls, settings, broken=None):
+    """Stages whose artifact records their settings and the content of the artifact before them (their input), as
+    the real ones record a fingerprint; each run writes a new content (a run counter), so downstream goes stale."""
+
+    def make(i, name):
         artifact = tmp_path / f"{name}.done"
+        upstream = tmp_path / f"{NAMES[i - 1]}.done" if i else None
 
-        def run():
-            calls.append(name)
+        def expected():
+            return {"settings": settings.get(name), "input": upstream.read_text() if upstream else None}
+
+        def stale():
+            recorded = json.loads(artifact.read_text())["made_from"]
+            return [] if recorded == expected() else [f"{name} changed"]
+
+        def run(fresh):
+            calls.append((name, fresh))
             if name != broken:
-                artifact.write_text(name)
+                artifact.write_text(json.dumps({"made_from": expected(), "run": len(calls)}))
 
-        return Stage(name, artifact.is_file, run, artifact)
+        return Stage(name, artifact, artifact.is_file, artifact.is_file, stale, run, precious=name in PRECIOUS)
 
-    return [make(n) for n in ("generate", "split", "train prior", "sweep", "evaluate", "report")]
+    return [make(i, n) for i, n in enumerate(NAMES)]
 
 
-def test_stages_skip_when_done_and_rerun_downstream(tmp_path, monkeypatch):
-    calls = []
-    monkeypatch.setattr(run_module, "pipeline_stages", lambda ctx: fake_stages(tmp_path, calls))
+def _use_fakes(monkeypatch, tmp_path, calls, settings, broken=None):
+    monkeypatch.setattr(chain, "pipeline_stages", lambda ctx: fake_stages(tmp_path, calls, settings, broken))
+
+
+def test_stages_skip_when_they_match_and_redo_results_that_do_not(tmp_path, monkeypatch):
+    calls, settings = [], {}
+    _use_fakes(monkeypatch, tmp_path, calls, settings)
     run_all("smoke", [], tmp_path / "run", None)
-    assert calls == ["generate", "split", "train prior", "sweep", "evaluate", "report"]
+    assert calls == [(n, False) for n in NAMES]
     calls.clear()
     run_all("smoke", [], tmp_path / "run", None)
     assert calls == []
-    (tmp_path / "train prior.done").unlink()
+    settings["sweep"] = "new grid"  # a results stage: redone without asking, and what is made from it
     run_all("smoke", [], tmp_path / "run", None)
-    assert calls == ["train prior", "sweep", "evaluate", "report"]  # later artifacts are stale once it re-ran
+    assert calls == [("sweep", True), ("evaluate", True), ("report", True)]
+
+
+def test_a_precious_stage_that_does_not_match_is_refused_without_force(tmp_path, monkeypatch):
+    calls, settings = [], {}
+    _use_fakes(monkeypatch, tmp_path, calls, settings)
+    run_all("smoke", [], tmp_path / "run", None)
+    calls.clear()
+    settings["train prior"] = "hidden 16"
+    with pytest.raises(ValueError, match="stage 'train prior': .* does not match this run: train prior changed; "
+                                         "pass --force"):
+        run_all("smoke", [], tmp_path / "run", None)
+    assert calls == []  # refused before anything ran
+    run_all("smoke", [], tmp_path / "run", None, force=True)
+    assert calls == [("train prior", True), ("sweep", True), ("evaluate", True), ("report", True)]
+
+
+def test_a_missing_artifact_is_made_and_what_follows_is_checked(tmp_path, monkeypatch):
+    calls, settings = [], {}
+    _use_fakes(monkeypatch, tmp_path, calls, settings)
+    run_all("smoke", [], tmp_path / "run", None)
+    calls.clear()
+    (tmp_path / "sweep.done").unlink()
+    run_all("smoke", [], tmp_path / "run", None)
+    assert calls == [("sweep", False), ("evaluate", True), ("report", True)]  # made from the new sweep: redone
 
 
 def test_until_stops_after_the_named_stage(tmp_path, monkeypatch):
     calls = []
-    monkeypatch.setattr(run_module, "pipeline_stages", lambda ctx: fake_stages(tmp_path, calls))
+    _use_fakes(monkeypatch, tmp_path, calls, {})
     assert run_all("smoke", [], tmp_path / "run", None, until="train prior") == tmp_path / "train prior.done"
-    assert calls == ["generate", "split", "train prior"]
+    assert [n for n, _ in calls] == ["generate", "split", "train prior"]
     run_all("smoke", [], tmp_path / "run", None)
-    assert calls == ["generate", "split", "train prior", "sweep", "evaluate", "report"]  # the rest, later
+    assert [n for n, _ in calls] == list(NAMES)  # the rest, later
     with pytest.raises(ValueError, match="unknown stage 'train'"):
         run_all("smoke", [], tmp_path / "run", None, until="train")
 
 
 def test_a_stage_without_its_artifact_fails_loudly(tmp_path, monkeypatch):
     calls = []
-    monkeypatch.setattr(run_module, "pipeline_stages", lambda ctx: fake_stages(tmp_path, calls, broken="sweep"))
+    _use_fakes(monkeypatch, tmp_path, calls, {}, broken="sweep")
     with pytest.raises(RuntimeError, match="stage 'sweep' finished without its artifact"):
         run_all("smoke", [], tmp_path / "run", None)
-    assert calls == ["generate", "split", "train prior", "sweep"]
+    assert [n for n, _ in calls] == ["generate", "split", "train prior", "sweep"]
 
 
 @pytest.fixture(scope="module")
@@ -157,3 +201,57 @@ def test_checkpoint_from_another_template_is_refused(tiny_run):
         ModelCache(run_dir, "cpu", other).get("prior")
     own = MeshGraph.from_template(load_split_template(run_dir / "data" / "splits"))
     assert ModelCache(run_dir, "cpu", own).get("prior").template_hash == own.template_hash
+
+
+def _copy_run(tiny_run, tmp_path):
+    import shutil
+
+    run_dir, _ = tiny_run
+    shutil.copytree(run_dir, tmp_path / "run")
+    return tmp_path / "run"
+
+
+@pytest.mark.slow
+def test_mpd_run_refuses_other_training_settings_and_redoes_other_results(tiny_run, tmp_path):
+    run_dir = _copy_run(tiny_run, tmp_path)
+    prior = run_dir / "checkpoints" / "prior" / "last.pt"
+    trained = prior.read_bytes()
+    with pytest.raises(ValueError, match=r"stage 'train prior': .*prior.hidden: 16 in the config, 32 in .*--force"):
+        run_all("smoke", [*TINY, "prior.hidden=16", "train_prior.steps=3"], run_dir, "cpu")
+    assert prior.read_bytes() == trained
+    report = run_dir / "results" / "report.md"
+    stamp = report.stat().st_mtime_ns
+    run_all("smoke", [*TINY, "eval.sweep_max_episodes=2"], run_dir, "cpu")  # results only: redone, saying why
+    assert json.loads((run_dir / "results" / "sweep.json").read_text())["episodes"] == 2
+    assert prior.read_bytes() == trained and report.stat().st_mtime_ns != stamp
+
+
+@pytest.mark.slow
+def test_a_checkpoint_of_the_wrong_kind_is_refused_even_at_gamma_0(tiny_run, tmp_path):
+    import shutil
+
+    run_dir = _copy_run(tiny_run, tmp_path)
+    shutil.copy(run_dir / "checkpoints" / "prior" / "last.pt", run_dir / "checkpoints" / "residual" / "last.pt")
+    ctx = run_module.open_run("smoke", TINY, run_dir, "cpu")
+    with pytest.raises(ValueError, match="holds a 'prior' model, expected 'residual'"):
+        ctx.predictor("meshpriordit", 0.0, 0.0)
+
+
+@pytest.mark.slow
+def test_evaluate_refuses_a_template_other_than_the_data(tiny_run):
+    run_dir, _ = tiny_run
+    with pytest.raises(ValueError, match=r"the config's template \(8 x 5 grid, 40 vertices\) is not the one the data"):
+        run_module.evaluate_command(horizon=10, split="test", config="smoke", overrides=[*TINY, "template.nx=8"],
+                                    run_dir=run_dir, device="cpu")
+
+
+@pytest.mark.slow
+def test_an_evaluation_at_another_horizon_is_named_by_it(tiny_run, tmp_path):
+    run_dir = _copy_run(tiny_run, tmp_path)
+    default = run_dir / "results" / "evaluation_test.json"
+    before = default.read_bytes()
+    md = run_module.evaluate_command(horizon=5, split="test", config="smoke", overrides=TINY, run_dir=run_dir,
+                                     device="cpu")
+    assert md == run_dir / "results" / "table1_test_h5.md" and md.is_file()
+    assert json.loads((run_dir / "results" / "evaluation_test_h5.json").read_text())["horizons"] == [5]
+    assert default.read_bytes() == before  # the configured-horizon evaluation (the report's) is untouched

@@ -16,6 +16,7 @@ from models.mesh_prior import MeshPriorGNN
 from models.residual_dit import ResidualDiT
 from pipeline.checkpoint import load_file
 from pipeline.config import load_config, make_template
+from pipeline.fingerprint import file_digest, split_key
 from pipeline.stages import (
     PriorCachedWindows,
     checkpoint_path,
@@ -35,7 +36,8 @@ TINY = ["template.nx=5", "template.ny=4", "template.spacing=0.02", "sim.episode_
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def data_run(tmp_path_factory):
+    """A run directory with data only (generated and split once per module; tests copy it before changing it)."""
     run_dir = tmp_path_factory.mktemp("run")
     cfg = load_config("smoke", TINY)
     generate(run_dir / "data" / "raw", 9, seed=0, batch=9, shard_size=9, sim_config=cfg.sim,
@@ -45,6 +47,29 @@ def run(tmp_path_factory):
     return cfg, run_dir
 
 
+@pytest.fixture
+def run(data_run, tmp_path):
+    """This test's own copy of the data-only run."""
+    cfg, source = data_run
+    shutil.copytree(source, tmp_path / "run")
+    return cfg, tmp_path / "run"
+
+
+@pytest.fixture(scope="module")
+def prior_run(data_run, tmp_path_factory):
+    """A copy of the run with the prior trained (shared: tests that train more copy it first)."""
+    cfg, source = data_run
+    run_dir = tmp_path_factory.mktemp("prior") / "run"
+    shutil.copytree(source, run_dir)
+    train_stage(cfg, run_dir, "prior", progress=False)
+    return cfg, run_dir
+
+
+def _copy(run_dir, tmp_path):
+    shutil.copytree(run_dir, tmp_path / "copy")
+    return tmp_path / "copy"
+
+
 def test_prior_stage_trains_and_loads(run):
     cfg, run_dir = run
     ckpt = train_stage(cfg, run_dir, "prior", progress=False)
@@ -52,6 +77,7 @@ def test_prior_stage_trains_and_loads(run):
     state = load_file(ckpt)
     assert state["kind"] == "prior" and state["step"] == 6 and state["config"]["name"] == "smoke"
     assert set(state["normalizers"]) >= {"velocity", "action", "target"}
+    assert state["inputs"] == {"split": split_key(splits_dir(run_dir))}
     prior = load_trained(run_dir, "prior")
     assert isinstance(prior, MeshPriorGNN) and not prior.training
     assert prior.template_hash == state["template_hash"]
@@ -59,10 +85,22 @@ def test_prior_stage_trains_and_loads(run):
     assert not torch.allclose(prior.target_normalizer.std, torch.ones(3))
 
 
-def test_prior_stage_resumes_to_more_steps(run, tmp_path):
-    cfg, run_dir = run
-    run_copy = tmp_path / "run"
-    shutil.copytree(run_dir, run_copy)
+def test_an_existing_run_is_replaced_only_with_force(prior_run, tmp_path):
+    cfg, run_dir = prior_run
+    run_dir = _copy(run_dir, tmp_path)
+    with pytest.raises(ValueError, match="already holds a prior run .*--resume to continue it or --force"):
+        train_stage(cfg, run_dir, "prior", progress=False)
+    with pytest.raises(ValueError, match="pass one of them"):
+        train_stage(cfg, run_dir, "prior", resume=True, force=True, progress=False)
+    # both refusals left the trained checkpoint as it was
+    assert checkpoint_path(run_dir, "prior").read_bytes() == checkpoint_path(prior_run[1], "prior").read_bytes()
+    train_stage(load_config("smoke", [*TINY, "train_prior.steps=2"]), run_dir, "prior", force=True, progress=False)
+    assert load_file(checkpoint_path(run_dir, "prior"))["step"] == 2
+
+
+def test_prior_stage_resumes_to_more_steps(prior_run, tmp_path):
+    cfg, run_dir = prior_run
+    run_copy = _copy(run_dir, tmp_path)
     longer = load_config("smoke", [*TINY, "train_prior.steps=8"])
     train_stage(longer, run_copy, "prior", resume=True, progress=False)
     assert load_file(checkpoint_path(run_copy, "prior"))["step"] == 8
@@ -70,14 +108,16 @@ def test_prior_stage_resumes_to_more_steps(run, tmp_path):
         train_stage(cfg, run_copy, "ddpm", resume=True, progress=False)
 
 
-def test_residual_stage_uses_the_frozen_prior(run):
-    cfg, run_dir = run
+def test_residual_stage_uses_the_frozen_prior(prior_run, tmp_path):
+    cfg, run_dir = prior_run
+    run_dir = _copy(run_dir, tmp_path)
     with pytest.raises(ValueError, match="only applies to the residual"):
         train_stage(cfg, run_dir, "prior", cache_prior=True, progress=False)
     ckpt = train_stage(cfg, run_dir, "residual", cache_prior=True, progress=False)
     dit = load_trained(run_dir, "residual")
     assert isinstance(dit, ResidualDiT) and bool(dit.scale_fitted) and (dit.residual_scale > 0).all()
     assert load_file(ckpt)["step"] == 4
+    assert load_file(ckpt)["inputs"]["prior"] == file_digest(checkpoint_path(run_dir, "prior"))
     # the cache holds exactly what the on-the-fly rollout computes
     prior = load_trained(run_dir, "prior")
     data = WindowDataset(splits_dir(run_dir) / "train.zarr")
@@ -85,8 +125,29 @@ def test_residual_stage_uses_the_frozen_prior(run):
     idx = torch.tensor([0, len(data) - 1])
     torch.testing.assert_close(cached.get_batch(idx)["prior_disp"], prior_rollout(prior, data.get_batch(idx)))
     # on the fly trains as well
-    train_stage(load_config("smoke", [*TINY, "train_residual.steps=2"]), run_dir, "residual", progress=False)
+    train_stage(load_config("smoke", [*TINY, "train_residual.steps=2"]), run_dir, "residual", force=True,
+                progress=False)
     assert load_file(ckpt)["step"] == 2
+
+
+def test_a_residual_of_another_prior_is_refused(prior_run, tmp_path):
+    cfg, run_dir = prior_run
+    run_dir = _copy(run_dir, tmp_path)
+    train_stage(cfg, run_dir, "residual", progress=False)
+    train_stage(load_config("smoke", [*TINY, "train_prior.steps=2"]), run_dir, "prior", force=True, progress=False)
+    with pytest.raises(ValueError, match="was trained on another prior .*mpd train residual --force"):
+        load_trained(run_dir, "residual")
+    with pytest.raises(ValueError, match="was trained on another prior"):
+        train_stage(cfg, run_dir, "residual", resume=True, progress=False)
+
+
+def test_a_config_that_does_not_match_the_checkpoint_or_data_is_refused(prior_run, tmp_path):
+    cfg, run_dir = prior_run
+    with pytest.raises(ValueError, match=r"prior.hidden: 16 in the config, 32 in .*last.pt"):
+        load_trained(run_dir, "prior", config=load_config("smoke", [*TINY, "prior.hidden=16"]))
+    assert load_trained(run_dir, "prior", config=load_config("smoke", [*TINY, "train_prior.log_every=1"]))
+    with pytest.raises(ValueError, match=r"the config's template \(6 x 4 grid, 24 vertices\) is not the one"):
+        train_stage(load_config("smoke", [*TINY, "template.nx=6"]), _copy(run_dir, tmp_path), "ddpm", progress=False)
 
 
 def test_ddpm_stage(run):
@@ -96,11 +157,9 @@ def test_ddpm_stage(run):
     assert load_file(checkpoint_path(run_dir, "ddpm"))["kind"] == "ddpm" and not model.training
 
 
-def test_wrong_template_or_kind_is_refused(run, tmp_path):
-    cfg, run_dir = run
+def test_wrong_template_or_kind_is_refused(prior_run, tmp_path):
+    cfg, run_dir = prior_run
     other = MeshGraph.from_template(grid_template(6, 4, 0.02), "cpu")
-    if not checkpoint_path(run_dir, "prior").exists():
-        train_stage(cfg, run_dir, "prior", progress=False)
     with pytest.raises(ValueError, match="trained on template"):
         load_trained(run_dir, "prior", graph=other)
     wrong = tmp_path / "run"

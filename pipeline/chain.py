@@ -1,0 +1,172 @@
+"""`mpd run`: generate -> split -> train prior -> train residual -> train ddpm -> sweep -> evaluate -> report.
+
+A stage is skipped only when its artifact exists, is complete, and was made from this config and from the artifacts
+now upstream of it (each records what made it: pipeline.fingerprint). An artifact that does not match is never used
+silently: the sweep, evaluation and report (cheap, derived) are redone, saying why; the dataset, the split and the
+checkpoints (simulation and training) are refused with the reason unless `--force`, which redoes them and so every
+stage after them that no longer matches. A partial artifact of this config is continued (generate and training
+resume). A stage that ran without leaving its artifact stops the chain with an error.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from pipeline.config import config_to_dict, load_config, make_template
+from pipeline.fingerprint import (
+    checkpoint_mismatches,
+    differences,
+    expected_generation_params,
+    expected_split_params,
+    fingerprint_differences,
+    flatten,
+)
+from pipeline.run import RunContext, evaluate_run, open_run, report_run, sweep_run
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    artifact: Path
+    exists: Callable[[], bool]        # is any (possibly partial) artifact there?
+    done: Callable[[], bool]          # is it complete?
+    stale: Callable[[], list[str]]    # why the existing artifact was not made from this config and inputs ([] = it was)
+    run: Callable[[bool], object]     # run(fresh): fresh = discard the existing artifact first
+    precious: bool = False            # simulation / training: redone only with --force
+
+
+def pipeline_stages(ctx: RunContext) -> list[Stage]:
+    from dataset.generate import generate
+    from dataset.io import read_json
+    from dataset.split import split
+    from pipeline.checkpoint import load_file
+    from pipeline.stages import is_trained, stage_inputs, train_stage
+
+    cfg, run_dir = ctx.cfg, ctx.run_dir
+    raw, splits, results = run_dir / "data" / "raw", ctx.split_dir, ctx.results_dir
+    device = str(ctx.device)
+    manifest, split_json = raw / "manifest.json", splits / "split.json"
+
+    def raw_complete() -> bool:
+        from dataset.raw import RawDataset
+
+        try:
+            RawDataset(raw).require_complete()
+        except ValueError:
+            return False
+        return True
+
+    def raw_stale() -> list[str]:
+        recorded = read_json(manifest, "raw dataset manifest").get("params", {})
+        return differences(flatten(expected_generation_params(cfg)), flatten(recorded), str(manifest))
+
+    def run_generate(fresh: bool) -> None:
+        if fresh:
+            shutil.rmtree(raw)
+        g = cfg.generate
+        generate(out_dir=raw, episodes=g.episodes, seed=g.seed, device=device, batch=g.batch, workers=g.workers,
+                 tasks=list(g.tasks) or None, shard_size=g.shard_size, sim_config=cfg.sim,
+                 template=make_template(cfg.template), max_attempts=g.max_attempts)
+
+    def split_stale() -> list[str]:
+        key = read_json(manifest, "raw dataset manifest")["generation_key"]
+        recorded = read_json(split_json, "split description").get("params", {})
+        return differences(flatten(expected_split_params(cfg, key)), flatten(recorded), str(split_json))
+
+    def run_split(fresh: bool) -> None:
+        if fresh:
+            shutil.rmtree(splits)
+        split(raw_dir=raw, out_dir=splits, fractions=tuple(cfg.split.fractions), stride=cfg.split.stride,
+              seed=cfg.split.seed)
+
+    stages = [
+        Stage("generate", manifest, manifest.is_file, raw_complete, raw_stale, run_generate, precious=True),
+        Stage("split", split_json, split_json.is_file, split_json.is_file, split_stale, run_split, precious=True),
+    ]
+    for kind in ("prior", "residual", "ddpm"):
+        folder = run_dir / "checkpoints" / kind
+
+        def train_stale(kind=kind, folder=folder) -> list[str]:
+            if not (folder / "last.pt").is_file():  # only resume.pt: killed before the first export; resume it
+                return []
+            return checkpoint_mismatches(load_file(folder / "last.pt"), folder / "last.pt", kind,
+                                         stage_inputs(run_dir, kind), config_to_dict(cfg))
+
+        def run_train(fresh: bool, kind=kind, folder=folder) -> None:
+            resume = not fresh and (folder / "resume.pt").is_file()
+            train_stage(cfg, run_dir, kind, resume=resume, force=not resume)
+
+        stages.append(Stage(
+            f"train {kind}", folder / "last.pt",
+            lambda folder=folder: (folder / "last.pt").is_file() or (folder / "resume.pt").is_file(),
+            lambda kind=kind: is_trained(run_dir, kind), train_stale, run_train, precious=True))
+
+    ev = cfg.eval
+
+    def derived(name: str, artifact: Path, make: Callable[[], object], expected: Callable[[], dict],
+                record: Path | None = None) -> Stage:
+        """A results stage; its fingerprint is read from `record` (default: the artifact itself)."""
+        record = record or artifact
+
+        def stale() -> list[str]:
+            recorded = read_json(record, name).get("fingerprint") if record.is_file() else None
+            return fingerprint_differences(expected(), recorded, record.name)
+
+        return Stage(name, artifact, artifact.is_file, artifact.is_file, stale, lambda fresh: make())
+
+    stages += [
+        derived("sweep", results / "sweep.json", lambda: sweep_run(ctx, ev.sweep_split),
+                lambda: ctx.fingerprint("sweep")),
+        derived("evaluate", results / f"evaluation_{ev.split}.json",
+                lambda: evaluate_run(ctx, ev.split, max(ev.horizons)),
+                lambda: ctx.fingerprint("evaluate", horizon=max(ev.horizons))),
+        derived("report", results / "report.md", lambda: report_run(ctx), lambda: ctx.fingerprint("report"),
+                record=results / "report.json"),
+    ]
+    return stages
+
+
+def run_all(config: str, overrides: list[str], run_dir: Path | None, device: str | None,
+            until: str | None = None, force: bool = False) -> Path:
+    """Every stage in order (or up to and including `until`), skipping those whose artifact matches; returns the
+    report path, or the artifact of the `until` stage."""
+    from rich.console import Console
+
+    from pipeline.outputs import check_output_dir
+
+    console = Console(stderr=True)
+    cfg = load_config(config, list(overrides))
+    if device is not None:
+        # Training reads the device from the config: keep every stage on the device asked for.
+        cfg = replace(cfg, device=device)
+    ctx = open_run(cfg, run_dir=run_dir)
+    check_output_dir(ctx.run_dir, "--run-dir")
+    ctx.run_dir.mkdir(parents=True, exist_ok=True)
+    stages = pipeline_stages(ctx)
+    names = [stage.name for stage in stages]
+    if until is not None and until not in names:
+        raise ValueError(f"unknown stage {until!r} for --until; expected one of: {', '.join(names)}")
+    if until is not None:
+        stages = stages[: names.index(until) + 1]
+    for stage in stages:
+        exists = stage.exists()
+        reasons = stage.stale() if exists else []
+        if reasons and stage.precious and not force:
+            raise ValueError(f"stage {stage.name!r}: {stage.artifact} does not match this run: {'; '.join(reasons)}; "
+                             f"pass --force to redo it and the stages after it, or use another --run-dir")
+        if exists and not reasons and stage.done():
+            console.print(f"[green]skip[/green] {stage.name}: {stage.artifact} matches this config")
+            continue
+        console.rule(f"[bold]{stage.name}")
+        if reasons:
+            console.print(f"[yellow]redo[/yellow] {stage.name}: {'; '.join(reasons)}")
+        t0 = time.perf_counter()
+        stage.run(bool(reasons))
+        if not stage.done():
+            raise RuntimeError(f"stage {stage.name!r} finished without its artifact {stage.artifact}")
+        console.print(f"[green]done[/green] {stage.name} in {time.perf_counter() - t0:.1f} s -> {stage.artifact}")
+    return stages[-1].artifact if until is not None else ctx.results_dir / "report.md"
