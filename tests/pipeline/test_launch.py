@@ -75,6 +75,8 @@ def test_train_command_relaunches_through_torchrun(monkeypatch, tmp_path, gpus_v
 
     monkeypatch.setattr(launch.subprocess, "run", fake_run)
     monkeypatch.setenv("NCCL_NVLS_ENABLE", "1")
+    (tmp_path / "checkpoints" / "residual").mkdir(parents=True)
+    (tmp_path / "checkpoints" / "residual" / "resume.pt").write_bytes(b"the run --resume continues")
     out = train_command("residual", "smoke", [], tmp_path, gpus=16, nnodes=2, node_rank=0, master_addr="node0",
                         master_port=29500, resume=True, extra={"cache_prior": False})
     (argv, env), = calls
@@ -97,3 +99,17 @@ def test_failed_ranks_propagate_the_exit_code(monkeypatch, tmp_path, gpus_visibl
     with pytest.raises(SystemExit) as info:
         train_command("prior", "smoke", [], tmp_path, gpus=4)
     assert info.value.code == 3
+
+
+def test_an_existing_run_is_refused_before_torchrun_starts(monkeypatch, tmp_path, gpus_visible):
+    gpus_visible(2)
+    folder = tmp_path / "checkpoints" / "prior"
+    folder.mkdir(parents=True)
+    (folder / "last.pt").write_bytes(b"trained")
+    monkeypatch.setattr(launch.subprocess, "run", lambda *a, **k: pytest.fail("torchrun started over a trained run"))
+    with pytest.raises(ValueError, match="already holds a prior run"):
+        train_command("prior", "smoke", [], tmp_path, gpus=2)
+    assert (folder / "last.pt").read_bytes() == b"trained"
+    monkeypatch.setattr(launch.subprocess, "run", lambda argv, env: subprocess.CompletedProcess(argv, 0))
+    train_command("prior", "smoke", [], tmp_path, gpus=2, force=True)
+    assert not (folder / "last.pt").exists()  # --force removed it before the ranks started (they get no --force)
