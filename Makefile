@@ -8,6 +8,12 @@ export WARP_CACHE_PATH ?= $(HOME)/.cache/meshpriordit/warp
 # Tests and smoke are CPU runs: never touch a GPU even if one exists.
 CPU_ENV := CUDA_VISIBLE_DEVICES=""
 
+# The suite runs in a random order (pytest-randomly: modules, then the tests inside them, shuffled), so no test can
+# lean on another having run first. The seed is printed; `make test TEST_SEED=<it>` replays that order.
+ifeq ($(origin TEST_SEED), undefined)
+TEST_SEED := $(shell od -An -N4 -tu4 /dev/urandom | tr -d ' ')
+endif
+
 .PHONY: install test smoke bench lint clean
 
 $(STAMP): pyproject.toml
@@ -21,7 +27,8 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 test: $(STAMP)
-	$(CPU_ENV) $(PY) -m pytest -q
+	@echo "test order seed $(TEST_SEED) (replay: make test TEST_SEED=$(TEST_SEED))"
+	$(CPU_ENV) $(PY) -m pytest -q -p randomly --randomly-seed=$(TEST_SEED)
 
 smoke: $(STAMP)
 	$(CPU_ENV) $(VENV)/bin/mpd run --config configs/smoke.toml
