@@ -16,6 +16,10 @@ from typing import TypeVar
 
 import typer
 
+# Warp's kernel cache: the one `make` and the tests use, so kernels compiled by `make smoke` serve `mpd` too (Warp's
+# own default would be ~/.cache/warp). An explicit WARP_CACHE_PATH wins.
+os.environ.setdefault("WARP_CACHE_PATH", str(Path.home() / ".cache" / "meshpriordit" / "warp"))
+
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="MeshPriorDiT: action-conditioned cloth dynamics.")
 sim_app = typer.Typer(no_args_is_help=True, help="The Warp cloth simulator.")
 data_app = typer.Typer(no_args_is_help=True, help="Inspect and validate datasets.")
@@ -281,7 +285,8 @@ def evaluate_cmd(
     config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN,
     device: str = typer.Option("cpu", help="cpu | cuda"),
 ):
-    """Evaluate every trained model: Table-1-style markdown and JSON under <run>/results/."""
+    """Evaluate every trained model: Table-1-style markdown and JSON under <run>/results/ (table1_<split>.md at the
+    config's longest horizon, table1_<split>_h<H>.md at any other)."""
     from pipeline.run import evaluate_command
 
     path = evaluate_command(horizon=horizon, split=split, config=config, overrides=set_, run_dir=run_dir,

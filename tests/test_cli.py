@@ -67,3 +67,20 @@ def test_sim_bench_uses_every_core_by_default():
     assert bad.exit_code == 2
     lines = _error_lines(bad)
     assert len(lines) == 1 and "threads must be a positive integer" in lines[0]
+
+
+def test_mpd_uses_the_kernel_cache_make_uses(tmp_path):
+    # Kernels compiled by `make smoke` / `make test` (WARP_CACHE_PATH in the Makefile) serve a plain `mpd` call too.
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {k: v for k, v in os.environ.items() if k != "WARP_CACHE_PATH"}
+    code = "import os, cli; print(os.environ['WARP_CACHE_PATH'])"
+    out = subprocess.run([sys.executable, "-c", code], env={**env, "HOME": str(tmp_path)}, capture_output=True,
+                         text=True, cwd=Path(__file__).resolve().parents[1], check=True).stdout.strip()
+    assert out == str(tmp_path / ".cache" / "meshpriordit" / "warp")
+    mine = subprocess.run([sys.executable, "-c", code], env={**env, "WARP_CACHE_PATH": str(tmp_path / "own")},
+                          capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1], check=True)
+    assert mine.stdout.strip() == str(tmp_path / "own")
