@@ -121,7 +121,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg = load_config(args.config, args.overrides)
         train_stage(cfg, Path(args.run_dir), args.kind, resume=args.resume, cache_prior=args.cache_prior)
     except (ValueError, FileNotFoundError) as exc:
-        print(f"error: {str(exc).strip().splitlines()[0]}", file=sys.stderr)
+        if int(os.environ.get("RANK", "0")) == 0:  # every rank hits the same user error: one of them says it
+            print(f"error: {str(exc).strip().splitlines()[0]}", file=sys.stderr)
         return 2
     return 0
 

@@ -113,3 +113,11 @@ def test_an_existing_run_is_refused_before_torchrun_starts(monkeypatch, tmp_path
     monkeypatch.setattr(launch.subprocess, "run", lambda argv, env: subprocess.CompletedProcess(argv, 0))
     train_command("prior", "smoke", [], tmp_path, gpus=2, force=True)
     assert not (folder / "last.pt").exists()  # --force removed it before the ranks started (they get no --force)
+
+
+@pytest.mark.parametrize("rank, lines", [("0", 1), ("1", 0)])
+def test_a_rank_reports_a_user_error_once(monkeypatch, tmp_path, capsys, rank, lines):
+    monkeypatch.setenv("RANK", rank)
+    assert launch.main(["prior", "--config", "smoke", "--run-dir", str(tmp_path)]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == lines and all(line.startswith("error: ") and "mpd generate" in line for line in err)
