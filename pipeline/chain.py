@@ -1,4 +1,4 @@
-"""`mpd run`: generate -> split -> train prior -> train residual -> train ddpm -> sweep -> evaluate -> report.
+"""`mpd run`: generate -> split -> train prior/residual/ddpm -> sweep -> evaluate (-> nfe) -> report.
 
 A stage is skipped only when its artifact exists, is complete, and was made from this config and from the artifacts
 now upstream of it (each records what made it: pipeline.fingerprint). An artifact that does not match is never used
@@ -25,7 +25,7 @@ from pipeline.fingerprint import (
     fingerprint_differences,
     flatten,
 )
-from pipeline.run import RunContext, evaluate_run, open_run, report_run, sweep_run
+from pipeline.run import RunContext, evaluate_run, nfe_run, open_run, report_run, sweep_run
 
 
 @dataclass(frozen=True)
@@ -118,15 +118,18 @@ def pipeline_stages(ctx: RunContext) -> list[Stage]:
 
         return Stage(name, artifact, artifact.is_file, artifact.is_file, stale, lambda fresh: make())
 
+    horizon = max(ev.horizons)
     stages += [
         derived("sweep", results / "sweep.json", lambda: sweep_run(ctx, ev.sweep_split),
                 lambda: ctx.fingerprint("sweep")),
-        derived("evaluate", results / f"evaluation_{ev.split}.json",
-                lambda: evaluate_run(ctx, ev.split, max(ev.horizons)),
-                lambda: ctx.fingerprint("evaluate", horizon=max(ev.horizons))),
-        derived("report", results / "report.md", lambda: report_run(ctx), lambda: ctx.fingerprint("report"),
-                record=results / "report.json"),
+        derived("evaluate", results / f"evaluation_{ev.split}.json", lambda: evaluate_run(ctx, ev.split, horizon),
+                lambda: ctx.fingerprint("evaluate", horizon=horizon)),
     ]
+    if ev.nfe_max_episodes:
+        stages.append(derived("nfe", results / f"nfe_{ev.split}.json", lambda: nfe_run(ctx, ev.split, horizon),
+                              lambda: ctx.fingerprint("nfe", horizon=horizon, episodes=ev.nfe_max_episodes)))
+    stages.append(derived("report", results / "report.md", lambda: report_run(ctx), lambda: ctx.fingerprint("report"),
+                          record=results / "report.json"))
     return stages
 
 

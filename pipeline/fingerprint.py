@@ -23,8 +23,9 @@ MODEL_SECTION = {"prior": "prior", "residual": "residual", "ddpm": "ddpm"}
 SWEEP_KEYS = ("sweep_split", "sweep_horizon", "sweep_max_episodes", "gammas", "lambdas", "balanced_global_weight",
               "batch_size", "start_frame", "residual_steps")
 EVALUATE_KEYS = ("split", "horizons", "max_episodes", "batch_size", "start_frame", "residual_steps", "ddpm_steps")
+NFE_KEYS = ("split", "horizons", "nfe_grid", "batch_size", "start_frame")
 REPORT_KEYS = ("split", "figure_episodes_per_task", "snapshots", "start_frame", "residual_steps", "ddpm_steps")
-EVAL_STAGE_KEYS = {"sweep": SWEEP_KEYS, "evaluate": EVALUATE_KEYS, "report": REPORT_KEYS}
+EVAL_STAGE_KEYS = {"sweep": SWEEP_KEYS, "evaluate": EVALUATE_KEYS, "nfe": NFE_KEYS, "report": REPORT_KEYS}
 
 
 # ------------------------------------------------------------------------------------------------

@@ -22,7 +22,8 @@ CHILD_ENV = {"NCCL_NVLS_ENABLE": "0"}
 
 def torchrun_argv(kind: str, config: str, overrides: list[str], run_dir: str | Path, gpus: int, nnodes: int = 1,
                   node_rank: int = 0, master_addr: str = "127.0.0.1", master_port: int = 29500,
-                  resume: bool = False, cache_prior: bool = False, python: str = sys.executable) -> list[str]:
+                  resume: bool = False, cache_prior: bool = False, python: str = sys.executable,
+                  init_from: str | Path | None = None, stop_after_s: float = 0.0) -> list[str]:
     """The torchrun command line for `gpus` GPUs in total over `nnodes` nodes (pure: no side effects)."""
     if kind not in MODEL_KINDS:
         raise ValueError(f"unknown model kind {kind!r}; expected one of {', '.join(MODEL_KINDS)}")
@@ -46,6 +47,10 @@ def torchrun_argv(kind: str, config: str, overrides: list[str], run_dir: str | P
         argv.append("--resume")
     if cache_prior:
         argv.append("--cache-prior")
+    if init_from is not None:
+        argv += ["--init-from", str(Path(init_from).resolve())]
+    if stop_after_s:
+        argv += ["--stop-after", repr(float(stop_after_s))]
     return argv
 
 
@@ -64,6 +69,8 @@ def train_command(kind: str, config: str, overrides: list[str], run_dir: Path | 
 
     extra = dict(extra or {})
     cache_prior = bool(extra.pop("cache_prior", False))
+    init_from = extra.pop("init_from", None)
+    stop_after_s = float(extra.pop("stop_after_s", 0.0) or 0.0)
     if extra:
         raise ValueError(f"unknown training options: {', '.join(sorted(extra))}")
     if gpus < 0:
@@ -76,7 +83,8 @@ def train_command(kind: str, config: str, overrides: list[str], run_dir: Path | 
 
     if gpus > 1 or nnodes > 1:
         argv = torchrun_argv(kind, config, overrides, run, gpus, nnodes, node_rank, master_addr, master_port,
-                             resume=resume, cache_prior=cache_prior)
+                             resume=resume, cache_prior=cache_prior, init_from=init_from,
+                             stop_after_s=stop_after_s)
         require_gpus(gpus // nnodes, gpus, nnodes)  # before torchrun: its failure is a page of tracebacks per rank
         claim_checkpoint_dir(checkpoint_dir(run, kind), kind, resume, force)  # here: the ranks never see --force
         rc = subprocess.run(argv, env={**os.environ, **CHILD_ENV}).returncode
@@ -86,7 +94,8 @@ def train_command(kind: str, config: str, overrides: list[str], run_dir: Path | 
         return ckpt if ckpt.exists() else None
     if gpus == 1:
         require_gpus(1, gpus, nnodes)
-    return train_stage(cfg, run, kind, resume=resume, cache_prior=cache_prior, force=force)
+    return train_stage(cfg, run, kind, resume=resume, cache_prior=cache_prior, init_from=init_from,
+                       stop_after_s=stop_after_s, force=force)
 
 
 def require_gpus(per_node: int, gpus: int, nnodes: int) -> None:
@@ -112,6 +121,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--run-dir", required=True)
     parser.add_argument("--resume", action="store_true")
     parser.add_argument("--cache-prior", action="store_true")
+    parser.add_argument("--init-from", default=None)
+    parser.add_argument("--stop-after", type=float, default=0.0)
     args = parser.parse_args(argv)
 
     from pipeline.config import load_config
@@ -119,7 +130,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         cfg = load_config(args.config, args.overrides)
-        train_stage(cfg, Path(args.run_dir), args.kind, resume=args.resume, cache_prior=args.cache_prior)
+        train_stage(cfg, Path(args.run_dir), args.kind, resume=args.resume, cache_prior=args.cache_prior,
+                    init_from=args.init_from, stop_after_s=args.stop_after)
     except (ValueError, FileNotFoundError) as exc:
         if int(os.environ.get("RANK", "0")) == 0:  # every rank hits the same user error: one of them says it
             print(f"error: {str(exc).strip().splitlines()[0]}", file=sys.stderr)

@@ -19,7 +19,7 @@ from clothsim.tasks import TASK_NAMES
 from dataset.windows import H_FUTURE, K_HIST
 from pipeline.config import ExperimentConfig, config_to_dict, load_config, run_dir_for
 from pipeline.damaged_data import naming_damaged_chunks
-from pipeline.distributed import use_tensor_cores
+from pipeline.distributed import device_name, use_tensor_cores
 from pipeline.evaluate import (
     METRIC_DEFINITIONS,
     evaluate_methods,
@@ -135,21 +135,23 @@ class RunContext:
 
         settings = {**eval_settings(config_to_dict(self.cfg), stage), **extra_settings}
         if stage == "report":
-            sweep = self.results_dir / "sweep.json"
-            inputs = {"evaluation": file_digest(self.results_dir / f"evaluation_{self.cfg.eval.split}.json"),
-                      "sweep": file_digest(sweep) if sweep.is_file() else None}
+            split = self.cfg.eval.split
+            shown = {"evaluation": f"evaluation_{split}.json", "sweep": "sweep.json", "nfe": f"nfe_{split}.json"}
+            inputs = {name: file_digest(self.results_dir / file) if (self.results_dir / file).is_file() else None
+                      for name, file in shown.items()}
         else:
             kinds = ("prior", "residual") if stage == "sweep" else sorted(trained_kinds(self.run_dir))
             inputs = {"split": split_key(self.split_dir), **{k: file_digest(checkpoint_path(self.run_dir, k))
                                                              for k in kinds}}
-            if stage == "evaluate":
+            if stage != "sweep":
                 inputs["operating_points"] = operating_points(self.results_dir, self.cfg.eval)
         return {"settings": settings, "inputs": inputs}
 
     def provenance(self) -> dict:
         """What every artifact records: config (as a dict), seed, where and when."""
         return {"config": config_to_dict(self.cfg), "config_name": self.cfg.name, "seed": self.cfg.seed,
-                "run_dir": str(self.run_dir), "device": str(self.device), "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
+                "run_dir": str(self.run_dir), "device": str(self.device), "device_name": device_name(self.device),
+                "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
 
 
 def resolve_device(device: str | None, cfg: ExperimentConfig) -> torch.device:
@@ -268,6 +270,33 @@ def sweep_run(ctx: RunContext, split: str, progress: bool = True) -> Path:
 
 def sweep_command(split: str, config: str, overrides: list[str], run_dir: Path | None, device: str) -> Path:
     return sweep_run(open_run(config, overrides, run_dir, device), split)
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      mpd nfe
+# ------------------------------------------------------------------------------------------------
+
+def nfe_run(ctx: RunContext, split: str, horizon: int, max_episodes: int | None = None) -> Path:
+    """The accuracy-against-sampling-cost study (pipeline/nfe.py) at the configured NFE grid."""
+    from dataset.io import read_json, write_json_atomic
+    from pipeline.nfe import NFE_SOLVERS, nfe_study
+
+    ev = ctx.cfg.eval
+    if horizon <= 0 or horizon % H_FUTURE:
+        raise ValueError(f"--horizon must be a positive multiple of H={H_FUTURE}, got {horizon}")
+    ctx.split_path(split)
+    horizons = [h for h in reported_horizons(ev.horizons, horizon) if h == 15 or h == horizon]
+    episodes = ev.nfe_max_episodes if max_episodes is None else max_episodes
+    fingerprint = ctx.fingerprint("nfe", horizon=horizon, episodes=episodes)  # of the inputs before the study
+    md = nfe_study(ctx, split, horizons, episodes, ev.nfe_grid, NFE_SOLVERS)
+    record = ctx.results_dir / f"nfe_{split}.json"  # written by nfe_study; the fingerprint joins it for `mpd run`
+    write_json_atomic(record, {**read_json(record, "NFE study"), "fingerprint": fingerprint})
+    return md
+
+
+def nfe_command(split: str, horizon: int, max_episodes: int | None, config: str, overrides: list[str],
+                run_dir: Path | None, device: str) -> Path:
+    return nfe_run(open_run(config, overrides, run_dir, device), split, horizon, max_episodes)
 
 
 # ------------------------------------------------------------------------------------------------
