@@ -65,7 +65,13 @@ def train_command(kind: str, config: str, overrides: list[str], run_dir: Path | 
     """
     from pipeline.config import load_config, run_dir_for
     from pipeline.outputs import check_output_dir
-    from pipeline.stages import checkpoint_dir, checkpoint_path, claim_checkpoint_dir, train_stage
+    from pipeline.stages import (
+        checkpoint_dir,
+        checkpoint_path,
+        claim_checkpoint_dir,
+        discard_checkpoints,
+        train_stage,
+    )
 
     extra = dict(extra or {})
     cache_prior = bool(extra.pop("cache_prior", False))
@@ -87,6 +93,8 @@ def train_command(kind: str, config: str, overrides: list[str], run_dir: Path | 
                              stop_after_s=stop_after_s)
         require_gpus(gpus // nnodes, gpus, nnodes)  # before torchrun: its failure is a page of tracebacks per rank
         claim_checkpoint_dir(checkpoint_dir(run, kind), kind, resume, force)  # here: the ranks never see --force
+        if force:
+            discard_checkpoints(checkpoint_dir(run, kind))
         rc = subprocess.run(argv, env={**os.environ, **CHILD_ENV}).returncode
         if rc != 0:
             raise SystemExit(rc)

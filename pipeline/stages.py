@@ -281,14 +281,14 @@ def train_stage(exp_cfg: ExperimentConfig, run_dir: str | Path, kind: str, resum
     ctx = init_distributed(exp_cfg.device)
     try:
         return _train_stage(exp_cfg, run_dir, splits, out_dir, kind, resume, cache_prior, progress, ctx,
-                            init_from, stop_after_s)
+                            init_from, stop_after_s, force)
     finally:
         cleanup_distributed()
 
 
 def claim_checkpoint_dir(out_dir: Path, kind: str, resume: bool, force: bool) -> None:
-    """Refuse to overwrite a stage's checkpoints unless resuming them (`resume`) or replacing them (`force`, which
-    removes them first, so a later --resume can never continue the replaced run)."""
+    """Refuse to overwrite a stage's checkpoints unless resuming them (`resume`) or replacing them (`force`; then
+    `discard_checkpoints` removes them once the new run is about to start)."""
     if resume and force:
         raise ValueError("--resume continues the existing run and --force replaces it: pass one of them")
     existing = [out_dir / name for name in ("last.pt", "resume.pt") if (out_dir / name).is_file()]
@@ -299,13 +299,17 @@ def claim_checkpoint_dir(out_dir: Path, kind: str, resume: bool, force: bool) ->
     if existing and not force:
         raise ValueError(f"{out_dir} already holds a {kind} run ({', '.join(p.name for p in existing)}); pass "
                          f"--resume to continue it or --force to replace it (models trained on it are then refused)")
-    for path in existing:
-        path.unlink()
+
+
+def discard_checkpoints(out_dir: Path) -> None:
+    """Remove a replaced run's checkpoints, so a later --resume can never continue it."""
+    for name in ("last.pt", "resume.pt"):
+        (out_dir / name).unlink(missing_ok=True)
 
 
 def _train_stage(exp_cfg: ExperimentConfig, run_dir: Path, splits: Path, out_dir: Path, kind: str, resume: bool,
                  cache_prior: bool, progress: bool, ctx: DistContext, init_from: str | Path | None = None,
-                 stop_after_s: float = 0.0) -> Path:
+                 stop_after_s: float = 0.0, force: bool = False) -> Path:
     device = ctx.device
     tcfg = exp_cfg.train_config(kind)
     seed = exp_cfg.seed + STAGE_SEED_OFFSET[kind]
@@ -350,6 +354,8 @@ def _train_stage(exp_cfg: ExperimentConfig, run_dir: Path, splits: Path, out_dir
         "world_size": ctx.world_size,
         "init_from": None if init_from is None else str(init_from),
     }
+    if force and ctx.is_main:  # everything the new run needs has loaded: only now is the replaced run let go
+        discard_checkpoints(out_dir)
     result = train(model, train_data, val_data, tcfg, out_dir, ctx=ctx, seed=seed, meta=meta, objective=objective,
                    resume=resume, progress=progress, stop_after_s=stop_after_s, probe=probe,
                    description=f"train {kind}")

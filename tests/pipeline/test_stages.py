@@ -205,7 +205,10 @@ def test_warm_start_and_rollout_probe(run, tmp_path):
     with pytest.raises(ValueError, match="pick one"):
         train_stage(still, warm, "prior", resume=True, init_from=checkpoint_path(source, "prior"), progress=False)
     narrow = load_config("smoke", [*TINY, "prior.hidden=16"])
+    trained = checkpoint_path(warm, "prior").read_bytes()
     with pytest.raises(ValueError, match="does not fit"):
-        train_stage(narrow, tmp_path / "warm", "prior", init_from=checkpoint_path(source, "prior"), progress=False)
+        train_stage(narrow, tmp_path / "warm", "prior", init_from=checkpoint_path(source, "prior"), progress=False,
+                    force=True)
+    assert checkpoint_path(warm, "prior").read_bytes() == trained  # --force let nothing go before the new run began
     with pytest.raises(FileNotFoundError, match="--init-from"):
         train_stage(cfg, warm, "prior", init_from=tmp_path / "none.pt", progress=False)
