@@ -47,14 +47,15 @@ def digest(data: Any) -> str:
     return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()
 
 
-_FILE_DIGESTS: dict[tuple[str, int, int], str] = {}
+_FILE_DIGESTS: dict[tuple[str, int, int, int], str] = {}
 
 
 def file_digest(path: str | Path) -> str:
-    """sha256 of a file's bytes (cached per path, size and mtime: a checkpoint is hashed once per process)."""
+    """sha256 of a file's bytes (cached per path, inode, size and mtime: a checkpoint is hashed once per process;
+    an atomic rewrite is a new inode)."""
     path = Path(path)
     stat = path.stat()
-    key = (str(path.resolve()), stat.st_size, stat.st_mtime_ns)
+    key = (str(path.resolve()), stat.st_ino, stat.st_size, stat.st_mtime_ns)
     if key not in _FILE_DIGESTS:
         sha = hashlib.sha256()
         with open(path, "rb") as fh:
@@ -121,7 +122,8 @@ def fingerprint_differences(expected: dict, recorded: dict | None, what: str) ->
     if not isinstance(recorded, dict):
         return [f"{what} records no fingerprint (made by an older version)"]
     return (differences(expected["settings"], recorded.get("settings") or {}, what)
-            + differences(flatten(expected["inputs"]), flatten(recorded.get("inputs") or {}), what, ours="now"))
+            + differences(flatten(expected["inputs"], "inputs"), flatten(recorded.get("inputs") or {}, "inputs"), what,
+                          ours="now"))
 
 
 def _show(value: Any) -> str:

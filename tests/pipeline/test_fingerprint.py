@@ -1,0 +1,45 @@
+"""pipeline.fingerprint: what made an artifact, compared key by key."""
+
+from __future__ import annotations
+
+import os
+
+from pipeline.config import config_to_dict, load_config
+from pipeline.fingerprint import differences, file_digest, fingerprint_differences, flatten, train_settings
+
+
+def test_flatten_and_differences_name_each_key():
+    assert flatten({"a": {"b": (1, 2), "c": {"d": "x"}}, "e": 3}) == {"a.b": [1, 2], "a.c.d": "x", "e": 3}
+    lines = differences({"a": 1, "b": [1, 2], "c": "same"}, {"a": 2, "c": "same", "z": None}, "last.pt")
+    assert lines == ["a: 1 in the config, 2 in last.pt", "b: [1, 2] in the config, unset in last.pt"]
+    many = differences({f"k{i}": i for i in range(7)}, {}, "x", limit=4)
+    assert len(many) == 5 and many[-1] == "and 3 more"
+
+
+def test_fingerprints_compare_settings_and_inputs():
+    ours = {"settings": {"eval.gammas": [0.0, 1.0]}, "inputs": {"prior": "a" * 64}}
+    assert fingerprint_differences(ours, ours, "sweep.json") == []
+    other = {"settings": {"eval.gammas": [0.0, 0.5]}, "inputs": {"prior": "b" * 64}}
+    assert fingerprint_differences(ours, other, "sweep.json") == [
+        "eval.gammas: [0.0, 1.0] in the config, [0.0, 0.5] in sweep.json",
+        "inputs.prior: aaaaaaaaaaaa... now, bbbbbbbbbbbb... in sweep.json"]
+    assert fingerprint_differences(ours, None, "sweep.json") == ["sweep.json records no fingerprint (made by an "
+                                                                 "older version)"]
+
+
+def test_train_settings_leave_out_what_cannot_change_the_weights():
+    base = train_settings(config_to_dict(load_config("smoke")), "prior")
+    logged = train_settings(config_to_dict(load_config("smoke", ["train_prior.log_every=1", "train_residual.lr=1",
+                                                                 "device=cuda"])), "prior")
+    assert logged == base and base["prior.hidden"] == 32 and base["seed"] == 0
+    wider = train_settings(config_to_dict(load_config("smoke", ["prior.hidden=16"])), "prior")
+    assert differences(wider, base, "ckpt") == ["prior.hidden: 16 in the config, 32 in ckpt"]
+
+
+def test_file_digest_follows_the_file(tmp_path):
+    path = tmp_path / "last.pt"
+    path.write_bytes(b"one")
+    first = file_digest(path)
+    path.write_bytes(b"two")
+    os.utime(path, ns=(1, 1))  # a new mtime and content: never the cached digest
+    assert file_digest(path) != first and len(first) == 64
