@@ -16,6 +16,10 @@ from typing import TypeVar
 
 import typer
 
+# Warp's kernel cache: the one `make` and the tests use, so kernels compiled by `make smoke` serve `mpd` too (Warp's
+# own default would be ~/.cache/warp). An explicit WARP_CACHE_PATH wins.
+os.environ.setdefault("WARP_CACHE_PATH", str(Path.home() / ".cache" / "meshpriordit" / "warp"))
+
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="MeshPriorDiT: action-conditioned cloth dynamics.")
 sim_app = typer.Typer(no_args_is_help=True, help="The Warp cloth simulator.")
 data_app = typer.Typer(no_args_is_help=True, help="Inspect and validate datasets.")
@@ -72,7 +76,9 @@ def sim_demo(
     import warnings
 
     from clothsim.demo import run_demo
+    from pipeline.outputs import check_output_file
 
+    check_output_file(out, "--out", (".gif",))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         path = run_demo(task=task, seed=seed, out=out, device=device, mesh=mesh)
@@ -124,7 +130,9 @@ def generate_cmd(
 ):
     """Simulate scripted episodes into trajectory-complete zarr shards (resumable, crash-safe)."""
     from dataset.generate import generate
+    from pipeline.outputs import check_output_dir
 
+    check_output_dir(out, "--out")
     kwargs = {}
     if config is not None:
         from pipeline.config import load_config, make_template
@@ -152,7 +160,9 @@ def split_cmd(
 ):
     """Trajectory-disjoint, task-balanced train/val/test splits with a window index and statistics."""
     from dataset.split import split
+    from pipeline.outputs import check_output_dir
 
+    check_output_dir(out, "--out")
     summary = split(raw_dir=raw_dir, out_dir=out, fractions=tuple(fractions), stride=stride, seed=seed)
     typer.echo(" ".join(f"{k}={v}" for k, v in summary.items() if not isinstance(v, (dict, list))))
 
@@ -187,14 +197,15 @@ def data_check(path: Path = typer.Argument(..., help="Raw or split dataset direc
 # ------------------------------------------------------------------------------------------------
 
 def _train(kind: str, config: str, overrides: list[str], run_dir: Path | None, gpus: int, nnodes: int,
-           node_rank: int, master_addr: str, master_port: int, resume: bool, extra: dict | None = None,
-           init_from: Path | None = None, stop_after: float = 0.0) -> None:
+           node_rank: int, master_addr: str, master_port: int, resume: bool, force: bool = False,
+           extra: dict | None = None, init_from: Path | None = None, stop_after: float = 0.0) -> None:
     from pipeline.launch import train_command
 
     extra = {**(extra or {}), "init_from": init_from, "stop_after_s": stop_after}
     ckpt = train_command(
         kind=kind, config=config, overrides=overrides, run_dir=run_dir, gpus=gpus, nnodes=nnodes,
         node_rank=node_rank, master_addr=master_addr, master_port=master_port, resume=resume, extra=extra or {},
+        force=force,
     )
     if ckpt is not None:
         typer.echo(f"checkpoint {ckpt}")
@@ -210,6 +221,7 @@ _NODE_RANK = typer.Option(0, help="This node's rank (multi-node).")
 _ADDR = typer.Option("127.0.0.1", help="Rendezvous host (multi-node).")
 _PORT = typer.Option(29500, help="Rendezvous port.")
 _RESUME = typer.Option(False, help="Continue from the last checkpoint exactly.")
+_FORCE = typer.Option(False, help="Replace the stage's existing checkpoints (without it, an existing run is refused).")
 _INIT = typer.Option(None, help="Start from the weights of this checkpoint (same kind and template) with a fresh "
                                 "optimizer and schedule (a warm start; --resume continues a run exactly).")
 _STOP = typer.Option(0.0, "--stop-after", help="Seconds after which this invocation stops with a checkpoint; "
@@ -220,10 +232,10 @@ _STOP = typer.Option(0.0, "--stop-after", help="Seconds after which this invocat
 @user_errors
 def train_prior(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN, gpus: int = _GPUS,
                 nnodes: int = _NNODES, node_rank: int = _NODE_RANK, master_addr: str = _ADDR,
-                master_port: int = _PORT, resume: bool = _RESUME, init_from: Path | None = _INIT,
-                stop_after: float = _STOP):
+                master_port: int = _PORT, resume: bool = _RESUME, force: bool = _FORCE,
+                init_from: Path | None = _INIT, stop_after: float = _STOP):
     """Train the action-conditioned mesh-prior GNN (the paper's GNN-Only)."""
-    _train("prior", config, set_, run_dir, gpus, nnodes, node_rank, master_addr, master_port, resume,
+    _train("prior", config, set_, run_dir, gpus, nnodes, node_rank, master_addr, master_port, resume, force,
            init_from=init_from, stop_after=stop_after)
 
 
@@ -231,11 +243,11 @@ def train_prior(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | N
 @user_errors
 def train_residual(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN, gpus: int = _GPUS,
                    nnodes: int = _NNODES, node_rank: int = _NODE_RANK, master_addr: str = _ADDR,
-                   master_port: int = _PORT, resume: bool = _RESUME,
+                   master_port: int = _PORT, resume: bool = _RESUME, force: bool = _FORCE,
                    cache_prior: bool = typer.Option(False, help="Compute the frozen prior's rollouts once per window."),
                    init_from: Path | None = _INIT, stop_after: float = _STOP):
     """Train the Residual DiT (conditional flow matching) on top of the frozen prior."""
-    _train("residual", config, set_, run_dir, gpus, nnodes, node_rank, master_addr, master_port, resume,
+    _train("residual", config, set_, run_dir, gpus, nnodes, node_rank, master_addr, master_port, resume, force,
            extra={"cache_prior": cache_prior}, init_from=init_from, stop_after=stop_after)
 
 
@@ -243,10 +255,10 @@ def train_residual(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path 
 @user_errors
 def train_ddpm(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN, gpus: int = _GPUS,
                nnodes: int = _NNODES, node_rank: int = _NODE_RANK, master_addr: str = _ADDR,
-               master_port: int = _PORT, resume: bool = _RESUME, init_from: Path | None = _INIT,
-               stop_after: float = _STOP):
+               master_port: int = _PORT, resume: bool = _RESUME, force: bool = _FORCE,
+               init_from: Path | None = _INIT, stop_after: float = _STOP):
     """Train the DiT-DDPM baseline (UniClothDiff reproduction)."""
-    _train("ddpm", config, set_, run_dir, gpus, nnodes, node_rank, master_addr, master_port, resume,
+    _train("ddpm", config, set_, run_dir, gpus, nnodes, node_rank, master_addr, master_port, resume, force,
            init_from=init_from, stop_after=stop_after)
 
 
@@ -284,7 +296,8 @@ def evaluate_cmd(
     config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN,
     device: str = typer.Option("cpu", help="cpu | cuda"),
 ):
-    """Evaluate every trained model: Table-1-style markdown and JSON under <run>/results/."""
+    """Evaluate every trained model: Table-1-style markdown and JSON under <run>/results/ (table1_<split>.md at the
+    config's longest horizon, table1_<split>_h<H>.md at any other)."""
     from pipeline.run import evaluate_command
 
     path = evaluate_command(horizon=horizon, split=split, config=config, overrides=set_, run_dir=run_dir,
@@ -339,11 +352,14 @@ def report_cmd(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | No
 @user_errors
 def run_cmd(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN,
             device: str | None = typer.Option(None, help="Override the config's device."),
-            until: str | None = typer.Option(None, help="Stop after this stage (e.g. 'train prior').")):
-    """generate -> split -> train prior/residual/ddpm -> sweep -> evaluate -> report, skipping finished stages."""
-    from pipeline.run import run_all
+            until: str | None = typer.Option(None, help="Stop after this stage (e.g. 'train prior')."),
+            force: bool = typer.Option(False, help="Redo the dataset, split or checkpoints that were made with other "
+                                       "settings (without it they are refused; results are always redone).")):
+    """generate -> split -> train prior/residual/ddpm -> sweep -> evaluate -> report, skipping stages whose
+    artifacts were made from this config."""
+    from pipeline.chain import run_all
 
-    path = run_all(config=config, overrides=set_, run_dir=run_dir, device=device, until=until)
+    path = run_all(config=config, overrides=set_, run_dir=run_dir, device=device, until=until, force=force)
     typer.echo(f"done: {path}")
 
 

@@ -56,14 +56,22 @@ def torchrun_argv(kind: str, config: str, overrides: list[str], run_dir: str | P
 
 def train_command(kind: str, config: str, overrides: list[str], run_dir: Path | None = None, gpus: int = 0,
                   nnodes: int = 1, node_rank: int = 0, master_addr: str = "127.0.0.1", master_port: int = 29500,
-                  resume: bool = False, extra: dict | None = None) -> Path | None:
+                  resume: bool = False, extra: dict | None = None, force: bool = False) -> Path | None:
     """Train one stage; returns the exported checkpoint (None on a node that does not hold it).
 
     gpus = 0: this process on the config's device (or the ranks a cluster launcher started); gpus = 1: this process
-    on cuda; gpus > 1 or nnodes > 1: torchrun with gpus / nnodes processes per node.
+    on cuda; gpus > 1 or nnodes > 1: torchrun with gpus / nnodes processes per node. An existing run of the stage
+    is continued with `resume`, replaced with `force`, else refused (before any rank starts).
     """
     from pipeline.config import load_config, run_dir_for
-    from pipeline.stages import checkpoint_path, train_stage
+    from pipeline.outputs import check_output_dir
+    from pipeline.stages import (
+        checkpoint_dir,
+        checkpoint_path,
+        claim_checkpoint_dir,
+        discard_checkpoints,
+        train_stage,
+    )
 
     extra = dict(extra or {})
     cache_prior = bool(extra.pop("cache_prior", False))
@@ -77,19 +85,36 @@ def train_command(kind: str, config: str, overrides: list[str], run_dir: Path | 
     if gpus == 1 and nnodes == 1:
         overrides.append('device="cuda"')
     cfg = load_config(config, overrides)  # fail on a bad config before starting any rank
-    run = run_dir_for(cfg, run_dir).resolve()
+    run = check_output_dir(run_dir_for(cfg, run_dir), "--run-dir").resolve()
 
     if gpus > 1 or nnodes > 1:
         argv = torchrun_argv(kind, config, overrides, run, gpus, nnodes, node_rank, master_addr, master_port,
                              resume=resume, cache_prior=cache_prior, init_from=init_from,
                              stop_after_s=stop_after_s)
+        require_gpus(gpus // nnodes, gpus, nnodes)  # before torchrun: its failure is a page of tracebacks per rank
+        claim_checkpoint_dir(checkpoint_dir(run, kind), kind, resume, force)  # here: the ranks never see --force
+        if force:
+            discard_checkpoints(checkpoint_dir(run, kind))
         rc = subprocess.run(argv, env={**os.environ, **CHILD_ENV}).returncode
         if rc != 0:
             raise SystemExit(rc)
         ckpt = checkpoint_path(run, kind)
         return ckpt if ckpt.exists() else None
+    if gpus == 1:
+        require_gpus(1, gpus, nnodes)
     return train_stage(cfg, run, kind, resume=resume, cache_prior=cache_prior, init_from=init_from,
-                       stop_after_s=stop_after_s)
+                       stop_after_s=stop_after_s, force=force)
+
+
+def require_gpus(per_node: int, gpus: int, nnodes: int) -> None:
+    """ValueError (one line) unless this node has `per_node` CUDA devices visible."""
+    import torch
+
+    visible = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    if visible < per_node:
+        where = "this machine" if nnodes == 1 else f"each of the {nnodes} nodes (--gpus is the total)"
+        have = "CUDA is not available" if visible == 0 else f"only {visible} GPU{'s' * (visible != 1)} visible"
+        raise ValueError(f"--gpus {gpus} needs {per_node} GPU{'s' * (per_node != 1)} on {where}, but {have} here")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -116,7 +141,8 @@ def main(argv: list[str] | None = None) -> int:
         train_stage(cfg, Path(args.run_dir), args.kind, resume=args.resume, cache_prior=args.cache_prior,
                     init_from=args.init_from, stop_after_s=args.stop_after)
     except (ValueError, FileNotFoundError) as exc:
-        print(f"error: {str(exc).strip().splitlines()[0]}", file=sys.stderr)
+        if int(os.environ.get("RANK", "0")) == 0:  # every rank hits the same user error: one of them says it
+            print(f"error: {str(exc).strip().splitlines()[0]}", file=sys.stderr)
         return 2
     return 0
 

@@ -1,16 +1,14 @@
-"""The evaluation commands behind `mpd rollout | evaluate | sweep | report | run`, on one run directory.
+"""The evaluation commands behind `mpd rollout | evaluate | sweep | report`, on one run directory.
 
-Run directory (DESIGN.md "Workspace"): data/raw, data/splits, checkpoints/<kind>/, results/. `run_all` chains
-generate -> split -> train prior -> train residual -> train ddpm -> sweep -> evaluate -> report; a stage whose
-artifact exists is skipped, unless an earlier stage ran in this invocation (its artifact would then be stale), and
-a stage that ran without leaving its artifact stops the chain with an error.
+Run directory (DESIGN.md "Workspace"): data/raw, data/splits, checkpoints/<kind>/, results/. The sweep, the
+evaluation and the report each record a fingerprint (pipeline.fingerprint: the settings they read and the digests of
+the checkpoints and results they were made from), which `mpd run` (pipeline.chain) compares before skipping them.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +17,8 @@ import torch
 from clothsim.fileio import write_atomically
 from clothsim.tasks import TASK_NAMES
 from dataset.windows import H_FUTURE, K_HIST
-from pipeline.config import ExperimentConfig, config_to_dict, load_config, make_template, run_dir_for
+from pipeline.config import ExperimentConfig, config_to_dict, load_config, run_dir_for
+from pipeline.damaged_data import naming_damaged_chunks
 from pipeline.distributed import device_name, use_tensor_cores
 from pipeline.evaluate import (
     METRIC_DEFINITIONS,
@@ -29,6 +28,7 @@ from pipeline.evaluate import (
     operating_points,
     write_results,
 )
+from pipeline.fingerprint import check_template, eval_settings, file_digest, split_key
 from pipeline.predictors import MODEL_NAMES, ModelCache, build_predictor, require_checkpoints, trained_kinds
 from pipeline.rollout import check_horizon, rollout_episodes, select_episodes
 from pipeline.sweep import BALANCED_RULE, select_operating_points, sweep_grid
@@ -74,7 +74,9 @@ class RunContext:
 
             if not self.split_dir.is_dir():
                 raise FileNotFoundError(f"no split directory {self.split_dir}; run `mpd split` (or `mpd run`) first")
-            self._template = load_split_template(self.split_dir)
+            template = load_split_template(self.split_dir)
+            check_template(self.cfg.template, template, self.split_dir)
+            self._template = template
         return self._template
 
     @property
@@ -88,30 +90,36 @@ class RunContext:
     @property
     def models(self) -> ModelCache:
         if self._models is None:
-            self._models = ModelCache(self.run_dir, self.device, self.graph)
+            self._models = ModelCache(self.run_dir, self.device, self.graph, self.cfg)
         return self._models
 
     def split_tasks(self, split: str) -> np.ndarray:
         """(E,) task id of every episode row of the split, read without loading positions."""
         from dataset.loader import open_split_store
 
-        return np.asarray(open_split_store(self.split_path(split))["task"][:], dtype=np.int64)
+        path = self.split_path(split)
+        with naming_damaged_chunks(path):
+            return np.asarray(open_split_store(path)["task"][:], dtype=np.int64)
 
     def split_episode_ids(self, split: str) -> np.ndarray:
         from dataset.loader import open_split_store
 
-        return np.asarray(open_split_store(self.split_path(split))["episode_id"][:], dtype=np.int64)
+        path = self.split_path(split)
+        with naming_damaged_chunks(path):
+            return np.asarray(open_split_store(path)["episode_id"][:], dtype=np.int64)
 
     def episodes(self, split: str, max_episodes: int = 0, rows=None) -> dict[str, torch.Tensor]:
         """Episode `rows` of the split (default: a task-balanced subset of `max_episodes`, 0 = all) on the device."""
         from dataset.loader import EpisodeDataset
 
-        dataset = EpisodeDataset(self.split_path(split))
-        if len(dataset) == 0:
-            raise ValueError(f"the {split} split has no episodes")
-        if rows is None and max_episodes:
-            rows = select_episodes(self.split_tasks(split), max_episodes, len(TASK_NAMES))
-        return dataset.as_tensors(self.device, rows=rows)
+        path = self.split_path(split)
+        with naming_damaged_chunks(path):
+            dataset = EpisodeDataset(path)
+            if len(dataset) == 0:
+                raise ValueError(f"the {split} split has no episodes")
+            if rows is None and max_episodes:
+                rows = select_episodes(self.split_tasks(split), max_episodes, len(TASK_NAMES))
+            return dataset.as_tensors(self.device, rows=rows)
 
     def predictor(self, model: str, gamma: float | None = None, lam: float | None = None,
                   episodes: dict[str, torch.Tensor] | None = None):
@@ -119,6 +127,25 @@ class RunContext:
         return build_predictor(model, self.models, self.graph, gamma=gamma, lam=lam,
                                residual_steps=self.cfg.eval.residual_steps, ddpm_steps=self.cfg.eval.ddpm_steps,
                                episodes=episodes)
+
+    def fingerprint(self, stage: str, **extra_settings) -> dict:
+        """What the sweep / evaluation / report of this run is made from (pipeline.fingerprint): its settings, the
+        split's key, the sha256 of each checkpoint it reads, and for the report those of the results it shows."""
+        from pipeline.stages import checkpoint_path
+
+        settings = {**eval_settings(config_to_dict(self.cfg), stage), **extra_settings}
+        if stage == "report":
+            split = self.cfg.eval.split
+            shown = {"evaluation": f"evaluation_{split}.json", "sweep": "sweep.json", "nfe": f"nfe_{split}.json"}
+            inputs = {name: file_digest(self.results_dir / file) if (self.results_dir / file).is_file() else None
+                      for name, file in shown.items()}
+        else:
+            kinds = ("prior", "residual") if stage == "sweep" else sorted(trained_kinds(self.run_dir))
+            inputs = {"split": split_key(self.split_dir), **{k: file_digest(checkpoint_path(self.run_dir, k))
+                                                             for k in kinds}}
+            if stage != "sweep":
+                inputs["operating_points"] = operating_points(self.results_dir, self.cfg.eval)
+        return {"settings": settings, "inputs": inputs}
 
     def provenance(self) -> dict:
         """What every artifact records: config (as a dict), seed, where and when."""
@@ -180,9 +207,10 @@ def evaluate_run(ctx: RunContext, split: str, horizon: int, progress: bool = Tru
         "task_names": list(TASK_NAMES), "definitions": METRIC_DEFINITIONS,
         "units": {"global_mse": "m^2 (tables: 1e-5)", "edge_mse": "strain^2 (tables: 1e-3)"},
         "operating_points": points, "methods": methods,
-        "relative_improvements": improvements(methods, horizons), **ctx.provenance(),
+        "relative_improvements": improvements(methods, horizons),
+        "fingerprint": ctx.fingerprint("evaluate", horizon=horizon), **ctx.provenance(),
     }
-    _, md_path = write_results(ctx.results_dir, results)
+    _, md_path = write_results(ctx.results_dir, results, default_horizon=max(ev.horizons))
     return md_path
 
 
@@ -234,7 +262,8 @@ def sweep_run(ctx: RunContext, split: str, progress: bool = True) -> Path:
         "split": split, "horizon": ev.sweep_horizon, "episodes": int(episodes["positions"].shape[0]),
         "gammas": list(ev.gammas), "lambdas": list(ev.lambdas), "global_mse": grid["global_mse"].tolist(),
         "edge_mse": grid["edge_mse"].tolist(), "per_task": grid["per_task"], "selected": selected,
-        "balanced_rule": rule, "figure": str(figure.relative_to(ctx.results_dir)), **ctx.provenance(),
+        "balanced_rule": rule, "figure": str(figure.relative_to(ctx.results_dir)),
+        "fingerprint": ctx.fingerprint("sweep"), **ctx.provenance(),
     })
     return out
 
@@ -249,6 +278,7 @@ def sweep_command(split: str, config: str, overrides: list[str], run_dir: Path |
 
 def nfe_run(ctx: RunContext, split: str, horizon: int, max_episodes: int | None = None) -> Path:
     """The accuracy-against-sampling-cost study (pipeline/nfe.py) at the configured NFE grid."""
+    from dataset.io import read_json, write_json_atomic
     from pipeline.nfe import NFE_SOLVERS, nfe_study
 
     ev = ctx.cfg.eval
@@ -257,7 +287,11 @@ def nfe_run(ctx: RunContext, split: str, horizon: int, max_episodes: int | None 
     ctx.split_path(split)
     horizons = [h for h in reported_horizons(ev.horizons, horizon) if h == 15 or h == horizon]
     episodes = ev.nfe_max_episodes if max_episodes is None else max_episodes
-    return nfe_study(ctx, split, horizons, episodes, ev.nfe_grid, NFE_SOLVERS)
+    fingerprint = ctx.fingerprint("nfe", horizon=horizon, episodes=episodes)  # of the inputs before the study
+    md = nfe_study(ctx, split, horizons, episodes, ev.nfe_grid, NFE_SOLVERS)
+    record = ctx.results_dir / f"nfe_{split}.json"  # written by nfe_study; the fingerprint joins it for `mpd run`
+    write_json_atomic(record, {**read_json(record, "NFE study"), "fingerprint": fingerprint})
+    return md
 
 
 def nfe_command(split: str, horizon: int, max_episodes: int | None, config: str, overrides: list[str],
@@ -269,10 +303,19 @@ def nfe_command(split: str, horizon: int, max_episodes: int | None, config: str,
 #                                      mpd report
 # ------------------------------------------------------------------------------------------------
 
-def report_command(config: str, overrides: list[str], run_dir: Path | None, device: str) -> Path:
+def report_run(ctx: RunContext) -> Path:
+    """results/report.md, and beside it report.json: the fingerprint of what the report shows (`mpd run` reads it)."""
+    from dataset.io import write_json_atomic
     from pipeline.report import build_report
 
-    return build_report(open_run(config, overrides, run_dir, device))
+    path = build_report(ctx)
+    write_json_atomic(ctx.results_dir / "report.json", {"report": path.name, "fingerprint": ctx.fingerprint("report"),
+                                                        **ctx.provenance()})
+    return path
+
+
+def report_command(config: str, overrides: list[str], run_dir: Path | None, device: str) -> Path:
+    return report_run(open_run(config, overrides, run_dir, device))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -284,9 +327,13 @@ def rollout_command(model: str, episode: int, out: Path, config: str, overrides:
                     device: str) -> Path:
     """Roll episode row `episode` of `split` out and render it beside ground truth; optionally export meshes."""
     from dataset.loader import EpisodeDataset
+    from pipeline.outputs import check_output_dir, check_output_file
 
     if model not in MODEL_NAMES:
         raise ValueError(f"unknown model {model!r}; choose one of {', '.join(MODEL_NAMES)}")
+    out = check_output_file(out, "--out", (".gif",))  # both outputs checked before any rollout or rendering
+    if export is not None:
+        export = check_output_dir(export, "--export")
     ctx = open_run(config, overrides, run_dir, device)
     if model == "meshpriordit" and (gamma is None or lam is None):
         points = operating_points(ctx.results_dir, ctx.cfg.eval)["balanced"]
@@ -300,7 +347,7 @@ def rollout_command(model: str, episode: int, out: Path, config: str, overrides:
         raise ValueError(f"episode {episode} is out of range: the {split} split has {len(dataset)} episodes "
                          f"(0..{len(dataset) - 1})")
     start = ctx.cfg.eval.start_frame
-    episodes = dataset.as_tensors(ctx.device, rows=[episode])
+    episodes = ctx.episodes(split, rows=[episode])
     check_horizon(horizon, start, episodes["positions"].shape[1])
     predictor = ctx.predictor(model, gamma, lam, episodes=episodes)
     torch.manual_seed(ctx.cfg.seed)
@@ -311,13 +358,15 @@ def rollout_command(model: str, episode: int, out: Path, config: str, overrides:
     actions = episodes["actions"][0, start : start + K_HIST + horizon - 1].cpu().numpy()    # (K+T-1, 3)
     from clothsim.render import render_gif
 
+    episode_id = int(episodes["episode"][0])
     label = model if model != "meshpriordit" else f"meshpriordit (gamma={gamma:g}, lambda={lam:g})"
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    render_gif([(label, pred_frames), ("ground truth", true_frames)], ctx.template,
-               episodes["grasp_mask"][0].cpu().numpy(), out, actions=actions)
+    title = f"{split} episode {episode_id}"
+    metadata = {"model": model, "gamma": gamma, "lambda": lam, "split": split, "row": episode,
+                "episode_id": episode_id, "horizon": horizon, "start_frame": start, **ctx.provenance()}
+    render_gif([(f"{label}, {title}", pred_frames), (f"ground truth, {title}", true_frames)], ctx.template,
+               episodes["grasp_mask"][0].cpu().numpy(), out, actions=actions, metadata=metadata)
     if export is not None:
-        export_meshes(pred_frames, ctx.template.faces, Path(export), ctx.cfg.eval.export_format)
+        export_meshes(pred_frames, ctx.template.faces, export, ctx.cfg.eval.export_format)
     return out
 
 
@@ -332,107 +381,3 @@ def export_meshes(frames: np.ndarray, faces: np.ndarray, out_dir: Path, fmt: str
         paths.append(write_atomically(out_dir / f"frame_{i:03d}.{fmt}",
                                       lambda tmp, mesh=mesh: mesh.export(tmp, file_type=fmt)))
     return paths
-
-
-# ------------------------------------------------------------------------------------------------
-#                                      mpd run
-# ------------------------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class Stage:
-    name: str
-    done: Callable[[], bool]      # is the stage's artifact there (and complete)?
-    run: Callable[[], object]
-    artifact: Path
-
-
-def pipeline_stages(ctx: RunContext) -> list[Stage]:
-    from dataset.generate import generate
-    from dataset.split import split
-    from pipeline.stages import is_trained, train_stage
-
-    cfg, run_dir = ctx.cfg, ctx.run_dir
-    raw, splits, results = run_dir / "data" / "raw", ctx.split_dir, ctx.results_dir
-    device = str(ctx.device)
-
-    def raw_complete() -> bool:
-        from dataset.raw import RawDataset
-
-        if not (raw / "manifest.json").is_file():
-            return False
-        try:
-            RawDataset(raw).require_complete()
-        except ValueError:
-            return False
-        return True
-
-    def train(kind: str) -> Callable[[], object]:
-        resume = (run_dir / "checkpoints" / kind / "resume.pt").is_file()
-        return lambda: train_stage(cfg, run_dir, kind, resume=resume)
-
-    g = cfg.generate
-    stages = [
-        Stage("generate", raw_complete, lambda: generate(
-            out_dir=raw, episodes=g.episodes, seed=g.seed, device=device, batch=g.batch, workers=g.workers,
-            tasks=list(g.tasks) or None, shard_size=g.shard_size, sim_config=cfg.sim,
-            template=make_template(cfg.template), max_attempts=g.max_attempts), raw / "manifest.json"),
-        Stage("split", lambda: (splits / "split.json").is_file(), lambda: split(
-            raw_dir=raw, out_dir=splits, fractions=tuple(cfg.split.fractions), stride=cfg.split.stride,
-            seed=cfg.split.seed), splits / "split.json"),
-    ]
-    for kind in ("prior", "residual", "ddpm"):
-        ckpt = run_dir / "checkpoints" / kind / "last.pt"
-        stages.append(Stage(f"train {kind}", lambda k=kind: is_trained(run_dir, k), train(kind), ckpt))
-    ev = cfg.eval
-    evaluation = results / f"evaluation_{ev.split}.json"
-    stages += [
-        Stage("sweep", lambda: (results / "sweep.json").is_file(), lambda: sweep_run(ctx, ev.sweep_split),
-              results / "sweep.json"),
-        Stage("evaluate", evaluation.is_file, lambda: evaluate_run(ctx, ev.split, max(ev.horizons)), evaluation),
-    ]
-    if ev.nfe_max_episodes:
-        nfe = results / f"nfe_{ev.split}.json"
-        stages.append(Stage("nfe", nfe.is_file, lambda: nfe_run(ctx, ev.split, max(ev.horizons)), nfe))
-    stages.append(Stage("report", lambda: (results / "report.md").is_file(), lambda: _report(ctx),
-                        results / "report.md"))
-    return stages
-
-
-def _report(ctx: RunContext) -> Path:
-    from pipeline.report import build_report
-
-    return build_report(ctx)
-
-
-def run_all(config: str, overrides: list[str], run_dir: Path | None, device: str | None,
-            until: str | None = None) -> Path:
-    """Every stage in order (or up to and including `until`), skipping finished ones; returns the report path, or
-    the artifact of the `until` stage."""
-    from rich.console import Console
-
-    console = Console(stderr=True)
-    cfg = load_config(config, list(overrides))
-    if device is not None:
-        # Training reads the device from the config: keep every stage on the device asked for.
-        cfg = replace(cfg, device=device)
-    ctx = open_run(cfg, run_dir=run_dir)
-    ctx.run_dir.mkdir(parents=True, exist_ok=True)
-    ran_upstream = False
-    stages = pipeline_stages(ctx)
-    names = [stage.name for stage in stages]
-    if until is not None and until not in names:
-        raise ValueError(f"unknown stage {until!r} for --until; expected one of: {', '.join(names)}")
-    if until is not None:
-        stages = stages[: names.index(until) + 1]
-    for stage in stages:
-        if not ran_upstream and stage.done():
-            console.print(f"[green]skip[/green] {stage.name}: {stage.artifact} exists")
-            continue
-        console.rule(f"[bold]{stage.name}")
-        t0 = time.perf_counter()
-        stage.run()
-        if not stage.done():
-            raise RuntimeError(f"stage {stage.name!r} finished without its artifact {stage.artifact}")
-        console.print(f"[green]done[/green] {stage.name} in {time.perf_counter() - t0:.1f} s -> {stage.artifact}")
-        ran_upstream = True
-    return stages[-1].artifact if until is not None else ctx.results_dir / "report.md"
