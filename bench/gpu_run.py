@@ -153,7 +153,7 @@ class Call:
         elif ckpt is not None:  # unfinished and its optimizer state stayed on a lost machine: warm start
             warm = ckpt_dir.parent / f"{kind}-warm-start.pt"
             shutil.move(ckpt_dir / "last.pt", warm)
-            args += ["--init-from", str(warm)]
+            args += ["--init-from", str(warm), "--force"]  # --force: what is left of the lost run is replaced
             how = "init-from"
         else:
             how = "start"
