@@ -198,10 +198,10 @@ def error_maps(uv: np.ndarray, faces: np.ndarray, error_prior: np.ndarray, error
     tri = Triangulation(uv[:, 0], uv[:, 1], faces)
     vmax = float(max(error_prior.max(), error_final.max(), 1e-9)) * 1e3
     corr_max = float(correction.max()) * 1e3
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.8))
-    panels = ((error_prior * 1e3, f"(a) GNN-Only error, mean {error_prior.mean() * 1e3:.2f} mm", vmax, "magma"),
-              (error_final * 1e3, f"(b) {label} error, mean {error_final.mean() * 1e3:.2f} mm", vmax, "magma"),
-              (correction * 1e3, f"(c) |{label} - GNN-Only|, max {corr_max:.2f} mm", max(corr_max, 1e-6),
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4.2), layout="constrained")
+    panels = ((error_prior * 1e3, f"(a) GNN-Only error\nmean {error_prior.mean() * 1e3:.2f} mm", vmax, "magma"),
+              (error_final * 1e3, f"(b) {label} error\nmean {error_final.mean() * 1e3:.2f} mm", vmax, "magma"),
+              (correction * 1e3, f"(c) |{label} - GNN-Only|\nmax {corr_max:.2f} mm", max(corr_max, 1e-6),
                "viridis"))
     for ax, (values, text, top, cmap) in zip(axes, panels, strict=True):
         im = ax.tripcolor(tri, values, shading="gouraud", cmap=cmap, vmin=0.0, vmax=top)
