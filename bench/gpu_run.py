@@ -34,7 +34,7 @@ sys.path.insert(0, str(ROOT))
 TRAIN_KINDS = ("prior", "residual", "ddpm")
 # Seconds each evaluation stage is expected to take at the h100 config (with margin): started only when that much
 # time is left, so that the call still packs its state before the device tool's limit.
-STAGE_SECONDS = {"sweep": 90, "evaluate": 100, "nfe": 70, "report": 70}
+STAGE_SECONDS = {"sweep": 50, "evaluate": 60, "nfe": 40, "report": 60}
 # A stage that has not started yet starts only when its whole time budget and these seconds (compilation, the
 # Residual DiT's prior cache, validations and checkpoints) fit what is left, so that it need not span calls (a
 # resumed Residual DiT would fill its cache again); one that has started continues when MIN_RESUME_SECONDS are left.
