@@ -1,0 +1,127 @@
+"""bench/peers.py: the problem both engines get, the axis mapping, the metrics and verdict on clothsim's own cloth, the
+timing rows; and, only where newton is installed, one tiny Newton run of the same problem."""
+
+import importlib.util
+
+import numpy as np
+import pytest
+
+from clothsim.config import SimConfig
+from clothsim.solver import constraint_pairs, lumped_masses
+from clothsim.template import grid_template
+
+SHORT = SimConfig(episode_frames=5)  # 4 control steps: the scripts compress, the physics is the default
+
+
+@pytest.fixture
+def peers(bench_script):
+    return bench_script("peers")
+
+
+def test_problem_is_clothsims_scripted_batch(peers):
+    problem = peers.Problem.scripted(4, config=SHORT)
+    assert problem.batch == 4 and problem.steps == SHORT.num_actions
+    assert [p.pick_vertex for p in problem.plans] == [
+        peers.plan_episode(problem.template, SHORT, 0, i, i % 3).pick_vertex for i in range(4)]
+    np.testing.assert_array_equal(problem.masses(), lumped_masses(problem.template, SHORT.areal_density))
+    assert problem.masses().sum() == pytest.approx(SHORT.areal_density * (39 * 0.00625) ** 2, rel=1e-6)
+    path = problem.pinch_path()  # (B, T, 3)
+    assert path.shape == (4, SHORT.episode_frames, 3) and not path[:, 0].any()
+    np.testing.assert_allclose(path[:, -1], problem.actions().astype(np.float64).sum(1), atol=1e-12)
+    with pytest.raises(ValueError, match="batch"):
+        peers.Problem.scripted(0)
+
+
+def test_newton_axes_round_trip_keep_lengths_and_height(peers):
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(7, 3))
+    mapped = peers.to_newton(points, 0.003)
+    np.testing.assert_allclose(mapped[:, 2], points[:, 1] + 0.003)  # clothsim's height is Newton's z, lifted
+    np.testing.assert_allclose(peers.from_newton(mapped, 0.003), points, atol=1e-12)
+    d = np.linalg.norm(points[:, None] - points[None], axis=-1)
+    np.testing.assert_allclose(np.linalg.norm(mapped[:, None] - mapped[None], axis=-1), d, atol=1e-12)
+
+
+def test_metrics_pass_clothsims_cloth_and_catch_each_failure(peers):
+    from clothsim import simulate
+
+    config = SimConfig()  # whole default episodes: what clothsim's own quality checks pass (results/sim-quality.md)
+    problem = peers.Problem.scripted(3, config=config)
+    episodes = simulate([0, 1, 2], seed=0, template=problem.template, config=config, tasks=[0, 1, 2], threads=2)
+    frames = episodes.positions  # (B, T, N, 3)
+    metrics = peers.batch_metrics(frames, problem)
+    assert metrics["episodes"] == 3 and metrics["finite"]
+    assert metrics["max_strain"] < peers.MAX_STRAIN and metrics["closest"] >= peers.MIN_CLOSEST
+    assert metrics["pinch_error"] < 1e-5 and metrics["penetration"] <= config.max_penetration
+    assert peers.verdict(metrics, config) == ""
+    frames = frames[:, :4]  # the failures below need a few frames only
+
+    stretched = np.repeat(frames[:, :1], 4, axis=1) * 1.2  # the flat start scaled: every edge 20 % long
+    assert peers.batch_metrics(stretched, problem)["max_strain"] == pytest.approx(0.2, rel=1e-4)
+    sunk = frames.copy()
+    sunk[0, 2, 100, 1] = -0.01
+    lagging = frames.copy()
+    lagging[1, -1, problem.plans[1].pick_vertex] += 0.002
+    folded = frames.copy()
+    folded[2, 1, 0] = folded[2, 1, 1599]  # two far corners on top of each other
+    broken = frames.copy()
+    broken[0, 1, 5] = np.nan
+    for bad, word in ((stretched, "strain"), (sunk, "penetration"), (lagging, "pinch"), (folded, "closest"),
+                      (broken, "non-finite")):
+        assert word in peers.verdict(peers.batch_metrics(bad[:, :4], problem), config)
+
+
+def test_spring_kinds_map_newtons_springs_to_clothsims_constraint_kinds(peers):
+    template = grid_template(6, 5)
+    pairs, kinds = constraint_pairs(template)
+    order = np.random.default_rng(1).permutation(len(pairs))
+    flipped = pairs[order][:, ::-1]  # another order, endpoints swapped
+    np.testing.assert_array_equal(peers.spring_kinds(template, flipped), kinds[order])
+    with pytest.raises(ValueError, match="not clothsim's constraint pairs"):
+        peers.spring_kinds(template, pairs[1:])
+
+
+def test_clothsim_row_times_and_judges_the_same_run(peers):
+    results = peers.run_rows(2, [], "cpu", threads=2, repeats=2, record=2, config=SHORT, log=lambda _: None)
+    (row,) = results
+    assert row["engine"] == "clothsim" and row["batch"] == 2 and row["repeats"] == 2 and row["threads"] == 2
+    assert row["env_steps_per_s"] > 0 and row["best_env_steps_per_s"] >= row["env_steps_per_s"]
+    # the figures are those of the very episodes clothsim's simulate() makes (bit-identical on the CPU)
+    from clothsim import simulate
+
+    episodes = simulate([0, 1], seed=0, config=SHORT, tasks=[0, 1])
+    expected = peers.batch_metrics(episodes.positions, peers.Problem.scripted(2, config=SHORT))
+    assert row["episodes"] == 2
+    assert all(row[k] == expected[k] for k in ("max_strain", "p99_strain", "closest", "pinch_error", "penetration"))
+    assert row["verdict"] == (peers.verdict(expected, SHORT) or "valid")
+    text = peers.render(results, "cpu: test", "python bench/peers.py", SHORT)
+    assert "| clothsim | 2 | 2 |" in text and "no batch has both engines" in text
+
+
+def test_ratio_line_prefers_valid_rows_and_names_the_closest_otherwise(peers):
+    def row(engine, rate, strain, verdict="valid"):
+        return {"engine": engine, "batch": 1, "env_steps_per_s": rate, "finite": True, "max_strain": strain,
+                "verdict": verdict}
+
+    valid = [row("clothsim", 100.0, 0.09), row("A", 50.0, 0.09), row("B", 80.0, 0.5, "strain 0.5 >= 0.1")]
+    assert "2.0x the fastest valid Newton row (A)" in peers.ratio_line(valid)
+    invalid = [row("clothsim", 100.0, 0.09), row("B", 80.0, 0.5, "x"), row("C", 10.0, 0.2, "y")]
+    assert "10.0x the closest to valid (C: y)" in peers.ratio_line(invalid)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("newton") is None, reason="newton not installed (pip install -e '.[peers]')")
+def test_tiny_newton_run_follows_the_pinch(peers):
+    config = SimConfig(episode_frames=3)
+    problem = peers.Problem.scripted(2, config=config)
+    setup = peers.NewtonSetup("xpbd", False, substeps=4, stretch_ke=10.0, shear_ke=10.0, bend_ke=10.0)
+    run = peers.NewtonRun(problem, np.arange(2), "cpu", 2, setup)
+    # XPBD's springs are exactly clothsim's distance constraints (spring_kinds raises otherwise), per world
+    assert run.model.spring_count == 2 * len(constraint_pairs(problem.template)[0])
+    run.reset()
+    for t in range(problem.steps):
+        run.step(t)
+    frames = run.frames()  # (2, T, N, 3) clothsim coordinates
+    assert frames.shape == (2, config.episode_frames, problem.template.num_vertices, 3)
+    np.testing.assert_allclose(frames[:, 0], problem.initial_positions(), atol=1e-6)
+    metrics = peers.batch_metrics(frames, problem)
+    assert metrics["finite"] and metrics["pinch_error"] < 1e-5
