@@ -497,39 +497,46 @@ class Row:
         # the quality episodes are the batch's first `record`, whichever parts hold them
         self.runs = [make(rows, int(np.clip(record - rows[0], 0, len(rows)))) for rows in parts]
         self.setup_seconds = time.perf_counter() - timer
-        self.problem, self.times = problem, []
+        self.problem, self.times, self.rates, self.steps_done = problem, [], [], []
+        for run, rows in zip(self.runs, parts, strict=True):
+            run.recorder_rows = len(rows)  # cloths this run steps
         self.pool = ThreadPoolExecutor(threads) if threads > 1 else None
         self.label = self.runs[0].label
         self.threads = threads
 
-    def time_episodes(self, steps: int) -> float:
+    def time_episodes(self, steps: int, limit_s: float | None = None) -> float:
+        """Reset, then time `steps` control steps of every run; a run past `limit_s` stops after its current step
+        (the rate counts the steps done, the metrics cover the recorded ones). Returns env-steps/s."""
         for run in self.runs:
             run.reset()
         for run in self.runs:
             wp.synchronize_device(run.device)
+        start = time.perf_counter()
 
-        def go(run) -> None:
+        def go(run) -> int:
             for t in range(steps):
                 run.step(t)
+                if limit_s is not None and t + 1 < steps and time.perf_counter() - start > limit_s:
+                    wp.synchronize_device(run.device)
+                    return t + 1
             wp.synchronize_device(run.device)
+            return steps
 
-        start = time.perf_counter()
-        if self.pool is None:
-            go(self.runs[0])
-        else:
-            list(self.pool.map(go, self.runs))
+        done = [go(self.runs[0])] if self.pool is None else list(self.pool.map(go, self.runs))
         seconds = time.perf_counter() - start
+        env_steps = sum(d * run.recorder_rows for d, run in zip(done, self.runs, strict=True))
         self.times.append(seconds)
-        return seconds
+        self.rates.append(env_steps / seconds)
+        self.steps_done.append(done[0])
+        return env_steps / seconds
 
-    def result(self, steps: int) -> dict:
+    def result(self) -> dict:
+        steps = min(self.steps_done)
         frames = np.concatenate([run.frames() for run in self.runs if run.recorder.shape[1]])[:, : steps + 1]
         metrics = batch_metrics(frames, self.problem)
-        seconds = statistics.median(self.times)
         out = {"engine": self.label, "batch": self.problem.batch, "threads": self.threads, "steps": steps,
-               "repeats": len(self.times), "env_steps_per_s": steps * self.problem.batch / seconds,
-               "best_env_steps_per_s": steps * self.problem.batch / min(self.times),
-               "setup_seconds": self.setup_seconds, **metrics}
+               "repeats": len(self.times), "env_steps_per_s": statistics.median(self.rates),
+               "best_env_steps_per_s": max(self.rates), "setup_seconds": self.setup_seconds, **metrics}
         out["verdict"] = verdict(metrics, self.problem.config) or "valid"
         if hasattr(self.runs[0], "build_seconds"):
             out["build_seconds"] = sum(r.build_seconds for r in self.runs)
@@ -561,9 +568,11 @@ def newton_setups() -> list[NewtonSetup]:
 
 def run_rows(batch: int, setups: list[NewtonSetup], device: str, threads: int, repeats: int, record: int,
              steps: int | None = None, budget_s: float | None = None, clock: float | None = None,
-             config: SimConfig = SimConfig(), row_budget_s: float | None = None, log=print) -> list[dict]:
+             config: SimConfig = SimConfig(), row_budget_s: float | None = None, max_row_s: float | None = None,
+             log=print) -> list[dict]:
     """clothsim and each Newton setup at one batch, timed interleaved: every repeat times each row once (a row
-    whose timings already add up to `row_budget_s` is not repeated; nothing starts after `budget_s` since `clock`)."""
+    whose timings already add up to `row_budget_s` is not repeated; nothing starts after `budget_s` since `clock`;
+    a repeat stops after `max_row_s`, with the steps it did)."""
     problem = Problem.scripted(batch, config=config)
     steps = problem.steps if steps is None else steps
     clock = time.perf_counter() if clock is None else clock
@@ -586,10 +595,10 @@ def run_rows(batch: int, setups: list[NewtonSetup], device: str, threads: int, r
                 continue
             if r and row_budget_s is not None and sum(row.times) > row_budget_s:
                 continue
-            seconds = row.time_episodes(steps)
-            log(f"  repeat {r + 1}/{repeats} {row.label}: {steps * batch / seconds:,.2f} env-steps/s")
+            rate = row.time_episodes(steps, max_row_s)
+            log(f"  repeat {r + 1}/{repeats} {row.label}: {rate:,.2f} env-steps/s over {row.steps_done[-1]} steps")
     for row in rows:
-        results.append(row.result(steps))
+        results.append(row.result())
         row.close()
     return results
 
@@ -607,28 +616,28 @@ def render(results: list[dict], device_name: str, command: str, config: SimConfi
              f"- date: {datetime.datetime.now().astimezone().isoformat(timespec='seconds')}",
              f"- warp {wp.config.version}, newton {newton_version()}, python {platform.python_version()}",
              f"- load average (1, 5, 15 min): {', '.join(f'{x:.2f}' for x in os.getloadavg())}", "",
-             "| engine, configuration | batch | threads | env-steps/s median (best) | x clothsim | max strain | "
+             "| engine, configuration | batch | threads | steps | env-steps/s median (best) | x clothsim | max strain | "
              "p99 strain | closest pair (cd) | penetration (m) | pinch error (m) | setup s (build / solver) | "
              "checks |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     base = {r["batch"]: r["env_steps_per_s"] for r in results if r["engine"] == "clothsim" and "env_steps_per_s" in r}
     for r in results:
         if "env_steps_per_s" not in r:
-            lines.append(f"| {r['engine']} | {r['batch']} | | | | | | | | | | {r['verdict']} |")
+            lines.append(f"| {r['engine']} | {r['batch']} | | | | | | | | | | | {r['verdict']} |")
             continue
         ratio = r["env_steps_per_s"] / base[r["batch"]] if r["batch"] in base else None
         setup = f"{r['setup_seconds']:.1f}"
         if "build_seconds" in r:
             setup += f" ({r['build_seconds']:.1f} / {r['solver_seconds']:.1f})"
         lines.append(
-            f"| {r['engine']} | {r['batch']} | {r['threads']} | {fmt(r['env_steps_per_s'], ',.2f')} "
+            f"| {r['engine']} | {r['batch']} | {r['threads']} | {r['steps']} | {fmt(r['env_steps_per_s'], ',.2f')} "
             f"({fmt(r['best_env_steps_per_s'], ',.2f')}) | {fmt(ratio, '.3f')} | {fmt(r['max_strain'], '.3f')} | "
             f"{fmt(r['p99_strain'], '.3f')} | {fmt(r['closest'], '.2f')} | {fmt(r['penetration'], '.1e')} | "
             f"{fmt(r['pinch_error'], '.1e')} | {setup} | {r['verdict']} |")
     episodes = sorted({r["episodes"] for r in results if "episodes" in r})
-    lines += ["", f"Quality figures over the first {', '.join(map(str, episodes))} episode(s) of each batch, "
-              f"{results[0].get('steps', config.num_actions)} control steps each; 'x clothsim' is the row's rate over "
-              "clothsim's at the same batch."]
+    lines += ["", f"Quality figures over the first {', '.join(map(str, episodes))} episode(s) of each batch and the "
+              "row's control steps (all 37 unless a repeat was cut short, `--max-row-s`); 'x clothsim' is the row's "
+              "rate over clothsim's at the same batch; setup: model build, solver, kernel load, graph capture."]
     lines += ["", ratio_line(results)]
     return "\n".join(lines)
 
@@ -667,6 +676,30 @@ def newton_version() -> str:
         return "not installed"
 
 
+FAIRNESS = """Where the comparison favours one side:
+- clothsim (quality): it carries machinery built for exactly this problem, which no Newton solver has: long-range
+  limits 2/4/8 edges apart, tethers to the pinch, a strain band before and after the contacts and the settle
+  iterations at every control step's end. Its rate pays for them; Newton's rows are its solvers as shipped.
+- clothsim (CPU rate): its CPU path is one launch per control step per thread (`kernels.control_step_serial`);
+  Newton runs its GPU launch sequence on the CPU, where every Warp launch is a serial loop (hundreds per substep). On
+  the GPU both are parallel launch sequences in a captured graph.
+- Newton (stiffness): XPBD's springs are a Jacobi sum of full corrections (~12 per particle), which diverges above
+  ~10-30 N/m at a 2 ms substep (clothsim: 1e8 N/m, coloured Gauss-Seidel), so its tuned rows are far softer
+  cloths; VBD/Style3D's membrane is StVK, not clothsim's springs, and their bending is dihedral (energy-matched to
+  clothsim's bend springs at a 90 degree fold, 0.4 N/rad; clothsim's distance-based bending has no linear term at
+  small angles), so the same numbers are not the same cloth.
+- Newton (self-contact): XPBD tests every particle pair within two radii, mesh neighbours included (no topological
+  filter, rest spacing 0.00625 against a 0.006 contact distance); VBD tests vertex-triangle and edge-edge pairs
+  (stronger than clothsim's particle pairs: its quality for its cost) and skips pairs closer in the rest shape
+  than clothsim's rule (2 collision distances), not its default Python-built topological filter (~1.5 s a cloth).
+- Neither: the ground is a position clamp in clothsim and soft contacts in Newton (a particle's sphere touches the
+  ground; penetration is measured for the sphere); Newton has no air drag (clothsim 0.3 /s) nor clothsim's internal
+  damping; VBD/Style3D use one friction for the ground and the cloth (0.75; clothsim 0.75 / 0.3); XPBD's particle
+  grid spans every world, so Newton's worlds lie 0.75 m apart; both engines split a CPU batch over the same threads,
+  one solver each, and copy every control step's positions of the quality episodes.
+Metrics and verdict are clothsim's own (`clothsim.validity`), applied to both engines' frames alike."""
+
+
 def preamble(config: SimConfig) -> str:
     mapping = "\n".join(f"| {k} | {v} |" for k, v in newton_mapping(config).items())
     return f"""{TITLE}
@@ -676,7 +709,9 @@ step on clothsim and on Newton, timed interleaved in one run; each row's quality
 
 | clothsim | Newton |
 |---|---|
-{mapping}"""
+{mapping}
+
+{FAIRNESS}"""
 
 
 # ------------------------------------------------------------------------------------------------
@@ -696,6 +731,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--budget-s", type=float, default=None, help="skip what would start after this many seconds")
     parser.add_argument("--row-budget-s", type=float, default=None,
                         help="repeat a row only while its timings add up to less than this (slow rows: fewer repeats)")
+    parser.add_argument("--max-row-s", type=float, default=None,
+                        help="stop a row's repeat after this many seconds (its rate and metrics cover the steps done)")
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "bench-peers.md")
     args = parser.parse_args(argv)
     cuda = args.device != "cpu"
@@ -735,7 +772,7 @@ def main(argv: list[str] | None = None) -> int:
     for batch in args.batch:
         print(f"batch {batch}", flush=True)
         results += run_rows(batch, setups, device, min(args.threads, batch), args.repeats, args.quality_episodes,
-                            args.steps, args.budget_s, clock, row_budget_s=args.row_budget_s,
+                            args.steps, args.budget_s, clock, row_budget_s=args.row_budget_s, max_row_s=args.max_row_s,
                             log=lambda m: print(m, flush=True))
         body = render(results, key, command.strip(), SimConfig())  # written per batch: a killed run keeps them
         write_section(args.out, key, body, preamble(SimConfig()))
