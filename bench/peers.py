@@ -172,6 +172,17 @@ def verdict(metrics: dict, config: SimConfig) -> str:
     return "; ".join(failed)
 
 
+def shortfall(metrics: dict, config: SimConfig) -> float:
+    """How far a cloth is from passing `verdict`: each failed check's excess over its limit, relative to the limit,
+    added up (0 when valid, inf when non-finite). Ranks the rows that fail, so 'closest to valid' is not just the
+    least stretched (a cloth that fell through the ground stretches little)."""
+    if not metrics["finite"]:
+        return np.inf
+    return (max(0.0, metrics["max_strain"] / MAX_STRAIN - 1.0) + max(0.0, 1.0 - metrics["closest"] / MIN_CLOSEST)
+            + max(0.0, metrics["penetration"] / config.max_penetration - 1.0)
+            + max(0.0, metrics["pinch_error"] / PINCH_TOLERANCE - 1.0))
+
+
 # ------------------------------------------------------------------------------------------------
 #                                      Engines
 # ------------------------------------------------------------------------------------------------
@@ -422,10 +433,10 @@ class NewtonRun:
                 particle_rest_shape_contact_exclusion_radius=cfg.rest_skip_factor * cfg.collision_distance,
                 particle_topological_contact_filter_threshold=1, collision_pipeline=pipeline)
             return solver, pipeline, None
+        if not s.self_contact:  # solver.collision = None would drop the ground with the self-contact
+            raise ValueError("Style3D handles the ground inside its self-collision: it has no mode without it")
         solver = newton.solvers.SolverStyle3D(model, config=newton.solvers.SolverStyle3D.Config(
             iterations=s.iterations))
-        if not s.self_contact:
-            solver.collision = None
         pipeline = newton.CollisionPipeline(model)
         return solver, pipeline, pipeline.contacts()
 
@@ -538,6 +549,7 @@ class Row:
                "repeats": len(self.times), "env_steps_per_s": statistics.median(self.rates),
                "best_env_steps_per_s": max(self.rates), "setup_seconds": self.setup_seconds, **metrics}
         out["verdict"] = verdict(metrics, self.problem.config) or "valid"
+        out["shortfall"] = shortfall(metrics, self.problem.config)
         if hasattr(self.runs[0], "build_seconds"):
             out["build_seconds"] = sum(r.build_seconds for r in self.runs)
             out["solver_seconds"] = sum(r.solver_seconds for r in self.runs)
@@ -562,7 +574,7 @@ def newton_setups() -> list[NewtonSetup]:
                     name="tuned"),  # 5
         NewtonSetup("vbd", True, iterations=5, stretch_ke=1e4, shear_ke=1e4, bend_ke=0.4, contact_ke=1e5,
                     name="tuned"),  # 6
-        NewtonSetup("style3d", False, iterations=4, stretch_ke=1e4, shear_ke=1e3, bend_ke=0.4, name="tuned"),  # 7
+        NewtonSetup("style3d", True, iterations=4, stretch_ke=1e4, shear_ke=1e3, bend_ke=0.4, name="tuned"),  # 7
     ]
 
 
@@ -643,7 +655,7 @@ def render(results: list[dict], device_name: str, command: str, config: SimConfi
 
 
 def ratio_line(results: list[dict]) -> str:
-    """clothsim over the fastest valid Newton row per batch (else over the closest-to-valid one, said so)."""
+    """clothsim over the fastest valid Newton row per batch (else over the closest to valid by `shortfall`)."""
     out = []
     for batch in sorted({r["batch"] for r in results}):
         here = [r for r in results if r["batch"] == batch and "env_steps_per_s" in r]
@@ -657,7 +669,7 @@ def ratio_line(results: list[dict]) -> str:
             out.append(f"batch {batch}: clothsim {base['env_steps_per_s'] / best['env_steps_per_s']:.1f}x the fastest "
                        f"valid Newton row ({best['engine']})")
         else:
-            close = min((r for r in peers if r["finite"]), key=lambda r: r["max_strain"], default=None)
+            close = min((r for r in peers if r["finite"]), key=lambda r: r["shortfall"], default=None)
             if close is None:
                 out.append(f"batch {batch}: no Newton row stayed finite")
                 continue

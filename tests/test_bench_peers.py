@@ -99,14 +99,20 @@ def test_clothsim_row_times_and_judges_the_same_run(peers):
 
 
 def test_ratio_line_prefers_valid_rows_and_names_the_closest_otherwise(peers):
-    def row(engine, rate, strain, verdict="valid"):
-        return {"engine": engine, "batch": 1, "env_steps_per_s": rate, "finite": True, "max_strain": strain,
-                "verdict": verdict}
+    config = SimConfig()
 
-    valid = [row("clothsim", 100.0, 0.09), row("A", 50.0, 0.09), row("B", 80.0, 0.5, "strain 0.5 >= 0.1")]
+    def row(engine, rate, strain, penetration=0.0):
+        metrics = {"finite": True, "max_strain": strain, "p99_strain": strain, "closest": 1.0,
+                   "penetration": penetration, "pinch_error": 0.0}
+        return {"engine": engine, "batch": 1, "env_steps_per_s": rate, **metrics,
+                "verdict": peers.verdict(metrics, config) or "valid", "shortfall": peers.shortfall(metrics, config)}
+
+    valid = [row("clothsim", 100.0, 0.09), row("A", 50.0, 0.09), row("B", 80.0, 0.5)]
+    assert valid[1]["shortfall"] == 0 and valid[2]["shortfall"] == pytest.approx(4.0)
     assert "2.0x the fastest valid Newton row (A)" in peers.ratio_line(valid)
-    invalid = [row("clothsim", 100.0, 0.09), row("B", 80.0, 0.5, "x"), row("C", 10.0, 0.2, "y")]
-    assert "10.0x the closest to valid (C: y)" in peers.ratio_line(invalid)
+    # the least stretched row fell through the ground: the closest to valid is the other one
+    invalid = [row("clothsim", 100.0, 0.09), row("B", 80.0, 0.05, penetration=0.3), row("C", 10.0, 0.2)]
+    assert "10.0x the closest to valid (C: strain 0.2 >= 0.1)" in peers.ratio_line(invalid)
 
 
 @pytest.mark.skipif(importlib.util.find_spec("newton") is None, reason="newton not installed (pip install -e '.[peers]')")
