@@ -655,7 +655,8 @@ def render(results: list[dict], device_name: str, command: str, config: SimConfi
 
 
 def ratio_line(results: list[dict]) -> str:
-    """clothsim over the fastest valid Newton row per batch (else over the closest to valid by `shortfall`)."""
+    """Per batch: clothsim over the fastest valid Newton row; where none is valid, over the fastest Newton row at
+    all and over the closest to valid (`shortfall`) among the rows that ran whole episodes."""
     out = []
     for batch in sorted({r["batch"] for r in results}):
         here = [r for r in results if r["batch"] == batch and "env_steps_per_s" in r]
@@ -663,19 +664,22 @@ def ratio_line(results: list[dict]) -> str:
         peers = [r for r in here if r["engine"] != "clothsim"]
         if base is None or not peers:
             continue
+        rate = base["env_steps_per_s"]
         valid = [r for r in peers if r["verdict"] == "valid"]
         if valid:
             best = max(valid, key=lambda r: r["env_steps_per_s"])
-            out.append(f"batch {batch}: clothsim {base['env_steps_per_s'] / best['env_steps_per_s']:.1f}x the fastest "
-                       f"valid Newton row ({best['engine']})")
-        else:
-            close = min((r for r in peers if r["finite"]), key=lambda r: r["shortfall"], default=None)
-            if close is None:
-                out.append(f"batch {batch}: no Newton row stayed finite")
-                continue
-            out.append(f"batch {batch}: no Newton row passes clothsim's checks; clothsim "
-                       f"{base['env_steps_per_s'] / close['env_steps_per_s']:.1f}x the closest to valid "
-                       f"({close['engine']}: {close['verdict']})")
+            out.append(f"batch {batch}: clothsim {rate / best['env_steps_per_s']:.1f}x the fastest valid Newton row "
+                       f"({best['engine']})")
+            continue
+        fastest = max(peers, key=lambda r: r["env_steps_per_s"])
+        line = (f"batch {batch}: no Newton row passes clothsim's checks; clothsim {rate / fastest['env_steps_per_s']:.1f}x "
+                f"the fastest Newton row ({fastest['engine']}: {fastest['verdict']})")
+        whole = [r for r in peers if r["finite"] and r["steps"] == base["steps"]]
+        if whole:
+            close = min(whole, key=lambda r: r["shortfall"])
+            line += (f", {rate / close['env_steps_per_s']:.1f}x the closest to valid over whole episodes "
+                     f"({close['engine']}: {close['verdict']})")
+        out.append(line)
     return "Ratio: " + ("; ".join(out) if out else "no batch has both engines") + "."
 
 

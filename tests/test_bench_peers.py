@@ -104,7 +104,7 @@ def test_ratio_line_prefers_valid_rows_and_names_the_closest_otherwise(peers):
     def row(engine, rate, strain, penetration=0.0):
         metrics = {"finite": True, "max_strain": strain, "p99_strain": strain, "closest": 1.0,
                    "penetration": penetration, "pinch_error": 0.0}
-        return {"engine": engine, "batch": 1, "env_steps_per_s": rate, **metrics,
+        return {"engine": engine, "batch": 1, "steps": 37, "env_steps_per_s": rate, **metrics,
                 "verdict": peers.verdict(metrics, config) or "valid", "shortfall": peers.shortfall(metrics, config)}
 
     valid = [row("clothsim", 100.0, 0.09), row("A", 50.0, 0.09), row("B", 80.0, 0.5)]
@@ -112,7 +112,11 @@ def test_ratio_line_prefers_valid_rows_and_names_the_closest_otherwise(peers):
     assert "2.0x the fastest valid Newton row (A)" in peers.ratio_line(valid)
     # the least stretched row fell through the ground: the closest to valid is the other one
     invalid = [row("clothsim", 100.0, 0.09), row("B", 80.0, 0.05, penetration=0.3), row("C", 10.0, 0.2)]
-    assert "10.0x the closest to valid (C: strain 0.2 >= 0.1)" in peers.ratio_line(invalid)
+    line = peers.ratio_line(invalid)
+    assert "1.2x the fastest Newton row (B: penetration 0.3 m > 0.0001)" in line
+    assert "10.0x the closest to valid over whole episodes (C: strain 0.2 >= 0.1)" in line
+    invalid[2]["steps"] = 4  # cut short: its quality covers 4 steps only, so it is not the closest over whole episodes
+    assert "the closest to valid over whole episodes (B:" in peers.ratio_line(invalid)
 
 
 @pytest.mark.skipif(importlib.util.find_spec("newton") is None, reason="newton not installed (pip install -e '.[peers]')")
