@@ -34,11 +34,11 @@ sys.path.insert(0, str(ROOT))
 TRAIN_KINDS = ("prior", "residual", "ddpm")
 # Seconds each evaluation stage is expected to take at the h100 config (with margin): started only when that much
 # time is left, so that the call still packs its state before the device tool's limit.
-STAGE_SECONDS = {"sweep": 50, "evaluate": 60, "nfe": 40, "report": 60}
+STAGE_SECONDS = {"sweep": 35, "evaluate": 40, "nfe": 25, "report": 50}
 # A stage that has not started yet starts only when its whole time budget and these seconds (compilation, the
 # Residual DiT's prior cache, validations and checkpoints) fit what is left, so that it need not span calls (a
 # resumed Residual DiT would fill its cache again); one that has started continues when MIN_RESUME_SECONDS are left.
-START_EXTRA_SECONDS = {"prior": 40, "residual": 90, "ddpm": 40}
+START_EXTRA_SECONDS = {"prior": 35, "residual": 70, "ddpm": 30}
 MIN_RESUME_SECONDS = {"prior": 60, "residual": 120, "ddpm": 60}
 EXIT_MARGIN_S = 35           # what a stopping training stage needs to validate, checkpoint and exit
 PART_BYTES = 15 * 2**20      # the device tool brings back files of at most 16 MiB
