@@ -17,6 +17,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from pipeline.config import config_to_dict, load_config, make_template
+from pipeline.context import RunContext, open_run
 from pipeline.fingerprint import (
     checkpoint_mismatches,
     differences,
@@ -25,7 +26,7 @@ from pipeline.fingerprint import (
     fingerprint_differences,
     flatten,
 )
-from pipeline.run import RunContext, evaluate_run, nfe_run, open_run, report_run, sweep_run
+from pipeline.run import evaluate_run, nfe_run, report_run, sweep_run
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,7 @@ from pipeline.metrics import EDGE_UNIT, GLOBAL_UNIT
 from pipeline.predictors import MeshPriorDiTPredictor
 
 if TYPE_CHECKING:
-    from pipeline.run import RunContext
+    from pipeline.context import RunContext
 
 NFE_GRID = (2, 4, 10, 20, 50, 100)
 NFE_SOLVERS = ("heun", "euler")

@@ -11,7 +11,7 @@ vertices follow the command in both, as in every predictor.
 
 from __future__ import annotations
 
-from pathlib import Path
+from typing import Protocol
 
 import torch
 from torch import nn
@@ -104,49 +104,16 @@ class DDPMPredictor:
 
 
 # ------------------------------------------------------------------------------------------------
-#                                      Building from a run directory
+#                                      Building by name
 # ------------------------------------------------------------------------------------------------
 
-def trained_kinds(run_dir: Path) -> set[str]:
-    """Stages whose exported checkpoint exists."""
-    from pipeline.stages import checkpoint_path
+class TrainedModels(Protocol):
+    """Where the trained models come from (pipeline.context.ModelCache: a run directory's checkpoints)."""
 
-    return {kind for kind in ("prior", "residual", "ddpm") if checkpoint_path(run_dir, kind).is_file()}
-
-
-def require_checkpoints(run_dir: Path, model: str) -> None:
-    """FileNotFoundError naming the first checkpoint `model` needs that is missing."""
-    from pipeline.stages import checkpoint_path
-
-    if model not in MODEL_NAMES:
-        raise ValueError(f"unknown model {model!r}; choose one of {', '.join(MODEL_NAMES)}")
-    for kind in REQUIRED_CHECKPOINTS[model]:
-        path = checkpoint_path(run_dir, kind)
-        if not path.is_file():
-            raise FileNotFoundError(f"model {model!r} needs the {kind} checkpoint {path}; run `mpd train {kind}` first")
+    def get(self, kind: str) -> nn.Module: ...
 
 
-class ModelCache:
-    """Loads each trained model of a run once. pipeline.stages.load_trained refuses another kind, template or split,
-    a residual of another prior, and (given `config`) a checkpoint trained with other settings than it."""
-
-    def __init__(self, run_dir: Path, device: str | torch.device, graph, config=None):
-        self.run_dir, self.device, self.graph, self.config = Path(run_dir), torch.device(device), graph, config
-        self._models: dict[str, nn.Module] = {}
-
-    def get(self, kind: str) -> nn.Module:
-        if kind not in self._models:
-            from pipeline.stages import checkpoint_path, load_trained
-
-            path = checkpoint_path(self.run_dir, kind)
-            if not path.is_file():
-                raise FileNotFoundError(f"no {kind} checkpoint at {path}; run `mpd train {kind}` first")
-            self._models[kind] = load_trained(self.run_dir, kind, self.device, ema=True, graph=self.graph,
-                                              config=self.config)
-        return self._models[kind]
-
-
-def build_predictor(model: str, models: ModelCache | None, graph, *, gamma: float | None = None,
+def build_predictor(model: str, models: TrainedModels | None, graph, *, gamma: float | None = None,
                     lam: float | None = None, residual_steps: int = 50, ddpm_steps: int = 100,
                     episodes: dict[str, torch.Tensor] | None = None):
     """Predictor `model` (gnn | meshpriordit | ddpm | oracle | hold | cv); meshpriordit needs gamma and lam."""

@@ -36,7 +36,7 @@ from pipeline.rollout import rollout_episodes
 from pipeline.targets import PAPER_REDUCTIONS, check_targets
 
 if TYPE_CHECKING:
-    from pipeline.run import RunContext
+    from pipeline.context import RunContext
 
 # Preference for the qualitative figure when several models are trained.
 QUALITATIVE_ORDER = ("MeshPriorDiT-Balanced", "MeshPriorDiT-MinMSE", "GNN-Only", "DiT-DDPM")

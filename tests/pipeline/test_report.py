@@ -11,7 +11,7 @@ from dataset.io import write_json_atomic
 from pipeline.config import ExperimentConfig
 from pipeline.evaluate import improvements, write_results
 from pipeline.report import build_report
-from pipeline.run import RunContext
+from pipeline.context import RunContext
 from pipeline.sweep import BALANCED_RULE, select_operating_points
 
 TASKS = ["corner-to-side-fold", "diagonal-fold", "vertical-lift"]

@@ -187,7 +187,7 @@ def test_rollout_command_renders_and_exports(tiny_run, tmp_path, monkeypatch):
 
 
 def test_missing_checkpoint_is_named(tmp_path):
-    from pipeline.predictors import require_checkpoints
+    from pipeline.context import require_checkpoints
 
     with pytest.raises(FileNotFoundError, match="residual checkpoint .*mpd train residual"):
         (tmp_path / "checkpoints" / "prior").mkdir(parents=True)
@@ -200,7 +200,7 @@ def test_checkpoint_from_another_template_is_refused(tiny_run):
     from clothsim.template import grid_template
     from dataset.loader import load_split_template
     from models.graph import MeshGraph
-    from pipeline.predictors import ModelCache
+    from pipeline.context import ModelCache
 
     run_dir, _ = tiny_run
     other = MeshGraph.from_template(grid_template(4, 4))
@@ -237,9 +237,11 @@ def test_mpd_run_refuses_other_training_settings_and_redoes_other_results(tiny_r
 def test_a_checkpoint_of_the_wrong_kind_is_refused_even_at_gamma_0(tiny_run, tmp_path):
     import shutil
 
+    from pipeline.context import open_run
+
     run_dir = _copy_run(tiny_run, tmp_path)
     shutil.copy(run_dir / "checkpoints" / "prior" / "last.pt", run_dir / "checkpoints" / "residual" / "last.pt")
-    ctx = run_module.open_run("smoke", TINY, run_dir, "cpu")
+    ctx = open_run("smoke", TINY, run_dir, "cpu")
     with pytest.raises(ValueError, match="holds a 'prior' model, expected 'residual'"):
         ctx.predictor("meshpriordit", 0.0, 0.0)
 
