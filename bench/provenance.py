@@ -12,7 +12,7 @@ import re
 import subprocess
 from pathlib import Path
 
-from dataset.io import write_text_atomic
+from clothsim.fileio import write_text_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -23,8 +23,8 @@ import warp as wp  # noqa: E402
 from bench.provenance import git_commit  # noqa: E402
 from clothsim.bench import mid_motion_solver  # noqa: E402
 from clothsim.config import SimConfig  # noqa: E402
+from clothsim.fileio import write_text_atomic  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
-from dataset.io import write_text_atomic  # noqa: E402
 
 
 def profile(device: str, batch: int, steps: int, config: SimConfig) -> tuple[list[tuple[str, int, float]], float]:

@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 from bench.provenance import git_commit  # noqa: E402
 from bench.sdpa import SDPA_BACKENDS, sdpa_backend  # noqa: E402
 from bench.synthetic import synthetic_windows  # noqa: E402
-from dataset.io import write_text_atomic  # noqa: E402
+from clothsim.fileio import write_text_atomic  # noqa: E402
 from models.decoder import future_displacements  # noqa: E402
 from models.dit.flops import count_flops  # noqa: E402
 from models.graph import MeshGraph  # noqa: E402

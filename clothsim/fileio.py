@@ -1,11 +1,15 @@
-"""Atomic file writes, shared by every layer (this is the lowest one): a crash never leaves half a file."""
+"""File writes and reads shared by every layer (this is the lowest one): a crash never leaves half a file, and a
+missing or corrupted JSON file is one clear error. `write_atomically` is the one atomic writer; text and JSON go
+through it."""
 
 from __future__ import annotations
 
+import json
 import os
 import secrets
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 
 def write_atomically(path: str | os.PathLike, write: Callable[[Path], object]) -> Path:
@@ -37,3 +41,27 @@ def _create_sibling(path: Path) -> Path:
             continue
         return tmp
     raise FileExistsError(f"could not create a temporary file beside {path}")
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
+    """Write `text` to `path` atomically (write_atomically: the mode an ordinary write gives under the umask)."""
+    return write_atomically(path, lambda tmp: tmp.write_text(text))
+
+
+def write_json_atomic(path: str | os.PathLike, data: Any) -> Path:
+    """Write JSON (indented, sorted keys) atomically."""
+    return write_text_atomic(path, json.dumps(data, indent=2, sort_keys=True) + "\n")
+
+
+def read_json(path: str | os.PathLike, what: str) -> dict:
+    """Parse a JSON object, turning absence and corruption into one-line user errors that say what the file is."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist ({what})")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path} is corrupted ({what}): {exc.msg} at line {exc.lineno}") from exc
+    if not isinstance(data, dict):
+        raise ValueError(f"{path} is not a JSON object ({what})")
+    return data

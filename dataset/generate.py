@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from clothsim.fileio import read_json, write_json_atomic
 from dataset.config import positive_int, validate_generation
-from dataset.io import read_json, write_json_atomic
 from dataset.progress import episode_progress
 from dataset.raw import (
     MANIFEST,

@@ -10,7 +10,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from dataset.io import read_json
+from clothsim.fileio import read_json
 from dataset.raw import MANIFEST, TEMPLATE, RawDataset
 from dataset.shards import store_bytes
 from dataset.split import SPLIT_JSON, SPLITS, STATS_JSON, split_store

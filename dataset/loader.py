@@ -16,7 +16,7 @@ import numpy as np
 import torch
 import zarr
 
-from dataset.io import read_json
+from clothsim.fileio import read_json
 from dataset.shards import open_episode_group
 from dataset.split import SPLIT_JSON, SPLIT_KIND, STATS_JSON
 from dataset.stats import NormStats

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import zarr
 
-from dataset.io import read_json
+from clothsim.fileio import read_json
 from dataset.shards import open_episode_group
 
 RAW_FORMAT = "meshpriordit-raw"

@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from clothsim.fileio import read_json, write_json_atomic
 from dataset.config import positive_int, validate_fractions
-from dataset.io import read_json, write_json_atomic
 from dataset.progress import episode_progress
 from dataset.raw import TEMPLATE, RawDataset
 from dataset.shards import (

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dataset.io import read_json, write_json_atomic
+from clothsim.fileio import read_json, write_json_atomic
 from dataset.shards import Episodes
 
 STD_FLOOR = 1e-8

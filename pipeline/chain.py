@@ -41,8 +41,8 @@ class Stage:
 
 
 def pipeline_stages(ctx: RunContext) -> list[Stage]:
+    from clothsim.fileio import read_json
     from dataset.generate import generate
-    from dataset.io import read_json
     from dataset.split import split
     from pipeline.checkpoint import load_file
     from pipeline.stages import is_trained, stage_inputs, train_stage

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import torch
 
-from dataset.io import read_json, write_json_atomic, write_text_atomic
+from clothsim.fileio import read_json, write_json_atomic, write_text_atomic
 from dataset.progress import episode_progress
 from pipeline.evaluation_config import EvalConfig
 from pipeline.metrics import EDGE_UNIT, GLOBAL_UNIT, MetricAccumulator, relative_improvement

@@ -79,7 +79,7 @@ def eval_settings(config: dict, stage: str) -> dict[str, Any]:
 
 def split_key(split_dir: str | Path) -> str:
     """Identity of a split: its params (fractions, stride, seed, and the raw data's generation key)."""
-    from dataset.io import read_json
+    from clothsim.fileio import read_json
 
     meta = read_json(Path(split_dir) / "split.json", "split description")
     return digest({"params": meta.get("params"), "template_hash": meta.get("template_hash")})

@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from clothsim.fileio import write_json_atomic, write_text_atomic
 from clothsim.tasks import TASK_NAMES
-from dataset.io import write_json_atomic, write_text_atomic
 from models.flow import solver_steps
 from pipeline.distributed import device_name
 from pipeline.evaluate import operating_points, score_predictor

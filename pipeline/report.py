@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from dataset.io import read_json, write_text_atomic
+from clothsim.fileio import read_json, write_text_atomic
 from dataset.windows import H_FUTURE, K_HIST
 from pipeline.evaluate import RANK_LEGEND, format_improvements, format_table
 from pipeline.figures import (

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from clothsim.fileio import write_atomically
+from clothsim.fileio import read_json, write_atomically, write_json_atomic
 from clothsim.tasks import TASK_NAMES
 from dataset.windows import H_FUTURE, K_HIST
 from pipeline.context import RunContext, open_run, require_checkpoints, trained_kinds
@@ -81,7 +81,6 @@ def evaluate_command(horizon: int, split: str, config: str, overrides: list[str]
 
 def sweep_run(ctx: RunContext, split: str, progress: bool = True) -> Path:
     """gamma x lambda sweep on `split` (never test); writes results/sweep.json and the Figure 5 heatmaps."""
-    from dataset.io import write_json_atomic
     from pipeline.evaluate import score_predictor
     from pipeline.figures import sweep_heatmaps
 
@@ -134,7 +133,6 @@ def sweep_command(split: str, config: str, overrides: list[str], run_dir: Path |
 
 def nfe_run(ctx: RunContext, split: str, horizon: int, max_episodes: int | None = None) -> Path:
     """The accuracy-against-sampling-cost study (pipeline/nfe.py) at the configured NFE grid."""
-    from dataset.io import read_json, write_json_atomic
     from pipeline.nfe import NFE_SOLVERS, nfe_study
 
     ev = ctx.cfg.eval
@@ -161,7 +159,6 @@ def nfe_command(split: str, horizon: int, max_episodes: int | None, config: str,
 
 def report_run(ctx: RunContext) -> Path:
     """results/report.md, and beside it report.json: the fingerprint of what the report shows (`mpd run` reads it)."""
-    from dataset.io import write_json_atomic
     from pipeline.report import build_report
 
     path = build_report(ctx)

@@ -23,7 +23,7 @@ import torch
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
-from dataset.io import write_text_atomic
+from clothsim.fileio import write_text_atomic
 from models.residual_dit import COMPILE_MODES
 from pipeline.checkpoint import load_file, save_atomic, state_dict_to
 from pipeline.distributed import DistContext, all_gather_objects, all_reduce_mean, barrier, broadcast_object

@@ -89,6 +89,6 @@ def test_the_checker_sees_every_kind_of_import_and_finds_a_circle(tmp_path):
     assert import_circles(graph) == [["pipeline.a", "pipeline.b"]]
     module = tmp_path / "m.py"
     module.write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from pipeline.run import x\n"
-                      "def f():\n    from clothsim import kernels\n    import dataset.io\n")
-    known = {"pipeline.run", "clothsim", "clothsim.kernels", "dataset.io", "pipeline.m"}
-    assert imported_modules(module, "pipeline.m", known) == {"pipeline.run", "clothsim.kernels", "dataset.io"}
+                      "def f():\n    from clothsim import kernels\n    import dataset.split\n")
+    known = {"pipeline.run", "clothsim", "clothsim.kernels", "dataset.split", "pipeline.m"}
+    assert imported_modules(module, "pipeline.m", known) == {"pipeline.run", "clothsim.kernels", "dataset.split"}

@@ -1,8 +1,8 @@
-"""write_atomically: the one atomic file writer every layer uses."""
+"""write_atomically: the one atomic file writer every layer uses; text and JSON through it, JSON read back."""
 
 import pytest
 
-from clothsim.fileio import write_atomically
+from clothsim.fileio import read_json, write_atomically, write_json_atomic, write_text_atomic
 
 
 def test_replaces_the_file_and_keeps_its_suffix_for_the_writer(tmp_path):
@@ -44,3 +44,17 @@ def test_the_written_file_has_the_mode_an_ordinary_write_gives(tmp_path, umask):
     expected = 0o666 & ~umask
     assert plain.stat().st_mode & 0o777 == expected
     assert atomic.stat().st_mode & 0o777 == expected and replaced.stat().st_mode & 0o777 == expected
+
+
+def test_json_round_trip_and_one_line_errors_for_a_missing_or_damaged_file(tmp_path):
+    path = write_json_atomic(tmp_path / "a" / "stats.json", {"b": [1, 2.5], "a": "x"})
+    assert path.read_text() == '{\n  "a": "x",\n  "b": [\n    1,\n    2.5\n  ]\n}\n'  # sorted, indented
+    assert read_json(path, "statistics") == {"a": "x", "b": [1, 2.5]}
+    with pytest.raises(FileNotFoundError, match=r"missing.json does not exist \(statistics\)"):
+        read_json(tmp_path / "missing.json", "statistics")
+    write_text_atomic(path, '{"a": ')
+    with pytest.raises(ValueError, match=r"stats.json is corrupted \(statistics\): Expecting value at line 1"):
+        read_json(path, "statistics")
+    write_text_atomic(path, "[1, 2]")
+    with pytest.raises(ValueError, match=r"stats.json is not a JSON object \(statistics\)"):
+        read_json(path, "statistics")

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 import torch
 
+from clothsim.fileio import write_json_atomic
 from clothsim.render import boundary_edges
-from dataset.io import write_json_atomic
 from pipeline.config import ExperimentConfig
+from pipeline.context import RunContext
 from pipeline.evaluate import improvements, write_results
 from pipeline.report import build_report
-from pipeline.context import RunContext
 from pipeline.sweep import BALANCED_RULE, select_operating_points
 
 TASKS = ["corner-to-side-fold", "diagonal-fold", "vertical-lift"]
