@@ -6,39 +6,18 @@ import sys
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
 
 from clothsim import kernels, validity
 from clothsim.config import SimConfig
+from clothsim.episodes import EpisodeBatch
 from clothsim.solver import ClothSolver, check_cpu_threads, resolve_device
 from clothsim.tasks import TaskGeometry, check_task_ids, plan_episode
 from clothsim.template import Template, grid_template
 from clothsim.validity import EpisodeChecker, reject_reasons
-
-
-@dataclass
-class EpisodeBatch:
-    positions: np.ndarray  # (B, T, N, 3) float32
-    actions: np.ndarray  # (B, T-1, 3) float32
-    grasp_mask: np.ndarray  # (B, N) bool
-    task: np.ndarray  # (B,) int64
-    episode_id: np.ndarray  # (B,) int64
-    valid: np.ndarray  # (B,) bool
-    reject_reason: list[str] = field(default_factory=list)  # "" where valid
-    seed: int = 0
-
-    def __len__(self) -> int:
-        return int(self.positions.shape[0])
-
-    def select(self, rows) -> EpisodeBatch:
-        rows = np.asarray(rows)
-        if rows.dtype == bool:
-            rows = np.flatnonzero(rows)
-        return EpisodeBatch(self.positions[rows], self.actions[rows], self.grasp_mask[rows], self.task[rows],
-                            self.episode_id[rows], self.valid[rows], [self.reject_reason[i] for i in rows], self.seed)
 
 
 def reset_to_plans(solver: ClothSolver, plans: list) -> None:
@@ -227,8 +206,4 @@ def simulate(
         wp.load_module(module, device="cpu")
     with ThreadPoolExecutor(len(chunks)) as pool:
         parts = list(pool.map(run, chunks))
-    return EpisodeBatch(
-        positions=np.concatenate([q.positions for q in parts]), actions=np.concatenate([q.actions for q in parts]),
-        grasp_mask=np.concatenate([q.grasp_mask for q in parts]), task=task_arr, episode_id=ids,
-        valid=np.concatenate([q.valid for q in parts]), reject_reason=[r for q in parts for r in q.reject_reason],
-        seed=int(seed))
+    return EpisodeBatch.concat(parts)

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from clothsim.episodes import Episodes
 from clothsim.fileio import read_json, write_json_atomic
 from dataset.config import positive_int, validate_generation
 from dataset.progress import episode_progress
@@ -42,7 +43,6 @@ from dataset.raw import (
     shard_name,
 )
 from dataset.shards import (
-    Episodes,
     package_versions,
     remove_stale_temps,
     store_bytes,
@@ -85,10 +85,7 @@ class _ShardBuffer:
     def accept(self, slot: int, out, j: int) -> None:
         """Copy episode j of the simulator's batch `out` into `slot`'s row."""
         if self.episodes is None:
-            s, t, n = self.shape
-            self.episodes = Episodes(positions=np.empty((s, t, n, 3), np.float32),
-                                     actions=np.empty((s, t - 1, 3), np.float32), grasp_mask=np.empty((s, n), bool),
-                                     task=np.empty(s, np.int64), episode_id=np.empty(s, np.int64))
+            self.episodes = Episodes.allocate(*self.shape)
         row = slot - self.slots.start
         e = self.episodes
         e.positions[row], e.actions[row], e.grasp_mask[row] = out.positions[j], out.actions[j], out.grasp_mask[j]
@@ -97,12 +94,9 @@ class _ShardBuffer:
 
     def written(self) -> Episodes:
         """The accepted episodes in slot order (the shard's rows)."""
-        s, t, n = self.shape
         if self.episodes is None:
-            return Episodes(positions=np.zeros((0, t, n, 3), np.float32), actions=np.zeros((0, t - 1, 3), np.float32),
-                            grasp_mask=np.zeros((0, n), bool), task=np.zeros(0, np.int64),
-                            episode_id=np.zeros(0, np.int64))
-        if len(self.accepted) == s:
+            return Episodes.allocate(0, *self.shape[1:])
+        if len(self.accepted) == len(self.slots):
             return self.episodes
         return self.episodes.select(np.sort(np.asarray(self.accepted)) - self.slots.start)
 

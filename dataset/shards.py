@@ -16,7 +16,6 @@ from __future__ import annotations
 import os
 import platform
 import shutil
-from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -25,17 +24,11 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec, Crc32cCodec
 
+from clothsim.episodes import EPISODE_ARRAYS, Episodes, episode_shapes
+
 FORMAT_NAME = "meshpriordit-episodes"
 FORMAT_VERSION = 1
 
-# name -> (dtype, trailing shape given (T, N))
-EPISODE_ARRAYS: dict[str, str] = {
-    "positions": "float32",
-    "actions": "float32",
-    "grasp_mask": "bool",
-    "task": "int64",
-    "episode_id": "int64",
-}
 _ROWS_PER_CHUNK = 256  # small per-episode arrays: one chunk covers this many episodes
 
 
@@ -59,39 +52,6 @@ def package_versions() -> dict[str, str]:
 
 
 # ------------------------------------------------------------------------------------------------
-#                                      Episodes in memory
-# ------------------------------------------------------------------------------------------------
-
-@dataclass
-class Episodes:
-    """A batch of whole episodes as numpy arrays (the rows of a store)."""
-
-    positions: np.ndarray   # (E, T, N, 3) float32
-    actions: np.ndarray     # (E, T-1, 3) float32
-    grasp_mask: np.ndarray  # (E, N) bool
-    task: np.ndarray        # (E,) int64
-    episode_id: np.ndarray  # (E,) int64
-
-    def __len__(self) -> int:
-        return len(self.episode_id)
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        return {name: getattr(self, name) for name in EPISODE_ARRAYS}
-
-    def select(self, rows: np.ndarray) -> Episodes:
-        return Episodes(**{name: arr[rows] for name, arr in self.arrays().items()})
-
-    @staticmethod
-    def concat(parts: list[Episodes]) -> Episodes:
-        return Episodes(**{name: np.concatenate([getattr(p, name) for p in parts]) for name in EPISODE_ARRAYS})
-
-    @staticmethod
-    def from_group(group: zarr.Group, rows: slice | None = None) -> Episodes:
-        rows = slice(None) if rows is None else rows
-        return Episodes(**{name: np.asarray(group[name][rows]) for name in EPISODE_ARRAYS})
-
-
-# ------------------------------------------------------------------------------------------------
 #                                      Writing
 # ------------------------------------------------------------------------------------------------
 
@@ -99,16 +59,9 @@ def create_episode_group(path: Path, num_episodes: int, num_frames: int, num_ver
                          attrs: dict[str, Any]) -> zarr.Group:
     """An empty group of the episode schema at `path` (a temporary path: publish it with `publish`)."""
     group = zarr.open_group(store=str(path), mode="w", zarr_format=3)
-    e, t, n = num_episodes, num_frames, num_vertices
-    rows = max(1, min(_ROWS_PER_CHUNK, e))
-    shapes = {
-        "positions": ((e, t, n, 3), (1, t, n, 3)),
-        "actions": ((e, t - 1, 3), (rows, t - 1, 3)),
-        "grasp_mask": ((e, n), (rows, n)),
-        "task": ((e,), (rows,)),
-        "episode_id": ((e,), (rows,)),
-    }
-    for name, (shape, chunks) in shapes.items():
+    rows = max(1, min(_ROWS_PER_CHUNK, num_episodes))
+    for name, shape in episode_shapes(num_episodes, num_frames, num_vertices).items():
+        chunks = (1, *shape[1:]) if name == "positions" else (rows, *shape[1:])  # positions: one episode per chunk
         create_array(group, name, shape, chunks, EPISODE_ARRAYS[name])
     group.attrs.update({"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "complete": False, **attrs})
     return group
@@ -174,6 +127,12 @@ def remove_stale_temps(directory: Path, name: str) -> None:
 #                                      Reading and validation
 # ------------------------------------------------------------------------------------------------
 
+def read_episodes(group: zarr.Group, rows: slice | None = None) -> Episodes:
+    """The episodes at `rows` (default: all) of an open store, decoded into memory."""
+    rows = slice(None) if rows is None else rows
+    return Episodes(**{name: np.asarray(group[name][rows]) for name in EPISODE_ARRAYS})
+
+
 def open_episode_group(path: Path, template_hash: str | None = None, kind: str | None = None) -> zarr.Group:
     """Open a finished store read-only, refusing anything that is not one of ours, of this version and template.
 
@@ -219,8 +178,7 @@ def validate_schema(group: zarr.Group, path: Path) -> tuple[int, int, int]:
     if len(pos) != 4 or pos[3] != 3:
         raise ValueError(f"{path}/positions has shape {pos}, expected (E, T, N, 3)")
     e, t, n, _ = pos
-    expected = {"actions": (e, t - 1, 3), "grasp_mask": (e, n), "task": (e,), "episode_id": (e,)}
-    for name, shape in expected.items():
+    for name, shape in episode_shapes(e, t, n).items():
         if tuple(group[name].shape) != shape:
             raise ValueError(f"{path}/{name} has shape {tuple(group[name].shape)}, expected {shape}")
     for name in names:

@@ -26,11 +26,11 @@ from dataset.config import positive_int, validate_fractions
 from dataset.progress import episode_progress
 from dataset.raw import TEMPLATE, RawDataset
 from dataset.shards import (
-    Episodes,
     create_array,
     create_episode_group,
     mark_complete,
     package_versions,
+    read_episodes,
     remove_stale_temps,
     store_bytes,
     temp_path,
@@ -233,7 +233,7 @@ def _copy_shard(raw: RawDataset, k: int, groups: dict, where: np.ndarray, offset
     for lo in range(0, num, _READ_ROWS):
         hi = min(lo + _READ_ROWS, num)
         try:
-            block = Episodes.from_group(shard, slice(lo, hi))
+            block = read_episodes(shard, slice(lo, hi))
         except Exception as exc:  # CRC / codec failures come as several exception types
             raise ValueError(f"{raw.shard_path(k)} is corrupted (episodes {lo}..{hi - 1}): "
                              f"{str(exc).splitlines()[0]}; run `mpd data check`") from exc

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from clothsim.episodes import Episodes
 from clothsim.fileio import read_json, write_json_atomic
-from dataset.shards import Episodes
 
 STD_FLOOR = 1e-8
 TERMS = ("velocity", "accel", "disp", "action")

@@ -96,10 +96,11 @@ def real_generate(out, episodes=6, **kw):
 
 def read_raw_episodes(raw_dir):
     """Every episode of a raw directory, sorted by id, as an Episodes."""
+    from clothsim.episodes import Episodes
     from dataset.raw import RawDataset
-    from dataset.shards import Episodes
+    from dataset.shards import read_episodes
 
     raw = RawDataset(raw_dir)
-    parts = [Episodes.from_group(raw.open_shard(k)) for k in raw.present_shards()]
+    parts = [read_episodes(raw.open_shard(k)) for k in raw.present_shards()]
     eps = Episodes.concat(parts)
     return eps.select(np.argsort(eps.episode_id))

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from dataset.shards import Episodes, open_episode_group, write_episode_group
+from clothsim.episodes import Episodes
+from dataset.shards import open_episode_group, read_episodes, write_episode_group
 
 
 def episodes(num: int, fill=None) -> Episodes:
@@ -18,7 +19,7 @@ def test_round_trip_is_exact(tmp_path):
     eps = episodes(5)
     write_episode_group(tmp_path / "s.zarr", eps, {"kind": "test", "seed": 4})
     g = open_episode_group(tmp_path / "s.zarr", kind="test")
-    back = Episodes.from_group(g)
+    back = read_episodes(g)
     for name, arr in eps.arrays().items():
         np.testing.assert_array_equal(getattr(back, name), arr)
         assert getattr(back, name).dtype == arr.dtype
