@@ -3,8 +3,8 @@
     python bench/sim_stages.py                 # six scripted episodes (two of each task), one thread; ~30 s
     python bench/sim_stages.py --batch 3 --repeats 5
 
-The CPU runs a whole control step as one launch per episode (`kernels.control_step_serial`), so no outside timer can
-split it. This script compiles a copy of `clothsim/kernels.py` whose serial kernel reads the CPU's time-stamp
+The CPU runs a whole control step as one launch per episode (`kernels.serial.control_step_serial`), so no outside
+timer can split it. This script compiles a copy of `clothsim/kernels/serial.py` whose kernel reads the CPU's time-stamp
 counter (`__builtin_readcyclecounter`, a native snippet) around each stage of the substep and around the settle,
 summing the cycles per episode into an extra array; the solver launches that copy instead. Unlike
 bench/sim_ablation.py nothing is switched off, so every episode runs its own trajectory and the stages add up to the
@@ -71,8 +71,8 @@ back of each substep's result)."""
 
 
 def instrumented_kernels(source: str) -> str:
-    """The kernels module's source with `prof` stamps around the serial kernel's stages."""
-    source = source.replace("wp.set_module_options({", STAMP + "wp.set_module_options({", 1)
+    """The serial kernel module's source with `prof` stamps around the kernel's stages."""
+    source = source.replace("wp.set_module_options(", STAMP + "wp.set_module_options(", 1)
     start = source.index("def control_step_serial(")
     head, body = source[:start], source[start:]
     signature_end = body.index("):\n")
@@ -80,7 +80,7 @@ def instrumented_kernels(source: str) -> str:
     for line, stamps, indent in MARKS:
         at = body.find(line)
         if at < 0:
-            raise SystemExit(f"error: kernels.control_step_serial no longer has the line {line.strip()!r}: "
+            raise SystemExit(f"error: kernels.serial.control_step_serial no longer has the line {line.strip()!r}: "
                              "update bench/sim_stages.py MARKS")
         body = body[:at] + "".join(" " * indent + f"stamp(prof, b * {SLOTS} + {s}, {sign})\n"
                                    for s, sign in stamps) + body[at:]
@@ -106,13 +106,13 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "kernels_staged.py"
-        path.write_text(instrumented_kernels((ROOT / "clothsim" / "kernels.py").read_text()))
+        path.write_text(instrumented_kernels((ROOT / "clothsim" / "kernels" / "serial.py").read_text()))
         spec = importlib.util.spec_from_file_location("kernels_staged", path)
         staged = importlib.util.module_from_spec(spec)
         sys.modules["kernels_staged"] = staged
         spec.loader.exec_module(staged)
         wp.load_module(staged, device="cpu")
-    solver_module.kernels = staged  # the solver launches the instrumented serial kernel
+    solver_module.serial = staged  # the solver launches the instrumented serial kernel
     record = solver_module.ClothSolver._record
     prof = wp.zeros(args.batch * SLOTS, dtype=wp.int64, device="cpu")
 

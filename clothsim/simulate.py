@@ -11,9 +11,10 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from clothsim import kernels, validity
+from clothsim import validity
 from clothsim.config import SimConfig
 from clothsim.episodes import EpisodeBatch
+from clothsim.kernels import serial, tethers
 from clothsim.solver import ClothSolver, check_cpu_threads, resolve_device
 from clothsim.tasks import TaskGeometry, check_task_ids, plan_episode
 from clothsim.template import Template, grid_template
@@ -202,7 +203,7 @@ def simulate(
     # Warp's CPU launches release the GIL, so each thread's solver runs on its own core. On the CPU an episode is
     # bit-identical whatever batch it runs in, so the split does not change the result. The kernels are loaded here
     # first so that no two threads compile or load a module at once.
-    for module in (kernels, validity, sys.modules[__name__]):
+    for module in (tethers, serial, validity, sys.modules[__name__]):  # what the CPU's serial schedule launches
         wp.load_module(module, device="cpu")
     with ThreadPoolExecutor(len(chunks)) as pool:
         parts = list(pool.map(run, chunks))

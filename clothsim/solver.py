@@ -92,7 +92,7 @@ ones are rest neighbours, which the constraints already space). A spatial grid g
 particles within collision distance + `collision_skin` as its contact candidates (a Verlet list, at most
 `max_contact_candidates`; an episode that overflows it is rejected), and the contact passes test only those. An
 episode's lists are rebuilt, from the positions the contact pass is about to test, once the displacements of its
-particles since the last rebuild span more than the skin (`SimConfig.rebuild_when_moved`, `kernels.rebuild_due`): no
+particles since the last rebuild span more than the skin (`SimConfig.rebuild_when_moved`, `candidates.rebuild_due`): no
 two particles can then have closed in by more than the skin, so the lists hold every pair within collision distance
 and the trajectories are bit-identical to lists rebuilt before every contact pass. Over the scripted episodes that
 takes ~3-4 rebuilds per control step in folds and ~10 in lifts (the draped and the lying parts move apart), against
@@ -106,7 +106,7 @@ a hash grid every substep, as before the lists, was half of a CPU substep.
 Grasped vertices have inverse mass 0 and sit on the commanded path: at substep k of n they are at
 anchor + action * (k / n), so at the end of the control step they are exactly anchor + action in float32.
 On CUDA the whole control step (rebuild decisions and grid rebuilds included) is captured once in a CUDA graph and
-replayed; on the CPU it is one launch, one thread per episode (`kernels.control_step_serial`).
+replayed; on the CPU it is one launch, one thread per episode (`serial.control_step_serial`).
 """
 
 from __future__ import annotations
@@ -116,14 +116,14 @@ import warnings
 import numpy as np
 import warp as wp
 
-from clothsim import kernels
 from clothsim.config import SimConfig
+from clothsim.kernels import candidates, parallel, serial, tethers
 from clothsim.template import Template
 
 # Most cells per axis of a per-episode grid: per axis, cell = max(query radius, bounding-box extent / 32), so a
 # 12 mm query keeps 12 mm cells while the cloth spans less than 0.38 m that way, and coarser ones only beyond.
 EPISODE_GRID_DIM = 32
-# Metres taken off each particle's tether reach (kernels.tether_bounds) for float32 rounding of the positions and of
+# Metres taken off each particle's tether reach (tethers.tether_bounds) for float32 rounding of the positions and of
 # the pinch's per-vertex sums of actions (~1e-7 m over an episode).
 TETHER_REACH_MARGIN = 1e-5
 # Threads per episode bounding the displacements since the last rebuild in the parallel schedule.
@@ -319,7 +319,7 @@ class ClothSolver:
     def __init__(self, template: Template, config: SimConfig, batch: int, device: str = "cpu",
                  spread_grid: bool | None = None, episode_grids: bool | None = None):
         """episode_grids: each episode sorts its own particles into a dense grid, one thread per episode
-        (`kernels.collect_candidates_serial`), instead of one grouped `wp.HashGrid` for the batch; default on the
+        (`candidates.collect_candidates_serial`), instead of one grouped `wp.HashGrid` for the batch; default on the
         CPU (~30 % cheaper than the hash grid there, and an episode is bit-identical whichever batch slot it runs in),
         off on CUDA (where one thread per episode would leave the GPU idle).
         spread_grid (one grouped grid only): shift each cloth to its own region of the grid (`grid_cloth_offsets`);
@@ -352,7 +352,7 @@ class ClothSolver:
         self.pair_alpha = wp.array((compliance / dt**2).astype(np.float32), dtype=wp.float32, device=dev)
         # Mesh-edge adjacency (CSR over template vertices, both directions) for the internal damping: the stretch
         # edges span every in-plane direction; adding the shear and bend pairs doubled the cost for the same strain.
-        # Per entry 1 / rest length^2, per vertex the damping over its edge count (kernels.predict_particle).
+        # Per entry 1 / rest length^2, per vertex the damping over its edge count (integrate.predict_particle).
         edge_pairs = pairs[kinds == 0]
         src = np.concatenate([edge_pairs[:, 0], edge_pairs[:, 1]])
         dst = np.concatenate([edge_pairs[:, 1], edge_pairs[:, 0]])
@@ -390,7 +390,7 @@ class ClothSolver:
         self.inv_mass = wp.zeros(p, dtype=wp.float32, device=dev)
         self.grasp_index = wp.full(self.batch, -1, dtype=wp.int32, device=dev)
         self.max_grasped = 1
-        self.pinch_offset = wp.zeros(self.batch, dtype=wp.vec3, device=dev)  # kernels.tether_bounds, at reset
+        self.pinch_offset = wp.zeros(self.batch, dtype=wp.vec3, device=dev)  # tethers.tether_bounds, at reset
         self.tether_reach = wp.zeros(p, dtype=wp.float32, device=dev)
         self.action = wp.zeros(self.batch, dtype=wp.vec3, device=dev)
         self.cell_size = config.collision_distance + config.collision_skin
@@ -399,7 +399,7 @@ class ClothSolver:
         self.episode_grids = (not cuda) if episode_grids is None else bool(episode_grids)
         self.spread_grid = (cuda if spread_grid is None else bool(spread_grid)) and not self.episode_grids
         if self.episode_grids:
-            # Dense per-episode grids sorted by one thread per episode (kernels.collect_candidates_serial); each
+            # Dense per-episode grids sorted by one thread per episode (candidates.collect_candidates_serial); each
             # rebuild clears only the cells its bounding box needs, at most D^3 per episode.
             cells = EPISODE_GRID_DIM**3
             self.cell_start = wp.zeros(self.batch * (cells + 1), dtype=wp.int32, device=dev)
@@ -414,7 +414,7 @@ class ClothSolver:
             self.grid.reserve(p, with_groups=True)
             self.grid_cells = dim**3
             self.grid_points = wp.zeros_like(self.x)  # x + cloth_offset, what the grid is built from
-            # kernels.control_step_serial's dense-grid scratch, unused here (the hash grid rebuilds on the host)
+            # serial.control_step_serial's dense-grid scratch, unused here (the hash grid rebuilds on the host)
             self.cell_start = self.cell_fill = self.sorted_particle = self.particle_cell = wp.zeros(
                 1, dtype=wp.int32, device=dev)
             self.groups = wp.array(np.repeat(np.arange(self.batch, dtype=np.int32), n), dtype=wp.int32, device=dev)
@@ -436,7 +436,7 @@ class ClothSolver:
         self.bound_hi = wp.zeros_like(self.bound_lo)
         self._graph = None
         self._launches: dict = {}
-        # CPU: one launch per control step (kernels.control_step_serial, dense per-episode grids); CUDA (or one
+        # CPU: one launch per control step (serial.control_step_serial, dense per-episode grids); CUDA (or one
         # grouped hash grid): parallel launches per stage and colour.
         self.serial = not cuda and self.episode_grids
 
@@ -462,7 +462,7 @@ class ClothSolver:
             self.max_grasped = table.shape[1]
             self._graph = None  # the captured graph holds the old grasp table
             self._launches = {}  # so do the recorded launches
-        wp.launch(kernels.tether_bounds, dim=self.num_particles, device=self.device,
+        wp.launch(tethers.tether_bounds, dim=self.num_particles, device=self.device,
                   inputs=[self.x, self.uv, self.grasp_index, self.max_grasped, n, TETHER_REACH_MARGIN],
                   outputs=[self.pinch_offset, self.tether_reach])
 
@@ -509,37 +509,37 @@ class ClothSolver:
 
     def _rebuild_candidates(self, positions: wp.array, scheduled: int, skip: float) -> None:
         """Parallel schedule, before a contact pass on `positions`: flag the episodes whose lists are due
-        (`kernels.rebuild_due`; `scheduled`: on the fixed cadence) and rebuild theirs from `positions`."""
+        (`candidates.rebuild_due`; `scheduled`: on the fixed cadence) and rebuild theirs from `positions`."""
         cfg, dev, p = self.config, self.device, self.num_particles
         moved = int(cfg.rebuild_when_moved)
         if moved:
-            wp.launch(kernels.displacement_partials, dim=(self.batch, DISPLACEMENT_LANES), device=dev,
+            wp.launch(candidates.displacement_partials, dim=(self.batch, DISPLACEMENT_LANES), device=dev,
                       inputs=[positions, self.x_ref, self.num_vertices, DISPLACEMENT_LANES],
                       outputs=[self.bound_lo, self.bound_hi])
         elif not scheduled:
             return
-        wp.launch(kernels.flag_rebuilds, dim=self.batch, device=dev,
+        wp.launch(candidates.flag_rebuilds, dim=self.batch, device=dev,
                   inputs=[self.bound_lo, self.bound_hi, DISPLACEMENT_LANES, moved, scheduled, cfg.collision_skin,
                           self.stale], outputs=[self.rebuild_flag, self.rebuild_count])
         outputs = [self.x_ref, self.candidates, self.candidate_count, self.candidate_overflow]
         if self.episode_grids:
-            wp.launch(kernels.collect_candidates_serial, dim=self.batch, device=dev,
+            wp.launch(candidates.collect_candidates_serial, dim=self.batch, device=dev,
                       inputs=[positions, self.inv_mass, self.uv, self.num_vertices, self.cell_size, skip,
                               cfg.max_contact_candidates, EPISODE_GRID_DIM, self.cell_start, self.cell_fill,
                               self.sorted_particle, self.particle_cell, self.rebuild_flag], outputs=outputs)
             return
         # One grid for the batch, built whenever any episode may need it (on a GPU a fraction of a rebuild's query).
-        wp.launch(kernels.offset_grid_points, dim=p, device=dev,
+        wp.launch(parallel.offset_grid_points, dim=p, device=dev,
                   inputs=[positions, self.cloth_offset, self.num_vertices], outputs=[self.grid_points])
         self.grid.build(self.grid_points, self.cell_size, groups=self.groups)
-        wp.launch(kernels.collect_candidates, dim=p, device=dev,
+        wp.launch(candidates.collect_candidates, dim=p, device=dev,
                   inputs=[positions, self.inv_mass, self.uv, self.grid.id, self.cloth_offset, self.num_vertices,
                           self.cell_size, skip, cfg.max_contact_candidates, self.rebuild_flag], outputs=outputs)
 
     def _serial_step(self, skip: float) -> None:
-        """The control step through kernels.control_step_serial: one launch, candidate rebuilds inside it."""
+        """The control step through serial.control_step_serial: one launch, candidate rebuilds inside it."""
         cfg, dt = self.config, self.config.substep_dt
-        self._record("control_step", kernels.control_step_serial, self.batch, [
+        self._record("control_step", serial.control_step_serial, self.batch, [
             self.x, self.v, self.inv_mass, self.anchor, self.action, self.nbr_offsets, self.nbr_index,
             self.nbr_inv_rest_sq, self.damping_share, self.num_vertices, cfg.substeps, dt, cfg.gravity,
             1.0 / (1.0 + cfg.air_drag * dt), cfg.ground_friction, self.x_pred, self.pair_i, self.pair_j,
@@ -570,41 +570,41 @@ class ClothSolver:
         x_a, x_b = self.x, self.x_tmp
         for k in range(n_sub):
             frac = float(k + 1) / float(n_sub)
-            wp.launch(kernels.predict_positions, dim=p, device=dev,
+            wp.launch(parallel.predict_positions, dim=p, device=dev,
                       inputs=[x_a, self.v, self.inv_mass, self.anchor, self.action, self.nbr_offsets,
                               self.nbr_index, self.nbr_inv_rest_sq, self.damping_share, self.num_vertices, frac, dt,
                               cfg.gravity, drag, cfg.ground_friction],
                       outputs=[self.x_pred])
             for _ in range(cfg.iterations):
                 for first, count in self.colour_ranges:
-                    wp.launch(kernels.solve_distance_color, dim=(self.batch, count), device=dev,
+                    wp.launch(parallel.solve_distance_color, dim=(self.batch, count), device=dev,
                               inputs=[self.x_pred, self.inv_mass, self.pair_i, self.pair_j, self.pair_rest,
                                       self.pair_alpha, first, self.num_vertices])
                 long_ranges = self.long_ranges if k % cfg.long_range_every == 0 else ()
                 for first, count in long_ranges:
-                    wp.launch(kernels.solve_limit_color, dim=(self.batch, count), device=dev,
+                    wp.launch(parallel.solve_limit_color, dim=(self.batch, count), device=dev,
                               inputs=[self.x_pred, self.inv_mass, self.long_i, self.long_j, self.long_max, first,
                                       self.num_vertices])
-            wp.launch(kernels.resolve_tethers, dim=p, device=dev,
+            wp.launch(parallel.resolve_tethers, dim=p, device=dev,
                       inputs=[self.x_pred, self.inv_mass, self.uv, self.num_vertices, self.grasp_index,
                               self.max_grasped, self.pinch_offset, self.tether_reach])
             for _ in range(cfg.strain_limit_passes):
                 for first, count in self.edge_ranges:
-                    wp.launch(kernels.limit_strain_color, dim=(self.batch, count), device=dev,
+                    wp.launch(parallel.limit_strain_color, dim=(self.batch, count), device=dev,
                               inputs=[self.x_pred, self.inv_mass, self.edge_i, self.edge_j, self.edge_rest,
                                       cfg.strain_limit, 1.0, 0.0, first, self.num_vertices])
             self._rebuild_candidates(self.x_pred, int(k % cfg.grid_rebuild_every == 0), skip)
-            wp.launch(kernels.resolve_contacts, dim=p, device=dev,
+            wp.launch(parallel.resolve_contacts, dim=p, device=dev,
                       inputs=[x_a, self.x_pred, self.inv_mass, self.candidates, self.candidate_count,
                               cfg.max_contact_candidates, cfg.collision_distance, cfg.self_friction, 1.0 / dt],
                       outputs=[x_b, self.v])
             if cfg.strain_limit_post_passes > 0:
                 for _ in range(cfg.strain_limit_post_passes):
                     for first, count in self.edge_ranges:
-                        wp.launch(kernels.limit_strain_color, dim=(self.batch, count), device=dev,
+                        wp.launch(parallel.limit_strain_color, dim=(self.batch, count), device=dev,
                                   inputs=[x_b, self.inv_mass, self.edge_i, self.edge_j, self.edge_rest,
                                           cfg.strain_limit, 1.0, 0.0, first, self.num_vertices])
-                wp.launch(kernels.finish_substep, dim=p, device=dev,
+                wp.launch(parallel.finish_substep, dim=p, device=dev,
                           inputs=[x_a, x_b, self.inv_mass, 1.0 / dt], outputs=[self.v])
             x_a, x_b = x_b, x_a
         if x_a is not self.x:
@@ -620,17 +620,17 @@ class ClothSolver:
         self._rebuild_candidates(self.x, 0, skip)
         for r in range(cfg.settle_iterations):
             if r < cfg.settle_contact_iterations:
-                wp.launch(kernels.separate_particles, dim=p, device=dev,
+                wp.launch(parallel.separate_particles, dim=p, device=dev,
                           inputs=[self.x, self.inv_mass, self.candidates, self.candidate_count,
                                   cfg.max_contact_candidates, cfg.collision_distance,
                                   self.settle_contact_activation], outputs=[self.x_tmp])
                 wp.copy(self.x, self.x_tmp)
             for first, count in self.edge_ranges:
-                wp.launch(kernels.limit_strain_color, dim=(self.batch, count), device=dev,
+                wp.launch(parallel.limit_strain_color, dim=(self.batch, count), device=dev,
                           inputs=[self.x, self.inv_mass, self.edge_i, self.edge_j, self.edge_rest,
                                   self.settle_strain_limit, cfg.settle_omega, SETTLE_STRAIN_TOLERANCE, first,
                                   self.num_vertices])
-            wp.launch(kernels.clamp_particles_to_ground, dim=p, device=dev, inputs=[self.x, self.inv_mass])
+            wp.launch(parallel.clamp_particles_to_ground, dim=p, device=dev, inputs=[self.x, self.inv_mass])
 
     def positions(self) -> np.ndarray:
         return self.x.numpy().reshape(self.batch, self.num_vertices, 3).copy()  # numpy() aliases CPU memory

@@ -148,7 +148,7 @@ def test_stage_profiler_finds_every_stage_of_the_serial_kernel(bench_script):
 
     stages = bench_script("sim_stages")
     names, instrumented_kernels = stages.STAGES, stages.instrumented_kernels
-    source = (Path(__file__).resolve().parents[2] / "clothsim" / "kernels.py").read_text()
+    source = (Path(__file__).resolve().parents[2] / "clothsim" / "kernels" / "serial.py").read_text()
     staged = instrumented_kernels(source)
     ast.parse(staged)
     stamps = re.findall(r"stamp\(prof, b \* \d+ \+ (\d+), (-?1)\)", staged)

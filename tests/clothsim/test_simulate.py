@@ -287,7 +287,7 @@ def test_rebuild_when_moved_finds_every_contact_with_fewer_rebuilds():
 
 
 def test_tether_bound_skips_only_slack_particles():
-    # kernels.tether_particle skips a particle nearer the pinch centre than its reach (kernels.tether_bounds, at
+    # kernels.tethers.tether_particle skips a particle nearer the pinch centre than its reach (tether_bounds, at
     # reset): every tether of it is then slack. The bound holds for any position of such a particle and any pinch
     # translation, it skips most of a flat cloth, and episodes run with it are those run without it (reach 0), bit
     # for bit.
@@ -370,7 +370,7 @@ def _crumpled_solver(batch: int, config: SimConfig, spread_grid: bool = False,
 
 @pytest.mark.parametrize("substeps, moved, rebuild_every", [(40, True, 4), (7, False, 3)])
 def test_one_launch_control_step_equals_substep_launches(substeps, moved, rebuild_every):
-    # The CPU launches a whole control step at once (kernels.control_step_serial): its per-substep frac, rebuild
+    # The CPU launches a whole control step at once (kernels.serial.control_step_serial): its per-substep frac, rebuild
     # decisions, candidate rebuilds and substeps must give the parallel schedule's substep-by-substep launches (same
     # per-episode grids) exactly, odd substep counts included. A crumpled cloth whose candidate lists overflow:
     # self-contact is active from the first substep. (Overflowing lists keep the first K candidates each grid finds,
