@@ -12,7 +12,7 @@ pipeline puts on generation, at a realistic volume on any machine. The replayed 
 (`dataset.split`) and its train store loaded into memory (`dataset.loader.WindowDataset`, on --device) and read
 in random batches, as training reads it.
 
-Each run replaces its device's section of results/bench-data.md (raw numbers in results/bench-data.json).
+Each run replaces its device's section of results/bench-data.md (bench/provenance.py).
 """
 
 from __future__ import annotations
@@ -20,9 +20,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
-import json
 import os
-import shlex
 import sys
 import tempfile
 import time
@@ -35,11 +33,10 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import warp as wp  # noqa: E402
 
-from bench.provenance import cpu_model, git_commit, write_section  # noqa: E402
+from bench.provenance import write_results  # noqa: E402
 from clothsim.simulate import EpisodeRunner, simulate  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
 from dataset.generate import STAGES, generate  # noqa: E402
-from dataset.shards import package_versions  # noqa: E402
 from dataset.split import split, split_store  # noqa: E402
 
 PAPER_EPISODES = 31034
@@ -53,12 +50,6 @@ STAGE_NOTES = {
     "write": "shard compression + checksums + files, summed over writer threads (overlap everything)",
     "write_wait": "simulation loop blocked on the writers (queue full, or the last shards)",
 }
-
-
-def device_name(device: str) -> str:
-    if device.startswith("cuda"):
-        return torch.cuda.get_device_name(torch.device(device))
-    return cpu_model()
 
 
 def sync(device: str) -> None:
@@ -196,11 +187,7 @@ def stage_rows(g: dict) -> list[str]:
 def render_section(r: dict) -> str:
     g, rp, sp, m = r["generation"], r["replay"], r["split"], r["memory"]
     lines = [
-        f"## {r['device']}: {r['device_name']}",
-        "",
-        f"- command: `{r['command']}`",
-        f"- commit: `{r['commit']}`, {r['date']}, torch {r['versions']['torch']}, warp {r['versions']['warp-lang']}, "
-        f"zarr {r['versions']['zarr']}, {os.cpu_count()} CPU cores, load average {r['load_average']}",
+        f"- {os.cpu_count()} CPU cores, load average {r['load_average']}",
         "",
         "| measurement | value |",
         "|---|---|",
@@ -229,19 +216,8 @@ def render_section(r: dict) -> str:
     return "\n".join(lines)
 
 
-def write_report(result: dict) -> Path:
-    out_dir = REPO / "results"
-    out_dir.mkdir(exist_ok=True)
-    raw_path = out_dir / "bench-data.json"
-    runs = json.loads(raw_path.read_text()) if raw_path.is_file() else {}
-    key = f"{result['device']}: {result['device_name']}"
-    runs[key] = result
-    raw_path.write_text(json.dumps(runs, indent=2) + "\n")
-    md = out_dir / "bench-data.md"
-    preamble = "\n".join([TITLE, "", "Written by `bench/data.py` (see its docstring for what each row measures); one "
-                          "section per device, replaced by a rerun (the analysis section is written by hand).", ""])
-    write_section(md, key, render_section(result), preamble)
-    return md
+PREAMBLE = "\n".join([TITLE, "", "Written by `bench/data.py` (see its docstring for what each row measures); one "
+                     "section per device, replaced by a rerun (the analysis section is written by hand).", ""])
 
 
 def main() -> None:
@@ -255,6 +231,7 @@ def main() -> None:
     p.add_argument("--replay-batch", type=int, default=None, help="replay batch (cpu 256, cuda: --batch)")
     p.add_argument("--loader-batch", type=int, default=256)
     p.add_argument("--stream-workers", type=int, default=min(8, os.cpu_count() or 1))
+    p.add_argument("--out", type=Path, default=REPO / "results" / "bench-data.md")
     args = p.parse_args()
     cuda = args.device.startswith("cuda")
     if cuda and not torch.cuda.is_available():
@@ -278,15 +255,12 @@ def main() -> None:
         mem = bench_memory(train, args.device, args.loader_batch, iters=200 if cuda else 50)
         stream = bench_stream(train, args.loader_batch, args.stream_workers, max_batches=10, grouped=False)
         grouped = bench_stream(train, args.loader_batch, args.stream_workers, max_batches=10, grouped=True)
-    load = os.getloadavg()
-    result = {"device": "cuda" if cuda else "cpu", "device_name": device_name(args.device),
-              "command": "python " + " ".join(shlex.quote(a) for a in ["bench/data.py", *sys.argv[1:]]),
-              "commit": git_commit(), "date": time.strftime("%Y-%m-%d %H:%M"), "versions": package_versions(),
-              "load_average": f"{load[0]:.2f}", "generation": gen, "replay": replay, "split": sp, "memory": mem,
-              "stream": stream, "stream_grouped": grouped}
-    path = write_report(result)
-    print(render_section(result))
-    print(f"wrote {path}")
+    result = {"device": "cuda" if cuda else "cpu", "load_average": f"{os.getloadavg()[0]:.2f}", "generation": gen,
+              "replay": replay, "split": sp, "memory": mem, "stream": stream, "stream_grouped": grouped}
+    section = render_section(result)
+    write_results(args.out, PREAMBLE, args.device, [], section)
+    print(section)
+    print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@
 Compares the eager sampler with the CUDA-graph velocity and torch.compile (CUDA only), bf16 autocast on CUDA.
 Each mode is warmed up once (capture / compilation), then timed over --repeats solves. Also reports the model
 FLOPs per window (forward FLOPs x NFE, from torch's FlopCounterMode) and the achieved FLOP/s. Results replace this
-device's section of results/bench-sample.md (command, commit, device, config and seed recorded).
+device's section of results/bench-sample.md (bench/provenance.py; config and seed recorded).
 """
 
 from __future__ import annotations
@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import platform
 import sys
 import time
 from pathlib import Path
@@ -24,7 +23,7 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.provenance import git_commit, write_section  # noqa: E402
+from bench.provenance import write_results  # noqa: E402
 from bench.sdpa import SDPA_BACKENDS, sdpa_backend  # noqa: E402
 from bench.synthetic import synthetic_windows  # noqa: E402
 from bench.train_profile import kernel_markdown, kernel_table  # noqa: E402
@@ -155,12 +154,7 @@ def main() -> None:
             profile_lines = profiled_solve(model, batch, prior, modes[-1])
             print("\n".join(profile_lines), flush=True)
 
-    commit = git_commit()
-    device_name = torch.cuda.get_device_name(device) if cuda else f"CPU ({platform.processor() or platform.machine()}, " \
-                                                                 f"{torch.get_num_threads()} threads)"
     body = "\n".join([
-        f"- command: `python bench/sample.py {' '.join(sys.argv[1:])}`",
-        f"- commit: `{commit}`, torch {torch.__version__}, device: {device_name}",
         f"- model: size {size}, {params / 1e6:.1f} M parameters, {tokens} tokens per window "
         f"(patches x tubelets + action + prior tokens), {args.grid}x{args.grid} cloth; seed {args.seed}",
         f"- model FLOPs per window: {fwd_flops / 1e9:.2f} GFLOP per evaluation, {flops_per_window / 1e9:.1f} GFLOP "
@@ -181,10 +175,11 @@ def main() -> None:
         "</details>",
         "",
     ])
-    title = f"{device_name}, size {size}" + ("" if args.compile_mode == "default" else f", compile {args.compile_mode}") \
-        + ("" if args.sdpa == "auto" else f", SDPA {args.sdpa}") \
-        + ("" if args.prior_tokens == "joint" else f", {args.prior_tokens} prior tokens")
-    write_section(args.out, title, f"## {title}\n\n{body}", "# Residual DiT sampling benchmark")
+    settings = ["" if cuda else f"{torch.get_num_threads()} threads", f"size {size}",
+                "" if args.compile_mode == "default" else f"compile {args.compile_mode}",
+                "" if args.sdpa == "auto" else f"SDPA {args.sdpa}",
+                "" if args.prior_tokens == "joint" else f"{args.prior_tokens} prior tokens"]
+    write_results(args.out, "# Residual DiT sampling benchmark", args.device, settings, body)
     print(f"wrote {args.out}")
 
 

@@ -6,15 +6,14 @@
 Each batch size runs `clothsim.bench.run_benchmark`: one untimed warm-up control step (kernel load, CUDA graph
 capture), then `--repeats` times: the batch's scripted episodes (tasks cycling over the three) reset to their start
 and their first `--steps` control steps (default: all 37) timed; the median is reported. The device's section of
-results/bench-sim.md (keyed by device kind and name) is replaced, so CPU and GPU sections live side by side.
+results/bench-sim.md (bench/provenance.py: keyed by the device's name) is replaced, so CPU and GPU sections live side
+by side.
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
 import os
-import platform
 import sys
 from pathlib import Path
 
@@ -23,7 +22,7 @@ sys.path.insert(0, str(ROOT))
 
 import warp as wp  # noqa: E402
 
-from bench.provenance import cpu_jiffies, cpu_model, git_commit, steal_share, write_section  # noqa: E402
+from bench.provenance import cpu_jiffies, device_name, steal_share, write_results  # noqa: E402
 from clothsim.bench import run_benchmark  # noqa: E402
 from clothsim.config import SimConfig  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
@@ -51,17 +50,6 @@ PEAK_BANDWIDTH = (("H100 PCIe", 2.0e12), ("H100 NVL", 3.9e12), ("H100", 3.35e12)
                   ("A100-SXM4-80GB", 2.04e12), ("A100", 1.555e12), ("RTX 3080", 0.76e12))
 
 
-# ------------------------------------------------------------------------------------------------
-#                                      Provenance
-# ------------------------------------------------------------------------------------------------
-
-def device_label(device: str) -> str:
-    """Human name of the device: the CPU model, or Warp's name of the GPU."""
-    if device == "cpu":
-        return cpu_model()
-    return wp.get_device(device).name
-
-
 def peak_bandwidth(name: str) -> float | None:
     return next((bw for fragment, bw in PEAK_BANDWIDTH if fragment in name), None)
 
@@ -70,19 +58,13 @@ def peak_bandwidth(name: str) -> float | None:
 #                                      Results file
 # ------------------------------------------------------------------------------------------------
 
-def format_section(results: list[dict], args: argparse.Namespace, command: str) -> str:
+def format_section(results: list[dict], args: argparse.Namespace) -> str:
     first = results[0]
-    device, name = first["device"], device_label(first["device"])
+    device, name = first["device"], device_name(first["device"])
     peak = peak_bandwidth(name) if device != "cpu" else None
     load = os.getloadavg()
     nx, ny = args.grid
     lines = [
-        f"## {device.split(':')[0].upper()}: {name}",
-        "",
-        f"- command: `{command}`",
-        f"- commit: {git_commit()}",
-        f"- date: {datetime.datetime.now().astimezone().isoformat(timespec='seconds')}",
-        f"- warp {wp.config.version}, python {platform.python_version()}",
         f"- template: {nx} x {ny} grid, {first['num_vertices']} vertices, {first['num_constraints']} distance "
         f"constraints, {first['num_limit_pairs']} long-range limits; {first['substeps']} substeps x {first['iterations']} sweep(s) per control step",
         f"- load average while measuring (1, 5, 15 min): {load[0]:.2f}, {load[1]:.2f}, {load[2]:.2f}"
@@ -180,9 +162,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{r['device']} batch {batch:>5} x{r['threads']} threads: {r['env_steps_per_s']:>10,.1f} env-steps/s  "
               f"{r['particle_substeps_per_s']:.3e} particle-substeps/s  "
               f"{r['memory_traffic_gb_per_s']:8.2f} GB/s (est.)  warm-up {r['warmup_seconds']:.2f} s", flush=True)
-    command = "python bench/sim.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    key = f"{results[0]['device'].split(':')[0]}: {device_label(results[0]['device'])}"
-    write_section(args.out, key, format_section(results, args, command.strip()), f"{TITLE}\n\n{INTRO}")
+    grid = "" if tuple(args.grid) == (40, 40) else f"{args.grid[0]} x {args.grid[1]} cloth"
+    write_results(args.out, f"{TITLE}\n\n{INTRO}", results[0]["device"], [grid], format_section(results, args), argv)
     print(f"wrote {args.out}")
     return 0
 

@@ -7,7 +7,8 @@ instead each variant's SimConfig turns one stage off (or coarsens it) and the di
 stage's cost. Times are process CPU time (not wall time: this VM's steal time moves wall clocks by +-20 %), the
 median of --repeats rounds of --steps control steps, variants interleaved so drift hits all alike. A variant also
 changes the state it steps through (e.g. without the long-range limits the strain limiting works harder), so the
-differences are indicative, not additive. Results replace the CPU section of results/profile-sim.md.
+differences are indicative, not additive. Results replace the CPU's section of results/profile-sim-ablation.md
+(bench/provenance.py).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.provenance import cpu_model, git_commit, write_section  # noqa: E402
+from bench.provenance import write_results  # noqa: E402
 from clothsim.bench import mid_motion_solver  # noqa: E402
 from clothsim.config import SimConfig  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
@@ -46,7 +47,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=5, help="control steps per round")
     parser.add_argument("--repeats", type=int, default=9, help="rounds (the median is reported)")
-    parser.add_argument("--out", type=Path, default=ROOT / "results" / "profile-sim.md")
+    parser.add_argument("--out", type=Path, default=ROOT / "results" / "profile-sim-ablation.md")
     args = parser.parse_args()
 
     template = grid_template()
@@ -67,17 +68,15 @@ def main() -> None:
         median = statistics.median(values)
         rows.append(f"| {name} | {1000 * median:.2f} | {1000 * (base - median):+.2f} |")
     print("\n".join(rows))
-    title = f"CPU ablation: {cpu_model()}, one cloth, one thread"
     body = "\n".join([
-        f"## {title}", "",
-        f"- command: `{' '.join(['python bench/sim_ablation.py', *sys.argv[1:]])}`",
-        f"- commit: {git_commit()}; 40 x 40 cloth, mid-motion diagonal fold; process CPU time, median of "
-        f"{args.repeats} x {args.steps} control steps", "",
+        f"- 40 x 40 cloth, mid-motion diagonal fold; process CPU time, median of {args.repeats} x {args.steps} control "
+        "steps", "",
         *rows, "",
         f"At the default one control step costs {1000 * base:.1f} ms of CPU ({1 / base:.0f} env-steps/s per core, "
         "before steal time).",
     ])
-    write_section(args.out, title, body, "# Simulator profiles")
+    write_results(args.out, "# Simulator: the CPU step with one stage switched off at a time", "cpu",
+                  ["one cloth, one thread"], body)
     print(f"wrote {args.out}")
 
 

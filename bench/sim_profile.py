@@ -4,8 +4,8 @@
 
 Runs the launch sequence of `ClothSolver._control_step` eagerly (no CUDA graph, so each launch is timed by Warp's
 activity timing, `wp.timing_begin` / `wp.timing_end`) on mid-motion diagonal-fold episodes, sums device time by
-kernel name over `--steps` control steps and prints a table (also written to results/profile-sim.md with the
-command, commit and device). Eager launch adds host overhead between kernels but not to the kernels' own times.
+kernel name over `--steps` control steps and prints a table (also the device's section of results/profile-sim.md,
+bench/provenance.py). Eager launch adds host overhead between kernels but not to the kernels' own times.
 """
 
 from __future__ import annotations
@@ -20,10 +20,9 @@ sys.path.insert(0, str(ROOT))
 
 import warp as wp  # noqa: E402
 
-from bench.provenance import git_commit  # noqa: E402
+from bench.provenance import write_results  # noqa: E402
 from clothsim.bench import mid_motion_solver  # noqa: E402
 from clothsim.config import SimConfig  # noqa: E402
-from clothsim.fileio import write_text_atomic  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
 
 
@@ -54,10 +53,7 @@ def main() -> int:
     args = parser.parse_args()
     wp.config.quiet = True
     config = SimConfig()
-    lines = ["# Simulator: device time per kernel", "",
-             f"- command: `python bench/sim_profile.py {' '.join(sys.argv[1:])}`",
-             f"- commit: {git_commit()}, warp {wp.__version__}, device: {wp.get_device(args.device).name}",
-             f"- 40 x 40 cloth, {config.substeps} substeps, candidate lists rebuilt "
+    lines = [f"- 40 x 40 cloth, {config.substeps} substeps, candidate lists rebuilt "
              f"{'when moved by the skin' if config.rebuild_when_moved else f'every {config.grid_rebuild_every}'}; eager "
              "launches (no graph); times summed over all launches of a kernel", ""]
     for batch in args.batch:
@@ -66,7 +62,7 @@ def main() -> int:
             print("error: no CUDA activity was timed (Warp's activity timing covers CUDA devices only)",
                   file=sys.stderr)
             return 2
-        lines += [f"## batch {batch}", "",
+        lines += [f"### batch {batch}", "",
                   f"device time per control step: {1e3 * total / args.steps:.3f} ms "
                   f"(= {batch * args.steps / total:,.0f} env-steps/s if the GPU were never idle)", "",
                   "| kernel / activity | launches per step | ms per step | share |", "|---|---:|---:|---:|"]
@@ -75,7 +71,7 @@ def main() -> int:
         lines.append("")
     text = "\n".join(lines)
     print(text)
-    write_text_atomic(args.out, text + "\n")
+    write_results(args.out, "# Simulator: device time per kernel", args.device, [], text)
     return 0
 
 

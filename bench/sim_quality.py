@@ -6,7 +6,8 @@
 Every seed runs the three tasks (corner-to-side fold, diagonal fold, vertical lift) at the default physics on the
 default 40 x 40 cloth. Per episode: valid (or the reject reason), the worst |strain| of any edge in any frame (the
 issue asks < 10 %), the 99th percentile and median, and the closest pair the self-collision must space, in collision
-distances (1 = exactly the collision distance). Results replace the device's section of results/sim-quality.md.
+distances (1 = exactly the collision distance). Results replace the device's section of results/sim-quality.md
+(bench/provenance.py).
 """
 
 from __future__ import annotations
@@ -16,12 +17,11 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import warp as wp
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.provenance import cpu_model, git_commit, write_section  # noqa: E402
+from bench.provenance import write_results  # noqa: E402
 from clothsim import TASK_NAMES, SimConfig, simulate  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
 from clothsim.validity import episode_figures  # noqa: E402
@@ -74,10 +74,7 @@ def main() -> None:
         raise SystemExit(f"error: {exc}") from None
     body = render(rows)
     print(body)
-    device = cpu_model() if args.device == "cpu" else wp.get_device(args.device).name  # the card, by name
-    command = "python bench/sim_quality.py " + " ".join(sys.argv[1:])
-    write_section(args.out, f"{args.device}: {device}", f"## {args.device}: {device}\n\n- command: `{command.strip()}`\n"
-                  f"- commit: {git_commit()}\n\n{body}", PREAMBLE)
+    write_results(args.out, PREAMBLE, args.device, [], body)
     print(f"wrote {args.out}")
 
 

@@ -10,8 +10,8 @@ summing the cycles per episode into an extra array; the solver launches that cop
 bench/sim_ablation.py nothing is switched off, so every episode runs its own trajectory and the stages add up to the
 step. Cycles are turned into time at the counter's nominal rate (the kernel's `cpu MHz`); the fastest of --repeats
 replays of the whole episodes is shown. The copy is made by inserting the stamps before fixed lines of the kernel:
-when those lines change, the script stops with the line it could not find. Results replace the CPU section of
-results/profile-sim-stages.md.
+when those lines change, the script stops with the line it could not find. Results replace the CPU's section of
+results/profile-sim-stages.md (bench/provenance.py).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import clothsim.solver as solver_module  # noqa: E402
-from bench.provenance import cpu_model, git_commit, write_section  # noqa: E402
+from bench.provenance import write_results  # noqa: E402
 from clothsim.bench import episode_solver, step_episodes  # noqa: E402
 from clothsim.config import SimConfig  # noqa: E402
 from clothsim.simulate import episode_actions, reset_to_plans  # noqa: E402
@@ -151,10 +151,7 @@ def main() -> None:
     body = "\n".join(lines) + (f"\n\nWall time of the replay: {wall / steps / args.batch * 1e3:.2f} ms per control "
                                f"step of one episode (one thread).")
     print(body)
-    command = "python bench/sim_stages.py " + " ".join(sys.argv[1:])
-    name = cpu_model()
-    write_section(args.out, f"cpu: {name}", f"## CPU: {name}\n\n- command: `{command.strip()}`\n- commit: "
-                  f"{git_commit()}\n- warp {wp.config.version}\n\n{body}", PREAMBLE)
+    write_results(args.out, PREAMBLE, "cpu", [], body)
     print(f"wrote {args.out}")
 
 

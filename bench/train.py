@@ -7,7 +7,8 @@ One step = forward + backward + AdamW step on synthetic windows of the config's 
 runs it (bf16 autocast on CUDA). The prior's sample is one single-step graph; the Residual DiT's is one window with
 its prior displacements precomputed (the `--cache-prior` path, so the number is the DiT's own); the DDPM's is one
 window. FLOPs are counted with torch's FlopCounterMode on one step; utilisation is against the card's dense bf16 peak.
-Results are merged into results/bench-train.json (keyed by device and model) and rendered to results/bench-train.md.
+Each run replaces its section of results/bench-train.md (bench/provenance.py: keyed by the device's name and the
+settings: compile scope and mode, overrides, SDPA kernel), rewritten after every measured row.
 """
 
 from __future__ import annotations
@@ -15,7 +16,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import platform
 import sys
 import time
 from functools import partial
@@ -26,10 +26,9 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.provenance import git_commit  # noqa: E402
+from bench.provenance import device_name, write_results  # noqa: E402
 from bench.sdpa import SDPA_BACKENDS, sdpa_backend  # noqa: E402
 from bench.synthetic import synthetic_windows  # noqa: E402
-from clothsim.fileio import write_text_atomic  # noqa: E402
 from models.decoder import future_displacements  # noqa: E402
 from models.dit.flops import count_flops  # noqa: E402
 from models.graph import MeshGraph  # noqa: E402
@@ -97,36 +96,27 @@ def bench_model(kind: str, cfg, graph, template, batch: int, steps: int, device:
     row = {"model": kind, "params_m": params / 1e6, "batch": batch, "steps_per_s": 1 / seconds,
            "samples_per_s": batch / seconds, "tflops_per_s": flops_per_step / seconds / 1e12, "mfu": None,
            "warmup_s": warmup_s}
-    peak = next((v for k, v in BF16_PEAK.items() if device.type == "cuda" and k in torch.cuda.get_device_name(device)),
-                None)
+    peak = next((v for k, v in BF16_PEAK.items() if device.type == "cuda" and k in device_name(str(device))), None)
     if peak is not None:
         row["mfu"] = flops_per_step / seconds / peak
     return row
 
 
-def device_name(device: torch.device) -> str:
-    if device.type == "cuda":
-        return torch.cuda.get_device_name(device)
-    return f"CPU {platform.processor() or platform.machine()} x{torch.get_num_threads()} threads"
+PREAMBLE = """# Training throughput
+
+Full optimizer steps (forward + backward + AdamW) on synthetic windows; bf16 autocast on CUDA.
+prior: one sample = one single-step graph; residual: one window, prior displacements precomputed (`--cache-prior`);
+ddpm: one window. MFU = model FLOP/s (FlopCounterMode) / dense bf16 peak."""
 
 
-def render(results: dict) -> str:
-    lines = ["# Training throughput", "",
-             "Full optimizer steps (forward + backward + AdamW) on synthetic windows; bf16 autocast on CUDA.",
-             "prior: one sample = one single-step graph; residual: one window, prior displacements precomputed "
-             "(`--cache-prior`); ddpm: one window. MFU = model FLOP/s (FlopCounterMode) / dense bf16 peak.", ""]
-    for key in sorted(results):
-        entry = results[key]
-        lines += [f"## {entry['device']}", "", f"- command: `{entry['command']}`", f"- commit: {entry['commit']}",
-                  f"- config: {entry['config']} ({entry['vertices']} vertices)", "",
-                  "| model | params (M) | batch | steps/s | samples/s | TFLOP/s | MFU | warm-up (s) |",
-                  "|---|---:|---:|---:|---:|---:|---:|---:|"]
-        for r in entry["rows"]:
-            mfu = f"{100 * r['mfu']:.1f}%" if r["mfu"] is not None else "-"
-            warmup = f"{r['warmup_s']:.1f}" if "warmup_s" in r else "-"  # compiling included, when compiled
-            lines.append(f"| {r['model']} | {r['params_m']:.2f} | {r['batch']} | {r['steps_per_s']:.2f} | "
-                         f"{r['samples_per_s']:,.1f} | {r['tflops_per_s']:.3f} | {mfu} | {warmup} |")
-        lines.append("")
+def render(rows: list[dict], config: str, vertices: int) -> str:
+    lines = [f"- config: {config} ({vertices} vertices)", "",
+             "| model | params (M) | batch | steps/s | samples/s | TFLOP/s | MFU | warm-up (s) |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        mfu = f"{100 * r['mfu']:.1f}%" if r["mfu"] is not None else "-"
+        lines.append(f"| {r['model']} | {r['params_m']:.2f} | {r['batch']} | {r['steps_per_s']:.2f} | "
+                     f"{r['samples_per_s']:,.1f} | {r['tflops_per_s']:.3f} | {mfu} | {r['warmup_s']:.1f} |")
     return "\n".join(lines)
 
 
@@ -155,12 +145,11 @@ def main() -> None:
     cfg = load_config(args.config, args.overrides)
     template = make_template(cfg.template)
     graph = MeshGraph.from_template(template, device)
+    compiled = "" if not args.compile else f"torch.compile ({args.compile}" + (
+        f", {args.compile_mode})" if args.compile_mode != "default" else ")")
+    settings = [f"{torch.get_num_threads()} threads" if not cuda else "", compiled, *args.overrides,
+                "" if args.sdpa == "auto" else f"SDPA {args.sdpa}"]
     out = Path(args.out)
-    store = out.with_suffix(".json")
-    results = json.loads(store.read_text()) if store.exists() else {}
-    key = device_name(device) + (f", torch.compile ({args.compile}" + (f", {args.compile_mode})" if
-                                 args.compile_mode != "default" else ")") if args.compile else "")
-    key += "".join(f", {o}" for o in args.overrides) + ("" if args.sdpa == "auto" else f", SDPA {args.sdpa}")
     rows = []
     for kind in args.models.split(","):
         for batch in batches:
@@ -172,12 +161,7 @@ def main() -> None:
             if device.type == "cuda":
                 torch.cuda.empty_cache()
             # Written after every row: a run ended by a timeout (the GPU calls have one) keeps what it measured.
-            results[key] = {
-                "device": key, "command": "python " + " ".join(sys.argv), "commit": git_commit(),
-                "config": args.config, "vertices": template.num_vertices, "rows": rows,
-            }
-            write_text_atomic(store, json.dumps(results, indent=2) + "\n")
-            write_text_atomic(out, render(results))
+            write_results(out, PREAMBLE, args.device, settings, render(rows, args.config, template.num_vertices))
     print(f"wrote {out}")
 
 

@@ -5,7 +5,7 @@
 
 Builds the step exactly as bench/train.py times it (synthetic windows, bf16 autocast, AdamW), warms it up, then
 records `--steps` steps with torch.profiler and sums self device time by kernel name. Prints the table and writes it
-to results/profile-train.md (one section per device, model, batch and compile scope; command and commit inside).
+to results/profile-train.md (bench/provenance.py: one section per device, model, batch and compile scope).
 """
 
 from __future__ import annotations
@@ -21,8 +21,8 @@ from torch.profiler import ProfilerActivity, profile
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.provenance import git_commit, write_section  # noqa: E402
-from bench.train import build_step, device_name  # noqa: E402
+from bench.provenance import write_results  # noqa: E402
+from bench.train import build_step  # noqa: E402
 from models.graph import MeshGraph  # noqa: E402
 from pipeline.config import load_config, make_template  # noqa: E402
 from pipeline.trainer import COMPILE_SCOPES, compiled_forward  # noqa: E402
@@ -87,16 +87,12 @@ def main() -> int:
             torch.cuda.synchronize()
     rows, device_ms = kernel_table(prof, args.steps, args.top)
 
-    name = device_name(device)
-    scope = args.compile or "eager"
-    lines = [f"## {name}: {args.model}, batch {args.batch}, {scope}", "",
-             f"- command: `python bench/train_profile.py {' '.join(sys.argv[1:])}`",
-             f"- commit: {git_commit()}, torch {torch.__version__}",
-             f"- step wall time {wall_ms:.1f} ms (unprofiled), kernels' device time {device_ms:.1f} ms per step "
-             f"({args.batch / wall_ms * 1e3:,.0f} samples/s)", "", *kernel_markdown(rows, device_ms, "step")]
+    lines = [f"- torch {torch.__version__}; step wall time {wall_ms:.1f} ms (unprofiled), kernels' device time "
+             f"{device_ms:.1f} ms per step ({args.batch / wall_ms * 1e3:,.0f} samples/s)", "",
+             *kernel_markdown(rows, device_ms, "step")]
     body = "\n".join(lines) + "\n"
     print(body)
-    write_section(args.out, f"{name}: {args.model} {args.batch} {scope}", body, TITLE)
+    write_results(args.out, TITLE, args.device, [args.model, f"batch {args.batch}", args.compile or "eager"], body)
     print(f"wrote {args.out}")
     return 0
 

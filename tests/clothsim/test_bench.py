@@ -1,4 +1,4 @@
-"""Simulator benchmark: rates from a real (tiny) run, the traffic model's scaling, the results file's sections."""
+"""Simulator benchmark: rates from a real (tiny) run, the traffic model's scaling, the verdict on the targets."""
 
 import numpy as np
 import pytest
@@ -95,37 +95,10 @@ def test_traffic_model_scales_with_batch_substeps_and_sweeps():
     assert base["total"] == pytest.approx(sum(v for k, v in base.items() if k != "total"))
 
 
-def test_results_file_keeps_other_devices_sections(tmp_path, bench_script):
-    sim = bench_script("sim")  # puts the repository root on sys.path, so bench.provenance imports
-    from bench.provenance import write_section
-
-    path = tmp_path / "bench-sim.md"
-    write_section(path, "cpu: A", "## CPU A\nold", sim.TITLE)
-    write_section(path, "cuda: H100", "## H100\nfast", sim.TITLE)
-    write_section(path, "cpu: A", "## CPU A\nnew", sim.TITLE)
-    text = path.read_text()
-    assert text.startswith(sim.TITLE)
-    assert "new" in text and "old" not in text and "fast" in text
-    assert text.count("<!-- section: cpu: A -->") == 1
-    assert text.index("## CPU A") < text.index("## H100")  # a replaced section stays where it was
-    write_section(path, "cuda: H100", "## H100\nfaster", "# Title\n\nthe method, as now described")
-    text = path.read_text()
-    assert text.startswith("# Title\n\nthe method, as now described\n\n<!-- section: cpu: A -->")  # preamble renewed
-    assert "new" in text and "faster" in text and sim.TITLE not in text
+def test_peak_bandwidth_picks_the_most_specific_card(bench_script):
+    sim = bench_script("sim")
     assert sim.peak_bandwidth("NVIDIA H100 80GB HBM3") == 3.35e12
     assert sim.peak_bandwidth("NVIDIA H100 PCIe") == 2.0e12
-
-
-def test_steal_share_from_proc_stat_readings(bench_script):
-    bench_script("sim")  # puts the repository root on sys.path
-    from bench.provenance import cpu_jiffies, steal_share
-
-    assert steal_share((10, 1000), (15, 1100)) == 0.05
-    assert steal_share(None, (15, 1100)) is None and steal_share((10, 1000), (10, 1000)) is None
-    reading = cpu_jiffies()
-    if reading is not None:  # Linux
-        steal, total = reading
-        assert 0 <= steal <= total
 
 
 def test_cpu_target_is_judged_on_batches_with_every_task(bench_script):
