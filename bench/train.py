@@ -8,7 +8,7 @@ runs it (bf16 autocast on CUDA). The prior's sample is one single-step graph; th
 its prior displacements precomputed (the `--cache-prior` path, so the number is the DiT's own); the DDPM's is one
 window. FLOPs are counted with torch's FlopCounterMode on one step; utilisation is against the card's dense bf16 peak.
 Each run replaces its section of results/bench-train.md (bench/provenance.py: keyed by the device's name and the
-settings: compile scope and mode, overrides, SDPA kernel), rewritten after every measured row.
+settings: compile scope and mode, overrides, SDPA kernel, models, batches), rewritten after every measured row.
 """
 
 from __future__ import annotations
@@ -147,8 +147,10 @@ def main() -> None:
     graph = MeshGraph.from_template(template, device)
     compiled = "" if not args.compile else f"torch.compile ({args.compile}" + (
         f", {args.compile_mode})" if args.compile_mode != "default" else ")")
+    # The models and batches are part of the key: a later run of other models keeps this run's section.
     settings = [f"{torch.get_num_threads()} threads" if not cuda else "", compiled, *args.overrides,
-                "" if args.sdpa == "auto" else f"SDPA {args.sdpa}"]
+                "" if args.sdpa == "auto" else f"SDPA {args.sdpa}", args.models.replace(",", " + "),
+                "batch " + " / ".join(str(b) for b in batches)]
     out = Path(args.out)
     rows = []
     for kind in args.models.split(","):
