@@ -37,7 +37,7 @@ from pathlib import Path
 from clothsim.fileio import write_text_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
-VERSIONED = ("torch", "warp-lang", "numpy", "zarr")  # what shapes a benchmark's numbers besides the code
+VERSIONED = ("torch", "warp-lang", "newton", "numpy", "zarr")  # what shapes the numbers besides the code
 
 
 def git_commit() -> str:
