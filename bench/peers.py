@@ -27,9 +27,7 @@ from stepping.
 """
 
 import argparse
-import datetime
 import os
-import platform
 import statistics
 import sys
 import time
@@ -43,7 +41,7 @@ import warp as wp
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.provenance import cpu_model, git_commit, write_section  # noqa: E402
+from bench.provenance import write_results  # noqa: E402
 from clothsim.config import SimConfig  # noqa: E402
 from clothsim.simulate import episode_actions, reset_to_plans  # noqa: E402
 from clothsim.solver import ClothSolver, constraint_pairs, lumped_masses  # noqa: E402
@@ -623,11 +621,9 @@ def fmt(value, spec: str) -> str:
     return "-" if value is None or (isinstance(value, float) and not np.isfinite(value)) else format(value, spec)
 
 
-def render(results: list[dict], device_name: str, command: str, config: SimConfig) -> str:
-    lines = [f"## {device_name}", "", f"- command: `{command}`", f"- commit: {git_commit()}",
-             f"- date: {datetime.datetime.now().astimezone().isoformat(timespec='seconds')}",
-             f"- warp {wp.config.version}, newton {newton_version()}, python {platform.python_version()}",
-             f"- load average (1, 5, 15 min): {', '.join(f'{x:.2f}' for x in os.getloadavg())}", "",
+def render(results: list[dict]) -> str:
+    """The section's body under bench/provenance.py's title and provenance lines (newton's version among them)."""
+    lines = [f"- load average (1, 5, 15 min): {', '.join(f'{x:.2f}' for x in os.getloadavg())}", "",
              "| engine, configuration | batch | threads | steps | env-steps/s median (best) | x clothsim | max strain | "
              "p99 strain | closest pair (cd) | penetration (m) | pinch error (m) | setup s (build / solver) | "
              "checks |",
@@ -781,17 +777,15 @@ def main(argv: list[str] | None = None) -> int:
         except (ValueError, IndexError):
             print(f"error: --only takes indices 0..{len(setups) - 1}", file=sys.stderr)
             return 2
-    name = cpu_model() if device == "cpu" else wp.get_device(device).name
-    command = "python bench/peers.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    key = f"{device.split(':')[0]}: {name}, batch {' / '.join(map(str, args.batch))}"
+    batches = f"batch {' / '.join(map(str, args.batch))}"
     clock, results = time.perf_counter(), []
     for batch in args.batch:
         print(f"batch {batch}", flush=True)
         results += run_rows(batch, setups, device, min(args.threads, batch), args.repeats, args.quality_episodes,
                             args.steps, args.budget_s, clock, row_budget_s=args.row_budget_s, max_row_s=args.max_row_s,
                             log=lambda m: print(m, flush=True))
-        body = render(results, key, command.strip(), SimConfig())  # written per batch: a killed run keeps them
-        write_section(args.out, key, body, preamble(SimConfig()))
+        body = render(results)  # written per batch: a killed run keeps them
+        write_results(args.out, preamble(SimConfig()), device, [batches], body, argv)
     print(body)
     print(f"wrote {args.out}")
     return 0

@@ -3,15 +3,15 @@
     python bench/sim_stages.py                 # six scripted episodes (two of each task), one thread; ~30 s
     python bench/sim_stages.py --batch 3 --repeats 5
 
-The CPU runs a whole control step as one launch per episode (`kernels.control_step_serial`), so no outside timer can
-split it. This script compiles a copy of `clothsim/kernels.py` whose serial kernel reads the CPU's time-stamp
+The CPU runs a whole control step as one launch per episode (`kernels.serial.control_step_serial`), so no outside
+timer can split it. This script compiles a copy of `clothsim/kernels/serial.py` whose kernel reads the CPU's time-stamp
 counter (`__builtin_readcyclecounter`, a native snippet) around each stage of the substep and around the settle,
 summing the cycles per episode into an extra array; the solver launches that copy instead. Unlike
 bench/sim_ablation.py nothing is switched off, so every episode runs its own trajectory and the stages add up to the
 step. Cycles are turned into time at the counter's nominal rate (the kernel's `cpu MHz`); the fastest of --repeats
 replays of the whole episodes is shown. The copy is made by inserting the stamps before fixed lines of the kernel:
-when those lines change, the script stops with the line it could not find. Results replace the CPU section of
-results/profile-sim-stages.md.
+when those lines change, the script stops with the line it could not find. Results replace the CPU's section of
+results/profile-sim-stages.md (bench/provenance.py).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import clothsim.solver as solver_module  # noqa: E402
-from bench.provenance import cpu_model, git_commit, write_section  # noqa: E402
+from bench.provenance import write_results  # noqa: E402
 from clothsim.bench import episode_solver, step_episodes  # noqa: E402
 from clothsim.config import SimConfig  # noqa: E402
 from clothsim.simulate import episode_actions, reset_to_plans  # noqa: E402
@@ -71,8 +71,8 @@ back of each substep's result)."""
 
 
 def instrumented_kernels(source: str) -> str:
-    """The kernels module's source with `prof` stamps around the serial kernel's stages."""
-    source = source.replace("wp.set_module_options({", STAMP + "wp.set_module_options({", 1)
+    """The serial kernel module's source with `prof` stamps around the kernel's stages."""
+    source = source.replace("wp.set_module_options(", STAMP + "wp.set_module_options(", 1)
     start = source.index("def control_step_serial(")
     head, body = source[:start], source[start:]
     signature_end = body.index("):\n")
@@ -80,7 +80,7 @@ def instrumented_kernels(source: str) -> str:
     for line, stamps, indent in MARKS:
         at = body.find(line)
         if at < 0:
-            raise SystemExit(f"error: kernels.control_step_serial no longer has the line {line.strip()!r}: "
+            raise SystemExit(f"error: kernels.serial.control_step_serial no longer has the line {line.strip()!r}: "
                              "update bench/sim_stages.py MARKS")
         body = body[:at] + "".join(" " * indent + f"stamp(prof, b * {SLOTS} + {s}, {sign})\n"
                                    for s, sign in stamps) + body[at:]
@@ -106,13 +106,13 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "kernels_staged.py"
-        path.write_text(instrumented_kernels((ROOT / "clothsim" / "kernels.py").read_text()))
+        path.write_text(instrumented_kernels((ROOT / "clothsim" / "kernels" / "serial.py").read_text()))
         spec = importlib.util.spec_from_file_location("kernels_staged", path)
         staged = importlib.util.module_from_spec(spec)
         sys.modules["kernels_staged"] = staged
         spec.loader.exec_module(staged)
         wp.load_module(staged, device="cpu")
-    solver_module.kernels = staged  # the solver launches the instrumented serial kernel
+    solver_module.serial = staged  # the solver launches the instrumented serial kernel
     record = solver_module.ClothSolver._record
     prof = wp.zeros(args.batch * SLOTS, dtype=wp.int64, device="cpu")
 
@@ -151,10 +151,7 @@ def main() -> None:
     body = "\n".join(lines) + (f"\n\nWall time of the replay: {wall / steps / args.batch * 1e3:.2f} ms per control "
                                f"step of one episode (one thread).")
     print(body)
-    command = "python bench/sim_stages.py " + " ".join(sys.argv[1:])
-    name = cpu_model()
-    write_section(args.out, f"cpu: {name}", f"## CPU: {name}\n\n- command: `{command.strip()}`\n- commit: "
-                  f"{git_commit()}\n- warp {wp.config.version}\n\n{body}", PREAMBLE)
+    write_results(args.out, PREAMBLE, "cpu", [], body)
     print(f"wrote {args.out}")
 
 

@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from clothsim.fileio import write_json_atomic, write_text_atomic
 from clothsim.tasks import TASK_NAMES
-from dataset.io import write_json_atomic, write_text_atomic
 from models.flow import solver_steps
 from pipeline.distributed import device_name
 from pipeline.evaluate import operating_points, score_predictor
@@ -24,7 +24,7 @@ from pipeline.metrics import EDGE_UNIT, GLOBAL_UNIT
 from pipeline.predictors import MeshPriorDiTPredictor
 
 if TYPE_CHECKING:
-    from pipeline.run import RunContext
+    from pipeline.context import RunContext
 
 NFE_GRID = (2, 4, 10, 20, 50, 100)
 NFE_SOLVERS = ("heun", "euler")

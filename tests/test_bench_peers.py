@@ -94,7 +94,7 @@ def test_clothsim_row_times_and_judges_the_same_run(peers):
     assert row["episodes"] == 2
     assert all(row[k] == expected[k] for k in ("max_strain", "p99_strain", "closest", "pinch_error", "penetration"))
     assert row["verdict"] == (peers.verdict(expected, SHORT) or "valid")
-    text = peers.render(results, "cpu: test", "python bench/peers.py", SHORT)
+    text = peers.render(results)
     assert "| clothsim | 2 | 2 |" in text and "no batch has both engines" in text
 
 
