@@ -28,7 +28,7 @@ from pipeline.trainer import TrainConfig
 T = TypeVar("T")
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
-CONFIGS: dict[str, Path] = {name: CONFIG_DIR / f"{name}.toml" for name in ("smoke", "h100", "paper")}
+CONFIGS: dict[str, Path] = {name: CONFIG_DIR / f"{name}.toml" for name in ("smoke", "cpu", "h100", "paper")}
 
 
 # ------------------------------------------------------------------------------------------------
