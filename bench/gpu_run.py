@@ -32,9 +32,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 TRAIN_KINDS = ("prior", "residual", "ddpm")
-# Seconds each evaluation stage is expected to take at the h100 config (with margin): started only when that much
-# time is left, so that the call still packs its state before the device tool's limit.
-STAGE_SECONDS = {"sweep": 35, "evaluate": 40, "nfe": 25, "report": 50}
+# Seconds each evaluation stage is expected to take at the h100 config (estimated from the 1,500-episode run of
+# 4d49ff6, with margin; not yet measured at this size): started only when that much time is left, so that the call
+# still packs its state before the device tool's limit.
+STAGE_SECONDS = {"sweep": 90, "evaluate": 100, "nfe": 60, "report": 70}
 # A stage that has not started yet starts only when its whole time budget and these seconds (compilation, the
 # Residual DiT's prior cache, validations and checkpoints) fit what is left, so that it need not span calls (a
 # resumed Residual DiT would fill its cache again); one that has started continues when MIN_RESUME_SECONDS are left.
