@@ -257,7 +257,7 @@ def learning_section(learning: dict, figures: dict, results_dir: Path) -> list[s
         lines += ["", f"The prior's one-step error on validation windows (free vertices, RMSE): "
                       f"{1e3 * prior['model']:.2f} mm, against {1e3 * prior['hold']:.2f} mm for Hold-still and "
                       f"{1e3 * prior['cv']:.2f} mm for Constant-velocity on the same windows."]
-    lines += ["", "Training minutes are the GPU time of the training steps (validation, probes and checkpoints "
+    lines += ["", "Training minutes are the device time of the training steps (validation, probes and checkpoints "
                   "excluded), summed over every call that trained the model. The rollout probe is the model's "
                   "validation rollout error at each validation (the Residual DiT at gamma = 1, lambda = 0)."]
     for key, caption in (("learning", "Learning curves: loss against step, validation loss and validation "
