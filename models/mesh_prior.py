@@ -38,11 +38,13 @@ class MeshPriorConfig:
     hidden: int = 128  # latent width of nodes and edges (paper / MeshGraphNets)
     blocks: int = 15  # message-passing blocks, separate weights (paper / MeshGraphNets)
     mlp_layers: int = 2  # hidden layers per MLP, MeshGraphNets' convention: widths [hidden] * mlp_layers + [out]
-    # Training noise on the current positions of free vertices, in metres. MeshGraphNets' 0.003 is in the units of
-    # its flag mesh and does not transfer; we size it to our cloth: 2e-4 m is 3% of the 0.00625 m spacing
-    # (edge-length noise ~4.5%, below real strains) and ~10% of a slow vertex's per-frame motion, the order of a
-    # one-step error that a 35-step rollout must learn to correct.
-    noise_std: float = 2e-4
+    # Training noise on the current positions of free vertices, in metres. It must be of the order of the model's
+    # own one-step error (millimetres at 0.08 s frames: results/cpu), or a rollout meets inputs as wrong as its own
+    # predictions that training never showed it and runs away: at 2e-4 (this default before) the prior's 35-step
+    # rollouts on the 10 x 10 cloth flew off (per-step MSE 2.0e-1 m^2 at step 35), at 2e-3 they stayed near the
+    # data (1.2e-2). On the 40 x 40 mesh 1e-3 is ~16 % of the 6.25 mm spacing (edge vectors stay readable);
+    # configs/cpu.toml uses 2e-3 on its 27.8 mm spacing.
+    noise_std: float = 1e-3
     noise_gamma: float = 0.1  # target keeps (1 - gamma) of the noise (MeshGraphNets)
     max_accumulations: int = 1_000_000  # online normalizer stops after this many batches (MeshGraphNets)
 
