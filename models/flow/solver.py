@@ -10,20 +10,28 @@ import torch
 VelocityFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]   # (x (B, ...), tau (B,)) -> velocity (B, ...)
 
 
+Project = Callable[[torch.Tensor], torch.Tensor]
+
+
+def _uniform_grid(x0: torch.Tensor, steps: int, t0: float, t1: float, project: Project | None):
+    """What both solvers start from: the projection (identity if None), the times (steps + 1,) on x0's device, dt."""
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    proj = project if project is not None else (lambda z: z)
+    grid = torch.linspace(t0, t1, steps + 1, device=x0.device, dtype=x0.dtype)
+    return proj, grid, (t1 - t0) / steps
+
+
 def heun_integrate(velocity: VelocityFn, x0: torch.Tensor, steps: int, t0: float = 0.0, t1: float = 1.0,
-                   project: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:
+                   project: Project | None = None) -> torch.Tensor:
     """Integrate dx/dtau = velocity(x, tau) from t0 to t1 on a uniform grid of `steps` Heun steps (NFE 2 * steps).
 
     k1 = v(x_n, t_n), x~ = x_n + dt k1, k2 = v(x~, t_{n+1}), x_{n+1} = x_n + dt (k1 + k2) / 2. `project`, when given,
     is applied to the state and to each velocity (e.g. zeroing grasped vertices), so a projected start stays in
     the subspace exactly. The loop has no host synchronization: times live on the device.
     """
-    if steps < 1:
-        raise ValueError(f"steps must be >= 1, got {steps}")
-    proj = project if project is not None else (lambda z: z)
+    proj, grid, dt = _uniform_grid(x0, steps, t0, t1, project)
     b = x0.shape[0]
-    grid = torch.linspace(t0, t1, steps + 1, device=x0.device, dtype=x0.dtype)
-    dt = (t1 - t0) / steps
     x = proj(x0)
     for n in range(steps):
         k1 = proj(velocity(x, grid[n].expand(b)))
@@ -34,14 +42,10 @@ def heun_integrate(velocity: VelocityFn, x0: torch.Tensor, steps: int, t0: float
 
 
 def euler_integrate(velocity: VelocityFn, x0: torch.Tensor, steps: int, t0: float = 0.0, t1: float = 1.0,
-                    project: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:
+                    project: Project | None = None) -> torch.Tensor:
     """Forward Euler on the same uniform grid as `heun_integrate`: x_{n+1} = x_n + dt v(x_n, t_n) (NFE = steps)."""
-    if steps < 1:
-        raise ValueError(f"steps must be >= 1, got {steps}")
-    proj = project if project is not None else (lambda z: z)
+    proj, grid, dt = _uniform_grid(x0, steps, t0, t1, project)
     b = x0.shape[0]
-    grid = torch.linspace(t0, t1, steps + 1, device=x0.device, dtype=x0.dtype)
-    dt = (t1 - t0) / steps
     x = proj(x0)
     for n in range(steps):
         x = proj(x + dt * proj(velocity(x, grid[n].expand(b))))

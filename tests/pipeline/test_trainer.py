@@ -41,12 +41,17 @@ def test_loss_falls_tenfold(tmp_path):
     assert len(records) == 30 and all(r["rmse"] == pytest.approx(r["loss"] ** 0.5, rel=1e-6) for r in records)
 
 
-def test_resume_continues_exactly(tmp_path):
-    cfg = _cfg()
+def _uninterrupted(cfg: TrainConfig, out_dir) -> ToyModel:
+    """The reference run a cut-and-resumed run must equal."""
     torch.manual_seed(0)
     full = ToyModel()
-    train(full, ToyWindows(), ToyWindows(num=16, seed=1), cfg, tmp_path / "full", ctx=CPU, seed=3, meta=META,
-          progress=False)
+    train(full, ToyWindows(), ToyWindows(num=16, seed=1), cfg, out_dir, ctx=CPU, seed=3, meta=META, progress=False)
+    return full
+
+
+def test_resume_continues_exactly(tmp_path):
+    cfg = _cfg()
+    full = _uninterrupted(cfg, tmp_path / "full")
 
     torch.manual_seed(0)
     part = ToyModel()
@@ -222,10 +227,7 @@ def test_stop_after_ends_with_a_checkpoint_that_resumes_exactly(tmp_path):
     """A run cut by `stop_after_s` (a job's wall-clock limit) and resumed equals the uninterrupted run; the
     training clock carries over and the metrics log records it."""
     cfg = _cfg(steps=12, log_every=2)
-    torch.manual_seed(0)
-    full = ToyModel()
-    train(full, ToyWindows(), ToyWindows(num=16, seed=1), cfg, tmp_path / "full", ctx=CPU, seed=3, meta=META,
-          progress=False)
+    full = _uninterrupted(cfg, tmp_path / "full")
     torch.manual_seed(0)
     part = ToyModel()
     first = train(part, ToyWindows(), ToyWindows(num=16, seed=1), cfg, tmp_path / "part", ctx=CPU, seed=3,
