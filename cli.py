@@ -312,7 +312,7 @@ def sweep_cmd(
     config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN,
     device: str = typer.Option("cpu", help="cpu | cuda"),
 ):
-    """gamma x lambda sweep at 15 steps; selects the Balanced and MinMSE operating points."""
+    """gamma x lambda sweep at eval.sweep_horizon steps (15 in h100 and paper, 5 in smoke); picks Balanced and MinMSE."""
     from pipeline.run import sweep_command
 
     path = sweep_command(split=split, config=config, overrides=set_, run_dir=run_dir, device=device)
