@@ -205,6 +205,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
         self.split_path = Path(split_path)
         self._group = open_split_store(self.split_path)
         self.episode_ids = np.asarray(self._group["episode_id"][:])
+        self.tasks = np.asarray(self._group["task"][:], dtype=np.int64)       # (E,) task id of every row
         self._row_of = {int(e): r for r, e in enumerate(self.episode_ids)}
 
     def __len__(self) -> int:

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import nn
 
@@ -223,8 +222,7 @@ def rollout_probe(exp_cfg: ExperimentConfig, splits: Path, kind: str, graph: Mes
 
     tcfg, ev = exp_cfg.train_config(kind), exp_cfg.eval
     data = EpisodeDataset(splits / "val.zarr")
-    tasks = np.asarray([int(t) for t in data._group["task"][:]])
-    episodes = data.as_tensors(device, rows=select_episodes(tasks, tcfg.probe_episodes, len(TASK_NAMES)))
+    episodes = data.as_tensors(device, rows=select_episodes(data.tasks, tcfg.probe_episodes, len(TASK_NAMES)))
     horizon = min(tcfg.probe_horizon, (episodes["positions"].shape[1] - ev.start_frame - 3) // 5 * 5)
     if horizon < 5:
         raise ValueError(f"validation episodes are too short for a rollout probe of {tcfg.probe_horizon} steps")
