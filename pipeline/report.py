@@ -43,11 +43,17 @@ QUALITATIVE_ORDER = ("MeshPriorDiT-Balanced", "MeshPriorDiT-MinMSE", "GNN-Only",
 
 
 def evaluation_json(results_dir: Path, split: str) -> Path:
-    """The evaluation JSON of `split`, else the test one, else any; FileNotFoundError if there is none."""
-    for candidate in (f"evaluation_{split}.json", "evaluation_test.json", "evaluation_val.json"):
-        if (results_dir / candidate).is_file():
-            return results_dir / candidate
-    raise FileNotFoundError(f"no evaluation results in {results_dir}; run `mpd evaluate` first")
+    """The evaluation JSON of `split`; FileNotFoundError naming the splits that were evaluated if it is missing.
+
+    Never another split's: a report titled for the test split must not be built from validation numbers."""
+    path = results_dir / f"evaluation_{split}.json"
+    if path.is_file():
+        return path
+    others = sorted(p.stem.removeprefix("evaluation_") for p in results_dir.glob("evaluation_*.json"))
+    found = (f"only {', '.join(others)} (report on one with --set eval.split={others[0]})" if others
+             else "none")
+    raise FileNotFoundError(f"no evaluation results for the {split} split in {results_dir}: found {found}; "
+                            f"run `mpd evaluate --set eval.split={split}` first")
 
 
 # ------------------------------------------------------------------------------------------------

@@ -1,5 +1,6 @@
 """The report from evaluation and sweep JSON: files exist, links resolve, the table parses back to the numbers."""
 
+import dataclasses
 import re
 
 import numpy as np
@@ -87,6 +88,15 @@ def test_report_without_evaluation_is_a_clear_error(tmp_path):
     ctx = RunContext(ExperimentConfig(), tmp_path, torch.device("cpu"))
     with pytest.raises(FileNotFoundError, match="mpd evaluate"):
         build_report(ctx)
+
+
+def test_report_never_falls_back_to_another_split(run):
+    ctx, _ = run  # only evaluation_test.json exists
+    val_ctx = RunContext(ExperimentConfig(name="unit", eval=dataclasses.replace(ctx.cfg.eval, split="val")),
+                         ctx.run_dir, torch.device("cpu"))
+    with pytest.raises(FileNotFoundError, match=r"for the val split .* found only test"):
+        build_report(val_ctx, with_rollouts=False)
+    assert not (ctx.results_dir / "report.md").exists()
 
 
 def test_boundary_edges_of_a_square():
