@@ -226,7 +226,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
             "positions": torch.from_numpy(np.asarray(g["positions"][i])),    # (T, N, 3)
             "actions": torch.from_numpy(np.asarray(g["actions"][i])),        # (T-1, 3)
             "grasp_mask": torch.from_numpy(np.asarray(g["grasp_mask"][i])),  # (N,)
-            "task": torch.tensor(int(g["task"][i])),
+            "task": torch.tensor(int(self.tasks[i])),
             "episode": torch.tensor(int(self.episode_ids[i])),
         }
 
@@ -239,7 +239,7 @@ class EpisodeDataset(torch.utils.data.Dataset):
             np.stack([np.asarray(g["positions"][int(r)]) for r in sel]),
             "actions": np.asarray(g["actions"][:])[sel],
             "grasp_mask": np.asarray(g["grasp_mask"][:])[sel],
-            "task": np.asarray(g["task"][:])[sel],
+            "task": self.tasks[sel],
             "episode": self.episode_ids[sel],
         }
         return {k: torch.from_numpy(np.ascontiguousarray(v)).to(device) for k, v in out.items()}

@@ -122,31 +122,29 @@ class RunContext:
 
     def split_tasks(self, split: str) -> np.ndarray:
         """(E,) task id of every episode row of the split, read without loading positions."""
-        from dataset.loader import open_split_store
-
-        path = self.split_path(split)
-        with naming_damaged_chunks(path):
-            return np.asarray(open_split_store(path)["task"][:], dtype=np.int64)
+        return self._episode_dataset(split).tasks
 
     def split_episode_ids(self, split: str) -> np.ndarray:
-        from dataset.loader import open_split_store
-
-        path = self.split_path(split)
-        with naming_damaged_chunks(path):
-            return np.asarray(open_split_store(path)["episode_id"][:], dtype=np.int64)
+        return np.asarray(self._episode_dataset(split).episode_ids, dtype=np.int64)
 
     def episodes(self, split: str, max_episodes: int = 0, rows=None) -> dict[str, torch.Tensor]:
         """Episode `rows` of the split (default: a task-balanced subset of `max_episodes`, 0 = all) on the device."""
+        path = self.split_path(split)
+        dataset = self._episode_dataset(split)
+        if len(dataset) == 0:
+            raise ValueError(f"the {split} split has no episodes")
+        if rows is None and max_episodes:
+            rows = select_episodes(dataset.tasks, max_episodes, len(TASK_NAMES))
+        with naming_damaged_chunks(path):
+            return dataset.as_tensors(self.device, rows=rows)
+
+    def _episode_dataset(self, split: str):
+        """The split's EpisodeDataset (its episode ids and tasks read; positions only when asked for)."""
         from dataset.loader import EpisodeDataset
 
         path = self.split_path(split)
         with naming_damaged_chunks(path):
-            dataset = EpisodeDataset(path)
-            if len(dataset) == 0:
-                raise ValueError(f"the {split} split has no episodes")
-            if rows is None and max_episodes:
-                rows = select_episodes(self.split_tasks(split), max_episodes, len(TASK_NAMES))
-            return dataset.as_tensors(self.device, rows=rows)
+            return EpisodeDataset(path)
 
     def predictor(self, model: str, gamma: float | None = None, lam: float | None = None,
                   episodes: dict[str, torch.Tensor] | None = None):
