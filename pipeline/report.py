@@ -18,6 +18,7 @@ import torch
 from clothsim.fileio import read_json, write_text_atomic
 from dataset.windows import H_FUTURE, K_HIST
 from pipeline.evaluate import RANK_LEGEND, format_improvements, format_table
+from pipeline.evaluation_config import SPLITS
 from pipeline.figures import (
     SnapshotRow,
     error_maps,
@@ -49,7 +50,7 @@ def evaluation_json(results_dir: Path, split: str) -> Path:
     path = results_dir / f"evaluation_{split}.json"
     if path.is_file():
         return path
-    others = sorted(p.stem.removeprefix("evaluation_") for p in results_dir.glob("evaluation_*.json"))
+    others = [s for s in SPLITS if (results_dir / f"evaluation_{s}.json").is_file()]  # not the _h<H> variants
     found = (f"only {', '.join(others)} (report on one with --set eval.split={others[0]})" if others
              else "none")
     raise FileNotFoundError(f"no evaluation results for the {split} split in {results_dir}: found {found}; "
