@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from clothsim.episodes import EPISODE_ARRAYS, episode_shapes
 from clothsim.fileio import read_json, write_json_atomic
 from dataset.config import positive_int, validate_fractions
 from dataset.progress import episode_progress
@@ -174,9 +175,9 @@ def _write_splits(raw: RawDataset, tmp: Path, shards: list[int], sizes: list[int
     starts = np.concatenate([[0], np.cumsum(sizes)])
     per_shard = np.stack([np.bincount(assignment[starts[j]:starts[j + 1]], minlength=3) for j in range(len(shards))])
     offsets = np.concatenate([np.zeros((1, 3), np.int64), np.cumsum(per_shard, axis=0)])  # (shards + 1, 3)
-    small = {name: {"actions": np.empty((int(counts[i]), num_frames - 1, 3), np.float32),
-                    "grasp_mask": np.empty((int(counts[i]), num_vertices), bool),
-                    "task": np.empty(int(counts[i]), np.int64), "episode_id": np.empty(int(counts[i]), np.int64)}
+    small = {name: {field: np.empty(shape, EPISODE_ARRAYS[field])
+                    for field, shape in episode_shapes(int(counts[i]), num_frames, num_vertices).items()
+                    if field in SMALL_ARRAYS}
              for i, name in enumerate(SPLITS)}
     stats = StatsAccumulator()
     with episode_progress(f"split {raw.path.name}", len(all_ids), enabled=progress) as advance, \
