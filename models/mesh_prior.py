@@ -8,6 +8,10 @@ Paper, "Action-Conditioned Mesh Dynamics Prior". From (q_{k-1}, q_k) and the nex
 Trained on the normalized single-step acceleration over free vertices with MeshGraphNets training noise; rolled out
 for H steps to give the prior displacements P^G that the Residual DiT corrects.
 
+Departure, off by default (`MeshPriorConfig.grasp_context`): every node also sees the gripper,
+    g_i = [q_k,i - c_k, |q_k,i - c_k|, a_{k+1}],  c_k = mean of q_k over grasped vertices (g_i = 0 with none),
+because in one 0.08 s frame a pull reaches the whole cloth while L message-passing blocks reach L edges from it.
+
 All windows share one template, so tensors are dense (B, N, ...) / (B, 2E, ...) over one edge index.
 """
 
@@ -23,9 +27,11 @@ from torch import nn
 from models.graph import MeshGraph
 from models.normalizer import Normalizer
 
-__all__ = ["MESH_PRIOR_SIZES", "MeshPriorConfig", "MeshPriorGNN", "mesh_features", "NODE_FEATURES", "EDGE_FEATURES"]
+__all__ = ["MESH_PRIOR_SIZES", "MeshPriorConfig", "MeshPriorGNN", "mesh_features", "NODE_FEATURES", "EDGE_FEATURES",
+           "GRASP_CONTEXT_FEATURES"]
 
 NODE_FEATURES = 5  # v_act (3), onehot(free, grasped) (2)
+GRASP_CONTEXT_FEATURES = 7  # q_i - c (3), |q_i - c| (1), a_{k+1} (3): with MeshPriorConfig.grasp_context
 EDGE_FEATURES = 7  # q_i - q_j (3), |q_i - q_j| (1), u_i - u_j (2), |u_i - u_j| (1)
 
 
@@ -47,6 +53,10 @@ class MeshPriorConfig:
     noise_std: float = 1e-3
     noise_gamma: float = 0.1  # target keeps (1 - gamma) of the noise (MeshGraphNets)
     max_accumulations: int = 1_000_000  # online normalizer stops after this many batches (MeshGraphNets)
+    # Not the paper's: every node also sees where the gripper is and where it goes (module docstring). On the 10 x 10
+    # cloth (6 x 64 prior, 10 training minutes) it cut the 15-step validation rollout error from 0.56 x Hold-still to
+    # ~0.3 x (docs/prior-features.md); off, the features are exactly the paper's.
+    grasp_context: bool = False
 
     def __post_init__(self) -> None:
         if self.hidden <= 0 or self.blocks < 0 or self.mlp_layers < 1:
@@ -69,13 +79,22 @@ MESH_PRIOR_SIZES: dict[str, MeshPriorConfig] = {
 # ------------------------------------------------------------------------------------------------
 
 def mesh_features(graph: MeshGraph, q_prev: torch.Tensor, q_cur: torch.Tensor, action_next: torch.Tensor,
-                  grasp_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Raw (unnormalized) node (B, N, 5) and edge (B, 2E, 7) features of the paper's equations."""
+                  grasp_mask: torch.Tensor, grasp_context: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """Raw (unnormalized) node (B, N, 5) and edge (B, 2E, 7) features of the paper's equations; with
+    `grasp_context` the nodes are (B, N, 5 + 7), the gripper context g_i appended."""
     grasped = grasp_mask.unsqueeze(-1)  # (B, N, 1) bool
     velocity = q_cur - q_prev  # (B, N, 3)
-    v_act = torch.where(grasped, action_next.unsqueeze(1).to(velocity.dtype), velocity)  # (B, N, 3)
+    action = action_next.unsqueeze(1).to(velocity.dtype)  # (B, 1, 3)
+    v_act = torch.where(grasped, action, velocity)  # (B, N, 3)
     node_type = torch.cat([~grasped, grasped], dim=-1).to(velocity.dtype)  # (B, N, 2) onehot(free, grasped)
-    nodes = torch.cat([v_act, node_type], dim=-1)  # (B, N, 5)
+    node_parts = [v_act, node_type]
+    if grasp_context:
+        weight = grasped.to(q_cur.dtype)  # (B, N, 1)
+        count = weight.sum(1, keepdim=True)  # (B, 1, 1)
+        centroid = (q_cur * weight).sum(1, keepdim=True) / count.clamp_min(1.0)  # (B, 1, 3)
+        to_grasp = (q_cur - centroid) * (count > 0).to(q_cur.dtype)  # (B, N, 3); zero with nothing grasped
+        node_parts += [to_grasp, to_grasp.norm(dim=-1, keepdim=True), action.expand_as(to_grasp)]
+    nodes = torch.cat(node_parts, dim=-1)  # (B, N, 5) or (B, N, 12)
 
     rel_q = q_cur.index_select(1, graph.senders) - q_cur.index_select(1, graph.receivers)  # (B, 2E, 3)
     rel_u = graph.uv.index_select(0, graph.senders) - graph.uv.index_select(0, graph.receivers)  # (2E, 2)
@@ -148,8 +167,11 @@ class MeshPriorGNN(nn.Module):
         self.action_normalizer = Normalizer(3, acc)
         self.edge_normalizer = Normalizer(EDGE_FEATURES, acc)
         self.target_normalizer = Normalizer(3, acc)
+        if config.grasp_context:  # only then: a paper-feature checkpoint's state dict stays as it was
+            self.grasp_context_normalizer = Normalizer(GRASP_CONTEXT_FEATURES, acc)  # online, like the edges
 
-        self.node_encoder = MLP(NODE_FEATURES, d, d, layers, layer_norm=True)
+        node_features = NODE_FEATURES + (GRASP_CONTEXT_FEATURES if config.grasp_context else 0)
+        self.node_encoder = MLP(node_features, d, d, layers, layer_norm=True)
         self.edge_encoder = MLP(EDGE_FEATURES, d, d, layers, layer_norm=True)
         self.processor = nn.ModuleList([GraphNetBlock(d, layers) for _ in range(config.blocks)])
         self.decoder = MLP(d, d, 3, layers, layer_norm=False)
@@ -182,8 +204,11 @@ class MeshPriorGNN(nn.Module):
         self.target_normalizer.set_stats(stats.accel_mean, stats.accel_std, stats.accel_count)
 
     def normalizer_state(self) -> dict:
-        return {"velocity": self.velocity_normalizer.stats(), "action": self.action_normalizer.stats(),
-                "edge": self.edge_normalizer.stats(), "target": self.target_normalizer.stats()}
+        state = {"velocity": self.velocity_normalizer.stats(), "action": self.action_normalizer.stats(),
+                 "edge": self.edge_normalizer.stats(), "target": self.target_normalizer.stats()}
+        if self.config.grasp_context:
+            state["grasp_context"] = self.grasp_context_normalizer.stats()
+        return state
 
     # --------------------------------------------------------------------------------------------
     #                                  Network
@@ -193,14 +218,18 @@ class MeshPriorGNN(nn.Module):
                 grasp_mask: torch.Tensor, accumulate: bool = False) -> torch.Tensor:
         """Normalized accelerations (B, N, 3) from q_{k-1}, q_k (B, N, 3), a_{k+1} (B, 3), M (B, N) bool."""
         self._check_state(q_prev, q_cur, action_next, grasp_mask)
-        nodes, edges = mesh_features(self.graph, q_prev.float(), q_cur.float(), action_next.float(), grasp_mask)
+        nodes, edges = mesh_features(self.graph, q_prev.float(), q_cur.float(), action_next.float(), grasp_mask,
+                                     self.config.grasp_context)
         grasped = grasp_mask.unsqueeze(-1)  # (B, N, 1)
         v_act = nodes[..., :3]  # (B, N, 3)
         if accumulate:
             self.velocity_normalizer.accumulate(v_act, weight=~grasp_mask)
             self.action_normalizer.accumulate(action_next)
         v_act = torch.where(grasped, self.action_normalizer(v_act), self.velocity_normalizer(v_act))
-        nodes = torch.cat([v_act, nodes[..., 3:]], dim=-1)  # (B, N, 5)
+        parts = [v_act, nodes[..., 3:NODE_FEATURES]]
+        if self.config.grasp_context:
+            parts.append(self.grasp_context_normalizer(nodes[..., NODE_FEATURES:], accumulate=accumulate))
+        nodes = torch.cat(parts, dim=-1)  # (B, N, 5) or (B, N, 12)
         edges = self.edge_normalizer(edges, accumulate=accumulate)  # (B, 2E, 7)
 
         h_nodes = self.node_encoder(nodes)  # (B, N, D)

@@ -26,6 +26,9 @@ EVALUATE_KEYS = ("split", "horizons", "max_episodes", "batch_size", "start_frame
 NFE_KEYS = ("split", "horizons", "nfe_grid", "batch_size", "start_frame")
 REPORT_KEYS = ("split", "figure_episodes_per_task", "snapshots", "start_frame", "residual_steps", "ddpm_steps")
 EVAL_STAGE_KEYS = {"sweep": SWEEP_KEYS, "evaluate": EVALUATE_KEYS, "nfe": NFE_KEYS, "report": REPORT_KEYS}
+# Settings added after artifacts had recorded their fingerprints: an artifact that records no value for one was made
+# before it existed, i.e. with the value here (the behaviour of that time), and is compared as such.
+LATER_SETTINGS: dict[str, Any] = {"prior.grasp_context": False}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -109,7 +112,9 @@ def expected_generation_params(cfg) -> dict:
 
 def differences(expected: dict[str, Any], recorded: dict[str, Any], what: str, ours: str = "in the config",
                 limit: int = 4) -> list[str]:
-    """'key: A in the config, B in <what>' for each flat key that differs (at most `limit`, then 'and N more')."""
+    """'key: A in the config, B in <what>' for each flat key that differs (at most `limit`, then 'and N more');
+    a key of LATER_SETTINGS that `recorded` lacks stands for its value there."""
+    recorded = {**{k: v for k, v in LATER_SETTINGS.items() if k in expected}, **recorded}
     keys = sorted(k for k in set(expected) | set(recorded) if expected.get(k) != recorded.get(k))
     lines = [f"{k}: {_show(expected.get(k))} {ours}, {_show(recorded.get(k))} in {what}" for k in keys[:limit]]
     if len(keys) > limit:

@@ -7,7 +7,15 @@ import torch
 from clothsim.template import Template, edges_from_faces, grid_template
 from dataset.stats import NormStats
 from models.graph import MeshGraph
-from models.mesh_prior import MESH_PRIOR_SIZES, GraphNetBlock, MeshPriorConfig, MeshPriorGNN, mesh_features
+from models.mesh_prior import (
+    GRASP_CONTEXT_FEATURES,
+    MESH_PRIOR_SIZES,
+    NODE_FEATURES,
+    GraphNetBlock,
+    MeshPriorConfig,
+    MeshPriorGNN,
+    mesh_features,
+)
 
 TINY = MESH_PRIOR_SIZES["tiny"]
 
@@ -61,6 +69,39 @@ def test_features_equal_the_paper_formulas_on_two_triangles():
     # the 0 -> 1 edge by hand: q_0 - q_1 = (0.1 - 1, 0.2 - 0.5, 0.3), u_0 - u_1 = (-2, 0)
     k01 = [k for k, (i, j) in enumerate(graph.edge_index.T.tolist()) if (i, j) == (0, 1)][0]
     torch.testing.assert_close(edges[0, k01], torch.tensor([-0.9, -0.3, 0.3, 0.99**0.5, -2.0, 0.0, 2.0]))
+
+
+def test_grasp_context_appends_the_gripper_to_every_node():
+    graph = two_triangle_graph()
+    g = torch.Generator().manual_seed(3)
+    q_prev, q_cur = torch.rand(2, 4, 3, generator=g), torch.rand(2, 4, 3, generator=g)
+    action = torch.tensor([[0.05, 0.06, 0.07], [-0.01, 0.02, 0.0]])
+    grasp = torch.tensor([[False, True, False, True], [False, False, False, False]])
+    paper_nodes, paper_edges = mesh_features(graph, q_prev, q_cur, action, grasp)
+    nodes, edges = mesh_features(graph, q_prev, q_cur, action, grasp, grasp_context=True)
+
+    assert nodes.shape == (2, 4, NODE_FEATURES + GRASP_CONTEXT_FEATURES)
+    torch.testing.assert_close(nodes[..., :NODE_FEATURES], paper_nodes)  # the paper's features come first, unchanged
+    torch.testing.assert_close(edges, paper_edges)
+    centroid = (q_cur[0, 1] + q_cur[0, 3]) / 2  # the mean of the two grasped vertices
+    for i in range(4):
+        to_grasp = q_cur[0, i] - centroid
+        torch.testing.assert_close(nodes[0, i, 5:], torch.cat([to_grasp, to_grasp.norm().view(1), action[0]]))
+    # nothing grasped: no gripper position to point at, the command is still seen everywhere
+    torch.testing.assert_close(nodes[1, :, 5:9], torch.zeros(4, 4))
+    torch.testing.assert_close(nodes[1, :, 9:], action[1].expand(4, 3))
+
+
+def test_grasp_context_is_its_own_normalizer_and_leaves_paper_models_as_they_were():
+    graph = MeshGraph.from_template(grid_template(3, 3))
+    paper = MeshPriorGNN(TINY, graph)
+    context = MeshPriorGNN(dataclasses.replace(TINY, grasp_context=True), graph)
+    assert not any("grasp_context" in k for k in paper.state_dict()) and "grasp_context" not in paper.normalizer_state()
+    extra = set(context.state_dict()) - set(paper.state_dict())
+    assert extra and all(k.startswith("grasp_context_normalizer.") for k in extra)
+    assert context.node_encoder[0].in_features == NODE_FEATURES + GRASP_CONTEXT_FEATURES
+    context.train().loss(window_batch(graph, 2, seed=5))  # statistics accumulate online in training, like the edges
+    assert context.normalizer_state()["grasp_context"]["count"] > 0
 
 
 def test_concat_trick_equals_the_naive_edge_mlp():
@@ -181,10 +222,11 @@ def test_fit_normalizers_from_dataset_stats():
     np.testing.assert_allclose(model.normalizer_state()["velocity"]["mean"], -v, rtol=1e-6)
 
 
-def test_small_model_overfits_a_handful_of_windows():
+@pytest.mark.parametrize("grasp_context", [False, True])
+def test_small_model_overfits_a_handful_of_windows(grasp_context):
     torch.manual_seed(0)
     graph = MeshGraph.from_template(grid_template(4, 4))
-    model = MeshPriorGNN(dataclasses.replace(TINY, noise_std=0.0), graph).train()
+    model = MeshPriorGNN(dataclasses.replace(TINY, noise_std=0.0, grasp_context=grasp_context), graph).train()
     batch = window_batch(graph, 6, seed=8)
     optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
     losses = []

@@ -36,6 +36,17 @@ def test_train_settings_leave_out_what_cannot_change_the_weights():
     assert differences(wider, base, "ckpt") == ["prior.hidden: 16 in the config, 32 in ckpt"]
 
 
+def test_a_setting_added_later_reads_as_its_old_behaviour_where_an_artifact_lacks_it():
+    paper = train_settings(config_to_dict(load_config("smoke", ["prior.grasp_context=false"])), "prior")
+    recorded = dict(paper)
+    del recorded["prior.grasp_context"]  # a checkpoint made before the setting existed
+    assert differences(paper, recorded, "ckpt") == []
+    on = train_settings(config_to_dict(load_config("smoke", ["prior.grasp_context=true"])), "prior")
+    assert differences(on, recorded, "ckpt") == ["prior.grasp_context: true in the config, false in ckpt"]
+    residual = train_settings(config_to_dict(load_config("smoke")), "residual")  # no prior keys: nothing injected
+    assert differences(residual, residual, "ckpt") == [] and "prior.grasp_context" not in residual
+
+
 def test_file_digest_follows_the_file(tmp_path):
     path = tmp_path / "last.pt"
     path.write_bytes(b"one")
