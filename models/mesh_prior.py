@@ -55,7 +55,7 @@ class MeshPriorConfig:
     max_accumulations: int = 1_000_000  # online normalizer stops after this many batches (MeshGraphNets)
     # Not the paper's: every node also sees where the gripper is and where it goes (module docstring). On the 10 x 10
     # cloth (6 x 64 prior, 10 training minutes) it cut the 15-step validation rollout error from 0.56 x Hold-still to
-    # ~0.3 x (docs/prior-features.md); off, the features are exactly the paper's.
+    # 0.23 x (docs/prior-features.md); off, the features are exactly the paper's.
     grasp_context: bool = False
 
     def __post_init__(self) -> None:
