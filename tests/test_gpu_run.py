@@ -3,8 +3,14 @@ and the repository expect it; optimizer states of finished stages stay behind.""
 
 import argparse
 import json
+import shutil
+import subprocess
+from pathlib import Path
 
+import pytest
 import torch
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _fake_run(tmp_path):
@@ -56,3 +62,16 @@ def test_pack_then_collect_round_trip(tmp_path, bench_script, monkeypatch):
     fresh.restore()
     assert (run_dir / "checkpoints" / "prior" / "last.pt").is_file()
     assert (run_dir / "checkpoints" / "residual" / "resume.pt").is_file()
+
+
+def test_published_weights_are_committable_and_run_checkpoints_are_not():
+    """gpu_collect puts finished stages' weights in results/<name>/checkpoints/: git must not ignore them (every
+    other *.pt is ignored, run directories included)."""
+    if shutil.which("git") is None or not (ROOT / ".git").exists():
+        pytest.skip("not a git checkout")
+
+    def ignored(path: str) -> bool:
+        return subprocess.run(["git", "check-ignore", "-q", path], cwd=ROOT).returncode == 0
+
+    assert not ignored("results/h100/checkpoints/prior.pt") and not ignored("results/cpu/checkpoints/ddpm.pt")
+    assert ignored("runs/h100/checkpoints/prior/last.pt") and ignored("results/h100/prior.pt")
