@@ -86,10 +86,11 @@ def test_grasp_context_appends_the_gripper_to_every_node():
     centroid = (q_cur[0, 1] + q_cur[0, 3]) / 2  # the mean of the two grasped vertices
     for i in range(4):
         to_grasp = q_cur[0, i] - centroid
-        torch.testing.assert_close(nodes[0, i, 5:], torch.cat([to_grasp, to_grasp.norm().view(1), action[0]]))
+        torch.testing.assert_close(nodes[0, i, NODE_FEATURES:], torch.cat([to_grasp, to_grasp.norm().view(1), action[0]]))
     # nothing grasped: no gripper position to point at, the command is still seen everywhere
-    torch.testing.assert_close(nodes[1, :, 5:9], torch.zeros(4, 4))
-    torch.testing.assert_close(nodes[1, :, 9:], action[1].expand(4, 3))
+    context = nodes[1, :, NODE_FEATURES:]  # (N, 7): q_i - c (3), |q_i - c| (1), a_{k+1} (3)
+    torch.testing.assert_close(context[:, :4], torch.zeros(4, 4))
+    torch.testing.assert_close(context[:, 4:], action[1].expand(4, 3))
 
 
 def test_grasp_context_is_its_own_normalizer_and_leaves_paper_models_as_they_were():
