@@ -1,0 +1,232 @@
+"""How much of a trained mesh prior's error can the Residual DiT's backbone explain, and how much does the trained
+Residual DiT recover? One-window errors on validation windows of a finished run.
+
+For each window (the true 3-frame history, the 5 planned actions) the script scores, as Global MSE over the 5 steps
+(mean squared coordinate error over all vertices, in 1e-5 m^2, as `mpd evaluate` at horizon 5 but from every
+window's true history, not only the rollout's start):
+
+- Hold-still (free vertices stay put, grasped ones on the command) and the mesh prior (GNN-Only);
+- the prior plus the trained Residual DiT's samples at gamma 1 and 0.5 (lambda 0), and plus the mean of K samples;
+- the **regression bound**: a fresh network of the Residual DiT's exact architecture trained for `--budget` seconds
+  as a plain regressor of the normalized residual R_bar = clip((dQ* - P^G) / S, -1, 1) (its input X = 0, tau = 0,
+  squared error on free vertices), on the same training windows and prior. Its error is what this backbone, at this
+  training time, can take off the prior by predicting the conditional mean; `explained` = 1 - its error / prior's.
+
+Why it matters: under squared error a sample from a calibrated generative residual costs its own spread on top of
+its mean's error, so sampling helps only where the residual is mostly explainable; the mean of K samples shrinks the
+spread K-fold. The regression bound says how much there is to explain.
+
+    python bench/residual_bound.py --config cpu --budget 600
+
+writes results/residual-bound.md (one section per run and device). It runs on the CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from bench.provenance import write_results  # noqa: E402
+from dataset.loader import WindowDataset, load_split_template  # noqa: E402
+from models.decoder import future_displacements, integrate_displacements  # noqa: E402
+from models.flow import SOLVERS  # noqa: E402
+from models.graph import MeshGraph  # noqa: E402
+from models.residual_dit import ResidualDiT  # noqa: E402
+from pipeline.config import load_config, run_dir_for  # noqa: E402
+from pipeline.metrics import per_step_mse  # noqa: E402
+from pipeline.stages import PriorCachedWindows, load_trained, splits_dir  # noqa: E402
+from pipeline.trainer import lr_factor, make_optimizer  # noqa: E402
+
+UNIT = 1e-5  # m^2, the evaluation's Global MSE unit
+
+
+# --------------------------------------------------------------------------------------------------------------------
+#                                                 Window errors
+# --------------------------------------------------------------------------------------------------------------------
+
+def window_mse(batch: dict[str, torch.Tensor], disp: torch.Tensor) -> float:
+    """Global MSE (1e-5 m^2) of per-step displacements disp (B, H, N, 3) over the window's H steps and windows."""
+    q_t = batch["hist"][:, -1]
+    pred = integrate_displacements(q_t, disp)                                     # (B, H, N, 3)
+    return float(per_step_mse(pred, batch["future"]).mean()) / UNIT
+
+
+def hold_still(batch: dict[str, torch.Tensor], prior_disp: torch.Tensor) -> torch.Tensor:
+    """Free vertices stay at q_t; grasped ones move as the prior moves them (exactly on the command)."""
+    grasp = batch["grasp_mask"].bool()[:, None, :, None]
+    return torch.where(grasp, prior_disp, torch.zeros_like(prior_disp))
+
+
+def regressed_residual(net: ResidualDiT, batch: dict[str, torch.Tensor], prior_disp: torch.Tensor) -> torch.Tensor:
+    """The regressor's normalized residual (B, H, N, 3): the velocity head read at X = 0, tau = 0."""
+    ctx = net.context(batch, prior_disp)
+    x = torch.zeros_like(prior_disp)
+    return net.velocity(x, torch.zeros(x.shape[0], device=x.device), ctx)
+
+
+@torch.no_grad()
+def sampled_residual(dit: ResidualDiT, batch: dict[str, torch.Tensor], prior_disp: torch.Tensor, steps: int,
+                     generator: torch.Generator) -> torch.Tensor:
+    """One Heun sample of the physical residual per window (B, H, N, 3), eager, float32."""
+    ctx = dit.context(batch, prior_disp)
+    free4 = ctx.free[:, None, :, None]
+    x0 = torch.randn(prior_disp.shape, generator=generator).to(prior_disp.device) * free4
+    x1 = SOLVERS["heun"](lambda x, tau: dit.velocity(x, tau, ctx), x0, steps, project=lambda z: z * free4)
+    return x1 * dit.residual_scale
+
+
+def chunks(batch: dict[str, torch.Tensor], size: int):
+    total = batch["hist"].shape[0]
+    for start in range(0, total, size):
+        yield {k: v[start:start + size] for k, v in batch.items()}
+
+
+# --------------------------------------------------------------------------------------------------------------------
+#                                                 Regression bound
+# --------------------------------------------------------------------------------------------------------------------
+
+def train_regressor(net: ResidualDiT, train: PriorCachedWindows, val: dict[str, torch.Tensor], tcfg, budget_s: float,
+                    eval_every: int, seed: int, chunk: int) -> list[dict]:
+    """Train `net` as a regressor of R_bar for budget_s seconds (the residual stage's optimizer, batch, warmup and
+    cosine, the cosine's length estimated from the first 50 steps' rate); returns its validation curve."""
+    opt = make_optimizer(net, tcfg)
+    generator = torch.Generator().manual_seed(seed)
+    curve, step, total, start = [], 0, None, time.perf_counter()
+
+    def evaluate() -> None:
+        net.eval()
+        with torch.no_grad():
+            disp = torch.cat([b["prior_disp"] + regressed_residual(net, b, b["prior_disp"]) * net.residual_scale
+                              for b in chunks(val, chunk)])
+        net.train()
+        curve.append({"step": step, "minutes": (time.perf_counter() - start) / 60, "mse": window_mse(val, disp)})
+        print(f"  regressor step {step:>6}  {curve[-1]['minutes']:5.1f} min  window MSE {curve[-1]['mse']:.3f}",
+              flush=True)
+
+    net.train()
+    while (elapsed := time.perf_counter() - start) < budget_s:
+        if step == 50:
+            total = max(100, int(50 * budget_s / elapsed))
+        for group in opt.param_groups:
+            group["lr"] = tcfg.lr * lr_factor(step, tcfg, total if total else 10**9)
+        batch = train.get_batch(torch.randint(0, len(train), (tcfg.batch_size,), generator=generator))
+        target = net.normalized_residual(batch, batch["prior_disp"])               # (B, H, N, 3)
+        free = (~batch["grasp_mask"].bool()).float()[:, None, :, None]
+        pred = regressed_residual(net, batch, batch["prior_disp"])
+        loss = ((pred - target).pow(2) * free).sum() / (free.sum() * target.shape[1] * 3)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        if step % eval_every == 0:
+            evaluate()
+    evaluate()
+    return curve
+
+
+# --------------------------------------------------------------------------------------------------------------------
+#                                                     Main
+# --------------------------------------------------------------------------------------------------------------------
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--config", default="cpu", help="the finished run's config (its run directory is read)")
+    parser.add_argument("--run-dir", type=Path, default=None, help="default: the config's run directory")
+    parser.add_argument("--budget", type=float, default=600.0, help="seconds of regressor training")
+    parser.add_argument("--windows", type=int, default=512, help="validation windows scored")
+    parser.add_argument("--samples", type=int, default=4, help="K, the samples averaged for the mean row")
+    parser.add_argument("--heun-steps", type=int, default=10, help="Heun steps per sample (NFE = 2 x steps)")
+    parser.add_argument("--eval-every", type=int, default=500)
+    parser.add_argument("--threads", type=int, default=0, help="CPU intra-op threads (0 = torch default)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=ROOT / "results" / "residual-bound.md")
+    args = parser.parse_args(argv)
+    if args.budget <= 0 or args.windows < 1 or args.samples < 1 or args.heun_steps < 1 or args.eval_every < 1:
+        print("error: --budget, --windows, --samples, --heun-steps and --eval-every must be positive", file=sys.stderr)
+        return 2
+    try:
+        cfg = load_config(args.config)
+        run_dir = args.run_dir or run_dir_for(cfg)
+        prior = load_trained(run_dir, "prior", config=cfg)
+        dit = load_trained(run_dir, "residual", config=cfg)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"error: {exc}".splitlines()[0], file=sys.stderr)
+        return 2
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    tcfg = cfg.train_config("residual")
+    chunk = 256
+
+    val_data = WindowDataset(splits_dir(run_dir) / "val.zarr")
+    rows = torch.randperm(len(val_data), generator=torch.Generator().manual_seed(args.seed))[:args.windows]
+    val = PriorCachedWindows(val_data, prior, chunk).get_batch(rows.sort().values)
+    val = {k: v for k, v in val.items() if torch.is_tensor(v)}
+    prior_disp = val["prior_disp"]
+    scores = {"Hold-still": window_mse(val, hold_still(val, prior_disp)), "GNN-Only (the prior)":
+              window_mse(val, prior_disp)}
+    print(f"prior {scores['GNN-Only (the prior)']:.3f}, hold-still {scores['Hold-still']:.3f}", flush=True)
+
+    generator = torch.Generator().manual_seed(args.seed + 1)
+    samples = []
+    for _ in range(args.samples):
+        samples.append(torch.cat([sampled_residual(dit, b, b["prior_disp"], args.heun_steps, generator)
+                                  for b in chunks(val, chunk)]))
+    one = samples[0]
+    scores["Residual DiT sample, gamma 1"] = window_mse(val, prior_disp + one)
+    scores["Residual DiT sample, gamma 0.5"] = window_mse(val, prior_disp + 0.5 * one)
+    scores[f"mean of {args.samples} samples, gamma 1"] = window_mse(val, prior_disp + torch.stack(samples).mean(0))
+    spread = float(torch.stack(samples).std(0).pow(2).mean().sqrt()) if args.samples > 1 else math.nan
+    print(json.dumps(scores, indent=1), flush=True)
+
+    started = time.perf_counter()
+    train = PriorCachedWindows(WindowDataset(splits_dir(run_dir) / "train.zarr"), prior, chunk)
+    cache_s = time.perf_counter() - started
+    net = ResidualDiT(dit.config, MeshGraph.from_template(load_split_template(splits_dir(run_dir)), "cpu"))
+    net.residual_scale.copy_(dit.residual_scale)
+    net.scale_fitted.fill_(True)
+    curve = train_regressor(net, train, val, tcfg, args.budget, args.eval_every, args.seed + 2, chunk)
+    best = min(point["mse"] for point in curve)
+    scores["regression bound (same backbone)"] = curve[-1]["mse"]
+
+    base = scores["GNN-Only (the prior)"]
+    table = ["| predictor | window Global MSE (1e-5 m^2) | vs the prior |", "|---|---:|---:|"]
+    table += [f"| {name} | {value:.3f} | {100 * (value / base - 1):+.1f} % |" for name, value in scores.items()]
+    fifth = [p for p in curve if p["minutes"] >= 0.8 * curve[-1]["minutes"]]
+    body = "\n".join([
+        f"- run: `{run_dir}` (config `{args.config}`), {args.windows} validation windows of {len(val_data)}, seed "
+        f"{args.seed}; samples: Heun {args.heun_steps} steps (NFE {2 * args.heun_steps}), eager float32",
+        f"- residual rms over vertices, steps and coordinates: "
+        f"{float((future_displacements(val['hist'], val['future']) - prior_disp).pow(2).mean().sqrt()):.2e} m; "
+        f"the DiT's sample spread (std over {args.samples} samples, rms): {spread:.2e} m",
+        f"- regressor: {len(train)} training windows (prior cached in {cache_s:.0f} s), {curve[-1]['step']} steps x "
+        f"{tcfg.batch_size} in {curve[-1]['minutes']:.1f} min, lr {tcfg.lr}; best {best:.3f}; over its last fifth "
+        f"{fifth[0]['mse']:.3f} -> {fifth[-1]['mse']:.3f}",
+        f"- **explained by the backbone's regression: {100 * (1 - curve[-1]['mse'] / base):.1f} %** of the prior's "
+        "window error",
+        "",
+        *table,
+        "",
+        "| regressor step | minutes | window Global MSE |",
+        "|---:|---:|---:|",
+        *[f"| {p['step']} | {p['minutes']:.1f} | {p['mse']:.3f} |" for p in curve],
+    ])
+    settings = [f"run {run_dir.name}", f"{torch.get_num_threads()} threads"]
+    preamble = "# The residual bound: what the Residual DiT could take off the prior\n\n" + __doc__.split("\n\n    python")[0]
+    write_results(args.out, preamble, "cpu", settings, body, argv)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
