@@ -96,12 +96,13 @@ def chunks(batch: dict[str, torch.Tensor], size: int):
 # --------------------------------------------------------------------------------------------------------------------
 
 def train_regressor(net: ResidualDiT, train: PriorCachedWindows, val: dict[str, torch.Tensor], tcfg, budget_s: float,
-                    eval_every: int, seed: int, chunk: int) -> list[dict]:
-    """Train `net` as a regressor of R_bar for budget_s seconds (the residual stage's optimizer, batch, warmup and
-    cosine, the cosine's length estimated from the first 50 steps' rate); returns its validation curve."""
+                    eval_every: int, seed: int, chunk: int, max_steps: int | None = None) -> list[dict]:
+    """Train `net` as a regressor of R_bar for budget_s seconds or max_steps steps, whichever ends first (the
+    residual stage's optimizer, batch, warmup and cosine, the cosine's length the given steps or estimated from the
+    first 50 steps' rate); returns its validation curve."""
     opt = make_optimizer(net, tcfg)
     generator = torch.Generator().manual_seed(seed)
-    curve, step, total, start = [], 0, None, time.perf_counter()
+    curve, step, total, start = [], 0, max_steps, time.perf_counter()
 
     def evaluate() -> None:
         net.eval()
@@ -114,8 +115,8 @@ def train_regressor(net: ResidualDiT, train: PriorCachedWindows, val: dict[str, 
               flush=True)
 
     net.train()
-    while (elapsed := time.perf_counter() - start) < budget_s:
-        if step == 50:
+    while (elapsed := time.perf_counter() - start) < budget_s and (max_steps is None or step < max_steps):
+        if step == 50 and max_steps is None:
             total = max(100, int(50 * budget_s / elapsed))
         for group in opt.param_groups:
             group["lr"] = tcfg.lr * lr_factor(step, tcfg, total if total else 10**9)
@@ -130,7 +131,8 @@ def train_regressor(net: ResidualDiT, train: PriorCachedWindows, val: dict[str, 
         step += 1
         if step % eval_every == 0:
             evaluate()
-    evaluate()
+    if not curve or curve[-1]["step"] != step:
+        evaluate()
     return curve
 
 

@@ -1,0 +1,78 @@
+"""bench/residual_bound.py: its window error, Hold-still, and a regressor that learns a predictable residual."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from clothsim.template import grid_template
+from models.decoder import future_displacements
+from models.dit import DIT_SIZES
+from models.graph import MeshGraph
+from models.residual_dit import ResidualDiT, ResidualDiTConfig
+from pipeline.trainer import TrainConfig
+
+
+@pytest.fixture
+def bound(bench_script):
+    return bench_script("residual_bound")
+
+
+def windows(template, count: int, seed: int):
+    from bench.synthetic import synthetic_windows
+
+    return synthetic_windows(template, count, "cpu", seed)
+
+
+def test_window_mse_is_zero_for_the_truth_and_hold_still_keeps_free_vertices(bound):
+    template = grid_template(4, 4)
+    batch = windows(template, 3, 0)
+    truth = future_displacements(batch["hist"], batch["future"])                  # (B, H, N, 3)
+    assert bound.window_mse(batch, truth) < 1e-9
+    held = bound.hold_still(batch, truth)
+    grasp = batch["grasp_mask"][:, None, :, None].expand_as(truth)
+    assert torch.equal(held[grasp], truth[grasp]) and not held[~grasp].any()
+    expected = (batch["future"] - batch["hist"][:, -1:]).pow(2)
+    expected = torch.where(grasp, torch.zeros_like(expected), expected).mean() / 1e-5
+    assert bound.window_mse(batch, held) == pytest.approx(float(expected), rel=1e-5)
+
+
+class OffsetPrior:
+    """Windows whose prior lags the truth by a fixed 2 mm per step in x at the free vertices: a residual that is a
+    constant, so a regressor must explain nearly all of it."""
+
+    def __init__(self, template, count: int):
+        self.batch = windows(template, count, 1)
+        truth = future_displacements(self.batch["hist"], self.batch["future"])
+        free = (~self.batch["grasp_mask"])[:, None, :, None].float()
+        self.batch["prior_disp"] = truth - free * torch.tensor([2e-3, 0.0, 0.0])
+
+    def __len__(self) -> int:
+        return self.batch["hist"].shape[0]
+
+    def get_batch(self, indices: torch.Tensor) -> dict[str, torch.Tensor]:
+        return {k: v[indices] for k, v in self.batch.items()}
+
+
+def test_the_regressor_learns_a_predictable_residual(bound):
+    torch.manual_seed(0)
+    template = grid_template(4, 4)
+    train, val = OffsetPrior(template, 32), OffsetPrior(template, 8)
+    val_batch = val.get_batch(torch.arange(len(val)))
+    config = ResidualDiTConfig(backbone=dataclasses.replace(DIT_SIZES["XS"], num_patches=4))
+    net = ResidualDiT(config, MeshGraph.from_template(template))
+    net.residual_scale.fill_(4e-3)
+    net.scale_fitted.fill_(True)
+    before = bound.window_mse(val_batch, val_batch["prior_disp"])
+    tcfg = TrainConfig(steps=150, batch_size=16, lr=3e-3, warmup_steps=10, weight_decay=0.0)
+    curve = bound.train_regressor(net, train, val_batch, tcfg, budget_s=120.0, eval_every=50, seed=0, chunk=8,
+                                  max_steps=150)
+    assert [p["step"] for p in curve] == [50, 100, 150]
+    assert curve[-1]["mse"] < 0.1 * before  # a constant residual is explained almost whole
+
+
+def test_a_run_without_checkpoints_is_one_line_and_exit_2(bound, tmp_path, capsys):
+    assert bound.main(["--config", "smoke", "--run-dir", str(tmp_path), "--out", str(tmp_path / "r.md")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "\n" not in err and not (tmp_path / "r.md").exists()
+    assert bound.main(["--budget", "0"]) == 2
