@@ -85,6 +85,19 @@ def sampled_residual(dit: ResidualDiT, batch: dict[str, torch.Tensor], prior_dis
     return x1 * dit.residual_scale
 
 
+class WindowSubset:
+    """The rows `rows` of a window dataset, as a dataset (so the prior is cached for those windows only)."""
+
+    def __init__(self, data: WindowDataset, rows: torch.Tensor):
+        self.data, self.rows = data, rows
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def get_batch(self, indices: torch.Tensor) -> dict[str, torch.Tensor]:
+        return self.data.get_batch(self.rows[torch.as_tensor(indices).cpu()])
+
+
 def chunks(batch: dict[str, torch.Tensor], size: int):
     total = batch["hist"].shape[0]
     for start in range(0, total, size):
@@ -96,23 +109,29 @@ def chunks(batch: dict[str, torch.Tensor], size: int):
 # --------------------------------------------------------------------------------------------------------------------
 
 def train_regressor(net: ResidualDiT, train: PriorCachedWindows, val: dict[str, torch.Tensor], tcfg, budget_s: float,
-                    eval_every: int, seed: int, chunk: int, max_steps: int | None = None) -> list[dict]:
+                    eval_every: int, seed: int, chunk: int, max_steps: int | None = None,
+                    train_probe: dict[str, torch.Tensor] | None = None) -> list[dict]:
     """Train `net` as a regressor of R_bar for budget_s seconds or max_steps steps, whichever ends first (the
     residual stage's optimizer, batch, warmup and cosine, the cosine's length the given steps or estimated from the
-    first 50 steps' rate); returns its validation curve."""
+    first 50 steps' rate); returns its validation curve (and its error on `train_probe`, training windows, where
+    given: a validation error that stalls while the training error falls is a regressor short of data)."""
     opt = make_optimizer(net, tcfg)
     generator = torch.Generator().manual_seed(seed)
     curve, step, total, start = [], 0, max_steps, time.perf_counter()
 
+    @torch.no_grad()
+    def corrected(windows: dict[str, torch.Tensor]) -> float:
+        disp = torch.cat([b["prior_disp"] + regressed_residual(net, b, b["prior_disp"]) * net.residual_scale
+                          for b in chunks(windows, chunk)])
+        return window_mse(windows, disp)
+
     def evaluate() -> None:
         net.eval()
-        with torch.no_grad():
-            disp = torch.cat([b["prior_disp"] + regressed_residual(net, b, b["prior_disp"]) * net.residual_scale
-                              for b in chunks(val, chunk)])
+        curve.append({"step": step, "minutes": (time.perf_counter() - start) / 60, "mse": corrected(val),
+                      "train_mse": corrected(train_probe) if train_probe is not None else math.nan})
         net.train()
-        curve.append({"step": step, "minutes": (time.perf_counter() - start) / 60, "mse": window_mse(val, disp)})
-        print(f"  regressor step {step:>6}  {curve[-1]['minutes']:5.1f} min  window MSE {curve[-1]['mse']:.3f}",
-              flush=True)
+        print(f"  regressor step {step:>6}  {curve[-1]['minutes']:5.1f} min  window MSE {curve[-1]['mse']:.3f}"
+              f"  (training windows {curve[-1]['train_mse']:.3f})", flush=True)
 
     net.train()
     while (elapsed := time.perf_counter() - start) < budget_s and (max_steps is None or step < max_steps):
@@ -146,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--run-dir", type=Path, default=None, help="default: the config's run directory")
     parser.add_argument("--budget", type=float, default=600.0, help="seconds of regressor training")
     parser.add_argument("--windows", type=int, default=512, help="validation windows scored")
+    parser.add_argument("--train-windows", type=int, default=0, help="regressor's training windows (0: all)")
     parser.add_argument("--samples", type=int, default=4, help="K, the samples averaged for the mean row")
     parser.add_argument("--heun-steps", type=int, default=10, help="Heun steps per sample (NFE = 2 x steps)")
     parser.add_argument("--eval-every", type=int, default=500)
@@ -153,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "residual-bound.md")
     args = parser.parse_args(argv)
-    if args.budget <= 0 or args.windows < 1 or args.samples < 1 or args.heun_steps < 1 or args.eval_every < 1:
+    if args.budget <= 0 or args.windows < 1 or args.train_windows < 0 or args.samples < 1 or args.heun_steps < 1 or args.eval_every < 1:
         print("error: --budget, --windows, --samples, --heun-steps and --eval-every must be positive", file=sys.stderr)
         return 2
     try:
@@ -192,12 +212,18 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps(scores, indent=1), flush=True)
 
     started = time.perf_counter()
-    train = PriorCachedWindows(WindowDataset(splits_dir(run_dir) / "train.zarr"), prior, chunk)
+    train_data = WindowDataset(splits_dir(run_dir) / "train.zarr")
+    kept = args.train_windows or len(train_data)
+    train_rows = torch.randperm(len(train_data), generator=torch.Generator().manual_seed(args.seed + 3))[:kept]
+    train = PriorCachedWindows(WindowSubset(train_data, train_rows.sort().values), prior, chunk)
+    train_probe = train.get_batch(torch.arange(min(len(train), args.windows)))
+    train_probe = {k: v for k, v in train_probe.items() if torch.is_tensor(v)}
     cache_s = time.perf_counter() - started
     net = ResidualDiT(dit.config, MeshGraph.from_template(load_split_template(splits_dir(run_dir)), "cpu"))
     net.residual_scale.copy_(dit.residual_scale)
     net.scale_fitted.fill_(True)
-    curve = train_regressor(net, train, val, tcfg, args.budget, args.eval_every, args.seed + 2, chunk)
+    curve = train_regressor(net, train, val, tcfg, args.budget, args.eval_every, args.seed + 2, chunk,
+                            train_probe=train_probe)
     best = min(point["mse"] for point in curve)
     scores["regression bound (same backbone)"] = curve[-1]["mse"]
 
@@ -211,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
         f"- residual rms over vertices, steps and coordinates: "
         f"{float((future_displacements(val['hist'], val['future']) - prior_disp).pow(2).mean().sqrt()):.2e} m; "
         f"the DiT's sample spread (std over {args.samples} samples, rms): {spread:.2e} m",
-        f"- regressor: {len(train)} training windows (prior cached in {cache_s:.0f} s), {curve[-1]['step']} steps x "
+        f"- regressor: {len(train)} of {len(train_data)} training windows (prior cached in {cache_s:.0f} s), {curve[-1]['step']} steps x "
         f"{tcfg.batch_size} in {curve[-1]['minutes']:.1f} min, lr {tcfg.lr}; best {best:.3f}; over its last fifth "
         f"{fifth[0]['mse']:.3f} -> {fifth[-1]['mse']:.3f}",
         f"- **explained by the backbone's regression: {100 * (1 - curve[-1]['mse'] / base):.1f} %** of the prior's "
@@ -219,11 +245,13 @@ def main(argv: list[str] | None = None) -> int:
         "",
         *table,
         "",
-        "| regressor step | minutes | window Global MSE |",
-        "|---:|---:|---:|",
-        *[f"| {p['step']} | {p['minutes']:.1f} | {p['mse']:.3f} |" for p in curve],
+        f"| regressor step | minutes | validation window Global MSE | on {len(train_probe['hist'])} of its training "
+        "windows |",
+        "|---:|---:|---:|---:|",
+        *[f"| {p['step']} | {p['minutes']:.1f} | {p['mse']:.3f} | {p['train_mse']:.3f} |" for p in curve],
     ])
-    settings = [f"run {run_dir.name}", f"{torch.get_num_threads()} threads"]
+    settings = [f"run {run_dir.name}", f"{len(train)} training windows" if args.train_windows else "",
+                f"{torch.get_num_threads()} threads"]
     preamble = "# The residual bound: what the Residual DiT could take off the prior\n\n" + __doc__.split("\n\n    python")[0]
     write_results(args.out, preamble, "cpu", settings, body, argv)
     print(f"wrote {args.out}")
