@@ -133,6 +133,7 @@ def train_regressor(net: ResidualDiT, train: PriorCachedWindows, val: dict[str, 
         print(f"  regressor step {step:>6}  {curve[-1]['minutes']:5.1f} min  window MSE {curve[-1]['mse']:.3f}"
               f"  (training windows {curve[-1]['train_mse']:.3f})", flush=True)
 
+    evaluate()  # step 0: a fresh network outputs 0 (adaLN-Zero), so this is the prior's own error
     net.train()
     while (elapsed := time.perf_counter() - start) < budget_s and (max_steps is None or step < max_steps):
         if step == 50 and max_steps is None:

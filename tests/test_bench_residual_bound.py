@@ -67,7 +67,8 @@ def test_the_regressor_learns_a_predictable_residual(bound):
     tcfg = TrainConfig(steps=150, batch_size=16, lr=3e-3, warmup_steps=10, weight_decay=0.0)
     curve = bound.train_regressor(net, train, val_batch, tcfg, budget_s=120.0, eval_every=50, seed=0, chunk=8,
                                   max_steps=150)
-    assert [p["step"] for p in curve] == [50, 100, 150]
+    assert [p["step"] for p in curve] == [0, 50, 100, 150]
+    assert curve[0]["mse"] == pytest.approx(before)  # a fresh network outputs 0: the prior's own error
     assert curve[-1]["mse"] < 0.1 * before  # a constant residual is explained almost whole
 
 
