@@ -41,17 +41,27 @@ VERSIONED = ("torch", "warp-lang", "newton", "numpy", "zarr")  # what shapes the
 
 
 def git_commit() -> str:
-    """Short HEAD commit, "+dirty" when tracked files differ from it; MPD_COMMIT if set; else "unknown"."""
+    """MPD_COMMIT if set; else the short HEAD commit as it was when this module was imported (the benchmark's start:
+    what is edited or committed while it runs is not what ran), "+dirty" when tracked files outside results/
+    differed from it then (a results file rewritten by an earlier benchmark is not code); else "unknown"."""
     if os.environ.get("MPD_COMMIT"):
         return os.environ["MPD_COMMIT"]
+    return _COMMIT_AT_START
+
+
+def head_commit() -> str:
+    """The short HEAD commit now, "+dirty" when tracked files outside results/ differ from it; "unknown" without git."""
     try:
         head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
                               check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
-                               capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
+                                ":(exclude)results"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return head + ("+dirty" if dirty else "")
+
+
+_COMMIT_AT_START = head_commit()
 
 
 def cpu_model() -> str:

@@ -2,6 +2,7 @@
 file, and the committed results files in that format."""
 
 import re
+import subprocess
 import sys
 from pathlib import Path
 
@@ -77,3 +78,25 @@ def test_committed_results_files_keep_the_one_section_format(path):
     if keys:  # a bench's file (a note written by hand has none): every heading belongs to a section
         outside = re.sub(r"<!-- section: (.+?) -->.*?<!-- end section: \1 -->", "", text, flags=re.DOTALL)
         assert not re.search(r"^## ", outside, re.MULTILINE), f"{path.name}: a `## ` heading outside every section"
+
+
+def test_the_commit_is_taken_when_the_benchmark_starts_and_results_files_do_not_make_it_dirty(bench_script,
+                                                                                                 monkeypatch, tmp_path):
+    provenance = bench_script("provenance")
+    monkeypatch.delenv("MPD_COMMIT", raising=False)
+    at_start = provenance.git_commit()
+    assert at_start == provenance.head_commit()
+    monkeypatch.setattr(provenance, "ROOT", tmp_path)  # no repository there: "now" changes, the start does not
+    assert provenance.head_commit() == "unknown" and provenance.git_commit() == at_start
+    repo = tmp_path / "repo"
+    (repo / "results").mkdir(parents=True)
+    (repo / "bench.py").write_text("a\n")
+    (repo / "results" / "r.md").write_text("1\n")
+    git = ["git", "-c", "user.name=t", "-c", "user.email=t@t", "-C", str(repo)]
+    for args in (["init", "-q"], ["add", "."], ["commit", "-qm", "c"]):
+        subprocess.run(git + args, check=True, capture_output=True)
+    monkeypatch.setattr(provenance, "ROOT", repo)
+    (repo / "results" / "r.md").write_text("2\n")
+    assert not provenance.head_commit().endswith("+dirty")  # a rewritten results file is not code
+    (repo / "bench.py").write_text("b\n")
+    assert provenance.head_commit().endswith("+dirty")
