@@ -39,11 +39,11 @@ if str(ROOT) not in sys.path:
 from bench.provenance import write_results  # noqa: E402
 from dataset.loader import WindowDataset, load_split_template  # noqa: E402
 from models.decoder import future_displacements, integrate_displacements  # noqa: E402
-from models.flow import SOLVERS  # noqa: E402
 from models.graph import MeshGraph  # noqa: E402
 from models.residual_dit import ResidualDiT  # noqa: E402
 from pipeline.config import load_config, run_dir_for  # noqa: E402
 from pipeline.metrics import per_step_mse  # noqa: E402
+from pipeline.predictors import KinematicPredictor  # noqa: E402
 from pipeline.stages import PriorCachedWindows, load_trained, splits_dir  # noqa: E402
 from pipeline.trainer import lr_factor, make_optimizer  # noqa: E402
 
@@ -61,28 +61,11 @@ def window_mse(batch: dict[str, torch.Tensor], disp: torch.Tensor) -> float:
     return float(per_step_mse(pred, batch["future"]).mean()) / UNIT
 
 
-def hold_still(batch: dict[str, torch.Tensor], prior_disp: torch.Tensor) -> torch.Tensor:
-    """Free vertices stay at q_t; grasped ones move as the prior moves them (exactly on the command)."""
-    grasp = batch["grasp_mask"].bool()[:, None, :, None]
-    return torch.where(grasp, prior_disp, torch.zeros_like(prior_disp))
-
-
 def regressed_residual(net: ResidualDiT, batch: dict[str, torch.Tensor], prior_disp: torch.Tensor) -> torch.Tensor:
     """The regressor's normalized residual (B, H, N, 3): the velocity head read at X = 0, tau = 0."""
     ctx = net.context(batch, prior_disp)
     x = torch.zeros_like(prior_disp)
     return net.velocity(x, torch.zeros(x.shape[0], device=x.device), ctx)
-
-
-@torch.no_grad()
-def sampled_residual(dit: ResidualDiT, batch: dict[str, torch.Tensor], prior_disp: torch.Tensor, steps: int,
-                     generator: torch.Generator) -> torch.Tensor:
-    """One Heun sample of the physical residual per window (B, H, N, 3), eager, float32."""
-    ctx = dit.context(batch, prior_disp)
-    free4 = ctx.free[:, None, :, None]
-    x0 = torch.randn(prior_disp.shape, generator=generator).to(prior_disp.device) * free4
-    x1 = SOLVERS["heun"](lambda x, tau: dit.velocity(x, tau, ctx), x0, steps, project=lambda z: z * free4)
-    return x1 * dit.residual_scale
 
 
 class WindowSubset:
@@ -174,8 +157,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "residual-bound.md")
     args = parser.parse_args(argv)
-    if args.budget <= 0 or args.windows < 1 or args.train_windows < 0 or args.samples < 1 or args.heun_steps < 1 or args.eval_every < 1:
-        print("error: --budget, --windows, --samples, --heun-steps and --eval-every must be positive", file=sys.stderr)
+    if (args.budget <= 0 or args.windows < 1 or args.train_windows < 0 or args.samples < 1 or args.heun_steps < 1
+            or args.eval_every < 1):
+        print("error: --budget, --windows, --samples, --heun-steps and --eval-every must be positive, "
+              "--train-windows at least 0", file=sys.stderr)
         return 2
     try:
         cfg = load_config(args.config)
@@ -193,18 +178,19 @@ def main(argv: list[str] | None = None) -> int:
 
     val_data = WindowDataset(splits_dir(run_dir) / "val.zarr")
     rows = torch.randperm(len(val_data), generator=torch.Generator().manual_seed(args.seed))[:args.windows]
-    val = PriorCachedWindows(val_data, prior, chunk).get_batch(rows.sort().values)
+    val = PriorCachedWindows(WindowSubset(val_data, rows.sort().values), prior, chunk).get_batch(
+        torch.arange(len(rows)))
     val = {k: v for k, v in val.items() if torch.is_tensor(v)}
     prior_disp = val["prior_disp"]
-    scores = {"Hold-still": window_mse(val, hold_still(val, prior_disp)), "GNN-Only (the prior)":
-              window_mse(val, prior_disp)}
+    hold_disp = future_displacements(val["hist"], KinematicPredictor(0.0).predict(val))  # Hold-still's steps
+    scores = {"Hold-still": window_mse(val, hold_disp), "GNN-Only (the prior)": window_mse(val, prior_disp)}
     print(f"prior {scores['GNN-Only (the prior)']:.3f}, hold-still {scores['Hold-still']:.3f}", flush=True)
 
     generator = torch.Generator().manual_seed(args.seed + 1)
     samples = []
     for _ in range(args.samples):
-        samples.append(torch.cat([sampled_residual(dit, b, b["prior_disp"], args.heun_steps, generator)
-                                  for b in chunks(val, chunk)]))
+        samples.append(torch.cat([dit.sample(b, b["prior_disp"], steps=args.heun_steps, generator=generator,
+                                             acceleration="none") for b in chunks(val, chunk)]))
     one = samples[0]
     scores["Residual DiT sample, gamma 1"] = window_mse(val, prior_disp + one)
     scores["Residual DiT sample, gamma 0.5"] = window_mse(val, prior_disp + 0.5 * one)
@@ -238,8 +224,9 @@ def main(argv: list[str] | None = None) -> int:
         f"- residual rms over vertices, steps and coordinates: "
         f"{float((future_displacements(val['hist'], val['future']) - prior_disp).pow(2).mean().sqrt()):.2e} m; "
         f"the DiT's sample spread (std over {args.samples} samples, rms): {spread:.2e} m",
-        f"- regressor: {len(train)} of {len(train_data)} training windows (prior cached in {cache_s:.0f} s), {curve[-1]['step']} steps x "
-        f"{tcfg.batch_size} in {curve[-1]['minutes']:.1f} min, lr {tcfg.lr}; best {best:.3f}; over its last fifth "
+        f"- regressor: {len(train)} of {len(train_data)} training windows (prior cached in {cache_s:.0f} s), "
+        f"{curve[-1]['step']} steps x {tcfg.batch_size} in {curve[-1]['minutes']:.1f} min, lr {tcfg.lr}; "
+        f"best {best:.3f}; over its last fifth "
         f"{fifth[0]['mse']:.3f} -> {fifth[-1]['mse']:.3f}",
         f"- **explained by the backbone's regression: {100 * (1 - curve[-1]['mse'] / base):.1f} %** of the prior's "
         "window error",
@@ -253,7 +240,8 @@ def main(argv: list[str] | None = None) -> int:
     ])
     settings = [f"run {run_dir.name}", f"{len(train)} training windows" if args.train_windows else "",
                 f"{torch.get_num_threads()} threads"]
-    preamble = "# The residual bound: what the Residual DiT could take off the prior\n\n" + __doc__.split("\n\n    python")[0]
+    preamble = ("# The residual bound: what the Residual DiT could take off the prior\n\n"
+                + __doc__.split("\n\n    python")[0])
     write_results(args.out, preamble, "cpu", settings, body, argv)
     print(f"wrote {args.out}")
     return 0

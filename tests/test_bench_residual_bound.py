@@ -24,14 +24,13 @@ def windows(template, count: int, seed: int):
     return synthetic_windows(template, count, "cpu", seed)
 
 
-def test_window_mse_is_zero_for_the_truth_and_hold_still_keeps_free_vertices(bound):
+def test_window_mse_is_zero_for_the_truth_and_is_the_mean_squared_error_of_the_positions(bound):
     template = grid_template(4, 4)
     batch = windows(template, 3, 0)
     truth = future_displacements(batch["hist"], batch["future"])                  # (B, H, N, 3)
     assert bound.window_mse(batch, truth) < 1e-9
-    held = bound.hold_still(batch, truth)
     grasp = batch["grasp_mask"][:, None, :, None].expand_as(truth)
-    assert torch.equal(held[grasp], truth[grasp]) and not held[~grasp].any()
+    held = torch.where(grasp, truth, torch.zeros_like(truth))  # free vertices stay at q_t
     expected = (batch["future"] - batch["hist"][:, -1:]).pow(2)
     expected = torch.where(grasp, torch.zeros_like(expected), expected).mean() / 1e-5
     assert bound.window_mse(batch, held) == pytest.approx(float(expected), rel=1e-5)
