@@ -61,6 +61,15 @@ def window_mse(batch: dict[str, torch.Tensor], disp: torch.Tensor) -> float:
     return float(per_step_mse(pred, batch["future"]).mean()) / UNIT
 
 
+def sampled_error_ratio(explained: float, gamma: float) -> float:
+    """E|R - gamma S|^2 / E|R|^2 for a residual R and an independent draw S from R's conditional distribution, when a
+    fraction `explained` of E|R|^2 is the conditional mean's (m) and the rest the spread (sigma^2):
+    (1 - gamma)^2 |m|^2 + (1 + gamma^2) sigma^2. A perfect sampler thus gains at most explained^2 (at gamma =
+    explained), and at gamma 1 it doubles the unexplained part: it pays only where most of the residual is explained."""
+    f = min(max(explained, 0.0), 1.0)
+    return (1.0 - gamma) ** 2 * f + (1.0 + gamma**2) * (1.0 - f)
+
+
 def regressed_residual(net: ResidualDiT, batch: dict[str, torch.Tensor], prior_disp: torch.Tensor) -> torch.Tensor:
     """The regressor's normalized residual (B, H, N, 3): the velocity head read at X = 0, tau = 0."""
     ctx = net.context(batch, prior_disp)
@@ -215,6 +224,8 @@ def main(argv: list[str] | None = None) -> int:
     scores["regression bound (same backbone)"] = curve[-1]["mse"]
 
     base = scores["GNN-Only (the prior)"]
+    explained = 1 - curve[-1]["mse"] / base
+    gamma_best = min(max(explained, 0.0), 1.0)
     table = ["| predictor | window Global MSE (1e-5 m^2) | vs the prior |", "|---|---:|---:|"]
     table += [f"| {name} | {value:.3f} | {100 * (value / base - 1):+.1f} % |" for name, value in scores.items()]
     fifth = [p for p in curve if p["minutes"] >= 0.8 * curve[-1]["minutes"]]
@@ -228,8 +239,10 @@ def main(argv: list[str] | None = None) -> int:
         f"{curve[-1]['step']} steps x {tcfg.batch_size} in {curve[-1]['minutes']:.1f} min, lr {tcfg.lr}; "
         f"best {best:.3f}; over its last fifth "
         f"{fifth[0]['mse']:.3f} -> {fifth[-1]['mse']:.3f}",
-        f"- **explained by the backbone's regression: {100 * (1 - curve[-1]['mse'] / base):.1f} %** of the prior's "
-        "window error",
+        f"- **explained by the backbone's regression: {100 * explained:.1f} %** of the prior's window error",
+        f"- what that allows a sampler exact to the residual's conditional distribution (its mean the regressor's, the "
+        f"rest spread; `sampled_error_ratio`): at best {100 * (sampled_error_ratio(explained, gamma_best) - 1):+.1f} "
+        f"% at gamma = {gamma_best:.2f}, {100 * (sampled_error_ratio(explained, 1.0) - 1):+.1f} % at gamma 1",
         "",
         *table,
         "",

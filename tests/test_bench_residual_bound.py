@@ -36,6 +36,25 @@ def test_window_mse_is_zero_for_the_truth_and_is_the_mean_squared_error_of_the_p
     assert bound.window_mse(batch, held) == pytest.approx(float(expected), rel=1e-5)
 
 
+@pytest.mark.parametrize("explained", [0.1, 0.5, 0.9])
+def test_sampled_error_ratio_matches_independent_draws_from_the_residuals_distribution(bound, explained):
+    # R = m + sigma z, S = m + sigma z' (z, z' independent): |m|^2 is the explained share of E|R|^2.
+    generator = torch.Generator().manual_seed(0)
+    n = 400_000
+    mean = torch.full((n,), explained**0.5)
+    spread = (1 - explained) ** 0.5
+    residual = mean + spread * torch.randn(n, generator=generator)
+    draw = mean + spread * torch.randn(n, generator=generator)
+    for gamma in (0.0, explained, 0.5, 1.0):
+        measured = float((residual - gamma * draw).pow(2).mean() / residual.pow(2).mean())
+        assert bound.sampled_error_ratio(explained, gamma) == pytest.approx(measured, abs=0.01)
+    # its best gamma is the explained share, and the best gain its square
+    gammas = torch.linspace(0, 1, 101).tolist()
+    best = min(gammas, key=lambda g: bound.sampled_error_ratio(explained, g))
+    assert best == pytest.approx(explained, abs=0.01)
+    assert bound.sampled_error_ratio(explained, explained) == pytest.approx(1 - explained**2)
+
+
 class OffsetPrior:
     """Windows whose prior lags the truth by a fixed 2 mm per step in x at the free vertices: a residual that is a
     constant, so a regressor must explain nearly all of it."""
