@@ -31,7 +31,7 @@ from clothsim.tasks import TASK_NAMES  # noqa: E402
 from dataset.loader import EpisodeDataset, load_split_template  # noqa: E402
 from models.graph import MeshGraph  # noqa: E402
 from pipeline.checkpoint import load_model_checkpoint  # noqa: E402
-from pipeline.evaluate import score_predictor  # noqa: E402
+from pipeline.evaluate import evaluate_methods  # noqa: E402
 from pipeline.predictors import build_predictor  # noqa: E402
 from pipeline.rollout import select_episodes  # noqa: E402
 from pipeline.stages import checkpoint_path, load_trained, splits_dir  # noqa: E402
@@ -112,28 +112,22 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: every test episode of {args.runs[-1]} is in some run's train or val split", file=sys.stderr)
         return 2
     episodes = test.as_tensors("cpu", rows=rows)
-    edges, rest = graph.mesh_edges, graph.rest_lengths
     predictors = {"Hold-still": build_predictor("hold", None, graph), "Constant-velocity": build_predictor("cv", None,
                                                                                                           graph)}
     for run_dir, prior in priors.items():
         predictors[f"GNN-Only, `{run_dir}` ({train_counts[run_dir]} training episodes)"] = build_predictor(
             "gnn", OnePrior(prior), graph)
-    scores = {}
-    for label, predictor in predictors.items():
-        summary = score_predictor(predictor, episodes, edges, rest, max(args.horizons), args.horizons, TASK_NAMES,
-                                  args.batch)
-        scores[label] = summary
+    scores = evaluate_methods(predictors, episodes, graph, args.horizons, TASK_NAMES, args.batch)
+    for label, summary in scores.items():
         print(label, [round(summary["overall"]["global_mse"][str(h)] / UNIT, 3) for h in args.horizons], flush=True)
 
     hold = scores["Hold-still"]["overall"]["global_mse"]
-    head = " | ".join(f"{h}-step" for h in args.horizons)
-    table = [f"| predictor | {head} | 15-step / Hold-still |" if 15 in args.horizons else f"| predictor | {head} |",
-             "|---|" + "---:|" * (len(args.horizons) + (15 in args.horizons))]
+    ratio = 15 in args.horizons  # the target is read at 15 steps
+    heads = [f"{h}-step" for h in args.horizons] + (["15-step / Hold-still"] if ratio else [])
+    table = ["| predictor | " + " | ".join(heads) + " |", "|---|" + "---:|" * len(heads)]
     for label, summary in scores.items():
         g = summary["overall"]["global_mse"]
-        cells = [f"{g[str(h)] / UNIT:.3f}" for h in args.horizons]
-        if 15 in args.horizons:
-            cells.append(f"{g['15'] / hold['15']:.3f}")
+        cells = [f"{g[str(h)] / UNIT:.3f}" for h in args.horizons] + ([f"{g['15'] / hold['15']:.3f}"] if ratio else [])
         table.append(f"| {label} | " + " | ".join(cells) + " |")
     tasks = np.bincount(episodes["task"].numpy(), minlength=len(TASK_NAMES))
     body = "\n".join([

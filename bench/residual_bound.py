@@ -61,12 +61,18 @@ def window_mse(batch: dict[str, torch.Tensor], disp: torch.Tensor) -> float:
     return float(per_step_mse(pred, batch["future"]).mean()) / UNIT
 
 
+def calibrated_gamma(explained: float) -> float:
+    """The gamma at which a sampler exact to the residual's conditional distribution gains most: the explained share,
+    clamped to [0, 1] (`sampled_error_ratio`)."""
+    return min(max(explained, 0.0), 1.0)
+
+
 def sampled_error_ratio(explained: float, gamma: float) -> float:
     """E|R - gamma S|^2 / E|R|^2 for a residual R and an independent draw S from R's conditional distribution, when a
     fraction `explained` of E|R|^2 is the conditional mean's (m) and the rest the spread (sigma^2):
     (1 - gamma)^2 |m|^2 + (1 + gamma^2) sigma^2. A perfect sampler thus gains at most explained^2 (at gamma =
     explained), and at gamma 1 it doubles the unexplained part: it pays only where most of the residual is explained."""
-    f = min(max(explained, 0.0), 1.0)
+    f = calibrated_gamma(explained)
     return (1.0 - gamma) ** 2 * f + (1.0 + gamma**2) * (1.0 - f)
 
 
@@ -225,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
 
     base = scores["GNN-Only (the prior)"]
     explained = 1 - curve[-1]["mse"] / base
-    gamma_best = min(max(explained, 0.0), 1.0)
+    gamma_best = calibrated_gamma(explained)
     table = ["| predictor | window Global MSE (1e-5 m^2) | vs the prior |", "|---|---:|---:|"]
     table += [f"| {name} | {value:.3f} | {100 * (value / base - 1):+.1f} % |" for name, value in scores.items()]
     fifth = [p for p in curve if p["minutes"] >= 0.8 * curve[-1]["minutes"]]
