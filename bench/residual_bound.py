@@ -28,6 +28,7 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -106,32 +107,35 @@ def chunks(batch: dict[str, torch.Tensor], size: int):
 #                                                 Regression bound
 # --------------------------------------------------------------------------------------------------------------------
 
-def train_regressor(net: ResidualDiT, train: PriorCachedWindows, val: dict[str, torch.Tensor], tcfg, budget_s: float,
-                    eval_every: int, seed: int, chunk: int, max_steps: int | None = None,
-                    train_probe: dict[str, torch.Tensor] | None = None) -> list[dict]:
-    """Train `net` as a regressor of R_bar for budget_s seconds or max_steps steps, whichever ends first (the
-    residual stage's optimizer, batch, warmup and cosine, the cosine's length the given steps or estimated from the
-    first 50 steps' rate); returns its validation curve (and its error on `train_probe`, training windows, where
-    given: a validation error that stalls while the training error falls is a regressor short of data)."""
+def regression_loss(net: ResidualDiT, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Squared error of the regressed R_bar on free vertices, pooled over the batch's free coordinates."""
+    target = net.normalized_residual(batch, batch["prior_disp"])                   # (B, H, N, 3)
+    free = (~batch["grasp_mask"].bool()).float()[:, None, :, None]
+    pred = regressed_residual(net, batch, batch["prior_disp"])
+    return ((pred - target).pow(2) * free).sum() / (free.sum() * target.shape[1] * 3)
+
+
+def train_timed(net: ResidualDiT, train: PriorCachedWindows, tcfg, budget_s: float, eval_every: int, seed: int,
+                step_loss: Callable[[ResidualDiT, dict[str, torch.Tensor]], torch.Tensor],
+                evaluate: Callable[[], dict], max_steps: int | None = None, label: str = "") -> list[dict]:
+    """Train `net` on `step_loss` for budget_s seconds or max_steps steps, whichever ends first (the residual
+    stage's optimizer, batch, warmup and cosine, the cosine's length the given steps or estimated from the first 50
+    steps' rate); `evaluate()` (in eval mode) returns a dict of scores, logged at step 0, every `eval_every` steps
+    and at the end. Returns the curve: one dict per evaluation with its step and minutes."""
     opt = make_optimizer(net, tcfg)
     generator = torch.Generator().manual_seed(seed)
     curve, step, total, start = [], 0, max_steps, time.perf_counter()
 
-    @torch.no_grad()
-    def corrected(windows: dict[str, torch.Tensor]) -> float:
-        disp = torch.cat([b["prior_disp"] + regressed_residual(net, b, b["prior_disp"]) * net.residual_scale
-                          for b in chunks(windows, chunk)])
-        return window_mse(windows, disp)
-
-    def evaluate() -> None:
+    def record() -> None:
         net.eval()
-        curve.append({"step": step, "minutes": (time.perf_counter() - start) / 60, "mse": corrected(val),
-                      "train_mse": corrected(train_probe) if train_probe is not None else math.nan})
+        with torch.no_grad():
+            scores = evaluate()
         net.train()
-        print(f"  regressor step {step:>6}  {curve[-1]['minutes']:5.1f} min  window MSE {curve[-1]['mse']:.3f}"
-              f"  (training windows {curve[-1]['train_mse']:.3f})", flush=True)
+        curve.append({"step": step, "minutes": (time.perf_counter() - start) / 60, **scores})
+        shown = "  ".join(f"{k} {v:.3f}" for k, v in scores.items())
+        print(f"  {label} step {step:>6}  {curve[-1]['minutes']:5.1f} min  {shown}", flush=True)
 
-    evaluate()  # step 0: a fresh network outputs 0 (adaLN-Zero), so this is the prior's own error
+    record()
     net.train()
     while (elapsed := time.perf_counter() - start) < budget_s and (max_steps is None or step < max_steps):
         if step == 50 and max_steps is None:
@@ -139,19 +143,36 @@ def train_regressor(net: ResidualDiT, train: PriorCachedWindows, val: dict[str, 
         for group in opt.param_groups:
             group["lr"] = tcfg.lr * lr_factor(step, tcfg, total if total else 10**9)
         batch = train.get_batch(torch.randint(0, len(train), (tcfg.batch_size,), generator=generator))
-        target = net.normalized_residual(batch, batch["prior_disp"])               # (B, H, N, 3)
-        free = (~batch["grasp_mask"].bool()).float()[:, None, :, None]
-        pred = regressed_residual(net, batch, batch["prior_disp"])
-        loss = ((pred - target).pow(2) * free).sum() / (free.sum() * target.shape[1] * 3)
+        loss = step_loss(net, batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         step += 1
         if step % eval_every == 0:
-            evaluate()
-    if not curve or curve[-1]["step"] != step:
-        evaluate()
+            record()
+    if curve[-1]["step"] != step:
+        record()
     return curve
+
+
+def train_regressor(net: ResidualDiT, train: PriorCachedWindows, val: dict[str, torch.Tensor], tcfg, budget_s: float,
+                    eval_every: int, seed: int, chunk: int, max_steps: int | None = None,
+                    train_probe: dict[str, torch.Tensor] | None = None) -> list[dict]:
+    """Train `net` as a regressor of R_bar (`train_timed` on `regression_loss`); returns its validation curve
+    (`mse`, and `train_mse` on `train_probe`, training windows, where given: a validation error that stalls while
+    the training error falls is a regressor short of data). Step 0 is the prior's own error (a fresh network
+    outputs 0, adaLN-Zero)."""
+
+    def corrected(windows: dict[str, torch.Tensor]) -> float:
+        disp = torch.cat([b["prior_disp"] + regressed_residual(net, b, b["prior_disp"]) * net.residual_scale
+                          for b in chunks(windows, chunk)])
+        return window_mse(windows, disp)
+
+    def evaluate() -> dict:
+        return {"mse": corrected(val), "train_mse": corrected(train_probe) if train_probe is not None else math.nan}
+
+    return train_timed(net, train, tcfg, budget_s, eval_every, seed, regression_loss, evaluate, max_steps,
+                       label="regressor")
 
 
 # --------------------------------------------------------------------------------------------------------------------

@@ -34,6 +34,8 @@ from models.graph import MeshGraph
 
 SAMPLER_ACCELERATIONS = ("none", "cuda_graph", "compile")
 PRIOR_TOKEN_LAYOUTS = ("joint", "summed")
+PREDICTIONS = ("velocity", "sample", "preconditioned")  # what the backbone's output is (see ResidualDiTConfig)
+FLOW_LOSSES = ("velocity", "endpoint", "balanced")  # what the training loss compares (see ResidualDiTConfig)
 COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")  # torch.compile's
 FRAME_CHANNELS = 7       # 3 + 3 + grasp mask, for history and residual frames alike
 PRIOR_CHANNELS = 7       # increment (3) + cumulative (3) + grasp indicator
@@ -52,6 +54,23 @@ class ResidualDiTConfig:
     sampler_acceleration: "cuda_graph" captures one velocity evaluation in a CUDA graph per sampling call,
     "compile" runs each evaluation (frames, backbone, mask) through torch.compile in `compile_mode` ("default", or e.g.
     "max-autotune-no-cudagraphs": fused matmul kernels searched at a longer compile); both only on CUDA.
+    prediction: what the backbone outputs. "velocity" (the paper's) is v_phi itself; "sample" is a prediction
+    R_hat of the endpoint X_1, and v_phi = (R_hat - X_tau) / max(1 - tau, sample_tau_floor), the velocity of the
+    straight line from X_tau to R_hat (the linear path's, so the loss and the ODE are the paper's). Why: a velocity
+    head must reproduce -eps (unit variance per coordinate) to within the residual's ~0.2 rms before its output says
+    anything about the residual; an endpoint head at tau = 0 is a plain regressor of the conditional mean.
+    "preconditioned" (EDM's preconditioning, for this linear path) gives the network unit-variance input and
+    target at every tau and carries X_tau to the output analytically: with sigma the rms of R_bar (fitted with S) and
+    s^2 = (1 - tau)^2 + tau^2 sigma^2 (the variance of X_tau), the endpoint is R_hat = c_skip X_tau + c_out F(X_tau / s)
+    with c_skip = tau sigma^2 / s^2 (the posterior mean of R_bar were it Gaussian) and c_out = sigma (1 - tau) / s (its
+    posterior std), i.e. v_phi = ((tau sigma^2 - (1 - tau)) X_tau + sigma s F) / s^2, finite at tau = 1: the network
+    never has to copy its input, which a token of width D cannot do for the patch's H x slots x 3 noise values.
+    flow_loss: "velocity" is the paper's L_flow, |v_hat - u*|^2; "endpoint" compares the endpoint the velocity
+    points to, X_tau + (1 - tau) v_hat, with R_bar: the same loss weighted by (1 - tau)^2, so that the flow times
+    near 1 (where the endpoint is X_tau itself, nothing to learn) do not outweigh those near 0 (where the endpoint
+    is the conditional mean) up to 1 / floor^2-fold, as they do for an endpoint head under the velocity loss.
+    "balanced" (the preconditioned head only) weights the velocity loss by s^2 / sigma^2, so that it is |F - F*|^2:
+    the same weight at every tau (EDM's), where the velocity loss weights tau = 1 1 / sigma^2-fold over tau = 0.
     """
 
     backbone: DiTConfig = field(default_factory=lambda: DIT_SIZES["B"])
@@ -66,6 +85,9 @@ class ResidualDiTConfig:
     sampler_acceleration: str = "cuda_graph"
     compile_mode: str = "default"
     prior_tokens: str = "joint"     # PRIOR_TOKEN_LAYOUTS: own tokens, or summed into the patch tokens
+    prediction: str = "velocity"    # PREDICTIONS: the head is v_phi, or the endpoint R_hat
+    sample_tau_floor: float = 0.05  # "sample": 1 - tau is floored here, so v_phi stays finite at tau -> 1
+    flow_loss: str = "velocity"     # FLOW_LOSSES: the paper's velocity loss, or the endpoint's
 
     def validate(self) -> None:
         self.backbone.validate()
@@ -82,6 +104,15 @@ class ResidualDiTConfig:
             raise ValueError(f"unknown compile_mode {self.compile_mode!r}; expected one of {COMPILE_MODES}")
         if self.prior_tokens not in PRIOR_TOKEN_LAYOUTS:
             raise ValueError(f"unknown prior_tokens {self.prior_tokens!r}; expected one of {PRIOR_TOKEN_LAYOUTS}")
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"unknown prediction {self.prediction!r}; expected one of {PREDICTIONS}")
+        if self.flow_loss not in FLOW_LOSSES:
+            raise ValueError(f"unknown flow_loss {self.flow_loss!r}; expected one of {FLOW_LOSSES}")
+        if self.flow_loss == "balanced" and self.prediction != "preconditioned":
+            raise ValueError("flow_loss 'balanced' weights the loss by the preconditioned head's s^2 / sigma^2: it "
+                             "needs prediction 'preconditioned'")
+        if not 0.0 < self.sample_tau_floor <= 1.0:
+            raise ValueError(f"sample_tau_floor must be in (0, 1], got {self.sample_tau_floor}")
         if self.sampler_acceleration not in SAMPLER_ACCELERATIONS:
             raise ValueError(f"unknown sampler_acceleration {self.sampler_acceleration!r}; "
                              f"expected one of {SAMPLER_ACCELERATIONS}")
@@ -126,6 +157,9 @@ class ResidualDiT(nn.Module):
                              persistent=False)
         self.register_buffer("residual_scale", torch.ones(3))                      # S, set by fit_scale
         self.register_buffer("scale_fitted", torch.tensor(False))
+        # sigma, the rms of R_bar over free coordinates (set by fit_scale); saved only where the head uses it, so
+        # checkpoints of the other heads keep their keys
+        self.register_buffer("residual_rms", torch.tensor(1.0), persistent=config.prediction == "preconditioned")
         self._scale_known_fitted = False  # host-side memo of scale_fitted == True (a state-dict load clears it)
         self.register_load_state_dict_post_hook(lambda module, _keys: setattr(module, "_scale_known_fitted", False))
         self.path = LinearPath()
@@ -154,8 +188,16 @@ class ResidualDiT(nn.Module):
         rank = math.ceil(self.config.scale_quantile * (values.shape[0] - 1)) + 1     # torch.quantile 'higher'
         scale = values.kthvalue(rank, dim=0).values.clamp_min(1e-8)                # (3,)
         self.residual_scale.copy_(scale.to(self.residual_scale))
+        self.residual_rms.fill_(self.normalized_rms(residual, grasp_mask, scale))
         self.scale_fitted.fill_(True)
         return self.residual_scale.clone()
+
+    @staticmethod
+    def normalized_rms(residual: torch.Tensor, grasp_mask: torch.Tensor, scale: torch.Tensor) -> float:
+        """sigma: the rms of clip(R* / S, -1, 1) over the free vertices' coordinates of residuals (M, H, N, 3)."""
+        free = ~grasp_mask.bool()
+        values = torch.clamp(residual.detach().float() / scale.float(), -1.0, 1.0).permute(0, 2, 1, 3)[free]
+        return float(values.pow(2).mean().sqrt().clamp_min(1e-6))
 
     def normalized_residual(self, batch: dict[str, torch.Tensor], prior_disp: torch.Tensor) -> torch.Tensor:
         """R_bar = F_H * clip((dQ* - P^G) / S, -1, 1): (B, H, N, 3)."""
@@ -210,11 +252,21 @@ class ResidualDiT(nn.Module):
                         patch_cond: torch.Tensor | None, grasp: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
         """`velocity` on the context's tensors: what `compiled_velocity` compiles, so the frame concatenation and
         the free-vertex mask are compiled with the backbone (eager, the concatenation was 5 % of an evaluation)."""
-        residual_frames = torch.cat([x.to(history.dtype), torch.zeros_like(x, dtype=history.dtype), grasp],
+        head = self.config.prediction
+        t = tau.float()[:, None, None, None]
+        if head == "preconditioned":
+            sigma = self.residual_rms.float()
+            s = ((1.0 - t) ** 2 + (t * sigma) ** 2).sqrt()                           # std of X_tau, (B, 1, 1, 1)
+        x_in = x / s if head == "preconditioned" else x
+        residual_frames = torch.cat([x_in.to(history.dtype), torch.zeros_like(x, dtype=history.dtype), grasp],
                                     dim=-1)                                          # (B, H, N, 7)
         frames = torch.cat([history, residual_frames], dim=1)                        # (B, K + H, N, 7)
-        v = self.net(frames, cond_tokens, tau, patch_cond=patch_cond)                # (B, H, N, 3)
-        return v.float() * free[:, None, :, None]
+        out = self.net(frames, cond_tokens, tau, patch_cond=patch_cond).float()      # (B, H, N, 3)
+        if head == "sample":                                                         # out is R_hat
+            out = (out - x.float()) / (1.0 - t).clamp_min(self.config.sample_tau_floor)
+        elif head == "preconditioned":                                               # out is F
+            out = ((t * sigma**2 - (1.0 - t)) * x.float() + sigma * s * out) / s**2
+        return out * free[:, None, :, None]
 
     # ----------------------------------------------------------------------------------------------------------------
     #                                              Training loss
@@ -235,7 +287,15 @@ class ResidualDiT(nn.Module):
         eps = torch.randn(target.shape, device=target.device, generator=generator) * free4
         tau = torch.rand(target.shape[0], device=target.device, generator=generator)
         point = self.path.sample(target, eps, tau)
-        loss = masked_velocity_loss(self.velocity(point.x_tau, tau, ctx), point.dx_tau, ctx.free)
+        velocity = self.velocity(point.x_tau, tau, ctx)                              # (B, H, N, 3)
+        t = tau[:, None, None, None]
+        if self.config.flow_loss == "endpoint":                                      # X_tau + (1 - tau) v vs R_bar
+            loss = masked_velocity_loss(point.x_tau + (1.0 - t) * velocity, target, ctx.free)
+        elif self.config.flow_loss == "balanced":                                    # |F - F*|^2: weight s^2 / sigma^2
+            weight = ((1.0 - t) ** 2 + (t * self.residual_rms) ** 2).sqrt() / self.residual_rms
+            loss = masked_velocity_loss(weight * velocity, weight * point.dx_tau, ctx.free)
+        else:
+            loss = masked_velocity_loss(velocity, point.dx_tau, ctx.free)
         clipped = ((target.abs() >= 1.0).float() * free4).sum() / (free4.sum() * target.shape[1] * 3)
         return loss, {"loss": loss.detach(), "clip_fraction": clipped.detach()}
 
@@ -246,10 +306,11 @@ class ResidualDiT(nn.Module):
     @torch.no_grad()
     def sample(self, batch: dict[str, torch.Tensor], prior_disp: torch.Tensor, steps: int | None = None,
                generator: torch.Generator | None = None, acceleration: str | None = None,
-               solver: str = "heun") -> torch.Tensor:
+               solver: str = "heun", x0: torch.Tensor | None = None) -> torch.Tensor:
         """Integrate from X_0 = F_H * eps0 to X_1; returns the physical residual S * X_1 (B, H, N, 3), exactly zero
         at grasped vertices. `steps` steps of `solver`: Heun (the paper's) spends 2 network evaluations per step
-        (default 50 = NFE 100), Euler 1."""
+        (default 50 = NFE 100), Euler 1. `x0` (B, H, N, 3), normalized, replaces the drawn noise (e.g. zeros: the
+        solve from the source's mean, a deterministic read of the velocity field)."""
         steps = self.config.sample_steps if steps is None else steps
         if solver not in SOLVERS:
             raise ValueError(f"unknown ODE solver {solver!r}; expected one of {', '.join(SOLVERS)}")
@@ -260,7 +321,11 @@ class ResidualDiT(nn.Module):
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=cuda):
             ctx = self.context(batch, prior_disp.float())
         free4 = ctx.free[:, None, :, None].float()
-        x0 = torch.randn(prior_disp.shape, device=prior_disp.device, generator=generator) * free4
+        if x0 is None:
+            x0 = torch.randn(prior_disp.shape, device=prior_disp.device, generator=generator)
+        elif x0.shape != prior_disp.shape:
+            raise ValueError(f"x0 {tuple(x0.shape)} does not match the residual's shape {tuple(prior_disp.shape)}")
+        x0 = x0.to(prior_disp.device, torch.float32) * free4
         evaluate = self.compiled_velocity(self.config.compile_mode) if acceleration == "compile" and cuda else None
 
         def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:

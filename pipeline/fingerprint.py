@@ -28,7 +28,8 @@ REPORT_KEYS = ("split", "figure_episodes_per_task", "snapshots", "start_frame", 
 EVAL_STAGE_KEYS = {"sweep": SWEEP_KEYS, "evaluate": EVALUATE_KEYS, "nfe": NFE_KEYS, "report": REPORT_KEYS}
 # Settings added after artifacts had recorded their fingerprints: an artifact that records no value for one was made
 # before it existed, i.e. with the value here (the behaviour of that time), and is compared as such.
-LATER_SETTINGS: dict[str, Any] = {"prior.grasp_context": False}
+LATER_SETTINGS: dict[str, Any] = {"prior.grasp_context": False, "residual.prediction": "velocity",
+                                  "residual.sample_tau_floor": 0.05, "residual.flow_loss": "velocity"}
 
 
 # ------------------------------------------------------------------------------------------------

@@ -4,6 +4,7 @@ import dataclasses
 
 import pytest
 import torch
+from residual_windows import OffsetPrior
 
 from clothsim.template import grid_template
 from models.decoder import future_displacements
@@ -53,23 +54,6 @@ def test_sampled_error_ratio_matches_independent_draws_from_the_residuals_distri
     best = min(gammas, key=lambda g: bound.sampled_error_ratio(explained, g))
     assert best == pytest.approx(explained, abs=0.01)
     assert bound.sampled_error_ratio(explained, explained) == pytest.approx(1 - explained**2)
-
-
-class OffsetPrior:
-    """Windows whose prior lags the truth by a fixed 2 mm per step in x at the free vertices: a residual that is a
-    constant, so a regressor must explain nearly all of it."""
-
-    def __init__(self, template, count: int):
-        self.batch = windows(template, count, 1)
-        truth = future_displacements(self.batch["hist"], self.batch["future"])
-        free = (~self.batch["grasp_mask"])[:, None, :, None].float()
-        self.batch["prior_disp"] = truth - free * torch.tensor([2e-3, 0.0, 0.0])
-
-    def __len__(self) -> int:
-        return self.batch["hist"].shape[0]
-
-    def get_batch(self, indices: torch.Tensor) -> dict[str, torch.Tensor]:
-        return {k: v[indices] for k, v in self.batch.items()}
 
 
 def test_the_regressor_learns_a_predictable_residual(bound):

@@ -12,10 +12,12 @@ from models.residual_dit import RESIDUAL_DIT_SIZES, ResidualDiT, ResidualDiTConf
 K, H = 3, 5
 
 
-def tiny_model(seed: int = 0, prior_tokens: str = "joint") -> ResidualDiT:
+def tiny_model(seed: int = 0, prior_tokens: str = "joint", prediction: str = "velocity",
+               flow_loss: str = "velocity") -> ResidualDiT:
     torch.manual_seed(seed)
     graph = MeshGraph.from_template(grid_template(4, 4, 0.05))
-    return ResidualDiT(ResidualDiTConfig(backbone=DIT_SIZES["XS"], sample_steps=8, prior_tokens=prior_tokens), graph)
+    return ResidualDiT(ResidualDiTConfig(backbone=DIT_SIZES["XS"], sample_steps=8, prior_tokens=prior_tokens,
+                                         prediction=prediction, flow_loss=flow_loss), graph)
 
 
 def windows(model: ResidualDiT, b: int, residual: torch.Tensor | None = None, seed: int = 0):
@@ -144,9 +146,12 @@ def test_loss_falls_on_a_handful_of_windows(prior_tokens):
     assert last < 0.7 * first, (first, last)
 
 
-def test_tiny_model_samples_the_conditional_mean():
+@pytest.mark.parametrize("prediction, flow_loss", [("velocity", "velocity"), ("sample", "velocity"),
+                                                   ("sample", "endpoint"), ("preconditioned", "velocity"),
+                                                   ("preconditioned", "balanced")])
+def test_tiny_model_samples_the_conditional_mean(prediction, flow_loss):
     """Toy conditional law: R = s * mu + 0.15 |mu| z, with the sign s read from the first planned action."""
-    model = tiny_model(seed=3)
+    model = tiny_model(seed=3, prediction=prediction, flow_loss=flow_loss)
     mu = torch.tensor([0.004, -0.002, 0.003])
 
     def toy(b: int, seed: int):
@@ -171,3 +176,71 @@ def test_tiny_model_samples_the_conditional_mean():
     for sign in (-1.0, 1.0):
         mean = sample[s == sign][:, :, 1:].mean(dim=(0, 1, 2))                      # over windows, steps, free vertices
         assert torch.allclose(mean, sign * mu, atol=0.2 * mu.abs().max()), (sign, mean)
+
+
+def test_endpoint_head_is_the_velocity_of_the_line_to_its_prediction():
+    """Same weights, two heads: the endpoint head's velocity is (net output - X_tau) / max(1 - tau, floor), the
+    velocity head's is the net output itself; both exactly zero at grasped vertices."""
+    velocity_head, batch, prior, ctx = fitted_context(4)
+    endpoint_head = tiny_model(prediction="sample")
+    endpoint_head.load_state_dict(velocity_head.state_dict())
+    x = torch.randn(4, H, 16, 3) * ctx.free[:, None, :, None]
+    tau = torch.tensor([0.0, 0.3, 0.9, 0.99])
+    out = velocity_head.velocity(x, tau, ctx)                                        # the raw head, masked
+    remaining = torch.tensor([1.0, 0.7, 0.1, 0.05])                                 # 1 - tau, floored at 0.05
+    expected = (out - x) / remaining[:, None, None, None]
+    assert torch.allclose(endpoint_head.velocity(x, tau, ctx), expected, atol=1e-5)
+    assert torch.all(endpoint_head.velocity(x, tau, ctx)[:, :, 0] == 0)
+    # one Euler step from any X_0 at tau = 0 lands on the endpoint the head predicts there (window 0 has tau = 0)
+    landed = endpoint_head.sample(batch, prior, steps=1, solver="euler", x0=x)
+    assert torch.allclose(landed[0], out[0] * endpoint_head.residual_scale, atol=1e-6)
+
+
+def test_sample_from_a_given_start_is_deterministic_and_checked():
+    model, batch, prior, _ = fitted_context(3)
+    zeros = torch.zeros_like(prior)
+    first, second = (model.sample(batch, prior, steps=3, x0=zeros) for _ in range(2))
+    assert torch.equal(first, second) and torch.all(first[:, :, 0] == 0)
+    drawn = model.sample(batch, prior, steps=3, generator=torch.Generator().manual_seed(0))
+    assert (drawn - first).abs().max() > 1e-6
+    with pytest.raises(ValueError, match="x0"):
+        model.sample(batch, prior, steps=3, x0=zeros[:, :2])
+
+
+@pytest.mark.parametrize("fields, message", [({"prediction": "noise"}, "unknown prediction"),
+                                             ({"sample_tau_floor": 0.0}, "sample_tau_floor"),
+                                             ({"flow_loss": "x"}, "unknown flow_loss"),
+                                             ({"flow_loss": "balanced"}, "needs prediction 'preconditioned'")])
+def test_config_rejects_an_unknown_head_loss_or_floor(fields, message):
+    with pytest.raises(ValueError, match=message):
+        ResidualDiTConfig(backbone=DIT_SIZES["XS"], **fields).validate()
+
+
+def test_preconditioned_head_scales_its_input_and_skips_it_to_the_output():
+    """Same weights: the preconditioned velocity is ((tau sigma^2 - (1 - tau)) x + sigma s F(x / s)) / s^2, F the raw
+    head (what a velocity head with these weights outputs at input x / s); at tau = 1 it is x + F, finite."""
+    velocity_head, batch, prior, ctx = fitted_context(4)
+    pre = tiny_model(prediction="preconditioned")
+    pre.load_state_dict(velocity_head.state_dict(), strict=False)                  # all but sigma
+    sigma = 0.3
+    pre.residual_rms.fill_(sigma)
+    x = torch.randn(4, H, 16, 3) * ctx.free[:, None, :, None]
+    tau = torch.tensor([0.0, 0.4, 0.8, 1.0])
+    t = tau[:, None, None, None]
+    s = ((1 - t) ** 2 + (t * sigma) ** 2).sqrt()
+    raw = velocity_head.velocity(x / s, tau, ctx)
+    expected = ((t * sigma**2 - (1 - t)) * x + sigma * s * raw) / s**2
+    got = pre.velocity(x, tau, ctx)
+    assert torch.allclose(got, expected, atol=1e-5) and torch.isfinite(got).all()
+    assert torch.allclose(got[3], x[3] + raw[3], atol=1e-5)
+    assert torch.all(got[:, :, 0] == 0)
+
+
+def test_sigma_is_the_rms_of_the_clipped_normalized_residual_and_saved_only_where_used():
+    model = tiny_model(prediction="preconditioned")
+    batch, _, r = windows(model, 8)
+    scale = model.fit_scale(r, batch["grasp_mask"])
+    free = ~batch["grasp_mask"]
+    expected = torch.clamp(r / scale, -1, 1).permute(0, 2, 1, 3)[free].pow(2).mean().sqrt()
+    assert abs(float(model.residual_rms) - float(expected)) < 1e-6
+    assert "residual_rms" in model.state_dict() and "residual_rms" not in tiny_model().state_dict()

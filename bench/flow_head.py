@@ -1,0 +1,243 @@
+"""Does the Residual DiT's flow matching find the residual's conditional mean? Fresh Residual DiTs of a finished
+run's size, one per variant of its output head and loss, trained for the same time on the same windows and prior,
+against a regressor of the same backbone; one-window errors on the run's validation windows.
+
+Variants, "<head>[/<loss>]" (`ResidualDiTConfig.prediction`, `.flow_loss`):
+- head "velocity" (the paper's) outputs v_phi; head "sample" outputs the endpoint R_hat, and
+  v_phi = (R_hat - X_tau) / max(1 - tau, floor). A velocity head at tau = 0 must output E[R | c] - eps, i.e. copy the
+  unit-variance noise to well within the residual's ~0.2 rms before its output says anything about the residual; an
+  endpoint head at tau = 0 is a regressor of E[R | c].
+  Head "preconditioned" (EDM's, for the linear path) feeds X_tau / s and outputs F with
+  R_hat = c_skip X_tau + c_out F: the network neither copies its input nor sees it at another scale at another tau.
+- loss "velocity" (the paper's L_flow, the default), "endpoint": |X_tau + (1 - tau) v_hat - R_bar|^2, the same loss
+  weighted by (1 - tau)^2, or "balanced" (preconditioned head): weighted by s^2 / sigma^2, i.e. |F - F*|^2.
+- "regressor": the backbone trained as a plain regressor of R_bar from X = 0, tau = 0 (`bench/residual_bound.py`):
+  what a flow whose samples sat at the conditional mean would reach in this time.
+All are sampled by the paper's Heun ODE. Scored as Global MSE over the window's 5 steps (1e-5 m^2, `window_mse` of
+`bench/residual_bound.py`): the prior plus one sample at gamma 1 and 0.5, plus the mean of K samples, plus the
+solve from X_0 = 0 (the source's mean: deterministic, but a start the flow never trained from), plus the flow's own
+estimate of the conditional mean, X_0 + v(X_0, 0) averaged over K draws of X_0 (at tau = 0 flow matching's optimum
+velocity is E[R_bar | c] - X_0: the regressor's target); against the prior alone (GNN-Only) and Hold-still.
+
+    python bench/flow_head.py --config cpu --run-dir runs/cpu3k --budget 360
+
+writes results/flow-head.md (one section per run, budget and device). It runs on the CPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from bench.provenance import write_results  # noqa: E402
+from bench.residual_bound import WindowSubset, chunks, train_regressor, train_timed, window_mse  # noqa: E402
+from dataset.loader import WindowDataset, load_split_template  # noqa: E402
+from models.decoder import future_displacements  # noqa: E402
+from models.graph import MeshGraph  # noqa: E402
+from models.residual_dit import FLOW_LOSSES, PREDICTIONS, ResidualDiT, ResidualDiTConfig  # noqa: E402
+from pipeline.config import load_config, run_dir_for  # noqa: E402
+from pipeline.predictors import KinematicPredictor  # noqa: E402
+from pipeline.stages import PriorCachedWindows, load_trained, splits_dir  # noqa: E402
+
+CHUNK = 256
+# "<head>/<loss>" (the loss "velocity" may be left out), and "regressor": the same backbone trained as a plain
+# regressor of R_bar (`bench/residual_bound.py`), what a head that found the conditional mean would reach.
+VARIANTS = (*[h if loss == "velocity" else f"{h}/{loss}" for h in PREDICTIONS for loss in FLOW_LOSSES
+              if loss != "balanced" or h == "preconditioned"], "regressor")
+
+
+def variant_config(config: ResidualDiTConfig, variant: str) -> ResidualDiTConfig:
+    if variant == "regressor":
+        return config
+    head, _, loss = variant.partition("/")
+    return dataclasses.replace(config, prediction=head, flow_loss=loss or "velocity")
+
+
+# --------------------------------------------------------------------------------------------------------------------
+#                                                    Scores
+# --------------------------------------------------------------------------------------------------------------------
+
+def sampled_residuals(net: ResidualDiT, windows: dict[str, torch.Tensor], samples: int, steps: int,
+                      generator: torch.Generator) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """`samples` sampled physical residuals (each (W, H, N, 3)) and the solve from X_0 = 0, over all windows."""
+    drawn = [torch.cat([net.sample(b, b["prior_disp"], steps=steps, generator=generator, acceleration="none")
+                        for b in chunks(windows, CHUNK)]) for _ in range(samples)]
+    zero = torch.cat([net.sample(b, b["prior_disp"], steps=steps, acceleration="none",
+                                 x0=torch.zeros_like(b["prior_disp"])) for b in chunks(windows, CHUNK)])
+    return drawn, zero
+
+
+@torch.no_grad()
+def endpoint_at_zero(net: ResidualDiT, windows: dict[str, torch.Tensor], noises: int,
+                     generator: torch.Generator) -> torch.Tensor:
+    """The flow's own estimate of E[R | c]: X_0 + v(X_0, 0) (the endpoint its velocity points to at tau = 0, where
+    flow matching's optimum is exactly E[R_bar | c] - eps), averaged over `noises` draws of X_0; physical (W, H, N, 3)."""
+    out = []
+    for b in chunks(windows, CHUNK):
+        ctx = net.context(b, b["prior_disp"])
+        free4 = ctx.free[:, None, :, None]
+        tau = torch.zeros(b["hist"].shape[0])
+        total = torch.zeros_like(b["prior_disp"])
+        for _ in range(noises):
+            x0 = torch.randn(b["prior_disp"].shape, generator=generator) * free4
+            total += x0 + net.velocity(x0, tau, ctx)
+        out.append(total / noises * net.residual_scale)
+    return torch.cat(out)
+
+
+def head_scores(windows: dict[str, torch.Tensor], drawn: list[torch.Tensor], zero: torch.Tensor) -> dict[str, float]:
+    """Window Global MSE of the prior plus: one sample (gamma 1, 0.5), the mean of the samples, the X_0 = 0 solve."""
+    prior_disp = windows["prior_disp"]
+    scores = {"one sample, gamma 1": window_mse(windows, prior_disp + drawn[0]),
+              "one sample, gamma 0.5": window_mse(windows, prior_disp + 0.5 * drawn[0])}
+    if len(drawn) > 1:
+        scores[f"mean of {len(drawn)} samples"] = window_mse(windows, prior_disp + torch.stack(drawn).mean(0))
+    scores["solve from X_0 = 0"] = window_mse(windows, prior_disp + zero)
+    return scores
+
+
+def cached_windows(data: WindowDataset, rows: torch.Tensor, prior) -> PriorCachedWindows:
+    return PriorCachedWindows(WindowSubset(data, rows.sort().values), prior, CHUNK)
+
+
+def as_tensors(batch: dict) -> dict[str, torch.Tensor]:
+    return {k: v for k, v in batch.items() if torch.is_tensor(v)}
+
+
+# --------------------------------------------------------------------------------------------------------------------
+#                                                     Main
+# --------------------------------------------------------------------------------------------------------------------
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--config", default="cpu", help="the finished run's config (its run directory is read)")
+    parser.add_argument("--run-dir", type=Path, default=None, help="default: the config's run directory")
+    parser.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated, of " + ", ".join(VARIANTS))
+    parser.add_argument("--budget", type=float, default=360.0, help="seconds of training per variant")
+    parser.add_argument("--max-steps", type=int, default=0, help="also stop at this many steps (0: budget only)")
+    parser.add_argument("--windows", type=int, default=512, help="validation windows scored")
+    parser.add_argument("--train-windows", type=int, default=7680, help="training windows (0: all)")
+    parser.add_argument("--samples", type=int, default=4, help="K, the samples averaged for the mean row")
+    parser.add_argument("--heun-steps", type=int, default=10, help="Heun steps per sample (NFE = 2 x steps)")
+    parser.add_argument("--eval-every", type=int, default=1000, help="steps between the curve's points")
+    parser.add_argument("--threads", type=int, default=0, help="CPU intra-op threads (0 = torch default)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=ROOT / "results" / "flow-head.md")
+    args = parser.parse_args(argv)
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    unknown = [v for v in variants if v not in VARIANTS]
+    if not variants or unknown:
+        print(f"error: --variants must name some of {', '.join(VARIANTS)}, got {args.variants!r}", file=sys.stderr)
+        return 2
+    if (args.budget <= 0 or args.windows < 1 or args.train_windows < 0 or args.samples < 1 or args.heun_steps < 1
+            or args.eval_every < 1 or args.max_steps < 0):
+        print("error: --budget, --windows, --samples, --heun-steps and --eval-every must be positive, "
+              "--train-windows and --max-steps at least 0", file=sys.stderr)
+        return 2
+    try:
+        cfg = load_config(args.config)
+        run_dir = args.run_dir or run_dir_for(cfg)
+        prior = load_trained(run_dir, "prior", config=cfg)
+        trained = load_trained(run_dir, "residual", config=cfg)   # its size and residual scale S
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"error: {exc}".splitlines()[0], file=sys.stderr)
+        return 2
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    tcfg = cfg.train_config("residual")
+
+    val_data = WindowDataset(splits_dir(run_dir) / "val.zarr")
+    rows = torch.randperm(len(val_data), generator=torch.Generator().manual_seed(args.seed))[:args.windows]
+    val = as_tensors(cached_windows(val_data, rows, prior).get_batch(torch.arange(len(rows))))
+    hold_disp = future_displacements(val["hist"], KinematicPredictor(0.0).predict(val))
+    base = {"Hold-still": window_mse(val, hold_disp), "GNN-Only (the prior)": window_mse(val, val["prior_disp"])}
+    print(f"prior {base['GNN-Only (the prior)']:.3f}, hold-still {base['Hold-still']:.3f}", flush=True)
+    train_data = WindowDataset(splits_dir(run_dir) / "train.zarr")
+    kept = min(args.train_windows or len(train_data), len(train_data))
+    train_rows = torch.randperm(len(train_data), generator=torch.Generator().manual_seed(args.seed + 3))[:kept]
+    train = cached_windows(train_data, train_rows, prior)
+    graph = MeshGraph.from_template(load_split_template(splits_dir(run_dir)), "cpu")
+    fit = train.get_batch(torch.arange(min(len(train), 4096)))   # sigma, the rms of R_bar, under the run's S
+    sigma = ResidualDiT.normalized_rms(future_displacements(fit["hist"], fit["future"]) - fit["prior_disp"],
+                                       fit["grasp_mask"], trained.residual_scale)
+    print(f"sigma (rms of R_bar) {sigma:.3f}", flush=True)
+
+    finals, curves = {}, {}
+    for variant in variants:
+        torch.manual_seed(args.seed)   # every variant starts from the same initial weights
+        net = ResidualDiT(variant_config(trained.config, variant), graph)
+        net.residual_scale.copy_(trained.residual_scale)
+        net.residual_rms.fill_(sigma)
+        net.scale_fitted.fill_(True)
+        if variant == "regressor":
+            curves[variant] = [{**p, "mean": p["mse"]} for p in train_regressor(
+                net, train, val, tcfg, args.budget, args.eval_every, args.seed + 2, CHUNK, args.max_steps or None)]
+            finals[variant] = {"regressed mean": curves[variant][-1]["mean"]}
+            continue
+
+        def evaluate(net: ResidualDiT = net) -> dict:   # the curve's points: one sample, the flow's E[R | c]
+            drawn, _ = sampled_residuals(net, val, 1, args.heun_steps, torch.Generator().manual_seed(args.seed + 1))
+            mean = endpoint_at_zero(net, val, args.samples, torch.Generator().manual_seed(args.seed + 4))
+            return {"one sample": window_mse(val, val["prior_disp"] + drawn[0]),
+                    "mean": window_mse(val, val["prior_disp"] + mean)}
+
+        curves[variant] = train_timed(net, train, tcfg, args.budget, args.eval_every, args.seed + 2,
+                                      lambda net, batch: net.loss(batch, batch["prior_disp"])[0], evaluate,
+                                      args.max_steps or None, label=variant)
+        net.eval()
+        drawn, zero = sampled_residuals(net, val, args.samples, args.heun_steps,
+                                        torch.Generator().manual_seed(args.seed + 1))
+        finals[variant] = head_scores(val, drawn, zero)
+        finals[variant][f"X_0 + v(X_0, 0), mean over {args.samples} X_0"] = window_mse(
+            val, val["prior_disp"] + endpoint_at_zero(net, val, args.samples,
+                                                      torch.Generator().manual_seed(args.seed + 4)))
+        print(variant, finals[variant], flush=True)
+
+    prior_mse = base["GNN-Only (the prior)"]
+    rows_out = list(dict.fromkeys(row for scores in finals.values() for row in scores))
+
+    def cell(variant: str, row: str) -> str:
+        value = finals[variant].get(row)
+        return "" if value is None else f"{value:.3f} ({100 * (value / prior_mse - 1):+.1f} %)"
+
+    table = ["| predictor | " + " | ".join(variants) + " |", "|---|" + "---:|" * len(variants)]
+    table += [f"| {name} | {base[name]:.3f} |" + " |" * (len(variants) - 1) for name in base]
+    table += [f"| prior + {row} | " + " | ".join(cell(v, row) for v in variants) + " |" for row in rows_out]
+    curve_lines = []
+    for variant in variants:
+        sampled = variant != "regressor"
+        curve_lines += ["", f"`{variant}`: " + ("one sample and the flow's E[R | c] (X_0 + v(X_0, 0))" if sampled else "regressed mean")
+                        + " along training", "",
+                        "| step | minutes | " + ("one sample | X_0 + v(X_0, 0) |" if sampled else "regressed mean |"),
+                        "|---:|---:|---:|" + ("---:|" if sampled else "")]
+        curve_lines += [f"| {p['step']} | {p['minutes']:.1f} | "
+                        + (f"{p['one sample']:.3f} | {p['mean']:.3f} |" if sampled else f"{p['mean']:.3f} |")
+                        for p in curves[variant]]
+    body = "\n".join([
+        f"- run: `{run_dir}` (config `{args.config}`), {len(rows)} validation windows of {len(val_data)}, "
+        f"{len(train)} of {len(train_data)} training windows, seed {args.seed}",
+        f"- each variant: {args.budget:.0f} s of training from the same initial weights (batch {tcfg.batch_size}, lr "
+        f"{tcfg.lr}, no EMA), " + ", ".join(f"`{v}` {curves[v][-1]['step']} steps" for v in variants)
+        + f"; samples: Heun {args.heun_steps} steps (NFE {2 * args.heun_steps}), eager float32",
+        "- window Global MSE (1e-5 m^2); in brackets against the prior alone",
+        "",
+        *table,
+        *curve_lines,
+    ])
+    settings = [f"run {run_dir.name}", f"{args.budget:.0f} s per variant", f"{torch.get_num_threads()} threads"]
+    preamble = "# Flow-matching head: velocity or endpoint\n\n" + __doc__.split("\n\n    python")[0]
+    write_results(args.out, preamble, "cpu", settings, body, argv)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
