@@ -21,7 +21,7 @@ velocity is E[R_bar | c] - X_0: the regressor's target); against the prior alone
 
     python bench/flow_head.py --config cpu --run-dir runs/cpu3k --budget 360
 
-writes results/flow-head.md (one section per run, budget and device). It runs on the CPU.
+writes results/flow-head.md (one section per run, variants, budget and device). It runs on the CPU.
 """
 
 from __future__ import annotations
@@ -232,7 +232,8 @@ def main(argv: list[str] | None = None) -> int:
         *table,
         *curve_lines,
     ])
-    settings = [f"run {run_dir.name}", f"{args.budget:.0f} s per variant", f"{torch.get_num_threads()} threads"]
+    settings = [f"run {run_dir.name}", " ".join(variants), f"{args.budget:.0f} s per variant",
+                f"{torch.get_num_threads()} threads"]
     preamble = "# Flow-matching head: velocity or endpoint\n\n" + __doc__.split("\n\n    python")[0]
     write_results(args.out, preamble, "cpu", settings, body, argv)
     print(f"wrote {args.out}")
