@@ -38,14 +38,21 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from bench.provenance import write_results  # noqa: E402
-from bench.residual_bound import WindowSubset, chunks, train_regressor, train_timed, window_mse  # noqa: E402
-from dataset.loader import WindowDataset, load_split_template  # noqa: E402
+from bench.residual_bound import (  # noqa: E402
+    all_windows,
+    baseline_scores,
+    chunks,
+    load_run,
+    sampled_windows,
+    train_regressor,
+    train_timed,
+    window_mse,
+)
+from dataset.loader import load_split_template  # noqa: E402
 from models.decoder import future_displacements  # noqa: E402
 from models.graph import MeshGraph  # noqa: E402
 from models.residual_dit import FLOW_LOSSES, PREDICTIONS, ResidualDiT, ResidualDiTConfig  # noqa: E402
-from pipeline.config import load_config, run_dir_for  # noqa: E402
-from pipeline.predictors import KinematicPredictor  # noqa: E402
-from pipeline.stages import PriorCachedWindows, load_trained, splits_dir  # noqa: E402
+from pipeline.stages import splits_dir  # noqa: E402
 
 CHUNK = 256
 # "<head>/<loss>" (the loss "velocity" may be left out), and "regressor": the same backbone trained as a plain
@@ -104,14 +111,6 @@ def head_scores(windows: dict[str, torch.Tensor], drawn: list[torch.Tensor], zer
     return scores
 
 
-def cached_windows(data: WindowDataset, rows: torch.Tensor, prior) -> PriorCachedWindows:
-    return PriorCachedWindows(WindowSubset(data, rows.sort().values), prior, CHUNK)
-
-
-def as_tensors(batch: dict) -> dict[str, torch.Tensor]:
-    return {k: v for k, v in batch.items() if torch.is_tensor(v)}
-
-
 # --------------------------------------------------------------------------------------------------------------------
 #                                                     Main
 # --------------------------------------------------------------------------------------------------------------------
@@ -143,10 +142,7 @@ def main(argv: list[str] | None = None) -> int:
               "--train-windows and --max-steps at least 0", file=sys.stderr)
         return 2
     try:
-        cfg = load_config(args.config)
-        run_dir = args.run_dir or run_dir_for(cfg)
-        prior = load_trained(run_dir, "prior", config=cfg)
-        trained = load_trained(run_dir, "residual", config=cfg)   # its size and residual scale S
+        cfg, run_dir, prior, trained = load_run(args.config, args.run_dir)   # trained: its size and residual scale S
     except (FileNotFoundError, ValueError) as exc:
         print(f"error: {exc}".splitlines()[0], file=sys.stderr)
         return 2
@@ -154,16 +150,10 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     tcfg = cfg.train_config("residual")
 
-    val_data = WindowDataset(splits_dir(run_dir) / "val.zarr")
-    rows = torch.randperm(len(val_data), generator=torch.Generator().manual_seed(args.seed))[:args.windows]
-    val = as_tensors(cached_windows(val_data, rows, prior).get_batch(torch.arange(len(rows))))
-    hold_disp = future_displacements(val["hist"], KinematicPredictor(0.0).predict(val))
-    base = {"Hold-still": window_mse(val, hold_disp), "GNN-Only (the prior)": window_mse(val, val["prior_disp"])}
-    print(f"prior {base['GNN-Only (the prior)']:.3f}, hold-still {base['Hold-still']:.3f}", flush=True)
-    train_data = WindowDataset(splits_dir(run_dir) / "train.zarr")
-    kept = min(args.train_windows or len(train_data), len(train_data))
-    train_rows = torch.randperm(len(train_data), generator=torch.Generator().manual_seed(args.seed + 3))[:kept]
-    train = cached_windows(train_data, train_rows, prior)
+    val_data, val = sampled_windows(run_dir, "val", prior, args.windows, args.seed, CHUNK)
+    val = all_windows(val)
+    base = baseline_scores(val)
+    train_data, train = sampled_windows(run_dir, "train", prior, args.train_windows, args.seed + 3, CHUNK)
     graph = MeshGraph.from_template(load_split_template(splits_dir(run_dir)), "cpu")
     fit = train.get_batch(torch.arange(min(len(train), 4096)))   # sigma, the rms of R_bar, under the run's S
     sigma = ResidualDiT.normalized_rms(future_displacements(fit["hist"], fit["future"]) - fit["prior_disp"],
@@ -222,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
                         + (f"{p['one sample']:.3f} | {p['mean']:.3f} |" if sampled else f"{p['mean']:.3f} |")
                         for p in curves[variant]]
     body = "\n".join([
-        f"- run: `{run_dir}` (config `{args.config}`), {len(rows)} validation windows of {len(val_data)}, "
+        f"- run: `{run_dir}` (config `{args.config}`), {len(val['hist'])} validation windows of {len(val_data)}, "
         f"{len(train)} of {len(train_data)} training windows, seed {args.seed}",
         f"- each variant: {args.budget:.0f} s of training from the same initial weights (batch {tcfg.batch_size}, lr "
         f"{tcfg.lr}, no EMA), " + ", ".join(f"`{v}` {curves[v][-1]['step']} steps" for v in variants)

@@ -97,6 +97,35 @@ class WindowSubset:
         return self.data.get_batch(self.rows[torch.as_tensor(indices).cpu()])
 
 
+def load_run(config: str, run_dir: Path | None):
+    """(config, run directory, trained prior, trained Residual DiT) of a finished run; FileNotFoundError or
+    ValueError (one line) where it lacks them or they were trained under other settings."""
+    cfg = load_config(config)
+    run_dir = run_dir or run_dir_for(cfg)
+    return cfg, run_dir, load_trained(run_dir, "prior", config=cfg), load_trained(run_dir, "residual", config=cfg)
+
+
+def sampled_windows(run_dir: Path, split: str, prior, count: int, seed: int, chunk: int):
+    """(the split's window dataset, `count` of its windows drawn with `seed` (0: all) with the prior cached)."""
+    data = WindowDataset(splits_dir(run_dir) / f"{split}.zarr")
+    rows = torch.randperm(len(data), generator=torch.Generator().manual_seed(seed))[:count or len(data)]
+    return data, PriorCachedWindows(WindowSubset(data, rows.sort().values), prior, chunk)
+
+
+def all_windows(windows: PriorCachedWindows) -> dict[str, torch.Tensor]:
+    """Every window of a cached subset as one batch of tensors."""
+    return {k: v for k, v in windows.get_batch(torch.arange(len(windows))).items() if torch.is_tensor(v)}
+
+
+def baseline_scores(windows: dict[str, torch.Tensor]) -> dict[str, float]:
+    """Window Global MSE of Hold-still (free vertices stay, grasped ones follow the command) and the prior alone."""
+    hold_disp = future_displacements(windows["hist"], KinematicPredictor(0.0).predict(windows))
+    scores = {"Hold-still": window_mse(windows, hold_disp),
+              "GNN-Only (the prior)": window_mse(windows, windows["prior_disp"])}
+    print(f"prior {scores['GNN-Only (the prior)']:.3f}, hold-still {scores['Hold-still']:.3f}", flush=True)
+    return scores
+
+
 def chunks(batch: dict[str, torch.Tensor], size: int):
     total = batch["hist"].shape[0]
     for start in range(0, total, size):
@@ -199,10 +228,7 @@ def main(argv: list[str] | None = None) -> int:
               "--train-windows at least 0", file=sys.stderr)
         return 2
     try:
-        cfg = load_config(args.config)
-        run_dir = args.run_dir or run_dir_for(cfg)
-        prior = load_trained(run_dir, "prior", config=cfg)
-        dit = load_trained(run_dir, "residual", config=cfg)
+        cfg, run_dir, prior, dit = load_run(args.config, args.run_dir)
     except (FileNotFoundError, ValueError) as exc:
         print(f"error: {exc}".splitlines()[0], file=sys.stderr)
         return 2
@@ -212,15 +238,10 @@ def main(argv: list[str] | None = None) -> int:
     tcfg = cfg.train_config("residual")
     chunk = 256
 
-    val_data = WindowDataset(splits_dir(run_dir) / "val.zarr")
-    rows = torch.randperm(len(val_data), generator=torch.Generator().manual_seed(args.seed))[:args.windows]
-    val = PriorCachedWindows(WindowSubset(val_data, rows.sort().values), prior, chunk).get_batch(
-        torch.arange(len(rows)))
-    val = {k: v for k, v in val.items() if torch.is_tensor(v)}
+    val_data, val = sampled_windows(run_dir, "val", prior, args.windows, args.seed, chunk)
+    val = all_windows(val)
     prior_disp = val["prior_disp"]
-    hold_disp = future_displacements(val["hist"], KinematicPredictor(0.0).predict(val))  # Hold-still's steps
-    scores = {"Hold-still": window_mse(val, hold_disp), "GNN-Only (the prior)": window_mse(val, prior_disp)}
-    print(f"prior {scores['GNN-Only (the prior)']:.3f}, hold-still {scores['Hold-still']:.3f}", flush=True)
+    scores = baseline_scores(val)
 
     generator = torch.Generator().manual_seed(args.seed + 1)
     samples = []
@@ -235,10 +256,7 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps(scores, indent=1), flush=True)
 
     started = time.perf_counter()
-    train_data = WindowDataset(splits_dir(run_dir) / "train.zarr")
-    kept = args.train_windows or len(train_data)
-    train_rows = torch.randperm(len(train_data), generator=torch.Generator().manual_seed(args.seed + 3))[:kept]
-    train = PriorCachedWindows(WindowSubset(train_data, train_rows.sort().values), prior, chunk)
+    train_data, train = sampled_windows(run_dir, "train", prior, args.train_windows, args.seed + 3, chunk)
     train_probe = train.get_batch(torch.arange(min(len(train), args.windows)))
     train_probe = {k: v for k, v in train_probe.items() if torch.is_tensor(v)}
     cache_s = time.perf_counter() - started
