@@ -13,6 +13,8 @@ Variants, "<head>[/<loss>]" (`ResidualDiTConfig.prediction`, `.flow_loss`):
   weighted by (1 - tau)^2, or "balanced" (preconditioned head): weighted by s^2 / sigma^2, i.e. |F - F*|^2.
 - "regressor": the backbone trained as a plain regressor of R_bar from X = 0, tau = 0 (`bench/residual_bound.py`):
   what a flow whose samples sat at the conditional mean would reach in this time.
+`--tau-logit-mean m` trains the flows on tau = sigmoid(m + std z) instead of U(0, 1) (`residual.tau_sampling`):
+with m < 0 more of training sits near the noise, where the flow's target is the conditional mean.
 All are sampled by the paper's Heun ODE. Scored as Global MSE over the window's 5 steps (1e-5 m^2, `window_mse` of
 `bench/residual_bound.py`): the prior plus one sample at gamma 1 and 0.5, plus the mean of K samples, plus the
 solve from X_0 = 0 (the source's mean: deterministic, but a start the flow never trained from), plus the flow's own
@@ -61,11 +63,15 @@ VARIANTS = (*[h if loss == "velocity" else f"{h}/{loss}" for h in PREDICTIONS fo
               if loss != "balanced" or h == "preconditioned"], "regressor")
 
 
-def variant_config(config: ResidualDiTConfig, variant: str) -> ResidualDiTConfig:
+def variant_config(config: ResidualDiTConfig, variant: str, tau_logit: tuple[float, float] | None = None
+                   ) -> ResidualDiTConfig:
+    """The config of `variant` on top of the run's; `tau_logit` (mean, std): draw tau logit-normal, else U(0, 1)."""
     if variant == "regressor":
         return config
     head, _, loss = variant.partition("/")
-    return dataclasses.replace(config, prediction=head, flow_loss=loss or "velocity")
+    tau = ({"tau_sampling": "logit_normal", "tau_logit_mean": tau_logit[0], "tau_logit_std": tau_logit[1]}
+           if tau_logit else {"tau_sampling": "uniform"})
+    return dataclasses.replace(config, prediction=head, flow_loss=loss or "velocity", **tau)
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -128,6 +134,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--heun-steps", type=int, default=10, help="Heun steps per sample (NFE = 2 x steps)")
     parser.add_argument("--eval-every", type=int, default=1000, help="steps between the curve's points")
     parser.add_argument("--threads", type=int, default=0, help="CPU intra-op threads (0 = torch default)")
+    parser.add_argument("--tau-logit-mean", type=float, default=None,
+                        help="train the flows on logit-normal tau of this location (default: tau ~ U(0, 1))")
+    parser.add_argument("--tau-logit-std", type=float, default=1.0, help="its scale")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "flow-head.md")
     args = parser.parse_args(argv)
@@ -137,10 +146,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: --variants must name some of {', '.join(VARIANTS)}, got {args.variants!r}", file=sys.stderr)
         return 2
     if (args.budget <= 0 or args.windows < 1 or args.train_windows < 0 or args.samples < 1 or args.heun_steps < 1
-            or args.eval_every < 1 or args.max_steps < 0):
-        print("error: --budget, --windows, --samples, --heun-steps and --eval-every must be positive, "
-              "--train-windows and --max-steps at least 0", file=sys.stderr)
+            or args.eval_every < 1 or args.max_steps < 0 or args.tau_logit_std <= 0):
+        print("error: --budget, --windows, --samples, --heun-steps, --eval-every and --tau-logit-std must be "
+              "positive, --train-windows and --max-steps at least 0", file=sys.stderr)
         return 2
+    tau_logit = None if args.tau_logit_mean is None else (args.tau_logit_mean, args.tau_logit_std)
     try:
         cfg, run_dir, prior, trained = load_run(args.config, args.run_dir)   # trained: its size and residual scale S
     except (FileNotFoundError, ValueError) as exc:
@@ -163,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     finals, curves = {}, {}
     for variant in variants:
         torch.manual_seed(args.seed)   # every variant starts from the same initial weights
-        net = ResidualDiT(variant_config(trained.config, variant), graph)
+        net = ResidualDiT(variant_config(trained.config, variant, tau_logit), graph)
         net.residual_scale.copy_(trained.residual_scale)
         net.residual_rms.fill_(sigma)
         net.scale_fitted.fill_(True)
@@ -216,13 +226,15 @@ def main(argv: list[str] | None = None) -> int:
         f"{len(train)} of {len(train_data)} training windows, seed {args.seed}",
         f"- each variant: {args.budget:.0f} s of training from the same initial weights (batch {tcfg.batch_size}, lr "
         f"{tcfg.lr}, no EMA), " + ", ".join(f"`{v}` {curves[v][-1]['step']} steps" for v in variants)
-        + f"; samples: Heun {args.heun_steps} steps (NFE {2 * args.heun_steps}), eager float32",
+        + f"; samples: Heun {args.heun_steps} steps (NFE {2 * args.heun_steps}), eager float32; training tau "
+        + (f"logit-normal, logit(tau) ~ N({tau_logit[0]:g}, {tau_logit[1]:g}^2)" if tau_logit else "~ U(0, 1)"),
         "- window Global MSE (1e-5 m^2); in brackets against the prior alone",
         "",
         *table,
         *curve_lines,
     ])
-    settings = [f"run {run_dir.name}", " ".join(variants), f"{args.budget:.0f} s per variant",
+    tau_text = f"tau logit-normal({tau_logit[0]:g}, {tau_logit[1]:g})" if tau_logit else ""
+    settings = [f"run {run_dir.name}", " ".join(variants), tau_text, f"{args.budget:.0f} s per variant",
                 f"{torch.get_num_threads()} threads"]
     preamble = "# Flow-matching head: velocity or endpoint\n\n" + __doc__.split("\n\n    python")[0]
     write_results(args.out, preamble, "cpu", settings, body, argv)

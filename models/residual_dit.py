@@ -36,6 +36,7 @@ SAMPLER_ACCELERATIONS = ("none", "cuda_graph", "compile")
 PRIOR_TOKEN_LAYOUTS = ("joint", "summed")
 PREDICTIONS = ("velocity", "sample", "preconditioned")  # what the backbone's output is (see ResidualDiTConfig)
 FLOW_LOSSES = ("velocity", "endpoint", "balanced")  # what the training loss compares (see ResidualDiTConfig)
+TAU_SAMPLINGS = ("uniform", "logit_normal")  # how training draws the flow time (see ResidualDiTConfig)
 COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")  # torch.compile's
 FRAME_CHANNELS = 7       # 3 + 3 + grasp mask, for history and residual frames alike
 PRIOR_CHANNELS = 7       # increment (3) + cumulative (3) + grasp indicator
@@ -71,6 +72,9 @@ class ResidualDiTConfig:
     is the conditional mean) up to 1 / floor^2-fold, as they do for an endpoint head under the velocity loss.
     "balanced" (the preconditioned head only) weights the velocity loss by s^2 / sigma^2, so that it is |F - F*|^2:
     the same weight at every tau (EDM's), where the velocity loss weights tau = 1 1 / sigma^2-fold over tau = 0.
+    tau_sampling: "uniform" (the paper's tau ~ U(0, 1)) or "logit_normal": tau = sigmoid(tau_logit_mean +
+    tau_logit_std z) (SD3's), which with a negative mean spends more of training near the noise, where the flow's
+    target is the residual's conditional mean.
     """
 
     backbone: DiTConfig = field(default_factory=lambda: DIT_SIZES["B"])
@@ -88,6 +92,9 @@ class ResidualDiTConfig:
     prediction: str = "velocity"    # PREDICTIONS: the head is v_phi, or the endpoint R_hat
     sample_tau_floor: float = 0.05  # "sample": 1 - tau is floored here, so v_phi stays finite at tau -> 1
     flow_loss: str = "velocity"     # FLOW_LOSSES: the paper's velocity loss, or the endpoint's
+    tau_sampling: str = "uniform"   # TAU_SAMPLINGS
+    tau_logit_mean: float = 0.0     # "logit_normal": location and scale of logit(tau)
+    tau_logit_std: float = 1.0
 
     def validate(self) -> None:
         self.backbone.validate()
@@ -108,6 +115,11 @@ class ResidualDiTConfig:
             raise ValueError(f"unknown prediction {self.prediction!r}; expected one of {PREDICTIONS}")
         if self.flow_loss not in FLOW_LOSSES:
             raise ValueError(f"unknown flow_loss {self.flow_loss!r}; expected one of {FLOW_LOSSES}")
+        if self.tau_sampling not in TAU_SAMPLINGS:
+            raise ValueError(f"unknown tau_sampling {self.tau_sampling!r}; expected one of {TAU_SAMPLINGS}")
+        if not (self.tau_logit_std > 0 and math.isfinite(self.tau_logit_mean)):
+            raise ValueError(f"tau_logit_std must be positive and tau_logit_mean finite, got {self.tau_logit_std}, "
+                             f"{self.tau_logit_mean}")
         if self.flow_loss == "balanced" and self.prediction != "preconditioned":
             raise ValueError("flow_loss 'balanced' weights the loss by the preconditioned head's s^2 / sigma^2: it "
                              "needs prediction 'preconditioned'")
@@ -285,7 +297,7 @@ class ResidualDiT(nn.Module):
         target = self.normalized_residual(batch, prior_disp)                         # (B, H, N, 3)
         free4 = ctx.free[:, None, :, None]
         eps = torch.randn(target.shape, device=target.device, generator=generator) * free4
-        tau = torch.rand(target.shape[0], device=target.device, generator=generator)
+        tau = self.sample_tau(target.shape[0], target.device, generator)
         point = self.path.sample(target, eps, tau)
         velocity = self.velocity(point.x_tau, tau, ctx)                              # (B, H, N, 3)
         t = tau[:, None, None, None]
@@ -298,6 +310,14 @@ class ResidualDiT(nn.Module):
             loss = masked_velocity_loss(velocity, point.dx_tau, ctx.free)
         clipped = ((target.abs() >= 1.0).float() * free4).sum() / (free4.sum() * target.shape[1] * 3)
         return loss, {"loss": loss.detach(), "clip_fraction": clipped.detach()}
+
+    def sample_tau(self, count: int, device: torch.device, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Training flow times (count,): U(0, 1), or sigmoid of a normal draw ("logit_normal")."""
+        cfg = self.config
+        if cfg.tau_sampling == "logit_normal":
+            z = torch.randn(count, device=device, generator=generator)
+            return torch.sigmoid(cfg.tau_logit_mean + cfg.tau_logit_std * z)
+        return torch.rand(count, device=device, generator=generator)
 
     # ----------------------------------------------------------------------------------------------------------------
     #                                                 Sampling

@@ -29,7 +29,9 @@ EVAL_STAGE_KEYS = {"sweep": SWEEP_KEYS, "evaluate": EVALUATE_KEYS, "nfe": NFE_KE
 # Settings added after artifacts had recorded their fingerprints: an artifact that records no value for one was made
 # before it existed, i.e. with the value here (the behaviour of that time), and is compared as such.
 LATER_SETTINGS: dict[str, Any] = {"prior.grasp_context": False, "residual.prediction": "velocity",
-                                  "residual.sample_tau_floor": 0.05, "residual.flow_loss": "velocity"}
+                                  "residual.sample_tau_floor": 0.05, "residual.flow_loss": "velocity",
+                                  "residual.tau_sampling": "uniform", "residual.tau_logit_mean": 0.0,
+                                  "residual.tau_logit_std": 1.0}
 
 
 # ------------------------------------------------------------------------------------------------

@@ -39,6 +39,9 @@ def test_every_variant_names_a_valid_head_and_loss(head):
         else:
             prediction, _, loss = variant.partition("/")
             assert (config.prediction, config.flow_loss) == (prediction, loss or "velocity")
+            assert config.tau_sampling == "uniform"
+    early = head.variant_config(base, "sample/endpoint", (-1.0, 0.5))
+    assert (early.tau_sampling, early.tau_logit_mean, early.tau_logit_std) == ("logit_normal", -1.0, 0.5)
 
 
 def test_the_flows_mean_estimate_is_its_endpoint_at_tau_zero(head):

@@ -210,7 +210,9 @@ def test_sample_from_a_given_start_is_deterministic_and_checked():
 @pytest.mark.parametrize("fields, message", [({"prediction": "noise"}, "unknown prediction"),
                                              ({"sample_tau_floor": 0.0}, "sample_tau_floor"),
                                              ({"flow_loss": "x"}, "unknown flow_loss"),
-                                             ({"flow_loss": "balanced"}, "needs prediction 'preconditioned'")])
+                                             ({"flow_loss": "balanced"}, "needs prediction 'preconditioned'"),
+                                             ({"tau_sampling": "beta"}, "unknown tau_sampling"),
+                                             ({"tau_logit_std": 0.0}, "tau_logit_std")])
 def test_config_rejects_an_unknown_head_loss_or_floor(fields, message):
     with pytest.raises(ValueError, match=message):
         ResidualDiTConfig(backbone=DIT_SIZES["XS"], **fields).validate()
@@ -244,3 +246,15 @@ def test_sigma_is_the_rms_of_the_clipped_normalized_residual_and_saved_only_wher
     expected = torch.clamp(r / scale, -1, 1).permute(0, 2, 1, 3)[free].pow(2).mean().sqrt()
     assert abs(float(model.residual_rms) - float(expected)) < 1e-6
     assert "residual_rms" in model.state_dict() and "residual_rms" not in tiny_model().state_dict()
+
+
+def test_logit_normal_flow_times_follow_their_law_and_uniform_ones_stay_uniform():
+    graph = MeshGraph.from_template(grid_template(4, 4, 0.05))
+    early = ResidualDiT(ResidualDiTConfig(backbone=DIT_SIZES["XS"], tau_sampling="logit_normal", tau_logit_mean=-1.0,
+                                          tau_logit_std=0.5), graph)
+    tau = early.sample_tau(200_000, torch.device("cpu"), torch.Generator().manual_seed(0))
+    logit = torch.log(tau / (1 - tau))
+    assert abs(float(logit.mean()) + 1.0) < 0.01 and abs(float(logit.std()) - 0.5) < 0.01
+    assert float((tau < 0.5).float().mean()) > 0.95                               # most of training near the noise
+    uniform = tiny_model().sample_tau(200_000, torch.device("cpu"), torch.Generator().manual_seed(0))
+    assert 0 <= float(uniform.min()) and float(uniform.max()) < 1 and abs(float(uniform.mean()) - 0.5) < 0.01

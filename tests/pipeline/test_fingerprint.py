@@ -46,7 +46,7 @@ def test_a_setting_added_later_reads_as_its_old_behaviour_where_an_artifact_lack
     residual = train_settings(config_to_dict(load_config("smoke")), "residual")  # no prior keys: nothing injected
     assert differences(residual, residual, "ckpt") == [] and "prior.grasp_context" not in residual
     old_residual = {k: v for k, v in residual.items() if not k.startswith(("residual.prediction", "residual.sample_tau_floor",
-                                                                         "residual.flow_loss"))}
+                                                                         "residual.flow_loss", "residual.tau_"))}
     assert differences(residual, old_residual, "ckpt") == []   # a Residual DiT trained before the endpoint head
     endpoint = train_settings(config_to_dict(load_config("smoke", ["residual.prediction=sample"])), "residual")
     assert differences(endpoint, old_residual, "ckpt") == ["residual.prediction: sample in the config, velocity in ckpt"]
