@@ -41,9 +41,10 @@ if str(ROOT) not in sys.path:
 
 from bench.provenance import write_results  # noqa: E402
 from bench.residual_bound import (  # noqa: E402
-    all_windows,
     baseline_scores,
     chunks,
+    drawn_samples,
+    first_windows,
     load_run,
     sampled_windows,
     train_regressor,
@@ -81,8 +82,7 @@ def variant_config(config: ResidualDiTConfig, variant: str, tau_logit: tuple[flo
 def sampled_residuals(net: ResidualDiT, windows: dict[str, torch.Tensor], samples: int, steps: int,
                       generator: torch.Generator) -> tuple[list[torch.Tensor], torch.Tensor]:
     """`samples` sampled physical residuals (each (W, H, N, 3)) and the solve from X_0 = 0, over all windows."""
-    drawn = [torch.cat([net.sample(b, b["prior_disp"], steps=steps, generator=generator, acceleration="none")
-                        for b in chunks(windows, CHUNK)]) for _ in range(samples)]
+    drawn = drawn_samples(net, windows, samples, steps, generator, CHUNK)
     zero = torch.cat([net.sample(b, b["prior_disp"], steps=steps, acceleration="none",
                                  x0=torch.zeros_like(b["prior_disp"])) for b in chunks(windows, CHUNK)])
     return drawn, zero
@@ -161,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     tcfg = cfg.train_config("residual")
 
     val_data, val = sampled_windows(run_dir, "val", prior, args.windows, args.seed, CHUNK)
-    val = all_windows(val)
+    val = first_windows(val)
     base = baseline_scores(val)
     train_data, train = sampled_windows(run_dir, "train", prior, args.train_windows, args.seed + 3, CHUNK)
     graph = MeshGraph.from_template(load_split_template(splits_dir(run_dir)), "cpu")

@@ -112,9 +112,18 @@ def sampled_windows(run_dir: Path, split: str, prior, count: int, seed: int, chu
     return data, PriorCachedWindows(WindowSubset(data, rows.sort().values), prior, chunk)
 
 
-def all_windows(windows: PriorCachedWindows) -> dict[str, torch.Tensor]:
-    """Every window of a cached subset as one batch of tensors."""
-    return {k: v for k, v in windows.get_batch(torch.arange(len(windows))).items() if torch.is_tensor(v)}
+def first_windows(windows: PriorCachedWindows, count: int | None = None) -> dict[str, torch.Tensor]:
+    """The first `count` windows (default: all) of a cached subset as one batch of tensors."""
+    total = len(windows) if count is None else min(count, len(windows))
+    return {k: v for k, v in windows.get_batch(torch.arange(total)).items() if torch.is_tensor(v)}
+
+
+def drawn_samples(net: ResidualDiT, windows: dict[str, torch.Tensor], count: int, steps: int,
+                  generator: torch.Generator, chunk: int) -> list[torch.Tensor]:
+    """`count` sampled physical residuals of the Residual DiT (each (W, H, N, 3), Heun `steps`, eager), over all
+    windows in chunks of `chunk`."""
+    return [torch.cat([net.sample(b, b["prior_disp"], steps=steps, generator=generator, acceleration="none")
+                       for b in chunks(windows, chunk)]) for _ in range(count)]
 
 
 def baseline_scores(windows: dict[str, torch.Tensor]) -> dict[str, float]:
@@ -239,15 +248,12 @@ def main(argv: list[str] | None = None) -> int:
     chunk = 256
 
     val_data, val = sampled_windows(run_dir, "val", prior, args.windows, args.seed, chunk)
-    val = all_windows(val)
+    val = first_windows(val)
     prior_disp = val["prior_disp"]
     scores = baseline_scores(val)
 
     generator = torch.Generator().manual_seed(args.seed + 1)
-    samples = []
-    for _ in range(args.samples):
-        samples.append(torch.cat([dit.sample(b, b["prior_disp"], steps=args.heun_steps, generator=generator,
-                                             acceleration="none") for b in chunks(val, chunk)]))
+    samples = drawn_samples(dit, val, args.samples, args.heun_steps, generator, chunk)
     one = samples[0]
     scores["Residual DiT sample, gamma 1"] = window_mse(val, prior_disp + one)
     scores["Residual DiT sample, gamma 0.5"] = window_mse(val, prior_disp + 0.5 * one)
@@ -257,8 +263,7 @@ def main(argv: list[str] | None = None) -> int:
 
     started = time.perf_counter()
     train_data, train = sampled_windows(run_dir, "train", prior, args.train_windows, args.seed + 3, chunk)
-    train_probe = train.get_batch(torch.arange(min(len(train), args.windows)))
-    train_probe = {k: v for k, v in train_probe.items() if torch.is_tensor(v)}
+    train_probe = first_windows(train, args.windows)
     cache_s = time.perf_counter() - started
     net = ResidualDiT(dit.config, MeshGraph.from_template(load_split_template(splits_dir(run_dir)), "cpu"))
     net.residual_scale.copy_(dit.residual_scale)

@@ -268,7 +268,7 @@ class ResidualDiT(nn.Module):
         t = tau.float()[:, None, None, None]
         if head == "preconditioned":
             sigma = self.residual_rms.float()
-            s = ((1.0 - t) ** 2 + (t * sigma) ** 2).sqrt()                           # std of X_tau, (B, 1, 1, 1)
+            s = self.path_std(t)                                                     # (B, 1, 1, 1)
         x_in = x / s if head == "preconditioned" else x
         residual_frames = torch.cat([x_in.to(history.dtype), torch.zeros_like(x, dtype=history.dtype), grasp],
                                     dim=-1)                                          # (B, H, N, 7)
@@ -304,12 +304,17 @@ class ResidualDiT(nn.Module):
         if self.config.flow_loss == "endpoint":                                      # X_tau + (1 - tau) v vs R_bar
             loss = masked_velocity_loss(point.x_tau + (1.0 - t) * velocity, target, ctx.free)
         elif self.config.flow_loss == "balanced":                                    # |F - F*|^2: weight s^2 / sigma^2
-            weight = ((1.0 - t) ** 2 + (t * self.residual_rms) ** 2).sqrt() / self.residual_rms
+            weight = self.path_std(t) / self.residual_rms
             loss = masked_velocity_loss(weight * velocity, weight * point.dx_tau, ctx.free)
         else:
             loss = masked_velocity_loss(velocity, point.dx_tau, ctx.free)
         clipped = ((target.abs() >= 1.0).float() * free4).sum() / (free4.sum() * target.shape[1] * 3)
         return loss, {"loss": loss.detach(), "clip_fraction": clipped.detach()}
+
+    def path_std(self, t: torch.Tensor) -> torch.Tensor:
+        """s, the std of X_tau = (1 - tau) eps + tau R_bar per coordinate were R_bar's rms sigma: sqrt((1 - tau)^2 +
+        tau^2 sigma^2), for flow times t of any shape (the preconditioned head's input scale and loss weight)."""
+        return ((1.0 - t) ** 2 + (t * self.residual_rms.float()) ** 2).sqrt()
 
     def sample_tau(self, count: int, device: torch.device, generator: torch.Generator | None = None) -> torch.Tensor:
         """Training flow times (count,): U(0, 1), or sigmoid of a normal draw ("logit_normal")."""
