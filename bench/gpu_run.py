@@ -119,7 +119,7 @@ class Call:
             return
         for kind_dir in sorted(p for p in src.iterdir() if p.is_dir()):
             dst = self.run_dir / "checkpoints" / kind_dir.name
-            if (dst / "last.pt").is_file():
+            if (dst / "last.pt").is_file() or (dst / "resume.pt").is_file():
                 continue  # this machine's own files are newer than what travelled
             shutil.copytree(kind_dir, dst, dirs_exist_ok=True)
             self.stage("restore", kind=kind_dir.name, files=sorted(p.name for p in kind_dir.iterdir()))
@@ -134,8 +134,26 @@ class Call:
         path = self.run_dir / "checkpoints" / kind / "last.pt"
         return load_file(path) if path.is_file() else None
 
+    def stale(self, name: str) -> list[str]:
+        """Why the run directory's artifact of stage `name` ("train prior", "sweep", ...) was not made from this
+        config and the artifacts upstream of it ([] when it was, or when there is none): what `mpd run` checks
+        before it skips a stage. A changed config must never finish on what travelled from an earlier one."""
+        from pipeline.chain import pipeline_stages
+        from pipeline.context import open_run
+
+        ctx = open_run(self.cfg, run_dir=self.run_dir, device=self.device)
+        stage = next(s for s in pipeline_stages(ctx) if s.name == name)
+        return stage.stale() if stage.exists() else []
+
     def train(self, kind: str) -> bool:
-        """True when the stage is finished (now or before)."""
+        """True when the stage is finished (now or before) from this config."""
+        ckpt_dir = self.run_dir / "checkpoints" / kind
+        reasons = self.stale(f"train {kind}")
+        if reasons:  # made under other settings (or on another prior): set aside, trained afresh
+            self.stage(f"train {kind}", stale=reasons)
+            stale_dir = ckpt_dir.parent / f"{kind}-stale"
+            shutil.rmtree(stale_dir, ignore_errors=True)
+            shutil.move(ckpt_dir, stale_dir)
         ckpt = self.trained(kind)
         if ckpt is not None and ckpt.get("finished"):
             return True
@@ -146,7 +164,6 @@ class Call:
         if left < need:
             self.stage(f"train {kind}", skipped=f"{left:.0f} s left, {need:.0f} s needed")
             return False
-        ckpt_dir = self.run_dir / "checkpoints" / kind
         args = ["train", kind, "--config", self.config, "--stop-after", f"{left - EXIT_MARGIN_S:.0f}"]
         if (ckpt_dir / "resume.pt").is_file():
             args.append("--resume")
@@ -168,7 +185,7 @@ class Call:
         return rc == 0 and bool(after.get("finished"))
 
     def evaluation(self, name: str, artifact: Path, *args: str) -> bool:
-        if artifact.is_file():
+        if artifact.is_file() and not self.stale(name):
             return True
         if self.left() < STAGE_SECONDS[name]:
             return False

@@ -75,3 +75,40 @@ def test_published_weights_are_committable_and_run_checkpoints_are_not():
 
     assert not ignored("results/h100/checkpoints/prior.pt") and not ignored("results/cpu/checkpoints/ddpm.pt")
     assert ignored("runs/h100/checkpoints/prior/last.pt") and ignored("results/h100/prior.pt")
+
+
+def test_a_stage_made_under_other_settings_is_set_aside_and_trained_afresh(tmp_path, bench_script, monkeypatch):
+    """What travelled from a call of another config (or was left on the machine) never finishes this one."""
+    from pipeline.config import config_to_dict, load_config
+    from pipeline.fingerprint import split_key
+
+    gpu_run = bench_script("gpu_run")
+    run_dir = tmp_path / "run"
+    splits = run_dir / "data" / "splits"
+    splits.mkdir(parents=True)
+    (splits / "split.json").write_text(json.dumps({"params": {"seed": 0}, "template_hash": "t"}))
+    config = tmp_path / "tiny.toml"
+    config.write_text(f'name = "tiny"\nrun_dir = "{run_dir}"\n')
+
+    def save_prior(cfg) -> Path:
+        d = run_dir / "checkpoints" / "prior"
+        d.mkdir(parents=True, exist_ok=True)
+        torch.save({"kind": "prior", "step": 7, "finished": True, "inputs": {"split": split_key(splits)},
+                    "config": config_to_dict(cfg)}, d / "last.pt")
+        return d
+
+    calls = []
+    monkeypatch.setattr(gpu_run, "mpd", lambda *args, **kw: calls.append(args) or 0)
+    call = gpu_run.Call(argparse.Namespace(deadline=10_000.0, config=str(config), device="cpu",
+                                           state=str(tmp_path / "in")))
+    save_prior(load_config(str(config)))
+    assert call.stale("train prior") == [] and call.train("prior") is True and calls == []
+
+    d = save_prior(load_config(str(config), ["train_prior.lr=0.123"]))
+    reasons = call.stale("train prior")
+    assert len(reasons) == 1 and reasons[0].startswith("train_prior.lr:")
+    assert call.train("prior") is False                     # the fake `mpd train` leaves no checkpoint
+    assert (run_dir / "checkpoints" / "prior-stale" / "last.pt").is_file() and not (d / "last.pt").exists()
+    assert len(calls) == 1 and calls[0][:2] == ("train", "prior")
+    assert "--resume" not in calls[0] and "--init-from" not in calls[0]
+    assert call.record["stages"][0] == {"stage": "train prior", "stale": reasons}
