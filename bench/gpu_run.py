@@ -7,7 +7,8 @@ One call (the device tool's calls last at most 10 minutes, a machine may be take
    content fingerprint (dataset.inspect.fingerprint) checked against results/<name>/data-fingerprint.json; the
    first call records it there, every later call and machine must reproduce it or stop;
 2. restore: checkpoints and metrics that an earlier call brought back (unpacked into --state here, carried there)
-   are copied into the run directory where it lacks them (a fresh machine);
+   are copied into the run directory where it lacks them (a fresh machine), else the finished stages' weights
+   published in results/<name>/checkpoints (a new session); each is used only if made from this config;
 3. stages in order, as far as the deadline allows: `mpd train prior | residual | ddpm` (each with --stop-after, so
    it checkpoints before the deadline, and --resume when it has a resume.pt; a stage whose resume.pt did not travel
    warm-starts from its last weights with --init-from), then `mpd sweep`, `mpd evaluate`, `mpd nfe`, `mpd report`,
@@ -115,16 +116,32 @@ class Call:
 
     def restore(self) -> None:
         src = self.state / "checkpoints"
-        if not src.is_dir():
-            return
-        for kind_dir in sorted(p for p in src.iterdir() if p.is_dir()):
+        for kind_dir in sorted(p for p in src.iterdir() if p.is_dir()) if src.is_dir() else []:
             dst = self.run_dir / "checkpoints" / kind_dir.name
-            if (dst / "last.pt").is_file() or (dst / "resume.pt").is_file():
+            if self.started(kind_dir.name):
                 continue  # this machine's own files are newer than what travelled
             shutil.copytree(kind_dir, dst, dirs_exist_ok=True)
             self.stage("restore", kind=kind_dir.name, files=sorted(p.name for p in kind_dir.iterdir()))
+        # A new session's checkout has no .gpu/state, but the repository holds the finished stages' weights and
+        # learning curves (results/<name>/checkpoints, metrics): the same files gpu_collect copied there. They are
+        # used only where they match this config (`train` checks, as for anything restored).
+        for kind in TRAIN_KINDS:
+            published = self.results_dir / "checkpoints" / f"{kind}.pt"
+            if self.started(kind) or not published.is_file():
+                continue
+            dst = self.run_dir / "checkpoints" / kind
+            dst.mkdir(parents=True, exist_ok=True)
+            shutil.copy(published, dst / "last.pt")
+            metrics = self.results_dir / "metrics" / f"{kind}.jsonl"
+            if metrics.is_file():
+                shutil.copy(metrics, dst / "metrics.jsonl")
+            self.stage("restore", kind=kind, published=str(published))
         if (self.state / "results").is_dir() and not (self.run_dir / "results").is_dir():
             shutil.copytree(self.state / "results", self.run_dir / "results")
+
+    def started(self, kind: str) -> bool:
+        d = self.run_dir / "checkpoints" / kind
+        return (d / "last.pt").is_file() or (d / "resume.pt").is_file()
 
     # ---- 3. stages -----------------------------------------------------------------------------------------------
 

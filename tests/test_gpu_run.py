@@ -112,3 +112,25 @@ def test_a_stage_made_under_other_settings_is_set_aside_and_trained_afresh(tmp_p
     assert len(calls) == 1 and calls[0][:2] == ("train", "prior")
     assert "--resume" not in calls[0] and "--init-from" not in calls[0]
     assert call.record["stages"][0] == {"stage": "train prior", "stale": reasons}
+
+
+def test_a_new_session_restores_the_published_weights(tmp_path, bench_script):
+    """No .gpu/state (a new checkout): finished stages come back from results/<name>/checkpoints with their
+    curves; a stage already started on this machine is left alone."""
+    gpu_run = bench_script("gpu_run")
+    run_dir, config = _fake_run(tmp_path)
+    published = tmp_path / "published"
+    (published / "checkpoints").mkdir(parents=True)
+    (published / "metrics").mkdir()
+    torch.save({"kind": "ddpm", "step": 9, "finished": True}, published / "checkpoints" / "ddpm.pt")
+    (published / "metrics" / "ddpm.jsonl").write_text('{"step": 9}\n')
+    torch.save({"kind": "prior", "step": 99, "finished": True}, published / "checkpoints" / "prior.pt")
+    call = gpu_run.Call(argparse.Namespace(deadline=10.0, config=str(config), device="cpu",
+                                           state=str(tmp_path / "no-state")))
+    call.results_dir = published
+    call.restore()
+    ddpm = run_dir / "checkpoints" / "ddpm"
+    assert torch.load(ddpm / "last.pt", weights_only=True)["step"] == 9
+    assert (ddpm / "metrics.jsonl").read_text() == '{"step": 9}\n'
+    assert torch.load(run_dir / "checkpoints" / "prior" / "last.pt", weights_only=True)["step"] == 7  # its own
+    assert [s["kind"] for s in call.record["stages"]] == ["ddpm"]
