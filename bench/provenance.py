@@ -65,26 +65,16 @@ def head_commit() -> str:
 _COMMIT_AT_START = head_commit()
 
 
-def cpu_model() -> str:
-    """The CPU's model name and logical core count."""
-    try:
-        match = re.search(r"^model name\s*:\s*(.+)$", Path("/proc/cpuinfo").read_text(), re.MULTILINE)
-        name = match.group(1).strip() if match else platform.machine()
-    except OSError:
-        name = platform.processor() or platform.machine()
-    return f"{name} ({os.cpu_count()} logical cores)"
-
-
 def device_name(device: str) -> str:
     """The one name of a device in every results file: "cpu" -> the CPU's model and core count, "cuda[:N]" -> the
     card's name as CUDA reports it (e.g. "NVIDIA H100 80GB HBM3")."""
-    if device.strip().lower().startswith("cpu"):
-        return cpu_model()
     import torch
 
-    if not torch.cuda.is_available():
+    from pipeline.distributed import device_name as pipeline_device_name
+
+    if not device.strip().lower().startswith("cpu") and not torch.cuda.is_available():
         raise ValueError(f"--device {device} but no CUDA device is visible")
-    return torch.cuda.get_device_name(torch.device(device))
+    return pipeline_device_name(torch.device(device.strip().lower()))
 
 
 def section_title(device: str, *settings: str) -> str:

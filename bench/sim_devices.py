@@ -18,10 +18,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.provenance import cpu_model, write_results  # noqa: E402
+from bench.provenance import write_results  # noqa: E402
 from clothsim import SimConfig, simulate  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
 from clothsim.validity import episode_figures  # noqa: E402
+from pipeline.distributed import cpu_model  # noqa: E402
 
 
 def figures(episodes, template, config) -> list[str]:

@@ -5,6 +5,11 @@ same patch-token backbone as the Residual DiT (`models/dit`). Choices, each afte
 
 - Target: dQ[h] = future[h] - future[h-1] (future[-1] = hist[-1]) divided by disp_scale = 0.05 m and clipped to
   [-1, 1]; positions are rebuilt by a cumulative sum from the last history frame (the predictor does it).
+  `target_scale = "fitted"` (not UniClothDiff's) divides by the per-coordinate rms of dQ over training windows
+  instead, so the targets have unit variance, the data scale a 1,000-step schedule is made for: our cloth moves a
+  few millimetres per frame, dQ / 0.05 m has an rms of ~0.1, and the signal then stands above the noise only over
+  the last ~1 % of the steps (alpha-bar > 0.99), which is where all the learning must happen. The clip stays the
+  same 0.05 m in metres.
 - DDPM, 1,000 training steps, scaled-linear betas, epsilon prediction, loss over every vertex. UniClothDiff feeds
   the grasp mask as an input channel (our reference facts mention no masking of noise or loss), so we leave both
   unmasked and enforce the grasp constraint afterwards: `sample` writes the commanded actions into the grasped rows, so the final composition puts
@@ -50,6 +55,7 @@ from models.graph import MeshGraph
 
 FRAME_CHANNELS = 7          # position (3), per-frame displacement (3), grasp mask (1)
 BATCH_KEYS = ("hist", "actions", "grasp_mask")
+TARGET_SCALES = ("fixed", "fitted")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -82,7 +88,8 @@ class DDPMConfig:
     eta: float = 0.0                # DDIM stochasticity (0 = deterministic)
     spacing: str = "trailing"       # timestep grid, see models.diffusion.timestep_grid
     sample_steps: int = 100         # default NFE of `sample`
-    clip_x0: bool = True            # clip predicted clean targets to [-1, 1], the data range
+    clip_x0: bool = True            # clip predicted clean targets to the data range (+-disp_scale in metres)
+    target_scale: str = "fixed"     # "fixed": dQ / disp_scale (UniClothDiff); "fitted": dQ / its training rms
     bf16_sampling: bool = True      # bf16 autocast of the network while sampling (CUDA only)
 
     def __post_init__(self) -> None:
@@ -100,6 +107,9 @@ class DDPMConfig:
             raise ValueError(f"unknown ddpm timestep spacing {self.spacing!r}; choose one of {', '.join(SPACINGS)}")
         if self.eta < 0:
             raise ValueError(f"ddpm eta must be >= 0, got {self.eta}")
+        if self.target_scale not in TARGET_SCALES:
+            raise ValueError(f"unknown ddpm target_scale {self.target_scale!r}; choose one of "
+                             f"{', '.join(TARGET_SCALES)}")
         check_sample_steps(self.sample_steps, self.schedule.num_train_steps)
 
 
@@ -172,6 +182,13 @@ class DiTDDPM(nn.Module):
         self.net = build_patch_dit(config.backbone, graph.uv.cpu(), in_channels=FRAME_CHANNELS, out_channels=3,
                                    num_frames=history + horizon, out_frames=horizon, time_scale=1.0)
         self.action_tokens = ActionTokens(config.backbone.hidden_dim, horizon, config.action_scale)
+        # metres per unit of the normalized target, per coordinate: disp_scale, or the training rms of dQ once
+        # fit_target_scale ran; saved only where fitted, so "fixed" checkpoints keep their keys
+        fitted = config.target_scale == "fitted"
+        self.register_buffer("target_std", torch.full((3,), config.disp_scale), persistent=fitted)
+        self.register_buffer("target_scale_fitted", torch.tensor(not fitted), persistent=fitted)
+        self._scale_known_fitted = not fitted  # host-side memo of target_scale_fitted (a state-dict load clears it)
+        self.register_load_state_dict_post_hook(lambda module, _keys: setattr(module, "_scale_known_fitted", False))
         initialize_weights(self)          # the one DiT init, over the backbone and our action embedder
 
     @property
@@ -179,9 +196,35 @@ class DiTDDPM(nn.Module):
         return self._template_hash
 
     def normalizer_state(self) -> dict:
-        """The fixed UniClothDiff scales (there are no learned statistics), for the checkpoint's record."""
+        """The input and target scales, for the checkpoint's record."""
         return {"disp_scale": self.config.disp_scale, "action_scale": self.config.action_scale,
-                "position_scale": self.config.position_scale}
+                "position_scale": self.config.position_scale, "target_scale": self.config.target_scale,
+                "target_std": [float(v) for v in self.target_std]}
+
+    # --------------------------------------------------------------------------------------------
+    #                                  Target scale
+    # --------------------------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def fit_target_scale(self, disp: torch.Tensor) -> torch.Tensor:
+        """target_scale "fitted": set the per-coordinate scale (3,) to the rms of training displacements dQ
+        (M, H, N, 3) over every vertex (the loss covers every vertex), floored at 1e-6 m. Returns it."""
+        if self.config.target_scale != "fitted":
+            raise ValueError("fit_target_scale applies to target_scale = 'fitted' only")
+        if disp.ndim != 4 or disp.shape[-1] != 3 or disp.shape[1:3] != (self.horizon, self.num_vertices):
+            raise ValueError(f"fit_target_scale expects displacements (M, {self.horizon}, {self.num_vertices}, 3), "
+                             f"got {tuple(disp.shape)}")
+        values = disp.detach().float().reshape(-1, 3)
+        if not torch.isfinite(values).all():
+            raise ValueError("fit_target_scale got non-finite displacements")
+        rms = values.square().mean(dim=0).sqrt().clamp_min(1e-6)                      # (3,)
+        self.target_std.copy_(rms.to(self.target_std))
+        self.target_scale_fitted.fill_(True)
+        return self.target_std.clone()
+
+    def target_clip(self) -> torch.Tensor:
+        """The clip of normalized targets (3,): disp_scale in metres (1 for the fixed scale)."""
+        return self.config.disp_scale / self.target_std.float()
 
     # --------------------------------------------------------------------------------------------
     #                                  Network
@@ -194,7 +237,8 @@ class DiTDDPM(nn.Module):
         return self.net(frames, self.action_tokens(actions.float()), t)             # (B, H, N, 3)
 
     def normalize_targets(self, disp: torch.Tensor) -> torch.Tensor:
-        return (disp / self.config.disp_scale).clamp(-1.0, 1.0)
+        clip = self.target_clip()
+        return torch.maximum(torch.minimum(disp / self.target_std.float(), clip), -clip)
 
     # --------------------------------------------------------------------------------------------
     #                                  Training
@@ -206,6 +250,10 @@ class DiTDDPM(nn.Module):
         hist, actions, grasp_mask = self._unpack(batch)
         if "future" not in batch:
             raise ValueError("DiT-DDPM loss needs batch['future']")
+        if not self._scale_known_fitted:  # the buffer is read once (a host sync), not every step
+            if not bool(self.target_scale_fitted):
+                raise ValueError("DiTDDPM.fit_target_scale must be called before training (target_scale 'fitted')")
+            self._scale_known_fitted = True
         disp = future_displacements(hist.float(), batch["future"].float())         # (B, H, N, 3)
         x0 = self.normalize_targets(disp)
 
@@ -240,8 +288,9 @@ class DiTDDPM(nn.Module):
                 return self(x_t, t, hist, actions, grasp_mask)
 
         x0 = sample(eps_model, self.schedule, noise, steps=steps, sampler=self.config.sampler, eta=self.config.eta,
-                    spacing=self.config.spacing, clip_x0=self.config.clip_x0, generator=generator)
-        disp = x0 * self.config.disp_scale                                           # (B, H, N, 3) metres
+                    spacing=self.config.spacing, clip_x0=self.config.clip_x0, generator=generator,
+                    clip_range=self.target_clip())
+        disp = x0 * self.target_std.float()                                          # (B, H, N, 3) metres
         return action_displacements(actions, grasp_mask, disp)                      # grasped rows = commanded
 
     def _unpack(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

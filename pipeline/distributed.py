@@ -153,10 +153,23 @@ def barrier(ctx: DistContext) -> None:
         dist.barrier()
 
 
+def cpu_model() -> str:
+    """The CPU's model name and logical core count, e.g. "Intel(R) Xeon(R) Processor (16 logical cores)"."""
+    import platform
+    import re
+    from pathlib import Path
+
+    try:
+        match = re.search(r"^model name\s*:\s*(.+)$", Path("/proc/cpuinfo").read_text(), re.MULTILINE)
+        name = match.group(1).strip() if match else platform.machine()
+    except OSError:
+        name = platform.processor() or platform.machine()
+    return f"{name} ({os.cpu_count()} logical cores)"
+
+
 def device_name(device: torch.device) -> str:
-    """What a figure's card line says: the GPU's name, or the CPU and the threads torch uses."""
+    """The one name of a device in run records and results files: the CUDA card's name as CUDA reports it (e.g.
+    "NVIDIA H100 80GB HBM3"), or the CPU's model and core count (`cpu_model`)."""
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
-    import platform
-
-    return f"CPU {platform.machine()} x{torch.get_num_threads()} threads"
+    return cpu_model()

@@ -7,6 +7,9 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
+
+from pipeline.distributed import cpu_model, device_name
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -33,7 +36,7 @@ def test_results_sections_name_the_device_and_carry_the_provenance(tmp_path, ben
     monkeypatch.setattr(sys, "argv", [str(ROOT / "bench" / "sim.py"), "--device", "cpu", "--note", "two words"])
     path = tmp_path / "r.md"
     title = provenance.write_results(path, "# Bench", "cpu", ["", "size B", ""], "| a |\n|---|\n| 1 |\n")
-    cpu = provenance.cpu_model()
+    cpu = cpu_model()
     assert title == f"{cpu}, size B" == provenance.section_title("cpu", "size B")
     lines = path.read_text().splitlines()
     assert lines[:5] == ["# Bench", "", f"<!-- section: {title} -->", f"## {title}", ""]
@@ -49,8 +52,8 @@ def test_results_sections_name_the_device_and_carry_the_provenance(tmp_path, ben
 
 def test_the_cpu_is_named_by_its_model_and_a_missing_card_is_an_error(bench_script):
     provenance = bench_script("provenance")
-    assert provenance.device_name("cpu") == provenance.cpu_model()
-    assert re.fullmatch(r".+ \(\d+ logical cores\)", provenance.cpu_model())
+    assert provenance.device_name("cpu") == cpu_model() == device_name(torch.device("cpu"))  # one name everywhere
+    assert re.fullmatch(r".+ \(\d+ logical cores\)", cpu_model())
     with pytest.raises(ValueError, match="no CUDA device is visible"):  # the tests hide every GPU
         provenance.device_name("cuda")
 

@@ -47,34 +47,37 @@ def timestep_grid(num_train_steps: int, steps: int, spacing: str = "trailing") -
 # ------------------------------------------------------------------------------------------------
 
 def _denoised(
-    schedule: NoiseSchedule, x_t: torch.Tensor, t: torch.Tensor, eps: torch.Tensor, clip_x0: bool
+    schedule: NoiseSchedule, x_t: torch.Tensor, t: torch.Tensor, eps: torch.Tensor, clip_x0: bool,
+    clip_range: float | torch.Tensor = 1.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """x0_hat from the predicted noise, clipped to the data range [-1, 1] if asked; eps made consistent with it."""
+    """x0_hat from the predicted noise, clipped to the data range [-clip_range, clip_range] if asked (a float, or a
+    tensor broadcasting over the last dimension); eps made consistent with it."""
     x0 = predict_x0(schedule, x_t, t, eps)
     if clip_x0:
-        x0 = x0.clamp(-1.0, 1.0)
+        bound = torch.as_tensor(clip_range, dtype=x0.dtype, device=x0.device)
+        x0 = torch.maximum(torch.minimum(x0, bound), -bound)
         eps = predict_eps(schedule, x_t, t, x0)
     return x0, eps
 
 
 def ddpm_step(
     schedule: NoiseSchedule, x_t: torch.Tensor, t: torch.Tensor, t_prev: torch.Tensor, eps: torch.Tensor,
-    noise: torch.Tensor, clip_x0: bool = True,
+    noise: torch.Tensor, clip_x0: bool = True, clip_range: float | torch.Tensor = 1.0,
 ) -> torch.Tensor:
     """x_s ~ q(x_s | x_t, x0_hat) (ancestral step; posterior variance, zero when s = -1)."""
-    x0, _ = _denoised(schedule, x_t, t, eps, clip_x0)
+    x0, _ = _denoised(schedule, x_t, t, eps, clip_x0, clip_range)
     mean, variance = posterior_mean_variance(schedule, x0, x_t, t, t_prev)
     return mean + variance.sqrt() * noise
 
 
 def ddim_step(
     schedule: NoiseSchedule, x_t: torch.Tensor, t: torch.Tensor, t_prev: torch.Tensor, eps: torch.Tensor,
-    eta: float = 0.0, noise: torch.Tensor | None = None, clip_x0: bool = True,
+    eta: float = 0.0, noise: torch.Tensor | None = None, clip_x0: bool = True, clip_range: float | torch.Tensor = 1.0,
 ) -> torch.Tensor:
     """x_s = sqrt(abar_s) x0_hat + sqrt(1 - abar_s - sigma^2) eps_hat + sigma z, sigma = eta * posterior std."""
     if eta < 0.0:
         raise ValueError(f"DDIM eta must be >= 0, got {eta}")
-    x0, eps = _denoised(schedule, x_t, t, eps, clip_x0)
+    x0, eps = _denoised(schedule, x_t, t, eps, clip_x0, clip_range)
     _, variance = posterior_mean_variance(schedule, x0, x_t, t, t_prev)
     sigma2 = eta**2 * variance
     abar_s = schedule.alpha_bar(t_prev).to(x_t.dtype).reshape(variance.shape)
@@ -94,9 +97,11 @@ def ddim_step(
 def sample(
     eps_model: EpsilonModel, schedule: NoiseSchedule, noise: torch.Tensor, steps: int = 100, sampler: str = "ddim",
     eta: float = 0.0, spacing: str = "trailing", clip_x0: bool = True, generator: torch.Generator | None = None,
+    clip_range: float | torch.Tensor = 1.0,
 ) -> torch.Tensor:
     """Denoise x_T = `noise` (B, ...) to x_0 in `steps` model evaluations. Math in float32 whatever the model's
-    autocast dtype. `generator` drives the per-step noise of stochastic samplers (ddpm, or ddim with eta > 0)."""
+    autocast dtype. `generator` drives the per-step noise of stochastic samplers (ddpm, or ddim with eta > 0);
+    clip_range: the data range x0_hat is clipped to when clip_x0 (a float or a tensor over the last dimension)."""
     if sampler not in SAMPLERS:
         raise ValueError(f"unknown sampler {sampler!r}; choose one of {', '.join(SAMPLERS)}")
     if eta < 0.0:
@@ -111,7 +116,7 @@ def sample(
         eps = eps_model(x, t).float()
         z = torch.randn(x.shape, generator=generator, device=x.device) if stochastic else None
         if sampler == "ddpm":
-            x = ddpm_step(schedule, x, t, s, eps, z, clip_x0)
+            x = ddpm_step(schedule, x, t, s, eps, z, clip_x0, clip_range)
         else:
-            x = ddim_step(schedule, x, t, s, eps, eta, z, clip_x0)
+            x = ddim_step(schedule, x, t, s, eps, eta, z, clip_x0, clip_range)
     return x
