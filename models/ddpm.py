@@ -10,7 +10,11 @@ same patch-token backbone as the Residual DiT (`models/dit`). Choices, each afte
   few millimetres per frame, dQ / 0.05 m has an rms of ~0.1, and the signal then stands above the noise only over
   the last ~1 % of the steps (alpha-bar > 0.99), which is where all the learning must happen. The clip stays the
   same 0.05 m in metres.
-- DDPM, 1,000 training steps, scaled-linear betas, epsilon prediction, loss over every vertex. UniClothDiff feeds
+- DDPM, 1,000 training steps, scaled-linear betas, epsilon prediction, loss over every vertex. `prediction =
+  "sample"` (not UniClothDiff's) makes the network predict the clean targets x0 under their own MSE instead: the
+  epsilon loss weights an x0 error at step t by SNR(t) (~0.005 at the noisiest step), so an epsilon model learns
+  to denoise what x_t already shows and hardly learns the conditional mean that sampling starts from (measured
+  here: from pure noise its x0 is worse than zero motion, from t = 500 it is 3x better). UniClothDiff feeds
   the grasp mask as an input channel (our reference facts mention no masking of noise or loss), so we leave both
   unmasked and enforce the grasp constraint afterwards: `sample` writes the commanded actions into the grasped rows, so the final composition puts
   grasped vertices exactly on the commanded trajectory like every other model.
@@ -48,7 +52,9 @@ from models.diffusion import (
     NoiseSchedule,
     NoiseScheduleConfig,
     epsilon_loss,
+    predict_eps,
     sample,
+    sample_loss,
 )
 from models.dit import DIT_SIZES, DiTConfig, build_patch_dit, initialize_weights, sinusoidal_features
 from models.graph import MeshGraph
@@ -56,6 +62,7 @@ from models.graph import MeshGraph
 FRAME_CHANNELS = 7          # position (3), per-frame displacement (3), grasp mask (1)
 BATCH_KEYS = ("hist", "actions", "grasp_mask")
 TARGET_SCALES = ("fixed", "fitted")
+PREDICTIONS = ("epsilon", "sample")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -90,6 +97,7 @@ class DDPMConfig:
     sample_steps: int = 100         # default NFE of `sample`
     clip_x0: bool = True            # clip predicted clean targets to the data range (+-disp_scale in metres)
     target_scale: str = "fixed"     # "fixed": dQ / disp_scale (UniClothDiff); "fitted": dQ / its training rms
+    prediction: str = "epsilon"     # what the network outputs: the noise (UniClothDiff) or the clean targets x0
     bf16_sampling: bool = True      # bf16 autocast of the network while sampling (CUDA only)
 
     def __post_init__(self) -> None:
@@ -107,6 +115,8 @@ class DDPMConfig:
             raise ValueError(f"unknown ddpm timestep spacing {self.spacing!r}; choose one of {', '.join(SPACINGS)}")
         if self.eta < 0:
             raise ValueError(f"ddpm eta must be >= 0, got {self.eta}")
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"unknown ddpm prediction {self.prediction!r}; choose one of {', '.join(PREDICTIONS)}")
         if self.target_scale not in TARGET_SCALES:
             raise ValueError(f"unknown ddpm target_scale {self.target_scale!r}; choose one of "
                              f"{', '.join(TARGET_SCALES)}")
@@ -232,9 +242,18 @@ class DiTDDPM(nn.Module):
 
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, hist: torch.Tensor, actions: torch.Tensor,
                 grasp_mask: torch.Tensor) -> torch.Tensor:
-        """Predicted noise (B, H, N, 3) for noisy normalized displacements x_t (B, H, N, 3) at steps t (B,)."""
+        """The network's output (B, H, N, 3) for noisy normalized displacements x_t (B, H, N, 3) at steps t (B,):
+        the predicted noise, or with prediction "sample" the predicted clean targets."""
         frames = window_frames(hist.float(), x_t, grasp_mask, self.config)         # (B, K+H, N, 7)
         return self.net(frames, self.action_tokens(actions.float()), t)             # (B, H, N, 3)
+
+    def predicted_noise(self, x_t: torch.Tensor, t: torch.Tensor, hist: torch.Tensor, actions: torch.Tensor,
+                        grasp_mask: torch.Tensor) -> torch.Tensor:
+        """The noise (B, H, N, 3) the samplers step with, whatever the network predicts."""
+        out = self(x_t, t, hist, actions, grasp_mask)
+        if self.config.prediction == "sample":
+            return predict_eps(self.schedule, x_t.float(), t, out.float())
+        return out
 
     def normalize_targets(self, disp: torch.Tensor) -> torch.Tensor:
         clip = self.target_clip()
@@ -257,10 +276,11 @@ class DiTDDPM(nn.Module):
         disp = future_displacements(hist.float(), batch["future"].float())         # (B, H, N, 3)
         x0 = self.normalize_targets(disp)
 
-        def eps_model(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        def net_model(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
             return self(x_t, t, hist, actions, grasp_mask)
 
-        loss, _ = epsilon_loss(eps_model, self.schedule, x0)
+        objective = sample_loss if self.config.prediction == "sample" else epsilon_loss
+        loss, _ = objective(net_model, self.schedule, x0)
         with torch.no_grad():
             clipped = (disp.abs() > self.config.disp_scale).float().mean()          # how often the 0.05 m clip bites
         return loss, {"loss": loss.detach(), "target_clip_frac": clipped}
@@ -285,7 +305,7 @@ class DiTDDPM(nn.Module):
 
         def eps_model(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
             with autocast:
-                return self(x_t, t, hist, actions, grasp_mask)
+                return self.predicted_noise(x_t, t, hist, actions, grasp_mask)
 
         x0 = sample(eps_model, self.schedule, noise, steps=steps, sampler=self.config.sampler, eta=self.config.eta,
                     spacing=self.config.spacing, clip_x0=self.config.clip_x0, generator=generator,

@@ -31,7 +31,8 @@ EVAL_STAGE_KEYS = {"sweep": SWEEP_KEYS, "evaluate": EVALUATE_KEYS, "nfe": NFE_KE
 LATER_SETTINGS: dict[str, Any] = {"prior.grasp_context": False, "residual.prediction": "velocity",
                                   "residual.sample_tau_floor": 0.05, "residual.flow_loss": "velocity",
                                   "residual.tau_sampling": "uniform", "residual.tau_logit_mean": 0.0,
-                                  "residual.tau_logit_std": 1.0, "ddpm.target_scale": "fixed"}
+                                  "residual.tau_logit_std": 1.0, "ddpm.target_scale": "fixed",
+                                  "ddpm.prediction": "epsilon"}
 
 
 # ------------------------------------------------------------------------------------------------

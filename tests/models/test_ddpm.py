@@ -283,3 +283,41 @@ def test_an_exact_denoiser_samples_the_true_displacements_at_the_fitted_scale(gr
     x0 = model.normalize_targets(truth)
     model.forward = lambda x_t, t, *_: predict_eps(model.schedule, x_t, t, x0)
     torch.testing.assert_close(model.sample(batch, steps=20), truth, atol=2e-6, rtol=0)
+
+
+# ------------------------------------------------------------------------------------------------
+#                                    Clean-sample prediction
+# ------------------------------------------------------------------------------------------------
+
+def test_sample_prediction_starts_at_zero_motion_and_learns(graph):
+    torch.manual_seed(0)
+    model = DiTDDPM(replace(DDPM_SIZES["XS"], prediction="sample"), graph)
+    batch = make_windows()
+    x0 = model.normalize_targets(future_displacements(batch["hist"], batch["future"]))
+
+    def fixed_loss() -> float:
+        torch.manual_seed(123)
+        with torch.no_grad():
+            return sum(model.loss(batch)[0].item() for _ in range(4)) / 4
+
+    before = fixed_loss()
+    assert before == pytest.approx(x0.square().mean().item(), rel=1e-5)   # zero-initialized output: x0_hat = 0
+    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    for _ in range(120):
+        loss, _ = model.loss(batch)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert fixed_loss() < 0.25 * before
+
+
+@pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
+def test_an_exact_sample_predictor_samples_the_true_displacements(graph, sampler):
+    model = DiTDDPM(replace(DDPM_SIZES["XS"], prediction="sample", sampler=sampler), graph).eval()
+    batch = make_windows(batch=2)
+    truth = future_displacements(batch["hist"], batch["future"])
+    x0 = model.normalize_targets(truth)
+    model.forward = lambda x_t, t, *_: x0
+    torch.testing.assert_close(model.sample(batch, steps=20), truth, atol=2e-6, rtol=0)
+    with pytest.raises(ValueError, match="unknown ddpm prediction"):
+        DDPMConfig(prediction="velocity")

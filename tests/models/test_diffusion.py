@@ -239,3 +239,21 @@ def test_epsilon_loss_is_zero_for_the_exact_denoiser_and_respects_weights(schedu
     assert loss.item() < 1e-6 and per_sample.shape == (8,)
     assert epsilon_loss(wrong_on_masked, schedule, c, weight=weight)[0].item() < 1e-6
     assert epsilon_loss(wrong_on_masked, schedule, c)[0].item() == pytest.approx(0.5, abs=1e-3)
+
+
+def test_sample_loss_is_the_epsilon_loss_of_the_implied_noise_over_snr():
+    """||eps_hat - eps||^2 = SNR(t) ||x0_hat - x0||^2 for eps_hat implied by x0_hat: same draws, same t."""
+    from models.diffusion import predict_eps, sample_loss
+
+    schedule = NoiseSchedule(NoiseScheduleConfig(num_train_steps=50))
+    x0 = torch.randn(6, 4, 3)
+    x0_model = lambda x_t, t: 0.5 * x_t + 0.1                                           # noqa: E731
+    loss, per_sample = sample_loss(x0_model, schedule, x0, generator=torch.Generator().manual_seed(3))
+    t = torch.randint(0, 50, (6,), generator=torch.Generator().manual_seed(3))
+    abar = schedule.alpha_bar(t).reshape(-1, 1, 1)
+    snr = abar / (1 - abar)
+    eps_model = lambda x_t, t: predict_eps(schedule, x_t, t, x0_model(x_t, t))           # noqa: E731
+    eps_loss, eps_per_sample = epsilon_loss(eps_model, schedule, x0, weight=torch.ones_like(x0),
+                                            generator=torch.Generator().manual_seed(3))
+    torch.testing.assert_close(eps_per_sample, per_sample * snr.reshape(-1), rtol=1e-4, atol=1e-6)
+    assert loss.item() == pytest.approx(per_sample.mean().item(), rel=1e-6)
