@@ -130,10 +130,12 @@ def test_frames_are_horizontally_translation_invariant_and_carry_mask_and_noise(
 #                                            Learning
 # ------------------------------------------------------------------------------------------------
 
-def test_epsilon_loss_falls_on_a_handful_of_windows(graph):
+@pytest.mark.parametrize("prediction", ["epsilon", "sample"])
+def test_the_loss_falls_on_a_handful_of_windows(graph, prediction):
     torch.manual_seed(0)
-    model = DiTDDPM(DDPM_SIZES["XS"], graph)
+    model = DiTDDPM(replace(DDPM_SIZES["XS"], prediction=prediction), graph)
     batch = make_windows()
+    x0 = model.normalize_targets(future_displacements(batch["hist"], batch["future"]))
 
     def fixed_loss() -> float:       # same t and noise draws every time
         torch.manual_seed(123)
@@ -141,7 +143,10 @@ def test_epsilon_loss_falls_on_a_handful_of_windows(graph):
             return sum(model.loss(batch)[0].item() for _ in range(4)) / 4
 
     before = fixed_loss()
-    assert before == pytest.approx(1.0, abs=0.1)          # zero-initialized output: E[eps^2] = 1
+    if prediction == "epsilon":
+        assert before == pytest.approx(1.0, abs=0.1)                      # zero-initialized output: E[eps^2] = 1
+    else:
+        assert before == pytest.approx(x0.square().mean().item(), rel=1e-5)   # x0_hat = 0: zero motion
     optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
     for _ in range(120):
         loss, metrics = model.loss(batch)
@@ -288,28 +293,6 @@ def test_an_exact_denoiser_samples_the_true_displacements_at_the_fitted_scale(gr
 # ------------------------------------------------------------------------------------------------
 #                                    Clean-sample prediction
 # ------------------------------------------------------------------------------------------------
-
-def test_sample_prediction_starts_at_zero_motion_and_learns(graph):
-    torch.manual_seed(0)
-    model = DiTDDPM(replace(DDPM_SIZES["XS"], prediction="sample"), graph)
-    batch = make_windows()
-    x0 = model.normalize_targets(future_displacements(batch["hist"], batch["future"]))
-
-    def fixed_loss() -> float:
-        torch.manual_seed(123)
-        with torch.no_grad():
-            return sum(model.loss(batch)[0].item() for _ in range(4)) / 4
-
-    before = fixed_loss()
-    assert before == pytest.approx(x0.square().mean().item(), rel=1e-5)   # zero-initialized output: x0_hat = 0
-    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
-    for _ in range(120):
-        loss, _ = model.loss(batch)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-    assert fixed_loss() < 0.25 * before
-
 
 @pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
 def test_an_exact_sample_predictor_samples_the_true_displacements(graph, sampler):
