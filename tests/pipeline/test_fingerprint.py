@@ -43,13 +43,18 @@ def test_a_setting_added_later_reads_as_its_old_behaviour_where_an_artifact_lack
     assert differences(paper, recorded, "ckpt") == []
     on = train_settings(config_to_dict(load_config("smoke", ["prior.grasp_context=true"])), "prior")
     assert differences(on, recorded, "ckpt") == ["prior.grasp_context: true in the config, false in ckpt"]
-    residual = train_settings(config_to_dict(load_config("smoke")), "residual")  # no prior keys: nothing injected
+    residual = train_settings(config_to_dict(load_config("paper")), "residual")  # no prior keys: nothing injected
     assert differences(residual, residual, "ckpt") == [] and "prior.grasp_context" not in residual
     old_residual = {k: v for k, v in residual.items() if not k.startswith(("residual.prediction", "residual.sample_tau_floor",
                                                                          "residual.flow_loss", "residual.tau_"))}
     assert differences(residual, old_residual, "ckpt") == []   # a Residual DiT trained before the endpoint head
-    endpoint = train_settings(config_to_dict(load_config("smoke", ["residual.prediction=sample"])), "residual")
+    endpoint = train_settings(config_to_dict(load_config("paper", ["residual.prediction=sample"])), "residual")
     assert differences(endpoint, old_residual, "ckpt") == ["residual.prediction: sample in the config, velocity in ckpt"]
+    ddpm = train_settings(config_to_dict(load_config("paper")), "ddpm")
+    old_ddpm = {k: v for k, v in ddpm.items() if k not in ("ddpm.prediction", "ddpm.target_scale")}
+    assert len(old_ddpm) == len(ddpm) - 2 and differences(ddpm, old_ddpm, "ckpt") == []  # an epsilon DDPM of before
+    x0 = train_settings(config_to_dict(load_config("paper", ["ddpm.prediction=sample"])), "ddpm")
+    assert differences(x0, old_ddpm, "ckpt") == ["ddpm.prediction: sample in the config, epsilon in ckpt"]
 
 
 def test_file_digest_follows_the_file(tmp_path):
