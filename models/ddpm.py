@@ -7,9 +7,9 @@ same patch-token backbone as the Residual DiT (`models/dit`). Choices, each afte
   [-1, 1]; positions are rebuilt by a cumulative sum from the last history frame (the predictor does it).
   `target_scale = "fitted"` (not UniClothDiff's) divides by the per-coordinate rms of dQ over training windows
   instead, so the targets have unit variance, the data scale a 1,000-step schedule is made for: our cloth moves a
-  few millimetres per frame, dQ / 0.05 m has an rms of ~0.1, and the signal then stands above the noise only over
-  the last ~1 % of the steps (alpha-bar > 0.99), which is where all the learning must happen. The clip stays the
-  same 0.05 m in metres.
+  centimetre or so per frame, dQ / 0.05 m has an rms of ~0.2 (0.21-0.25 per coordinate on the cpu config's data),
+  and the signal then stands above the noise only over the last ~5 % of the steps (alpha-bar > 0.95). The clip
+  stays the same 0.05 m in metres. (No clear gain on CPU: results/cpu/RUN.md.)
 - DDPM, 1,000 training steps, scaled-linear betas, epsilon prediction, loss over every vertex. `prediction =
   "sample"` (not UniClothDiff's) makes the network predict the clean targets x0 under their own MSE instead: the
   epsilon loss weights an x0 error at step t by SNR(t) (~0.005 at the noisiest step), so an epsilon model learns
@@ -257,15 +257,15 @@ class DiTDDPM(nn.Module):
 
     def normalize_targets(self, disp: torch.Tensor) -> torch.Tensor:
         clip = self.target_clip()
-        return torch.maximum(torch.minimum(disp / self.target_std.float(), clip), -clip)
+        return (disp / self.target_std.float()).clamp(-clip, clip)
 
     # --------------------------------------------------------------------------------------------
     #                                  Training
     # --------------------------------------------------------------------------------------------
 
     def loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """Epsilon MSE over all vertices, frames and coordinates, t ~ U{0..999} per window; metrics are detached
-        0-d tensors (no host sync inside a training step)."""
+        """Epsilon MSE (prediction "sample": clean-target MSE) over all vertices, frames and coordinates, t ~
+        U{0..999} per window; metrics are detached 0-d tensors (no host sync inside a training step)."""
         hist, actions, grasp_mask = self._unpack(batch)
         if "future" not in batch:
             raise ValueError("DiT-DDPM loss needs batch['future']")

@@ -192,14 +192,20 @@ def residual_objective(prior: MeshPriorGNN, bf16: bool = False):
     return objective
 
 
+def seeded_batches(data, batch_size: int, batches: int, seed: int, device: torch.device):
+    """The first `batches` (at least one) training batches of a seeded order, on `device`: the same on every rank,
+    for fitting a model's scale before training."""
+    sampler = GlobalBatchSampler(len(data), batch_size, seed)
+    for i in range(max(1, batches)):
+        yield batch_to_device(data.get_batch(sampler.indices(i)), device)
+
+
 @torch.no_grad()
 def fit_residual_scale(dit: ResidualDiT, prior: MeshPriorGNN, data, batch_size: int, batches: int, seed: int,
                        device: torch.device, bf16: bool = False) -> torch.Tensor:
     """S from R* = dQ* - P^G over `batches` seeded training batches (the same on every rank). Returns S (3,)."""
-    sampler = GlobalBatchSampler(len(data), batch_size, seed)
     residuals, masks = [], []
-    for i in range(max(1, batches)):
-        batch = batch_to_device(data.get_batch(sampler.indices(i)), device)
+    for batch in seeded_batches(data, batch_size, batches, seed, device):
         residuals.append(future_displacements(batch["hist"], batch["future"]) - batch_prior_disp(prior, batch, bf16))
         masks.append(batch["grasp_mask"])
     return dit.fit_scale(torch.cat(residuals), torch.cat(masks))
@@ -210,11 +216,8 @@ def fit_ddpm_target_scale(ddpm: DiTDDPM, data, batch_size: int, batches: int, se
                           device: torch.device) -> torch.Tensor:
     """The DiT-DDPM's fitted target scale from dQ* over `batches` seeded training batches (the same on every
     rank). Returns it (3,)."""
-    sampler = GlobalBatchSampler(len(data), batch_size, seed)
-    disps = []
-    for i in range(max(1, batches)):
-        batch = batch_to_device(data.get_batch(sampler.indices(i)), device)
-        disps.append(future_displacements(batch["hist"], batch["future"]))
+    disps = [future_displacements(batch["hist"], batch["future"])
+             for batch in seeded_batches(data, batch_size, batches, seed, device)]
     return ddpm.fit_target_scale(torch.cat(disps))
 
 

@@ -55,7 +55,7 @@ def _denoised(
     x0 = predict_x0(schedule, x_t, t, eps)
     if clip_x0:
         bound = torch.as_tensor(clip_range, dtype=x0.dtype, device=x0.device)
-        x0 = torch.maximum(torch.minimum(x0, bound), -bound)
+        x0 = x0.clamp(-bound, bound)
         eps = predict_eps(schedule, x_t, t, x0)
     return x0, eps
 
