@@ -29,7 +29,9 @@ if [ ! -f "$cache/warp.tar.xz" ] || [ ! -f "$cache/wheels.done" ]; then
   touch "$cache/wheels.done"
 fi
 # What travels anyway: tracked files plus untracked ones git does not ignore (the device tool's rule).
-tree=$(git ls-files -z --cached --others --exclude-standard | xargs -0 stat -c %s 2>/dev/null | awk '{s += $1} END {print s + 0}')
+# (Files deleted from the working tree do not travel: stat skips them.)
+tree=$(git ls-files -z --cached --others --exclude-standard | { xargs -0 stat -c %s 2>/dev/null || true; } \
+  | awk '{s += $1} END {print s + 0}')
 limit=$(( 64 * 1024 * 1024 - 2 * 1024 * 1024 ))             # 2 MiB spare for files written before the call
 room=$(( limit - tree ))
 warp=$(stat -c %s "$cache/warp.tar.xz")
