@@ -3,7 +3,9 @@
 # producing one thing:
 #   MPD_COMMIT=<sha> bash bench/gpu_session.sh sim     # the simulator: results/bench-sim.md, sim-devices.md,
 #                                                      #   sim-quality.md, sim-quality-heldout.md, profile-sim.md
-#   MPD_COMMIT=<sha> bash bench/gpu_session.sh data    # generation, split, loader: results/bench-data.md
+#   MPD_COMMIT=<sha> bash bench/gpu_session.sh data    # generation, split, loader at the paper's 31,034 episodes:
+#                                                      #   results/bench-data.md
+#   MPD_COMMIT=<sha> bash bench/gpu_session.sh peers   # clothsim beside NVIDIA Newton: results/bench-peers.md
 #   MPD_COMMIT=<sha> bash bench/gpu_session.sh train   # training throughput and MFU: results/bench-train.md,
 #                                                      #   bench-train-paper.md, profile-train.md
 #   MPD_COMMIT=<sha> bash bench/gpu_session.sh sample  # Residual DiT sampling: results/bench-sample.md
@@ -16,7 +18,7 @@
 set -u
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 NCCL_NVLS_ENABLE=0 WARP_CACHE_PATH=/tmp/warp-cache MPLBACKEND=Agg
 OUT=${OUT:-/tmp/out}
-part=${1:?usage: gpu_session.sh sim|data|train|sample|run [bench/gpu_run.py options]}
+part=${1:?usage: gpu_session.sh sim|data|train|sample|peers|run [bench/gpu_run.py options]}
 shift
 mkdir -p "$OUT"
 if ! python3 -c "import warp, zarr" 2>/dev/null; then
@@ -51,8 +53,9 @@ case "$part" in
       --out results/sim-quality-heldout.md
     piece 40 profile-sim python3 bench/sim_profile.py --device cuda --batch 1 1024 --steps 3
     ;;
-  data)
-    piece 480 bench-data python3 bench/data.py --device cuda --episodes 4096 --batch 4096 --replay-episodes 4096
+  data)  # ~35 GB on disk; at 2,048 per batch the simulation of one batch overlaps the writing of the last
+    piece 540 bench-data python3 bench/data.py --device cuda --episodes 31034 --batch 2048 --writers 8 \
+      --replay-episodes 31034 --replay-batch 2048
     ;;
   train)  # the h100 config's three models; the paper's DiT-B pair; the same Residual DiT at width 768 (MFU)
     piece 150 bench-train python3 bench/train.py --device cuda --compile blocks --batch 256 --steps 10
@@ -65,11 +68,19 @@ case "$part" in
     piece 200 bench-sample "${sample[@]}" --size B --modes none,compile --profile
     piece 150 bench-sample "${sample[@]}" --size B --modes compile --prior-tokens summed
     ;;
+  peers)  # bench/gpu_wheels.sh stages the newton wheel beside warp's
+    if ! python3 -c "import newton" 2>/dev/null; then
+      echo "error: newton is not importable: re-run bench/gpu_wheels.sh and bench/gpu_install.sh" >&2
+      exit 2
+    fi
+    piece 480 bench-peers python3 bench/peers.py --device cuda --batch 1 1024 4096 --repeats 2 --row-budget-s 15 \
+      --max-row-s 45 --budget-s 300 --quality-episodes 3 --only 1 2 3 5 6 7
+    ;;
   run)  # bench/gpu_run.py packs its own state into $OUT (see its docstring)
     exec python3 bench/gpu_run.py "$@"
     ;;
   *)
-    echo "error: unknown part '$part': choose sim, data, train, sample or run" >&2
+    echo "error: unknown part '$part': choose sim, data, train, sample, peers or run" >&2
     exit 2
     ;;
 esac

@@ -19,7 +19,7 @@ def parts() -> dict[str, str]:
 
 def test_parts_map_one_to_one_to_what_they_produce():
     found = parts()
-    assert sorted(found) == ["data", "run", "sample", "sim", "train"]
+    assert sorted(found) == ["data", "peers", "run", "sample", "sim", "train"]
     header = SCRIPT.read_text().split("set -u", 1)[0]
     for part in found:
         assert f"gpu_session.sh {part} " in header, f"the header does not describe part {part!r}"
@@ -50,4 +50,4 @@ def test_an_unknown_part_is_one_error_line(tmp_path):
     env = {"PATH": f"{Path(sys.executable).parent}:/usr/bin:/bin", "OUT": str(tmp_path), "MPD_COMMIT": "abc1234"}
     result = subprocess.run(["bash", str(SCRIPT), "bench"], cwd=ROOT, capture_output=True, text=True, env=env)
     assert result.returncode == 2
-    assert result.stderr.strip().splitlines() == ["error: unknown part 'bench': choose sim, data, train, sample or run"]
+    assert result.stderr.strip().splitlines() == ["error: unknown part 'bench': choose sim, data, train, sample, peers or run"]
