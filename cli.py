@@ -222,9 +222,11 @@ _ADDR = typer.Option("127.0.0.1", help="Rendezvous host (multi-node).")
 _PORT = typer.Option(29500, help="Rendezvous port.")
 _RESUME = typer.Option(False, help="Continue from the last checkpoint exactly.")
 _FORCE = typer.Option(False, help="Replace the stage's existing checkpoints (without it, an existing run is refused).")
-_INIT = typer.Option(None, help="Start from the weights of this checkpoint (same kind and template) with a fresh "
-                                "optimizer and schedule (a warm start; --resume continues a run exactly).")
-_STOP = typer.Option(0.0, "--stop-after", help="Seconds after which this invocation stops with a checkpoint; "
+_INIT = typer.Option(None, help="Start from the weights of this checkpoint (same kind, template and model settings) "
+                                "with a fresh optimizer and schedule (a warm start; --resume continues a run "
+                                "exactly). Wins over the config's train_<kind>.init_from.")
+_STOP = typer.Option(0.0, "--stop-after", help="Seconds after which this invocation stops with a checkpoint, counted "
+                                               "from the stage's start (data, prior cache, compilation included); "
                                                "--resume continues (a run longer than one job). 0 = run to the end.")
 
 

@@ -11,7 +11,8 @@ One call (the device tool's calls last at most 10 minutes, a machine may be take
    published in results/<name>/checkpoints (a new session); each is used only if made from this config;
 3. stages in order, as far as the deadline allows: `mpd train prior | residual | ddpm` (each with --stop-after, so
    it checkpoints before the deadline, and --resume when it has a resume.pt; a stage whose resume.pt did not travel
-   warm-starts from its last weights with --init-from), then `mpd sweep`, `mpd evaluate`, `mpd nfe`, `mpd report`,
+   warm-starts from its last weights with --init-from; a stage whose config sets train_<kind>.init_from starts from
+   those weights, e.g. the published prior it continues), then `mpd sweep`, `mpd evaluate`, `mpd nfe`, `mpd report`,
    each started only when its usual time fits;
 4. $OUT: `state.tgz.NN` (checkpoints without oversized optimizer states, metrics, results; parts of 15 MiB), the
    call's record `call.json` (command, commit, card, per stage: seconds, steps, status) and the log.
@@ -37,12 +38,17 @@ TRAIN_KINDS = ("prior", "residual", "ddpm")
 # 4d49ff6, with margin; not yet measured at this size): started only when that much time is left, so that the call
 # still packs its state before the device tool's limit.
 STAGE_SECONDS = {"sweep": 90, "evaluate": 100, "nfe": 60, "report": 70}
-# A stage that has not started yet starts only when its whole time budget and these seconds (compilation, the
-# Residual DiT's prior cache, validations and checkpoints) fit what is left, so that it need not span calls (a
-# resumed Residual DiT would fill its cache again); one that has started continues when MIN_RESUME_SECONDS are left.
-START_EXTRA_SECONDS = {"prior": 35, "residual": 70, "ddpm": 30}
+# A stage that has not started yet starts only when its whole time budget and these seconds (start-up, compilation,
+# the Residual DiT's prior cache, validations with rollout probes, checkpoints, exit) fit what is left, so that it
+# need not span calls (a resumed Residual DiT would fill its cache again); one that has started continues when
+# MIN_RESUME_SECONDS are left. Measured on the H100 (results/h100/calls.jsonl), stage wall minus budget: prior -2 s
+# (478 s for 480 at 914f912: the budget keeps 10 % back, which covers its 15 validations), Residual DiT 192 s (522 s
+# for 330 at dda26af: cache, compile and 40 validations with probes; started with 70 s it was killed on exit),
+# DiT-DDPM 59 s (359 s for 300 at dda26af); the extras keep about 10 s of margin over that.
+START_EXTRA_SECONDS = {"prior": 35, "residual": 200, "ddpm": 70}
 MIN_RESUME_SECONDS = {"prior": 60, "residual": 120, "ddpm": 60}
-EXIT_MARGIN_S = 35           # what a stopping training stage needs to validate, checkpoint and exit
+EXIT_MARGIN_S = 35           # what a stopping training stage needs to start up, validate, checkpoint and exit
+#                              (its --stop-after counts from the stage's start: data, prior cache and compile in it)
 PART_BYTES = 15 * 2**20      # the device tool brings back files of at most 16 MiB
 MAX_RESUME_BYTES = 40 * 2**20  # a larger optimizer state stays behind (the next machine warm-starts instead)
 
@@ -170,7 +176,7 @@ class Call:
             self.stage(f"train {kind}", stale=reasons)
             stale_dir = ckpt_dir.parent / f"{kind}-stale"
             shutil.rmtree(stale_dir, ignore_errors=True)
-            shutil.move(ckpt_dir, stale_dir)
+            shutil.move(ckpt_dir, stale_dir)  # a config's init_from (results/<name>/checkpoints) is not in it
         ckpt = self.trained(kind)
         if ckpt is not None and ckpt.get("finished"):
             return True
@@ -181,25 +187,58 @@ class Call:
         if left < need:
             self.stage(f"train {kind}", skipped=f"{left:.0f} s left, {need:.0f} s needed")
             return False
+        init_from = self.cfg.train_config(kind).init_from
+        problem = init_from and not started and self.init_from_problem(init_from)
+        if problem:
+            self.stage(f"train {kind}", error=f"train_{kind}.init_from {init_from} {problem}")
+            return False
         args = ["train", kind, "--config", self.config, "--stop-after", f"{left - EXIT_MARGIN_S:.0f}"]
         if (ckpt_dir / "resume.pt").is_file():
             args.append("--resume")
             how = "resume"
         elif ckpt is not None:  # unfinished and its optimizer state stayed on a lost machine: warm start
-            warm = ckpt_dir.parent / f"{kind}-warm-start.pt"
-            shutil.move(ckpt_dir / "last.pt", warm)
+            warm = self.set_aside_for_warm_start(kind)
             args += ["--init-from", str(warm), "--force"]  # --force: what is left of the lost run is replaced
             how = "init-from"
         else:
-            how = "start"
+            how = f"init-from {init_from} (config)" if init_from else "start"
         step0 = 0 if ckpt is None else int(ckpt.get("step", 0))
         t = time.monotonic()
         rc = mpd(*args, timeout=left + 30)
         after = self.trained(kind) or {}
+        origin = after.get("origin") or {}
         self.stage(f"train {kind}", how=how, rc=rc, seconds=round(time.monotonic() - t, 1), from_step=step0,
                    to_step=after.get("step"), scheduled_steps=after.get("scheduled_steps"),
-                   finished=bool(after.get("finished")), train_seconds=after.get("train_seconds"))
-        return rc == 0 and bool(after.get("finished"))
+                   finished=bool(after.get("finished")), train_seconds=after.get("train_seconds"),
+                   **({"origin_steps": origin.get("total_steps"),
+                       "origin_train_seconds": origin.get("total_train_seconds")} if origin else {}))
+        # A finished checkpoint is whole (written atomically, the run's last act): a stage killed while it exited
+        # (rc 124) has still finished, and what follows may use it in this call.
+        return bool(after.get("finished"))
+
+    def init_from_problem(self, init_from: str) -> str | None:
+        """Why a config's init_from cannot be trained from here (None: it can). This script moves and replaces
+        what lies in the run's checkpoints (stale, warm-start and restored copies), so the source must lie
+        elsewhere: results/<name>/checkpoints holds the published weights."""
+        path = Path(init_from)
+        if not path.is_file():
+            return f"not found (from {Path.cwd()})"
+        if path.resolve().is_relative_to(self.run_dir / "checkpoints"):
+            return f"lies in {self.run_dir / 'checkpoints'}, which this script rearranges: point it elsewhere"
+        return None
+
+    def set_aside_for_warm_start(self, kind: str) -> Path:
+        """Move an unfinished stage's last weights, with the log of the steps that made them, into a folder of
+        their own: `mpd train --force` replaces the stage's folder, and the warm start records the origin's curve
+        from the metrics.jsonl beside it."""
+        ckpt_dir = self.run_dir / "checkpoints" / kind
+        warm = ckpt_dir.parent / f"{kind}-warm-start"
+        shutil.rmtree(warm, ignore_errors=True)
+        warm.mkdir(parents=True)
+        shutil.move(ckpt_dir / "last.pt", warm / "last.pt")
+        if (ckpt_dir / "metrics.jsonl").is_file():
+            shutil.move(ckpt_dir / "metrics.jsonl", warm / "metrics.jsonl")
+        return warm / "last.pt"
 
     def evaluation(self, name: str, artifact: Path, *args: str) -> bool:
         if artifact.is_file() and not self.stale(name):

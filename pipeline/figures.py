@@ -19,6 +19,7 @@ from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
 
 from clothsim.fileio import write_atomically  # noqa: E402
 from clothsim.render import to_plot_coords  # noqa: E402
+from pipeline.learning import warm_start_offset, with_origin  # noqa: E402
 from pipeline.metrics import EDGE_UNIT, GLOBAL_UNIT  # noqa: E402
 
 METHOD_COLORS = {"DiT-DDPM": "tab:purple", "GNN-Only": "tab:orange", "MeshPriorDiT-Balanced": "tab:blue",
@@ -228,11 +229,16 @@ def _smooth(values: np.ndarray, window: int = 5) -> np.ndarray:
 
 def learning_curves(curves: dict, out_path: Path) -> Path:
     """Rows = models; columns: loss against step (training, smoothed, and validation), validation loss against
-    training minutes, rollout-probe error against training minutes beside Hold-still's."""
+    training minutes, rollout-probe error against training minutes beside Hold-still's. A warm-started model's
+    curve follows its origin's (learning.with_origin), a dotted line at the warm start."""
     kinds = list(curves)
     fig, axes = plt.subplots(len(kinds), 3, figsize=(14, 3.3 * len(kinds)), squeeze=False, layout="constrained")
     for row, kind in zip(axes, kinds, strict=True):
-        c = curves[kind]
+        c = with_origin(curves[kind])
+        if c.origin:
+            start_steps, start_s = warm_start_offset(c)
+            for ax, x in zip(row, (start_steps, start_s / 60.0, start_s / 60.0), strict=True):
+                ax.axvline(x, color="0.3", ls=":", lw=1, label="warm start")
         label = {"prior": "mesh prior (GNN-Only)", "residual": "Residual DiT", "ddpm": "DiT-DDPM"}[kind]
         steps = np.array([r["step"] for r in c.train])
         loss = np.array([r["loss"] for r in c.train])
@@ -277,6 +283,7 @@ def learning_curves(curves: dict, out_path: Path) -> Path:
 def prior_step_error(curve, out_path: Path) -> Path:
     """The prior's one-step position RMSE (mm, free vertices, validation) against training minutes, beside the
     one-step error of Hold-still and Constant-velocity on the same windows."""
+    curve = with_origin(curve)  # a warm start's origin first, as in learning_curves
     sfx = "_ema" if curve.val and "val_step_rmse_m_ema" in curve.val[-1] else ""
     minutes = np.array([r.get("train_s", np.nan) for r in curve.val]) / 60.0
     fig, ax = plt.subplots(figsize=(6, 3.6), layout="constrained")

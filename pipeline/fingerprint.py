@@ -32,7 +32,8 @@ LATER_SETTINGS: dict[str, Any] = {"prior.grasp_context": False, "residual.predic
                                   "residual.sample_tau_floor": 0.05, "residual.flow_loss": "velocity",
                                   "residual.tau_sampling": "uniform", "residual.tau_logit_mean": 0.0,
                                   "residual.tau_logit_std": 1.0, "ddpm.target_scale": "fixed",
-                                  "ddpm.prediction": "epsilon"}
+                                  "ddpm.prediction": "epsilon", "train_prior.init_from": "",
+                                  "train_residual.init_from": "", "train_ddpm.init_from": ""}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -138,6 +139,8 @@ def fingerprint_differences(expected: dict, recorded: dict | None, what: str) ->
 def _show(value: Any) -> str:
     if value is None:
         return "unset"
+    if value == "":
+        return '""'
     text = json.dumps(value) if not isinstance(value, str) else value
     return text[:12] + "..." if isinstance(value, str) and len(value) == 64 else text  # a sha256: its head
 
@@ -171,6 +174,16 @@ def checkpoint_mismatches(ckpt: dict, path: Path, kind: str, inputs: dict[str, s
     if config is not None:
         reasons += differences(train_settings(config, kind), train_settings(ckpt["config"], kind), str(path))
     return reasons
+
+
+def model_mismatches(ckpt: dict, path: Path, kind: str, config: dict) -> list[str]:
+    """Why a `kind` checkpoint is not a model of the config's model settings (its `prior`, `residual` or `ddpm`
+    section): what a warm start checks beyond the template and the weights' shapes."""
+    section = MODEL_SECTION[kind]
+    recorded = (ckpt.get("config") or {}).get(section)
+    if not isinstance(recorded, dict):
+        return [f"{path} records no {section} settings (an older checkpoint)"]
+    return differences(flatten(config[section], section), flatten(recorded, section), str(path))
 
 
 def check_checkpoint_inputs(ckpt: dict, path: Path, kind: str, inputs: dict[str, str],

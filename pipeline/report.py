@@ -257,23 +257,51 @@ def learning_section(learning: dict, figures: dict, results_dir: Path) -> list[s
         probe_text = "-" if not probe else (f"{probe['model'] / GLOBAL_UNIT:.2f} / "
                                             f"{_fmt(None if probe['hold'] is None else probe['hold'] / GLOBAL_UNIT, 2)}")
         steps = f"{s['steps']} ({s['scheduled_steps']})" + ("" if s["finished"] else ", unfinished")
+        if s.get("warm_start"):
+            steps = f"{s['warm_start']['steps']} + {steps}"
         lines.append(f"| {s['label']} | {steps} | {s['batch_size']} | {_fmt(s['train_minutes'], 1)} | "
                      f"{_fmt(s.get('val_loss'), 4)} | {flat} | {probe_text} |")
+    lines += warm_start_notes(learning)
     prior = learning.get("prior", {}).get("step_rmse_m")
     if prior:
         lines += ["", f"The prior's one-step error on validation windows (free vertices, RMSE): "
                       f"{1e3 * prior['model']:.2f} mm, against {1e3 * prior['hold']:.2f} mm for Hold-still and "
                       f"{1e3 * prior['cv']:.2f} mm for Constant-velocity on the same windows."]
     lines += ["", "Training minutes are the device time of the training steps (validation, probes and checkpoints "
-                  "excluded), summed over every call that trained the model. The rollout probe is the model's "
-                  "validation rollout error at each validation (the Residual DiT at gamma = 1, lambda = 0)."]
+                  "excluded), summed over every call that trained the model and, for a warm-started model, over the "
+                  "training of the weights it started from. The rollout probe is the model's validation rollout "
+                  "error at each validation (the Residual DiT at gamma = 1, lambda = 0)."]
     for key, caption in (("learning", "Learning curves: loss against step, validation loss and validation "
-                                      "rollout error against training minutes."),
+                                      "rollout error against training minutes. A warm-started model's curve "
+                                      "follows its origin's (where its checkpoint kept the origin's log), offset "
+                                      "in steps and minutes; the dotted line marks the warm start."),
                          ("prior_step", "The prior's one-step error against training minutes, beside Hold-still "
                                         "and Constant-velocity.")):
         if key in figures:
             lines += ["", caption, "", f"![{key}]({_rel(figures[key], results_dir)})"]
     return lines
+
+
+def warm_start_notes(learning: dict) -> list[str]:
+    """One line per warm-started model: what it started from, what it added, and which curve the plateau reads."""
+    lines = []
+    for s in learning.values():
+        w = s.get("warm_start")
+        if not w:
+            continue
+        own, p = s.get("own_train_minutes"), s["plateau"]
+        earlier = "".join(f" (itself warm-started from `{path}`)" for path in w["chain"][1:])
+        sha = f"sha256 {w['sha256'][:12]}..., " if w.get("sha256") else ""  # the path may hold other weights later
+        line = (f"- {s['label']}: warm-started from `{w['path']}`{earlier} ({sha}{w['steps']} steps, "
+                f"{w['train_minutes']:.1f} training minutes), then {s['steps']} steps, {_fmt(own, 1)} minutes "
+                f"({_fmt(s['train_minutes'], 1)} training minutes in all). Its final validation loss and its change "
+                "over the last fifth are measured on the continuation's own curve")
+        line += f" (its steps {p['from_step']} to {p['to_step']})." if p["flat"] is not None else "."
+        if w["other_data"]:
+            line += (" Weights it started from were trained on another split of the data than this run's: "
+                     + ", ".join(f"`{path}`" for path in w["other_data"]) + ".")
+        lines.append(line)
+    return ["", *lines] if lines else []
 
 
 def operating_points_section(evaluation: dict, sweep: dict | None) -> list[str]:

@@ -6,6 +6,9 @@ Workspace). `load_trained` is the one way a trained model comes back (template h
 
 from __future__ import annotations
 
+import json
+import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -26,6 +29,7 @@ from pipeline.fingerprint import (
     check_template,
     digest,
     file_digest,
+    model_mismatches,
     split_key,
     train_settings,
 )
@@ -112,9 +116,16 @@ def load_trained(run_dir: str | Path, kind: str, device: str | torch.device = "c
     return model.to(device).eval().requires_grad_(False)
 
 
-def warm_start(model: nn.Module, path: str | Path, kind: str, template_hash: str) -> None:
-    """Load the weights (EMA where kept) of a `kind` checkpoint of this template into `model`, in float32."""
+def warm_start(model: nn.Module, path: str | Path, kind: str, template_hash: str, config: dict | None = None,
+               setting: str = "--init-from") -> dict:
+    """Load the weights (EMA where kept) of a `kind` checkpoint of this template into `model`, in float32, and
+    return the checkpoint. Given `config` (the experiment config as a dict), the checkpoint must also record the
+    same model settings: weights of the same shapes can still belong to another model (another activation, other
+    input features). `setting` names where the path came from in errors."""
     ckpt = load_model_checkpoint(path, kind, template_hash)
+    reasons = [] if config is None else model_mismatches(ckpt, Path(path), kind, config)
+    if reasons:
+        raise ValueError(f"{setting} {path} does not fit this {kind} model: {'; '.join(reasons)}")
     weights = ckpt["ema"] if ckpt.get("ema") is not None else ckpt.get("model")
     if weights is None:
         raise ValueError(f"checkpoint {path} holds no weights")
@@ -122,8 +133,105 @@ def warm_start(model: nn.Module, path: str | Path, kind: str, template_hash: str
     try:
         model.load_state_dict({k: v.to(reference[k].dtype) if k in reference else v for k, v in weights.items()})
     except RuntimeError as exc:  # another model size: name it in one line
-        raise ValueError(f"--init-from {path} does not fit this {kind} model (another size?): "
+        raise ValueError(f"{setting} {path} does not fit this {kind} model (another size?): "
                          f"{str(exc).splitlines()[0]}") from None
+    return ckpt
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Warm starts: where from, and what the origin was
+# ------------------------------------------------------------------------------------------------
+
+CURVE_TIME_TOLERANCE_S = 1.0  # a metrics log is a checkpoint's own when it logged the checkpoint's step at its time
+
+
+@dataclass(frozen=True)
+class WarmStart:
+    path: Path
+    setting: str    # where the path came from: "--init-from" or "train_<kind>.init_from"
+
+
+def warm_start_source(exp_cfg: ExperimentConfig, kind: str, init_from: str | Path | None, resume: bool,
+                      out_dir: Path) -> WarmStart | None:
+    """The checkpoint a new run of `kind` starts from: `--init-from`, else the config's train_<kind>.init_from.
+    None for a run from scratch, and for a resume (its weights come back from resume.pt)."""
+    if init_from is not None:
+        if resume:
+            raise ValueError("--resume continues a run exactly and --init-from starts a new one from weights: "
+                             "pick one")
+        if not Path(init_from).is_file():
+            raise FileNotFoundError(f"--init-from checkpoint not found: {init_from}")
+        return WarmStart(Path(init_from), "--init-from")
+    configured, setting = exp_cfg.train_config(kind).init_from, f"train_{kind}.init_from"
+    if resume or not configured:
+        return None
+    path = Path(configured)
+    if not path.is_file():
+        where = "" if path.is_absolute() else f" (relative to the current directory {Path.cwd()})"
+        raise FileNotFoundError(f"{setting} checkpoint not found: {configured}{where}")
+    if path.resolve().parent == out_dir.resolve():  # a new run replaces it before it has been read
+        raise ValueError(f"{setting} {configured} lies in the folder a new {kind} run replaces: copy it elsewhere "
+                         f"(as results/<name>/checkpoints/ keeps published weights) and point the setting there")
+    return WarmStart(path, setting)
+
+
+def origin_record(path: Path, ckpt: dict, kind: str, split: str) -> dict:
+    """What a warm-started run began from, kept in its checkpoints as "origin": the file (and its sha256), its steps
+    and training seconds, the same summed over its own chain of warm starts ("total_*"), the split it was trained
+    on, the checkpoints of the chain trained on another split than this run's `split`, and the origin's logged
+    curve (the learning-curve figure draws it before the run's own) where its metrics log is found."""
+    earlier = ckpt.get("origin") or {}
+    steps, seconds = int(ckpt.get("step") or 0), float(ckpt.get("train_seconds") or 0.0)
+    return {
+        "path": str(path),
+        "sha256": file_digest(path),
+        "step": steps,
+        "train_seconds": seconds,
+        "total_steps": steps + int(earlier.get("total_steps", 0)),
+        "total_train_seconds": seconds + float(earlier.get("total_train_seconds", 0.0)),
+        "split": (ckpt.get("inputs") or {}).get("split"),
+        "other_data": chain_on_other_data(path, ckpt, split),
+        "origin": {k: v for k, v in earlier.items() if k != "curve"} or None,  # one curve is enough to keep
+        "curve": logged_curve(path, kind, ckpt),
+    }
+
+
+def chain_on_other_data(path: Path, ckpt: dict, split: str) -> list[str]:
+    """The checkpoints of a warm-start chain (`path`, then the origins it records) trained on another split than
+    `split`: weights that have seen other data, which the report says."""
+    other = [] if (ckpt.get("inputs") or {}).get("split") == split else [str(path)]
+    node = ckpt.get("origin")
+    while node:
+        if node.get("split") != split:
+            other.append(str(node.get("path")))
+        node = node.get("origin")
+    return other
+
+
+def logged_curve(path: Path, kind: str, ckpt: dict) -> list[dict] | None:
+    """The metrics records of the run that wrote checkpoint `path`, up to its step: `metrics.jsonl` beside it (a
+    run directory's checkpoints/<kind>/) or results/<name>/metrics/<kind>.jsonl for published weights
+    (results/<name>/checkpoints/<kind>.pt). None where neither log is that run's: it must have logged the
+    checkpoint's step at the checkpoint's training time (a later run's log may have replaced it)."""
+    step, seconds = ckpt.get("step"), ckpt.get("train_seconds")
+    if step is None or seconds is None:
+        return None
+    for log in (path.parent / "metrics.jsonl", path.parent.parent / "metrics" / f"{kind}.jsonl"):
+        try:
+            records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+        except (OSError, ValueError):  # missing or damaged: the figure goes without the origin's curve
+            continue
+        if any(r.get("step") == step and abs(r.get("train_s", float("inf")) - seconds) <= CURVE_TIME_TOLERANCE_S
+               for r in records):
+            return [r for r in records if r.get("step", 0) <= step]
+    return None
+
+
+def recorded_origin(out_dir: Path) -> dict | None:
+    """The origin a resumed run recorded in its exported checkpoint (None: it started from scratch, or it never
+    exported one)."""
+    last = out_dir / "last.pt"
+    return load_file(last).get("origin") if last.is_file() else None
 
 
 # ------------------------------------------------------------------------------------------------
@@ -273,29 +381,30 @@ def train_stage(exp_cfg: ExperimentConfig, run_dir: str | Path, kind: str, resum
     """Train one stage of a run and return its exported checkpoint <run>/checkpoints/<kind>/last.pt.
 
     An existing run of the stage is continued only with `resume` and replaced only with `force`; otherwise refused.
-    init_from: start from the weights (EMA where kept) of another checkpoint of this kind and template, with a fresh
-    optimizer and schedule (a warm start; `resume` instead continues a run exactly). stop_after_s: end this
-    invocation with a checkpoint after that many seconds; `resume` continues it. Joins the process group when a
-    launcher (torchrun, srun) started this process as one of several ranks.
+    init_from: start from the weights (EMA where kept) of another checkpoint of this kind, template and model
+    settings, with a fresh optimizer and schedule (a warm start; `resume` instead continues a run exactly); when
+    None, the config's train_<kind>.init_from ("" = from scratch). The checkpoint records what it started from
+    ("origin", see `origin_record`). stop_after_s: end this invocation with a checkpoint after that many seconds,
+    counted from this call (loading the data, the prior's cache and compilation included, so that a caller's
+    wall-clock limit bounds the whole stage); `resume` continues it. Joins the process group when a launcher
+    (torchrun, srun) started this process as one of several ranks.
     """
+    started = time.monotonic()
     if kind not in MODEL_KINDS:
         raise ValueError(f"unknown model kind {kind!r}; expected one of {', '.join(MODEL_KINDS)}")
     if cache_prior and kind != "residual":
         raise ValueError("--cache-prior only applies to the residual stage")
     run_dir = Path(run_dir)
-    splits = _require_splits(run_dir)
     out_dir = checkpoint_dir(run_dir, kind)
-    if resume and init_from is not None:
-        raise ValueError("--resume continues a run exactly and --init-from starts a new one from weights: pick one")
-    if init_from is not None and not Path(init_from).is_file():
-        raise FileNotFoundError(f"--init-from checkpoint not found: {init_from}")
+    warm = warm_start_source(exp_cfg, kind, init_from, resume, out_dir)  # before anything slow
+    splits = _require_splits(run_dir)
     if stop_after_s < 0:
         raise ValueError(f"--stop-after must be >= 0 seconds, got {stop_after_s}")
     claim_checkpoint_dir(out_dir, kind, resume, force)
     ctx = init_distributed(exp_cfg.device)
     try:
         return _train_stage(exp_cfg, run_dir, splits, out_dir, kind, resume, cache_prior, progress, ctx,
-                            init_from, stop_after_s, force)
+                            warm, stop_after_s, force, started)
     finally:
         cleanup_distributed()
 
@@ -321,9 +430,18 @@ def discard_checkpoints(out_dir: Path) -> None:
         (out_dir / name).unlink(missing_ok=True)
 
 
+def seconds_left(stop_after_s: float, started: float) -> float:
+    """What is left of a stage's `stop_after_s` (0 = no limit) since `started` (time.monotonic()): never 0, which
+    would lift the limit, so a stage whose set-up ate it all stops at its first check."""
+    if not stop_after_s:
+        return 0.0
+    return max(stop_after_s - (time.monotonic() - started), 1e-3)
+
+
 def _train_stage(exp_cfg: ExperimentConfig, run_dir: Path, splits: Path, out_dir: Path, kind: str, resume: bool,
-                 cache_prior: bool, progress: bool, ctx: DistContext, init_from: str | Path | None = None,
-                 stop_after_s: float = 0.0, force: bool = False) -> Path:
+                 cache_prior: bool, progress: bool, ctx: DistContext, warm: WarmStart | None = None,
+                 stop_after_s: float = 0.0, force: bool = False, started: float | None = None) -> Path:
+    started = time.monotonic() if started is None else started  # where the stage's stop_after_s counts from
     device = ctx.device
     tcfg = exp_cfg.train_config(kind)
     seed = exp_cfg.seed + STAGE_SEED_OFFSET[kind]
@@ -343,19 +461,21 @@ def _train_stage(exp_cfg: ExperimentConfig, run_dir: Path, splits: Path, out_dir
     objective = None
     if kind == "prior":
         model.fit_normalizers(load_stats(splits))
-    if init_from is not None:
-        warm_start(model, init_from, kind, graph.template_hash)
+    origin = recorded_origin(out_dir) if resume else None  # a resumed warm start keeps what it began from
+    if warm is not None:
+        ckpt = warm_start(model, warm.path, kind, graph.template_hash, config_to_dict(exp_cfg), warm.setting)
+        origin = origin_record(warm.path, ckpt, kind, inputs["split"])
     if kind == "residual":  # a warm-started residual still trains on the frozen prior
         prior = load_trained(run_dir, "prior", device, ema=True, graph=graph, config=exp_cfg)
         bf16 = tcfg.bf16 and device.type == "cuda"
         if cache_prior or tcfg.cache_prior:
             train_data = PriorCachedWindows(train_data, prior, tcfg.batch_size, bf16=bf16)
             val_data = PriorCachedWindows(val_data, prior, tcfg.batch_size, bf16=bf16)
-        if not resume and init_from is None:  # on resume or a warm start S comes back with the weights
+        if not resume and warm is None:  # on resume or a warm start S comes back with the weights
             fit_residual_scale(model, prior, train_data, tcfg.batch_size, tcfg.scale_fit_batches, seed, device,
                                bf16)
         objective = residual_objective(prior, bf16)
-    if kind == "ddpm" and exp_cfg.ddpm.target_scale == "fitted" and not resume and init_from is None:
+    if kind == "ddpm" and exp_cfg.ddpm.target_scale == "fitted" and not resume and warm is None:
         fit_ddpm_target_scale(model, train_data, tcfg.batch_size, tcfg.scale_fit_batches, seed, device)
 
     probe = rollout_probe(exp_cfg, splits, kind, graph, device, seed, prior if kind == "residual" else None) \
@@ -368,11 +488,13 @@ def _train_stage(exp_cfg: ExperimentConfig, run_dir: Path, splits: Path, out_dir
         "settings_hash": digest(train_settings(config_to_dict(exp_cfg), kind)),
         "seed": seed,
         "world_size": ctx.world_size,
-        "init_from": None if init_from is None else str(init_from),
+        "init_from": None if origin is None else origin["path"],
+        "origin": origin,                        # what a warm start began from (origin_record), else None
     }
     if force and ctx.is_main:  # everything the new run needs has loaded: only now is the replaced run let go
         discard_checkpoints(out_dir)
     result = train(model, train_data, val_data, tcfg, out_dir, ctx=ctx, seed=seed, meta=meta, objective=objective,
-                   resume=resume, progress=progress, stop_after_s=stop_after_s, probe=probe,
+                   resume=resume, progress=progress, probe=probe,
+                   stop_after_s=seconds_left(stop_after_s, started),
                    description=f"train {kind}")
     return result.checkpoint

@@ -102,6 +102,7 @@ def check_targets(evaluation: dict, learning: dict[str, dict]) -> list[dict]:
         else:
             out.append(_target(f"{s['label']}: validation loss flat over the last fifth", bool(p["flat"]),
                                f"{100 * p['change']:+.1f} % from step {p['from_step']} to {p['to_step']}"
+                               + (" of the continuation after its warm start" if s.get("warm_start") else "")
                                + ("" if p["flat"] else " (still falling: a longer budget would help)"
                                   if p["falling"] else " (rising)")))
     return out

@@ -81,6 +81,9 @@ class TrainConfig:
     probe_episodes: int = 0         # > 0: at every validation, roll this many val episodes out autoregressively with
     probe_horizon: int = 15         # the (EMA) model and log their probe_horizon-step Global MSE (the learning curve
     #                                 in the metric that matters, beside hold-still's); 0 = off
+    init_from: str = ""             # a checkpoint of this kind and template to warm-start from (fresh optimizer and
+    #                                 schedule; `--init-from` wins over it); "" = from scratch. Relative to the
+    #                                 current directory, as the CLI's paths; a training setting (the stale check)
 
     def validate(self) -> None:
         if self.steps < 1:

@@ -36,6 +36,8 @@ def _error_lines(result) -> list[str]:
     (["evaluate", "--device", "cuda"], "CUDA is not available"),
     (["run", "--set", "generate.episodes=0"], "episodes"),
     (["split", "/no/such/raw/dir"], "/no/such/raw/dir"),
+    (["train", "prior", "--set", 'train_prior.init_from="/no/such/prior.pt"'],
+     "train_prior.init_from checkpoint not found: /no/such/prior.pt"),
 ])
 def test_bad_inputs_give_one_error_line_and_exit_2(args, fragment, tmp_path):
     result = runner.invoke(app, [*args, "--run-dir", str(tmp_path / "run")] if args[0] != "split" else args)

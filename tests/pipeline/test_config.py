@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import pytest
 
@@ -16,6 +17,8 @@ from pipeline.config import (
     load_config,
     parse_override,
 )
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @dataclass(frozen=True)
@@ -87,6 +90,19 @@ def test_paper_config_is_the_papers_setup():
     assert cfg.split.fractions == (0.8, 0.1, 0.1)
     assert cfg.train_residual.batch_size == 2048 and cfg.train_residual.bf16
     assert cfg.eval.residual_steps == 50 and cfg.eval.horizons == (5, 15, 20, 35)
+
+
+def test_a_training_stage_can_name_weights_to_warm_start_from():
+    cfg = load_config("smoke", ['train_prior.init_from="results/smoke/checkpoints/prior.pt"'])
+    assert cfg.train_prior.init_from == "results/smoke/checkpoints/prior.pt"
+    assert cfg.train_residual.init_from == cfg.train_ddpm.init_from == ""  # the default: from scratch
+    assert dataclass_from_dict(ExperimentConfig, config_to_dict(cfg)) == cfg
+    with pytest.raises(ValueError, match="'train_ddpm.init_from' must be a string"):
+        load_config("smoke", ["train_ddpm.init_from=3"])
+    h100 = load_config("h100")  # continues its published prior, with a budget that fits one call after the data
+    assert h100.train_prior.init_from == "results/h100/checkpoints/prior-914f912.pt"
+    assert Path(ROOT / h100.train_prior.init_from).is_file()  # the published origin travels with the repository
+    assert h100.train_residual.init_from == h100.train_ddpm.init_from == ""
 
 
 def test_load_config_overrides_and_errors(tmp_path):

@@ -57,6 +57,18 @@ def test_a_setting_added_later_reads_as_its_old_behaviour_where_an_artifact_lack
     assert differences(x0, old_ddpm, "ckpt") == ["ddpm.prediction: sample in the config, epsilon in ckpt"]
 
 
+def test_a_checkpoint_made_without_init_from_is_stale_once_the_config_continues_it():
+    scratch = config_to_dict(load_config("smoke"))
+    recorded = {kind: {k: v for k, v in train_settings(scratch, kind).items() if not k.endswith(".init_from")}
+                for kind in ("prior", "residual", "ddpm")}  # checkpoints made before the setting existed
+    assert all(differences(train_settings(scratch, kind), recorded[kind], "ckpt") == [] for kind in recorded)
+    warm = config_to_dict(load_config("smoke", ['train_prior.init_from="results/smoke/checkpoints/prior.pt"']))
+    assert differences(train_settings(warm, "prior"), recorded["prior"], "ckpt") == [
+        'train_prior.init_from: results/smoke/checkpoints/prior.pt in the config, "" in ckpt']
+    assert differences(train_settings(warm, "ddpm"), recorded["ddpm"], "ckpt") == []  # the other stages still match
+    assert differences(train_settings(warm, "prior"), train_settings(warm, "prior"), "ckpt") == []  # the continuation
+
+
 def test_file_digest_follows_the_file(tmp_path):
     path = tmp_path / "last.pt"
     path.write_bytes(b"one")

@@ -114,12 +114,7 @@ def test_ranking_marks_ties_honestly():
     assert _ranked([1.0, 1.0], 3) == ["1.000", "1.000"]  # nothing to rank
 
 
-def _learning_files(ctx, kind, val_losses, minutes):
-    """A metrics.jsonl and last.pt as the trainer writes them (train records, validations with the probe)."""
-    import json
-
-    d = ctx.run_dir / "checkpoints" / kind
-    d.mkdir(parents=True)
+def _records(val_losses, minutes):
     records = []
     for i, (v, m) in enumerate(zip(val_losses, minutes, strict=True)):
         step = 100 * (i + 1)
@@ -128,10 +123,19 @@ def _learning_files(ctx, kind, val_losses, minutes):
         records.append({"step": step, "train_s": 60 * m, "val_loss": v, "val_loss_ema": v,
                         "val_step_rmse_m_ema": 1e-3 * v, "val_hold_step_rmse_m_ema": 8e-3, "val_cv_step_rmse_m_ema": 4e-3,
                         "probe_rollout15_mse": 2e-5 * v, "probe_hold_rollout15_mse": 3e-4})
-    (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
+    return records
+
+
+def _learning_files(ctx, kind, val_losses, minutes, origin=None):
+    """A metrics.jsonl and last.pt as the trainer writes them (train records, validations with the probe)."""
+    import json
+
+    d = ctx.run_dir / "checkpoints" / kind
+    d.mkdir(parents=True)
+    (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in _records(val_losses, minutes)))
     torch.save({"kind": kind, "step": 100 * len(val_losses), "scheduled_steps": 100 * len(val_losses),
-                "finished": True, "train_seconds": 60 * minutes[-1], "train_config": {"batch_size": 64}},
-               d / "last.pt")
+                "finished": True, "train_seconds": 60 * minutes[-1], "train_config": {"batch_size": 64},
+                "init_from": None if origin is None else origin["path"], "origin": origin}, d / "last.pt")
 
 
 def test_report_states_targets_learning_and_unselected_residual(run):
@@ -161,3 +165,33 @@ def test_report_states_targets_learning_and_unselected_residual(run):
     assert '"balanced_gamma": 0.0' in text  # the config dump shows the operating point used, not the fallback
     for link in re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text):
         assert (ctx.results_dir / link).is_file(), link
+
+
+def test_a_warm_started_model_counts_its_origins_training_and_says_so(run):
+    """The prior continued from published weights (5 validations, 3 minutes, itself a continuation of 200 steps and
+    2 minutes): its minutes add up, the note says where it started, the plateau reads the continuation's curve."""
+    from pipeline.learning import read_curves, summary, with_origin
+
+    ctx, _ = run
+    origin = {"path": "results/unit/checkpoints/prior.pt", "sha256": "ab" * 32, "step": 500, "train_seconds": 180.0,
+              "total_steps": 700, "total_train_seconds": 300.0, "other_data": [],
+              "curve": _records([3.0, 2.0, 1.5, 1.2, 1.0], [1, 1.5, 2, 2.5, 3]),
+              "origin": {"path": "runs/unit/checkpoints/prior-warm-start/last.pt", "step": 200,
+                         "train_seconds": 120.0, "total_steps": 200, "total_train_seconds": 120.0, "origin": None}}
+    _learning_files(ctx, "prior", [0.9, 0.8, 0.7, 0.6, 0.5], [1, 2, 3, 4, 5], origin=origin)
+    curves = read_curves(ctx.run_dir, "prior")
+    s = summary(curves)
+    assert s["train_minutes"] == pytest.approx(5 + 5) and s["own_train_minutes"] == pytest.approx(5)
+    assert s["warm_start"]["steps"] == 700 and s["plateau"]["to_step"] == 500  # its own steps
+    joined = with_origin(curves)
+    assert [r["step"] for r in joined.val] == [300, 400, 500, 600, 700, 800, 900, 1000, 1100, 1200]
+    assert joined.val[5]["train_s"] == pytest.approx(300 + 60) and joined.val[4]["val_loss"] == 1.0
+    text = build_report(ctx, with_rollouts=False).read_text()
+    assert "| GNN-Only (mesh prior) | 700 + 500 (500) | 64 | 10.0 |" in text
+    assert ("warm-started from `results/unit/checkpoints/prior.pt` (itself warm-started from "
+            "`runs/unit/checkpoints/prior-warm-start/last.pt`) (sha256 abababababab..., 700 steps, 5.0 training "
+            "minutes), then 500 steps, "
+            "5.0 minutes (10.0 training minutes in all)") in text
+    assert "measured on the continuation's own curve (its steps 400 to 500)" in text
+    assert "from step 400 to 500 of the continuation after its warm start" in text
+    assert (ctx.results_dir / "figures" / "learning_curves.png").is_file()

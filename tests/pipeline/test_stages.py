@@ -231,3 +231,71 @@ def test_warm_start_and_rollout_probe(run, tmp_path):
     assert checkpoint_path(warm, "prior").read_bytes() == trained  # --force let nothing go before the new run began
     with pytest.raises(FileNotFoundError, match="--init-from"):
         train_stage(cfg, warm, "prior", init_from=tmp_path / "none.pt", progress=False)
+
+
+def _warm_config(origin, *extra):
+    """TINY with train_prior.init_from = `origin`, a learning rate of ~0 (the weights stay the origin's) and 3 steps
+    each logged (a stop after the first one is possible)."""
+    return load_config("smoke", [*TINY, "train_prior.lr=1e-12", "train_prior.steps=3", "train_prior.log_every=1",
+                                 f'train_prior.init_from="{origin}"', *extra])
+
+
+def _data_only(source, tmp_path, name):
+    shutil.copytree(splits_dir(source), splits_dir(tmp_path / name))
+    return tmp_path / name
+
+
+def test_the_configs_init_from_warm_starts_and_records_its_origin(prior_run, tmp_path):
+    """train_<kind>.init_from warm-starts like --init-from (which wins over it) and the checkpoint records the
+    origin: its file, steps, training seconds and logged curve, summed over a chain of warm starts."""
+    import json
+
+    from pipeline.stages import seconds_left
+
+    _, source = prior_run
+    origin = checkpoint_path(source, "prior")
+    cfg = _warm_config(origin)
+    warm = _data_only(source, tmp_path, "warm")
+    train_stage(cfg, warm, "prior", progress=False, stop_after_s=1e-6)  # stops after its first logged step
+    assert load_file(checkpoint_path(warm, "prior"))["step"] == 1
+    train_stage(cfg, warm, "prior", progress=False, resume=True)  # a resumed warm start keeps its origin
+    before, after = load_file(origin), load_file(checkpoint_path(warm, "prior"))
+    assert after["step"] == 3 and after["finished"] and after["init_from"] == str(origin)
+    for k in (k for k in before["ema"] if "normalizer" not in k):
+        torch.testing.assert_close(after["ema"][k].float(), before["ema"][k].float(), atol=1e-6, rtol=0)
+    o = after["origin"]
+    assert o["path"] == str(origin) and o["sha256"] == file_digest(origin) and o["other_data"] == []
+    assert o["step"] == o["total_steps"] == 6 and o["total_train_seconds"] == before["train_seconds"] > 0
+    assert max(r["step"] for r in o["curve"]) == 6 and o["origin"] is None
+    # its loss starts where the origin's ended
+    first = next(json.loads(line) for line in (warm / "checkpoints" / "prior" / "metrics.jsonl").open()
+                 if "val_loss_ema" in line)
+    assert first["val_loss_ema"] == pytest.approx(o["curve"][-1]["val_loss_ema"], rel=0.05)
+    again = _data_only(source, tmp_path, "again")
+    train_stage(cfg, again, "prior", progress=False, init_from=checkpoint_path(warm, "prior"))  # the flag wins
+    chained = load_file(checkpoint_path(again, "prior"))["origin"]
+    assert chained["path"] == str(checkpoint_path(warm, "prior")) and chained["origin"]["path"] == str(origin)
+    assert chained["total_steps"] == 3 + 6 and "curve" not in chained["origin"]
+    assert chained["total_train_seconds"] == pytest.approx(after["train_seconds"] + before["train_seconds"])
+    assert seconds_left(0.0, 0.0) == 0.0 and seconds_left(5.0, 0.0) == 1e-3  # a limit used up still stops
+
+
+def test_a_warm_start_must_be_found_and_be_this_model_and_other_data_is_recorded(data_run, prior_run, tmp_path):
+    _, source = prior_run
+    origin = checkpoint_path(source, "prior")
+    warm = _data_only(source, tmp_path, "warm")
+    with pytest.raises(FileNotFoundError, match="train_prior.init_from checkpoint not found: nowhere.pt"):
+        train_stage(_warm_config("nowhere.pt"), warm, "prior", progress=False)
+    checkpoint_path(warm, "prior").parent.mkdir(parents=True)
+    own = shutil.copy(origin, checkpoint_path(warm, "prior").with_name("origin.pt"))
+    with pytest.raises(ValueError, match="lies in the folder a new prior run replaces"):
+        train_stage(_warm_config(own), warm, "prior", progress=False)
+    with pytest.raises(ValueError, match=r"does not fit this prior model: prior.noise_std: 0.0005 in the config"):
+        train_stage(_warm_config(origin, "prior.noise_std=5e-4"), warm, "prior", progress=False)  # same shapes
+    assert not checkpoint_path(warm, "prior").exists()  # refused before anything was written
+    # weights trained on another split of the data: used, and said so
+    _, data = data_run
+    other = tmp_path / "other"
+    split(data / "data" / "raw", splits_dir(other), fractions=(0.34, 0.33, 0.33), stride=2, seed=1, progress=False)
+    train_stage(_warm_config(origin), other, "prior", progress=False)
+    assert load_file(checkpoint_path(other, "prior"))["origin"]["other_data"] == [str(origin)]
