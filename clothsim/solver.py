@@ -97,11 +97,12 @@ two particles can then have closed in by more than the skin, so the lists hold e
 and the trajectories are bit-identical to lists rebuilt before every contact pass. Over the scripted episodes that
 takes ~3-4 rebuilds per control step in folds and ~10 in lifts (the draped and the lying parts move apart), against
 10 for the fixed cadence of every 4 substeps used before, which missed contacts in lifts (swinging layers closing
-faster than 0.75 m/s) and still rebuilt a cloth lying still. The grid: on CUDA one grouped `wp.HashGrid` (group =
-episode), built before every contact pass and queried for the episodes due, each cloth shifted by whole cells to its
-own region of the periodic grid (`grid_cloth_offsets`) so a large batch does not pile every cloth into the same
-cells; on the CPU a dense grid per episode, counting-sorted by one thread (`episode_grids`). Querying
-a hash grid every substep, as before the lists, was half of a CPU substep.
+faster than 0.75 m/s) and still rebuilt a cloth lying still. The grid: on CUDA one `wp.HashGrid` over the batch,
+built before every contact pass and queried for the episodes due, each cloth shifted by whole cells to its own region
+of the periodic grid (`grid_cloth_offsets`), which is sized to the batch (`hash_grid_dims`) so that cloths rarely
+share a cell; the query skips other episodes' points by index (an ungrouped grid: no binary search of (cell, episode)
+keys per cell, and half the sort); on the CPU a dense grid per episode, counting-sorted by one thread
+(`episode_grids`). Querying a hash grid every substep, as before the lists, was half of a CPU substep.
 
 Grasped vertices have inverse mass 0 and sit on the commanded path: at substep k of n they are at
 anchor + action * (k / n), so at the end of the control step they are exactly anchor + action in float32.
@@ -279,12 +280,28 @@ def lumped_masses(template: Template, areal_density: float) -> np.ndarray:
     return mass * areal_density
 
 
+def hash_grid_dims(batch: int, cuda: bool) -> int:
+    """Cells per axis of the batch's periodic hash grid (`wp.HashGrid`, cubic): at least 4096 cells per cloth on
+    CUDA (64^3 up to batch 64, 128^3 up to 512, 256^3 beyond), 64^3 on the CPU.
+
+    With the cloths spread over it (`grid_cloth_offsets`), a query meets other cloths' points in its 27 cells about
+    in proportion to batch / cells, and the ungrouped query (`candidates.collect_candidates`) walks past each of them
+    (one index read). bench/sim_profile.py --query-work, the scripted episodes of the 40 x 40 cloth (64 of them tiled
+    to the batch), per query against 51 own points: 18.5 other points at batch 1024 in 128^3 cells, 1.3 in 256^3;
+    77 and 8.5 at batch 4096. Clearing the two cell tables moves 8 bytes per cell per build (134 MB at 256^3, ~5.5 GB
+    per control step: an estimated ~2 ms on an H100, ~3 % of a step at batch 1024), less than those other points
+    cost at 128^3. The CPU, whose default schedule uses no hash grid, keeps the 2 MB table."""
+    if not cuda or batch <= 64:
+        return 64
+    return 128 if batch <= 512 else 256
+
+
 def grid_cloth_offsets(batch: int, cell: float, dims: tuple[int, int, int]) -> np.ndarray:
     """(B, 3) float32 shifts of each cloth inside the periodic hash grid, whole cells, spread evenly over its period.
 
     Without them all B cloths occupy the same cells (they start from the same rest shape), so each visited cell holds
-    ~B x its own points and the grouped query binary-searches its group's slice of them in every one of the 27 cells:
-    the contact pass then costs ~log(B) dependent reads per cell. Shifted by a 3-D low-discrepancy sequence (the R3
+    ~B x its own points, all of which the query (ungrouped, `candidates.collect_candidates`) walks past in every one
+    of its 27 cells. Shifted by a 3-D low-discrepancy sequence (the R3
     sequence, Roberts 2018), cloths land in different buckets and a cell holds ~B x (cells per cloth) / (grid cells)
     cloths. Whole-cell shifts keep every cloth's own cell layout, and the contact test uses true positions, so the
     contacts found are the same (and, the candidate lists being sorted, summed in the same order).
@@ -319,11 +336,12 @@ class ClothSolver:
     def __init__(self, template: Template, config: SimConfig, batch: int, device: str = "cpu",
                  spread_grid: bool | None = None, episode_grids: bool | None = None):
         """episode_grids: each episode sorts its own particles into a dense grid, one thread per episode
-        (`candidates.collect_candidates_serial`), instead of one grouped `wp.HashGrid` for the batch; default on the
+        (`candidates.collect_candidates_serial`), instead of one `wp.HashGrid` for the batch; default on the
         CPU (~30 % cheaper than the hash grid there, and an episode is bit-identical whichever batch slot it runs in),
         off on CUDA (where one thread per episode would leave the GPU idle).
-        spread_grid (one grouped grid only): shift each cloth to its own region of the grid (`grid_cloth_offsets`);
-        default on CUDA, where it makes the candidate query of a large batch several times cheaper."""
+        spread_grid (one hash grid only): shift each cloth to its own region of the grid (`grid_cloth_offsets`);
+        default on CUDA. Without it every cloth sits in the same cells and each query walks the whole batch's points
+        there (correct, as the query skips other episodes' points, but only fit for a small batch)."""
         config.validate()
         if batch < 1:
             raise ValueError(f"batch must be >= 1, got {batch}")
@@ -408,16 +426,14 @@ class ClothSolver:
             self.particle_cell = wp.zeros(p, dtype=wp.int32, device=dev)
             self.grid_cells = cells * self.batch  # an upper bound for the traffic model
         else:
-            # Clearing a 128^3 table costs ~16 MB per build: nothing on a GPU, 4x a 64^3 one for a small batch.
-            dim = 128 if cuda and self.batch >= 64 else 64
+            dim = hash_grid_dims(self.batch, cuda)
             self.grid = wp.HashGrid(dim, dim, dim, device=dev)
-            self.grid.reserve(p, with_groups=True)
+            self.grid.reserve(p)
             self.grid_cells = dim**3
             self.grid_points = wp.zeros_like(self.x)  # x + cloth_offset, what the grid is built from
             # serial.control_step_serial's dense-grid scratch, unused here (the hash grid rebuilds on the host)
             self.cell_start = self.cell_fill = self.sorted_particle = self.particle_cell = wp.zeros(
                 1, dtype=wp.int32, device=dev)
-            self.groups = wp.array(np.repeat(np.arange(self.batch, dtype=np.int32), n), dtype=wp.int32, device=dev)
             offsets = (grid_cloth_offsets(self.batch, self.cell_size, (dim, dim, dim)) if self.spread_grid
                        else np.zeros((self.batch, 3), np.float32))
             self.cloth_offset = wp.array(offsets, dtype=wp.vec3, device=dev)
@@ -531,7 +547,7 @@ class ClothSolver:
         # One grid for the batch, built whenever any episode may need it (on a GPU a fraction of a rebuild's query).
         wp.launch(parallel.offset_grid_points, dim=p, device=dev,
                   inputs=[positions, self.cloth_offset, self.num_vertices], outputs=[self.grid_points])
-        self.grid.build(self.grid_points, self.cell_size, groups=self.groups)
+        self.grid.build(self.grid_points, self.cell_size)  # ungrouped: collect_candidates skips other episodes
         wp.launch(candidates.collect_candidates, dim=p, device=dev,
                   inputs=[positions, self.inv_mass, self.uv, self.grid.id, self.cloth_offset, self.num_vertices,
                           self.cell_size, skip, cfg.max_contact_candidates, self.rebuild_flag], outputs=outputs)

@@ -1,5 +1,5 @@
-"""Self-collision candidates (Verlet lists): which particles each particle may touch, from one grouped hash grid
-(CUDA) or a dense grid per episode (CPU), each list sorted so that every grid finds the same contacts in the same
+"""Self-collision candidates (Verlet lists): which particles each particle may touch, from one hash grid over the
+batch (CUDA) or a dense grid per episode (CPU), each list sorted so that every grid finds the same contacts in the same
 order; and when an episode's lists must be rebuilt (its displacements since the last rebuild span the skin)."""
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ def collect_candidates(
     x: wp.array(dtype=wp.vec3),  # (P,) positions at the rebuild (what the grid holds, before the cloth offset)
     inv_mass: wp.array(dtype=wp.float32),  # (P,)
     uv: wp.array(dtype=wp.vec2),  # (N,)
-    grid: wp.uint64,  # one grid over all particles, group = episode
+    grid: wp.uint64,  # one grid over all particles (built from x + cloth_offset, without groups)
     cloth_offset: wp.array(dtype=wp.vec3),  # (B,)
     num_vertices: int,
     query_radius: float,  # collision distance + skin
@@ -67,8 +67,13 @@ def collect_candidates(
     candidate_count: wp.array(dtype=wp.int32),  # (P,) out
     overflow: wp.array(dtype=wp.int32),  # (P,) set to 1 (never cleared here) when more than K were in range
 ):
-    # The grouped hash-grid query (group = episode) is the expensive part of contact handling; it runs once per
-    # rebuild, and the substeps in between only test the particles it found within collision distance + skin.
+    # The hash-grid query is the expensive part of contact handling; it runs once per rebuild, and the substeps in
+    # between only test the particles it found within collision distance + skin. The grid holds every episode's
+    # points (each cloth shifted to its own cells, grid_cloth_offsets); the query skips other episodes' by index
+    # (a grouped grid's query binary-searches each cell's (cell, episode) keys instead: ~2 x log2 reads per cell,
+    # more than the few other points a batch-sized grid leaves in a cell, solver.hash_grid_dims). Within a cell the
+    # grid lists points in ascending index either way, so the own points are met in the same order (the same first
+    # K at an overflow) and the same set is found.
     p = wp.tid()
     b = p // num_vertices
     if rebuild_flag[b] == 0:
@@ -81,11 +86,12 @@ def collect_candidates(
         ui = uv[p - base]
         radius_sq = query_radius * query_radius
         skip_sq = rest_skip * rest_skip
-        query = wp.hash_grid_query(grid, xp + cloth_offset[b], query_radius, b)
+        query = wp.hash_grid_query(grid, xp + cloth_offset[b], query_radius)
         other = wp.int32(0)
         while wp.hash_grid_query_next(query, other):
-            if other != p and in_contact_range(xp, x[other], ui, uv[other - base], radius_sq, skip_sq):
-                count = store_candidate(p, other, max_candidates, count, candidates, overflow)
+            if other >= base and other < base + num_vertices:  # this episode's (nested: uv is indexed below)
+                if other != p and in_contact_range(xp, x[other], ui, uv[other - base], radius_sq, skip_sq):
+                    count = store_candidate(p, other, max_candidates, count, candidates, overflow)
     count = wp.min(count, max_candidates)
     sort_candidates(p, count, max_candidates, candidates)
     candidate_count[p] = count

@@ -400,32 +400,62 @@ def test_one_launch_control_step_equals_substep_launches(substeps, moved, rebuil
                 np.testing.assert_array_equal(a, b)
 
 
-@pytest.mark.parametrize("episode_grids, spread", [(True, False), (False, False), (False, True)])
-def test_contact_candidates_are_the_particles_in_range(episode_grids, spread):
+@pytest.mark.parametrize("episode_grids, spread, dims", [(True, False, None), (False, False, None),
+                                                          (False, True, None), (False, True, 3), (False, True, 256)])
+def test_contact_candidates_are_the_particles_in_range(episode_grids, spread, dims, monkeypatch):
     # The Verlet list built at each grid rebuild must hold exactly the free particle's non-neighbours of its own
     # episode within collision distance + skin: what the substeps between rebuilds test. Per-episode grids (CPU),
-    # one grouped grid (CUDA), and the grouped grid with every cloth shifted to its own cells.
+    # one hash grid over the batch with every cloth in the same cells (each query walks past the other episodes'
+    # points), and with every cloth shifted to its own cells (CUDA), in the CPU's 64^3 table, in a 3^3 one (every
+    # cell shared by all cloths, each cloth wrapped onto itself: the smallest table a 3 x 3 x 3 query may use) and in
+    # the 256^3 one of CUDA's large batches (solver.hash_grid_dims).
+    import clothsim.solver
+
+    if dims is not None:
+        monkeypatch.setattr(clothsim.solver, "hash_grid_dims", lambda batch, cuda: dims)
     cfg = SimConfig(max_contact_candidates=256, substeps=1, settle_iterations=0)
-    solver, _ = _crumpled_solver(2, cfg, spread_grid=spread, episode_grids=episode_grids)
+    batch = 3
+    solver, _ = _crumpled_solver(batch, cfg, spread_grid=spread, episode_grids=episode_grids)
     assert solver.episode_grids == episode_grids
+    if dims is not None:
+        assert solver.grid_cells == dims**3
     solver.step()  # one substep: the only rebuild is before its contact pass, from the positions kept in x_ref
-    assert solver.rebuild_counts().tolist() == [1, 1]
-    pos = solver.x_ref.numpy().reshape(2, SMALL.num_vertices, 3)
+    assert solver.rebuild_counts().tolist() == [1] * batch
+    pos = solver.x_ref.numpy().reshape(batch, SMALL.num_vertices, 3)
     n, k = SMALL.num_vertices, cfg.max_contact_candidates
     count = solver.candidate_count.numpy()
     cand = solver.candidates.numpy().reshape(-1, k)
     far = colliding_pairs(SMALL, cfg)
     radius = cfg.collision_distance + cfg.collision_skin
     total = 0
-    for b in range(2):
+    for b in range(batch):
         dist = np.linalg.norm(pos[b][:, None] - pos[b][None], axis=-1)
         for i in range(n):
             p = b * n + i
             expect = set() if i == 0 else set((np.flatnonzero(far[i] & (dist[i] < radius)) + b * n).tolist())
             assert set(cand[p, : count[p]].tolist()) == expect, (b, i)
+            assert (np.diff(cand[p, : count[p]]) > 0).all(), (b, i)  # sorted, no particle twice
             total += len(expect)
-    assert total > 10 * n  # crumpled: the lists are far from empty
+    assert total > 10 * n * batch  # crumpled: the lists are far from empty
     assert not solver.contact_overflow().any()
+
+
+def test_hash_grid_schedule_same_episode_alone_and_in_batch_bitwise(monkeypatch):
+    # CUDA's schedule (parallel launches, one hash grid over the batch with every cloth shifted to its own cells):
+    # an episode's trajectory does not depend on its batch or on the grid's table, a 3^3 one included (there every
+    # cell holds every cloth's points, the query walking past the other episodes').
+    import clothsim.solver
+    from clothsim.tasks import plan_episode
+
+    cfg = SimConfig(episode_frames=6)
+    plans = [plan_episode(SMALL, cfg, 8, i, i % 3) for i in range(5)]
+    batch = _run_plans(plans, cfg, serial=False, spread_grid=True, episode_grids=False)
+    alone = _run_plans(plans[4:], cfg, serial=False, spread_grid=True, episode_grids=False)
+    np.testing.assert_array_equal(batch[4:], alone)
+    monkeypatch.setattr(clothsim.solver, "hash_grid_dims", lambda batch, cuda: 3)
+    np.testing.assert_array_equal(_run_plans(plans, cfg, serial=False, spread_grid=True, episode_grids=False), batch)
+    np.testing.assert_array_equal(_run_plans(plans, cfg, serial=True), batch)  # and the CPU's serial schedule
+    assert np.abs(batch[:, -1] - batch[:, 0]).max() > 1e-3  # the cloths moved
 
 
 def test_contact_candidate_overflow_rejects_the_episode():
