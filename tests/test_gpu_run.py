@@ -84,12 +84,10 @@ def test_a_stage_made_under_other_settings_is_set_aside_and_trained_afresh(tmp_p
     from pipeline.fingerprint import split_key
 
     gpu_run = bench_script("gpu_run")
-    run_dir = tmp_path / "run"
-    splits = run_dir / "data" / "splits"
-    splits.mkdir(parents=True)
-    (splits / "split.json").write_text(json.dumps({"params": {"seed": 0}, "template_hash": "t"}))
-    config = tmp_path / "tiny.toml"
-    config.write_text(f'name = "tiny"\nrun_dir = "{run_dir}"\n')
+    calls = []
+    monkeypatch.setattr(gpu_run, "mpd", lambda *args, **kw: calls.append(args) or 0)
+    call, run_dir = _call(gpu_run, tmp_path)
+    splits, config = run_dir / "data" / "splits", tmp_path / "tiny.toml"
 
     def save_prior(cfg) -> Path:
         d = run_dir / "checkpoints" / "prior"
@@ -98,10 +96,6 @@ def test_a_stage_made_under_other_settings_is_set_aside_and_trained_afresh(tmp_p
                     "config": config_to_dict(cfg)}, d / "last.pt")
         return d
 
-    calls = []
-    monkeypatch.setattr(gpu_run, "mpd", lambda *args, **kw: calls.append(args) or 0)
-    call = gpu_run.Call(argparse.Namespace(deadline=10_000.0, config=str(config), device="cpu",
-                                           state=str(tmp_path / "in")))
     save_prior(load_config(str(config)))
     assert call.stale("train prior") == [] and call.train("prior") is True and calls == []
 
