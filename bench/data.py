@@ -21,6 +21,7 @@ import argparse
 import contextlib
 import importlib
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -246,6 +247,7 @@ def main() -> None:
         tmp = Path(tmp)
         warm_up(tmp, args.device)
         gen = bench_generation(tmp / "raw", args.device, episodes, batch, workers, args.writers)
+        shutil.rmtree(tmp / "raw")  # at the paper's size 17 GB: the replay and its split need the disk
         library = simulate(list(range(6)), seed=0, template=grid_template(), device=args.device,
                                threads=1 if cuda else min(6, os.cpu_count() or 1)).positions  # (6, T, N, 3)
         with replayed_physics(library):
