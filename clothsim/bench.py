@@ -31,9 +31,9 @@ from clothsim.solver import ClothSolver, check_cpu_threads
 from clothsim.tasks import plan_episode
 from clothsim.template import Template, grid_template
 
-VEC3, F32, I32, I64 = 12, 4, 4, 8  # bytes
+VEC3, F32, I32 = 12, 4, 4  # bytes
 HASH_GRID_CELLS_VISITED = 27  # query radius = cell size: a 3 x 3 x 3 block of cells per particle
-RADIX_SORT_PASSES = 8  # (cell, group) keys are 64-bit, sorted 8 bits per pass, each pass reading and writing pairs
+RADIX_SORT_PASSES = 4  # the ungrouped grid's cell keys are 32-bit, sorted 8 bits per pass, each reading and writing pairs
 
 
 # ------------------------------------------------------------------------------------------------
@@ -77,9 +77,9 @@ def traffic_per_control_step(num_vertices: int, num_pairs: int, batch: int, conf
     # collect_candidates, once per rebuild: read x, inv_mass and the hash-grid cell ranges of the 3 x 3 x 3 block;
     # write the count and the overflow flag.
     collect = p * (VEC3 + F32 + HASH_GRID_CELLS_VISITED * 2 * I32 + 2 * I32)
-    # Hash-grid rebuild: copy points; keys (read point, group; write key, id); radix sort of (u64 key, i32 id);
-    # extract cells (read key, write cell); cell offsets (read cells, write starts/ends); clear both cell tables.
-    per_point = 2 * VEC3 + (VEC3 + I32 + I64 + I32) + RADIX_SORT_PASSES * 2 * (I64 + I32) + (I64 + I32) + 3 * I32
+    # Hash-grid rebuild (ungrouped, solver.hash_grid_dims): copy points; cell keys (read point; write key, id); radix
+    # sort of (i32 key, i32 id); cell offsets (read cells, write starts/ends); clear both cell tables.
+    per_point = 2 * VEC3 + (VEC3 + 2 * I32) + RADIX_SORT_PASSES * 2 * (2 * I32) + 3 * I32
     grid = p * per_point + 2 * grid_cells * I32
     anchor_copy = p * 2 * VEC3  # copy x -> anchor at the start of the control step
     # displacement_partials + flag_rebuilds: read x_pred and x_ref (the per-lane bounds stay in cache)
