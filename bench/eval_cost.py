@@ -28,9 +28,9 @@ from clothsim.template import grid_template  # noqa: E402
 from dataset.windows import H_FUTURE  # noqa: E402
 from models.graph import MeshGraph  # noqa: E402
 from pipeline.checkpoint import load_model_checkpoint  # noqa: E402
-from pipeline.config import ExperimentConfig, dataclass_from_dict, load_config  # noqa: E402
+from pipeline.config import load_config  # noqa: E402
 from pipeline.predictors import DDPMPredictor, MeshPriorDiTPredictor  # noqa: E402
-from pipeline.stages import build_model  # noqa: E402
+from pipeline.stages import model_from_checkpoint  # noqa: E402
 
 TITLE = "# Evaluation cost of published weights"
 
@@ -38,11 +38,7 @@ TITLE = "# Evaluation cost of published weights"
 def load_published(results: Path, kind: str, graph: MeshGraph, device: torch.device) -> torch.nn.Module:
     """The EMA weights of results/<name>/checkpoints/<kind>.pt in a model built from the config they record."""
     path = results / "checkpoints" / f"{kind}.pt"
-    ckpt = load_model_checkpoint(path, kind, graph.template_hash)
-    model = build_model(kind, dataclass_from_dict(ExperimentConfig, ckpt["config"]), graph.to(device))
-    weights = ckpt["ema"] if ckpt.get("ema") is not None else ckpt["model"]
-    model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in weights.items()})
-    return model.to(device).eval().requires_grad_(False)
+    return model_from_checkpoint(load_model_checkpoint(path, kind, graph.template_hash), path, kind, graph, device)
 
 
 def seconds_per_window(predictor, batch: dict[str, torch.Tensor], repeats: int) -> float:

@@ -107,8 +107,14 @@ def load_trained(run_dir: str | Path, kind: str, device: str | torch.device = "c
     ckpt = load_model_checkpoint(path, kind, graph.template_hash)
     inputs = stage_inputs(run_dir, kind)
     check_checkpoint_inputs(ckpt, path, kind, inputs, None if config is None else config_to_dict(config))
-    cfg = dataclass_from_dict(ExperimentConfig, ckpt["config"])
-    model = build_model(kind, cfg, graph.to(device))
+    return model_from_checkpoint(ckpt, path, kind, graph, device, ema)
+
+
+def model_from_checkpoint(ckpt: dict, path: str | Path, kind: str, graph: MeshGraph,
+                          device: str | torch.device = "cpu", ema: bool = True) -> nn.Module:
+    """The `kind` model of a loaded checkpoint in eval mode, built from the config it stores (EMA weights when kept
+    and `ema`). No check of what it was trained on: `load_trained` makes those for a run's checkpoints."""
+    model = build_model(kind, dataclass_from_dict(ExperimentConfig, ckpt["config"]), graph.to(device))
     weights = ckpt["ema"] if ema and ckpt.get("ema") is not None else ckpt.get("model")
     if weights is None:
         raise ValueError(f"checkpoint {path} keeps only EMA weights (export_ema_only); load it with ema=True")
