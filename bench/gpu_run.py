@@ -42,10 +42,11 @@ STAGE_SECONDS = {"sweep": 90, "evaluate": 100, "nfe": 60, "report": 70}
 # the Residual DiT's prior cache, validations with rollout probes, checkpoints, exit) fit what is left, so that it
 # need not span calls (a resumed Residual DiT would fill its cache again); one that has started continues when
 # MIN_RESUME_SECONDS are left. Measured on the H100 (results/h100/calls.jsonl), stage wall minus budget: prior -2 s
-# (478 s for 480 at 914f912: the budget keeps 10 % back, which covers its 15 validations), Residual DiT 192 s (522 s
-# for 330 at dda26af: cache, compile and 40 validations with probes; started with 70 s it was killed on exit),
-# DiT-DDPM 59 s (359 s for 300 at dda26af); the extras keep about 10 s of margin over that.
-START_EXTRA_SECONDS = {"prior": 35, "residual": 200, "ddpm": 70}
+# (478 s for 480 at 914f912: the budget keeps 10 % back, which covers its 15 validations), Residual DiT 192 s at
+# dda26af (522 s for 330) and 202 s at b68dadb (532 s: started with 200 s, --stop-after stopped it 4 steps short and
+# resuming them cost 119 s), DiT-DDPM 59 s (359 s for 300 at dda26af); the extras keep >= 10 s over that and over
+# what EXIT_MARGIN_S takes off --stop-after.
+START_EXTRA_SECONDS = {"prior": 35, "residual": 240, "ddpm": 70}
 MIN_RESUME_SECONDS = {"prior": 60, "residual": 120, "ddpm": 60}
 EXIT_MARGIN_S = 35           # what a stopping training stage needs to start up, validate, checkpoint and exit
 #                              (its --stop-after counts from the stage's start: data, prior cache and compile in it)
