@@ -43,11 +43,12 @@ from dataset.split import split, split_store  # noqa: E402
 PAPER_EPISODES = 31034
 TITLE = "# Dataset benchmark"
 STAGE_NOTES = {
-    "plan": "scripting the episodes (host; overlaps the device's previous batch)",
-    "launch": "reset + enqueueing the control steps (on the CPU: the simulation itself)",
+    "plan": "scripting the episodes (host; beside the launch of the batch before)",
+    "launch": "reset + the control steps, on the launch thread (on a GPU the host blocks there about as long as the "
+              "device works; on the CPU: the simulation itself)",
     "check": "launching the validity kernel (on the CPU: the check itself; on a GPU it runs in `wait`)",
     "wait": "host blocked until the device is done (simulation, validity kernel, copy to host)",
-    "sort": "accepted episodes copied into their shards (overlaps the device's next batch)",
+    "sort": "accepted episodes copied into their shards (beside the next batch's launch)",
     "write": "shard compression + checksums + files, summed over writer threads (overlap everything)",
     "write_wait": "simulation loop blocked on the writers (queue full, or the last shards)",
 }

@@ -283,12 +283,13 @@ STAGES = ("plan", "launch", "check", "wait", "sort", "write", "write_wait")  # g
 
 
 class _Stages:
-    """Seconds spent per generation stage. plan: scripting the episodes (host); launch: reset and enqueueing the
-    control steps (on the CPU this is the simulation itself); check: launching the validity check (on the CPU, the
-    check itself); wait: blocked until the device finished (simulation, validity check, copy to the host); sort:
-    copying accepted episodes into their shards; write: shard writes (compression, checksums, files; summed over
-    the writer threads, which run beside the rest); write_wait: the simulation loop blocked on the writers (too many
-    shards queued, or the last ones at the end)."""
+    """Seconds spent per generation stage. plan: scripting the episodes (host); launch: reset and the control steps, on
+    the launch thread beside plan and sort (on a GPU the host blocks in it about as long as the device works once
+    the driver's queue is full; on the CPU it is the simulation itself); check: launching the validity check (on the
+    CPU, the check itself); wait: blocked until the device finished (simulation, validity check, copy to the host);
+    sort: copying accepted episodes into their shards; write: shard writes (compression, checksums, files; summed
+    over the writer threads, which run beside the rest); write_wait: the simulation loop blocked on the writers (too
+    many shards queued, or the last ones at the end)."""
 
     def __init__(self) -> None:
         self.seconds = dict.fromkeys(STAGES, 0.0)
@@ -308,10 +309,12 @@ class _Stages:
 
 def _simulate_shards(job: _Job, shards: list[int], advance: Callable[[int], None], stages: _Stages):
     """Simulate the slots of `shards` in batches of `job.batch` (batches may span shards, to keep a GPU full);
-    yield each shard's write result once it is written. The next batch is planned while the device simulates the
-    current one, and the device simulates it while the current one is sorted into shards; finished shards are
-    written by `job.writers` threads meanwhile. A rejected slot's retry joins a later batch (its outcome depends
-    only on (seed, slot, attempt), never on the batch)."""
+    yield each shard's write result once it is written. Batch k+1 is launched on a thread of its own while this
+    one sorts batch k into its shards and plans batch k+2 (a CUDA graph launch blocks the host for about as long as
+    the device works once the driver's queue is full, and releases the GIL meanwhile, as a CPU launch does); finished
+    shards are written by `job.writers` threads beside both. A rejected slot's retry joins the batch planned after
+    its sort (its outcome depends only on (seed, slot, attempt), never on the batch). Warp is only ever called by
+    one thread at a time: the launch thread is joined before the next `collect`."""
     sim = importlib.import_module("clothsim.simulate")  # looked up at run time (tests swap its EpisodeRunner)
 
     plan, t, n = job.plan, int(job.sim_config.episode_frames), int(job.template.num_vertices)
@@ -330,26 +333,29 @@ def _simulate_shards(job: _Job, shards: list[int], advance: Callable[[int], None
                                   [plan.task_of(slot) for slot, _ in take], job.seed)
         return take, planned
 
-    with writer:
+    launcher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-launch")
+    with writer, launcher:
         current = next_batch()  # (slots with their attempt, PlannedBatch)
         if current is not None:
             runner.launch(current[1])
+        upcoming = next_batch()
         while current is not None:
-            upcoming = next_batch()  # planned while the device runs `current`
             out = runner.collect()
-            if upcoming is not None:
-                runner.launch(upcoming[1])  # on CUDA: simulated while `current` is sorted and written
-            with stages.timed("sort"):
+            launched = None if upcoming is None else launcher.submit(runner.launch, upcoming[1])
+            with stages.timed("sort"):  # while `upcoming` launches and runs
                 retry, resolved = _sort_outcomes(plan, buffers, current[0], out)
             pending.extendleft(reversed(retry))  # retries first, so their shard completes early
             advance(resolved)
             for k in [k for k, b in buffers.items() if b.done]:
                 writer.submit(buffers.pop(k))
             yield from writer.finished()
-            current = upcoming
-            if current is None and pending:  # retries of the last batch: one more
-                current = next_batch()
-                runner.launch(current[1])
+            following = next_batch()  # planned while `upcoming` launches and runs
+            if launched is not None:
+                launched.result()  # re-raises a failed launch
+            elif following is not None:  # `current` was the last batch: its retries go next
+                runner.launch(following[1])
+                upcoming, following = following, next_batch()
+            current, upcoming = upcoming, following
         yield from writer.drain()
     stages.add(runner.seconds)
 

@@ -1,16 +1,26 @@
 """generate(): determinism, resumption after kill -9, rejection handling, refusal of mismatched reruns."""
 
+import importlib
 import json
 import os
 import signal
 import subprocess
 import sys
 import textwrap
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from dataset_fakes import generate_fake, read_raw_episodes, real_generate, tiny_sim_config, tiny_template
+from dataset_fakes import (
+    FakeRunner,
+    generate_fake,
+    read_raw_episodes,
+    real_generate,
+    tiny_sim_config,
+    tiny_template,
+)
 
 from dataset.generate import generate
 from dataset.raw import MANIFEST, RawDataset
@@ -118,6 +128,41 @@ def test_kill_minus_nine_then_rerun_equals_uninterrupted_run(reference, tmp_path
     assert_same_dataset(ref, out)
     again = real_generate(out, batch=2)  # a finished job reruns as a no-op
     assert again["written"] == 0 and again["skipped"] == 6
+
+
+def test_the_batch_after_next_is_planned_while_a_launch_is_in_flight(monkeypatch, tmp_path):
+    """Batch k's launch blocks (as a CUDA graph launch does once the driver's queue is full) until batch k+1 has
+    been planned: a loop that planned only between launches would never get there."""
+    sim = importlib.import_module("clothsim.simulate")
+    planned, threads = [], set()
+
+    class BlockingLaunchRunner(FakeRunner):
+        def plan(self, episode_ids, tasks, seed):
+            planned.append(len(episode_ids))
+            return super().plan(episode_ids, tasks, seed)
+
+        def launch(self, batch):
+            threads.add(threading.current_thread().name)
+            k = int(batch.episode_ids[0]) // 5  # batch index (batch 5, no rejections)
+            if k >= 1 and k + 1 < 4:  # batches 0..3 of 20 episodes; the last has nothing planned after it
+                assert _wait_for(lambda: len(planned) > k + 1), f"batch {k + 2} was not planned during launch {k}"
+            super().launch(batch)
+
+    monkeypatch.setattr(sim, "EpisodeRunner", BlockingLaunchRunner)
+    summary = generate_fake(tmp_path / "raw", 20, batch=5, shard_size=5)
+    assert summary["written"] == 20 and len(planned) == 4
+    assert any(name.startswith("sim-launch") for name in threads)
+    eps = read_raw_episodes(tmp_path / "raw")
+    assert eps.episode_id.tolist() == list(range(20))
+
+
+def _wait_for(condition, timeout_s: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.005)
+    return True
 
 
 # ------------------------------------------------------------------------------------------------
