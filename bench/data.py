@@ -3,8 +3,11 @@
     python bench/data.py --device cpu                    # CPU (committed): stages at 1,024 replayed episodes
     python bench/data.py --device cuda --episodes 31034  # one GPU (H100): the paper's data set end to end
 
-Generation is measured twice. (1) `generate` end to end with the simulator, on the default 40 x 40 cloth and 38
-frames, with the seconds of every stage (dataset.generate._Stages: plan, launch, wait, sort, write, write_wait).
+Generation is measured twice. (1) `mpd generate` as a user runs it, in a fresh process (Warp's kernel cache warm),
+on the default 40 x 40 cloth and 38 frames: the command's wall time, split into start-up (process start to the
+run's first log event: imports, Warp and CUDA initialisation, the output directory), generation (first to last
+event) with the seconds of every stage (dataset.generate._Stages: plan, launch, wait, sort, write, write_wait), and
+exit (the manifest, teardown).
 (2) The same `generate` with the physics replaced by a replay of a few recorded episodes tiled over the batch
 (`ReplayRunner`): every other stage is the real one (planning, reset, the device record, the validity kernel, the
 copy to the host, sorting into shards, compression and writing), so its rate is the ceiling the rest of the
@@ -20,8 +23,10 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import json
 import os
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -94,16 +99,45 @@ def replayed_physics(library: np.ndarray):
         sim.EpisodeRunner = original
 
 
-def bench_generation(out: Path, device: str, episodes: int, batch: int, workers: int, writers: int | None) -> dict:
-    """End-to-end `generate` on the default 40x40 cloth, 38 frames; its seconds per stage."""
-    s = generate(out, episodes, device=device, batch=batch, workers=workers, writers=writers, progress=False,
-                 max_attempts=1)
+def generation_result(s: dict, episodes: int, batch: int, workers: int) -> dict:
+    """The benchmark's record of one generation run from generate()'s summary."""
     simulated = s["written"] + s["rejected"]
     rate = simulated / s["seconds"]
     return {"episodes": episodes, "batch": batch, "workers": workers, "writers": s["writers"], "seconds": s["seconds"],
             "written": s["written"], "rejected": s["rejected"], "episodes_per_s": rate,
             "paper_scale_minutes": PAPER_EPISODES / rate / 60.0, "stages": s["stages"],
             "bytes_per_episode": s["bytes"] / s["written"] if s["written"] else None}
+
+
+def bench_generation(out: Path, device: str, episodes: int, batch: int, workers: int, writers: int | None) -> dict:
+    """`generate` in this process (as the replay needs: its runner is swapped in here), its seconds per stage."""
+    s = generate(out, episodes, device=device, batch=batch, workers=workers, writers=writers, progress=False,
+                 max_attempts=1)
+    return generation_result(s, episodes, batch, workers)
+
+
+def bench_generate_command(out: Path, device: str, episodes: int, batch: int, workers: int,
+                           writers: int | None) -> dict:
+    """`mpd generate` in a fresh process, timed from outside; its wall split at the run log's first and last events
+    (generate.jsonl: wall-clock times, as here) into start-up, generation and exit."""
+    args = ["generate", "--episodes", str(episodes), "--device", device, "--batch", str(batch), "--workers",
+            str(workers), *(["--writers", str(writers)] if writers is not None else [])]
+    cmd = [sys.executable, str(REPO / "cli.py"), *args, "--out", str(out)]
+    wp.init()  # sets kernel_cache_dir (a no-op after warm_up)
+    cache = Path(wp.config.kernel_cache_dir)  # <WARP_CACHE_PATH>/<version>: where warm_up compiled the kernels
+    env = {**os.environ, "WARP_CACHE_PATH": str(cache.parent if cache.name == wp.config.version else cache)}
+    launched = time.time()
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=env)
+    exited = time.time()
+    if proc.returncode != 0:
+        raise SystemExit(f"error: mpd generate failed ({proc.returncode}): {proc.stderr.strip()[-400:]}")
+    events = [json.loads(line) for line in (out / "generate.jsonl").read_text().splitlines() if line.strip()]
+    first = next(e for e in events if e["event"] == "start")
+    last = [e for e in events if e["event"] == "end"][-1]
+    result = generation_result(last, episodes, batch, workers)
+    result.update(command=" ".join(["mpd", *args, "--out", "<tmp>"]), command_seconds=exited - launched,
+                  startup_seconds=first["time"] - launched, exit_seconds=exited - last["time"])
+    return result
 
 
 def warm_up(tmp: Path, device: str) -> None:
@@ -197,6 +231,8 @@ def render_section(r: dict) -> str:
         f"episodes/s** (batch {g['batch']}, workers {g['workers']}, {g['episodes']} episodes, {g['rejected']} "
         f"rejected) |",
         f"| paper scale (31,034 episodes) at that rate | {g['paper_scale_minutes']:.1f} min |",
+        f"| the whole command (`{g['command']}`, a fresh process) | **{g['command_seconds']:.1f} s wall**: start-up "
+        f"{g['startup_seconds']:.1f} s, generation {g['seconds']:.1f} s, exit {g['exit_seconds']:.1f} s |",
         f"| generation with replayed physics (every stage but the simulator) | {rp['episodes_per_s']:.1f} episodes/s "
         f"(batch {rp['batch']}, {rp['episodes']} episodes, {rp['writers']} writer threads) |",
         f"| bytes per episode on disk | {rp['bytes_per_episode'] / 1e3:.0f} kB |",
@@ -247,7 +283,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench-data-") as tmp:
         tmp = Path(tmp)
         warm_up(tmp, args.device)
-        gen = bench_generation(tmp / "raw", args.device, episodes, batch, workers, args.writers)
+        gen = bench_generate_command(tmp / "raw", args.device, episodes, batch, workers, args.writers)
         shutil.rmtree(tmp / "raw")  # at the paper's size 17 GB: the replay and its split need the disk
         library = simulate(list(range(6)), seed=0, template=grid_template(), device=args.device,
                                threads=1 if cuda else min(6, os.cpu_count() or 1)).positions  # (6, T, N, 3)
