@@ -439,6 +439,7 @@ def train(
                 bar.update(task, loss=f"{train_loss:.4g}", rate=f"{rate:,.0f}")
             if val_data is not None and cfg.val_every and (step % cfg.val_every == 0 or step == horizon["steps"]
                                                            or step == last_step):
+                t_val = time.perf_counter()
                 with clock.paused():  # validation is not training time
                     val = {f"val_{k}": v for k, v in validate(model, val_data, cfg, ctx, seed, objective,
                                                                autocast).items()}
@@ -448,7 +449,8 @@ def train(
                     if probe is not None and ctx.is_main:  # rank 0 only: a rollout is not a collective
                         val.update({f"probe_{k}": v for k, v in run_probe(probe, ema.model if ema else model).items()})
                 val_loss = val.get("val_loss_ema", val["val_loss"])
-                log.write({"step": step, "train_s": clock.seconds(), **val})
+                # val_s: this validation's wall time (probe included), what a stage spends beside training
+                log.write({"step": step, "train_s": clock.seconds(), "val_s": time.perf_counter() - t_val, **val})
             if (cfg.ckpt_every and step % cfg.ckpt_every == 0) or step == last_step:
                 with clock.paused():
                     _save(out_dir, model, ema, optimizer, scheduler, ctx, cfg, step, meta, horizon["steps"],

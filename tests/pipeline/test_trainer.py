@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 
 import pytest
 import torch
@@ -254,6 +255,7 @@ def test_validation_logs_every_metric_and_the_probe(tmp_path):
 
     def probe(model):
         calls.append(model.training)
+        time.sleep(0.05)  # a probe's rollout takes time: the record's val_s counts it, train_s does not
         return {"rollout15_mse": 0.5}
 
     cfg = _cfg(steps=8, val_every=4, ema_decay=0.9)
@@ -263,4 +265,4 @@ def test_validation_logs_every_metric_and_the_probe(tmp_path):
     assert [r["step"] for r in vals] == [4, 8] and calls == [False, False]  # the probe sees the model in eval mode
     for r in vals:
         assert r["val_rmse"] == pytest.approx(r["val_loss"] ** 0.5, rel=0.2) and "val_rmse_ema" in r
-        assert r["probe_rollout15_mse"] == 0.5 and r["train_s"] > 0
+        assert r["probe_rollout15_mse"] == 0.5 and r["train_s"] > 0 and r["val_s"] >= 0.05
