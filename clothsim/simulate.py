@@ -106,6 +106,9 @@ class EpisodeRunner:
         if self._pending is not None:
             raise RuntimeError("collect the launched batch before launching another")
         start = time.perf_counter()
+        # CUDA's current context is per thread and a graph launch (wp.capture_launch) uses the calling thread's:
+        # make this device's current, so that a batch may be launched from any thread (a caller's launch thread).
+        wp.get_device(self.device).make_current()
         plans = batch.plans
         buf = self.buffers(len(plans))
         solver, t_frames = buf.solver, self.config.episode_frames
