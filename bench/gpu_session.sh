@@ -52,6 +52,7 @@ case "$part" in
     piece 60 sim-quality python3 bench/sim_quality.py --device cuda --seeds 106 107 108 109 110 111 112 \
       --out results/sim-quality-heldout.md
     piece 40 profile-sim python3 bench/sim_profile.py --device cuda --batch 1 1024 --steps 3
+    piece 60 profile-query python3 bench/candidate_query.py --device cuda --batch 1024 4096
     ;;
   data)  # ~35 GB on disk; at 2,048 per batch the simulation of one batch overlaps the writing of the last
     piece 540 bench-data python3 bench/data.py --device cuda --episodes 31034 --batch 2048 --writers 8 \

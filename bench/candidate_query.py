@@ -1,0 +1,222 @@
+"""What the contact-candidate query costs, part by part: the hash-grid walk, the contact tests, the stores, the sort.
+
+    python bench/candidate_query.py --device cuda --batch 1024 4096
+
+`candidates.collect_candidates` takes ~40 % of a batch-1,024 control step on the H100 (results/profile-sim.md). To
+see which part of it, this builds the batch's hash grid as `ClothSolver` does on CUDA (one `wp.HashGrid` over every
+cloth, each shifted to its own cells) from mid-motion diagonal folds (`clothsim.bench.mid_motion_solver`, a few
+control steps in), flags every episode for a rebuild, and times four kernels over every particle:
+
+    walk   the hash-grid query alone, counting the points it returns (no position read)
+    test   + each returned point's episode check, its position and uv and the contact-range test (counts only)
+    store  + appending the accepted ones to the particle's list (`candidates.store_candidate`)
+    full   `candidates.collect_candidates` itself: + copying the reference position and sorting each list
+
+Each row is the median of --repeats passes (CUDA events on a GPU, the wall clock on the CPU); the difference
+between consecutive rows is what that part adds. The counts of `test` and `store` must equal `full`'s candidate
+counts (checked). Writes its device's section of results/profile-query.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+import warp as wp  # noqa: E402
+
+from bench.provenance import write_results  # noqa: E402
+from clothsim.bench import mid_motion_solver  # noqa: E402
+from clothsim.config import SimConfig  # noqa: E402
+from clothsim.kernels import parallel  # noqa: E402
+from clothsim.kernels.candidates import collect_candidates, in_contact_range, store_candidate  # noqa: E402
+from clothsim.template import grid_template  # noqa: E402
+
+VARIANTS = ("walk", "test", "store", "full")
+WHAT = {"walk": "the hash-grid walk (points returned, none read)",
+        "test": "+ episode check, position and uv reads, contact-range test",
+        "store": "+ appending accepted points to the list",
+        "full": "+ reference position, insertion sort: `collect_candidates`"}
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      The partial queries
+# ------------------------------------------------------------------------------------------------
+
+@wp.kernel
+def query_walk(x: wp.array(dtype=wp.vec3), grid: wp.uint64, cloth_offset: wp.array(dtype=wp.vec3),
+               num_vertices: int, query_radius: float, visited: wp.array(dtype=wp.int32)):
+    p = wp.tid()
+    query = wp.hash_grid_query(grid, x[p] + cloth_offset[p // num_vertices], query_radius)
+    other = wp.int32(0)
+    n = wp.int32(0)
+    while wp.hash_grid_query_next(query, other):
+        n += 1
+    visited[p] = n
+
+
+@wp.kernel
+def query_test(x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), uv: wp.array(dtype=wp.vec2),
+               grid: wp.uint64, cloth_offset: wp.array(dtype=wp.vec3), num_vertices: int, query_radius: float,
+               rest_skip: float, accepted: wp.array(dtype=wp.int32)):
+    p = wp.tid()
+    b = p // num_vertices
+    base = b * num_vertices
+    count = wp.int32(0)
+    if inv_mass[p] > 0.0:
+        xp = x[p]
+        ui = uv[p - base]
+        radius_sq = query_radius * query_radius
+        skip_sq = rest_skip * rest_skip
+        query = wp.hash_grid_query(grid, xp + cloth_offset[b], query_radius)
+        other = wp.int32(0)
+        while wp.hash_grid_query_next(query, other):
+            if other >= base and other < base + num_vertices:
+                if other != p and in_contact_range(xp, x[other], ui, uv[other - base], radius_sq, skip_sq):
+                    count += 1
+    accepted[p] = count
+
+
+@wp.kernel
+def query_store(x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), uv: wp.array(dtype=wp.vec2),
+                grid: wp.uint64, cloth_offset: wp.array(dtype=wp.vec3), num_vertices: int, query_radius: float,
+                rest_skip: float, max_candidates: int, candidates: wp.array(dtype=wp.int32),
+                candidate_count: wp.array(dtype=wp.int32), overflow: wp.array(dtype=wp.int32)):
+    p = wp.tid()
+    b = p // num_vertices
+    base = b * num_vertices
+    count = wp.int32(0)
+    if inv_mass[p] > 0.0:
+        xp = x[p]
+        ui = uv[p - base]
+        radius_sq = query_radius * query_radius
+        skip_sq = rest_skip * rest_skip
+        query = wp.hash_grid_query(grid, xp + cloth_offset[b], query_radius)
+        other = wp.int32(0)
+        while wp.hash_grid_query_next(query, other):
+            if other >= base and other < base + num_vertices:
+                if other != p and in_contact_range(xp, x[other], ui, uv[other - base], radius_sq, skip_sq):
+                    count = store_candidate(p, other, max_candidates, count, candidates, overflow)
+    candidate_count[p] = wp.min(count, max_candidates)
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Measurement
+# ------------------------------------------------------------------------------------------------
+
+def flagged_grid(batch: int, device: str, warm_steps: int, config: SimConfig):
+    """A solver on CUDA's schedule (one hash grid over the batch) a few control steps into mid-motion diagonal
+    folds, its grid built from the current positions and every episode flagged for a rebuild."""
+    solver = mid_motion_solver(grid_template(), config, batch, device, spread_grid=True, episode_grids=False)
+    for _ in range(warm_steps):
+        solver.step()
+    wp.launch(parallel.offset_grid_points, dim=solver.num_particles, device=solver.device,
+              inputs=[solver.x, solver.cloth_offset, solver.num_vertices], outputs=[solver.grid_points])
+    solver.grid.build(solver.grid_points, solver.cell_size)
+    solver.rebuild_flag.fill_(1)
+    return solver
+
+
+def timed(run, device: str, repeats: int) -> float:
+    """Median seconds of `run()` (after one untimed call: module load)."""
+    run()
+    wp.synchronize_device(device)
+    cuda = wp.get_device(device).is_cuda
+    seconds = []
+    for _ in range(repeats):
+        if cuda:
+            stream = wp.get_stream(device)
+            start, end = wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)
+            stream.record_event(start)
+            run()
+            stream.record_event(end)
+            seconds.append(wp.get_event_elapsed_time(start, end) / 1e3)
+        else:
+            t = time.perf_counter()
+            run()
+            seconds.append(time.perf_counter() - t)
+    return statistics.median(seconds)
+
+
+def measure(batch: int, device: str, repeats: int, warm_steps: int = 3, config: SimConfig = SimConfig()) -> dict:
+    """Seconds per pass of each variant over every particle, the points returned and candidates found per
+    particle; raises if the partial queries' counts disagree with collect_candidates'."""
+    s = flagged_grid(batch, device, warm_steps, config)
+    dev, p, cfg = s.device, s.num_particles, s.config
+    skip = cfg.rest_skip_factor * cfg.collision_distance
+    k = cfg.max_contact_candidates
+    visited = wp.zeros(p, dtype=wp.int32, device=dev)
+    accepted = wp.zeros(p, dtype=wp.int32, device=dev)
+    stored = wp.zeros(p, dtype=wp.int32, device=dev)
+    scratch = wp.zeros(p * k, dtype=wp.int32, device=dev)
+    overflow = wp.zeros(p, dtype=wp.int32, device=dev)
+    common = [s.grid.id, s.cloth_offset, s.num_vertices, s.cell_size]
+    launches = {
+        "walk": lambda: wp.launch(query_walk, dim=p, device=dev, inputs=[s.x, *common], outputs=[visited]),
+        "test": lambda: wp.launch(query_test, dim=p, device=dev, inputs=[s.x, s.inv_mass, s.uv, *common, skip],
+                                  outputs=[accepted]),
+        "store": lambda: wp.launch(query_store, dim=p, device=dev, inputs=[s.x, s.inv_mass, s.uv, *common, skip, k],
+                                   outputs=[scratch, stored, overflow]),
+        "full": lambda: wp.launch(collect_candidates, dim=p, device=dev,
+                                  inputs=[s.x, s.inv_mass, s.uv, s.grid.id, s.cloth_offset, s.num_vertices,
+                                          s.cell_size, skip, k, s.rebuild_flag],
+                                  outputs=[s.x_ref, s.candidates, s.candidate_count, s.candidate_overflow]),
+    }
+    seconds = {name: timed(run, dev, repeats) for name, run in launches.items()}
+    full = s.candidate_count.numpy()
+    check_counts(accepted.numpy(), stored.numpy(), full, k)
+    return {"batch": batch, "particles": p, "seconds": seconds, "visited": float(visited.numpy().mean()),
+            "candidates": float(full.mean()), "max_candidates": int(full.max())}
+
+
+def check_counts(accepted: np.ndarray, stored: np.ndarray, full: np.ndarray, max_candidates: int) -> None:
+    """RuntimeError unless `test`'s counts (capped at K, as the lists are) and `store`'s equal collect_candidates'."""
+    if not (np.array_equal(np.minimum(accepted, max_candidates), full) and np.array_equal(stored, full)):
+        bad = int(np.count_nonzero((np.minimum(accepted, max_candidates) != full) | (stored != full)))
+        raise RuntimeError(f"the partial queries found other candidates than collect_candidates for {bad} particles")
+
+
+def section_lines(r: dict) -> list[str]:
+    rows = [f"### batch {r['batch']}", "",
+            f"{r['particles']:,} particles; per particle the query returned {r['visited']:.1f} points and kept "
+            f"{r['candidates']:.2f} candidates (at most {r['max_candidates']})", "",
+            "| variant | ms per pass | ns per particle | adds (ms) | what |", "|---|---:|---:|---:|---|"]
+    before = 0.0
+    for name in VARIANTS:
+        sec = r["seconds"][name]
+        rows.append(f"| {name} | {1e3 * sec:.3f} | {1e9 * sec / r['particles']:.2f} | {1e3 * (sec - before):+.3f} | "
+                    f"{WHAT[name]} |")
+        before = sec
+    return [*rows, ""]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cuda")
+    parser.add_argument("--batch", type=int, nargs="+", default=[1024, 4096])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--out", type=Path, default=ROOT / "results" / "profile-query.md")
+    args = parser.parse_args(argv)
+    wp.config.quiet = True
+    config = SimConfig()
+    lines = [f"- 40 x 40 cloth, mid-motion diagonal folds 3 control steps in, every episode flagged; query radius "
+             f"{config.collision_distance + config.collision_skin:g} m (collision distance + skin), cells of that "
+             "width, the solver's grid size for the batch (clothsim.solver.hash_grid_dims)", ""]
+    for batch in args.batch:
+        r = measure(batch, args.device, args.repeats, config=config)
+        lines += section_lines(r)
+        print("\n".join(section_lines(r)), flush=True)
+    write_results(args.out, "# Contact-candidate query: where its time goes", args.device, [], "\n".join(lines),
+                  argv=argv)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
