@@ -64,7 +64,10 @@ def query_walk(x: wp.array(dtype=wp.vec3), grid: wp.uint64, cloth_offset: wp.arr
 @wp.kernel
 def query_test(x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), uv: wp.array(dtype=wp.vec2),
                grid: wp.uint64, cloth_offset: wp.array(dtype=wp.vec3), num_vertices: int, query_radius: float,
-               rest_skip: float, accepted: wp.array(dtype=wp.int32)):
+               rest_skip: float, max_candidates: int, store: int, candidates: wp.array(dtype=wp.int32),
+               candidate_count: wp.array(dtype=wp.int32), overflow: wp.array(dtype=wp.int32)):
+    """collect_candidates' query and contact tests; store = 1 also appends the accepted points to the list (no
+    sort), store = 0 only counts them (uncapped)."""
     p = wp.tid()
     b = p // num_vertices
     base = b * num_vertices
@@ -72,38 +75,17 @@ def query_test(x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32),
     if inv_mass[p] > 0.0:
         xp = x[p]
         ui = uv[p - base]
-        radius_sq = query_radius * query_radius
-        skip_sq = rest_skip * rest_skip
         query = wp.hash_grid_query(grid, xp + cloth_offset[b], query_radius)
         other = wp.int32(0)
         while wp.hash_grid_query_next(query, other):
-            if other >= base and other < base + num_vertices:
-                if other != p and in_contact_range(xp, x[other], ui, uv[other - base], radius_sq, skip_sq):
-                    count += 1
-    accepted[p] = count
-
-
-@wp.kernel
-def query_store(x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), uv: wp.array(dtype=wp.vec2),
-                grid: wp.uint64, cloth_offset: wp.array(dtype=wp.vec3), num_vertices: int, query_radius: float,
-                rest_skip: float, max_candidates: int, candidates: wp.array(dtype=wp.int32),
-                candidate_count: wp.array(dtype=wp.int32), overflow: wp.array(dtype=wp.int32)):
-    p = wp.tid()
-    b = p // num_vertices
-    base = b * num_vertices
-    count = wp.int32(0)
-    if inv_mass[p] > 0.0:
-        xp = x[p]
-        ui = uv[p - base]
-        radius_sq = query_radius * query_radius
-        skip_sq = rest_skip * rest_skip
-        query = wp.hash_grid_query(grid, xp + cloth_offset[b], query_radius)
-        other = wp.int32(0)
-        while wp.hash_grid_query_next(query, other):
-            if other >= base and other < base + num_vertices:
-                if other != p and in_contact_range(xp, x[other], ui, uv[other - base], radius_sq, skip_sq):
-                    count = store_candidate(p, other, max_candidates, count, candidates, overflow)
-    candidate_count[p] = wp.min(count, max_candidates)
+            if other >= base and other < base + num_vertices and other != p:
+                if in_contact_range(xp, x[other], ui, uv[other - base], query_radius * query_radius,
+                                    rest_skip * rest_skip):
+                    if store == 1:
+                        count = store_candidate(p, other, max_candidates, count, candidates, overflow)
+                    else:
+                        count += 1
+    candidate_count[p] = wp.where(store == 1, wp.min(count, max_candidates), count)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -159,9 +141,9 @@ def measure(batch: int, device: str, repeats: int, warm_steps: int = 3, config: 
     common = [s.grid.id, s.cloth_offset, s.num_vertices, s.cell_size]
     launches = {
         "walk": lambda: wp.launch(query_walk, dim=p, device=dev, inputs=[s.x, *common], outputs=[visited]),
-        "test": lambda: wp.launch(query_test, dim=p, device=dev, inputs=[s.x, s.inv_mass, s.uv, *common, skip],
-                                  outputs=[accepted]),
-        "store": lambda: wp.launch(query_store, dim=p, device=dev, inputs=[s.x, s.inv_mass, s.uv, *common, skip, k],
+        "test": lambda: wp.launch(query_test, dim=p, device=dev, inputs=[s.x, s.inv_mass, s.uv, *common, skip, k, 0],
+                                  outputs=[scratch, accepted, overflow]),
+        "store": lambda: wp.launch(query_test, dim=p, device=dev, inputs=[s.x, s.inv_mass, s.uv, *common, skip, k, 1],
                                    outputs=[scratch, stored, overflow]),
         "full": lambda: wp.launch(collect_candidates, dim=p, device=dev,
                                   inputs=[s.x, s.inv_mass, s.uv, s.grid.id, s.cloth_offset, s.num_vertices,
