@@ -80,13 +80,17 @@ def warm_start_offset(curves: Curves) -> tuple[int, float]:
     return int(o.get("total_steps", 0)), float(o.get("total_train_seconds", 0.0))
 
 
-def origin_chain(origin: dict) -> list[str]:
-    """The files of a warm-start chain, the one a run started from first, then the one that started from, ..."""
-    chain = []
+def origin_nodes(origin: dict | None):
+    """The records of a warm-start chain (pipeline.stages.origin_record): the one a run started from first, then
+    the one that started from (its "origin"), ..."""
     while origin:
-        chain.append(str(origin.get("path")))
+        yield origin
         origin = origin.get("origin")
-    return chain
+
+
+def origin_chain(origin: dict) -> list[str]:
+    """The files of a warm-start chain, the one a run started from first."""
+    return [str(node.get("path")) for node in origin_nodes(origin)]
 
 
 def with_origin(curves: Curves) -> Curves:

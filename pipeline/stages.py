@@ -33,6 +33,7 @@ from pipeline.fingerprint import (
     split_key,
     train_settings,
 )
+from pipeline.learning import origin_nodes
 from pipeline.trainer import Batch, GlobalBatchSampler, batch_to_device, train
 
 STAGE_SEED_OFFSET = {"prior": 0, "residual": 1, "ddpm": 2}  # distinct data order / noise streams per stage
@@ -206,12 +207,7 @@ def chain_on_other_data(path: Path, ckpt: dict, split: str) -> list[str]:
     """The checkpoints of a warm-start chain (`path`, then the origins it records) trained on another split than
     `split`: weights that have seen other data, which the report says."""
     other = [] if (ckpt.get("inputs") or {}).get("split") == split else [str(path)]
-    node = ckpt.get("origin")
-    while node:
-        if node.get("split") != split:
-            other.append(str(node.get("path")))
-        node = node.get("origin")
-    return other
+    return other + [str(node.get("path")) for node in origin_nodes(ckpt.get("origin")) if node.get("split") != split]
 
 
 def logged_curve(path: Path, kind: str, ckpt: dict) -> list[dict] | None:
