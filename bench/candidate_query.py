@@ -34,7 +34,6 @@ import warp as wp  # noqa: E402
 from bench.provenance import write_results  # noqa: E402
 from clothsim.bench import mid_motion_solver  # noqa: E402
 from clothsim.config import SimConfig  # noqa: E402
-from clothsim.kernels import parallel  # noqa: E402
 from clothsim.kernels.candidates import collect_candidates, in_contact_range, store_candidate  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
 
@@ -98,9 +97,7 @@ def flagged_grid(batch: int, device: str, warm_steps: int, config: SimConfig):
     solver = mid_motion_solver(grid_template(), config, batch, device, spread_grid=True, episode_grids=False)
     for _ in range(warm_steps):
         solver.step()
-    wp.launch(parallel.offset_grid_points, dim=solver.num_particles, device=solver.device,
-              inputs=[solver.x, solver.cloth_offset, solver.num_vertices], outputs=[solver.grid_points])
-    solver.grid.build(solver.grid_points, solver.cell_size)
+    solver.build_batch_grid(solver.x)
     solver.rebuild_flag.fill_(1)
     return solver
 

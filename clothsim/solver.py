@@ -545,12 +545,17 @@ class ClothSolver:
                               self.sorted_particle, self.particle_cell, self.rebuild_flag], outputs=outputs)
             return
         # One grid for the batch, built whenever any episode may need it (on a GPU a fraction of a rebuild's query).
-        wp.launch(parallel.offset_grid_points, dim=p, device=dev,
-                  inputs=[positions, self.cloth_offset, self.num_vertices], outputs=[self.grid_points])
-        self.grid.build(self.grid_points, self.cell_size)  # ungrouped: collect_candidates skips other episodes
+        self.build_batch_grid(positions)
         wp.launch(candidates.collect_candidates, dim=p, device=dev,
                   inputs=[positions, self.inv_mass, self.uv, self.grid.id, self.cloth_offset, self.num_vertices,
                           self.cell_size, skip, cfg.max_contact_candidates, self.rebuild_flag], outputs=outputs)
+
+    def build_batch_grid(self, positions: wp.array) -> None:
+        """Build the batch's hash grid (one-grid schedule) from `positions`, each cloth shifted by its
+        cloth_offset; ungrouped: collect_candidates skips other episodes' points."""
+        wp.launch(parallel.offset_grid_points, dim=self.num_particles, device=self.device,
+                  inputs=[positions, self.cloth_offset, self.num_vertices], outputs=[self.grid_points])
+        self.grid.build(self.grid_points, self.cell_size)
 
     def _serial_step(self, skip: float) -> None:
         """The control step through serial.control_step_serial: one launch, candidate rebuilds inside it."""
