@@ -14,7 +14,14 @@ control steps in), flags every episode for a rebuild, and times four kernels ove
 
 Each row is the median of --repeats passes (CUDA events on a GPU, the wall clock on the CPU); the difference
 between consecutive rows is what that part adds. The counts of `test` and `store` must equal `full`'s candidate
-counts (checked). Writes its device's section of results/profile-query.md.
+counts (checked).
+
+A second table times the whole rebuild both ways the parallel schedule can make it (`ClothSolver(batch_grid=)`):
+`hash`, the batch's hash grid built from every particle and then `collect_candidates`, against `counting`, the
+counting-sorted cell table of the due episodes only (`clothsim.kernels.counting_grid`, five launches), with every
+episode due and with one in eight due (about what a substep of the scripted episodes has: ~5 rebuilds per episode
+in 41 contact passes, results/bench-sim.md). Both must build the same lists (checked). Writes its device's section
+of results/profile-query.md.
 """
 
 from __future__ import annotations
@@ -38,6 +45,9 @@ from clothsim.kernels.candidates import collect_candidates, in_contact_range, st
 from clothsim.template import grid_template  # noqa: E402
 
 VARIANTS = ("walk", "test", "store", "full")
+REBUILDS = {"hash": "the batch's hash grid from every particle, then `collect_candidates`",
+            "counting": "`counting_grid`: the due episodes' particles counted into cells, placed, queried, sorted"}
+DUE_EVERY = (1, 8)  # every episode due; one in eight
 WHAT = {"walk": "the hash-grid walk (points returned, none read)",
         "test": "+ episode check, position and uv reads, contact-range test",
         "store": "+ appending accepted points to the list",
@@ -91,13 +101,16 @@ def query_test(x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32),
 #                                      Measurement
 # ------------------------------------------------------------------------------------------------
 
-def flagged_grid(batch: int, device: str, warm_steps: int, config: SimConfig):
-    """A solver on CUDA's schedule (one hash grid over the batch) a few control steps into mid-motion diagonal
-    folds, its grid built from the current positions and every episode flagged for a rebuild."""
-    solver = mid_motion_solver(grid_template(), config, batch, device, spread_grid=True, episode_grids=False)
+def flagged_grid(batch: int, device: str, warm_steps: int, config: SimConfig, batch_grid: str = "hash"):
+    """A solver on the parallel schedule (`batch_grid`: one hash grid over the batch, or the counting grid) a few
+    control steps into mid-motion diagonal folds, every episode flagged for a rebuild; a hash grid built from the
+    current positions."""
+    solver = mid_motion_solver(grid_template(), config, batch, device, spread_grid=True, episode_grids=False,
+                               batch_grid=batch_grid)
     for _ in range(warm_steps):
         solver.step()
-    solver.build_batch_grid(solver.x)
+    if batch_grid == "hash":
+        solver.build_batch_grid(solver.x)
     solver.rebuild_flag.fill_(1)
     return solver
 
@@ -151,7 +164,46 @@ def measure(batch: int, device: str, repeats: int, warm_steps: int = 3, config: 
     full = s.candidate_count.numpy()
     check_counts(accepted.numpy(), stored.numpy(), full, k)
     return {"batch": batch, "particles": p, "seconds": seconds, "visited": float(visited.numpy().mean()),
-            "candidates": float(full.mean()), "max_candidates": int(full.max())}
+            "candidates": float(full.mean()), "max_candidates": int(full.max()),
+            "rebuild": time_rebuilds(s, flagged_grid(batch, device, warm_steps, config, "counting"), repeats)}
+
+
+def time_rebuilds(hashed, counted, repeats: int) -> dict:
+    """{(grid, due_every): seconds} of a whole rebuild on each solver (same state), every `due_every`-th episode
+    due; RuntimeError unless both build the same lists."""
+    skip = hashed.config.rest_skip_factor * hashed.config.collision_distance
+    k = hashed.config.max_contact_candidates
+    runs = {"hash": lambda: (hashed.build_batch_grid(hashed.x), wp.launch(
+                collect_candidates, dim=hashed.num_particles, device=hashed.device,
+                inputs=[hashed.x, hashed.inv_mass, hashed.uv, hashed.grid.id, hashed.cloth_offset,
+                        hashed.num_vertices, hashed.cell_size, skip, k, hashed.rebuild_flag],
+                outputs=[hashed.x_ref, hashed.candidates, hashed.candidate_count, hashed.candidate_overflow])),
+            "counting": lambda: counted.rebuild_counting_grid(counted.x, skip)}
+    solvers = {"hash": hashed, "counting": counted}
+    seconds = {}
+    for every in DUE_EVERY:
+        flags = (np.arange(hashed.batch) % every == 0).astype(np.int32)
+        for name, run in runs.items():
+            solvers[name].rebuild_flag.assign(flags)
+            seconds[name, every] = timed(run, hashed.device, repeats)
+        check_lists(hashed, counted, flags)
+    return seconds
+
+
+def check_lists(hashed, counted, flags: np.ndarray) -> None:
+    """RuntimeError unless the two solvers' lists of the flagged episodes are the same (sorted, so equal). Episodes
+    whose lists overflowed in either (invalid episodes, whose lists keep whichever K each grid met first, and whose
+    states have parted since) are left out."""
+    n, k = hashed.num_vertices, hashed.config.max_contact_candidates
+    valid = ~(hashed.contact_overflow() | counted.contact_overflow())
+    due = np.repeat(flags.astype(bool) & valid, n)
+    count_h, count_c = hashed.candidate_count.numpy()[due], counted.candidate_count.numpy()[due]
+    lists_h = hashed.candidates.numpy().reshape(-1, k)[due]
+    lists_c = counted.candidates.numpy().reshape(-1, k)[due]
+    slots = np.arange(k)[None, :] < count_h[:, None]
+    if not (np.array_equal(count_h, count_c) and np.array_equal(lists_h[slots], lists_c[slots])):
+        bad = int(np.count_nonzero((count_h != count_c) | ((lists_h != lists_c) & slots).any(axis=1)))
+        raise RuntimeError(f"the counting grid built other candidate lists than the hash grid for {bad} particles")
 
 
 def check_counts(accepted: np.ndarray, stored: np.ndarray, full: np.ndarray, max_candidates: int) -> None:
@@ -172,6 +224,12 @@ def section_lines(r: dict) -> list[str]:
         rows.append(f"| {name} | {1e3 * sec:.3f} | {1e9 * sec / r['particles']:.2f} | {1e3 * (sec - before):+.3f} | "
                     f"{WHAT[name]} |")
         before = sec
+    rows += ["", "The whole rebuild (ms per pass):", "",
+             "| grid | " + " | ".join("every episode due" if e == 1 else f"1 in {e} due" for e in DUE_EVERY)
+             + " | what |", "|---|" + "---:|" * len(DUE_EVERY) + "---|"]
+    for name, what in REBUILDS.items():
+        rows.append(f"| {name} | " + " | ".join(f"{1e3 * r['rebuild'][name, e]:.3f}" for e in DUE_EVERY)
+                    + f" | {what} |")
     return [*rows, ""]
 
 

@@ -46,7 +46,7 @@ sample=(python3 bench/sample.py --device cuda --batch 1024 --repeats 2)
 
 case "$part" in
   sim)
-    piece 120 bench-sim python3 bench/sim.py --device cuda --batch 1 1024 4096 --repeats 2
+    piece 150 bench-sim python3 bench/sim.py --device cuda --batch 1 1024 4096 --repeats 2 --batch-grid counting hash
     piece 80 sim-devices python3 bench/sim_devices.py
     piece 60 sim-quality python3 bench/sim_quality.py --device cuda
     piece 60 sim-quality python3 bench/sim_quality.py --device cuda --seeds 106 107 108 109 110 111 112 \

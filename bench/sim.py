@@ -2,6 +2,7 @@
 
     python bench/sim.py --device cpu                        # batch 1, 2 and 8 of the 40 x 40 cloth, all cores
     python bench/sim.py --device cuda --batch 1 1024 4096   # on the GPU machine
+    python bench/sim.py --device cuda --batch 4096 --batch-grid hash counting   # both candidate grids
 
 Each batch size runs `clothsim.bench.run_benchmark`: one untimed warm-up control step (kernel load, CUDA graph
 capture), then `--repeats` times: the batch's scripted episodes (tasks cycling over the three) reset to their start
@@ -25,6 +26,7 @@ import warp as wp  # noqa: E402
 from bench.provenance import cpu_jiffies, device_name, steal_share, write_results  # noqa: E402
 from clothsim.bench import run_benchmark  # noqa: E402
 from clothsim.config import SimConfig  # noqa: E402
+from clothsim.solver import BATCH_GRIDS  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
 
 TITLE = "# Simulator throughput"
@@ -37,7 +39,10 @@ Warm-up (kernel load, CUDA graph capture) is excluded; each batch is timed `repe
 per-particle and per-constraint arrays each launch reads and writes, every element once per launch; neighbour reads
 are counted as cache hits. It is an effective bandwidth, compared with the card's peak DRAM bandwidth. Candidate
 rebuilds: per cloth and control step (of 40 substeps), when the displacement since the last one spans the skin
-(`SimConfig.rebuild_when_moved`, from commit 0a42bd5 on; every 4 substeps before, i.e. 10). CPU steal: the share
+(`SimConfig.rebuild_when_moved`, from commit 0a42bd5 on; every 4 substeps before, i.e. 10). Grid: where a rebuild
+finds the candidates (`ClothSolver`): `episode`, a dense grid per episode (the CPU's serial schedule); `hash`, one
+`wp.HashGrid` over the batch built before every contact pass; `counting`, a counting-sorted cell table of the due
+episodes only (`clothsim/kernels/counting_grid.py`). CPU steal: the share
 of the machine's CPU time the hypervisor gave to other guests while the batch ran (/proc/stat); on a shared VM the
 same code's rates vary run to run by tens of percent, and more so with steal.
 
@@ -45,6 +50,7 @@ Targets (issue #2), default 40 x 40 cloth: >= 100 env-steps/s on the 2-core CPU 
 >= 10,000 env-steps/s on one H100 with a batch >= 1,024. Reference: SoftGym (FleX) runs ~55 env-steps/s on an RTX 3080.
 """
 CPU_TARGET, GPU_TARGET, GPU_TARGET_BATCH = 100.0, 10_000.0, 1024
+DATA_ENGINE_TARGET, DATA_ENGINE_BATCH = 30_000.0, 4096
 # Peak DRAM bandwidth (bytes/s) by device-name fragment, most specific first.
 PEAK_BANDWIDTH = (("H100 PCIe", 2.0e12), ("H100 NVL", 3.9e12), ("H100", 3.35e12), ("H200", 4.8e12),
                   ("A100-SXM4-80GB", 2.04e12), ("A100", 1.555e12), ("RTX 3080", 0.76e12))
@@ -71,12 +77,13 @@ def format_section(results: list[dict], args: argparse.Namespace) -> str:
         + (f" — the machine was shared with other jobs ({os.cpu_count()} cores): rates are lower bounds"
            if load[0] > 2 else ""),
         "",
-        "| batch | threads | steps x repeats | env-steps/s (best) | particle-substeps/s | est. traffic GB/s"
+        "| batch | grid | threads | steps x repeats | env-steps/s (best) | particle-substeps/s | est. traffic GB/s"
         + (" | % of peak |" if peak else " |") + " candidate rebuilds per step | CPU steal % | warm-up s |",
-        "|---:|---:|---:|---:|---:|---:|" + ("---:|" if peak else "") + "---:|---:|---:|",
+        "|---:|---|---:|---:|---:|---:|---:|" + ("---:|" if peak else "") + "---:|---:|---:|",
     ]
     for r in results:
-        row = (f"| {r['batch']} | {r['threads']} | {r['steps']} x {r['repeats']} | {r['env_steps_per_s']:,.1f} "
+        row = (f"| {r['batch']} | {r['grid']} | {r['threads']} | {r['steps']} x {r['repeats']} | "
+               f"{r['env_steps_per_s']:,.1f} "
                f"({r['env_steps_per_s_best']:,.1f}) | {r['particle_substeps_per_s']:.3e} | "
                f"{r['memory_traffic_gb_per_s']:.2f} |")
         if peak:
@@ -85,7 +92,14 @@ def format_section(results: list[dict], args: argparse.Namespace) -> str:
         lines.append(row + f" {r['rebuilds_per_step']:.2f} | {steal} | {r['warmup_seconds']:.2f} |")
 
     lines += ["", target_line(results, device, (nx, ny))]
-    biggest = max(results, key=lambda r: r["batch"])
+    for batch in sorted({r["batch"] for r in results}):
+        same = [r for r in results if r["batch"] == batch]
+        if len(same) > 1:
+            alike = len({r["final_positions_sha256"] for r in same}) == 1
+            lines.append(f"Batch {batch:,}: the {', '.join(r['grid'] for r in same)} grids ended "
+                         + ("bit for bit alike (the same contacts found)." if alike else
+                            "in DIFFERENT states: they did not find the same contacts."))
+    biggest = max(results, key=lambda r: (r["batch"], r["env_steps_per_s"]))
     traffic = biggest["bytes_per_control_step"]
     lines += ["", f"Estimated bytes per control step at batch {biggest['batch']} (MB):", "",
               "| " + " | ".join(traffic) + " |", "|" + "---:|" * len(traffic),
@@ -112,8 +126,16 @@ def target_line(results: list[dict], device: str, grid: tuple[int, int]) -> str:
         return f"GPU target (>= {GPU_TARGET:,.0f} env-steps/s at batch >= {GPU_TARGET_BATCH}): not measured."
     best = max(big, key=lambda r: r["env_steps_per_s"])
     verdict = "met" if best["env_steps_per_s"] >= GPU_TARGET else "NOT met"
-    return (f"GPU target >= {GPU_TARGET:,.0f} env-steps/s at batch >= {GPU_TARGET_BATCH}: {verdict} "
-            f"({best['env_steps_per_s']:,.0f} at batch {best['batch']}; SoftGym ~55 on an RTX 3080).")
+    line = (f"GPU target >= {GPU_TARGET:,.0f} env-steps/s at batch >= {GPU_TARGET_BATCH}: {verdict} "
+            f"({best['env_steps_per_s']:,.0f} at batch {best['batch']}, {best['grid']} grid; SoftGym ~55 on an RTX "
+            "3080).")
+    at_4096 = [r for r in results if r["batch"] == DATA_ENGINE_BATCH]
+    if at_4096:
+        top = max(at_4096, key=lambda r: r["env_steps_per_s"])
+        verdict = "met" if top["env_steps_per_s"] >= DATA_ENGINE_TARGET else "NOT met"
+        line += (f" Data-engine target (issue #20) >= {DATA_ENGINE_TARGET:,.0f} at batch {DATA_ENGINE_BATCH:,}: "
+                 f"{verdict} ({top['env_steps_per_s']:,.0f}, {top['grid']} grid).")
+    return line
 
 
 # ------------------------------------------------------------------------------------------------
@@ -132,6 +154,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         help="CPU threads, each stepping its share of the batch (default: all cores on cpu, capped "
                              "at the batch; 1 on cuda)")
     parser.add_argument("--grid", type=int, nargs=2, default=(40, 40), metavar=("NX", "NY"), help="cloth grid size")
+    parser.add_argument("--batch-grid", nargs="+", choices=BATCH_GRIDS, default=None,
+                        help="the parallel schedule with these candidate grids, each batch with each "
+                             "(default: the device's own schedule)")
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "bench-sim.md")
     args = parser.parse_args(argv)
     cuda = args.device != "cpu"
@@ -149,17 +174,20 @@ def main(argv: list[str] | None = None) -> int:
     wp.config.quiet = True
     template = grid_template(*args.grid)
     results = []
-    for batch in args.batch:
+    options = ([{}] if args.batch_grid is None
+               else [{"episode_grids": False, "batch_grid": grid} for grid in args.batch_grid])
+    for batch, option in ((b, o) for b in args.batch for o in options):
         jiffies = cpu_jiffies()
         try:
             r = run_benchmark(args.device, batch, args.steps, template=template, config=SimConfig(),
-                              repeats=args.repeats, threads=min(args.threads, batch))
+                              repeats=args.repeats, threads=min(args.threads, batch), **option)
         except ValueError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
         r["cpu_steal"] = steal_share(jiffies, cpu_jiffies())
         results.append(r)
-        print(f"{r['device']} batch {batch:>5} x{r['threads']} threads: {r['env_steps_per_s']:>10,.1f} env-steps/s  "
+        print(f"{r['device']} batch {batch:>5} {r['grid']:>8} x{r['threads']} threads: "
+              f"{r['env_steps_per_s']:>10,.1f} env-steps/s  "
               f"{r['particle_substeps_per_s']:.3e} particle-substeps/s  "
               f"{r['memory_traffic_gb_per_s']:8.2f} GB/s (est.)  warm-up {r['warmup_seconds']:.2f} s", flush=True)
     grid = "" if tuple(args.grid) == (40, 40) else f"{args.grid[0]} x {args.grid[1]} cloth"

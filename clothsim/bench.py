@@ -18,6 +18,7 @@ lower than this figure.
 
 from __future__ import annotations
 
+import hashlib
 import statistics
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -33,6 +34,7 @@ from clothsim.template import Template, grid_template
 
 VEC3, F32, I32 = 12, 4, 4  # bytes
 HASH_GRID_CELLS_VISITED = 27  # query radius = cell size: a 3 x 3 x 3 block of cells per particle
+COUNTING_CELLS_VISITED = 14  # the counting grid's query: the own cell and the 13 forward ones (at most)
 RADIX_SORT_PASSES = 4  # the ungrouped grid's cell keys are 32-bit, sorted 8 bits per pass, each reading and writing pairs
 
 
@@ -43,7 +45,7 @@ RADIX_SORT_PASSES = 4  # the ungrouped grid's cell keys are 32-bit, sorted 8 bit
 def traffic_per_control_step(num_vertices: int, num_pairs: int, batch: int, config: SimConfig,
                              grid_cells: int = 128**3, num_limit_pairs: int = 0,
                              num_edges: int = 0, rebuilds: float | None = None,
-                             episode_grids: bool = False) -> dict[str, float]:
+                             episode_grids: bool = False, batch_grid: str = "hash") -> dict[str, float]:
     """Bytes moved per control step of `batch` cloths, per kernel (see the module docstring for what is counted).
 
     num_pairs: distance constraints (stretch, shear, bend); num_limit_pairs: unilateral long-range limits, if the
@@ -52,7 +54,8 @@ def traffic_per_control_step(num_vertices: int, num_pairs: int, batch: int, conf
     per cloth and control step (measured: `ClothSolver.rebuild_counts`; None: every grid_rebuild_every substeps).
     With config.rebuild_when_moved the parallel schedule bounds every cloth's displacement and builds the batch's
     grid before every contact pass, and queries it for the cloths due; episode_grids (the CPU's per-episode dense
-    grids) are sorted only at an episode's own rebuilds.
+    grids) are sorted only at an episode's own rebuilds, and so is batch_grid "counting" (kernels.counting_grid:
+    only the due episodes' particles are sorted, each querying at most 14 cells).
     """
     p = num_vertices * batch
     sub = config.substeps
@@ -61,7 +64,8 @@ def traffic_per_control_step(num_vertices: int, num_pairs: int, batch: int, conf
     strain_sweeps = sub * (config.strain_limit_passes + config.strain_limit_post_passes)
     scheduled = -(-sub // config.grid_rebuild_every)
     rebuilds = scheduled if rebuilds is None else rebuilds
-    grid_builds = rebuilds if episode_grids else (sub if config.rebuild_when_moved else scheduled)
+    counting = batch_grid == "counting" and not episode_grids
+    grid_builds = rebuilds if episode_grids or counting else (sub if config.rebuild_when_moved else scheduled)
     # predict_positions: read x, v, inv_mass; write x_pred (neighbours' x, v: cache hits).
     predict = p * (2 * VEC3 + F32 + VEC3)
     # solve_distance_color, one launch per colour: both endpoints read and written, both inverse masses; the
@@ -76,11 +80,18 @@ def traffic_per_control_step(num_vertices: int, num_pairs: int, batch: int, conf
     contacts = p * (2 * VEC3 + F32 + I32 + 2 * VEC3 + F32)
     # collect_candidates, once per rebuild: read x, inv_mass and the hash-grid cell ranges of the 3 x 3 x 3 block;
     # write the count and the overflow flag.
-    collect = p * (VEC3 + F32 + HASH_GRID_CELLS_VISITED * 2 * I32 + 2 * I32)
-    # Hash-grid rebuild (ungrouped, solver.hash_grid_dims): copy points; cell keys (read point; write key, id); radix
-    # sort of (i32 key, i32 id); cell offsets (read cells, write starts/ends); clear both cell tables.
-    per_point = 2 * VEC3 + (VEC3 + 2 * I32) + RADIX_SORT_PASSES * 2 * (2 * I32) + 3 * I32
-    grid = p * per_point + 2 * grid_cells * I32
+    cells = COUNTING_CELLS_VISITED if counting else HASH_GRID_CELLS_VISITED
+    collect = p * (VEC3 + F32 + cells * 2 * I32 + 2 * I32)
+    if counting:
+        # count_cells (read x; write x_ref, count, slot, rank; the slot's count), place_cells (the first of a slot),
+        # scatter_cells (read x, uv, slot, rank, start; write id, x, uv), finish_lists (write count; clear the slot)
+        per_point = VEC3 + (VEC3 + 4 * I32) + 2 * I32 + (VEC3 + 8 + 3 * I32 + I32 + VEC3 + 8) + 2 * I32
+        grid = p * per_point
+    else:
+        # Hash-grid rebuild (ungrouped, solver.hash_grid_dims): copy points; cell keys (read point; write key,
+        # id); radix sort of (i32 key, i32 id); cell offsets (read cells, write starts/ends); clear both tables.
+        per_point = 2 * VEC3 + (VEC3 + 2 * I32) + RADIX_SORT_PASSES * 2 * (2 * I32) + 3 * I32
+        grid = p * per_point + 2 * grid_cells * I32
     anchor_copy = p * 2 * VEC3  # copy x -> anchor at the start of the control step
     # displacement_partials + flag_rebuilds: read x_pred and x_ref (the per-lane bounds stay in cache)
     check = p * 2 * VEC3 if config.rebuild_when_moved else 0
@@ -118,12 +129,13 @@ def mid_motion_solver(template: Template, config: SimConfig, batch: int, device:
     return solver
 
 
-def episode_solver(template: Template, config: SimConfig, episode_ids, device: str) -> tuple[ClothSolver, list]:
+def episode_solver(template: Template, config: SimConfig, episode_ids, device: str,
+                   **solver_options) -> tuple[ClothSolver, list]:
     """A solver for the scripted episodes `episode_ids` (task = id % 3, seed 0: what `simulate` and dataset generation
-    run), with their plans."""
+    run), with their plans. solver_options: ClothSolver's keyword options (default: the device's schedule)."""
     config.validate()
     plans = [plan_episode(template, config, 0, int(i), int(i) % 3) for i in episode_ids]
-    return ClothSolver(template, config, len(plans), device), plans
+    return ClothSolver(template, config, len(plans), device, **solver_options), plans
 
 
 def step_episodes(solver: ClothSolver, actions: wp.array, steps: int) -> None:
@@ -134,7 +146,7 @@ def step_episodes(solver: ClothSolver, actions: wp.array, steps: int) -> None:
 
 
 def run_benchmark(device: str = "cpu", batch: int = 16, steps: int | None = None, template: Template | None = None,
-                  config: SimConfig = SimConfig(), repeats: int = 1, threads: int = 1) -> dict:
+                  config: SimConfig = SimConfig(), repeats: int = 1, threads: int = 1, **solver_options) -> dict:
     """Time `batch` scripted episodes (tasks cycling corner-to-side fold, diagonal fold, vertical lift, as dataset
     generation runs them): each repeat resets them and times their first `steps` control steps (default: the whole
     episode, config.num_actions), following their own actions, so the cost of every phase (still start, carry,
@@ -142,7 +154,8 @@ def run_benchmark(device: str = "cpu", batch: int = 16, steps: int | None = None
 
     The warm-up (kernel load, CUDA graph capture: one control step) is excluded. With repeats > 1 the median is
     reported, with the fastest and slowest alongside. threads > 1 (CPU): the batch is split over that many solvers
-    stepping in parallel threads, as `clothsim.simulate(..., threads=)` runs it.
+    stepping in parallel threads, as `clothsim.simulate(..., threads=)` runs it. solver_options: ClothSolver's
+    keyword options (episode_grids, batch_grid, ...; default: the device's schedule).
     """
     steps = config.num_actions if steps is None else steps
     if batch < 1 or steps < 1 or repeats < 1:
@@ -154,7 +167,8 @@ def run_benchmark(device: str = "cpu", batch: int = 16, steps: int | None = None
     if threads > batch:
         raise ValueError(f"threads ({threads}) must not exceed the batch ({batch}): each thread steps >= 1 cloth")
     template = grid_template() if template is None else template
-    runs = [episode_solver(template, config, rows, device) for rows in np.array_split(np.arange(batch), threads)]
+    runs = [episode_solver(template, config, rows, device, **solver_options)
+            for rows in np.array_split(np.arange(batch), threads)]
     runs = [(solver, plans, episode_actions(plans, solver.device)) for solver, plans in runs]
     solver = runs[0][0]
     pool = ThreadPoolExecutor(threads) if threads > 1 else None
@@ -185,6 +199,7 @@ def run_benchmark(device: str = "cpu", batch: int = 16, steps: int | None = None
     if not all(np.isfinite(run[0].positions()).all() for run in runs):
         raise RuntimeError("benchmark state went non-finite: the solver diverged")
     seconds = statistics.median(times)
+    final = np.concatenate([run[0].positions() for run in runs])
 
     n = template.num_vertices
     num_limits = solver.long_i.shape[0]
@@ -193,12 +208,14 @@ def run_benchmark(device: str = "cpu", batch: int = 16, steps: int | None = None
     traffic = traffic_per_control_step(n, len(solver.constraint_pairs), batch, config,
                                        grid_cells=sum(run[0].grid_cells for run in runs),
                                        num_limit_pairs=num_limits, num_edges=solver.edge_i.shape[0],
-                                       rebuilds=rebuilds, episode_grids=solver.episode_grids)
+                                       rebuilds=rebuilds, episode_grids=solver.episode_grids,
+                                       batch_grid=solver.batch_grid)
     env_steps = steps * batch
     return {
         "device": solver.device,
         "device_name": wp.get_device(solver.device).name,
         "batch": batch,
+        "grid": "episode" if solver.episode_grids else solver.batch_grid,
         "threads": threads,
         "steps": steps,
         "repeats": repeats,
@@ -216,5 +233,7 @@ def run_benchmark(device: str = "cpu", batch: int = 16, steps: int | None = None
         "env_steps_per_s_best": env_steps / min(times),
         "particle_substeps_per_s": env_steps * config.substeps * n / seconds,
         "bytes_per_control_step": traffic,
+        # the last repeat's end state: two schedules that find the same contacts must end bit for bit alike
+        "final_positions_sha256": hashlib.sha256(final.tobytes()).hexdigest(),
         "memory_traffic_gb_per_s": steps * traffic["total"] / seconds / 1e9,
     }

@@ -118,7 +118,7 @@ import numpy as np
 import warp as wp
 
 from clothsim.config import SimConfig
-from clothsim.kernels import candidates, parallel, serial, tethers
+from clothsim.kernels import candidates, counting_grid, parallel, serial, tethers
 from clothsim.template import Template
 
 # Most cells per axis of a per-episode grid: per axis, cell = max(query radius, bounding-box extent / 32), so a
@@ -129,6 +129,11 @@ EPISODE_GRID_DIM = 32
 TETHER_REACH_MARGIN = 1e-5
 # Threads per episode bounding the displacements since the last rebuild in the parallel schedule.
 DISPLACEMENT_LANES = 32
+# The parallel schedule's candidate grids (ClothSolver batch_grid): one wp.HashGrid over the batch, or the
+# counting-sorted cell table of the due episodes (kernels.counting_grid), the default: it sorts only the particles
+# due (~1 episode in 8 per contact pass) and tests each pair once; bench/candidate_query.py times both.
+BATCH_GRIDS = ("hash", "counting")
+DEFAULT_BATCH_GRID = "counting"
 # The settle iterations' strain band, as a fraction of SimConfig.strain_limit: 1 % inside it, so that a step that
 # reaches the iteration cap with a jam not quite open still reads under the limit (at 0.999 x, a held-out CUDA lift
 # ended at 0.1003), and float rounding of a length on the band's edge never does.
@@ -334,14 +339,19 @@ class ClothSolver:
     """State and launches for B episodes of one template. Allocates once; `step` allocates nothing."""
 
     def __init__(self, template: Template, config: SimConfig, batch: int, device: str = "cpu",
-                 spread_grid: bool | None = None, episode_grids: bool | None = None):
+                 spread_grid: bool | None = None, episode_grids: bool | None = None,
+                 batch_grid: str | None = None):
         """episode_grids: each episode sorts its own particles into a dense grid, one thread per episode
         (`candidates.collect_candidates_serial`), instead of one `wp.HashGrid` for the batch; default on the
         CPU (~30 % cheaper than the hash grid there, and an episode is bit-identical whichever batch slot it runs in),
         off on CUDA (where one thread per episode would leave the GPU idle).
         spread_grid (one hash grid only): shift each cloth to its own region of the grid (`grid_cloth_offsets`);
         default on CUDA. Without it every cloth sits in the same cells and each query walks the whole batch's points
-        there (correct, as the query skips other episodes' points, but only fit for a small batch)."""
+        there (correct, as the query skips other episodes' points, but only fit for a small batch).
+        batch_grid (without episode grids; default "counting"): "counting", a counting-sorted cell table of the due
+        episodes' particles only, each pair tested once (`counting_grid`); or "hash", one `wp.HashGrid` over the
+        batch, built before every contact pass, each particle querying its 3 x 3 x 3 block
+        (`candidates.collect_candidates`). Both find the same lists (sorted: bit-identical trajectories)."""
         config.validate()
         if batch < 1:
             raise ValueError(f"batch must be >= 1, got {batch}")
@@ -415,6 +425,11 @@ class ClothSolver:
         cuda = wp.get_device(dev).is_cuda
         self.grid = None
         self.episode_grids = (not cuda) if episode_grids is None else bool(episode_grids)
+        self.batch_grid = DEFAULT_BATCH_GRID if batch_grid is None else batch_grid
+        if self.batch_grid not in BATCH_GRIDS:
+            raise ValueError(f"batch_grid must be one of {', '.join(BATCH_GRIDS)}, got {self.batch_grid!r}")
+        if self.episode_grids:
+            self.batch_grid = "none"
         self.spread_grid = (cuda if spread_grid is None else bool(spread_grid)) and not self.episode_grids
         if self.episode_grids:
             # Dense per-episode grids sorted by one thread per episode (candidates.collect_candidates_serial); each
@@ -425,6 +440,21 @@ class ClothSolver:
             self.sorted_particle = wp.zeros(p, dtype=wp.int32, device=dev)
             self.particle_cell = wp.zeros(p, dtype=wp.int32, device=dev)
             self.grid_cells = cells * self.batch  # an upper bound for the traffic model
+        elif self.batch_grid == "counting":
+            # Slots: a power of two >= the particles (>= ~3 per occupied cell: few cells share a slot).
+            slots = 1 << max(10, (p - 1).bit_length())
+            self.table_mask = slots - 1
+            self.grid_cells = slots
+            self.cell_count = wp.zeros(slots, dtype=wp.int32, device=dev)  # zero between rebuilds
+            self.cell_start = wp.zeros(slots, dtype=wp.int32, device=dev)
+            self.particle_slot = wp.zeros(p, dtype=wp.int32, device=dev)
+            self.particle_rank = wp.zeros(p, dtype=wp.int32, device=dev)
+            self.sorted_particle = wp.zeros(p, dtype=wp.int32, device=dev)
+            self.sorted_x = wp.zeros(p, dtype=wp.vec3, device=dev)
+            self.sorted_uv = wp.zeros(p, dtype=wp.vec2, device=dev)
+            self.placed = wp.zeros(1, dtype=wp.int32, device=dev)
+            # serial.control_step_serial's dense-grid scratch, unused here
+            self.cell_fill = self.particle_cell = wp.zeros(1, dtype=wp.int32, device=dev)
         else:
             dim = hash_grid_dims(self.batch, cuda)
             self.grid = wp.HashGrid(dim, dim, dim, device=dev)
@@ -544,6 +574,9 @@ class ClothSolver:
                               cfg.max_contact_candidates, EPISODE_GRID_DIM, self.cell_start, self.cell_fill,
                               self.sorted_particle, self.particle_cell, self.rebuild_flag], outputs=outputs)
             return
+        if self.batch_grid == "counting":
+            self.rebuild_counting_grid(positions, skip)
+            return
         # One grid for the batch, built whenever any episode may need it (on a GPU a fraction of a rebuild's query).
         self.build_batch_grid(positions)
         wp.launch(candidates.collect_candidates, dim=p, device=dev,
@@ -556,6 +589,29 @@ class ClothSolver:
         wp.launch(parallel.offset_grid_points, dim=self.num_particles, device=self.device,
                   inputs=[positions, self.cloth_offset, self.num_vertices], outputs=[self.grid_points])
         self.grid.build(self.grid_points, self.cell_size)
+
+    def rebuild_counting_grid(self, positions: wp.array, skip: float) -> None:
+        """Rebuild the flagged episodes' lists from `positions` through the counting-sorted cell table
+        (`counting_grid`, batch_grid="counting"): five launches over the particles, the unflagged returning at once."""
+        cfg, dev, p, n = self.config, self.device, self.num_particles, self.num_vertices
+        inv_cell = 1.0 / self.cell_size
+        wp.launch(counting_grid.count_cells, dim=p, device=dev,
+                  inputs=[positions, n, inv_cell, self.table_mask, self.rebuild_flag],
+                  outputs=[self.x_ref, self.candidate_count, self.particle_slot, self.particle_rank, self.cell_count])
+        wp.launch(counting_grid.place_cells, dim=p, device=dev,
+                  inputs=[n, self.rebuild_flag, self.particle_slot, self.particle_rank, self.cell_count],
+                  outputs=[self.cell_start, self.placed])
+        wp.launch(counting_grid.scatter_cells, dim=p, device=dev,
+                  inputs=[positions, self.uv, n, self.rebuild_flag, self.particle_slot, self.particle_rank,
+                          self.cell_start], outputs=[self.sorted_particle, self.sorted_x, self.sorted_uv])
+        wp.launch(counting_grid.query_cells, dim=p, device=dev,
+                  inputs=[self.sorted_particle, self.sorted_x, self.sorted_uv, self.inv_mass, n, inv_cell,
+                          self.table_mask, self.cell_size, skip, cfg.max_contact_candidates, self.cell_count,
+                          self.cell_start, self.placed],
+                  outputs=[self.candidates, self.candidate_count, self.candidate_overflow])
+        wp.launch(counting_grid.finish_lists, dim=p, device=dev,
+                  inputs=[n, cfg.max_contact_candidates, self.rebuild_flag, self.particle_slot, self.candidates,
+                          self.candidate_count, self.cell_count, self.placed])
 
     def _serial_step(self, skip: float) -> None:
         """The control step through serial.control_step_serial: one launch, candidate rebuilds inside it."""

@@ -4,7 +4,8 @@
     constraints.py  distance constraints, long-range limits, the strain band (Gauss-Seidel over colours)
     tethers.py      tethers from every free particle to every grasped vertex
     contacts.py     self-collision pushes against the contact candidates (and the settle iterations' variant)
-    candidates.py   the candidate lists (hash grid on CUDA, dense per-episode grids on the CPU) and when to rebuild
+    candidates.py   the candidate lists (dense per-episode grids on the CPU, or one hash grid) and when to rebuild
+    counting_grid.py  the candidate lists on CUDA: a counting-sorted cell table of the episodes due for a rebuild
     parallel.py     the CUDA schedule: one launch per stage and colour
     serial.py       the CPU schedule: one launch per control step, one thread per episode
 
@@ -19,15 +20,18 @@ dominated; `control_step_serial` runs one episode's substeps in one thread, visi
 the same order, so it computes the same numbers, with all of a control step's substeps and candidate rebuilds in
 one launch (on per-episode dense grids; a grouped hash grid, whose build is a host call, runs the parallel schedule).
 Both take their self-collision candidates from Verlet lists rebuilt when an episode has moved by the skin
-(`rebuild_due`): `collect_candidates` from one grouped hash grid (CUDA), `collect_episode_candidates` from a dense
-grid per episode (CPU).
+(`rebuild_due`): on CUDA from a counting-sorted cell table of the due episodes (`counting_grid`; or
+`collect_candidates` from one hash grid over the batch), on the CPU `collect_episode_candidates` from a dense grid
+per episode.
 
 All particle arrays are flat over the batch: particle p = b * N + i for episode b, template vertex i. Template
 data (constraint adjacency, material coordinates) is shared by every episode and indexed by i.
 
 Every thread writes only particles it owns (its own, or the two of a constraint in a colour class where no two
-constraints share a vertex), reading others from the previous buffer. There are no atomics, so results are
-identical run to run on any device and do not depend on how many other episodes share the launch.
+constraints share a vertex), reading others from the previous buffer. The only atomics are the counting grid's
+(cell counts, list appends), whose lists are sorted before use, so results are identical run to run on any device
+and do not depend on how many other episodes share the launch (an overflowing list aside, which flags its episode
+invalid).
 """
 
 # Every kernel module compiles with these (a wp.func is compiled into each module whose kernels call it). No kernel

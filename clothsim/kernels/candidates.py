@@ -1,6 +1,7 @@
 """Self-collision candidates (Verlet lists): which particles each particle may touch, from one hash grid over the
-batch (CUDA) or a dense grid per episode (CPU), each list sorted so that every grid finds the same contacts in the same
-order; and when an episode's lists must be rebuilt (its displacements since the last rebuild span the skin)."""
+batch or a dense grid per episode (CPU; CUDA's default is counting_grid.py), each list sorted so that every grid
+finds the same contacts in the same order; and when an episode's lists must be rebuilt (its displacements since the
+last rebuild span the skin)."""
 
 from __future__ import annotations
 

@@ -93,6 +93,35 @@ def test_traffic_model_scales_with_batch_substeps_and_sweeps():
     assert traffic_per_control_step(50, 100, 1, SimConfig(), grid_cells=0, rebuilds=2.0)["collect_candidates"] \
         == pytest.approx(0.2 * traffic_per_control_step(50, 100, 1, fixed, grid_cells=0)["collect_candidates"])
     assert base["total"] == pytest.approx(sum(v for k, v in base.items() if k != "total"))
+    # The counting grid sorts at the rebuilds only, and only the due particles: no table to clear; its queries
+    # visit 14 cells, not 27.
+    counted = traffic_per_control_step(50, 100, 1, SimConfig(), grid_cells=1000, rebuilds=2.0, batch_grid="counting")
+    assert counted["hash_grid_build"] == traffic_per_control_step(
+        50, 100, 1, SimConfig(), grid_cells=0, rebuilds=4.0, batch_grid="counting")["hash_grid_build"] / 2
+    assert counted["collect_candidates"] < every["collect_candidates"]
+    assert counted["hash_grid_build"] < every["hash_grid_build"]
+
+
+def test_gpu_lines_name_the_grid_and_the_data_engine_target(bench_script):
+    sim = bench_script("sim")
+    rows = [{"batch": 4096, "grid": "hash", "env_steps_per_s": 22_000.0},
+            {"batch": 4096, "grid": "counting", "env_steps_per_s": 31_000.0}]
+    line = sim.target_line(rows, "cuda", (40, 40))
+    assert "met (31,000 at batch 4096, counting grid" in line
+    assert "Data-engine target (issue #20) >= 30,000 at batch 4,096: met (31,000, counting grid)" in line
+    rows[1]["env_steps_per_s"] = 29_000.0
+    assert "4,096: NOT met (29,000, counting grid)" in sim.target_line(rows, "cuda", (40, 40))
+
+
+def test_sim_benchmark_compares_the_grids_end_states(bench_script, tmp_path):
+    # Both candidate grids on the parallel schedule, each batch with each: the section says whether they ended alike.
+    sim = bench_script("sim")
+    out = tmp_path / "bench-sim.md"
+    assert sim.main(["--device", "cpu", "--batch", "3", "--steps", "2", "--repeats", "1", "--threads", "1",
+                     "--batch-grid", "hash", "counting", "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "| 3 | hash | 1 | 2 x 1 |" in text and "| 3 | counting | 1 | 2 x 1 |" in text
+    assert "Batch 3: the hash, counting grids ended bit for bit alike" in text
 
 
 def test_peak_bandwidth_picks_the_most_specific_card(bench_script):

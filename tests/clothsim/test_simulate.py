@@ -224,9 +224,11 @@ def test_config_roundtrip():
     assert SimConfig.from_dict(dataclasses.asdict(cfg)) == cfg
 
 
-def _run_plans(plans, cfg: SimConfig, serial: bool, spread_grid: bool = False, episode_grids: bool = True):
+def _run_plans(plans, cfg: SimConfig, serial: bool, spread_grid: bool = False, episode_grids: bool = True,
+               batch_grid: str = "hash"):
     """Step a ClothSolver through the planned episodes with the chosen schedule -> (B, T-1, N, 3) positions."""
-    solver = ClothSolver(SMALL, cfg, len(plans), spread_grid=spread_grid, episode_grids=episode_grids)
+    solver = ClothSolver(SMALL, cfg, len(plans), spread_grid=spread_grid, episode_grids=episode_grids,
+                         batch_grid=batch_grid)
     solver.serial = serial
     return _step_plans(solver, plans, cfg)
 
@@ -347,15 +349,16 @@ def test_grid_layouts_find_the_same_contacts():
     runs = [_run_plans(plans, cfg, serial=False, spread_grid=spread, episode_grids=False)  # CUDA's layout
             for spread in (False, True)]
     runs.append(_run_plans(plans, cfg, serial=False, episode_grids=True))  # the CPU's per-episode grids
+    runs.append(_run_plans(plans, cfg, serial=False, episode_grids=False, batch_grid="counting"))
     for b in range(3):  # the self-collision is acting in every episode
         assert closest_colliding_distance(runs[0][b], SMALL, cfg) < 1.5 * cfg.collision_distance, b
     # Candidate lists are sorted, so the same contacts are summed in the same order: bit-identical.
-    np.testing.assert_array_equal(runs[1], runs[0])
-    np.testing.assert_array_equal(runs[2], runs[0])
+    for run in runs[1:]:
+        np.testing.assert_array_equal(run, runs[0])
 
 
-def _crumpled_solver(batch: int, config: SimConfig, spread_grid: bool = False,
-                     episode_grids: bool = True) -> tuple[ClothSolver, np.ndarray]:
+def _crumpled_solver(batch: int, config: SimConfig, spread_grid: bool = False, episode_grids: bool = True,
+                     batch_grid: str = "hash") -> tuple[ClothSolver, np.ndarray]:
     """A solver holding `batch` copies of SMALL crumpled at random (many non-neighbours within contact range)."""
     rng = np.random.default_rng(7)
     pos = np.stack([SMALL.rest_positions * np.float32(0.35) + rng.uniform(0, 0.004, (SMALL.num_vertices, 3))
@@ -363,7 +366,8 @@ def _crumpled_solver(batch: int, config: SimConfig, spread_grid: bool = False,
     pos[..., 1] += 0.01
     mask = np.zeros((batch, SMALL.num_vertices), bool)
     mask[:, 0] = True
-    solver = ClothSolver(SMALL, config, batch, spread_grid=spread_grid, episode_grids=episode_grids)
+    solver = ClothSolver(SMALL, config, batch, spread_grid=spread_grid, episode_grids=episode_grids,
+                         batch_grid=batch_grid)
     solver.reset(pos, mask)
     return solver, pos
 
@@ -400,25 +404,30 @@ def test_one_launch_control_step_equals_substep_launches(substeps, moved, rebuil
                 np.testing.assert_array_equal(a, b)
 
 
-@pytest.mark.parametrize("episode_grids, spread, dims", [(True, False, None), (False, False, None),
-                                                          (False, True, None), (False, True, 3), (False, True, 256)])
-def test_contact_candidates_are_the_particles_in_range(episode_grids, spread, dims, monkeypatch):
+@pytest.mark.parametrize("episode_grids, spread, dims, batch_grid", [
+    (True, False, None, "hash"), (False, False, None, "hash"), (False, True, None, "hash"), (False, True, 3, "hash"),
+    (False, True, 256, "hash"), (False, False, None, "counting"), (False, False, 16, "counting")])
+def test_contact_candidates_are_the_particles_in_range(episode_grids, spread, dims, batch_grid, monkeypatch):
     # The Verlet list built at each grid rebuild must hold exactly the free particle's non-neighbours of its own
     # episode within collision distance + skin: what the substeps between rebuilds test. Per-episode grids (CPU),
     # one hash grid over the batch with every cloth in the same cells (each query walks past the other episodes'
     # points), and with every cloth shifted to its own cells (CUDA), in the CPU's 64^3 table, in a 3^3 one (every
     # cell shared by all cloths, each cloth wrapped onto itself: the smallest table a 3 x 3 x 3 query may use) and in
-    # the 256^3 one of CUDA's large batches (solver.hash_grid_dims).
+    # the 256^3 one of CUDA's large batches (solver.hash_grid_dims); the counting grid (each pair tested once from
+    # one end), in its own table and in one of 16 slots (every slot shared by many cells and by every episode).
     import clothsim.solver
 
-    if dims is not None:
+    if dims is not None and batch_grid == "hash":
         monkeypatch.setattr(clothsim.solver, "hash_grid_dims", lambda batch, cuda: dims)
     cfg = SimConfig(max_contact_candidates=256, substeps=1, settle_iterations=0)
     batch = 3
-    solver, _ = _crumpled_solver(batch, cfg, spread_grid=spread, episode_grids=episode_grids)
+    solver, _ = _crumpled_solver(batch, cfg, spread_grid=spread, episode_grids=episode_grids, batch_grid=batch_grid)
     assert solver.episode_grids == episode_grids
-    if dims is not None:
+    if dims is not None and batch_grid == "hash":
         assert solver.grid_cells == dims**3
+    if dims is not None and batch_grid == "counting":
+        assert solver.table_mask + 1 >= 1024
+        solver.table_mask = dims - 1  # slots past the 16th stay empty
     solver.step()  # one substep: the only rebuild is before its contact pass, from the positions kept in x_ref
     assert solver.rebuild_counts().tolist() == [1] * batch
     pos = solver.x_ref.numpy().reshape(batch, SMALL.num_vertices, 3)
@@ -456,6 +465,10 @@ def test_hash_grid_schedule_same_episode_alone_and_in_batch_bitwise(monkeypatch)
     np.testing.assert_array_equal(_run_plans(plans, cfg, serial=False, spread_grid=True, episode_grids=False), batch)
     np.testing.assert_array_equal(_run_plans(plans, cfg, serial=True), batch)  # and the CPU's serial schedule
     assert np.abs(batch[:, -1] - batch[:, 0]).max() > 1e-3  # the cloths moved
+    counted = [_run_plans(chosen, cfg, serial=False, episode_grids=False, batch_grid="counting")
+               for chosen in (plans, plans[4:])]  # the counting grid: in the batch, alone
+    np.testing.assert_array_equal(counted[0], batch)
+    np.testing.assert_array_equal(counted[1], alone)
 
 
 def test_contact_candidate_overflow_rejects_the_episode():
@@ -480,3 +493,8 @@ def test_threads_split_the_batch_without_changing_it():
         simulate([0], seed=0, template=SMALL, config=cfg, threads=0)
     with pytest.raises(ValueError, match="CPU cores"):
         simulate([0], seed=0, template=SMALL, config=cfg, device="cuda", threads=2)
+
+
+def test_unknown_batch_grid_is_refused():
+    with pytest.raises(ValueError, match="batch_grid must be one of hash, counting, got 'dense'"):
+        ClothSolver(SMALL, SimConfig(), 1, episode_grids=False, batch_grid="dense")

@@ -1,0 +1,219 @@
+"""Contact candidates from a counting-sorted cell table (the parallel schedule's alternative to one `wp.HashGrid`
+over the batch): only the particles of the episodes due for a rebuild are sorted, into cells keyed by (episode,
+cell), and each pair of them is tested once.
+
+Why: with `wp.HashGrid` the parallel schedule rebuilt the whole batch's grid (a radix sort of every particle) before
+every contact pass although ~1 in 8 episodes is due at a time, and each particle's query walked all 27 cells of its
+3 x 3 x 3 block, other episodes' points included, and tested every pair twice (once from each end). Here, per rebuild:
+
+    count_cells    each due particle's cell slot (a hash of episode and cell) and its rank in it (an atomic count)
+    place_cells    each occupied slot a block of the sorted arrays (the slot's first particle claims it)
+    scatter_cells  each due particle's id, position and uv into its slot's block
+    query_cells    per sorted particle (neighbouring threads, neighbouring cells): its own cell's later particles and
+                   the 13 "forward" cells of its block (lexicographically greater offsets), each skipped when it lies
+                   farther than the query radius; every pair in range appended to the list of each free end
+    finish_lists   sort each list (every layout then sums the same contacts in the same order), empty the table
+
+The table has a power of two >= the particles slots; cells sharing a slot share its block, so a visit may meet
+another cell's (or episode's) points: other episodes' are skipped by index, and a pair met twice that way is
+appended twice and dropped again after the sort (`drop_repeats`; cheaper than checking each point's cell). Appends
+are atomic, so a list's order before its sort, and which candidates an overflowing list keeps, depend on the thread
+order; sorted, a list that did not overflow is the same set in the same order as `candidates.collect_candidates`
+finds (an overflow, which a repeat can only bring nearer, flags the episode invalid).
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from clothsim.kernels import MODULE_OPTIONS
+from clothsim.kernels.candidates import in_contact_range, sort_candidates
+
+wp.set_module_options(MODULE_OPTIONS)
+
+CULL_SLACK = 1.0e-4  # relative: a cell is skipped only when clearly beyond the radius (float rounding of the gaps)
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      Cells and slots
+# ------------------------------------------------------------------------------------------------
+
+@wp.func
+def cell_of(x: wp.vec3, inv_cell: float) -> wp.vec3i:
+    """The cell holding x (cells of width 1 / inv_cell, unbounded in every direction)."""
+    return wp.vec3i(int(wp.floor(x[0] * inv_cell)), int(wp.floor(x[1] * inv_cell)), int(wp.floor(x[2] * inv_cell)))
+
+
+@wp.func
+def cell_slot(b: int, c: wp.vec3i, table_mask: int) -> int:
+    """The table slot of episode b's cell c (a multiplicative hash; unsigned, so it wraps)."""
+    h = (wp.uint32(b) * wp.uint32(1610612741)) ^ (wp.uint32(c[0]) * wp.uint32(73856093))
+    h = h ^ (wp.uint32(c[1]) * wp.uint32(19349663)) ^ (wp.uint32(c[2]) * wp.uint32(83492791))
+    return int(h & wp.uint32(table_mask))
+
+
+@wp.func
+def axis_gap(offset: int, rel: float, home: int) -> float:
+    """Along one axis, in cell units, from a particle at `rel` in cell `home` to the cell home + offset."""
+    if offset == 1:
+        return float(home + 1) - rel
+    if offset == -1:
+        return rel - float(home)
+    return 0.0
+
+
+@wp.func
+def append_candidate(p: int, other: int, max_candidates: int, candidates: wp.array(dtype=wp.int32),
+                     candidate_count: wp.array(dtype=wp.int32), overflow: wp.array(dtype=wp.int32)):
+    """Append `other` to p's list from any thread (or flag the overflow)."""
+    k = wp.atomic_add(candidate_count, p, 1)
+    if k < max_candidates:
+        candidates[p * max_candidates + k] = other
+    else:
+        overflow[p] = 1
+
+
+@wp.func
+def drop_repeats(p: int, count: int, max_candidates: int, candidates: wp.array(dtype=wp.int32)) -> int:
+    """Remove repeated entries from p's sorted list (a pair met twice through cells sharing a slot); the new
+    count."""
+    first = p * max_candidates
+    kept = wp.min(count, 1)
+    for a in range(1, count):
+        value = candidates[first + a]
+        if value != candidates[first + kept - 1]:
+            candidates[first + kept] = value
+            kept += 1
+    return kept
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      The rebuild, launch by launch
+# ------------------------------------------------------------------------------------------------
+
+@wp.kernel
+def count_cells(
+    x: wp.array(dtype=wp.vec3),  # (P,) positions at the rebuild
+    num_vertices: int,
+    inv_cell: float,  # 1 / cell width (the cell width is the query radius)
+    table_mask: int,  # slots - 1 (a power of two minus one)
+    rebuild_flag: wp.array(dtype=wp.int32),  # (B,) 1: this episode's lists are rebuilt now
+    x_ref: wp.array(dtype=wp.vec3),  # (P,) out: the positions the lists are built from
+    candidate_count: wp.array(dtype=wp.int32),  # (P,) out: emptied, for the query's appends
+    particle_slot: wp.array(dtype=wp.int32),  # (P,) out
+    particle_rank: wp.array(dtype=wp.int32),  # (P,) out: the particle's place in its slot's block
+    cell_count: wp.array(dtype=wp.int32),  # (slots,) in/out: particles per slot (all zero between rebuilds)
+):
+    p = wp.tid()
+    b = p // num_vertices
+    if rebuild_flag[b] == 0:
+        return
+    xp = x[p]
+    x_ref[p] = xp
+    candidate_count[p] = 0
+    slot = cell_slot(b, cell_of(xp, inv_cell), table_mask)
+    particle_slot[p] = slot
+    particle_rank[p] = wp.atomic_add(cell_count, slot, 1)
+
+
+@wp.kernel
+def place_cells(
+    num_vertices: int, rebuild_flag: wp.array(dtype=wp.int32), particle_slot: wp.array(dtype=wp.int32),
+    particle_rank: wp.array(dtype=wp.int32), cell_count: wp.array(dtype=wp.int32),
+    cell_start: wp.array(dtype=wp.int32),  # (slots,) out: first sorted index of each occupied slot's block
+    placed: wp.array(dtype=wp.int32),  # (1,) in/out: sorted indices handed out so far (0 before the rebuild)
+):
+    p = wp.tid()
+    if rebuild_flag[p // num_vertices] == 0 or particle_rank[p] != 0:
+        return
+    slot = particle_slot[p]
+    cell_start[slot] = wp.atomic_add(placed, 0, cell_count[slot])
+
+
+@wp.kernel
+def scatter_cells(
+    x: wp.array(dtype=wp.vec3), uv: wp.array(dtype=wp.vec2), num_vertices: int,
+    rebuild_flag: wp.array(dtype=wp.int32), particle_slot: wp.array(dtype=wp.int32),
+    particle_rank: wp.array(dtype=wp.int32), cell_start: wp.array(dtype=wp.int32),
+    sorted_id: wp.array(dtype=wp.int32),  # (P,) out: the due particles, block by block
+    sorted_x: wp.array(dtype=wp.vec3),  # (P,) out: their positions (read contiguously by the query)
+    sorted_uv: wp.array(dtype=wp.vec2),  # (P,) out: their material coordinates
+):
+    p = wp.tid()
+    b = p // num_vertices
+    if rebuild_flag[b] == 0:
+        return
+    s = cell_start[particle_slot[p]] + particle_rank[p]
+    sorted_id[s] = p
+    sorted_x[s] = x[p]
+    sorted_uv[s] = uv[p - b * num_vertices]
+
+
+@wp.kernel
+def query_cells(
+    sorted_id: wp.array(dtype=wp.int32), sorted_x: wp.array(dtype=wp.vec3), sorted_uv: wp.array(dtype=wp.vec2),
+    inv_mass: wp.array(dtype=wp.float32),  # (P,)
+    num_vertices: int, inv_cell: float, table_mask: int,
+    query_radius: float,  # collision distance + skin
+    rest_skip: float,
+    max_candidates: int,  # K
+    cell_count: wp.array(dtype=wp.int32), cell_start: wp.array(dtype=wp.int32),
+    placed: wp.array(dtype=wp.int32),  # (1,) the due particles
+    candidates: wp.array(dtype=wp.int32),  # (P * K,) out
+    candidate_count: wp.array(dtype=wp.int32),  # (P,) in/out: appended to atomically
+    overflow: wp.array(dtype=wp.int32),  # (P,) set to 1 (never cleared here) when more than K were in range
+):
+    s = wp.tid()
+    if s >= placed[0]:
+        return
+    p = sorted_id[s]
+    b = p // num_vertices
+    base = b * num_vertices
+    xp = sorted_x[s]
+    up = sorted_uv[s]
+    free_p = inv_mass[p] > 0.0
+    radius_sq = query_radius * query_radius
+    skip_sq = rest_skip * rest_skip
+    reach = query_radius * inv_cell
+    reach_sq = reach * reach * (1.0 + CULL_SLACK) + CULL_SLACK
+    rel = xp * inv_cell
+    home = cell_of(xp, inv_cell)
+    for dx in range(-1, 2):
+        gx = axis_gap(dx, rel[0], home[0])
+        for dy in range(-1, 2):
+            gy = axis_gap(dy, rel[1], home[1])
+            for dz in range(-1, 2):
+                # forward offsets only (and the own cell): a pair in two cells is met from one of them
+                forward = dx > 0 or (dx == 0 and (dy > 0 or (dy == 0 and dz >= 0)))
+                gz = axis_gap(dz, rel[2], home[2])
+                if forward and gx * gx + gy * gy + gz * gz <= reach_sq:
+                    own = dx == 0 and dy == 0 and dz == 0
+                    c = wp.vec3i(home[0] + dx, home[1] + dy, home[2] + dz)
+                    slot = cell_slot(b, c, table_mask)
+                    first = cell_start[slot]
+                    for k in range(first, first + cell_count[slot]):
+                        q = sorted_id[k]
+                        if q >= base and q < base + num_vertices and (not own or q > p):
+                            if in_contact_range(xp, sorted_x[k], up, sorted_uv[k], radius_sq, skip_sq):
+                                if free_p:
+                                    append_candidate(p, q, max_candidates, candidates, candidate_count, overflow)
+                                if inv_mass[q] > 0.0:
+                                    append_candidate(q, p, max_candidates, candidates, candidate_count, overflow)
+
+
+@wp.kernel
+def finish_lists(
+    num_vertices: int, max_candidates: int, rebuild_flag: wp.array(dtype=wp.int32),
+    particle_slot: wp.array(dtype=wp.int32), candidates: wp.array(dtype=wp.int32),
+    candidate_count: wp.array(dtype=wp.int32), cell_count: wp.array(dtype=wp.int32),
+    placed: wp.array(dtype=wp.int32),
+):
+    p = wp.tid()
+    if p == 0:
+        placed[0] = 0  # the next rebuild hands out sorted indices from 0 again
+    if rebuild_flag[p // num_vertices] == 0:
+        return
+    count = wp.min(candidate_count[p], max_candidates)
+    sort_candidates(p, count, max_candidates, candidates)
+    candidate_count[p] = drop_repeats(p, count, max_candidates, candidates)
+    cell_count[particle_slot[p]] = 0  # every slot empty again (several particles may clear one: same value)
