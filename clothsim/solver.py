@@ -441,9 +441,10 @@ class ClothSolver:
             self.particle_cell = wp.zeros(p, dtype=wp.int32, device=dev)
             self.grid_cells = cells * self.batch  # an upper bound for the traffic model
         elif self.batch_grid == "counting":
-            # Slots: a power of two >= the particles (>= ~3 per occupied cell: few cells share a slot).
-            slots = 1 << max(10, (p - 1).bit_length())
-            self.table_mask = slots - 1
+            # Per episode a power of two >= its particles of slots (>= ~3 per occupied cell: few cells share one).
+            self.episode_slots = 1 << max(4, (n - 1).bit_length())
+            self.slot_mask = self.episode_slots - 1
+            slots = self.episode_slots * self.batch
             self.grid_cells = slots
             self.cell_count = wp.zeros(slots, dtype=wp.int32, device=dev)  # zero between rebuilds
             self.cell_start = wp.zeros(slots, dtype=wp.int32, device=dev)
@@ -452,7 +453,7 @@ class ClothSolver:
             self.sorted_particle = wp.zeros(p, dtype=wp.int32, device=dev)
             self.sorted_x = wp.zeros(p, dtype=wp.vec3, device=dev)
             self.sorted_uv = wp.zeros(p, dtype=wp.vec2, device=dev)
-            self.placed = wp.zeros(1, dtype=wp.int32, device=dev)
+            self.episode_fill = wp.zeros(self.batch, dtype=wp.int32, device=dev)  # zero between rebuilds
             # serial.control_step_serial's dense-grid scratch, unused here
             self.cell_fill = self.particle_cell = wp.zeros(1, dtype=wp.int32, device=dev)
         else:
@@ -595,23 +596,24 @@ class ClothSolver:
         (`counting_grid`, batch_grid="counting"): five launches over the particles, the unflagged returning at once."""
         cfg, dev, p, n = self.config, self.device, self.num_particles, self.num_vertices
         inv_cell = 1.0 / self.cell_size
+        slots = (self.episode_slots, self.slot_mask)
         wp.launch(counting_grid.count_cells, dim=p, device=dev,
-                  inputs=[positions, n, inv_cell, self.table_mask, self.rebuild_flag],
+                  inputs=[positions, n, inv_cell, *slots, self.rebuild_flag],
                   outputs=[self.x_ref, self.candidate_count, self.particle_slot, self.particle_rank, self.cell_count])
         wp.launch(counting_grid.place_cells, dim=p, device=dev,
                   inputs=[n, self.rebuild_flag, self.particle_slot, self.particle_rank, self.cell_count],
-                  outputs=[self.cell_start, self.placed])
+                  outputs=[self.cell_start, self.episode_fill])
         wp.launch(counting_grid.scatter_cells, dim=p, device=dev,
                   inputs=[positions, self.uv, n, self.rebuild_flag, self.particle_slot, self.particle_rank,
                           self.cell_start], outputs=[self.sorted_particle, self.sorted_x, self.sorted_uv])
         wp.launch(counting_grid.query_cells, dim=p, device=dev,
-                  inputs=[self.sorted_particle, self.sorted_x, self.sorted_uv, self.inv_mass, n, inv_cell,
-                          self.table_mask, self.cell_size, skip, cfg.max_contact_candidates, self.cell_count,
-                          self.cell_start, self.placed],
+                  inputs=[self.sorted_particle, self.sorted_x, self.sorted_uv, self.inv_mass, n, inv_cell, *slots,
+                          self.cell_size, skip, cfg.max_contact_candidates, self.rebuild_flag, self.cell_count,
+                          self.cell_start],
                   outputs=[self.candidates, self.candidate_count, self.candidate_overflow])
         wp.launch(counting_grid.finish_lists, dim=p, device=dev,
                   inputs=[n, cfg.max_contact_candidates, self.rebuild_flag, self.particle_slot, self.candidates,
-                          self.candidate_count, self.cell_count, self.placed])
+                          self.candidate_count, self.cell_count, self.episode_fill])
 
     def _serial_step(self, skip: float) -> None:
         """The control step through serial.control_step_serial: one launch, candidate rebuilds inside it."""

@@ -6,20 +6,23 @@ Why: with `wp.HashGrid` the parallel schedule rebuilt the whole batch's grid (a 
 every contact pass although ~1 in 8 episodes is due at a time, and each particle's query walked all 27 cells of its
 3 x 3 x 3 block, other episodes' points included, and tested every pair twice (once from each end). Here, per rebuild:
 
-    count_cells    each due particle's cell slot (a hash of episode and cell) and its rank in it (an atomic count)
-    place_cells    each occupied slot a block of the sorted arrays (the slot's first particle claims it)
+    count_cells    each due particle's cell slot (its episode's slots, its cell hashed onto them) and its rank in
+                   the slot (an atomic count)
+    place_cells    each occupied slot a block of the episode's sorted range (the slot's first particle claims it)
     scatter_cells  each due particle's id, position and uv into its slot's block
     query_cells    per sorted particle (neighbouring threads, neighbouring cells): its own cell's later particles and
                    the 13 "forward" cells of its block (lexicographically greater offsets), each skipped when it lies
                    farther than the query radius; every pair in range appended to the list of each free end
     finish_lists   sort each list (every layout then sums the same contacts in the same order), empty the table
 
-The table has a power of two >= the particles slots; cells sharing a slot share its block, so a visit may meet
-another cell's (or episode's) points: other episodes' are skipped by index, and a pair met twice that way is
-appended twice and dropped again after the sort (`drop_repeats`; cheaper than checking each point's cell). Appends
-are atomic, so a list's order before its sort, and which candidates an overflowing list keeps, depend on the thread
-order; sorted, a list that did not overflow is the same set in the same order as `candidates.collect_candidates`
-finds (an overflow, which a repeat can only bring nearer, flags the episode invalid).
+Each episode owns a power of two >= N slots and the sorted range [b * N, (b + 1) * N). Cells sharing a slot share its
+block, so a visit may meet another cell's points: a pair met twice that way is appended twice and dropped again
+after the sort (`sort_and_drop_repeats`; cheaper than checking each point's cell). Appends are atomic, so a list's
+order before its sort, and which candidates an overflowing list keeps, depend on the thread order; sorted, a list
+that did not overflow is the same set in the same order as `candidates.collect_candidates` finds (an overflow, which
+a repeat can only bring nearer, flags the episode invalid). Measured on an H100 (results/profile-sim.md, 6855aee):
+one counter for the whole batch's blocks and insertion sorts in global memory cost 4.5 and 8.5 ms of a batch-1,024
+control step; hence the per-episode counters and the local sort.
 """
 
 from __future__ import annotations
@@ -45,11 +48,12 @@ def cell_of(x: wp.vec3, inv_cell: float) -> wp.vec3i:
 
 
 @wp.func
-def cell_slot(b: int, c: wp.vec3i, table_mask: int) -> int:
-    """The table slot of episode b's cell c (a multiplicative hash; unsigned, so it wraps)."""
-    h = (wp.uint32(b) * wp.uint32(1610612741)) ^ (wp.uint32(c[0]) * wp.uint32(73856093))
-    h = h ^ (wp.uint32(c[1]) * wp.uint32(19349663)) ^ (wp.uint32(c[2]) * wp.uint32(83492791))
-    return int(h & wp.uint32(table_mask))
+def cell_slot(b: int, c: wp.vec3i, episode_slots: int, slot_mask: int) -> int:
+    """The table slot of episode b's cell c: episode b owns slots [b * episode_slots, (b + 1) * episode_slots), its
+    cells hashed onto them (a multiplicative hash; unsigned, so it wraps)."""
+    h = (wp.uint32(c[0]) * wp.uint32(73856093)) ^ (wp.uint32(c[1]) * wp.uint32(19349663))
+    h = h ^ (wp.uint32(c[2]) * wp.uint32(83492791))
+    return b * episode_slots + int(h & wp.uint32(slot_mask))
 
 
 @wp.func
@@ -73,11 +77,34 @@ def append_candidate(p: int, other: int, max_candidates: int, candidates: wp.arr
         overflow[p] = 1
 
 
+LOCAL_SORT = 32  # lists up to this long are sorted in a thread-local vector (registers / L1), longer ones in place
+LocalList = wp.types.vector(length=LOCAL_SORT, dtype=wp.int32)
+
+
 @wp.func
-def drop_repeats(p: int, count: int, max_candidates: int, candidates: wp.array(dtype=wp.int32)) -> int:
-    """Remove repeated entries from p's sorted list (a pair met twice through cells sharing a slot); the new
-    count."""
+def sort_and_drop_repeats(p: int, count: int, max_candidates: int, candidates: wp.array(dtype=wp.int32)) -> int:
+    """Sort p's list ascending and remove repeated entries (a pair met twice through cells sharing a slot); the new
+    count. The appends came in thread order, so an insertion sort moves ~count^2 / 4 entries: in global memory every
+    move is a store to L2, hence the local copy for the usual short list."""
     first = p * max_candidates
+    if count <= LOCAL_SORT:
+        v = LocalList()
+        for a in range(count):
+            value = candidates[first + a]
+            k = a - 1
+            while k >= 0 and v[k] > value:
+                v[k + 1] = v[k]
+                k -= 1
+            v[k + 1] = value
+        kept = wp.int32(0)
+        for a in range(count):
+            if kept == 0 or v[a] != v[wp.max(kept - 1, 0)]:
+                v[kept] = v[a]
+                kept += 1
+        for a in range(kept):
+            candidates[first + a] = v[a]
+        return kept
+    sort_candidates(p, count, max_candidates, candidates)
     kept = wp.min(count, 1)
     for a in range(1, count):
         value = candidates[first + a]
@@ -96,13 +123,14 @@ def count_cells(
     x: wp.array(dtype=wp.vec3),  # (P,) positions at the rebuild
     num_vertices: int,
     inv_cell: float,  # 1 / cell width (the cell width is the query radius)
-    table_mask: int,  # slots - 1 (a power of two minus one)
+    episode_slots: int,  # slots per episode (a power of two)
+    slot_mask: int,  # episode_slots - 1, or fewer (a smaller table: tests)
     rebuild_flag: wp.array(dtype=wp.int32),  # (B,) 1: this episode's lists are rebuilt now
     x_ref: wp.array(dtype=wp.vec3),  # (P,) out: the positions the lists are built from
     candidate_count: wp.array(dtype=wp.int32),  # (P,) out: emptied, for the query's appends
     particle_slot: wp.array(dtype=wp.int32),  # (P,) out
     particle_rank: wp.array(dtype=wp.int32),  # (P,) out: the particle's place in its slot's block
-    cell_count: wp.array(dtype=wp.int32),  # (slots,) in/out: particles per slot (all zero between rebuilds)
+    cell_count: wp.array(dtype=wp.int32),  # (B * episode_slots,) in/out: particles per slot (zero between rebuilds)
 ):
     p = wp.tid()
     b = p // num_vertices
@@ -111,7 +139,7 @@ def count_cells(
     xp = x[p]
     x_ref[p] = xp
     candidate_count[p] = 0
-    slot = cell_slot(b, cell_of(xp, inv_cell), table_mask)
+    slot = cell_slot(b, cell_of(xp, inv_cell), episode_slots, slot_mask)
     particle_slot[p] = slot
     particle_rank[p] = wp.atomic_add(cell_count, slot, 1)
 
@@ -120,14 +148,17 @@ def count_cells(
 def place_cells(
     num_vertices: int, rebuild_flag: wp.array(dtype=wp.int32), particle_slot: wp.array(dtype=wp.int32),
     particle_rank: wp.array(dtype=wp.int32), cell_count: wp.array(dtype=wp.int32),
-    cell_start: wp.array(dtype=wp.int32),  # (slots,) out: first sorted index of each occupied slot's block
-    placed: wp.array(dtype=wp.int32),  # (1,) in/out: sorted indices handed out so far (0 before the rebuild)
+    cell_start: wp.array(dtype=wp.int32),  # (B * episode_slots,) out: first sorted index of each occupied slot
+    episode_fill: wp.array(dtype=wp.int32),  # (B,) in/out: sorted indices handed out in the episode (0 before)
 ):
+    # Episode b's particles fill sorted indices [b * N, (b + 1) * N) (its slots hold only its own cells): one counter
+    # per episode, so the blocks' claims spread over B addresses instead of queueing on one.
     p = wp.tid()
-    if rebuild_flag[p // num_vertices] == 0 or particle_rank[p] != 0:
+    b = p // num_vertices
+    if rebuild_flag[b] == 0 or particle_rank[p] != 0:
         return
     slot = particle_slot[p]
-    cell_start[slot] = wp.atomic_add(placed, 0, cell_count[slot])
+    cell_start[slot] = b * num_vertices + wp.atomic_add(episode_fill, b, cell_count[slot])
 
 
 @wp.kernel
@@ -135,7 +166,7 @@ def scatter_cells(
     x: wp.array(dtype=wp.vec3), uv: wp.array(dtype=wp.vec2), num_vertices: int,
     rebuild_flag: wp.array(dtype=wp.int32), particle_slot: wp.array(dtype=wp.int32),
     particle_rank: wp.array(dtype=wp.int32), cell_start: wp.array(dtype=wp.int32),
-    sorted_id: wp.array(dtype=wp.int32),  # (P,) out: the due particles, block by block
+    sorted_id: wp.array(dtype=wp.int32),  # (P,) out: the due episodes' particles, block by block
     sorted_x: wp.array(dtype=wp.vec3),  # (P,) out: their positions (read contiguously by the query)
     sorted_uv: wp.array(dtype=wp.vec2),  # (P,) out: their material coordinates
 ):
@@ -153,22 +184,21 @@ def scatter_cells(
 def query_cells(
     sorted_id: wp.array(dtype=wp.int32), sorted_x: wp.array(dtype=wp.vec3), sorted_uv: wp.array(dtype=wp.vec2),
     inv_mass: wp.array(dtype=wp.float32),  # (P,)
-    num_vertices: int, inv_cell: float, table_mask: int,
+    num_vertices: int, inv_cell: float, episode_slots: int, slot_mask: int,
     query_radius: float,  # collision distance + skin
     rest_skip: float,
     max_candidates: int,  # K
+    rebuild_flag: wp.array(dtype=wp.int32),
     cell_count: wp.array(dtype=wp.int32), cell_start: wp.array(dtype=wp.int32),
-    placed: wp.array(dtype=wp.int32),  # (1,) the due particles
     candidates: wp.array(dtype=wp.int32),  # (P * K,) out
     candidate_count: wp.array(dtype=wp.int32),  # (P,) in/out: appended to atomically
     overflow: wp.array(dtype=wp.int32),  # (P,) set to 1 (never cleared here) when more than K were in range
 ):
-    s = wp.tid()
-    if s >= placed[0]:
+    s = wp.tid()  # a sorted index: neighbouring threads query neighbouring cells
+    b = s // num_vertices
+    if rebuild_flag[b] == 0:
         return
     p = sorted_id[s]
-    b = p // num_vertices
-    base = b * num_vertices
     xp = sorted_x[s]
     up = sorted_uv[s]
     free_p = inv_mass[p] > 0.0
@@ -188,12 +218,12 @@ def query_cells(
                 gz = axis_gap(dz, rel[2], home[2])
                 if forward and gx * gx + gy * gy + gz * gz <= reach_sq:
                     own = dx == 0 and dy == 0 and dz == 0
-                    c = wp.vec3i(home[0] + dx, home[1] + dy, home[2] + dz)
-                    slot = cell_slot(b, c, table_mask)
+                    slot = cell_slot(b, wp.vec3i(home[0] + dx, home[1] + dy, home[2] + dz), episode_slots,
+                                     slot_mask)
                     first = cell_start[slot]
                     for k in range(first, first + cell_count[slot]):
                         q = sorted_id[k]
-                        if q >= base and q < base + num_vertices and (not own or q > p):
+                        if not own or q > p:
                             if in_contact_range(xp, sorted_x[k], up, sorted_uv[k], radius_sq, skip_sq):
                                 if free_p:
                                     append_candidate(p, q, max_candidates, candidates, candidate_count, overflow)
@@ -206,14 +236,14 @@ def finish_lists(
     num_vertices: int, max_candidates: int, rebuild_flag: wp.array(dtype=wp.int32),
     particle_slot: wp.array(dtype=wp.int32), candidates: wp.array(dtype=wp.int32),
     candidate_count: wp.array(dtype=wp.int32), cell_count: wp.array(dtype=wp.int32),
-    placed: wp.array(dtype=wp.int32),
+    episode_fill: wp.array(dtype=wp.int32),
 ):
     p = wp.tid()
-    if p == 0:
-        placed[0] = 0  # the next rebuild hands out sorted indices from 0 again
-    if rebuild_flag[p // num_vertices] == 0:
+    b = p // num_vertices
+    if rebuild_flag[b] == 0:
         return
+    if p == b * num_vertices:
+        episode_fill[b] = 0  # the next rebuild hands out the episode's sorted indices from its start again
     count = wp.min(candidate_count[p], max_candidates)
-    sort_candidates(p, count, max_candidates, candidates)
-    candidate_count[p] = drop_repeats(p, count, max_candidates, candidates)
+    candidate_count[p] = sort_and_drop_repeats(p, count, max_candidates, candidates)
     cell_count[particle_slot[p]] = 0  # every slot empty again (several particles may clear one: same value)

@@ -414,7 +414,7 @@ def test_contact_candidates_are_the_particles_in_range(episode_grids, spread, di
     # points), and with every cloth shifted to its own cells (CUDA), in the CPU's 64^3 table, in a 3^3 one (every
     # cell shared by all cloths, each cloth wrapped onto itself: the smallest table a 3 x 3 x 3 query may use) and in
     # the 256^3 one of CUDA's large batches (solver.hash_grid_dims); the counting grid (each pair tested once from
-    # one end), in its own table and in one of 16 slots (every slot shared by many cells and by every episode).
+    # one end), in its own table and in one of 16 slots per episode (every slot shared by many cells).
     import clothsim.solver
 
     if dims is not None and batch_grid == "hash":
@@ -426,8 +426,8 @@ def test_contact_candidates_are_the_particles_in_range(episode_grids, spread, di
     if dims is not None and batch_grid == "hash":
         assert solver.grid_cells == dims**3
     if dims is not None and batch_grid == "counting":
-        assert solver.table_mask + 1 >= 1024
-        solver.table_mask = dims - 1  # slots past the 16th stay empty
+        assert solver.episode_slots >= SMALL.num_vertices and solver.slot_mask == solver.episode_slots - 1
+        solver.slot_mask = dims - 1  # each episode's slots past its 16th stay empty
     solver.step()  # one substep: the only rebuild is before its contact pass, from the positions kept in x_ref
     assert solver.rebuild_counts().tolist() == [1] * batch
     pos = solver.x_ref.numpy().reshape(batch, SMALL.num_vertices, 3)
