@@ -220,36 +220,53 @@ def stage_rows(g: dict) -> list[str]:
     return rows
 
 
+NOT_REACHED = "not reached (the run stopped before this stage)"
+
+
 def render_section(r: dict) -> str:
-    g, rp, sp, m = r["generation"], r["replay"], r["split"], r["memory"]
-    lines = [
-        f"- {os.cpu_count()} CPU cores, load average {r['load_average']}",
-        "",
-        "| measurement | value |",
-        "|---|---|",
-        f"| generation (40x40 cloth, 38 frames; simulate + checks + zarr write) | **{g['episodes_per_s']:.2f} "
-        f"episodes/s** (batch {g['batch']}, workers {g['workers']}, {g['episodes']} episodes, {g['rejected']} "
-        f"rejected) |",
-        f"| paper scale (31,034 episodes) at that rate | {g['paper_scale_minutes']:.1f} min |",
-        f"| the whole command (`{g['command']}`, a fresh process) | **{g['command_seconds']:.1f} s wall**: start-up "
-        f"{g['startup_seconds']:.1f} s, generation {g['seconds']:.1f} s, exit {g['exit_seconds']:.1f} s |",
-        f"| generation with replayed physics (every stage but the simulator) | {rp['episodes_per_s']:.1f} episodes/s "
-        f"(batch {rp['batch']}, {rp['episodes']} episodes, {rp['writers']} writer threads) |",
-        f"| bytes per episode on disk | {rp['bytes_per_episode'] / 1e3:.0f} kB |",
-        f"| split (read, check, statistics, write) | {sp['episodes_per_s']:.1f} episodes/s ({sp['episodes']} "
-        f"episodes in {sp['seconds']:.1f} s; paper scale {sp['paper_scale_minutes']:.1f} min) |",
-        f"| loader, memory mode: load | {m['load_episodes_per_s']:.0f} episodes/s ({m['episodes']} train episodes, "
-        f"{m['bytes_on_device'] / 2**30:.2f} GiB of positions on {r['device']}, {m['load_seconds']:.1f} s) |",
-        f"| loader, memory mode: `get_batch` (batch {m['batch']}) | **{m['windows_per_s']:,.0f} windows/s** "
-        f"({m['ms_per_batch']:.2f} ms/batch) |",
-    ]
-    for st in (r["stream"], r["stream_grouped"]):
-        lines.append(f"| loader, stream mode (DataLoader, batch {st['batch']}, {st['workers']} workers, {st['order']}) "
-                     f"| {st['windows_per_s']:,.0f} windows/s ({st['ms_per_batch']:.1f} ms/batch) |")
+    """The device's section from the stages measured so far (`main` rewrites it after each)."""
+    g, rp, sp, m = (r.get(k) for k in ("generation", "replay", "split", "memory"))
+    lines = [f"- {os.cpu_count()} CPU cores, load average {r['load_average']}", "",
+             "| measurement | value |", "|---|---|"]
+    if g:
+        lines += [
+            f"| generation (40x40 cloth, 38 frames; simulate + checks + zarr write) | **{g['episodes_per_s']:.2f} "
+            f"episodes/s** (batch {g['batch']}, workers {g['workers']}, {g['episodes']} episodes, {g['rejected']} "
+            f"rejected) |",
+            f"| paper scale (31,034 episodes) at that rate | {g['paper_scale_minutes']:.1f} min |",
+            f"| the whole command (`{g['command']}`, a fresh process) | **{g['command_seconds']:.1f} s wall**: "
+            f"start-up {g['startup_seconds']:.1f} s, generation {g['seconds']:.1f} s, exit {g['exit_seconds']:.1f} s |"]
+    else:
+        lines.append(f"| generation (`mpd generate`, a fresh process) | {NOT_REACHED} |")
+    if rp:
+        lines += [
+            f"| generation with replayed physics (every stage but the simulator) | {rp['episodes_per_s']:.1f} "
+            f"episodes/s (batch {rp['batch']}, {rp['episodes']} episodes, {rp['writers']} writer threads) |",
+            f"| bytes per episode on disk | {rp['bytes_per_episode'] / 1e3:.0f} kB |"]
+    else:
+        lines.append(f"| generation with replayed physics | {NOT_REACHED} |")
+    lines.append(f"| split (read, check, statistics, write) | {sp['episodes_per_s']:.1f} episodes/s ({sp['episodes']} "
+                 f"episodes in {sp['seconds']:.1f} s; paper scale {sp['paper_scale_minutes']:.1f} min) |" if sp
+                 else f"| split | {NOT_REACHED} |")
+    if m:
+        lines += [
+            f"| loader, memory mode: load | {m['load_episodes_per_s']:.0f} episodes/s ({m['episodes']} train "
+            f"episodes, {m['bytes_on_device'] / 2**30:.2f} GiB of positions on {r['device']}, "
+            f"{m['load_seconds']:.1f} s) |",
+            f"| loader, memory mode: `get_batch` (batch {m['batch']}) | **{m['windows_per_s']:,.0f} windows/s** "
+            f"({m['ms_per_batch']:.2f} ms/batch) |"]
+    else:
+        lines.append(f"| loader, memory mode | {NOT_REACHED} |")
+    for key in ("stream", "stream_grouped"):
+        st = r.get(key)
+        lines.append(f"| loader, stream mode (DataLoader, batch {st['batch']}, {st['workers']} workers, "
+                     f"{st['order']}) | {st['windows_per_s']:,.0f} windows/s ({st['ms_per_batch']:.1f} ms/batch) |"
+                     if st else f"| loader, stream mode ({key.replace('_', ' ')}) | {NOT_REACHED} |")
     for title, run in (("Generation with the simulator", g), ("Generation with replayed physics", rp)):
-        lines += ["", f"{title}, by stage ({run['written'] + run['rejected']} episodes, batch {run['batch']}):", "",
-                  "| stage | seconds | ms / episode | of wall | what |", "|---|---:|---:|---:|---|",
-                  *stage_rows(run)]
+        if run:
+            lines += ["", f"{title}, by stage ({run['written'] + run['rejected']} episodes, batch {run['batch']}):",
+                      "", "| stage | seconds | ms / episode | of wall | what |", "|---|---:|---:|---:|---|",
+                      *stage_rows(run)]
     lines.append("")
     return "\n".join(lines)
 
@@ -280,24 +297,43 @@ def main() -> None:
     replay_episodes = args.replay_episodes or (8192 if cuda else 1024)
     replay_batch = args.replay_batch or (batch if cuda else 256)
 
+    result = {"device": "cuda" if cuda else "cpu", "load_average": f"{os.getloadavg()[0]:.2f}"}
+
+    def done(key: str, value: dict, started: float) -> None:
+        """Record a stage, print it, and rewrite the section with every stage so far (a run cut short by a timeout
+        still leaves what it measured)."""
+        result[key] = value
+        result["load_average"] = f"{os.getloadavg()[0]:.2f}"
+        print(f"bench/data.py: {key} done in {time.perf_counter() - started:.1f} s: "
+              + json.dumps({k: v for k, v in value.items() if not isinstance(v, dict)}, default=str), flush=True)
+        write_results(args.out, PREAMBLE, args.device, [], render_section(result))
+
     with tempfile.TemporaryDirectory(prefix="bench-data-") as tmp:
         tmp = Path(tmp)
+        t = time.perf_counter()
         warm_up(tmp, args.device)
-        gen = bench_generate_command(tmp / "raw", args.device, episodes, batch, workers, args.writers)
+        print(f"bench/data.py: warm-up done in {time.perf_counter() - t:.1f} s", flush=True)
+        t = time.perf_counter()
+        done("generation", bench_generate_command(tmp / "raw", args.device, episodes, batch, workers, args.writers),
+             t)
         shutil.rmtree(tmp / "raw")  # at the paper's size 17 GB: the replay and its split need the disk
+        t = time.perf_counter()
         library = simulate(list(range(6)), seed=0, template=grid_template(), device=args.device,
-                               threads=1 if cuda else min(6, os.cpu_count() or 1)).positions  # (6, T, N, 3)
+                           threads=1 if cuda else min(6, os.cpu_count() or 1)).positions  # (6, T, N, 3)
         with replayed_physics(library):
-            replay = bench_generation(tmp / "replay", args.device, replay_episodes, replay_batch, 1, args.writers)
-        sp = bench_split(tmp / "replay", tmp / "splits")
+            done("replay", bench_generation(tmp / "replay", args.device, replay_episodes, replay_batch, 1,
+                                            args.writers), t)
+        t = time.perf_counter()
+        done("split", bench_split(tmp / "replay", tmp / "splits"), t)
         train = split_store(tmp / "splits", "train")
-        mem = bench_memory(train, args.device, args.loader_batch, iters=200 if cuda else 50)
-        stream = bench_stream(train, args.loader_batch, args.stream_workers, max_batches=10, grouped=False)
-        grouped = bench_stream(train, args.loader_batch, args.stream_workers, max_batches=10, grouped=True)
-    result = {"device": "cuda" if cuda else "cpu", "load_average": f"{os.getloadavg()[0]:.2f}", "generation": gen,
-              "replay": replay, "split": sp, "memory": mem, "stream": stream, "stream_grouped": grouped}
+        t = time.perf_counter()
+        done("memory", bench_memory(train, args.device, args.loader_batch, iters=200 if cuda else 50), t)
+        t = time.perf_counter()
+        done("stream", bench_stream(train, args.loader_batch, args.stream_workers, max_batches=10, grouped=False), t)
+        t = time.perf_counter()
+        done("stream_grouped", bench_stream(train, args.loader_batch, args.stream_workers, max_batches=10,
+                                            grouped=True), t)
     section = render_section(result)
-    write_results(args.out, PREAMBLE, args.device, [], section)
     print(section)
     print(f"wrote {args.out}")
 

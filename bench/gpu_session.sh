@@ -48,8 +48,8 @@ case "$part" in
   sim)
     piece 150 bench-sim python3 bench/sim.py --device cuda --batch 1 1024 4096 --repeats 2 --batch-grid counting hash
     piece 80 sim-devices python3 bench/sim_devices.py
-    piece 60 sim-quality python3 bench/sim_quality.py --device cuda
-    piece 60 sim-quality python3 bench/sim_quality.py --device cuda --seeds 106 107 108 109 110 111 112 \
+    piece 90 sim-quality python3 bench/sim_quality.py --device cuda
+    piece 90 sim-quality python3 bench/sim_quality.py --device cuda --seeds 106 107 108 109 110 111 112 \
       --out results/sim-quality-heldout.md
     piece 40 profile-sim python3 bench/sim_profile.py --device cuda --batch 1 1024 --steps 3
     piece 60 profile-query python3 bench/candidate_query.py --device cuda --batch 1024 4096

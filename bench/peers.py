@@ -460,7 +460,11 @@ class NewtonRun:
             return
         if self.setup.substeps % 2:
             return
-        with wp.ScopedCapture(device=self.device, force_module_load=True) as capture:
+        # One step uncaptured first loads the modules it launches, and only those: force_module_load would compile
+        # every Warp module imported (all of Newton's, minutes on a fresh CUDA kernel cache).
+        self._control_step()
+        self.reset()
+        with wp.ScopedCapture(device=self.device, force_module_load=False) as capture:
             self._control_step()
         self.graph = capture.graph
         self.reset()  # a CPU capture may have run the launches

@@ -134,6 +134,8 @@ DISPLACEMENT_LANES = 32
 # due (~1 episode in 8 per contact pass) and tests each pair once; bench/candidate_query.py times both.
 BATCH_GRIDS = ("hash", "counting")
 DEFAULT_BATCH_GRID = "counting"
+# The kernel modules a parallel control step launches from (what a CUDA graph capture must find loaded).
+CAPTURED_MODULES = (parallel, candidates, counting_grid)
 # The settle iterations' strain band, as a fraction of SimConfig.strain_limit: 1 % inside it, so that a step that
 # reaches the iteration cap with a jam not quite open still reads under the limit (at 0.999 x, a held-out CUDA lift
 # ended at 0.1003), and float rounding of a length on the band's edge never does.
@@ -531,7 +533,11 @@ class ClothSolver:
         if wp.get_device(self.device).is_cuda:
             if self._graph is None:
                 try:
-                    with wp.ScopedCapture(device=self.device, force_module_load=True) as capture:
+                    # Load exactly the modules the step launches: force_module_load would load every Warp module
+                    # the process has imported, e.g. all of Newton's beside bench/peers.py (minutes of compiling).
+                    for module in CAPTURED_MODULES:
+                        wp.load_module(module, device=self.device)
+                    with wp.ScopedCapture(device=self.device, force_module_load=False) as capture:
                         self._control_step()
                     self._graph = capture.graph
                 except Exception as exc:  # a driver/toolkit without graph support: same launches, uncaptured

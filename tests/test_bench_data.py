@@ -26,3 +26,21 @@ def test_a_failing_generate_command_is_one_error_line(tmp_path, bench_script):
     data = bench_script("data")
     with pytest.raises(SystemExit, match=r"^error: mpd generate failed \(2\): .*batch"):
         data.bench_generate_command(tmp_path / "raw", "cpu", episodes=2, batch=0, workers=1, writers=None)
+
+
+def test_a_run_cut_short_still_reports_what_it_measured(bench_script):
+    # main() rewrites the section after every stage: a section with only the generation command says which stages
+    # were not reached instead of failing (a timeout on the GPU machine must not lose the stages done).
+    data = bench_script("data")
+    stages = dict.fromkeys(data.STAGES, 1.0)
+    generation = {"episodes": 10, "batch": 5, "workers": 1, "writers": 2, "seconds": 4.0, "written": 9, "rejected": 1,
+                  "episodes_per_s": 2.5, "paper_scale_minutes": 206.9, "stages": stages, "bytes_per_episode": 1e5,
+                  "command": "mpd generate --episodes 10", "command_seconds": 6.0, "startup_seconds": 1.5,
+                  "exit_seconds": 0.5}
+    text = data.render_section({"device": "cuda", "load_average": "0.10", "generation": generation})
+    assert "**6.0 s wall**: start-up 1.5 s, generation 4.0 s, exit 0.5 s" in text
+    for row in ("| generation with replayed physics | not reached", "| split | not reached",
+                "| loader, memory mode | not reached", "| loader, stream mode (stream grouped) | not reached"):
+        assert row in text
+    assert "Generation with the simulator, by stage (10 episodes, batch 5)" in text
+    assert "Generation with replayed physics, by stage" not in text

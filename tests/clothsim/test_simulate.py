@@ -498,3 +498,26 @@ def test_threads_split_the_batch_without_changing_it():
 def test_unknown_batch_grid_is_refused():
     with pytest.raises(ValueError, match="batch_grid must be one of hash, counting, got 'dense'"):
         ClothSolver(SMALL, SimConfig(), 1, episode_grids=False, batch_grid="dense")
+
+
+@pytest.mark.parametrize("batch_grid", ["counting", "hash"])
+def test_a_control_step_launches_only_from_the_modules_loaded_for_its_capture(batch_grid, monkeypatch):
+    # CUDA captures the parallel control step as a graph after loading CAPTURED_MODULES (not every imported Warp
+    # module: beside Newton that meant compiling all of Newton). A kernel launched from another module would fail
+    # the capture; the parallel schedule's launches on the CPU are the same launches.
+    import clothsim.solver
+    from clothsim.solver import CAPTURED_MODULES
+
+    solver, _ = _crumpled_solver(2, SimConfig(), episode_grids=False, batch_grid=batch_grid)
+    modules = set()
+    launch = wp.launch
+
+    def spy(kernel, *args, **kwargs):
+        modules.add(kernel.module.name)
+        return launch(kernel, *args, **kwargs)
+
+    monkeypatch.setattr(clothsim.solver.wp, "launch", spy)
+    solver.set_action(wp.array([[0.0, 0.004, 0.002], [0.003, 0.001, -0.002]], dtype=wp.vec3))
+    solver.step()
+    assert solver.rebuild_counts().min() >= 1  # the rebuild launches ran too
+    assert modules and modules <= {m.__name__ for m in CAPTURED_MODULES}
