@@ -481,6 +481,8 @@ class ClothSolver:
         self.stale = wp.ones(self.batch, dtype=wp.int32, device=dev)  # lists predating the episode: rebuild first
         self.rebuild_count = wp.zeros(self.batch, dtype=wp.int32, device=dev)
         self.rebuild_flag = wp.zeros(self.batch, dtype=wp.int32, device=dev)  # parallel schedule: rebuild now
+        self.settling = wp.ones(self.batch, dtype=wp.int32, device=dev)  # parallel settle: not yet at rest
+        self.settle_moved = wp.zeros(self.batch, dtype=wp.int32, device=dev)  # ... moved in this iteration
         self.bound_lo = wp.zeros(self.batch * DISPLACEMENT_LANES, dtype=wp.vec3, device=dev)
         self.bound_hi = wp.zeros_like(self.bound_lo)
         self._graph = None
@@ -697,25 +699,30 @@ class ClothSolver:
         self._settle(skip)
 
     def _settle(self, skip: float) -> None:
-        """Parallel schedule: the settle iterations on self.x (all of them: an iteration after the one that moved
-        nothing moves nothing, so this equals the serial schedule's early stop)."""
+        """Parallel schedule: the settle iterations on self.x, each episode's until one moves nothing (launched all
+        40 times, an episode at rest returning at once: the serial schedule's early stop, bit for bit)."""
         cfg, dev, p = self.config, self.device, self.num_particles
         if cfg.settle_iterations == 0:
             return
         self._rebuild_candidates(self.x, 0, skip)
+        n = self.num_vertices
+        wp.launch(parallel.settle_begin, dim=self.batch, device=dev, inputs=[self.settling, self.settle_moved])
         for r in range(cfg.settle_iterations):
             if r < cfg.settle_contact_iterations:
-                wp.launch(parallel.separate_particles, dim=p, device=dev,
+                wp.launch(parallel.settle_separate, dim=p, device=dev,
                           inputs=[self.x, self.inv_mass, self.candidates, self.candidate_count,
                                   cfg.max_contact_candidates, cfg.collision_distance,
-                                  self.settle_contact_activation], outputs=[self.x_tmp])
-                wp.copy(self.x, self.x_tmp)
+                                  self.settle_contact_activation, n, self.settling, self.settle_moved],
+                          outputs=[self.x_tmp])
+                wp.launch(parallel.settle_commit, dim=p, device=dev, inputs=[self.x_tmp, n, self.settling],
+                          outputs=[self.x])
             for first, count in self.edge_ranges:
-                wp.launch(parallel.limit_strain_color, dim=(self.batch, count), device=dev,
+                wp.launch(parallel.settle_strain_color, dim=(self.batch, count), device=dev,
                           inputs=[self.x, self.inv_mass, self.edge_i, self.edge_j, self.edge_rest,
-                                  self.settle_strain_limit, cfg.settle_omega, SETTLE_STRAIN_TOLERANCE, first,
-                                  self.num_vertices])
-            wp.launch(parallel.clamp_particles_to_ground, dim=p, device=dev, inputs=[self.x, self.inv_mass])
+                                  self.settle_strain_limit, cfg.settle_omega, SETTLE_STRAIN_TOLERANCE, first, n,
+                                  self.settling, self.settle_moved])
+            wp.launch(parallel.settle_clamp, dim=p, device=dev, inputs=[self.x, self.inv_mass, n, self.settling])
+            wp.launch(parallel.settle_progress, dim=self.batch, device=dev, inputs=[self.settling, self.settle_moved])
 
     def positions(self) -> np.ndarray:
         return self.x.numpy().reshape(self.batch, self.num_vertices, 3).copy()  # numpy() aliases CPU memory

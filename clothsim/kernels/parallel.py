@@ -76,20 +76,77 @@ def limit_strain_color(
                       num_vertices)
 
 
+# ------------------------------------------------------------------------------------------------
+#                                      Settle iterations, per episode until at rest
+# ------------------------------------------------------------------------------------------------
+# An episode's iteration that moves nothing leaves it at rest (the serial schedule stops there): `settling[b]` turns
+# 0 after it and every later launch returns at once for b. On an H100 the scripted episodes' settles moved anything
+# in ~3.4 of their 40 iterations (a CPU count over 6 episodes), so most of the settle's traffic is skipped.
+
 @wp.kernel
-def separate_particles(
+def settle_separate(
     x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), candidates: wp.array(dtype=wp.int32),
     candidate_count: wp.array(dtype=wp.int32), max_candidates: int, collision_distance: float, activation: float,
+    num_vertices: int, settling: wp.array(dtype=wp.int32), moved: wp.array(dtype=wp.int32),
     x_out: wp.array(dtype=wp.vec3),
 ):
-    separate_particle(wp.tid(), x, inv_mass, candidates, candidate_count, max_candidates, collision_distance,
-                      activation, x_out)
+    p = wp.tid()
+    b = p // num_vertices
+    if settling[b] == 0:
+        return
+    if separate_particle(p, x, inv_mass, candidates, candidate_count, max_candidates, collision_distance,
+                         activation, x_out) != 0:
+        moved[b] = 1  # any thread of the episode: the same value
 
 
 @wp.kernel
-def clamp_particles_to_ground(x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32)):
-    clamp_to_ground(wp.tid(), x, inv_mass)
+def settle_commit(x_out: wp.array(dtype=wp.vec3), num_vertices: int, settling: wp.array(dtype=wp.int32),
+                  x: wp.array(dtype=wp.vec3)):
+    # The Jacobi contact pass's result becomes the state (the settling episodes' particles only).
+    p = wp.tid()
+    if settling[p // num_vertices] == 1:
+        x[p] = x_out[p]
 
+
+@wp.kernel
+def settle_strain_color(
+    x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), pair_i: wp.array(dtype=wp.int32),
+    pair_j: wp.array(dtype=wp.int32), rest: wp.array(dtype=wp.float32), strain_limit: float, omega: float,
+    tolerance: float, first: int, num_vertices: int, settling: wp.array(dtype=wp.int32),
+    moved: wp.array(dtype=wp.int32),
+):
+    b, k = wp.tid()
+    if settling[b] == 0:
+        return
+    if limit_strain_pair(b, first + k, x, inv_mass, pair_i, pair_j, rest, strain_limit, omega, tolerance,
+                         num_vertices) != 0:
+        moved[b] = 1
+
+
+@wp.kernel
+def settle_clamp(x: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32), num_vertices: int,
+                 settling: wp.array(dtype=wp.int32)):
+    p = wp.tid()
+    if settling[p // num_vertices] == 1:
+        clamp_to_ground(p, x, inv_mass)
+
+
+@wp.kernel
+def settle_begin(settling: wp.array(dtype=wp.int32), moved: wp.array(dtype=wp.int32)):
+    b = wp.tid()
+    settling[b] = 1
+    moved[b] = 0
+
+
+@wp.kernel
+def settle_progress(settling: wp.array(dtype=wp.int32), moved: wp.array(dtype=wp.int32)):
+    # After an iteration: an episode that moved nothing in it is at rest (the serial schedule's break).
+    b = wp.tid()
+    settling[b] = moved[b]
+    moved[b] = 0
+
+
+# ------------------------------------------------------------------------------------------------
 
 @wp.kernel
 def finish_substep(x: wp.array(dtype=wp.vec3), x_out: wp.array(dtype=wp.vec3), inv_mass: wp.array(dtype=wp.float32),

@@ -521,3 +521,19 @@ def test_a_control_step_launches_only_from_the_modules_loaded_for_its_capture(ba
     solver.step()
     assert solver.rebuild_counts().min() >= 1  # the rebuild launches ran too
     assert modules and modules <= {m.__name__ for m in CAPTURED_MODULES}
+
+
+def test_parallel_settle_leaves_an_episode_alone_once_at_rest():
+    # The parallel schedule launches all settle iterations, but an episode whose iteration moved nothing is at rest
+    # (the serial schedule stops there) and the later launches skip it: a cloth lying still is at rest after its
+    # first iteration, a crumpled one keeps settling for longer. Bitwise equality with the serial schedule is
+    # test_serial_cpu_schedule_equals_parallel_schedule's and test_one_launch_control_step_equals_substep_launches'.
+    cfg = SimConfig(settle_iterations=3, settle_contact_iterations=3)
+    crumpled, _ = _crumpled_solver(1, cfg, episode_grids=False)
+    flat = ClothSolver(SMALL, cfg, 1, episode_grids=False)
+    flat.reset(SMALL.rest_positions[None], np.zeros((1, SMALL.num_vertices), bool))
+    for solver in (crumpled, flat):
+        solver.set_action(wp.zeros(1, dtype=wp.vec3))
+        solver.step()
+    assert flat.settling.numpy().tolist() == [0]  # at rest: nothing moved
+    assert crumpled.settling.numpy().tolist() == [1]  # still moving in its third iteration
