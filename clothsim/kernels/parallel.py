@@ -80,8 +80,8 @@ def limit_strain_color(
 #                                      Settle iterations, per episode until at rest
 # ------------------------------------------------------------------------------------------------
 # An episode's iteration that moves nothing leaves it at rest (the serial schedule stops there): `settling[b]` turns
-# 0 after it and every later launch returns at once for b. On an H100 the scripted episodes' settles moved anything
-# in ~3.4 of their 40 iterations (a CPU count over 6 episodes), so most of the settle's traffic is skipped.
+# 0 after it and every later launch returns at once for b. Over the scripted episodes the settles moved anything
+# in ~3.4 of their 40 iterations (counted on the CPU, 6 episodes), so most of the settle's traffic is skipped.
 
 @wp.kernel
 def settle_separate(
