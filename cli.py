@@ -122,6 +122,9 @@ def generate_cmd(
     seed: int = typer.Option(0, help="Dataset seed: episode i depends only on (seed, i)."),
     workers: int = typer.Option(1, help="Parallel simulator processes (CPU)."),
     writers: int | None = typer.Option(None, help="Threads writing shards beside the simulation (default: up to 4)."),
+    writer_processes: bool | None = typer.Option(
+        None, "--writer-processes/--writer-threads",
+        help="Writers as processes, the shards in shared memory (default on a GPU with 2+ writers) or threads."),
     tasks: list[str] | None = typer.Option(None, help="Subset of tasks (repeat or comma-separate)."),
     shard_size: int = typer.Option(256, help="Episodes per zarr shard."),
     shard_index: int = typer.Option(0, help="This job's part when the job is split (0-based)."),
@@ -141,7 +144,7 @@ def generate_cmd(
         kwargs.update(sim_config=cfg.sim, template=make_template(cfg.template), max_attempts=cfg.generate.max_attempts)
     summary = generate(
         out_dir=out, episodes=episodes, seed=seed, device=device, batch=batch, workers=workers, writers=writers,
-        tasks=_parse_tasks(tasks), shard_size=shard_size, shard_index=shard_index, num_shards=num_shards, **kwargs,
+        writer_processes=writer_processes, tasks=_parse_tasks(tasks), shard_size=shard_size, shard_index=shard_index, num_shards=num_shards, **kwargs,
     )
     typer.echo(
         f"episodes written {summary['written']}, rejected {summary['rejected']}, "

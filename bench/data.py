@@ -103,7 +103,8 @@ def generation_result(s: dict, episodes: int, batch: int, workers: int) -> dict:
     """The benchmark's record of one generation run from generate()'s summary."""
     simulated = s["written"] + s["rejected"]
     rate = simulated / s["seconds"]
-    return {"episodes": episodes, "batch": batch, "workers": workers, "writers": s["writers"], "seconds": s["seconds"],
+    return {"episodes": episodes, "batch": batch, "workers": workers, "writers": s["writers"],
+            "writer_processes": s.get("writer_processes", False), "seconds": s["seconds"],
             "written": s["written"], "rejected": s["rejected"], "episodes_per_s": rate,
             "paper_scale_minutes": PAPER_EPISODES / rate / 60.0, "stages": s["stages"],
             "bytes_per_episode": s["bytes"] / s["written"] if s["written"] else None}
@@ -117,11 +118,11 @@ def bench_generation(out: Path, device: str, episodes: int, batch: int, workers:
 
 
 def bench_generate_command(out: Path, device: str, episodes: int, batch: int, workers: int,
-                           writers: int | None) -> dict:
+                           writers: int | None, extra: tuple[str, ...] = ()) -> dict:
     """`mpd generate` in a fresh process, timed from outside; its wall split at the run log's first and last events
     (generate.jsonl: wall-clock times, as here) into start-up, generation and exit."""
     args = ["generate", "--episodes", str(episodes), "--device", device, "--batch", str(batch), "--workers",
-            str(workers), *(["--writers", str(writers)] if writers is not None else [])]
+            str(workers), *(["--writers", str(writers)] if writers is not None else []), *extra]
     cmd = [sys.executable, str(REPO / "cli.py"), *args, "--out", str(out)]
     wp.init()  # sets kernel_cache_dir (a no-op after warm_up)
     cache = Path(wp.config.kernel_cache_dir)  # <WARP_CACHE_PATH>/<version>: where warm_up compiled the kernels
@@ -231,13 +232,18 @@ def render_section(r: dict) -> str:
     if g:
         lines += [
             f"| generation (40x40 cloth, 38 frames; simulate + checks + zarr write) | **{g['episodes_per_s']:.2f} "
-            f"episodes/s** (batch {g['batch']}, workers {g['workers']}, {g['episodes']} episodes, {g['rejected']} "
+            f"episodes/s** (batch {g['batch']}, workers {g['workers']}, {g['writers']} writer "
+            f"{'processes' if g.get('writer_processes') else 'threads'}, {g['episodes']} episodes, {g['rejected']} "
             f"rejected) |",
             f"| paper scale (31,034 episodes) at that rate | {g['paper_scale_minutes']:.1f} min |",
             f"| the whole command (`{g['command']}`, a fresh process) | **{g['command_seconds']:.1f} s wall**: "
             f"start-up {g['startup_seconds']:.1f} s, generation {g['seconds']:.1f} s, exit {g['exit_seconds']:.1f} s |"]
     else:
         lines.append(f"| generation (`mpd generate`, a fresh process) | {NOT_REACHED} |")
+    gt = r.get("generation_threads")
+    if gt:
+        lines.append(f"| the same command with `--writer-threads` (`{gt['command']}`) | **{gt['command_seconds']:.1f} s "
+                     f"wall**: generation {gt['seconds']:.1f} s, {gt['episodes_per_s']:.2f} episodes/s |")
     if rp:
         lines += [
             f"| generation with replayed physics (every stage but the simulator) | {rp['episodes_per_s']:.1f} "
@@ -262,7 +268,8 @@ def render_section(r: dict) -> str:
         lines.append(f"| loader, stream mode (DataLoader, batch {st['batch']}, {st['workers']} workers, "
                      f"{st['order']}) | {st['windows_per_s']:,.0f} windows/s ({st['ms_per_batch']:.1f} ms/batch) |"
                      if st else f"| loader, stream mode ({key.replace('_', ' ')}) | {NOT_REACHED} |")
-    for title, run in (("Generation with the simulator", g), ("Generation with replayed physics", rp)):
+    for title, run in (("Generation with the simulator", g), ("The same with writer threads", gt),
+                       ("Generation with replayed physics", rp)):
         if run:
             lines += ["", f"{title}, by stage ({run['written'] + run['rejected']} episodes, batch {run['batch']}):",
                       "", "| stage | seconds | ms / episode | of wall | what |", "|---|---:|---:|---:|---|",
@@ -282,7 +289,12 @@ def main() -> None:
     p.add_argument("--batch", type=int, default=None, help="simulation batch (cpu 4, cuda 4096)")
     p.add_argument("--workers", type=int, default=None, help="CPU generation processes (cpu: all cores)")
     p.add_argument("--writers", type=int, default=None, help="shard writer threads (default: generate's)")
-    p.add_argument("--replay-episodes", type=int, default=None, help="replayed episodes (cpu 1024, cuda 8192)")
+    p.add_argument("--replay-episodes", type=int, default=None,
+                   help="replayed episodes (cpu 1024, cuda 8192); 0: no replay, the split and loader read the "
+                        "command's own data set")
+    p.add_argument("--writer-threads-too", action="store_true",
+                   help="last, time the command again with --writer-threads (the same data, shard writers as "
+                        "threads instead of the GPU default's processes)")
     p.add_argument("--replay-batch", type=int, default=None, help="replay batch (cpu 256, cuda: --batch)")
     p.add_argument("--loader-batch", type=int, default=256)
     p.add_argument("--stream-workers", type=int, default=min(8, os.cpu_count() or 1))
@@ -294,7 +306,7 @@ def main() -> None:
     episodes = args.episodes or (4096 if cuda else 8)
     batch = args.batch or (4096 if cuda else 4)
     workers = args.workers or (1 if cuda else min(os.cpu_count() or 1, max(1, episodes // batch)))
-    replay_episodes = args.replay_episodes or (8192 if cuda else 1024)
+    replay_episodes = (8192 if cuda else 1024) if args.replay_episodes is None else args.replay_episodes
     replay_batch = args.replay_batch or (batch if cuda else 256)
 
     result = {"device": "cuda" if cuda else "cpu", "load_average": f"{os.getloadavg()[0]:.2f}"}
@@ -316,15 +328,18 @@ def main() -> None:
         t = time.perf_counter()
         done("generation", bench_generate_command(tmp / "raw", args.device, episodes, batch, workers, args.writers),
              t)
-        shutil.rmtree(tmp / "raw")  # at the paper's size 17 GB: the replay and its split need the disk
+        source = tmp / "raw"
+        if replay_episodes:
+            shutil.rmtree(tmp / "raw")  # at the paper's size 17 GB: the replay and its split need the disk
+            t = time.perf_counter()
+            library = simulate(list(range(6)), seed=0, template=grid_template(), device=args.device,
+                               threads=1 if cuda else min(6, os.cpu_count() or 1)).positions  # (6, T, N, 3)
+            with replayed_physics(library):
+                done("replay", bench_generation(tmp / "replay", args.device, replay_episodes, replay_batch, 1,
+                                                args.writers), t)
+            source = tmp / "replay"
         t = time.perf_counter()
-        library = simulate(list(range(6)), seed=0, template=grid_template(), device=args.device,
-                           threads=1 if cuda else min(6, os.cpu_count() or 1)).positions  # (6, T, N, 3)
-        with replayed_physics(library):
-            done("replay", bench_generation(tmp / "replay", args.device, replay_episodes, replay_batch, 1,
-                                            args.writers), t)
-        t = time.perf_counter()
-        done("split", bench_split(tmp / "replay", tmp / "splits"), t)
+        done("split", bench_split(source, tmp / "splits"), t)
         train = split_store(tmp / "splits", "train")
         t = time.perf_counter()
         done("memory", bench_memory(train, args.device, args.loader_batch, iters=200 if cuda else 50), t)
@@ -333,6 +348,12 @@ def main() -> None:
         t = time.perf_counter()
         done("stream_grouped", bench_stream(train, args.loader_batch, args.stream_workers, max_batches=10,
                                             grouped=True), t)
+        if args.writer_threads_too:
+            shutil.rmtree(tmp / "splits")  # the disk: a second 17 GB
+            shutil.rmtree(source)
+            t = time.perf_counter()
+            done("generation_threads", bench_generate_command(tmp / "raw-threads", args.device, episodes, batch,
+                                                              workers, args.writers, ("--writer-threads",)), t)
     section = render_section(result)
     print(section)
     print(f"wrote {args.out}")

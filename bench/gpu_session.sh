@@ -54,9 +54,9 @@ case "$part" in
     piece 40 profile-sim python3 bench/sim_profile.py --device cuda --batch 1 1024 --steps 3
     piece 60 profile-query python3 bench/candidate_query.py --device cuda --batch 1024 4096
     ;;
-  data)  # ~35 GB on disk; at 2,048 per batch the simulation of one batch overlaps the writing of the last
+  data)  # the paper's 31,034 (17 GB), its split (17 GB more) and loader, then the command with writer threads
     piece 540 bench-data python3 bench/data.py --device cuda --episodes 31034 --batch 2048 --writers 8 \
-      --replay-episodes 31034 --replay-batch 2048
+      --replay-episodes 0 --writer-threads-too
     ;;
   train)  # the h100 config's three models; the paper's DiT-B pair; the same Residual DiT at width 768 (MFU)
     piece 150 bench-train python3 bench/train.py --device cuda --compile blocks --batch 256 --steps 10

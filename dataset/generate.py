@@ -42,6 +42,7 @@ from dataset.raw import (
     RawDataset,
     shard_name,
 )
+from dataset.shard_processes import SharedPositions, SharedPositionsPool, start_writer, write_shared
 from dataset.shards import (
     package_versions,
     remove_stale_temps,
@@ -67,6 +68,7 @@ class _Job:
     batch: int
     plan: EpisodePlan
     writers: int = 1
+    writer_processes: bool = False  # writers are processes (dataset.shard_processes), not threads
     shard_attrs: dict = field(default_factory=dict)
 
 
@@ -74,9 +76,12 @@ class _ShardBuffer:
     """One shard's slots while they are simulated: each accepted episode is copied into its slot's row of arrays
     allocated for the whole shard (so the batch's host buffer can be reused and the write needs no stacking)."""
 
-    def __init__(self, index: int, slots: range, num_frames: int, num_vertices: int) -> None:
+    def __init__(self, index: int, slots: range, num_frames: int, num_vertices: int,
+                 shared: SharedPositionsPool | None = None) -> None:
         self.index, self.slots = index, slots
         self.shape = (len(slots), num_frames, num_vertices)
+        self.shared = shared  # where the positions come from for a writer process (None: the heap)
+        self.shared_positions: SharedPositions | None = None
         self.episodes: Episodes | None = None  # allocated at the first accepted episode
         self.accepted: list[int] = []  # slots
         self.rejected: list[dict] = []  # {"slot", "episode_id", "reason"}
@@ -86,6 +91,9 @@ class _ShardBuffer:
         """Copy episode j of the simulator's batch `out` into `slot`'s row."""
         if self.episodes is None:
             self.episodes = Episodes.allocate(*self.shape)
+            if self.shared is not None:
+                self.shared_positions = self.shared.take(self.shape)
+                self.episodes.positions = self.shared_positions.array
         row = slot - self.slots.start
         e = self.episodes
         e.positions[row], e.actions[row], e.grasp_mask[row] = out.positions[j], out.actions[j], out.grasp_mask[j]
@@ -96,9 +104,21 @@ class _ShardBuffer:
         """The accepted episodes in slot order (the shard's rows)."""
         if self.episodes is None:
             return Episodes.allocate(0, *self.shape[1:])
+        rows = self.rows()
+        return self.episodes if rows is None else self.episodes.select(rows)
+
+    def rows(self) -> np.ndarray | None:
+        """The accepted rows in slot order, None when every slot was accepted."""
         if len(self.accepted) == len(self.slots):
-            return self.episodes
-        return self.episodes.select(np.sort(np.asarray(self.accepted)) - self.slots.start)
+            return None
+        return np.sort(np.asarray(self.accepted, np.int64)) - self.slots.start
+
+    def release(self) -> None:
+        """Give the shared-memory positions back to their pool (once written, or when the shard is abandoned)."""
+        if self.shared_positions is not None:
+            self.episodes = None
+            self.shared.give(self.shared_positions)
+            self.shared_positions = None
 
     @property
     def done(self) -> bool:
@@ -125,11 +145,16 @@ def generation_key(params: dict) -> str:
 
 def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", batch: int = 64, workers: int = 1,
              tasks=None, shard_size: int = 256, shard_index: int = 0, num_shards: int = 1, sim_config=None,
-             template=None, progress: bool = True, max_attempts: int = 3, writers: int | None = None) -> dict:
+             template=None, progress: bool = True, max_attempts: int = 3, writers: int | None = None,
+             writer_processes: bool | None = None) -> dict:
     """Simulate episode slots 0..episodes-1 (this job's shards) into `out_dir`; skip shards already complete.
 
     writers: threads writing finished shards beside the simulation (default: min(4, cores) in one process, 1 per
-    worker process); like batch and workers, it never changes the data.
+    worker process); writer_processes: processes instead, the shards' positions in shared memory
+    (`dataset.shard_processes`; default on a GPU with 2 or more writers, where the threads' zarr writes hold the
+    interpreter the simulation loop runs in; threads where /dev/shm has too little room). Like batch and workers,
+    neither changes the data. Writer and worker processes are spawned: a script that calls `generate` must guard its
+    entry point (`if __name__ == "__main__":`), as multiprocessing requires.
     Returns {written, rejected, shortfall, skipped, bytes, shards_written, seconds, episodes_per_s, out_dir,
     writers, stages} (stages: seconds per generation stage, see _Stages).
     """
@@ -146,6 +171,10 @@ def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", b
         raise ValueError(f"workers > 1 runs CPU processes; on {device} raise --batch instead")
     writers = (1 if workers > 1 else min(4, os.cpu_count() or 1)) if writers is None else positive_int("writers",
                                                                                                        writers)
+    if writer_processes is None:
+        writer_processes = writers > 1 and workers == 1 and not str(device).startswith("cpu")
+    elif not isinstance(writer_processes, bool):
+        raise ValueError(f"writer_processes must be true or false, got {writer_processes!r}")
     sim_config = SimConfig() if sim_config is None else sim_config
     sim_config.validate()
     if sim_config.episode_frames < WINDOW_FRAMES:
@@ -168,8 +197,11 @@ def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", b
     for k in todo:
         remove_stale_temps(raw.shards_dir, shard_name(k))
 
+    writer_note = ""
+    if writer_processes:
+        writer_processes, writer_note = _shared_memory_fits(batch, plan.shard_size, writers, sim_config, template)
     job = _Job(out_dir=str(out_dir), seed=int(seed), template=template, sim_config=sim_config, device=str(device),
-               batch=int(batch), plan=plan, writers=writers,
+               batch=int(batch), plan=plan, writers=writers, writer_processes=writer_processes,
                shard_attrs={"kind": SHARD_KIND, "generation_key": key, "seed": int(seed), "tasks": list(tasks),
                             "sim_config": params["sim_config"], "template_hash": params["template_hash"],
                             "versions": package_versions()})
@@ -177,7 +209,8 @@ def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", b
                "bytes": 0, "shards_written": 0}
     log = _JsonlLog(out_dir / "generate.jsonl")
     log.write(event="start", shard_index=shard_index, num_shards=num_shards, todo_shards=len(todo),
-              device=str(device), batch=batch, workers=workers, writers=writers, params=params)
+              device=str(device), batch=batch, workers=workers, writers=writers, writer_processes=writer_processes,
+              **({"writer_note": writer_note} if writer_note else {}), params=params)
     total_slots = sum(len(plan.shard_slots(k)) for k in todo)
     t0 = time.perf_counter()
 
@@ -197,10 +230,32 @@ def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", b
 
     seconds = time.perf_counter() - t0
     summary.update(seconds=seconds, episodes_per_s=(summary["written"] + summary["shortfall"]) / max(seconds, 1e-9),
-                   out_dir=str(out_dir), writers=writers, stages=stages.seconds)
+                   out_dir=str(out_dir), writers=writers, writer_processes=writer_processes, stages=stages.seconds)
     log.write(event="end", **summary)
     refresh_manifest_summary(out_dir)
     return summary
+
+
+def _shared_memory_fits(batch: int, shard_size: int, writers: int, sim_config, template) -> tuple[bool, str]:
+    """Whether /dev/shm holds twice the shards' positions that can be in memory at once (those queued for the
+    writers and those being filled), with a note saying why not; a container's 64 MB /dev/shm does not."""
+    shm = Path("/dev/shm")
+    per_shard = shard_size * int(sim_config.episode_frames) * int(template.num_vertices) * 12
+    in_memory = _max_queued(batch, shard_size, writers) + -(-batch // shard_size) + 1
+    need = 2 * in_memory * per_shard
+    if not shm.is_dir():
+        return False, "no /dev/shm: writer threads"
+    free = shutil.disk_usage(shm).free
+    if free < need:
+        return False, (f"/dev/shm has {free / 2**20:,.0f} MiB free, writer processes need ~{need / 2**20:,.0f}: "
+                       "writer threads")
+    return True, ""
+
+
+def _max_queued(batch: int, shard_size: int, writers: int) -> int:
+    """Finished shards waiting for (or in) a write at most: two per writer, or two batches' worth."""
+    per_batch = -(-batch // shard_size) + 1
+    return max(2 * writers, 2 * per_batch)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -319,10 +374,10 @@ def _simulate_shards(job: _Job, shards: list[int], advance: Callable[[int], None
 
     plan, t, n = job.plan, int(job.sim_config.episode_frames), int(job.template.num_vertices)
     runner = sim.EpisodeRunner(job.template, job.sim_config, job.device)
-    buffers = {k: _ShardBuffer(k, plan.shard_slots(k), t, n) for k in shards}
+    pool = SharedPositionsPool() if job.writer_processes else None
+    buffers = {k: _ShardBuffer(k, plan.shard_slots(k), t, n, shared=pool) for k in shards}
     pending: deque[tuple[int, int]] = deque((slot, 0) for k in shards for slot in plan.shard_slots(k))
-    per_batch = -(-job.batch // plan.shard_size) + 1
-    writer = _ShardWriters(job, max_queued=max(2 * job.writers, 2 * per_batch), stages=stages)
+    writer = _ShardWriters(job, max_queued=_max_queued(job.batch, plan.shard_size, job.writers), stages=stages)
 
     def next_batch():
         if not pending:
@@ -334,6 +389,20 @@ def _simulate_shards(job: _Job, shards: list[int], advance: Callable[[int], None
         return take, planned
 
     launcher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-launch")
+    try:
+        yield from _run_batches(job, runner, buffers, pending, next_batch, writer, launcher, advance, stages)
+    finally:
+        for buf in buffers.values():  # shards never handed to a writer (a failure mid-run)
+            buf.release()
+        if pool is not None:
+            pool.close()  # after the writers' shutdown (`_run_batches` leaves their context first)
+    stages.add(runner.seconds)
+
+
+def _run_batches(job: _Job, runner, buffers: dict, pending: deque, next_batch, writer, launcher, advance,
+                 stages: _Stages):
+    """`_simulate_shards`' loop: launch, collect, sort, hand finished shards to the writers."""
+    plan = job.plan
     with writer, launcher:
         current = next_batch()  # (slots with their attempt, PlannedBatch)
         if current is not None:
@@ -357,7 +426,6 @@ def _simulate_shards(job: _Job, shards: list[int], advance: Callable[[int], None
                 upcoming, following = following, next_batch()
             current, upcoming = upcoming, following
         yield from writer.drain()
-    stages.add(runner.seconds)
 
 
 def _sort_outcomes(plan: EpisodePlan, buffers: dict, take: list[tuple[int, int]], out) -> tuple[list, int]:
@@ -381,14 +449,18 @@ def _sort_outcomes(plan: EpisodePlan, buffers: dict, take: list[tuple[int, int]]
 
 
 class _ShardWriters:
-    """Writes finished shards on `job.writers` threads while simulation goes on (zarr's compression and file writes
-    release the GIL), at most `max_queued` at a time (each holds its shard's episodes in memory). Every write is
-    atomic on its own; on an error in the simulation loop the shards already handed over are still written."""
+    """Writes finished shards on `job.writers` threads, or processes (`job.writer_processes`), while simulation goes
+    on, at most `max_queued` at a time (each holds its shard's episodes in memory). Every write is atomic on its own;
+    on an error in the simulation loop the shards already handed over are still written."""
 
     def __init__(self, job: _Job, max_queued: int, stages: _Stages) -> None:
         self.job, self.max_queued, self.stages = job, max_queued, stages
-        self.pool = ThreadPoolExecutor(max_workers=job.writers, thread_name_prefix="shard-writer")
-        self.futures: deque = deque()  # in submission order
+        if job.writer_processes:
+            self.pool = ProcessPoolExecutor(max_workers=job.writers, mp_context=mp.get_context("spawn"),
+                                            initializer=start_writer)
+        else:
+            self.pool = ThreadPoolExecutor(max_workers=job.writers, thread_name_prefix="shard-writer")
+        self.futures: deque = deque()  # (future, shard buffer), in submission order
         self.results: list[dict] = []  # collected, not yet handed out
 
     def __enter__(self) -> _ShardWriters:
@@ -396,16 +468,26 @@ class _ShardWriters:
 
     def __exit__(self, *exc) -> None:
         self.pool.shutdown(wait=True)
+        for _, buf in self.futures:  # written (or failed) but never collected: an error elsewhere
+            buf.release()
 
     def submit(self, buf: _ShardBuffer) -> None:
         with self.stages.timed("write_wait"):
             while len(self.futures) >= self.max_queued:
                 self._collect_oldest()
-        self.futures.append(self.pool.submit(_write_shard, self.job, buf))
+        if self.job.writer_processes:
+            e, rows = buf.episodes, buf.rows()
+            small = None if e is None else {name: arr for name, arr in e.arrays().items() if name != "positions"}
+            block = None if buf.shared_positions is None else buf.shared_positions.name
+            future = self.pool.submit(write_shared, self.job.out_dir, buf.index, block, (*buf.shape, 3), small,
+                                      None if rows is None else rows.tolist(), _shard_attrs(self.job, buf))
+        else:
+            future = self.pool.submit(_write_shard, self.job, buf)
+        self.futures.append((future, buf))
 
     def finished(self) -> list[dict]:
         """Results of the writes finished so far, oldest first (does not wait)."""
-        while self.futures and self.futures[0].done():
+        while self.futures and self.futures[0][0].done():
             self._collect_oldest()
         results, self.results = self.results, []
         return results
@@ -418,20 +500,32 @@ class _ShardWriters:
         return self.finished()
 
     def _collect_oldest(self) -> None:
-        result = self.futures.popleft().result()  # re-raises a failed write
-        self.stages.seconds["write"] += result.pop("seconds")
-        self.results.append(result)
+        future, buf = self.futures.popleft()
+        try:
+            result = future.result()  # re-raises a failed write
+        finally:
+            buf.release()
+        self.stages.seconds["write"] += result["seconds"]
+        self.results.append(_shard_result(buf, result))
+
+
+def _shard_attrs(job: _Job, buf: _ShardBuffer) -> dict:
+    return {**job.shard_attrs, "shard": buf.index, "slot_range": [buf.slots.start, buf.slots.stop],
+            "num_episodes": len(buf.accepted), "rejected": buf.rejected, "shortfall_slots": sorted(buf.shortfall)}
+
+
+def _shard_result(buf: _ShardBuffer, written: dict) -> dict:
+    return {"shard": buf.index, "written": written["written"], "rejected": len(buf.rejected),
+            "shortfall": len(buf.shortfall), "bytes": written["bytes"]}
 
 
 def _write_shard(job: _Job, buf: _ShardBuffer) -> dict:
+    """A writer thread's write: {written, bytes, seconds}."""
     start = time.perf_counter()
     episodes = buf.written()
     path = Path(job.out_dir) / SHARDS_DIR / shard_name(buf.index)
-    attrs = {**job.shard_attrs, "shard": buf.index, "slot_range": [buf.slots.start, buf.slots.stop],
-             "num_episodes": len(episodes), "rejected": buf.rejected, "shortfall_slots": sorted(buf.shortfall)}
-    write_episode_group(path, episodes, attrs)
-    return {"shard": buf.index, "written": len(episodes), "rejected": len(buf.rejected),
-            "shortfall": len(buf.shortfall), "bytes": store_bytes(path), "seconds": time.perf_counter() - start}
+    write_episode_group(path, episodes, _shard_attrs(job, buf))
+    return {"written": len(episodes), "bytes": store_bytes(path), "seconds": time.perf_counter() - start}
 
 
 # ------------------------------------------------------------------------------------------------

@@ -86,3 +86,18 @@ def test_mpd_uses_the_kernel_cache_make_uses(tmp_path):
     mine = subprocess.run([sys.executable, "-c", code], env={**env, "WARP_CACHE_PATH": str(tmp_path / "own")},
                           capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1], check=True)
     assert mine.stdout.strip() == str(tmp_path / "own")
+
+
+def test_generate_writes_through_writer_processes_when_asked(tmp_path):
+    # --writer-processes (the GPU default with 2+ writers) on the CPU, with the smoke config's small cloth: the run
+    # log records the choice, the data set is complete.
+    import json
+
+    out = tmp_path / "raw"
+    result = runner.invoke(app, ["generate", "--episodes", "3", "--batch", "3", "--writers", "2", "--writer-processes",
+                                 "--shard-size", "2", "--config", "smoke", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "episodes written 3" in result.output
+    start = json.loads((out / "generate.jsonl").read_text().splitlines()[0])
+    assert start["writer_processes"] is True and start["writers"] == 2
+    assert sorted(p.name for p in (out / "shards").iterdir()) == ["shard-00000.zarr", "shard-00001.zarr"]
