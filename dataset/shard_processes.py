@@ -54,8 +54,8 @@ class SharedPositions:
 
 
 class SharedPositionsPool:
-    """Blocks reused from shard to shard: a fresh block's pages are faulted in (and zeroed) on first touch, which
-    made copying episodes into new blocks ~5x slower than into reused ones on the 2-core VM. A block goes back to
+    """Blocks reused from shard to shard: a fresh block's pages are faulted in (and zeroed) on first touch (on the
+    2-core VM sorting 1,024 episodes into fresh blocks took 2.3 s, into heap buffers 0.2-0.7 s). A block goes back to
     the pool once its write returned (the writer has closed its mapping by then); rows a shard does not accept are
     never read, so a reused block needs no clearing."""
 
