@@ -2,9 +2,9 @@
 
     python bench/candidate_query.py --device cuda --batch 1024 4096
 
-`candidates.collect_candidates` takes ~40 % of a batch-1,024 control step on the H100 (results/profile-sim.md). To
-see which part of it, this builds the batch's hash grid as `ClothSolver` does on CUDA (one `wp.HashGrid` over every
-cloth, each shifted to its own cells) from mid-motion diagonal folds (`clothsim.bench.mid_motion_solver`, a few
+`candidates.collect_candidates` took ~40 % of a batch-1,024 control step on the H100 at b68dadb, when it was CUDA's
+schedule (results/profile-sim.md; the counting grid replaced it). To see which part of it, this builds the batch's
+hash grid as `ClothSolver(batch_grid="hash")` does (one `wp.HashGrid` over every cloth, each shifted to its own cells) from mid-motion diagonal folds (`clothsim.bench.mid_motion_solver`, a few
 control steps in), flags every episode for a rebuild, and times four kernels over every particle:
 
     walk   the hash-grid query alone, counting the points it returns (no position read)

@@ -97,11 +97,13 @@ two particles can then have closed in by more than the skin, so the lists hold e
 and the trajectories are bit-identical to lists rebuilt before every contact pass. Over the scripted episodes that
 takes ~3-4 rebuilds per control step in folds and ~10 in lifts (the draped and the lying parts move apart), against
 10 for the fixed cadence of every 4 substeps used before, which missed contacts in lifts (swinging layers closing
-faster than 0.75 m/s) and still rebuilt a cloth lying still. The grid: on CUDA one `wp.HashGrid` over the batch,
-built before every contact pass and queried for the episodes due, each cloth shifted by whole cells to its own region
-of the periodic grid (`grid_cloth_offsets`), which is sized to the batch (`hash_grid_dims`) so that cloths rarely
-share a cell; the query skips other episodes' points by index (an ungrouped grid: no binary search of (cell, episode)
-keys per cell, and half the sort); on the CPU a dense grid per episode, counting-sorted by one thread
+faster than 0.75 m/s) and still rebuilt a cloth lying still. The grid: on CUDA (since 6855aee) a counting-sorted
+cell table of the due episodes' particles only, each pair tested once (`kernels/counting_grid.py`; 28,188 against
+22,851 env-steps/s at batch 4,096 on an H100). Before it, and still as `batch_grid="hash"`: one `wp.HashGrid` over the
+batch, built before every contact pass and queried for the episodes due, each cloth shifted by whole cells to its own
+region of the periodic grid (`grid_cloth_offsets`), which is sized to the batch (`hash_grid_dims`) so that cloths
+rarely share a cell; the query skips other episodes' points by index (an ungrouped grid: no binary search of (cell,
+episode) keys per cell, and half the sort). On the CPU a dense grid per episode, counting-sorted by one thread
 (`episode_grids`). Querying a hash grid every substep, as before the lists, was half of a CPU substep.
 
 Grasped vertices have inverse mass 0 and sit on the commanded path: at substep k of n they are at
