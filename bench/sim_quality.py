@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -36,13 +37,18 @@ particles the self-collision must space (material distance >= 2 collision distan
 def quality_rows(seeds: list[int], device: str, threads: int) -> list[dict]:
     template, config = grid_template(), SimConfig()
     rows = []
+    start = time.perf_counter()
     for seed in seeds:
         episodes = simulate([0, 1, 2], seed=seed, template=template, config=config, device=device,
                             tasks=[0, 1, 2], threads=threads)
+        simulated = time.perf_counter()
         for b in range(len(episodes)):
             rows.append({"seed": seed, "task": TASK_NAMES[int(episodes.task[b])], "valid": bool(episodes.valid[b]),
                          "reason": episodes.reject_reason[b],
                          **episode_figures(episodes.positions[b], template, config)})
+        # a line per seed: a run stopped by a timeout still shows how far it got and where the time went
+        print(f"seed {seed}: simulated by {simulated - start:.1f} s, figures by {time.perf_counter() - start:.1f} s",
+              flush=True)
     return rows
 
 
