@@ -116,11 +116,20 @@ def model_from_checkpoint(ckpt: dict, path: str | Path, kind: str, graph: MeshGr
     """The `kind` model of a loaded checkpoint in eval mode, built from the config it stores (EMA weights when kept
     and `ema`). No check of what it was trained on: `load_trained` makes those for a run's checkpoints."""
     model = build_model(kind, dataclass_from_dict(ExperimentConfig, ckpt["config"]), graph.to(device))
-    weights = ckpt["ema"] if ema and ckpt.get("ema") is not None else ckpt.get("model")
-    if weights is None:
-        raise ValueError(f"checkpoint {path} keeps only EMA weights (export_ema_only); load it with ema=True")
-    model.load_state_dict(weights)
+    model.load_state_dict(checkpoint_weights(ckpt, path, ema))
     return model.to(device).eval().requires_grad_(False)
+
+
+def checkpoint_weights(ckpt: dict, path: str | Path, ema: bool = True) -> dict:
+    """The state dict a loaded checkpoint's model is built from: its EMA weights where kept (and `ema`), else the
+    model's; one line naming the file when it has neither (or only EMA weights and not `ema`)."""
+    if ema and ckpt.get("ema") is not None:
+        return ckpt["ema"]
+    if ckpt.get("model") is not None:
+        return ckpt["model"]
+    if ckpt.get("ema") is not None:
+        raise ValueError(f"checkpoint {path} keeps only EMA weights (export_ema_only); load it with ema=True")
+    raise ValueError(f"checkpoint {path} holds no weights")
 
 
 def warm_start(model: nn.Module, path: str | Path, kind: str, template_hash: str, config: dict | None = None,
@@ -133,9 +142,7 @@ def warm_start(model: nn.Module, path: str | Path, kind: str, template_hash: str
     reasons = [] if config is None else model_mismatches(ckpt, Path(path), kind, config)
     if reasons:
         raise ValueError(f"{setting} {path} does not fit this {kind} model: {'; '.join(reasons)}")
-    weights = ckpt["ema"] if ckpt.get("ema") is not None else ckpt.get("model")
-    if weights is None:
-        raise ValueError(f"checkpoint {path} holds no weights")
+    weights = checkpoint_weights(ckpt, path)
     reference = model.state_dict()
     try:
         model.load_state_dict({k: v.to(reference[k].dtype) if k in reference else v for k, v in weights.items()})

@@ -299,3 +299,16 @@ def test_a_warm_start_must_be_found_and_be_this_model_and_other_data_is_recorded
     split(data / "data" / "raw", splits_dir(other), fractions=(0.34, 0.33, 0.33), stride=2, seed=1, progress=False)
     train_stage(_warm_config(origin), other, "prior", progress=False)
     assert load_file(checkpoint_path(other, "prior"))["origin"]["other_data"] == [str(origin)]
+
+
+def test_checkpoint_weights_prefer_the_ema_and_name_the_file_when_missing():
+    from pipeline.stages import checkpoint_weights
+
+    ema, model = {"w": 1}, {"w": 2}
+    assert checkpoint_weights({"ema": ema, "model": model}, "a.pt") is ema
+    assert checkpoint_weights({"ema": ema, "model": model}, "a.pt", ema=False) is model
+    assert checkpoint_weights({"ema": None, "model": model}, "a.pt") is model
+    with pytest.raises(ValueError, match="a.pt keeps only EMA weights"):
+        checkpoint_weights({"ema": ema, "model": None}, "a.pt", ema=False)
+    with pytest.raises(ValueError, match="checkpoint b.pt holds no weights"):
+        checkpoint_weights({"ema": None}, "b.pt")
