@@ -13,7 +13,10 @@ exit (the manifest, teardown).
 copy to the host, sorting into shards, compression and writing), so its rate is the ceiling the rest of the
 pipeline puts on generation, at a realistic volume on any machine. The replayed data set is then split
 (`dataset.split`) and its train store loaded into memory (`dataset.loader.WindowDataset`, on --device) and read
-in random batches, as training reads it.
+in random batches, as training reads it. With `--replay-episodes 0` there is no replay: the command's own data set
+is split and loaded (the GPU session does this at the paper's 31,034); `--writer-threads-too` times the command a
+second time, last, with `--writer-threads` (the GPU default writes shards from processes). Every stage is printed
+and written to the results file as it ends.
 
 Each run replaces its device's section of results/bench-data.md (bench/provenance.py).
 """
