@@ -118,7 +118,8 @@ def generate_cmd(
     episodes: int = typer.Option(..., help="Total episodes in the dataset (e.g. 31034)."),
     out: Path = typer.Option(Path("data/raw"), help="Raw dataset directory."),
     device: str = typer.Option("cpu", help="cpu | cuda | cuda:N"),
-    batch: int = typer.Option(64, help="Episodes simulated together in one launch."),
+    batch: int | None = typer.Option(None, help="Episodes simulated together in one launch (default: 64 on the CPU, "
+                                                "2048 on a GPU)."),
     seed: int = typer.Option(0, help="Dataset seed: episode i depends only on (seed, i)."),
     workers: int = typer.Option(1, help="Parallel simulator processes (CPU)."),
     writers: int | None = typer.Option(None, help="Threads writing shards beside the simulation (default: up to 4)."),

@@ -143,12 +143,14 @@ def generation_key(params: dict) -> str:
 #                                      generate
 # ------------------------------------------------------------------------------------------------
 
-def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", batch: int = 64, workers: int = 1,
+def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", batch: int | None = None,
+             workers: int = 1,
              tasks=None, shard_size: int = 256, shard_index: int = 0, num_shards: int = 1, sim_config=None,
              template=None, progress: bool = True, max_attempts: int = 3, writers: int | None = None,
              writer_processes: bool | None = None) -> dict:
     """Simulate episode slots 0..episodes-1 (this job's shards) into `out_dir`; skip shards already complete.
 
+    batch: episodes simulated together (default: `default_batch(device)`, 64 on the CPU and 2,048 on a GPU).
     writers: threads writing finished shards beside the simulation (default: min(4, cores) in one process, 1 per
     worker process); writer_processes: processes instead, the shards' positions in shared memory
     (`dataset.shard_processes`; default on a GPU with 2 or more writers, where the threads' zarr writes hold the
@@ -161,6 +163,7 @@ def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", b
     from clothsim.config import SimConfig
     from clothsim.template import grid_template
 
+    batch = default_batch(device) if batch is None else batch
     tasks = validate_generation(episodes, batch, shard_size, workers, max_attempts, tasks)
     positive_int("num_shards", num_shards)
     if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
@@ -234,6 +237,13 @@ def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", b
     log.write(event="end", **summary)
     refresh_manifest_summary(out_dir)
     return summary
+
+
+def default_batch(device: str) -> int:
+    """Episodes per launch when none is asked for: on a GPU 2,048 (31,034 episodes in ~106 s on an H100 at 00a4d24;
+    the simulator gains ~4 % more at 4,096, but two batches or more keep the next one's launch beside this one's
+    sort and writes), on the CPU 64 (its serial schedule steps each episode in one thread)."""
+    return 64 if str(device).startswith("cpu") else 2048
 
 
 def _shared_memory_fits(batch: int, shard_size: int, writers: int, sim_config, template) -> tuple[bool, str]:

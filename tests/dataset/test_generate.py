@@ -303,3 +303,13 @@ def test_failure_mid_run_then_rerun_equals_uninterrupted_run(monkeypatch, tmp_pa
     summary = generate_fake(tmp_path / "raw", 20, shard_size=6, batch=4)
     assert summary["skipped"] == 12 and summary["written"] == 8
     assert_same_dataset(tmp_path / "ref", tmp_path / "raw")
+
+
+def test_the_batch_defaults_to_the_device(fake_sim, tmp_path):
+    from dataset.generate import default_batch
+
+    assert default_batch("cpu") == 64 and default_batch("cuda") == default_batch("cuda:1") == 2048
+    fake_sim(lambda e: False)
+    summary = generate_fake(tmp_path / "raw", 4, batch=None)
+    start = json.loads((tmp_path / "raw" / "generate.jsonl").read_text().splitlines()[0])
+    assert start["batch"] == 64 and summary["written"] == 4
