@@ -194,6 +194,9 @@ def bench_stream(path: Path, batch: int, workers: int, max_batches: int, grouped
     from dataset.loader import WindowDataset
 
     ds = WindowDataset(path, mode="stream")
+    if len(ds) < 2 * batch:  # one batch warms the workers up, at least one more is timed
+        raise SystemExit(f"error: the train split holds {len(ds)} windows, fewer than two loader batches of {batch}: "
+                         "lower --loader-batch or generate more episodes")
     g = torch.Generator().manual_seed(0)
     order = ds.grouped_order(g) if grouped else torch.randperm(len(ds), generator=g)
     loader = torch.utils.data.DataLoader(ds, batch_size=batch, sampler=order.tolist(), num_workers=workers)
