@@ -4,8 +4,9 @@
 
 `candidates.collect_candidates` took ~40 % of a batch-1,024 control step on the H100 at b68dadb, when it was CUDA's
 schedule (results/profile-sim.md; the counting grid replaced it). To see which part of it, this builds the batch's
-hash grid as `ClothSolver(batch_grid="hash")` does (one `wp.HashGrid` over every cloth, each shifted to its own cells) from mid-motion diagonal folds (`clothsim.bench.mid_motion_solver`, a few
-control steps in), flags every episode for a rebuild, and times four kernels over every particle:
+hash grid as `ClothSolver(batch_grid="hash")` does (one `wp.HashGrid` over every cloth, each shifted to its own
+cells) from mid-motion diagonal folds (`clothsim.bench.mid_motion_solver`, a few control steps in), flags every
+episode for a rebuild, and times four kernels over every particle:
 
     walk   the hash-grid query alone, counting the points it returns (no position read)
     test   + each returned point's episode check, its position and uv and the contact-range test (counts only)
