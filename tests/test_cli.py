@@ -88,6 +88,7 @@ def test_mpd_uses_the_kernel_cache_make_uses(tmp_path):
     assert mine.stdout.strip() == str(tmp_path / "own")
 
 
+@pytest.mark.skipif(not __import__("pathlib").Path("/dev/shm").is_dir(), reason="no /dev/shm: writer threads")
 def test_generate_writes_through_writer_processes_when_asked(tmp_path):
     # --writer-processes (the GPU default with 2+ writers) on the CPU, with the smoke config's small cloth: the run
     # log records the choice, the data set is complete.

@@ -19,6 +19,8 @@ from dataset.raw import RawDataset
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
+# generate() falls back to writer threads without /dev/shm (tested below); the process tests need it
+needs_shm = pytest.mark.skipif(not Path("/dev/shm").is_dir(), reason="no /dev/shm on this machine")
 
 
 def shared_blocks() -> set[str]:
@@ -35,6 +37,7 @@ def assert_same_shards(a: Path, b: Path) -> None:
         assert attrs_a == attrs_b, k
 
 
+@needs_shm
 def test_writer_processes_write_the_threads_shards_and_free_their_memory(fake_sim, tmp_path):
     # Rejections, retries and a shard whose every slot fails (written empty) included; 3 writers.
     fake_sim(lambda e: e % 9 == 2 or e in (4, 13))
@@ -53,6 +56,7 @@ def test_writer_processes_write_the_threads_shards_and_free_their_memory(fake_si
     assert start["writer_processes"] is True and "writer_note" not in start
 
 
+@needs_shm
 def test_real_simulator_with_writer_processes_equals_the_reference(tmp_path):
     ref = real_generate(tmp_path / "ref", batch=6)
     procs = real_generate(tmp_path / "procs", batch=4, writers=2, writer_processes=True)
@@ -81,6 +85,7 @@ def test_writer_processes_must_be_a_bool(tmp_path):
         generate_fake(tmp_path / "raw", 4, writer_processes="yes")
 
 
+@needs_shm
 def test_kill_minus_nine_kills_the_writers_and_the_rerun_completes_the_data(tmp_path):
     # The generating process kills itself once its first shard's write is collected, while the writer processes
     # hold the next ones: they must die with it (no shard published afterwards), the blocks must be unlinked by
