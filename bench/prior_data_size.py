@@ -30,11 +30,10 @@ from bench.provenance import write_results  # noqa: E402
 from clothsim.tasks import TASK_NAMES  # noqa: E402
 from dataset.loader import EpisodeDataset, load_split_template  # noqa: E402
 from models.graph import MeshGraph  # noqa: E402
-from pipeline.checkpoint import load_model_checkpoint  # noqa: E402
 from pipeline.evaluate import evaluate_methods  # noqa: E402
 from pipeline.predictors import build_predictor  # noqa: E402
 from pipeline.rollout import select_episodes  # noqa: E402
-from pipeline.stages import checkpoint_path, load_trained, splits_dir  # noqa: E402
+from pipeline.stages import load_run_checkpoint, model_from_checkpoint, splits_dir  # noqa: E402
 
 UNIT = 1e-5  # m^2
 # What makes episode id e the same episode in two runs: the generator's seed and tasks, the simulator, the template.
@@ -89,9 +88,9 @@ def main(argv: list[str] | None = None) -> int:
         graph = MeshGraph.from_template(template, "cpu")
         priors, generators, seen, train_counts = {}, {}, set(), {}
         for run_dir in args.runs:
-            ckpt = load_model_checkpoint(checkpoint_path(run_dir, "prior"), "prior", graph.template_hash)
+            ckpt, path = load_run_checkpoint(run_dir, "prior", graph)  # read once, checked as load_trained does
             generators[run_dir] = generator_settings(ckpt["config"])
-            priors[run_dir] = load_trained(run_dir, "prior", graph=graph)
+            priors[run_dir] = model_from_checkpoint(ckpt, path, "prior", graph)
             train = split_ids(run_dir, "train")
             train_counts[run_dir] = len(train)
             seen |= train | split_ids(run_dir, "val")

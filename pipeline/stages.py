@@ -104,11 +104,18 @@ def load_trained(run_dir: str | Path, kind: str, device: str | torch.device = "c
     run_dir = Path(run_dir)
     if graph is None:
         graph = MeshGraph.from_template(load_split_template(splits_dir(run_dir)), device)
+    ckpt, path = load_run_checkpoint(run_dir, kind, graph, config)
+    return model_from_checkpoint(ckpt, path, kind, graph, device, ema)
+
+
+def load_run_checkpoint(run_dir: Path, kind: str, graph: MeshGraph,
+                        config: ExperimentConfig | None = None) -> tuple[dict, Path]:
+    """A run's `kind` checkpoint, loaded and checked as `load_trained` checks it, with its path."""
     path = checkpoint_path(run_dir, kind)
     ckpt = load_model_checkpoint(path, kind, graph.template_hash)
     inputs = stage_inputs(run_dir, kind)
     check_checkpoint_inputs(ckpt, path, kind, inputs, None if config is None else config_to_dict(config))
-    return model_from_checkpoint(ckpt, path, kind, graph, device, ema)
+    return ckpt, path
 
 
 def model_from_checkpoint(ckpt: dict, path: str | Path, kind: str, graph: MeshGraph,
