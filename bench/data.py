@@ -230,6 +230,10 @@ def stage_rows(g: dict) -> list[str]:
 NOT_REACHED = "not reached (the run stopped before this stage)"
 
 
+def writer_kind(run: dict) -> str:
+    return f"{run['writers']} writer {'processes' if run.get('writer_processes') else 'threads'}"
+
+
 def render_section(r: dict) -> str:
     """The device's section from the stages measured so far (`main` rewrites it after each)."""
     g, rp, sp, m = (r.get(k) for k in ("generation", "replay", "split", "memory"))
@@ -238,9 +242,8 @@ def render_section(r: dict) -> str:
     if g:
         lines += [
             f"| generation (40x40 cloth, 38 frames; simulate + checks + zarr write) | **{g['episodes_per_s']:.2f} "
-            f"episodes/s** (batch {g['batch']}, workers {g['workers']}, {g['writers']} writer "
-            f"{'processes' if g.get('writer_processes') else 'threads'}, {g['episodes']} episodes, {g['rejected']} "
-            f"rejected) |",
+            f"episodes/s** (batch {g['batch']}, workers {g['workers']}, {writer_kind(g)}, {g['episodes']} episodes, "
+            f"{g['rejected']} rejected) |",
             f"| paper scale (31,034 episodes) at that rate | {g['paper_scale_minutes']:.1f} min |",
             f"| the whole command (`{g['command']}`, a fresh process) | **{g['command_seconds']:.1f} s wall**: "
             f"start-up {g['startup_seconds']:.1f} s, generation {g['seconds']:.1f} s, exit {g['exit_seconds']:.1f} s |"]
@@ -253,8 +256,11 @@ def render_section(r: dict) -> str:
     if rp:
         lines += [
             f"| generation with replayed physics (every stage but the simulator) | {rp['episodes_per_s']:.1f} "
-            f"episodes/s (batch {rp['batch']}, {rp['episodes']} episodes, {rp['writers']} writer threads) |",
+            f"episodes/s (batch {rp['batch']}, {rp['episodes']} episodes, {writer_kind(rp)}) |",
             f"| bytes per episode on disk | {rp['bytes_per_episode'] / 1e3:.0f} kB |"]
+    elif "replay" in r:  # skipped on purpose
+        lines.append("| generation with replayed physics | not run (`--replay-episodes 0`: the split and the loader "
+                     "read the command's own data set) |")
     else:
         lines.append(f"| generation with replayed physics | {NOT_REACHED} |")
     lines.append(f"| split (read, check, statistics, write) | {sp['episodes_per_s']:.1f} episodes/s ({sp['episodes']} "
@@ -335,7 +341,9 @@ def main() -> None:
         done("generation", bench_generate_command(tmp / "raw", args.device, episodes, batch, workers, args.writers),
              t)
         source = tmp / "raw"
-        if replay_episodes:
+        if not replay_episodes:
+            result["replay"] = None  # not run: the split reads the command's data set
+        else:
             shutil.rmtree(tmp / "raw")  # at the paper's size 17 GB: the replay and its split need the disk
             t = time.perf_counter()
             library = simulate(list(range(6)), seed=0, template=grid_template(), device=args.device,

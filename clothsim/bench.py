@@ -119,7 +119,8 @@ def mid_motion_solver(template: Template, config: SimConfig, batch: int, device:
     """A solver holding `batch` scripted episodes of `task` with a mid-motion action set (the gripper carrying the
     cloth: contacts and stretch, rather than the still start): what bench/sim_profile.py profiles. Held for many
     steps it drags the cloth across the floor, a state the scripted episodes never reach: the benchmark replays
-    those instead (`run_benchmark`). solver_options: ClothSolver's keyword options (spread_grid, episode_grids)."""
+    those instead (`run_benchmark`). solver_options: ClothSolver's keyword options (spread_grid, episode_grids,
+    batch_grid)."""
     config.validate()
     solver = ClothSolver(template, config, batch, device, **solver_options)
     plans = [plan_episode(template, config, 0, i, task) for i in range(batch)]

@@ -42,13 +42,17 @@ from dataset.raw import (
     RawDataset,
     shard_name,
 )
-from dataset.shard_processes import SharedPositions, SharedPositionsPool, start_writer, write_shared
+from dataset.shard_processes import (
+    SharedPositions,
+    SharedPositionsPool,
+    start_writer,
+    write_shard,
+    write_shared,
+)
 from dataset.shards import (
     package_versions,
     remove_stale_temps,
-    store_bytes,
     temp_path,
-    write_episode_group,
 )
 from dataset.windows import WINDOW_FRAMES
 
@@ -251,7 +255,7 @@ def _shared_memory_fits(batch: int, shard_size: int, writers: int, sim_config, t
     writers and those being filled), with a note saying why not; a container's 64 MB /dev/shm does not."""
     shm = Path("/dev/shm")
     per_shard = shard_size * int(sim_config.episode_frames) * int(template.num_vertices) * 12
-    in_memory = _max_queued(batch, shard_size, writers) + -(-batch // shard_size) + 1
+    in_memory = _max_queued(batch, shard_size, writers) + _shards_per_batch(batch, shard_size)
     need = 2 * in_memory * per_shard
     if not shm.is_dir():
         return False, "no /dev/shm: writer threads"
@@ -262,10 +266,14 @@ def _shared_memory_fits(batch: int, shard_size: int, writers: int, sim_config, t
     return True, ""
 
 
+def _shards_per_batch(batch: int, shard_size: int) -> int:
+    """Shards one batch may touch at most (it may start inside one)."""
+    return -(-batch // shard_size) + 1
+
+
 def _max_queued(batch: int, shard_size: int, writers: int) -> int:
     """Finished shards waiting for (or in) a write at most: two per writer, or two batches' worth."""
-    per_batch = -(-batch // shard_size) + 1
-    return max(2 * writers, 2 * per_batch)
+    return max(2 * writers, 2 * _shards_per_batch(batch, shard_size))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -532,10 +540,7 @@ def _shard_result(buf: _ShardBuffer, written: dict) -> dict:
 def _write_shard(job: _Job, buf: _ShardBuffer) -> dict:
     """A writer thread's write: {written, bytes, seconds}."""
     start = time.perf_counter()
-    episodes = buf.written()
-    path = Path(job.out_dir) / SHARDS_DIR / shard_name(buf.index)
-    write_episode_group(path, episodes, _shard_attrs(job, buf))
-    return {"written": len(episodes), "bytes": store_bytes(path), "seconds": time.perf_counter() - start}
+    return write_shard(job.out_dir, buf.index, buf.written(), _shard_attrs(job, buf), start)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -115,9 +115,7 @@ def write_shared(out_dir: str, index: int, block_name: str | None, shape: tuple,
             episodes = Episodes(positions=np.ndarray(shape, np.float32, buffer=block.buf), **small)
         if rows is not None and block is not None:
             episodes = episodes.select(np.asarray(rows, np.int64))  # a copy in this process
-        path = Path(out_dir) / SHARDS_DIR / shard_name(index)
-        write_episode_group(path, episodes, attrs)
-        return {"written": len(episodes), "bytes": store_bytes(path), "seconds": time.perf_counter() - start}
+        return write_shard(out_dir, index, episodes, attrs, start)
     finally:
         episodes = None  # the view into the block
         try:
@@ -125,3 +123,11 @@ def write_shared(out_dir: str, index: int, block_name: str | None, shape: tuple,
                 block.close()
         except BufferError:  # a view still held by a failed write's traceback: unmapped when the process ends
             pass
+
+
+def write_shard(out_dir: str | Path, index: int, episodes: Episodes, attrs: dict, start: float) -> dict:
+    """Write shard `index` of the raw directory `out_dir` (atomic: `write_episode_group`), for a writer thread or
+    process: {written, bytes, seconds since `start`}."""
+    path = Path(out_dir) / SHARDS_DIR / shard_name(index)
+    write_episode_group(path, episodes, attrs)
+    return {"written": len(episodes), "bytes": store_bytes(path), "seconds": time.perf_counter() - start}

@@ -44,3 +44,8 @@ def test_a_run_cut_short_still_reports_what_it_measured(bench_script):
         assert row in text
     assert "Generation with the simulator, by stage (10 episodes, batch 5)" in text
     assert "Generation with replayed physics, by stage" not in text
+    assert "(batch 5, workers 1, 2 writer threads, 10 episodes" in text
+    skipped = data.render_section({"device": "cuda", "load_average": "0.10", "replay": None,
+                                   "generation": {**generation, "writer_processes": True}})
+    assert "| generation with replayed physics | not run (`--replay-episodes 0`" in skipped
+    assert "2 writer processes" in skipped
