@@ -30,7 +30,7 @@ from __future__ import annotations
 import warp as wp
 
 from clothsim.kernels import MODULE_OPTIONS
-from clothsim.kernels.candidates import in_contact_range, sort_candidates
+from clothsim.kernels.candidates import cell_gap, in_contact_range, sort_candidates
 
 wp.set_module_options(MODULE_OPTIONS)
 
@@ -54,16 +54,6 @@ def cell_slot(b: int, c: wp.vec3i, episode_slots: int, slot_mask: int) -> int:
     h = (wp.uint32(c[0]) * wp.uint32(73856093)) ^ (wp.uint32(c[1]) * wp.uint32(19349663))
     h = h ^ (wp.uint32(c[2]) * wp.uint32(83492791))
     return b * episode_slots + int(h & wp.uint32(slot_mask))
-
-
-@wp.func
-def axis_gap(offset: int, rel: float, home: int) -> float:
-    """Along one axis, in cell units, from a particle at `rel` in cell `home` to the cell home + offset."""
-    if offset == 1:
-        return float(home + 1) - rel
-    if offset == -1:
-        return rel - float(home)
-    return 0.0
 
 
 @wp.func
@@ -209,13 +199,13 @@ def query_cells(
     rel = xp * inv_cell
     home = cell_of(xp, inv_cell)
     for dx in range(-1, 2):
-        gx = axis_gap(dx, rel[0], home[0])
+        gx = cell_gap(dx, home[0], rel[0], 1.0)  # in cell units
         for dy in range(-1, 2):
-            gy = axis_gap(dy, rel[1], home[1])
+            gy = cell_gap(dy, home[1], rel[1], 1.0)
             for dz in range(-1, 2):
                 # forward offsets only (and the own cell): a pair in two cells is met from one of them
                 forward = dx > 0 or (dx == 0 and (dy > 0 or (dy == 0 and dz >= 0)))
-                gz = axis_gap(dz, rel[2], home[2])
+                gz = cell_gap(dz, home[2], rel[2], 1.0)
                 if forward and gx * gx + gy * gy + gz * gz <= reach_sq:
                     own = dx == 0 and dy == 0 and dz == 0
                     slot = cell_slot(b, wp.vec3i(home[0] + dx, home[1] + dy, home[2] + dz), episode_slots,
