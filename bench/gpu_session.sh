@@ -5,20 +5,24 @@
 #                                                      #   sim-quality.md, sim-quality-heldout.md, profile-sim.md
 #   MPD_COMMIT=<sha> bash bench/gpu_session.sh data    # generation, split, loader at the paper's 31,034 episodes:
 #                                                      #   results/bench-data.md
-#   MPD_COMMIT=<sha> bash bench/gpu_session.sh peers   # clothsim beside NVIDIA Newton: results/bench-peers.md
+#   MPD_COMMIT=<sha> bash bench/gpu_session.sh engine  # issue #20's two figures in one call, for short sessions:
+#                                                      #   results/bench-sim.md (batch 1,024 / 4,096), bench-data.md
+#   MPD_COMMIT=<sha> bash bench/gpu_session.sh peers [BATCH ...]  # clothsim beside NVIDIA Newton (batch 1 / 1,024 /
+#                                                      #   4,096 unless named): results/bench-peers.md
 #   MPD_COMMIT=<sha> bash bench/gpu_session.sh train   # training throughput and MFU: results/bench-train.md,
 #                                                      #   bench-train-paper.md, profile-train.md
 #   MPD_COMMIT=<sha> bash bench/gpu_session.sh sample  # Residual DiT sampling: results/bench-sample.md
 #   MPD_COMMIT=<sha> bash bench/gpu_session.sh run [--deadline 560 ...]  # the whole results run: bench/gpu_run.py
 # The machine has PyTorch but not warp-lang / zarr: bench/gpu_wheels.sh stages them here and bench/gpu_install.sh
 # unpacks them there into /tmp/site (docs/gpu.md has the calls). Every piece runs under `timeout` (a part's pieces
-# add up to at most 570 s: tests/test_gpu_session.py), and after every piece the results files are packed into
-# $OUT/results-PART.tgz beside the piece's log, so a hang or a machine taken back mid-call still returns what was
-# measured. The tree arrives without .git: MPD_COMMIT names the commit in every results section.
+# add up to at most 570 s: tests/test_gpu_session.py), and the results files are packed into $OUT/results-PART.tgz
+# every 15 s while a piece runs (the benchmarks write each stage as it ends) and after every piece, each pack
+# complete before it replaces the last, so a hang or a machine taken back mid-call still returns what was measured.
+# The tree arrives without .git: MPD_COMMIT names the commit in every results section.
 set -u
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 NCCL_NVLS_ENABLE=0 WARP_CACHE_PATH=/tmp/warp-cache MPLBACKEND=Agg
 OUT=${OUT:-/tmp/out}
-part=${1:?usage: gpu_session.sh sim|data|train|sample|peers|run [bench/gpu_run.py options]}
+part=${1:?usage: gpu_session.sh sim|data|engine|train|sample|peers [BATCH ...]|run [bench/gpu_run.py options]}
 shift
 mkdir -p "$OUT"
 if ! python3 -c "import warp, zarr" 2>/dev/null; then
@@ -27,26 +31,19 @@ if ! python3 -c "import warp, zarr" 2>/dev/null; then
 fi
 [ -n "${MPD_COMMIT:-}" ] || echo "warning: MPD_COMMIT is not set: the results will name commit 'unknown'" >&2
 
-status=0
-piece() {  # piece SECONDS LOG COMMAND...: one measurement under a timeout, logged, then the results packed
-  local seconds=$1 log=$2
-  shift 2
-  timeout "$seconds" "$@" 2>&1 | tee -a "$OUT/$log.log"
-  local rc=${PIPESTATUS[0]}
-  if [ "$rc" -ne 0 ]; then
-    echo "gpu_session: exit $rc after at most $seconds s: $*" | tee -a "$OUT/$log.log" >&2
-    status=$rc
-  fi
-  tar czf "$OUT/results-$part.tgz" results/*.md
-}
+# shellcheck source=bench/gpu_pieces.sh
+source "$(dirname "$0")/gpu_pieces.sh"  # piece, pack, start_packer
+[ "$part" = run ] || start_packer 15  # (run packs its own state)
 
 paper=(python3 bench/train.py --device cuda --config paper --steps 10 --out results/bench-train-paper.md)
 large=(--set residual.backbone.hidden_dim=768 --set residual.backbone.depth=12 --set residual.backbone.num_heads=12)
 sample=(python3 bench/sample.py --device cuda --batch 1024 --repeats 2)
+simulator=(python3 bench/sim.py --device cuda --repeats 2 --batch-grid counting hash)
+generation=(python3 bench/data.py --device cuda --episodes 31034 --batch 2048 --writers 8 --replay-episodes 0)
 
 case "$part" in
   sim)
-    piece 150 bench-sim python3 bench/sim.py --device cuda --batch 1 1024 4096 --repeats 2 --batch-grid counting hash
+    piece 150 bench-sim "${simulator[@]}" --batch 1 1024 4096
     piece 80 sim-devices python3 bench/sim_devices.py
     piece 90 sim-quality python3 bench/sim_quality.py --device cuda
     piece 90 sim-quality python3 bench/sim_quality.py --device cuda --seeds 106 107 108 109 110 111 112 \
@@ -55,8 +52,12 @@ case "$part" in
     piece 60 profile-query python3 bench/candidate_query.py --device cuda --batch 1024 4096
     ;;
   data)  # the paper's 31,034 (17 GB), its split (17 GB more) and loader, then the command with writer threads
-    piece 540 bench-data python3 bench/data.py --device cuda --episodes 31034 --batch 2048 --writers 8 \
-      --replay-episodes 0 --writer-threads-too
+    piece 540 bench-data "${generation[@]}" --writer-threads-too
+    ;;
+  engine)  # issue #20's figures where the session has one call for them: the simulator at batch 1,024 / 4,096 (both
+           # grids), then generation of the paper's 31,034 with writer processes, its split and loader (no threads)
+    piece 80 bench-sim "${simulator[@]}" --batch 1024 4096
+    piece 460 bench-data "${generation[@]}"
     ;;
   train)  # the h100 config's three models; the paper's DiT-B pair; the same Residual DiT at width 768 (MFU)
     piece 150 bench-train python3 bench/train.py --device cuda --compile blocks --batch 256 --steps 10
@@ -74,14 +75,18 @@ case "$part" in
       echo "error: newton is not importable: re-run bench/gpu_wheels.sh and bench/gpu_install.sh" >&2
       exit 2
     fi
-    piece 480 bench-peers python3 bench/peers.py --device cuda --batch 1 1024 4096 --repeats 2 --row-budget-s 15 \
+    # (at a batch of 4,096 each Newton model takes an estimated ~0.5-1 min to build: `peers 1 1024` then `peers 4096`
+    # in two calls fit every row where one call may not)
+    batches=("$@")
+    [ ${#batches[@]} -gt 0 ] || batches=(1 1024 4096)
+    piece 480 bench-peers python3 bench/peers.py --device cuda --batch "${batches[@]}" --repeats 2 --row-budget-s 15 \
       --max-row-s 45 --budget-s 300 --quality-episodes 3 --only 1 2 3 5 6 7
     ;;
   run)  # bench/gpu_run.py packs its own state into $OUT (see its docstring)
     exec python3 bench/gpu_run.py "$@"
     ;;
   *)
-    echo "error: unknown part '$part': choose sim, data, train, sample, peers or run" >&2
+    echo "error: unknown part '$part': choose sim, data, engine, train, sample, peers or run" >&2
     exit 2
     ;;
 esac

@@ -4,7 +4,8 @@
 # parts .gpu/p1 .. .gpu/pN (the small wheels in part 1) that each travel beside the working tree under the device
 # tool's 64 MiB per call. warp-lang's 149 MB wheel is unpacked and re-packed as one xz tarball (~106 MB) and split
 # into as many parts as the tree's size leaves room for (the tree holds the committed weights, so it grows: re-run
-# this after committing large files; it re-uses its download).
+# this after committing large files; it re-uses its download). `bash bench/gpu_aside.sh out` first sets aside the
+# figures and weights no benchmark reads: 2 parts instead of 3 (docs/gpu.md).
 #
 #   bash bench/gpu_wheels.sh            # once, here (a few minutes: xz); prints the calls to make
 # then N calls back to back (the machine stays warm only ~30 s between calls), carry [".gpu/pK"] each:

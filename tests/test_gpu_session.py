@@ -4,6 +4,7 @@ import re
 import shlex
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -19,7 +20,7 @@ def parts() -> dict[str, str]:
 
 def test_parts_map_one_to_one_to_what_they_produce():
     found = parts()
-    assert sorted(found) == ["data", "peers", "run", "sample", "sim", "train"]
+    assert sorted(found) == ["data", "engine", "peers", "run", "sample", "sim", "train"]
     header = SCRIPT.read_text().split("set -u", 1)[0]
     for part in found:
         assert f"gpu_session.sh {part} " in header, f"the header does not describe part {part!r}"
@@ -50,4 +51,51 @@ def test_an_unknown_part_is_one_error_line(tmp_path):
     env = {"PATH": f"{Path(sys.executable).parent}:/usr/bin:/bin", "OUT": str(tmp_path), "MPD_COMMIT": "abc1234"}
     result = subprocess.run(["bash", str(SCRIPT), "bench"], cwd=ROOT, capture_output=True, text=True, env=env)
     assert result.returncode == 2
-    assert result.stderr.strip().splitlines() == ["error: unknown part 'bench': choose sim, data, train, sample, peers or run"]
+    assert result.stderr.strip().splitlines() == ["error: unknown part 'bench': choose sim, data, engine, train, sample, peers or run"]
+
+
+PIECES = ROOT / "bench" / "gpu_pieces.sh"
+
+
+def _pieces(tmp_path, body: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    """Run `body` in a shell that sourced bench/gpu_pieces.sh, in a folder holding results/first.md."""
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "first.md").write_text("first\n")
+    (tmp_path / "out").mkdir()
+    script = f'set -u\nOUT={shlex.quote(str(tmp_path / "out"))}\npart=t\nsource {shlex.quote(str(PIECES))}\n{body}\n'
+    return subprocess.run(["bash", "-c", script], cwd=tmp_path, capture_output=True, text=True, timeout=timeout)
+
+
+def _packed(tmp_path) -> dict[str, str]:
+    import tarfile
+
+    with tarfile.open(tmp_path / "out" / "results-t.tgz") as tar:
+        return {m.name: tar.extractfile(m).read().decode() for m in tar.getmembers() if m.isfile()}
+
+
+def test_a_piece_still_running_is_packed_with_what_it_wrote_so_far(tmp_path):
+    # the piece writes a stage, then hangs past its timeout; the packer (every second) packed the stage meanwhile
+    body = ('start_packer 1\n'
+            'piece 4 slow bash -c "echo stage one > results/second.md; sleep 30"\n'
+            'cp "$OUT/results-t.tgz" "$OUT/after.tgz"; exit $status')
+    result = _pieces(tmp_path, body)
+    assert result.returncode == 124  # timeout's code: the part fails, it does not hang
+    assert "gpu_session: exit 124 after at most 4 s" in (tmp_path / "out" / "slow.log").read_text()
+    assert _packed(tmp_path) == {"results/first.md": "first\n", "results/second.md": "stage one\n"}
+    assert not list((tmp_path / "out").glob(".results-*"))  # no half-written pack left beside it
+
+
+def test_pieces_that_succeed_leave_status_zero_and_the_packer_ends_with_the_shell(tmp_path):
+    body = ('start_packer 1\n'
+            'piece 10 quick bash -c "echo done > results/second.md"\n'
+            'echo "packer $packer"; exit $status')
+    result = _pieces(tmp_path, body, timeout=20)
+    assert result.returncode == 0, result.stderr
+    assert _packed(tmp_path)["results/second.md"] == "done\n"
+    packer = int(result.stdout.split("packer ")[-1])
+    for _ in range(50):  # killed at exit (the signal may take a moment to land)
+        if subprocess.run(["kill", "-0", str(packer)], capture_output=True).returncode != 0:
+            break
+        time.sleep(0.1)
+    else:
+        raise AssertionError(f"the packer {packer} outlived its shell")
