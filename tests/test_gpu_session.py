@@ -99,3 +99,38 @@ def test_pieces_that_succeed_leave_status_zero_and_the_packer_ends_with_the_shel
         time.sleep(0.1)
     else:
         raise AssertionError(f"the packer {packer} outlived its shell")
+
+
+def _stubbed_session(tmp_path, *args: str) -> tuple[subprocess.CompletedProcess, list[list[str]]]:
+    """gpu_session.sh with python3 a stub that logs its arguments (and imports nothing): the commands a part runs."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir(parents=True)
+    calls = tmp_path / "calls"
+    stub = bin_dir / "python3"
+    stub.write_text(f'#!/bin/bash\n[ "$1" = -c ] && exit 0\nprintf "%s\\n" "$*" >> {shlex.quote(str(calls))}\n')
+    stub.chmod(0o755)
+    env = {"PATH": f"{bin_dir}:/usr/bin:/bin", "OUT": str(tmp_path / "out"), "MPD_COMMIT": "abc1234"}
+    result = subprocess.run(["bash", str(SCRIPT), *args], cwd=ROOT, capture_output=True, text=True, env=env,
+                            timeout=60)
+    lines = calls.read_text().splitlines() if calls.exists() else []
+    return result, [line.split() for line in lines]
+
+
+def test_peers_runs_the_batches_named_and_all_three_by_default(tmp_path):
+    result, calls = _stubbed_session(tmp_path / "a", "peers", "1", "1024")
+    assert result.returncode == 0, result.stderr
+    (words,) = calls
+    assert words[0] == "bench/peers.py"
+    batch = words.index("--batch")
+    assert words[batch + 1: batch + 3] == ["1", "1024"] and words[batch + 3].startswith("--")
+    result, calls = _stubbed_session(tmp_path / "b", "peers")
+    batch = calls[0].index("--batch")
+    assert calls[0][batch + 1: batch + 4] == ["1", "1024", "4096"]
+    assert (tmp_path / "b" / "out" / "results-peers.tgz").exists()  # packed after the piece
+
+
+def test_engine_runs_the_simulator_then_generation_of_the_papers_episodes(tmp_path):
+    result, calls = _stubbed_session(tmp_path, "engine")
+    assert result.returncode == 0, result.stderr
+    assert [words[0] for words in calls] == ["bench/sim.py", "bench/data.py"]
+    assert "4096" in calls[0] and "31034" in calls[1] and "--writer-threads-too" not in calls[1]
