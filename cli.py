@@ -145,7 +145,8 @@ def generate_cmd(
         kwargs.update(sim_config=cfg.sim, template=make_template(cfg.template), max_attempts=cfg.generate.max_attempts)
     summary = generate(
         out_dir=out, episodes=episodes, seed=seed, device=device, batch=batch, workers=workers, writers=writers,
-        writer_processes=writer_processes, tasks=_parse_tasks(tasks), shard_size=shard_size, shard_index=shard_index, num_shards=num_shards, **kwargs,
+        writer_processes=writer_processes, tasks=_parse_tasks(tasks), shard_size=shard_size, shard_index=shard_index,
+        num_shards=num_shards, **kwargs,
     )
     typer.echo(
         f"episodes written {summary['written']}, rejected {summary['rejected']}, "

@@ -148,9 +148,8 @@ def generation_key(params: dict) -> str:
 # ------------------------------------------------------------------------------------------------
 
 def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", batch: int | None = None,
-             workers: int = 1,
-             tasks=None, shard_size: int = 256, shard_index: int = 0, num_shards: int = 1, sim_config=None,
-             template=None, progress: bool = True, max_attempts: int = 3, writers: int | None = None,
+             workers: int = 1, tasks=None, shard_size: int = 256, shard_index: int = 0, num_shards: int = 1,
+             sim_config=None, template=None, progress: bool = True, max_attempts: int = 3, writers: int | None = None,
              writer_processes: bool | None = None) -> dict:
     """Simulate episode slots 0..episodes-1 (this job's shards) into `out_dir`; skip shards already complete.
 
