@@ -75,8 +75,8 @@ case "$part" in
       echo "error: newton is not importable: re-run bench/gpu_wheels.sh and bench/gpu_install.sh" >&2
       exit 2
     fi
-    # (at a batch of 4,096 each Newton model takes an estimated ~0.5-1 min to build: `peers 1 1024` then `peers 4096`
-    # in two calls fit every row where one call may not)
+    # (one batch a call: on a fresh H100 at d2feb0a the builds took 157 s at batch 1, Newton's kernels compiling on
+    # first use, 117 s at 1,024 and 222 s for five rows at 4,096; peers.py writes every row as it is measured)
     batches=("$@")
     [ ${#batches[@]} -gt 0 ] || batches=(1 1024 4096)
     piece 480 bench-peers python3 bench/peers.py --device cuda --batch "${batches[@]}" --repeats 2 --row-budget-s 15 \

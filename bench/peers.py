@@ -557,6 +557,11 @@ class Row:
             out["solver_seconds"] = sum(r.solver_seconds for r in self.runs)
         return out
 
+    def untimed(self) -> dict:
+        """What a row built but not yet timed reports (the run may end before its first repeat)."""
+        return {"engine": self.label, "batch": self.problem.batch,
+                "verdict": f"built in {self.setup_seconds:.1f} s, not timed yet"}
+
     def close(self) -> None:
         if self.pool is not None:
             self.pool.shutdown()
@@ -583,16 +588,23 @@ def newton_setups() -> list[NewtonSetup]:
 def run_rows(batch: int, setups: list[NewtonSetup], device: str, threads: int, repeats: int, record: int,
              steps: int | None = None, budget_s: float | None = None, clock: float | None = None,
              config: SimConfig = SimConfig(), row_budget_s: float | None = None, max_row_s: float | None = None,
-             log=print) -> list[dict]:
+             log=print, on_progress=None) -> list[dict]:
     """clothsim and each Newton setup at one batch, timed interleaved: every repeat times each row once (a row
     whose timings already add up to `row_budget_s` is not repeated; nothing starts after `budget_s` since `clock`;
-    a repeat stops after `max_row_s`, with the steps it did)."""
+    a repeat stops after `max_row_s`, with the steps it did). `on_progress(results so far)` is called after every
+    build and every timed repeat, so a caller can write what a killed run had measured (on a fresh GPU machine the
+    builds compile Newton's kernels: minutes)."""
     problem = Problem.scripted(batch, config=config)
     steps = problem.steps if steps is None else steps
     clock = time.perf_counter() if clock is None else clock
     makers = [("clothsim", lambda rows, rec: ClothsimRun(problem, rows, device, rec))]
     makers += [(s.label, lambda rows, rec, s=s: NewtonRun(problem, rows, device, rec, s)) for s in setups]
     rows, results = [], []
+
+    def progress() -> None:
+        if on_progress is not None:
+            on_progress(results + [row.result() if row.times else row.untimed() for row in rows])
+
     for label, make in makers:
         if budget_s is not None and time.perf_counter() - clock > budget_s:
             results.append({"engine": label, "batch": batch, "verdict": "not run: time budget spent"})
@@ -603,6 +615,7 @@ def run_rows(batch: int, setups: list[NewtonSetup], device: str, threads: int, r
         except Exception as exc:  # a configuration Newton refuses (or runs out of memory) is reported, not fatal
             results.append({"engine": label, "batch": batch, "verdict": f"failed: {type(exc).__name__}: {exc}"[:200]})
             log(f"  {label}: {results[-1]['verdict']}")
+        progress()
     for r in range(repeats):
         for row in rows:
             if r and budget_s is not None and time.perf_counter() - clock > budget_s:
@@ -611,6 +624,7 @@ def run_rows(batch: int, setups: list[NewtonSetup], device: str, threads: int, r
                 continue
             rate = row.time_episodes(steps, max_row_s)
             log(f"  repeat {r + 1}/{repeats} {row.label}: {rate:,.2f} env-steps/s over {row.steps_done[-1]} steps")
+            progress()
     for row in rows:
         results.append(row.result())
         row.close()
@@ -783,13 +797,19 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     batches = f"batch {' / '.join(map(str, args.batch))}"
     clock, results = time.perf_counter(), []
+
+    def write(rows: list[dict]) -> str:  # after every build and timed repeat: a killed run keeps what it measured
+        body = render(rows)
+        write_results(args.out, preamble(SimConfig()), device, [batches], body, argv)
+        return body
+
     for batch in args.batch:
         print(f"batch {batch}", flush=True)
+        done = list(results)  # the batches before this one
         results += run_rows(batch, setups, device, min(args.threads, batch), args.repeats, args.quality_episodes,
                             args.steps, args.budget_s, clock, row_budget_s=args.row_budget_s, max_row_s=args.max_row_s,
-                            log=lambda m: print(m, flush=True))
-        body = render(results)  # written per batch: a killed run keeps them
-        write_results(args.out, preamble(SimConfig()), device, [batches], body, argv)
+                            log=lambda m: print(m, flush=True), on_progress=lambda rows, done=done: write(done + rows))
+        body = write(results)
     print(body)
     print(f"wrote {args.out}")
     return 0

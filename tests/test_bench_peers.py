@@ -98,6 +98,20 @@ def test_clothsim_row_times_and_judges_the_same_run(peers):
     assert "| clothsim | 2 | 2 |" in text and "no batch has both engines" in text
 
 
+def test_rows_report_progress_after_every_build_and_repeat(peers):
+    snapshots = []
+    results = peers.run_rows(1, [], "cpu", threads=1, repeats=2, record=1, config=SHORT, log=lambda _: None,
+                             on_progress=snapshots.append)
+    assert len(snapshots) == 3  # built, then each of the two repeats
+    (built,) = snapshots[0]
+    assert built["engine"] == "clothsim" and "env_steps_per_s" not in built
+    assert built["verdict"].startswith("built in ") and built["verdict"].endswith("not timed yet")
+    assert "| clothsim | 1 | | |" in peers.render(snapshots[0])  # a killed run's file names the row, untimed
+    assert [s[0]["repeats"] for s in snapshots[1:]] == [1, 2]
+    # the last snapshot is the result: the same rates and the same quality figures
+    assert snapshots[-1] == results
+
+
 def test_ratio_line_prefers_valid_rows_and_names_the_closest_otherwise(peers):
     config = SimConfig()
 
