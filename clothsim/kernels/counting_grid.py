@@ -13,16 +13,19 @@ every contact pass although ~1 in 8 episodes is due at a time, and each particle
     query_cells    per sorted particle (neighbouring threads, neighbouring cells): its own cell's later particles and
                    the 13 "forward" cells of its block (lexicographically greater offsets), each skipped when it lies
                    farther than the query radius; every pair in range appended to the list of each free end
+                   (a pair only from the visit of its own cells: a slot may hold several cells)
     finish_lists   sort each list (every layout then sums the same contacts in the same order), empty the table
 
 Each episode owns a power of two >= N slots and the sorted range [b * N, (b + 1) * N). Cells sharing a slot share its
-block, so a visit may meet another cell's points: a pair met twice that way is appended twice and dropped again
-after the sort (`sort_and_drop_repeats`; cheaper than checking each point's cell). Appends are atomic, so a list's
-order before its sort, and which candidates an overflowing list keeps, depend on the thread order; sorted, a list
-that did not overflow is the same set in the same order as `candidates.collect_candidates` finds (an overflow, which
-a repeat can only bring nearer, flags the episode invalid). Measured on an H100 (results/profile-sim.md, 6855aee):
-one counter for the whole batch's blocks and insertion sorts in global memory cost 4.5 and 8.5 ms of a batch-1,024
-control step; hence the per-episode counters and the local sort.
+block, so a visit may meet another cell's points: a point in range counts only if it lies in the cell visited (tested
+after the distance, so only for the few in range), or a pair met from two visits would be appended twice, and its list
+could overflow with fewer than K in range (before this check repeats were dropped after the sort, too late for the
+overflow flag: the likely cause of the 5 rejections in 31,039 episodes on the H100 at d2feb0a, where the hash grid, at
+b68dadb, had rejected none). Appends are atomic, so a list's order before its sort, and which candidates an
+overflowing list keeps, depend on the thread order; sorted, a list that did not overflow is the same set in the same
+order as `candidates.collect_candidates` finds (an overflow flags the episode invalid). Measured on an H100
+(results/profile-sim.md, 6855aee): one counter for the whole batch's blocks and insertion sorts in global memory cost
+4.5 and 8.5 ms of a batch-1,024 control step; hence the per-episode counters and the local sort.
 """
 
 from __future__ import annotations
@@ -45,6 +48,13 @@ CULL_SLACK = 1.0e-4  # relative: a cell is skipped only when clearly beyond the 
 def cell_of(x: wp.vec3, inv_cell: float) -> wp.vec3i:
     """The cell holding x (cells of width 1 / inv_cell, unbounded in every direction)."""
     return wp.vec3i(int(wp.floor(x[0] * inv_cell)), int(wp.floor(x[1] * inv_cell)), int(wp.floor(x[2] * inv_cell)))
+
+
+@wp.func
+def in_cell(x: wp.vec3, inv_cell: float, c: wp.vec3i) -> bool:
+    """Whether x lies in cell c (the cell `cell_of` gives it: the same arithmetic, so the same answer)."""
+    home = cell_of(x, inv_cell)
+    return home[0] == c[0] and home[1] == c[1] and home[2] == c[2]
 
 
 @wp.func
@@ -72,36 +82,23 @@ LocalList = wp.types.vector(length=LOCAL_SORT, dtype=wp.int32)
 
 
 @wp.func
-def sort_and_drop_repeats(p: int, count: int, max_candidates: int, candidates: wp.array(dtype=wp.int32)) -> int:
-    """Sort p's list ascending and remove repeated entries (a pair met twice through cells sharing a slot); the new
-    count. The appends came in thread order, so an insertion sort moves ~count^2 / 4 entries: in global memory every
-    move is a store to L2, hence the local copy for the usual short list."""
+def sort_list(p: int, count: int, max_candidates: int, candidates: wp.array(dtype=wp.int32)):
+    """Sort p's list ascending. The appends came in thread order, so an insertion sort moves ~count^2 / 4 entries:
+    in global memory every move is a store to L2, hence the local copy for the usual short list."""
+    if count > LOCAL_SORT:
+        sort_candidates(p, count, max_candidates, candidates)
+        return
     first = p * max_candidates
-    if count <= LOCAL_SORT:
-        v = LocalList()
-        for a in range(count):
-            value = candidates[first + a]
-            k = a - 1
-            while k >= 0 and v[k] > value:
-                v[k + 1] = v[k]
-                k -= 1
-            v[k + 1] = value
-        kept = wp.int32(0)
-        for a in range(count):
-            if kept == 0 or v[a] != v[wp.max(kept - 1, 0)]:
-                v[kept] = v[a]
-                kept += 1
-        for a in range(kept):
-            candidates[first + a] = v[a]
-        return kept
-    sort_candidates(p, count, max_candidates, candidates)
-    kept = wp.min(count, 1)
-    for a in range(1, count):
+    v = LocalList()
+    for a in range(count):
         value = candidates[first + a]
-        if value != candidates[first + kept - 1]:
-            candidates[first + kept] = value
-            kept += 1
-    return kept
+        k = a - 1
+        while k >= 0 and v[k] > value:
+            v[k + 1] = v[k]
+            k -= 1
+        v[k + 1] = value
+    for a in range(count):
+        candidates[first + a] = v[a]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -208,13 +205,17 @@ def query_cells(
                 gz = cell_gap(dz, home[2], rel[2], 1.0)
                 if forward and gx * gx + gy * gy + gz * gz <= reach_sq:
                     own = dx == 0 and dy == 0 and dz == 0
-                    slot = cell_slot(b, wp.vec3i(home[0] + dx, home[1] + dy, home[2] + dz), episode_slots,
-                                     slot_mask)
+                    cell = wp.vec3i(home[0] + dx, home[1] + dy, home[2] + dz)
+                    slot = cell_slot(b, cell, episode_slots, slot_mask)
                     first = cell_start[slot]
                     for k in range(first, first + cell_count[slot]):
                         q = sorted_id[k]
                         if not own or q > p:
-                            if in_contact_range(xp, sorted_x[k], up, sorted_uv[k], radius_sq, skip_sq):
+                            xq = sorted_x[k]
+                            # the slot may hold other cells' points too: only this cell's count here (met from
+                            # their own cell's visit, a pair would be appended twice, inflating the list)
+                            if in_contact_range(xp, xq, up, sorted_uv[k], radius_sq, skip_sq) and in_cell(
+                                    xq, inv_cell, cell):
                                 if free_p:
                                     append_candidate(p, q, max_candidates, candidates, candidate_count, overflow)
                                 if inv_mass[q] > 0.0:
@@ -235,5 +236,6 @@ def finish_lists(
     if p == b * num_vertices:
         episode_fill[b] = 0  # the next rebuild hands out the episode's sorted indices from its start again
     count = wp.min(candidate_count[p], max_candidates)
-    candidate_count[p] = sort_and_drop_repeats(p, count, max_candidates, candidates)
+    candidate_count[p] = count
+    sort_list(p, count, max_candidates, candidates)
     cell_count[particle_slot[p]] = 0  # every slot empty again (several particles may clear one: same value)

@@ -449,6 +449,29 @@ def test_contact_candidates_are_the_particles_in_range(episode_grids, spread, di
     assert not solver.contact_overflow().any()
 
 
+def test_counting_grid_lists_at_capacity_do_not_overflow_through_shared_slots():
+    # In the counting grid, cells hashed onto one slot share its block: a query visiting two such cells meets their
+    # points twice. Only the points of the cell visited may count, or a pair is appended twice and a list holding
+    # exactly K particles in range overflows (its episode rejected, though the hash grid keeps it). 16 slots per
+    # episode: every slot shared by many cells.
+    cfg = SimConfig(max_contact_candidates=256, substeps=1, settle_iterations=0)
+    solver, _ = _crumpled_solver(1, cfg, episode_grids=False, batch_grid="hash")
+    solver.step()
+    longest = int(solver.candidate_count.numpy().max())  # the true longest list (the hash grid's, no overflow)
+    assert longest > 8 and not solver.contact_overflow().any()
+    expected = solver.candidates.numpy().reshape(-1, cfg.max_contact_candidates)[:, :longest].copy()
+    expected_count = solver.candidate_count.numpy().copy()
+    at_capacity = SimConfig(max_contact_candidates=longest, substeps=1, settle_iterations=0)
+    solver, _ = _crumpled_solver(1, at_capacity, episode_grids=False, batch_grid="counting")
+    solver.slot_mask = 15
+    solver.step()
+    assert not solver.contact_overflow().any()
+    count = solver.candidate_count.numpy()
+    np.testing.assert_array_equal(count, expected_count)
+    cand = solver.candidates.numpy().reshape(-1, longest)
+    for p in np.flatnonzero(count):
+        np.testing.assert_array_equal(cand[p, : count[p]], expected[p, : count[p]])
+
 def test_hash_grid_schedule_same_episode_alone_and_in_batch_bitwise(monkeypatch):
     # CUDA's schedule (parallel launches, one hash grid over the batch with every cloth shifted to its own cells):
     # an episode's trajectory does not depend on its batch or on the grid's table, a 3^3 one included (there every
