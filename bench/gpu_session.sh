@@ -8,7 +8,8 @@
 #   MPD_COMMIT=<sha> bash bench/gpu_session.sh engine  # issue #20's two figures in one call, for short sessions:
 #                                                      #   results/bench-sim.md (batch 1,024 / 4,096), bench-data.md
 #   MPD_COMMIT=<sha> bash bench/gpu_session.sh peers [BATCH ...]  # clothsim beside NVIDIA Newton (batch 1 / 1,024 /
-#                                                      #   4,096 unless named): results/bench-peers.md
+#                                                      #   4,096 unless named; PEERS_ONLY picks Newton's rows):
+#                                                      #   results/bench-peers.md
 #   MPD_COMMIT=<sha> bash bench/gpu_session.sh train   # training throughput and MFU: results/bench-train.md,
 #                                                      #   bench-train-paper.md, profile-train.md
 #   MPD_COMMIT=<sha> bash bench/gpu_session.sh sample  # Residual DiT sampling: results/bench-sample.md
@@ -77,10 +78,12 @@ case "$part" in
     fi
     # (one batch a call: on a fresh H100 at d2feb0a the builds took 157 s at batch 1, Newton's kernels compiling on
     # first use, 117 s at 1,024 and 222 s for five rows at 4,096; peers.py writes every row as it is measured)
+    # PEERS_ONLY="1 2 5" picks Newton's rows (bench/peers.py --only; default every row but the two that diverge)
     batches=("$@")
     [ ${#batches[@]} -gt 0 ] || batches=(1 1024 4096)
+    read -r -a only <<< "${PEERS_ONLY:-1 2 3 5 6 7}"
     piece 480 bench-peers python3 bench/peers.py --device cuda --batch "${batches[@]}" --repeats 2 --row-budget-s 15 \
-      --max-row-s 45 --budget-s 300 --quality-episodes 3 --only 1 2 3 5 6 7
+      --max-row-s 45 --budget-s 300 --quality-episodes 3 --only "${only[@]}"
     ;;
   run)  # bench/gpu_run.py packs its own state into $OUT (see its docstring)
     exec python3 bench/gpu_run.py "$@"

@@ -101,7 +101,8 @@ def test_pieces_that_succeed_leave_status_zero_and_the_packer_ends_with_the_shel
         raise AssertionError(f"the packer {packer} outlived its shell")
 
 
-def _stubbed_session(tmp_path, *args: str) -> tuple[subprocess.CompletedProcess, list[list[str]]]:
+def _stubbed_session(tmp_path, *args: str, env: dict | None = None) -> tuple[subprocess.CompletedProcess,
+                                                                               list[list[str]]]:
     """gpu_session.sh with python3 a stub that logs its arguments (and imports nothing): the commands a part runs."""
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir(parents=True)
@@ -109,7 +110,7 @@ def _stubbed_session(tmp_path, *args: str) -> tuple[subprocess.CompletedProcess,
     stub = bin_dir / "python3"
     stub.write_text(f'#!/bin/bash\n[ "$1" = -c ] && exit 0\nprintf "%s\\n" "$*" >> {shlex.quote(str(calls))}\n')
     stub.chmod(0o755)
-    env = {"PATH": f"{bin_dir}:/usr/bin:/bin", "OUT": str(tmp_path / "out"), "MPD_COMMIT": "abc1234"}
+    env = {"PATH": f"{bin_dir}:/usr/bin:/bin", "OUT": str(tmp_path / "out"), "MPD_COMMIT": "abc1234", **(env or {})}
     result = subprocess.run(["bash", str(SCRIPT), *args], cwd=ROOT, capture_output=True, text=True, env=env,
                             timeout=60)
     lines = calls.read_text().splitlines() if calls.exists() else []
@@ -127,6 +128,11 @@ def test_peers_runs_the_batches_named_and_all_three_by_default(tmp_path):
     batch = calls[0].index("--batch")
     assert calls[0][batch + 1: batch + 4] == ["1", "1024", "4096"]
     assert (tmp_path / "b" / "out" / "results-peers.tgz").exists()  # packed after the piece
+    only = calls[0].index("--only")
+    assert calls[0][only + 1:] == ["1", "2", "3", "5", "6", "7"]  # every row but the two that diverge
+    result, calls = _stubbed_session(tmp_path / "c", "peers", "4096", env={"PEERS_ONLY": "1 2 5"})
+    assert result.returncode == 0, result.stderr
+    assert calls[0][calls[0].index("--only") + 1:] == ["1", "2", "5"]
 
 
 def test_engine_runs_the_simulator_then_generation_of_the_papers_episodes(tmp_path):
