@@ -511,6 +511,7 @@ class Row:
         self.runs = [make(rows, int(np.clip(record - rows[0], 0, len(rows)))) for rows in parts]
         self.setup_seconds = time.perf_counter() - timer
         self.problem, self.times, self.rates, self.steps_done = problem, [], [], []
+        self.measured: dict | None = None  # result() of the repeats so far (its metrics take ~1.6 s: 3 episodes)
         for run, rows in zip(self.runs, parts, strict=True):
             run.recorder_rows = len(rows)  # cloths this run steps
         self.pool = ThreadPoolExecutor(threads) if threads > 1 else None
@@ -544,6 +545,9 @@ class Row:
         return env_steps / seconds
 
     def result(self) -> dict:
+        """Rates and quality of the repeats so far (computed once per repeat: progress reports ask after each)."""
+        if self.measured is not None and self.measured["repeats"] == len(self.times):
+            return self.measured
         steps = min(self.steps_done)
         frames = np.concatenate([run.frames() for run in self.runs if run.recorder.shape[1]])[:, : steps + 1]
         metrics = batch_metrics(frames, self.problem)
@@ -555,6 +559,7 @@ class Row:
         if hasattr(self.runs[0], "build_seconds"):
             out["build_seconds"] = sum(r.build_seconds for r in self.runs)
             out["solver_seconds"] = sum(r.solver_seconds for r in self.runs)
+        self.measured = out
         return out
 
     def untimed(self) -> dict:

@@ -243,8 +243,8 @@ def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", b
 
 
 def default_batch(device: str) -> int:
-    """Episodes per launch when none is asked for: on a GPU 2,048 (31,034 episodes in ~106 s on an H100 at 00a4d24;
-    the simulator gains ~4 % more at 4,096, but two batches or more keep the next one's launch beside this one's
+    """Episodes per launch when none is asked for: on a GPU 2,048 (31,034 episodes in 53 s on an H100 at d2feb0a;
+    the simulator gains ~8 % more at 4,096, but two batches or more keep the next one's launch beside this one's
     sort and writes), on the CPU 64 (its serial schedule steps each episode in one thread)."""
     return 64 if str(device).startswith("cpu") else 2048
 

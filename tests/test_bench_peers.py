@@ -108,8 +108,9 @@ def test_rows_report_progress_after_every_build_and_repeat(peers):
     assert built["verdict"].startswith("built in ") and built["verdict"].endswith("not timed yet")
     assert "| clothsim | 1 | | |" in peers.render(snapshots[0])  # a killed run's file names the row, untimed
     assert [s[0]["repeats"] for s in snapshots[1:]] == [1, 2]
-    # the last snapshot is the result: the same rates and the same quality figures
-    assert snapshots[-1] == results
+    # the last snapshot is the result: the same rates and the same quality figures, computed once per repeat
+    assert snapshots[-1] == results and snapshots[-1][0] is results[0]
+    assert snapshots[1][0]["repeats"] == 1 and snapshots[1][0] is not results[0]
 
 
 def test_ratio_line_prefers_valid_rows_and_names_the_closest_otherwise(peers):

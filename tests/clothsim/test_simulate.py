@@ -472,6 +472,7 @@ def test_counting_grid_lists_at_capacity_do_not_overflow_through_shared_slots():
     for p in np.flatnonzero(count):
         np.testing.assert_array_equal(cand[p, : count[p]], expected[p, : count[p]])
 
+
 def test_hash_grid_schedule_same_episode_alone_and_in_batch_bitwise(monkeypatch):
     # CUDA's schedule (parallel launches, one hash grid over the batch with every cloth shifted to its own cells):
     # an episode's trajectory does not depend on its batch or on the grid's table, a 3^3 one included (there every
