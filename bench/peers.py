@@ -587,6 +587,9 @@ def newton_setups() -> list[NewtonSetup]:
         NewtonSetup("vbd", True, iterations=5, stretch_ke=1e4, shear_ke=1e4, bend_ke=0.4, contact_ke=1e5,
                     name="tuned"),  # 6
         NewtonSetup("style3d", True, iterations=4, stretch_ke=1e4, shear_ke=1e3, bend_ke=0.4, name="tuned"),  # 7
+        # 8: 32 x the substeps, 1,000 x the stiffness: on the CPU the fold and the lift pass clothsim's checks, the
+        # diagonal fold reaches 0.17 strain; 2,560 substeps at 4e4 N/m let the diagonal fold through itself (0.39)
+        NewtonSetup("xpbd", True, substeps=1280, stretch_ke=1e4, shear_ke=1e4, bend_ke=1e3, name="tuned"),
     ]
 
 
