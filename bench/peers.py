@@ -45,7 +45,7 @@ from bench.provenance import write_results  # noqa: E402
 from clothsim.config import SimConfig  # noqa: E402
 from clothsim.simulate import episode_actions, reset_to_plans  # noqa: E402
 from clothsim.solver import ClothSolver, constraint_pairs, lumped_masses  # noqa: E402
-from clothsim.tasks import EpisodePlan, plan_episode  # noqa: E402
+from clothsim.tasks import TASK_NAMES, EpisodePlan, plan_episode  # noqa: E402
 from clothsim.template import Template, grid_template  # noqa: E402
 from clothsim.validity import closest_colliding_distance, edge_strain  # noqa: E402
 
@@ -501,6 +501,28 @@ class NewtonRun:
 #                                      Timing
 # ------------------------------------------------------------------------------------------------
 
+class StepPacer:
+    """Keeps the host at most one control step ahead of a CUDA device, so a time limit checked on the host measures
+    finished work: a captured step is queued in microseconds, and without this a row's whole episode is queued
+    before the first check (Style3D at batch 1,024 ran 117 s past a 45 s limit on an H200 at 4661df5). The step
+    before the latest one is waited for, so the device is never idle on the host. On the CPU launches are
+    synchronous and this does nothing."""
+
+    def __init__(self, device):
+        self.cuda = wp.get_device(device).is_cuda
+        self.device = device
+        self.previous: wp.Event | None = None
+
+    def stepped(self) -> None:
+        """Call after queueing a step: returns once every step before it has finished."""
+        if not self.cuda:
+            return
+        event = wp.get_stream(self.device).record_event(wp.Event(self.device))
+        if self.previous is not None:
+            wp.synchronize_event(self.previous)
+        self.previous = event
+
+
 class Row:
     """One engine configuration at one batch: the batch split over `threads` runs stepping in parallel."""
 
@@ -528,8 +550,11 @@ class Row:
         start = time.perf_counter()
 
         def go(run) -> int:
+            pacer = StepPacer(run.device) if limit_s is not None else None
             for t in range(steps):
                 run.step(t)
+                if pacer is not None and t + 1 < steps:
+                    pacer.stepped()
                 if limit_s is not None and t + 1 < steps and time.perf_counter() - start > limit_s:
                     wp.synchronize_device(run.device)
                     return t + 1
@@ -676,6 +701,18 @@ def render(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def episodes(row: dict) -> str:
+    """Which episodes a row's checks cover: the first `episodes` of the batch, task i % 3."""
+    q = row["episodes"]
+    if q >= len(TASK_NAMES):
+        return f"{q} episodes, all three tasks"
+    return f"{q} episode{'s' if q > 1 else ''}: {', '.join(TASK_NAMES[:q])} only"
+
+
+def cut_short(row: dict, base: dict) -> str:
+    return "" if row["steps"] == base["steps"] else f"; over {row['steps']} of {base['steps']} steps"
+
+
 def ratio_line(results: list[dict]) -> str:
     """Per batch: clothsim over the fastest valid Newton row; where none is valid, over the fastest Newton row at
     all and over the closest to valid (`shortfall`) among the rows that ran whole episodes."""
@@ -687,16 +724,17 @@ def ratio_line(results: list[dict]) -> str:
         if base is None or not peers:
             continue
         rate = base["env_steps_per_s"]
-        valid = [r for r in peers if r["verdict"] == "valid"]
+        whole = [r for r in peers if r["finite"] and r["steps"] == base["steps"]]
+        valid = [r for r in whole if r["verdict"] == "valid"]  # a repeat cut short has not shown a valid episode
         if valid:
             best = max(valid, key=lambda r: r["env_steps_per_s"])
             out.append(f"batch {batch}: clothsim {rate / best['env_steps_per_s']:.1f}x the fastest valid Newton row "
-                       f"({best['engine']})")
+                       f"({best['engine']}; its checks cover {episodes(best)})")
             continue
         fastest = max(peers, key=lambda r: r["env_steps_per_s"])
-        line = (f"batch {batch}: no Newton row passes clothsim's checks; clothsim {rate / fastest['env_steps_per_s']:.1f}x "
-                f"the fastest Newton row ({fastest['engine']}: {fastest['verdict']})")
-        whole = [r for r in peers if r["finite"] and r["steps"] == base["steps"]]
+        line = (f"batch {batch}: no Newton row passes clothsim's checks over whole episodes; clothsim "
+                f"{rate / fastest['env_steps_per_s']:.1f}x the fastest Newton row ({fastest['engine']}: "
+                f"{fastest['verdict']}{cut_short(fastest, base)})")
         if whole:
             close = min(whole, key=lambda r: r["shortfall"])
             line += (f", {rate / close['env_steps_per_s']:.1f}x the closest to valid over whole episodes "
@@ -804,6 +842,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: --only takes indices 0..{len(setups) - 1}", file=sys.stderr)
             return 2
     batches = f"batch {' / '.join(map(str, args.batch))}"
+    if args.only is not None:  # a call for other rows at the same batch is another section, not a replacement
+        batches += f", rows {' '.join(args.only)}"
     clock, results = time.perf_counter(), []
 
     def write(rows: list[dict]) -> str:  # after every build and timed repeat: a killed run keeps what it measured

@@ -119,12 +119,22 @@ def test_ratio_line_prefers_valid_rows_and_names_the_closest_otherwise(peers):
     def row(engine, rate, strain, penetration=0.0):
         metrics = {"finite": True, "max_strain": strain, "p99_strain": strain, "closest": 1.0,
                    "penetration": penetration, "pinch_error": 0.0}
-        return {"engine": engine, "batch": 1, "steps": 37, "env_steps_per_s": rate, **metrics,
+        return {"engine": engine, "batch": 1, "steps": 37, "env_steps_per_s": rate, "episodes": 1, **metrics,
                 "verdict": peers.verdict(metrics, config) or "valid", "shortfall": peers.shortfall(metrics, config)}
 
     valid = [row("clothsim", 100.0, 0.09), row("A", 50.0, 0.09), row("B", 80.0, 0.5)]
     assert valid[1]["shortfall"] == 0 and valid[2]["shortfall"] == pytest.approx(4.0)
-    assert "2.0x the fastest valid Newton row (A)" in peers.ratio_line(valid)
+    assert ("2.0x the fastest valid Newton row (A; its checks cover 1 episode: corner-to-side-fold only)"
+            in peers.ratio_line(valid))
+    valid[1]["episodes"] = 3
+    assert "(A; its checks cover 3 episodes, all three tasks)" in peers.ratio_line(valid)
+    # valid over a repeat cut short (4 of 37 steps) is not valid: no valid row then, and the fastest says so
+    valid[1]["steps"] = 4
+    line = peers.ratio_line(valid)
+    assert "no Newton row passes clothsim's checks over whole episodes" in line
+    assert "1.2x the fastest Newton row (B: strain 0.5 >= 0.1)" in line
+    valid[2]["env_steps_per_s"] = 20.0
+    assert "2.0x the fastest Newton row (A: valid; over 4 of 37 steps)" in peers.ratio_line(valid)
     # the least stretched row fell through the ground: the closest to valid is the other one
     invalid = [row("clothsim", 100.0, 0.09), row("B", 80.0, 0.05, penetration=0.3), row("C", 10.0, 0.2)]
     line = peers.ratio_line(invalid)
@@ -132,6 +142,52 @@ def test_ratio_line_prefers_valid_rows_and_names_the_closest_otherwise(peers):
     assert "10.0x the closest to valid over whole episodes (C: strain 0.2 >= 0.1)" in line
     invalid[2]["steps"] = 4  # cut short: its quality covers 4 steps only, so it is not the closest over whole episodes
     assert "the closest to valid over whole episodes (B:" in peers.ratio_line(invalid)
+
+
+def test_step_pacer_keeps_the_host_one_cuda_step_ahead(peers, monkeypatch):
+    """On a CUDA device each step's completion is recorded and the step before the latest waited for (so a time
+    limit checked on the host sees finished steps); on the CPU nothing is recorded."""
+    calls = []
+
+    class Stream:
+        def record_event(self, event):
+            calls.append(("record", event))
+            return event
+
+    class Device:
+        is_cuda = True
+
+    monkeypatch.setattr(peers.wp, "get_device", lambda device: Device())
+    monkeypatch.setattr(peers.wp, "get_stream", lambda device: Stream())
+    monkeypatch.setattr(peers.wp, "Event", lambda device: object())
+    monkeypatch.setattr(peers.wp, "synchronize_event", lambda event: calls.append(("wait", event)))
+    pacer = peers.StepPacer("cuda:0")
+    for _ in range(3):
+        pacer.stepped()
+    kinds = [kind for kind, _ in calls]
+    assert kinds == ["record", "record", "wait", "record", "wait"]
+    events = [e for kind, e in calls if kind == "record"]
+    assert [e for kind, e in calls if kind == "wait"] == events[:2]  # after step k, step k - 1 is done
+    monkeypatch.undo()
+    calls.clear()
+    peers.StepPacer("cpu").stepped()
+    assert calls == []
+
+
+def test_section_title_names_the_rows_a_call_picked(peers, tmp_path, monkeypatch):
+    """Two calls at one batch for different rows write two sections: the second does not replace the first."""
+    monkeypatch.setattr(peers, "newton_version", lambda: "1.8.0")
+    monkeypatch.setattr(peers, "run_rows", lambda batch, setups, *a, **k: [
+        {"engine": s.label, "batch": batch, "verdict": "not run: time budget spent"} for s in setups])
+    out = tmp_path / "peers.md"
+    for only in (["1", "2"], ["8"]):
+        assert peers.main(["--batch", "2", "--only", *only, "--out", str(out)]) == 0
+    text = out.read_text()
+    titles = [line for line in text.splitlines() if line.startswith("## ")]
+    assert [t.split(", ", 1)[1] for t in titles] == ["batch 2, rows 1 2", "batch 2, rows 8"]
+    first, second = text.split("<!-- section: ")[1:]
+    assert "ke 10/10/10" in first and "1280 substeps" not in first
+    assert "1280 substeps" in second and "ke 10/10/10" not in second
 
 
 @pytest.mark.skipif(importlib.util.find_spec("newton") is None, reason="newton not installed (pip install -e '.[peers]')")
