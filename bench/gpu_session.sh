@@ -81,7 +81,7 @@ case "$part" in
     # PEERS_ONLY="1 2 5" picks Newton's rows (bench/peers.py --only; default every row but the two that diverge)
     batches=("$@")
     [ ${#batches[@]} -gt 0 ] || batches=(1 1024 4096)
-    read -r -a only <<< "${PEERS_ONLY:-1 2 3 5 6 7 8}"
+    read -r -a only <<< "${PEERS_ONLY:-1 2 3 5 6 7 8 9}"
     piece 480 bench-peers python3 bench/peers.py --device cuda --batch "${batches[@]}" --repeats 2 --row-budget-s 15 \
       --max-row-s 45 --budget-s 300 --quality-episodes 3 --only "${only[@]}"
     ;;
