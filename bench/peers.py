@@ -616,7 +616,7 @@ def newton_setups() -> list[NewtonSetup]:
         # diagonal fold reaches 0.17 strain; 2,560 substeps at 4e4 N/m let the diagonal fold through itself (0.39)
         NewtonSetup("xpbd", True, substeps=1280, stretch_ke=1e4, shear_ke=1e4, bend_ke=1e3, name="tuned"),
         # 9: Style3D with 10 x the membrane, twice the iterations and row 5's ground contact (1e5 N/m): on the CPU
-        # episodes 0-2 pass every check (worst edge 0.050, penetration 0.08 mm); at 1e6 N/m and 4 iterations the
+        # episodes 0-2 pass every check (worst edge 0.050, penetration 0.08 mm); at 1e6 / 1e5 N/m and 4 iterations the
         # fold stretches 0.12 and sinks 0.15 mm, at 1e5 N/m and 4 iterations the fold reaches 0.19 (closest 0.58)
         NewtonSetup("style3d", True, iterations=8, stretch_ke=1e5, shear_ke=1e4, bend_ke=0.4, contact_ke=1e5,
                     name="tuned"),
