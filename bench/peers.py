@@ -280,7 +280,10 @@ def newton_mapping(config: SimConfig) -> dict:
         "ground friction": f"{config.ground_friction} (ground shape mu and model.soft_contact_mu)",
         "self friction": f"{config.self_friction} (model.particle_mu, XPBD); VBD/Style3D: one mu for all contacts",
         "collision distance": f"{config.collision_distance} m: particle radius {config.collision_distance / 2} "
-                              "(XPBD pairs), VBD self-contact margin = collision distance, gap = clothsim's skin",
+                              "(XPBD pairs), VBD self-contact margin = collision distance, gap = clothsim's skin, "
+                              "Style3D's own contact thickness (2 x its default 3 mm radius, not set)",
+        "ground contact": "Newton's soft contacts; VBD/Style3D: model.soft_contact_ke = the row's contact ke "
+                          "(1e4 N/m; 1e5 in rows 5, 6, 9), XPBD: positional (no stiffness)",
         "stretch / shear / bend": f"1 / compliance = {1 / config.stretch_compliance:.3g} / "
                                   f"{1 / config.shear_compliance:.3g} / {1 / config.bend_compliance:.3g} N/m",
         "control step": f"{config.frame_dt} s; the pinch written every substep",
