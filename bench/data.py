@@ -347,7 +347,7 @@ def main() -> None:
             shutil.rmtree(tmp / "raw")  # at the paper's size 17 GB: the replay and its split need the disk
             t = time.perf_counter()
             library = simulate(list(range(6)), seed=0, template=grid_template(), device=args.device,
-                                   threads=1 if cuda else min(6, os.cpu_count() or 1)).positions  # (6, T, N, 3)
+                               threads=1 if cuda else min(6, os.cpu_count() or 1)).positions  # (6, T, N, 3)
             with replayed_physics(library):
                 done("replay", bench_generation(tmp / "replay", args.device, replay_episodes, replay_batch, 1,
                                                 args.writers), t)

@@ -557,10 +557,10 @@ class Row:
             for t in range(steps):
                 run.step(t)
                 if pacer is not None and t + 1 < steps:
-                    pacer.stepped()
-                if limit_s is not None and t + 1 < steps and time.perf_counter() - start > limit_s:
-                    wp.synchronize_device(run.device)
-                    return t + 1
+                    pacer.stepped()  # the clock then counts finished steps (a GPU's queue hides them otherwise)
+                    if time.perf_counter() - start > limit_s:
+                        wp.synchronize_device(run.device)
+                        return t + 1
             wp.synchronize_device(run.device)
             return steps
 
@@ -709,7 +709,7 @@ def render(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def episodes(row: dict) -> str:
+def episodes_covered(row: dict) -> str:
     """Which episodes a row's checks cover: the first `episodes` of the batch, task i % 3."""
     q = row["episodes"]
     if q >= len(TASK_NAMES):
@@ -737,7 +737,7 @@ def ratio_line(results: list[dict]) -> str:
         if valid:
             best = max(valid, key=lambda r: r["env_steps_per_s"])
             out.append(f"batch {batch}: clothsim {rate / best['env_steps_per_s']:.1f}x the fastest valid Newton row "
-                       f"({best['engine']}; its checks cover {episodes(best)})")
+                       f"({best['engine']}; its checks cover {episodes_covered(best)})")
             continue
         fastest = max(peers, key=lambda r: r["env_steps_per_s"])
         line = (f"batch {batch}: no Newton row passes clothsim's checks over whole episodes; clothsim "

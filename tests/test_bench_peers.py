@@ -98,6 +98,16 @@ def test_clothsim_row_times_and_judges_the_same_run(peers):
     assert "| clothsim | 2 | 2 |" in text and "no batch has both engines" in text
 
 
+def test_a_row_past_its_time_limit_stops_after_the_step_it_is_on(peers):
+    """`--max-row-s`: the rate counts the steps done and the metrics cover them (here a limit already passed)."""
+    results = peers.run_rows(1, [], "cpu", threads=1, repeats=1, record=1, config=SHORT, max_row_s=0.0,
+                             log=lambda _: None)
+    (row,) = results
+    assert row["steps"] == 1 and row["env_steps_per_s"] > 0
+    (whole,) = peers.run_rows(1, [], "cpu", threads=1, repeats=1, record=1, config=SHORT, log=lambda _: None)
+    assert whole["steps"] == SHORT.num_actions == 4
+
+
 def test_rows_report_progress_after_every_build_and_repeat(peers):
     snapshots = []
     results = peers.run_rows(1, [], "cpu", threads=1, repeats=2, record=1, config=SHORT, log=lambda _: None,
