@@ -20,10 +20,12 @@ control step, on both engines alike), and reports from that same run: env-steps/
 interleaved repeat by repeat so shared-CPU noise hits all alike), the worst and the 99th-percentile edge strain
 |l - L| / L over every edge and frame, the closest pair that clothsim's self-collision must space (material distance
 >= 2 collision distances) in collision distances, the ground penetration (m below the ground) and the pinch error
-(m between a grasped vertex and its scripted position). A row is valid by clothsim's own checks (`verdict`): worst
-strain < 10 %, closest pair >= 0.75 collision distances, penetration <= SimConfig.max_penetration, pinch error
-<= PINCH_TOLERANCE, finite. Setup (model build, solver construction, kernel compile, graph capture) is timed apart
-from stepping.
+(m between a grasped vertex and its scripted position), and the fold drift (in a fold episode, how far the vertex
+farthest in material from the pick moved by the end, in cloth sides). A row is valid by clothsim's own checks and
+the task's (`verdict`): worst strain < 10 %, closest pair >= 0.75 collision distances, penetration <=
+SimConfig.max_penetration, pinch error <= PINCH_TOLERANCE, finite, and each fold's far side left in place (drift <=
+MAX_FOLD_DRIFT: a cloth that the pinch drags or flips over whole stretches nothing and passes the rest). Setup
+(model build, solver construction, kernel compile, graph capture) is timed apart from stepping.
 """
 
 import argparse
@@ -51,6 +53,10 @@ from clothsim.validity import closest_colliding_distance, edge_strain  # noqa: E
 
 MAX_STRAIN = 0.10  # issue #2's target, what results/sim-quality.md checks
 MIN_CLOSEST = 0.75  # closest colliding pair, in collision distances (results/sim-quality.md)
+# A fold leaves the side it folds onto where it lay: the vertex farthest (in material) from the pick may drift at
+# most this fraction of the cloth's side by the episode's end (clothsim: 2-4 mm, Newton VBD <= 1.1 mm, on the
+# 0.24 m cloth). A cloth dragged or flipped over whole by the pinch passes every other check but did not fold.
+MAX_FOLD_DRIFT = 0.1
 PINCH_TOLERANCE = 1e-4  # m: a grasped vertex off its scripted path by more than this is not following the script
 SWAP = np.array([0, 2, 1])  # clothsim (x, y up, z) <-> Newton (x, y, z up): swap y and z
 WORLD_PITCH = 0.75  # m between Newton worlds (XPBD's particle grid spans every world: cloths must lie apart)
@@ -68,6 +74,7 @@ class Problem:
     template: Template
     config: SimConfig
     plans: tuple[EpisodePlan, ...]
+    tasks: tuple[int, ...]  # each plan's task id (TASK_NAMES)
 
     @classmethod
     def scripted(cls, batch: int, template: Template | None = None, config: SimConfig = SimConfig(),
@@ -77,7 +84,9 @@ class Problem:
             raise ValueError(f"batch must be >= 1, got {batch}")
         template = grid_template() if template is None else template
         config.validate()
-        return cls(template, config, tuple(plan_episode(template, config, seed, i, i % 3) for i in range(batch)))
+        tasks = tuple(i % 3 for i in range(batch))
+        return cls(template, config, tuple(plan_episode(template, config, seed, i, t) for i, t in enumerate(tasks)),
+                   tasks)
 
     @property
     def batch(self) -> int:
@@ -124,12 +133,23 @@ def from_newton(points: np.ndarray, radius: float) -> np.ndarray:
 #                                      Metrics and verdict
 # ------------------------------------------------------------------------------------------------
 
-def episode_metrics(frames: np.ndarray, plan: EpisodePlan, template: Template, config: SimConfig) -> dict:
-    """One episode's figures from its frames (T, N, 3), clothsim coordinates."""
+def fold_drift(frames: np.ndarray, plan: EpisodePlan, template: Template) -> float:
+    """How far the vertex farthest in material from the pick moved from its start by the last frame (T, N, 3), in
+    the cloth's (longer) side."""
+    rest = template.rest_positions
+    far = int(np.argmax(np.linalg.norm(rest - rest[plan.pick_vertex], axis=1)))
+    return float(np.linalg.norm(frames[-1, far] - frames[0, far]) / np.ptp(rest, axis=0).max())
+
+
+def episode_metrics(frames: np.ndarray, plan: EpisodePlan, template: Template, config: SimConfig,
+                    task: int) -> dict:
+    """One episode's figures from its frames (T, N, 3), clothsim coordinates; `task` its id (TASK_NAMES): a fold's
+    figures include `fold_drift`, a lift's do not (the whole cloth leaves the ground)."""
     frames = np.asarray(frames, np.float64)
+    folds = TASK_NAMES[task].endswith("fold")
     if not np.isfinite(frames).all():
         return {"finite": False, "max_strain": np.inf, "p99_strain": np.inf, "closest": 0.0,
-                "penetration": np.inf, "pinch_error": np.inf}
+                "penetration": np.inf, "pinch_error": np.inf, "fold_drift": np.inf if folds else None}
     strain = edge_strain(frames, template)  # (T, E)
     steps = len(frames) - 1
     path = np.concatenate([[np.zeros(3)], np.cumsum(plan.actions[:steps].astype(np.float64), axis=0)])  # (T, 3)
@@ -138,12 +158,15 @@ def episode_metrics(frames: np.ndarray, plan: EpisodePlan, template: Template, c
     return {"finite": True, "max_strain": float(strain.max()), "p99_strain": float(np.quantile(strain, 0.99)),
             "closest": closest_colliding_distance(frames, template, config) / config.collision_distance,
             "penetration": max(0.0, float(-frames[..., 1].min())),
-            "pinch_error": float(np.linalg.norm(frames[:, held] - target, axis=-1).max())}
+            "pinch_error": float(np.linalg.norm(frames[:, held] - target, axis=-1).max()),
+            "fold_drift": fold_drift(frames, plan, template) if folds else None}
 
 
 def batch_metrics(frames: np.ndarray, problem: Problem) -> dict:
     """Episodes' frames (Q, T, N, 3) -> the worst of each figure over them; p99 over all their edges and frames."""
-    rows = [episode_metrics(f, problem.plans[q], problem.template, problem.config) for q, f in enumerate(frames)]
+    rows = [episode_metrics(f, problem.plans[q], problem.template, problem.config, problem.tasks[q])
+            for q, f in enumerate(frames)]
+    drifts = [r["fold_drift"] for r in rows if r["fold_drift"] is not None]
     if not all(r["finite"] for r in rows):
         p99 = np.inf
     else:
@@ -151,7 +174,7 @@ def batch_metrics(frames: np.ndarray, problem: Problem) -> dict:
     return {"episodes": len(rows), "finite": all(r["finite"] for r in rows),
             "max_strain": max(r["max_strain"] for r in rows), "p99_strain": p99,
             "closest": min(r["closest"] for r in rows), "penetration": max(r["penetration"] for r in rows),
-            "pinch_error": max(r["pinch_error"] for r in rows)}
+            "pinch_error": max(r["pinch_error"] for r in rows), "fold_drift": max(drifts) if drifts else None}
 
 
 def verdict(metrics: dict, config: SimConfig) -> str:
@@ -167,6 +190,8 @@ def verdict(metrics: dict, config: SimConfig) -> str:
         failed.append(f"penetration {metrics['penetration']:.2g} m > {config.max_penetration}")
     if metrics["pinch_error"] > PINCH_TOLERANCE:
         failed.append(f"pinch error {metrics['pinch_error']:.2g} m > {PINCH_TOLERANCE}")
+    if (metrics.get("fold_drift") or 0.0) > MAX_FOLD_DRIFT:
+        failed.append(f"fold drift {metrics['fold_drift']:.2f} > {MAX_FOLD_DRIFT} sides (the cloth did not fold)")
     return "; ".join(failed)
 
 
@@ -178,7 +203,8 @@ def shortfall(metrics: dict, config: SimConfig) -> float:
         return np.inf
     return (max(0.0, metrics["max_strain"] / MAX_STRAIN - 1.0) + max(0.0, 1.0 - metrics["closest"] / MIN_CLOSEST)
             + max(0.0, metrics["penetration"] / config.max_penetration - 1.0)
-            + max(0.0, metrics["pinch_error"] / PINCH_TOLERANCE - 1.0))
+            + max(0.0, metrics["pinch_error"] / PINCH_TOLERANCE - 1.0)
+            + max(0.0, (metrics.get("fold_drift") or 0.0) / MAX_FOLD_DRIFT - 1.0))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -684,13 +710,13 @@ def render(results: list[dict]) -> str:
     """The section's body under bench/provenance.py's title and provenance lines (newton's version among them)."""
     lines = [f"- load average (1, 5, 15 min): {', '.join(f'{x:.2f}' for x in os.getloadavg())}", "",
              "| engine, configuration | batch | threads | steps | env-steps/s median (best) | x clothsim | max strain | "
-             "p99 strain | closest pair (cd) | penetration (m) | pinch error (m) | setup s (build / solver) | "
-             "checks |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+             "p99 strain | closest pair (cd) | penetration (m) | pinch error (m) | fold drift (sides) | "
+             "setup s (build / solver) | checks |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     base = {r["batch"]: r["env_steps_per_s"] for r in results if r["engine"] == "clothsim" and "env_steps_per_s" in r}
     for r in results:
         if "env_steps_per_s" not in r:
-            lines.append(f"| {r['engine']} | {r['batch']} | | | | | | | | | | | {r['verdict']} |")
+            lines.append(f"| {r['engine']} | {r['batch']} | | | | | | | | | | | | {r['verdict']} |")
             continue
         ratio = r["env_steps_per_s"] / base[r["batch"]] if r["batch"] in base else None
         setup = f"{r['setup_seconds']:.1f}"
@@ -700,7 +726,7 @@ def render(results: list[dict]) -> str:
             f"| {r['engine']} | {r['batch']} | {r['threads']} | {r['steps']} | {fmt(r['env_steps_per_s'], ',.2f')} "
             f"({fmt(r['best_env_steps_per_s'], ',.2f')}) | {fmt(ratio, '.3f')} | {fmt(r['max_strain'], '.3f')} | "
             f"{fmt(r['p99_strain'], '.3f')} | {fmt(r['closest'], '.2f')} | {fmt(r['penetration'], '.1e')} | "
-            f"{fmt(r['pinch_error'], '.1e')} | {setup} | {r['verdict']} |")
+            f"{fmt(r['pinch_error'], '.1e')} | {fmt(r.get('fold_drift'), '.3f')} | {setup} | {r['verdict']} |")
     episodes = sorted({r["episodes"] for r in results if "episodes" in r})
     lines += ["", f"Quality figures over the first {', '.join(map(str, episodes))} episode(s) of each batch and the "
               "row's control steps (all 37 unless a repeat was cut short, `--max-row-s`); 'x clothsim' is the row's "

@@ -53,7 +53,16 @@ def test_metrics_pass_clothsims_cloth_and_catch_each_failure(peers):
     assert metrics["episodes"] == 3 and metrics["finite"]
     assert metrics["max_strain"] < peers.MAX_STRAIN and metrics["closest"] >= peers.MIN_CLOSEST
     assert metrics["pinch_error"] < 1e-5 and metrics["penetration"] <= config.max_penetration
+    assert 0.0 < metrics["fold_drift"] < peers.MAX_FOLD_DRIFT  # the folds' far corners stay (nearly) where they lay
     assert peers.verdict(metrics, config) == ""
+    far = {q: int(np.argmax(np.linalg.norm(problem.template.rest_positions - problem.template.rest_positions[
+        problem.plans[q].pick_vertex], axis=1))) for q in range(3)}
+    lift = peers.episode_metrics(frames[2], problem.plans[2], problem.template, config, problem.tasks[2])
+    assert problem.tasks == (0, 1, 2) and lift["fold_drift"] is None  # a lift takes the whole cloth off the ground
+    side = np.ptp(problem.template.rest_positions, axis=0).max()
+    drift = np.linalg.norm(frames[1, -1, far[1]] - frames[1, 0, far[1]]) / side
+    assert peers.episode_metrics(frames[1], problem.plans[1], problem.template, config, 1)["fold_drift"] == \
+        pytest.approx(drift)
     frames = frames[:, :4]  # the failures below need a few frames only
 
     stretched = np.repeat(frames[:, :1], 4, axis=1) * 1.2  # the flat start scaled: every edge 20 % long
@@ -66,8 +75,10 @@ def test_metrics_pass_clothsims_cloth_and_catch_each_failure(peers):
     folded[2, 1, 0] = folded[2, 1, 1599]  # two far corners on top of each other
     broken = frames.copy()
     broken[0, 1, 5] = np.nan
+    dragged = frames.copy()  # the fold's far side pulled along (as a cloth flipped over whole ends up)
+    dragged[0, -1] += [0.2 * side, 0.0, 0.0]
     for bad, word in ((stretched, "strain"), (sunk, "penetration"), (lagging, "pinch"), (folded, "closest"),
-                      (broken, "non-finite")):
+                      (broken, "non-finite"), (dragged, "fold drift")):
         assert word in peers.verdict(peers.batch_metrics(bad[:, :4], problem), config)
 
 
