@@ -807,7 +807,9 @@ FAIRNESS = """Where the comparison favours one side:
   damping; VBD/Style3D use one friction for the ground and the cloth (0.75; clothsim 0.75 / 0.3); XPBD's particle
   grid spans every world, so Newton's worlds lie 0.75 m apart; both engines split a CPU batch over the same threads,
   one solver each, and copy every control step's positions of the quality episodes.
-Metrics and verdict are clothsim's own (`clothsim.validity`), applied to both engines' frames alike."""
+Metrics and verdict are clothsim's own (`clothsim.validity`), applied to both engines' frames alike, and the fold's: a
+fold leaves its far side where it lay (fold drift: how far the vertex farthest in material from the pick moved by the
+episode's end, in cloth sides, at most {MAX_FOLD_DRIFT}; clothsim's move 0.01-0.02, Newton VBD's <= 0.005)."""
 
 
 def preamble(config: SimConfig) -> str:
