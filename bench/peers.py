@@ -54,8 +54,8 @@ from clothsim.validity import closest_colliding_distance, edge_strain  # noqa: E
 MAX_STRAIN = 0.10  # issue #2's target, what results/sim-quality.md checks
 MIN_CLOSEST = 0.75  # closest colliding pair, in collision distances (results/sim-quality.md)
 # A fold leaves the side it folds onto where it lay: the vertex farthest (in material) from the pick may drift at
-# most this fraction of the cloth's side by the episode's end (clothsim: 2-4 mm, Newton VBD <= 1.1 mm, on the
-# 0.24 m cloth). A cloth dragged or flipped over whole by the pinch passes every other check but did not fold.
+# most this fraction of the cloth's side by the episode's end (clothsim: 0.008-0.030 over episodes 0-7, Newton VBD
+# <= 0.005). A cloth dragged or flipped over whole by the pinch passes every other check but did not fold.
 MAX_FOLD_DRIFT = 0.1
 PINCH_TOLERANCE = 1e-4  # m: a grasped vertex off its scripted path by more than this is not following the script
 SWAP = np.array([0, 2, 1])  # clothsim (x, y up, z) <-> Newton (x, y, z up): swap y and z
@@ -645,8 +645,9 @@ def newton_setups() -> list[NewtonSetup]:
         # diagonal fold reaches 0.17 strain; 2,560 substeps at 4e4 N/m let the diagonal fold through itself (0.39)
         NewtonSetup("xpbd", True, substeps=1280, stretch_ke=1e4, shear_ke=1e4, bend_ke=1e3, name="tuned"),
         # 9: Style3D with 10 x the membrane, twice the iterations and row 5's ground contact (1e5 N/m): on the CPU
-        # episodes 0-2 pass every check (worst edge 0.050, penetration 0.08 mm); at 1e6 / 1e5 N/m and 4 iterations the
-        # fold stretches 0.12 and sinks 0.15 mm, at 1e5 N/m and 4 iterations the fold reaches 0.19 (closest 0.58)
+        # episodes 0-2 pass clothsim's checks (worst edge 0.050, penetration 0.08 mm) but the pinch flips the whole
+        # cloth over in both folds (fold drift 1.22 / 1.40; bending 1e-3 .. 0.04 or ground 1e3 N/m drag it too);
+        # at 1e6 / 1e5 N/m and 4 iterations the fold stretches 0.12, at 1e5 N/m and 4 iterations 0.19
         NewtonSetup("style3d", True, iterations=8, stretch_ke=1e5, shear_ke=1e4, bend_ke=0.4, contact_ke=1e5,
                     name="tuned"),
     ]
@@ -786,7 +787,7 @@ def newton_version() -> str:
         return "not installed"
 
 
-FAIRNESS = """Where the comparison favours one side:
+FAIRNESS = f"""Where the comparison favours one side:
 - clothsim (quality): it carries machinery built for exactly this problem, which no Newton solver has: long-range
   limits 2/4/8 edges apart, tethers to the pinch, a strain band before and after the contacts and the settle
   iterations at every control step's end. Its rate pays for them; Newton's rows are its solvers as shipped.
@@ -809,7 +810,7 @@ FAIRNESS = """Where the comparison favours one side:
   one solver each, and copy every control step's positions of the quality episodes.
 Metrics and verdict are clothsim's own (`clothsim.validity`), applied to both engines' frames alike, and the fold's: a
 fold leaves its far side where it lay (fold drift: how far the vertex farthest in material from the pick moved by the
-episode's end, in cloth sides, at most {MAX_FOLD_DRIFT}; clothsim's move 0.01-0.02, Newton VBD's <= 0.005)."""
+episode's end, in cloth sides, at most {MAX_FOLD_DRIFT}; clothsim's move 0.01-0.03, Newton VBD's <= 0.005)."""
 
 
 def preamble(config: SimConfig) -> str:
