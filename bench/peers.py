@@ -190,7 +190,7 @@ def verdict(metrics: dict, config: SimConfig) -> str:
         failed.append(f"penetration {metrics['penetration']:.2g} m > {config.max_penetration}")
     if metrics["pinch_error"] > PINCH_TOLERANCE:
         failed.append(f"pinch error {metrics['pinch_error']:.2g} m > {PINCH_TOLERANCE}")
-    if (metrics.get("fold_drift") or 0.0) > MAX_FOLD_DRIFT:
+    if (metrics["fold_drift"] or 0.0) > MAX_FOLD_DRIFT:
         failed.append(f"fold drift {metrics['fold_drift']:.2f} > {MAX_FOLD_DRIFT} sides (the cloth did not fold)")
     return "; ".join(failed)
 
@@ -204,7 +204,7 @@ def shortfall(metrics: dict, config: SimConfig) -> float:
     return (max(0.0, metrics["max_strain"] / MAX_STRAIN - 1.0) + max(0.0, 1.0 - metrics["closest"] / MIN_CLOSEST)
             + max(0.0, metrics["penetration"] / config.max_penetration - 1.0)
             + max(0.0, metrics["pinch_error"] / PINCH_TOLERANCE - 1.0)
-            + max(0.0, (metrics.get("fold_drift") or 0.0) / MAX_FOLD_DRIFT - 1.0))
+            + max(0.0, (metrics["fold_drift"] or 0.0) / MAX_FOLD_DRIFT - 1.0))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -727,7 +727,7 @@ def render(results: list[dict]) -> str:
             f"| {r['engine']} | {r['batch']} | {r['threads']} | {r['steps']} | {fmt(r['env_steps_per_s'], ',.2f')} "
             f"({fmt(r['best_env_steps_per_s'], ',.2f')}) | {fmt(ratio, '.3f')} | {fmt(r['max_strain'], '.3f')} | "
             f"{fmt(r['p99_strain'], '.3f')} | {fmt(r['closest'], '.2f')} | {fmt(r['penetration'], '.1e')} | "
-            f"{fmt(r['pinch_error'], '.1e')} | {fmt(r.get('fold_drift'), '.3f')} | {setup} | {r['verdict']} |")
+            f"{fmt(r['pinch_error'], '.1e')} | {fmt(r['fold_drift'], '.3f')} | {setup} | {r['verdict']} |")
     episodes = sorted({r["episodes"] for r in results if "episodes" in r})
     lines += ["", f"Quality figures over the first {', '.join(map(str, episodes))} episode(s) of each batch and the "
               "row's control steps (all 37 unless a repeat was cut short, `--max-row-s`); 'x clothsim' is the row's "

@@ -55,12 +55,12 @@ def test_metrics_pass_clothsims_cloth_and_catch_each_failure(peers):
     assert metrics["pinch_error"] < 1e-5 and metrics["penetration"] <= config.max_penetration
     assert 0.0 < metrics["fold_drift"] < peers.MAX_FOLD_DRIFT  # the folds' far corners stay (nearly) where they lay
     assert peers.verdict(metrics, config) == ""
-    far = {q: int(np.argmax(np.linalg.norm(problem.template.rest_positions - problem.template.rest_positions[
-        problem.plans[q].pick_vertex], axis=1))) for q in range(3)}
+    rest = problem.template.rest_positions
+    far = int(np.argmax(np.linalg.norm(rest - rest[problem.plans[1].pick_vertex], axis=1)))  # the diagonal fold's
     lift = peers.episode_metrics(frames[2], problem.plans[2], problem.template, config, problem.tasks[2])
     assert problem.tasks == (0, 1, 2) and lift["fold_drift"] is None  # a lift takes the whole cloth off the ground
-    side = np.ptp(problem.template.rest_positions, axis=0).max()
-    drift = np.linalg.norm(frames[1, -1, far[1]] - frames[1, 0, far[1]]) / side
+    side = np.ptp(rest, axis=0).max()
+    drift = np.linalg.norm(frames[1, -1, far] - frames[1, 0, far]) / side
     assert peers.episode_metrics(frames[1], problem.plans[1], problem.template, config, 1)["fold_drift"] == \
         pytest.approx(drift)
     frames = frames[:, :4]  # the failures below need a few frames only
@@ -139,7 +139,7 @@ def test_ratio_line_prefers_valid_rows_and_names_the_closest_otherwise(peers):
 
     def row(engine, rate, strain, penetration=0.0):
         metrics = {"finite": True, "max_strain": strain, "p99_strain": strain, "closest": 1.0,
-                   "penetration": penetration, "pinch_error": 0.0}
+                   "penetration": penetration, "pinch_error": 0.0, "fold_drift": None}
         return {"engine": engine, "batch": 1, "steps": 37, "env_steps_per_s": rate, "episodes": 1, **metrics,
                 "verdict": peers.verdict(metrics, config) or "valid", "shortfall": peers.shortfall(metrics, config)}
 
