@@ -171,8 +171,8 @@ def batch_metrics(frames: np.ndarray, problem: Problem) -> dict:
         p99 = np.inf
     else:
         p99 = float(np.quantile(edge_strain(np.asarray(frames, np.float64), problem.template), 0.99))
-    return {"episodes": len(rows), "finite": all(r["finite"] for r in rows),
-            "max_strain": max(r["max_strain"] for r in rows), "p99_strain": p99,
+    return {"episodes": len(rows), "tasks": sorted({TASK_NAMES[problem.tasks[q]] for q in range(len(rows))}),
+            "finite": all(r["finite"] for r in rows), "max_strain": max(r["max_strain"] for r in rows), "p99_strain": p99,
             "closest": min(r["closest"] for r in rows), "penetration": max(r["penetration"] for r in rows),
             "pinch_error": max(r["pinch_error"] for r in rows), "fold_drift": max(drifts) if drifts else None}
 
@@ -737,11 +737,11 @@ def render(results: list[dict]) -> str:
 
 
 def episodes_covered(row: dict) -> str:
-    """Which episodes a row's checks cover: the first `episodes` of the batch, task i % 3."""
-    q = row["episodes"]
-    if q >= len(TASK_NAMES):
+    """Which episodes a row's checks cover: the first `episodes` of the batch, of the tasks `batch_metrics` listed."""
+    q, tasks = row["episodes"], row["tasks"]
+    if len(tasks) == len(TASK_NAMES):
         return f"{q} episodes, all three tasks"
-    return f"{q} episode{'s' if q > 1 else ''}: {', '.join(TASK_NAMES[:q])} only"
+    return f"{q} episode{'s' if q > 1 else ''}: {', '.join(t for t in TASK_NAMES if t in tasks)} only"
 
 
 def cut_short(row: dict, base: dict) -> str:

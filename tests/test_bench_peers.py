@@ -50,7 +50,7 @@ def test_metrics_pass_clothsims_cloth_and_catch_each_failure(peers):
     episodes = simulate([0, 1, 2], seed=0, template=problem.template, config=config, tasks=[0, 1, 2], threads=2)
     frames = episodes.positions  # (B, T, N, 3)
     metrics = peers.batch_metrics(frames, problem)
-    assert metrics["episodes"] == 3 and metrics["finite"]
+    assert metrics["episodes"] == 3 and metrics["finite"] and metrics["tasks"] == sorted(peers.TASK_NAMES)
     assert metrics["max_strain"] < peers.MAX_STRAIN and metrics["closest"] >= peers.MIN_CLOSEST
     assert metrics["pinch_error"] < 1e-5 and metrics["penetration"] <= config.max_penetration
     assert 0.0 < metrics["fold_drift"] < peers.MAX_FOLD_DRIFT  # the folds' far corners stay (nearly) where they lay
@@ -102,7 +102,7 @@ def test_clothsim_row_times_and_judges_the_same_run(peers):
 
     episodes = simulate([0, 1], seed=0, config=SHORT, tasks=[0, 1])
     expected = peers.batch_metrics(episodes.positions, peers.Problem.scripted(2, config=SHORT))
-    assert row["episodes"] == 2
+    assert row["episodes"] == 2 and row["tasks"] == ["corner-to-side-fold", "diagonal-fold"]
     assert all(row[k] == expected[k] for k in ("max_strain", "p99_strain", "closest", "pinch_error", "penetration"))
     assert row["verdict"] == (peers.verdict(expected, SHORT) or "valid")
     text = peers.render(results)
@@ -140,14 +140,15 @@ def test_ratio_line_prefers_valid_rows_and_names_the_closest_otherwise(peers):
     def row(engine, rate, strain, penetration=0.0):
         metrics = {"finite": True, "max_strain": strain, "p99_strain": strain, "closest": 1.0,
                    "penetration": penetration, "pinch_error": 0.0, "fold_drift": None}
-        return {"engine": engine, "batch": 1, "steps": 37, "env_steps_per_s": rate, "episodes": 1, **metrics,
+        return {"engine": engine, "batch": 1, "steps": 37, "env_steps_per_s": rate, "episodes": 1,
+                "tasks": ["corner-to-side-fold"], **metrics,
                 "verdict": peers.verdict(metrics, config) or "valid", "shortfall": peers.shortfall(metrics, config)}
 
     valid = [row("clothsim", 100.0, 0.09), row("A", 50.0, 0.09), row("B", 80.0, 0.5)]
     assert valid[1]["shortfall"] == 0 and valid[2]["shortfall"] == pytest.approx(4.0)
     assert ("2.0x the fastest valid Newton row (A; its checks cover 1 episode: corner-to-side-fold only)"
             in peers.ratio_line(valid))
-    valid[1]["episodes"] = 3
+    valid[1]["episodes"], valid[1]["tasks"] = 3, sorted(peers.TASK_NAMES)
     assert "(A; its checks cover 3 episodes, all three tasks)" in peers.ratio_line(valid)
     # valid over a repeat cut short (4 of 37 steps) is not valid: no valid row then, and the fastest says so
     valid[1]["steps"] = 4
