@@ -650,6 +650,12 @@ def newton_setups() -> list[NewtonSetup]:
         # at 1e6 / 1e5 N/m and 4 iterations the fold stretches 0.12, at 1e5 N/m and 4 iterations 0.19
         NewtonSetup("style3d", True, iterations=8, stretch_ke=1e5, shear_ke=1e4, bend_ke=0.4, contact_ke=1e5,
                     name="tuned"),
+        # 10: Style3D that folds: a softer membrane (1e4 N/m, shear as stiff), bending 1e-3 (its Bergou bending scales
+        # by 3 / rest area: 0.4 is ~400 x clothsim's at a fold) and 16 iterations; on the CPU episodes 0-2 pass every
+        # check, the folds in place (drift 0.03 / 0.05); at 8 iterations the fold stretches 0.13, with shear 1e3 the
+        # diagonal fold 0.61 (0.27 at 16), at 3e4 N/m it drags (0.36) and at 1e5 it flips (row 9)
+        NewtonSetup("style3d", True, iterations=16, stretch_ke=1e4, shear_ke=1e4, bend_ke=1e-3, contact_ke=1e5,
+                    name="soft"),
     ]
 
 
