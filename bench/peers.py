@@ -171,7 +171,7 @@ def batch_metrics(frames: np.ndarray, problem: Problem) -> dict:
         p99 = np.inf
     else:
         p99 = float(np.quantile(edge_strain(np.asarray(frames, np.float64), problem.template), 0.99))
-    return {"episodes": len(rows), "tasks": sorted({TASK_NAMES[problem.tasks[q]] for q in range(len(rows))}),
+    return {"episodes": len(rows), "tasks": [TASK_NAMES[t] for t in sorted(set(problem.tasks[: len(rows)]))],
             "finite": all(r["finite"] for r in rows), "max_strain": max(r["max_strain"] for r in rows), "p99_strain": p99,
             "closest": min(r["closest"] for r in rows), "penetration": max(r["penetration"] for r in rows),
             "pinch_error": max(r["pinch_error"] for r in rows), "fold_drift": max(drifts) if drifts else None}
@@ -651,9 +651,9 @@ def newton_setups() -> list[NewtonSetup]:
         NewtonSetup("style3d", True, iterations=8, stretch_ke=1e5, shear_ke=1e4, bend_ke=0.4, contact_ke=1e5,
                     name="tuned"),
         # 10: Style3D that folds: a softer membrane (1e4 N/m, shear as stiff), bending 1e-3 (its Bergou bending scales
-        # by 3 / rest area: 0.4 is ~400 x clothsim's at a fold) and 16 iterations; on the CPU episodes 0-2 pass every
-        # check, the folds in place (drift 0.03 / 0.05); at 8 iterations the fold stretches 0.13, with shear 1e3 the
-        # diagonal fold 0.61 (0.27 at 16), at 3e4 N/m it drags (0.36) and at 1e5 it flips (row 9)
+        # by 3 / rest area: 0.4 is ~400 x clothsim's at a fold) and 16 iterations; on the CPU both folds pass every
+        # check, in place (drift 0.03 / 0.05), but the lift stretches 0.131 (0.103 at 32 iterations); at 8 iterations
+        # the fold stretches 0.13, with shear 1e3 the diagonal fold 0.61 (0.27 at 16), at 3e4 N/m it drags (0.36)
         NewtonSetup("style3d", True, iterations=16, stretch_ke=1e4, shear_ke=1e4, bend_ke=1e-3, contact_ke=1e5,
                     name="soft"),
     ]
@@ -747,7 +747,7 @@ def episodes_covered(row: dict) -> str:
     q, tasks = row["episodes"], row["tasks"]
     if len(tasks) == len(TASK_NAMES):
         return f"{q} episodes, all three tasks"
-    return f"{q} episode{'s' if q > 1 else ''}: {', '.join(t for t in TASK_NAMES if t in tasks)} only"
+    return f"{q} episode{'s' if q > 1 else ''}: {', '.join(tasks)} only"
 
 
 def cut_short(row: dict, base: dict) -> str:
