@@ -16,17 +16,16 @@ and distances are the same) and are lifted by the particle radius (Newton's part
 clothsim's at their centre), and mapped back before any metric.
 
 Every row runs whole episodes, recording the frames of its first `--quality-episodes` episodes (a device copy per
-control step, on both engines alike), and reports from that same run: env-steps/s (median over `--repeats`, rows
-interleaved repeat by repeat so shared-CPU noise hits all alike), the worst and the 99th-percentile edge strain
-|l - L| / L over every edge and frame, the closest pair that clothsim's self-collision must space (material distance
->= 2 collision distances) in collision distances, the ground penetration (m below the ground) and the pinch error
-(m between a grasped vertex and its scripted position), and the fold drift (in a fold episode, how far the vertex
-farthest in material from the pick moved by the end, in cloth sides). A row is valid by clothsim's own checks and
-the task's (`verdict`): worst strain < 10 %, closest pair >= 0.75 collision distances, penetration <=
-SimConfig.max_penetration, pinch error <= PINCH_TOLERANCE, finite, and each fold's far side left in place (drift <=
-MAX_FOLD_DRIFT: a cloth that the pinch drags or flips over whole stretches nothing and passes the rest). Setup
-(model build, solver construction, kernel compile, graph capture) is timed apart from stepping.
-"""
+control step, on both engines alike), and reports from that same run: env-steps/s (median over `--repeats`: each row
+timed once as soon as it is built, the later repeats interleaved row by row so shared-CPU noise hits all alike), the
+worst and the 99th-percentile edge strain |l - L| / L over every edge and frame, the closest pair that clothsim's
+self-collision must space (material distance >= 2 collision distances) in collision distances, the ground penetration (m
+below the ground) and the pinch error (m between a grasped vertex and its scripted position), and the fold drift (in a
+fold episode, how far the vertex farthest in material from the pick moved by the end, in cloth sides). A row is valid by
+clothsim's own checks and the task's (`verdict`): worst strain < 10 %, closest pair >= 0.75 collision distances,
+penetration <= SimConfig.max_penetration, pinch error <= PINCH_TOLERANCE, finite, and each fold's far side left in place
+(drift <= MAX_FOLD_DRIFT: a cloth that the pinch drags or flips over whole stretches nothing and passes the rest). Setup
+(model build, solver construction, kernel compile, graph capture) is timed apart from stepping. """
 
 import argparse
 import os
@@ -663,11 +662,13 @@ def run_rows(batch: int, setups: list[NewtonSetup], device: str, threads: int, r
              steps: int | None = None, budget_s: float | None = None, clock: float | None = None,
              config: SimConfig = SimConfig(), row_budget_s: float | None = None, max_row_s: float | None = None,
              log=print, on_progress=None) -> list[dict]:
-    """clothsim and each Newton setup at one batch, timed interleaved: every repeat times each row once (a row
-    whose timings already add up to `row_budget_s` is not repeated; nothing starts after `budget_s` since `clock`;
-    a repeat stops after `max_row_s`, with the steps it did). `on_progress(results so far)` is called after every
-    build and every timed repeat, so a caller can write what a killed run had measured (on a fresh GPU machine the
-    builds compile Newton's kernels: minutes)."""
+    """clothsim and each Newton setup at one batch. Each row is timed once as soon as it is built, before the next
+    is built, so a build that runs past the call's limit (a 1,280-substep graph of 4,096 worlds took over 345 s on an
+    H200) costs no row before it its rate; the later repeats are interleaved: each times every row once (a row whose
+    timings already add up to `row_budget_s` is not repeated; nothing starts after `budget_s` since `clock`; a repeat
+    stops after `max_row_s`, with the steps it did). `on_progress(results so far)` is called after every build and
+    every timed repeat, so a caller can write what a killed run had measured (on a fresh GPU machine the builds
+    compile Newton's kernels: minutes)."""
     problem = Problem.scripted(batch, config=config)
     steps = problem.steps if steps is None else steps
     clock = time.perf_counter() if clock is None else clock
@@ -679,6 +680,11 @@ def run_rows(batch: int, setups: list[NewtonSetup], device: str, threads: int, r
         if on_progress is not None:
             on_progress(results + [row.result() if row.times else row.untimed() for row in rows])
 
+    def time_repeat(row: Row, r: int) -> None:
+        rate = row.time_episodes(steps, max_row_s)
+        log(f"  repeat {r + 1}/{repeats} {row.label}: {rate:,.2f} env-steps/s over {row.steps_done[-1]} steps")
+        progress()
+
     for label, make in makers:
         if budget_s is not None and time.perf_counter() - clock > budget_s:
             results.append({"engine": label, "batch": batch, "verdict": "not run: time budget spent"})
@@ -689,16 +695,18 @@ def run_rows(batch: int, setups: list[NewtonSetup], device: str, threads: int, r
         except Exception as exc:  # a configuration Newton refuses (or runs out of memory) is reported, not fatal
             results.append({"engine": label, "batch": batch, "verdict": f"failed: {type(exc).__name__}: {exc}"[:200]})
             log(f"  {label}: {results[-1]['verdict']}")
-        progress()
-    for r in range(repeats):
-        for row in rows:
-            if r and budget_s is not None and time.perf_counter() - clock > budget_s:
-                continue
-            if r and row_budget_s is not None and sum(row.times) > row_budget_s:
-                continue
-            rate = row.time_episodes(steps, max_row_s)
-            log(f"  repeat {r + 1}/{repeats} {row.label}: {rate:,.2f} env-steps/s over {row.steps_done[-1]} steps")
             progress()
+            continue
+        progress()
+        if repeats > 0:
+            time_repeat(rows[-1], 0)
+    for r in range(1, repeats):
+        for row in rows:
+            if budget_s is not None and time.perf_counter() - clock > budget_s:
+                continue
+            if row_budget_s is not None and sum(row.times) > row_budget_s:
+                continue
+            time_repeat(row, r)
     for row in rows:
         results.append(row.result())
         row.close()
@@ -824,7 +832,8 @@ def preamble(config: SimConfig) -> str:
     return f"""{TITLE}
 
 `bench/peers.py` (see its docstring for the method): the same 40 x 40 cloth, scripted episodes and 0.08 s control
-step on clothsim and on Newton, timed interleaved in one run; each row's quality figures come from the same run.
+step on clothsim and on Newton, timed in one run (each row once as it is built, later repeats interleaved); each
+row's quality figures come from the same run.
 
 | clothsim | Newton |
 |---|---|

@@ -228,3 +228,21 @@ def test_tiny_newton_run_follows_the_pinch(peers):
     np.testing.assert_allclose(frames[:, 0], problem.initial_positions(), atol=1e-6)
     metrics = peers.batch_metrics(frames, problem)
     assert metrics["finite"] and metrics["pinch_error"] < 1e-5
+
+
+def test_each_row_is_timed_before_the_next_is_built(peers, monkeypatch):
+    """A build that never ends (a Newton model too big for the call) costs no row before it its rate."""
+    events = []
+
+    class HungBuild:
+        def __init__(self, *args, **kwargs):
+            events.append("newton build")
+            raise RuntimeError("stands in for a build the call's limit ends")
+
+    monkeypatch.setattr(peers, "NewtonRun", HungBuild)
+    setup = peers.NewtonSetup("xpbd", False)
+    results = peers.run_rows(1, [setup], "cpu", threads=1, repeats=2, record=1, config=SHORT, log=events.append)
+    timed_first = next(i for i, e in enumerate(events) if e.startswith("  repeat 1/2 clothsim"))
+    assert timed_first < events.index("newton build")
+    assert results[0]["verdict"].startswith("failed: RuntimeError")
+    assert results[1]["engine"] == "clothsim" and results[1]["repeats"] == 2
