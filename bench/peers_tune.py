@@ -1,0 +1,147 @@
+"""Tune one of bench/peers.py's Newton rows as a user would: the row with some of its settings varied, each variant
+run over whole scripted episodes and judged by peers.py's own metrics and verdict, episode by episode.
+
+    python bench/peers_tune.py --device cuda --row 10 --episodes 0 1 2 --vary stretch_ke=2e4,5e4 iterations=16,32
+
+Every combination of the `--vary` values is one variant (their cartesian product; the row itself when none). All of a
+variant's episodes step as one batch; its rate is env-steps/s of that batch, setup (build, solver, capture) apart.
+results/bench-peers.md's summary quotes these tables where it says how a row was tuned.
+"""
+
+import argparse
+import dataclasses
+import itertools
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from bench import peers  # noqa: E402
+from bench.provenance import write_results  # noqa: E402
+from clothsim.config import SimConfig  # noqa: E402
+from clothsim.tasks import TASK_NAMES  # noqa: E402
+
+INTEGER_FIELDS = ("substeps", "iterations")
+TITLE = "# Tuning Newton's rows for bench/peers.py"
+
+
+def parse_vary(items: list[str]) -> dict[str, list]:
+    """["stretch_ke=2e4,5e4", "iterations=32"] -> {"stretch_ke": [20000.0, 50000.0], "iterations": [32]}."""
+    fields = {f.name for f in dataclasses.fields(peers.NewtonSetup)} - {"solver", "self_contact", "name"}
+    out = {}
+    for item in items:
+        key, sep, values = item.partition("=")
+        if not sep or key not in fields or not values:
+            raise ValueError(f"--vary takes FIELD=V[,V...] with FIELD one of {', '.join(sorted(fields))}: {item!r}")
+        cast = int if key in INTEGER_FIELDS else float
+        try:
+            out[key] = [cast(v) for v in values.split(",")]
+        except ValueError:
+            raise ValueError(f"--vary {key}: not a number in {values!r}") from None
+    return out
+
+
+def variants(base: peers.NewtonSetup, vary: dict[str, list]) -> list[tuple[dict, peers.NewtonSetup]]:
+    """(the changed fields, the setup) for every combination of the values."""
+    keys = list(vary)
+    combos = itertools.product(*(vary[k] for k in keys)) if keys else [()]
+    return [(dict(zip(keys, c, strict=True)), dataclasses.replace(base, **dict(zip(keys, c, strict=True))))
+            for c in combos]
+
+
+def run_variant(setup: peers.NewtonSetup, episodes: list[int], device: str, config: SimConfig) -> list[dict]:
+    """One row per episode: the metrics of its whole run, its verdict, and the batch's rate and setup time."""
+    problem = peers.Problem.scripted(max(episodes) + 1, config=config)
+    start = time.perf_counter()
+    run = peers.NewtonRun(problem, np.array(episodes), device, len(episodes), setup)
+    setup_s = time.perf_counter() - start
+    run.reset()
+    wp.synchronize_device(device)
+    start = time.perf_counter()
+    for t in range(problem.steps):
+        run.step(t)
+    wp.synchronize_device(device)
+    rate = len(episodes) * problem.steps / (time.perf_counter() - start)
+    frames = run.frames()  # (E, T, N, 3), clothsim's axes
+    rows = []
+    for e, ep in enumerate(episodes):
+        m = peers.episode_metrics(frames[e], problem.plans[ep], problem.template, config, problem.tasks[ep])
+        rows.append({"episode": ep, "task": TASK_NAMES[problem.tasks[ep]], **m, "rate": rate, "setup_s": setup_s,
+                     "verdict": peers.verdict(m, config) or "valid"})
+    return rows
+
+
+def render(base: peers.NewtonSetup, results: list[tuple[dict, list[dict]]]) -> str:
+    lines = [f"Base: row `{base.label}`.", "",
+             "| change | episode | task | worst edge | p99 edge | closest | penetration (m) | pinch error (m) "
+             "| fold drift | verdict | env-steps/s | setup s |", "|---|" + "---|" * 11]
+    for change, rows in results:
+        label = ", ".join(f"{k}={v:g}" for k, v in change.items()) or "(the row)"
+        for r in rows:
+            drift = "" if r["fold_drift"] is None else f"{r['fold_drift']:.3f}"
+            lines.append(f"| {label} | {r['episode']} | {r['task']} | {r['max_strain']:.3f} | {r['p99_strain']:.3f} "
+                         f"| {r['closest']:.2f} | {r['penetration']:.1e} | {r['pinch_error']:.1e} | {drift} "
+                         f"| {r['verdict']} | {r['rate']:.2f} | {r['setup_s']:.1f} |")
+    lines += ["", "A variant is usable only where every episode reads valid; the rate is the whole batch's (one run"
+              " of the episodes together), not comparable with bench/peers.py's interleaved timings."]
+    return "\n".join(lines)
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
+    parser.add_argument("--row", type=int, required=True, help="the Newton row to vary (bench/peers.py --only's index)")
+    parser.add_argument("--episodes", type=int, nargs="+", default=[0, 1, 2], help="scripted episodes (0: fold, "
+                        "1: diagonal fold, 2: lift, then again)")
+    parser.add_argument("--vary", nargs="*", default=[], metavar="FIELD=V[,V...]")
+    parser.add_argument("--out", type=Path, default=ROOT / "results" / "peers-tune.md")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    if peers.newton_version() == "not installed":
+        print("error: newton is not installed: pip install -e '.[peers]'", file=sys.stderr)
+        return 2
+    setups = peers.newton_setups()
+    if not 0 <= args.row < len(setups):
+        print(f"error: --row takes 0..{len(setups) - 1}, not {args.row}", file=sys.stderr)
+        return 2
+    if min(args.episodes) < 0:
+        print("error: --episodes are indices >= 0", file=sys.stderr)
+        return 2
+    try:
+        vary = parse_vary(args.vary)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    wp.config.quiet = True
+    wp.init()
+    if args.device != "cpu" and wp.get_cuda_device_count() == 0:
+        print(f"error: device '{args.device}' does not exist: no CUDA device visible", file=sys.stderr)
+        return 2
+    base, config, results = setups[args.row], SimConfig(), []
+    settings = [f"row {args.row}", f"episodes {' '.join(map(str, args.episodes))}", *args.vary]
+    for change, setup in variants(base, vary):
+        try:
+            rows = run_variant(setup, args.episodes, args.device, config)
+        except Exception as exc:  # a variant Newton refuses is reported, the others still run
+            print(f"  {change}: failed: {type(exc).__name__}: {exc}"[:200], flush=True)
+            continue
+        results.append((change, rows))
+        for r in rows:
+            print(f"  {change} episode {r['episode']}: worst edge {r['max_strain']:.3f}, closest {r['closest']:.2f}, "
+                  f"drift {r['fold_drift']}, {r['verdict']}, {r['rate']:.2f} env-steps/s", flush=True)
+        # after every variant: a call cut at its limit keeps the variants done
+        write_results(args.out, TITLE, args.device, settings, render(base, results), argv)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

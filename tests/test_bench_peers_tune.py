@@ -1,0 +1,65 @@
+"""bench/peers_tune.py: the variants a --vary makes, the per-episode judging of a run (here clothsim's own run standing
+in for Newton's, so it needs no newton) and its one-line refusals of bad input."""
+
+import pytest
+
+from clothsim.config import SimConfig
+
+SHORT = SimConfig(episode_frames=5)  # 4 control steps
+
+
+@pytest.fixture
+def tune(bench_script):
+    return bench_script("peers_tune")
+
+
+def test_vary_makes_the_cartesian_product_of_the_values(tune):
+    vary = tune.parse_vary(["stretch_ke=2e4,5e4", "iterations=16,32,64"])
+    assert vary == {"stretch_ke": [2e4, 5e4], "iterations": [16, 32, 64]}
+    assert isinstance(vary["iterations"][0], int)
+    base = tune.peers.newton_setups()[10]
+    made = tune.variants(base, vary)
+    assert len(made) == 6
+    assert {(c["stretch_ke"], c["iterations"]) for c, _ in made} == {(s, i) for s in (2e4, 5e4) for i in (16, 32, 64)}
+    for change, setup in made:
+        assert (setup.stretch_ke, setup.iterations) == (change["stretch_ke"], change["iterations"])
+        assert (setup.solver, setup.shear_ke, setup.bend_ke) == (base.solver, base.shear_ke, base.bend_ke)
+    assert tune.variants(base, {}) == [({}, base)]
+
+
+@pytest.mark.parametrize("item", ["stretch_ke", "solver=vbd", "mass=1", "iterations=a", "bend_ke="])
+def test_vary_refuses_what_is_not_a_numeric_field(tune, item):
+    with pytest.raises(ValueError, match="--vary"):
+        tune.parse_vary([item])
+
+
+def test_each_episode_is_judged_on_its_own(tune, monkeypatch):
+    monkeypatch.setattr(tune.peers, "NewtonRun",
+                        lambda problem, rows, device, record, setup: tune.peers.ClothsimRun(problem, rows, device,
+                                                                                            record))
+    rows = tune.run_variant(tune.peers.newton_setups()[10], [0, 2], "cpu", SHORT)
+    assert [r["episode"] for r in rows] == [0, 2]
+    assert [r["task"] for r in rows] == ["corner-to-side-fold", "vertical-lift"]
+    from clothsim import simulate
+
+    episodes = simulate([0, 2], seed=0, config=SHORT, tasks=[0, 2])
+    problem = tune.peers.Problem.scripted(3, config=SHORT)
+    for r, frames, ep in zip(rows, episodes.positions, (0, 2), strict=True):
+        expected = tune.peers.episode_metrics(frames, problem.plans[ep], problem.template, SHORT, problem.tasks[ep])
+        assert all(r[k] == expected[k] for k in expected)
+        assert r["verdict"] == (tune.peers.verdict(expected, SHORT) or "valid") and r["rate"] > 0
+    assert rows[0]["fold_drift"] is not None and rows[1]["fold_drift"] is None  # a lift has no fold drift
+    assert "| (the row) | 2 | vertical-lift |" in tune.render(tune.peers.newton_setups()[10], [({}, rows)])
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--row", "99"], "--row takes 0.."),
+    (["--row", "10", "--vary", "colour=1"], "--vary takes FIELD="),
+    (["--row", "10", "--episodes", "-1"], "--episodes are indices"),
+])
+def test_bad_input_is_one_line_and_exit_2(tune, monkeypatch, capsys, tmp_path, argv, message):
+    monkeypatch.setattr(tune.peers, "newton_version", lambda: "1.8.0")
+    assert tune.main([*argv, "--out", str(tmp_path / "t.md")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and message in err and "\n" not in err
+    assert not (tmp_path / "t.md").exists()
