@@ -83,7 +83,7 @@ case "$part" in
     # is timed as it is built, so put it last where it is tried at all)
     batches=("$@")
     [ ${#batches[@]} -gt 0 ] || batches=(1 1024 4096)
-    read -r -a only <<< "${PEERS_ONLY:-1 2 3 5 6 7 8 9 10}"
+    read -r -a only <<< "${PEERS_ONLY:-1 2 3 5 6 7 8 9 10 11}"
     piece 480 bench-peers python3 bench/peers.py --device cuda --batch "${batches[@]}" --repeats 2 --row-budget-s 15 \
       --max-row-s 45 --budget-s 300 --quality-episodes 3 --only "${only[@]}"
     ;;

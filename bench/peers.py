@@ -298,6 +298,9 @@ def spring_kinds(template: Template, springs: np.ndarray) -> np.ndarray:
 
 def newton_mapping(config: SimConfig) -> dict:
     """clothsim's parameters and what each becomes in Newton (the table in results/bench-peers.md)."""
+    ground = NewtonSetup.contact_ke
+    other = ", ".join(f"{s.contact_ke:.0e} in row {i}" for i, s in enumerate(newton_setups())
+                      if s.solver != "xpbd" and s.contact_ke != ground)
     return {
         "cloth": "40 x 40 `add_cloth_grid` at 0.00625 m (same vertex order and quad diagonals as clothsim's grid)",
         "mass": f"clothsim's lumped masses, {config.areal_density} kg/m^2 (add_cloth_grid's uniform mass overwritten)",
@@ -308,7 +311,7 @@ def newton_mapping(config: SimConfig) -> dict:
                               "(XPBD pairs), VBD self-contact margin = collision distance, gap = clothsim's skin, "
                               "Style3D's own contact thickness (2 x its default 3 mm radius, not set)",
         "ground contact": "Newton's soft contacts; VBD/Style3D: model.soft_contact_ke = the row's contact ke "
-                          "(1e4 N/m; 1e5 in rows 5, 6, 9), XPBD: positional (no stiffness)",
+                          f"({ground:.0e} N/m; {other}), XPBD: positional (no stiffness)",
         "stretch / shear / bend": f"1 / compliance = {1 / config.stretch_compliance:.3g} / "
                                   f"{1 / config.shear_compliance:.3g} / {1 / config.bend_compliance:.3g} N/m",
         "control step": f"{config.frame_dt} s; the pinch written every substep",
@@ -654,6 +657,9 @@ def newton_setups() -> list[NewtonSetup]:
         # check, in place (drift 0.03 / 0.05), but the lift stretches 0.131 (0.103 at 32 iterations); at 8 iterations
         # the fold stretches 0.13, with shear 1e3 the diagonal fold 0.61 (0.27 at 16), at 3e4 N/m it drags (0.36)
         NewtonSetup("style3d", True, iterations=16, stretch_ke=1e4, shear_ke=1e4, bend_ke=1e-3, contact_ke=1e5,
+                    name="soft"),
+        # 11: row 10 converged further: at 64 iterations the lift holds (CPU, 2c20e0b: worst edge 0.091)
+        NewtonSetup("style3d", True, iterations=64, stretch_ke=1e4, shear_ke=1e4, bend_ke=1e-3, contact_ke=1e5,
                     name="soft"),
     ]
 

@@ -129,7 +129,7 @@ def test_peers_runs_the_batches_named_and_all_three_by_default(tmp_path):
     assert calls[0][batch + 1: batch + 4] == ["1", "1024", "4096"]
     assert (tmp_path / "b" / "out" / "results-peers.tgz").exists()  # packed after the piece
     only = calls[0].index("--only")
-    assert calls[0][only + 1:] == ["1", "2", "3", "5", "6", "7", "8", "9", "10"]  # every row but the two that diverge
+    assert calls[0][only + 1:] == ["1", "2", "3", "5", "6", "7", "8", "9", "10", "11"]  # every row but the two that diverge
     result, calls = _stubbed_session(tmp_path / "c", "peers", "4096", env={"PEERS_ONLY": "1 2 5"})
     assert result.returncode == 0, result.stderr
     assert calls[0][calls[0].index("--only") + 1:] == ["1", "2", "5"]
