@@ -27,7 +27,11 @@ from clothsim.config import SimConfig  # noqa: E402
 from clothsim.tasks import TASK_NAMES  # noqa: E402
 
 INTEGER_FIELDS = ("substeps", "iterations")
-TITLE = "# Tuning Newton's rows for bench/peers.py"
+PREAMBLE = """# Tuning Newton's rows for bench/peers.py
+
+`bench/peers_tune.py`: one of bench/peers.py's Newton rows with settings varied, over whole scripted episodes, each
+episode judged by peers.py's metrics and verdict. These are the tuning runs the summary of
+[bench-peers.md](bench-peers.md) quotes; bench/peers.py's own tables time the rows chosen from them."""
 
 
 def parse_vary(items: list[str]) -> dict[str, list]:
@@ -138,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {change} episode {r['episode']}: worst edge {r['max_strain']:.3f}, closest {r['closest']:.2f}, "
                   f"drift {r['fold_drift']}, {r['verdict']}, {r['rate']:.2f} env-steps/s", flush=True)
         # after every variant: a call cut at its limit keeps the variants done
-        write_results(args.out, TITLE, args.device, settings, render(base, results), argv)
+        write_results(args.out, PREAMBLE, args.device, settings, render(base, results), argv)
     print(f"wrote {args.out}")
     return 0
 
