@@ -25,7 +25,8 @@ fold episode, how far the vertex farthest in material from the pick moved by the
 clothsim's own checks and the task's (`verdict`): worst strain < 10 %, closest pair >= 0.75 collision distances,
 penetration <= SimConfig.max_penetration, pinch error <= PINCH_TOLERANCE, finite, and each fold's far side left in place
 (drift <= MAX_FOLD_DRIFT: a cloth that the pinch drags or flips over whole stretches nothing and passes the rest). Setup
-(model build, solver construction, kernel compile, graph capture) is timed apart from stepping. """
+(model build, solver construction, kernel compile, graph capture) is timed apart from stepping.
+"""
 
 import argparse
 import os

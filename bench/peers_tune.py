@@ -12,10 +12,8 @@ import argparse
 import dataclasses
 import itertools
 import sys
-import time
 from pathlib import Path
 
-import numpy as np
 import warp as wp
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -60,23 +58,19 @@ def variants(base: peers.NewtonSetup, vary: dict[str, list]) -> list[tuple[dict,
 
 def run_variant(setup: peers.NewtonSetup, episodes: list[int], device: str, config: SimConfig) -> list[dict]:
     """One row per episode: the metrics of its whole run, its verdict, and the batch's rate and setup time."""
-    problem = peers.Problem.scripted(max(episodes) + 1, config=config)
-    start = time.perf_counter()
-    run = peers.NewtonRun(problem, np.array(episodes), device, len(episodes), setup)
-    setup_s = time.perf_counter() - start
-    run.reset()
-    wp.synchronize_device(device)
-    start = time.perf_counter()
-    for t in range(problem.steps):
-        run.step(t)
-    wp.synchronize_device(device)
-    rate = len(episodes) * problem.steps / (time.perf_counter() - start)
-    frames = run.frames()  # (E, T, N, 3), clothsim's axes
+    scripted = peers.Problem.scripted(max(episodes) + 1, config=config)
+    problem = dataclasses.replace(scripted, plans=tuple(scripted.plans[e] for e in episodes),
+                                  tasks=tuple(scripted.tasks[e] for e in episodes))  # the chosen episodes, one batch
+    row = peers.Row(lambda rows, record: peers.NewtonRun(problem, rows, device, record, setup), problem, threads=1,
+                    record=problem.batch)
+    rate = row.time_episodes(problem.steps)
+    row.close()
+    frames = row.runs[0].frames()  # (E, T, N, 3), clothsim's axes
     rows = []
     for e, ep in enumerate(episodes):
-        m = peers.episode_metrics(frames[e], problem.plans[ep], problem.template, config, problem.tasks[ep])
-        rows.append({"episode": ep, "task": TASK_NAMES[problem.tasks[ep]], **m, "rate": rate, "setup_s": setup_s,
-                     "verdict": peers.verdict(m, config) or "valid"})
+        m = peers.episode_metrics(frames[e], problem.plans[e], problem.template, config, problem.tasks[e])
+        rows.append({"episode": ep, "task": TASK_NAMES[problem.tasks[e]], **m, "rate": rate,
+                     "setup_s": row.setup_seconds, "verdict": peers.verdict(m, config) or "valid"})
     return rows
 
 
