@@ -26,14 +26,21 @@ clothsim's own checks and the task's (`verdict`): worst strain < 10 %, closest p
 penetration <= SimConfig.max_penetration, pinch error <= PINCH_TOLERANCE, finite, and each fold's far side left in place
 (drift <= MAX_FOLD_DRIFT: a cloth that the pinch drags or flips over whole stretches nothing and passes the rest). Setup
 (model build, solver construction, kernel compile, graph capture) is timed apart from stepping.
+
+The results file is rewritten after every build and every timed repeat. SIGTERM (`timeout` at a device call's limit)
+during a timed repeat stops it after its current step and writes the row over the steps it did (exit 143); during a
+build it exits at once. A Style3D step at CPU batch 8 takes ~100 s: give `timeout -k` that margin.
 """
 
 import argparse
 import os
+import signal
 import statistics
 import sys
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -572,9 +579,10 @@ class Row:
         self.label = self.runs[0].label
         self.threads = threads
 
-    def time_episodes(self, steps: int, limit_s: float | None = None) -> float:
-        """Reset, then time `steps` control steps of every run; a run past `limit_s` stops after its current step
-        (the rate counts the steps done, the metrics cover the recorded ones). Returns env-steps/s."""
+    def time_episodes(self, steps: int, limit_s: float | None = None, stop: threading.Event | None = None) -> float:
+        """Reset, then time `steps` control steps of every run; a run past `limit_s`, or once `stop` is set, stops
+        after its current step (the rate counts the steps done, the metrics cover the recorded ones). Returns
+        env-steps/s."""
         for run in self.runs:
             run.reset()
         for run in self.runs:
@@ -582,12 +590,12 @@ class Row:
         start = time.perf_counter()
 
         def go(run) -> int:
-            pacer = StepPacer(run.device) if limit_s is not None else None
+            pacer = StepPacer(run.device) if limit_s is not None or stop is not None else None
             for t in range(steps):
                 run.step(t)
                 if pacer is not None and t + 1 < steps:
                     pacer.stepped()  # the clock then counts finished steps (a GPU's queue hides them otherwise)
-                    if time.perf_counter() - start > limit_s:
+                    if (limit_s is not None and time.perf_counter() - start > limit_s) or (stop and stop.is_set()):
                         wp.synchronize_device(run.device)
                         return t + 1
             wp.synchronize_device(run.device)
@@ -660,40 +668,77 @@ def newton_setups() -> list[NewtonSetup]:
         NewtonSetup("style3d", True, iterations=16, stretch_ke=1e4, shear_ke=1e4, bend_ke=1e-3, contact_ke=1e5,
                     name="soft"),
         # 11: row 10 converged further: at 64 iterations the lift holds (CPU, 2c20e0b: worst edge 0.091) and both folds
-        # (0.044 / 0.040, drift 0.019 / 0.039): valid over episodes 0-4 on the CPU (0-2 on an H200); batch 8 not yet run
+        # (0.044 / 0.040, drift 0.019 / 0.039): valid over episodes 0-7 on the CPU (batch 8, 34e2329), 0-2 on an H200
         NewtonSetup("style3d", True, iterations=64, stretch_ke=1e4, shear_ke=1e4, bend_ke=1e-3, contact_ke=1e5,
                     name="soft"),
     ]
 
 
+class Terminated(BaseException):
+    """SIGTERM outside a timed repeat (a BaseException, so a build's `except Exception` lets it through)."""
+
+
+class StopOnTerm:
+    """What SIGTERM (`timeout`'s signal at a call's limit) does to a run: during a timed repeat or a write it asks
+    the repeat to stop after its current step, as `--max-row-s` does, so the row is written with the steps it did
+    and nothing starts after it; at any other time (a build: minutes at 4,096 worlds) it raises `Terminated` at
+    once, the rows before it already written (an H200 call at 122cbe2 lost a row 145 s into its timing)."""
+
+    def __init__(self):
+        self.requested = threading.Event()
+        self.deferring = 0
+
+    @contextmanager
+    def deferred(self):
+        self.deferring += 1
+        try:
+            yield
+        finally:
+            self.deferring -= 1
+
+    def handle(self, signum, frame) -> None:
+        self.requested.set()
+        if not self.deferring:
+            raise Terminated
+
+
 def run_rows(batch: int, setups: list[NewtonSetup], device: str, threads: int, repeats: int, record: int,
              steps: int | None = None, budget_s: float | None = None, clock: float | None = None,
              config: SimConfig = SimConfig(), row_budget_s: float | None = None, max_row_s: float | None = None,
-             log=print, on_progress=None) -> list[dict]:
+             log=print, on_progress=None, stop: StopOnTerm | None = None) -> list[dict]:
     """clothsim and each Newton setup at one batch. Each row is timed once as soon as it is built, before the next
     is built, so a build that runs past the call's limit (a 1,280-substep graph of 4,096 worlds took over 345 s on an
     H200) costs no row before it its rate; the later repeats are interleaved: each times every row once (a row whose
     timings already add up to `row_budget_s` is not repeated; nothing starts after `budget_s` since `clock`; a repeat
     stops after `max_row_s`, with the steps it did). `on_progress(results so far)` is called after every build and
     every timed repeat, so a caller can write what a killed run had measured (on a fresh GPU machine the builds
-    compile Newton's kernels: minutes)."""
+    compile Newton's kernels: minutes); once `stop` is requested no row is built or timed after the current one."""
     problem = Problem.scripted(batch, config=config)
     steps = problem.steps if steps is None else steps
     clock = time.perf_counter() if clock is None else clock
     makers = [("clothsim", lambda rows, rec: ClothsimRun(problem, rows, device, rec))]
     makers += [(s.label, lambda rows, rec, s=s: NewtonRun(problem, rows, device, rec, s)) for s in setups]
     rows, results = [], []
+    deferred = stop.deferred if stop is not None else nullcontext
+
+    def stopped() -> bool:
+        return stop is not None and stop.requested.is_set()
 
     def progress() -> None:
         if on_progress is not None:
-            on_progress(results + [row.result() if row.times else row.untimed() for row in rows])
+            with deferred():
+                on_progress(results + [row.result() if row.times else row.untimed() for row in rows])
 
     def time_repeat(row: Row, r: int) -> None:
-        rate = row.time_episodes(steps, max_row_s)
-        log(f"  repeat {r + 1}/{repeats} {row.label}: {rate:,.2f} env-steps/s over {row.steps_done[-1]} steps")
+        with deferred():
+            rate = row.time_episodes(steps, max_row_s, stop.requested if stop is not None else None)
+        log(f"  repeat {r + 1}/{repeats} {row.label}: {rate:,.2f} env-steps/s over {row.steps_done[-1]} steps"
+            + (" (stopped: SIGTERM)" if stopped() else ""))
         progress()
 
     for label, make in makers:
+        if stopped():
+            break
         if budget_s is not None and time.perf_counter() - clock > budget_s:
             results.append({"engine": label, "batch": batch, "verdict": "not run: time budget spent"})
             continue
@@ -710,6 +755,8 @@ def run_rows(batch: int, setups: list[NewtonSetup], device: str, threads: int, r
             time_repeat(rows[-1], 0)
     for r in range(1, repeats):
         for row in rows:
+            if stopped():
+                break
             if budget_s is not None and time.perf_counter() - clock > budget_s:
                 continue
             if row_budget_s is not None and sum(row.times) > row_budget_s:
@@ -752,8 +799,9 @@ def render(results: list[dict]) -> str:
             f"{fmt(r['pinch_error'], '.1e')} | {fmt(r['fold_drift'], '.3f')} | {setup} | {r['verdict']} |")
     episodes = sorted({r["episodes"] for r in results if "episodes" in r})
     lines += ["", f"Quality figures over the first {', '.join(map(str, episodes))} episode(s) of each batch and the "
-              "row's control steps (all 37 unless a repeat was cut short, `--max-row-s`); 'x clothsim' is the row's "
-              "rate over clothsim's at the same batch; setup: model build, solver, kernel load, graph capture."]
+              "row's control steps (all 37 unless a repeat was cut short: `--max-row-s` or SIGTERM); 'x clothsim' is "
+              "the row's rate over clothsim's at the same batch; setup: model build, solver, kernel load, graph "
+              "capture."]
     lines += ["", ratio_line(results)]
     return "\n".join(lines)
 
@@ -911,13 +959,28 @@ def main(argv: list[str] | None = None) -> int:
         write_results(args.out, preamble(SimConfig()), device, [batches], body, argv)
         return body
 
-    for batch in args.batch:
-        print(f"batch {batch}", flush=True)
-        done = list(results)  # the batches before this one
-        results += run_rows(batch, setups, device, min(args.threads, batch), args.repeats, args.quality_episodes,
-                            args.steps, args.budget_s, clock, row_budget_s=args.row_budget_s, max_row_s=args.max_row_s,
-                            log=lambda m: print(m, flush=True), on_progress=lambda rows, done=done: write(done + rows))
-        body = write(results)
+    stop = StopOnTerm()
+    previous = signal.signal(signal.SIGTERM, stop.handle)
+    try:
+        for batch in args.batch:
+            if stop.requested.is_set():
+                break
+            print(f"batch {batch}", flush=True)
+            done = list(results)  # the batches before this one
+            results += run_rows(batch, setups, device, min(args.threads, batch), args.repeats,
+                                args.quality_episodes, args.steps, args.budget_s, clock, row_budget_s=args.row_budget_s,
+                                max_row_s=args.max_row_s, log=lambda m: print(m, flush=True),
+                                on_progress=lambda rows, done=done: write(done + rows), stop=stop)
+            with stop.deferred():
+                body = write(results)
+    except Terminated:
+        print(f"stopped by SIGTERM before the next row was timed: {args.out} holds the rows measured", file=sys.stderr)
+        return 143
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    if stop.requested.is_set():
+        print(f"stopped by SIGTERM: wrote {args.out} (the last row timed over the steps it did)", file=sys.stderr)
+        return 143
     print(body)
     print(f"wrote {args.out}")
     return 0

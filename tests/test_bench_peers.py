@@ -2,6 +2,8 @@
 timing rows; and, only where newton is installed, one tiny Newton run of the same problem."""
 
 import importlib.util
+import os
+import signal
 
 import numpy as np
 import pytest
@@ -246,3 +248,52 @@ def test_each_row_is_timed_before_the_next_is_built(peers, monkeypatch):
     assert timed_first < events.index("newton build")
     assert results[0]["verdict"].startswith("failed: RuntimeError")
     assert results[1]["engine"] == "clothsim" and results[1]["repeats"] == 2
+
+
+def sigterm_self() -> None:
+    os.kill(os.getpid(), signal.SIGTERM)
+
+
+def test_sigterm_mid_repeat_writes_the_row_over_the_steps_it_did(peers, tmp_path, monkeypatch, capsys):
+    """`timeout` at a call's limit: the repeat under way ends after its current step, the row is written over the
+    steps done, nothing after it is built or repeated, the run exits 143 and SIGTERM's handler is put back."""
+    monkeypatch.setattr(peers, "newton_version", lambda: "1.8.0")
+    steps, built = [], []
+
+    class TermOnSecondTimedStep(peers.ClothsimRun):
+        def step(self, t):
+            super().step(t)
+            steps.append(t)
+            if len(steps) == 3:  # the warm-up step in the build, then two timed ones
+                sigterm_self()
+
+    monkeypatch.setattr(peers, "ClothsimRun", TermOnSecondTimedStep)
+    monkeypatch.setattr(peers, "NewtonRun", lambda *a, **k: built.append("newton"))
+    handler = signal.getsignal(signal.SIGTERM)
+    out = tmp_path / "peers.md"
+    rc = peers.main(["--device", "cpu", "--batch", "1", "--steps", "4", "--repeats", "2", "--only", "1",
+                     "--out", str(out)])
+    assert rc == 143 and signal.getsignal(signal.SIGTERM) is handler
+    assert steps == [0, 0, 1] and built == []
+    text = out.read_text()
+    assert "| clothsim | 1 | 1 | 2 |" in text and "ke 10/10/10" not in text
+    log = capsys.readouterr()
+    assert "over 2 steps (stopped: SIGTERM)" in log.out and "repeat 2/2" not in log.out
+    assert "stopped by SIGTERM: wrote" in log.err
+
+
+def test_sigterm_in_a_build_exits_at_once_keeping_the_rows_before(peers, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(peers, "newton_version", lambda: "1.8.0")
+    after_signal = []
+
+    def build_ended_by_timeout(*args, **kwargs):
+        sigterm_self()
+        after_signal.append("the build went on")  # never: the handler raises at once
+
+    monkeypatch.setattr(peers, "NewtonRun", build_ended_by_timeout)
+    out = tmp_path / "peers.md"
+    rc = peers.main(["--device", "cpu", "--batch", "1", "--steps", "2", "--repeats", "1", "--only", "1",
+                     "--out", str(out)])
+    assert rc == 143 and after_signal == []
+    assert "| clothsim | 1 | 1 | 2 |" in out.read_text()  # timed before the build began, written then
+    assert "stopped by SIGTERM before the next row was timed" in capsys.readouterr().err
