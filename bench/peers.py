@@ -545,7 +545,8 @@ class StepPacer:
     finished work: a captured step is queued in microseconds, and without this a row's whole episode is queued
     before the first check (Style3D at batch 1,024 ran 117 s past a 45 s limit on an H200 at 4661df5). The step
     before the latest one is waited for, so the device is never idle on the host. On the CPU launches are
-    synchronous and this does nothing."""
+    synchronous and this does nothing. bench/peers.py paces every timed repeat since 41471e7 (SIGTERM and the
+    progress lines need finished steps too)."""
 
     def __init__(self, device):
         self.cuda = wp.get_device(device).is_cuda
@@ -560,6 +561,24 @@ class StepPacer:
         if self.previous is not None:
             wp.synchronize_event(self.previous)
         self.previous = event
+
+
+class StepLog:
+    """A timed repeat's progress for `Row.time_episodes(on_step=...)`: at most one line every `every_s` seconds
+    with the steps finished, env-steps/s so far and the time left (a Style3D row at CPU batch 8 takes ~100 s a
+    step, an hour a repeat)."""
+
+    def __init__(self, label: str, steps: int, batch: int, log=print, every_s: float = 60.0):
+        self.label, self.steps, self.batch, self.log, self.every_s = label, steps, batch, log, every_s
+        self.last = 0.0
+
+    def __call__(self, done: int, seconds: float) -> None:
+        if done == 0 or seconds - self.last < self.every_s:
+            return
+        self.last = seconds
+        eta = seconds / done * (self.steps - done)
+        self.log(f"    {self.label}: step {done}/{self.steps}, {done * self.batch / seconds:,.2f} env-steps/s, "
+                 f"{eta / 60:.1f} min left")
 
 
 class Row:
@@ -579,9 +598,11 @@ class Row:
         self.label = self.runs[0].label
         self.threads = threads
 
-    def time_episodes(self, steps: int, limit_s: float | None = None, stop: threading.Event | None = None) -> float:
+    def time_episodes(self, steps: int, limit_s: float | None = None, stop: threading.Event | None = None,
+                      on_step=None) -> float:
         """Reset, then time `steps` control steps of every run; a run past `limit_s`, or once `stop` is set, stops
-        after its current step (the rate counts the steps done, the metrics cover the recorded ones). Returns
+        after its current step (the rate counts the steps done, the metrics cover the recorded ones);
+        `on_step(steps done, seconds)` after each finished step of the first run (a `StepLog`). Returns
         env-steps/s."""
         for run in self.runs:
             run.reset()
@@ -590,11 +611,14 @@ class Row:
         start = time.perf_counter()
 
         def go(run) -> int:
-            pacer = StepPacer(run.device) if limit_s is not None or stop is not None else None
+            paced = limit_s is not None or stop is not None or on_step is not None
+            pacer = StepPacer(run.device) if paced else None
             for t in range(steps):
                 run.step(t)
                 if pacer is not None and t + 1 < steps:
                     pacer.stepped()  # the clock then counts finished steps (a GPU's queue hides them otherwise)
+                    if on_step is not None and run is self.runs[0]:  # finished steps: the CPU's launches block
+                        on_step(t if pacer.cuda else t + 1, time.perf_counter() - start)
                     if (limit_s is not None and time.perf_counter() - start > limit_s) or (stop and stop.is_set()):
                         wp.synchronize_device(run.device)
                         return t + 1
@@ -731,7 +755,8 @@ def run_rows(batch: int, setups: list[NewtonSetup], device: str, threads: int, r
 
     def time_repeat(row: Row, r: int) -> None:
         with deferred():
-            rate = row.time_episodes(steps, max_row_s, stop.requested if stop is not None else None)
+            rate = row.time_episodes(steps, max_row_s, stop.requested if stop is not None else None,
+                                     StepLog(row.label, steps, row.problem.batch, log))
         log(f"  repeat {r + 1}/{repeats} {row.label}: {rate:,.2f} env-steps/s over {row.steps_done[-1]} steps"
             + (" (stopped: SIGTERM)" if stopped() else ""))
         progress()

@@ -63,7 +63,8 @@ def run_variant(setup: peers.NewtonSetup, episodes: list[int], device: str, conf
                                   tasks=tuple(scripted.tasks[e] for e in episodes))  # the chosen episodes, one batch
     row = peers.Row(lambda rows, record: peers.NewtonRun(problem, rows, device, record, setup), problem, threads=1,
                     record=problem.batch)
-    rate = row.time_episodes(problem.steps)
+    rate = row.time_episodes(problem.steps, on_step=peers.StepLog(setup.label, problem.steps, problem.batch,
+                                                                  lambda m: print(m, flush=True)))
     row.close()
     frames = row.runs[0].frames()  # (E, T, N, 3), clothsim's axes
     rows = []

@@ -297,3 +297,23 @@ def test_sigterm_in_a_build_exits_at_once_keeping_the_rows_before(peers, tmp_pat
     assert rc == 143 and after_signal == []
     assert "| clothsim | 1 | 1 | 2 |" in out.read_text()  # timed before the build began, written then
     assert "stopped by SIGTERM before the next row was timed" in capsys.readouterr().err
+
+
+def test_step_log_prints_rate_and_time_left_at_most_every_interval(peers):
+    lines = []
+    step_log = peers.StepLog("row", steps=10, batch=4, log=lines.append, every_s=30.0)
+    for done, seconds in [(0, 0.0), (1, 10.0), (3, 30.0), (4, 40.0), (6, 61.0)]:
+        step_log(done, seconds)
+    assert lines == ["    row: step 3/10, 0.40 env-steps/s, 1.2 min left",  # 3 x 4 / 30 s; 7 steps at 10 s
+                     "    row: step 6/10, 0.39 env-steps/s, 0.7 min left"]
+
+
+def test_a_timed_repeat_reports_each_finished_step(peers):
+    problem = peers.Problem.scripted(1, config=SHORT)
+    row = peers.Row(lambda rows, record: peers.ClothsimRun(problem, rows, "cpu", record), problem, threads=1, record=1)
+    calls = []
+    row.time_episodes(problem.steps, on_step=lambda done, seconds: calls.append((done, seconds)))
+    row.close()
+    assert [done for done, _ in calls] == [1, 2, 3]  # every step but the last (the repeat's own end reports that)
+    seconds = [s for _, s in calls]
+    assert seconds == sorted(seconds) and seconds[0] >= 0
