@@ -776,7 +776,7 @@ def run_rows(batch: int, setups: list[NewtonSetup], device: str, threads: int, r
             progress()
             continue
         progress()
-        if repeats > 0:
+        if repeats > 0 and not stopped():
             time_repeat(rows[-1], 0)
     for r in range(1, repeats):
         for row in rows:
