@@ -619,7 +619,8 @@ class Row:
                     pacer.stepped()  # the clock then counts finished steps (a GPU's queue hides them otherwise)
                     if on_step is not None and run is self.runs[0]:  # finished steps: the CPU's launches block
                         on_step(t if pacer.cuda else t + 1, time.perf_counter() - start)
-                    if (limit_s is not None and time.perf_counter() - start > limit_s) or (stop and stop.is_set()):
+                    late = limit_s is not None and time.perf_counter() - start > limit_s
+                    if late or (stop is not None and stop.is_set()):
                         wp.synchronize_device(run.device)
                         return t + 1
             wp.synchronize_device(run.device)
