@@ -11,7 +11,9 @@ results/bench-peers.md's summary quotes these tables where it says how a row was
 import argparse
 import dataclasses
 import itertools
+import signal
 import sys
+from contextlib import nullcontext
 from pathlib import Path
 
 import warp as wp
@@ -56,21 +58,28 @@ def variants(base: peers.NewtonSetup, vary: dict[str, list]) -> list[tuple[dict,
             for c in combos]
 
 
-def run_variant(setup: peers.NewtonSetup, episodes: list[int], device: str, config: SimConfig) -> list[dict]:
-    """One row per episode: the metrics of its whole run, its verdict, and the batch's rate and setup time."""
+def run_variant(setup: peers.NewtonSetup, episodes: list[int], device: str, config: SimConfig,
+                stop: peers.StopOnTerm | None = None) -> list[dict]:
+    """One row per episode: the metrics of its run, its verdict, and the batch's rate and setup time. Once `stop`
+    is requested (SIGTERM) the run ends after its current step and is judged over the steps it did; SIGTERM in the
+    build raises `peers.Terminated` at once."""
     scripted = peers.Problem.scripted(max(episodes) + 1, config=config)
     problem = dataclasses.replace(scripted, plans=tuple(scripted.plans[e] for e in episodes),
                                   tasks=tuple(scripted.tasks[e] for e in episodes))  # the chosen episodes, one batch
     row = peers.Row(lambda rows, record: peers.NewtonRun(problem, rows, device, record, setup), problem, threads=1,
                     record=problem.batch)
-    rate = row.time_episodes(problem.steps, on_step=peers.StepLog(setup.label, problem.steps, problem.batch,
-                                                                  lambda m: print(m, flush=True)))
+    with stop.deferred() if stop is not None else nullcontext():
+        rate = row.time_episodes(problem.steps, stop=stop.requested if stop is not None else None,
+                                 on_step=peers.StepLog(setup.label, problem.steps, problem.batch,
+                                                       lambda m: print(m, flush=True)))
     row.close()
-    frames = row.runs[0].frames()  # (E, T, N, 3), clothsim's axes
+    steps = row.steps_done[-1]
+    frames = row.runs[0].frames()[:, : steps + 1]  # (E, T, N, 3), clothsim's axes; the frames of the steps done
     rows = []
     for e, ep in enumerate(episodes):
         m = peers.episode_metrics(frames[e], problem.plans[e], problem.template, config, problem.tasks[e])
-        rows.append({"episode": ep, "task": TASK_NAMES[problem.tasks[e]], **m, "rate": rate,
+        rows.append({"episode": ep, "task": TASK_NAMES[problem.tasks[e]], **m, "steps": steps,
+                     "of_steps": problem.steps, "rate": rate,
                      "setup_s": row.setup_seconds, "verdict": peers.verdict(m, config) or "valid"})
     return rows
 
@@ -78,16 +87,18 @@ def run_variant(setup: peers.NewtonSetup, episodes: list[int], device: str, conf
 def render(base: peers.NewtonSetup, results: list[tuple[dict, list[dict]]]) -> str:
     lines = [f"Base: row `{base.label}`.", "",
              "| change | episode | task | worst edge | p99 edge | closest | penetration (m) | pinch error (m) "
-             "| fold drift | verdict | env-steps/s | setup s |", "|---|" + "---|" * 11]
+             "| fold drift | steps | verdict | env-steps/s | setup s |", "|---|" + "---|" * 12]
     for change, rows in results:
         label = ", ".join(f"{k}={v:g}" for k, v in change.items()) or "(the row)"
         for r in rows:
             drift = "" if r["fold_drift"] is None else f"{r['fold_drift']:.3f}"
             lines.append(f"| {label} | {r['episode']} | {r['task']} | {r['max_strain']:.3f} | {r['p99_strain']:.3f} "
                          f"| {r['closest']:.2f} | {r['penetration']:.1e} | {r['pinch_error']:.1e} | {drift} "
-                         f"| {r['verdict']} | {r['rate']:.2f} | {r['setup_s']:.1f} |")
-    lines += ["", "A variant is usable only where every episode reads valid; the rate is the whole batch's (one run"
-              " of the episodes together), not comparable with bench/peers.py's interleaved timings."]
+                         f"| {r['steps']}/{r['of_steps']} | {r['verdict']} | {r['rate']:.2f} | {r['setup_s']:.1f} |")
+    lines += ["", "A variant is usable only where every episode reads valid over all its steps (fewer: the run was"
+              " stopped by SIGTERM, its figures and fold drift at the last step done); the rate is the whole"
+              " batch's (one run of the episodes together), not comparable with bench/peers.py's interleaved"
+              " timings."]
     return "\n".join(lines)
 
 
@@ -126,18 +137,33 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     base, config, results = setups[args.row], SimConfig(), []
     settings = [f"row {args.row}", f"episodes {' '.join(map(str, args.episodes))}", *args.vary]
-    for change, setup in variants(base, vary):
-        try:
-            rows = run_variant(setup, args.episodes, args.device, config)
-        except Exception as exc:  # a variant Newton refuses is reported, the others still run
-            print(f"  {change}: failed: {type(exc).__name__}: {exc}"[:200], flush=True)
-            continue
-        results.append((change, rows))
-        for r in rows:
-            print(f"  {change} episode {r['episode']}: worst edge {r['max_strain']:.3f}, closest {r['closest']:.2f}, "
-                  f"drift {r['fold_drift']}, {r['verdict']}, {r['rate']:.2f} env-steps/s", flush=True)
-        # after every variant: a call cut at its limit keeps the variants done
-        write_results(args.out, PREAMBLE, args.device, settings, render(base, results), argv)
+    stop = peers.StopOnTerm()  # `timeout` at a call's limit: the variant under way is judged over its steps done
+    previous = signal.signal(signal.SIGTERM, stop.handle)
+    try:
+        for change, setup in variants(base, vary):
+            if stop.requested.is_set():
+                break
+            try:
+                rows = run_variant(setup, args.episodes, args.device, config, stop)
+            except Exception as exc:  # a variant Newton refuses is reported, the others still run
+                print(f"  {change}: failed: {type(exc).__name__}: {exc}"[:200], flush=True)
+                continue
+            results.append((change, rows))
+            for r in rows:
+                print(f"  {change} episode {r['episode']}: worst edge {r['max_strain']:.3f}, closest "
+                      f"{r['closest']:.2f}, drift {r['fold_drift']}, {r['verdict']}, over {r['steps']} steps, "
+                      f"{r['rate']:.2f} env-steps/s", flush=True)
+            # after every variant: a call cut at its limit keeps the variants done
+            with stop.deferred():
+                write_results(args.out, PREAMBLE, args.device, settings, render(base, results), argv)
+    except peers.Terminated:
+        print(f"stopped by SIGTERM in a build: {args.out} holds the variants done", file=sys.stderr)
+        return 143
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    if stop.requested.is_set():
+        print(f"stopped by SIGTERM: wrote {args.out} (the last variant over the steps it did)", file=sys.stderr)
+        return 143
     print(f"wrote {args.out}")
     return 0
 

@@ -1,6 +1,9 @@
 """bench/peers_tune.py: the variants a --vary makes, the per-episode judging of a run (here clothsim's own run standing
 in for Newton's, so it needs no newton) and its one-line refusals of bad input."""
 
+import os
+import signal
+
 import pytest
 
 from clothsim.config import SimConfig
@@ -63,3 +66,51 @@ def test_bad_input_is_one_line_and_exit_2(tune, monkeypatch, capsys, tmp_path, a
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and message in err and "\n" not in err
     assert not (tmp_path / "t.md").exists()
+
+
+def test_sigterm_mid_variant_judges_it_over_the_steps_done_and_exits_143(tune, monkeypatch, tmp_path, capsys):
+    """`timeout` at a call's limit: the variant under way stops after its current step, is written judged over
+    the steps it did, no later variant starts, the run exits 143 and SIGTERM's handler is put back."""
+    monkeypatch.setattr(tune.peers, "newton_version", lambda: "1.8.0")
+    steps, built = [], []
+
+    class TermOnSecondTimedStep(tune.peers.ClothsimRun):
+        def step(self, t):
+            super().step(t)
+            steps.append(t)
+            if len(steps) == 3:  # the warm-up step in the build, then two timed ones
+                os.kill(os.getpid(), signal.SIGTERM)
+
+    def make(problem, rows, device, record, setup):
+        built.append(setup.iterations)
+        return TermOnSecondTimedStep(problem, rows, device, record)
+
+    monkeypatch.setattr(tune.peers, "NewtonRun", make)
+    handler = signal.getsignal(signal.SIGTERM)
+    out = tmp_path / "tune.md"
+    rc = tune.main(["--row", "10", "--episodes", "0", "--vary", "iterations=16,32", "--out", str(out)])
+    assert rc == 143 and signal.getsignal(signal.SIGTERM) is handler
+    assert built == [16] and steps == [0, 0, 1]  # the second variant never built
+    text = out.read_text()
+    assert "| iterations=16 | 0 | corner-to-side-fold |" in text and "| 2/37 |" in text
+    assert "iterations=32" not in text
+    assert "stopped by SIGTERM: wrote" in capsys.readouterr().err
+
+
+def test_sigterm_in_a_build_exits_143_keeping_the_variants_before(tune, monkeypatch, tmp_path, capsys):
+    monkeypatch.setattr(tune.peers, "newton_version", lambda: "1.8.0")
+    built = []
+
+    def make(problem, rows, device, record, setup):
+        built.append(setup.iterations)
+        if setup.iterations == 32:
+            os.kill(os.getpid(), signal.SIGTERM)
+            built.append("the build went on")  # never: the handler raises at once
+        return tune.peers.ClothsimRun(problem, rows, device, record)
+
+    monkeypatch.setattr(tune.peers, "NewtonRun", make)
+    out = tmp_path / "tune.md"
+    rc = tune.main(["--row", "10", "--episodes", "0", "--vary", "iterations=16,32", "--out", str(out)])
+    assert rc == 143 and built == [16, 32]
+    assert "| iterations=16 | 0 | corner-to-side-fold |" in out.read_text() and "| 37/37 |" in out.read_text()
+    assert "stopped by SIGTERM in a build" in capsys.readouterr().err
