@@ -565,8 +565,8 @@ class StepPacer:
 
 class StepLog:
     """A timed repeat's progress for `Row.time_episodes(on_step=...)`: at most one line every `every_s` seconds
-    with the steps finished, env-steps/s so far and the time left (a Style3D row at CPU batch 8 takes ~100 s a
-    step, an hour a repeat)."""
+    with the steps finished, env-steps/s and seconds a step so far (a slow row's rate reads 0.04 at two decimals)
+    and the time left (a Style3D row at CPU batch 8 takes ~100 s a step, an hour a repeat)."""
 
     def __init__(self, label: str, steps: int, batch: int, log=print, every_s: float = 60.0):
         self.label, self.steps, self.batch, self.log, self.every_s = label, steps, batch, log, every_s
@@ -578,7 +578,7 @@ class StepLog:
         self.last = seconds
         eta = seconds / done * (self.steps - done)
         self.log(f"    {self.label}: step {done}/{self.steps}, {done * self.batch / seconds:,.2f} env-steps/s, "
-                 f"{eta / 60:.1f} min left")
+                 f"{seconds / done:.2f} s a step, {eta / 60:.1f} min left")
 
 
 class Row:

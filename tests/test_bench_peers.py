@@ -304,8 +304,8 @@ def test_step_log_prints_rate_and_time_left_at_most_every_interval(peers):
     step_log = peers.StepLog("row", steps=10, batch=4, log=lines.append, every_s=30.0)
     for done, seconds in [(0, 0.0), (1, 10.0), (3, 30.0), (4, 40.0), (6, 61.0)]:
         step_log(done, seconds)
-    assert lines == ["    row: step 3/10, 0.40 env-steps/s, 1.2 min left",  # 3 x 4 / 30 s; 7 steps at 10 s
-                     "    row: step 6/10, 0.39 env-steps/s, 0.7 min left"]
+    assert lines == ["    row: step 3/10, 0.40 env-steps/s, 10.00 s a step, 1.2 min left",  # 3 x 4 / 30 s; 7 left
+                     "    row: step 6/10, 0.39 env-steps/s, 10.17 s a step, 0.7 min left"]
 
 
 def test_a_timed_repeat_reports_each_finished_step(peers):
