@@ -642,8 +642,9 @@ class Row:
         frames = np.concatenate([run.frames() for run in self.runs if run.recorder.shape[1]])[:, : steps + 1]
         metrics = batch_metrics(frames, self.problem)
         out = {"engine": self.label, "batch": self.problem.batch, "threads": self.threads, "steps": steps,
-               "repeats": len(self.times), "env_steps_per_s": statistics.median(self.rates),
-               "best_env_steps_per_s": max(self.rates), "setup_seconds": self.setup_seconds, **metrics}
+               "episode_steps": self.problem.steps, "repeats": len(self.times),
+               "env_steps_per_s": statistics.median(self.rates), "best_env_steps_per_s": max(self.rates),
+               "setup_seconds": self.setup_seconds, **metrics}
         out["verdict"] = verdict(metrics, self.problem.config) or "valid"
         out["shortfall"] = shortfall(metrics, self.problem.config)
         if hasattr(self.runs[0], "build_seconds"):
@@ -841,8 +842,13 @@ def episodes_covered(row: dict) -> str:
     return f"{q} episode{'s' if q > 1 else ''}: {', '.join(tasks)} only"
 
 
-def cut_short(row: dict, base: dict) -> str:
-    return "" if row["steps"] == base["steps"] else f"; over {row['steps']} of {base['steps']} steps"
+def whole_episodes(row: dict) -> bool:
+    """Whether a row's steps are its episodes' all (not a repeat cut short, nor fewer asked by `--steps`)."""
+    return row["steps"] == row["episode_steps"]
+
+
+def cut_short(row: dict) -> str:
+    return "" if whole_episodes(row) else f"; over {row['steps']} of {row['episode_steps']} steps"
 
 
 def ratio_line(results: list[dict]) -> str:
@@ -856,7 +862,7 @@ def ratio_line(results: list[dict]) -> str:
         if base is None or not peers:
             continue
         rate = base["env_steps_per_s"]
-        whole = [r for r in peers if r["finite"] and r["steps"] == base["steps"]]
+        whole = [r for r in peers if r["finite"] and whole_episodes(r)]
         valid = [r for r in whole if r["verdict"] == "valid"]  # a repeat cut short has not shown a valid episode
         if valid:
             best = max(valid, key=lambda r: r["env_steps_per_s"])
@@ -866,11 +872,13 @@ def ratio_line(results: list[dict]) -> str:
         fastest = max(peers, key=lambda r: r["env_steps_per_s"])
         line = (f"batch {batch}: no Newton row passes clothsim's checks over whole episodes; clothsim "
                 f"{rate / fastest['env_steps_per_s']:.1f}x the fastest Newton row ({fastest['engine']}: "
-                f"{fastest['verdict']}{cut_short(fastest, base)})")
+                f"{fastest['verdict']}{cut_short(fastest)})")
         if whole:
             close = min(whole, key=lambda r: r["shortfall"])
             line += (f", {rate / close['env_steps_per_s']:.1f}x the closest to valid over whole episodes "
                      f"({close['engine']}: {close['verdict']})")
+        if not whole_episodes(base):  # `--steps` or a cut: clothsim's rate is over its first steps too
+            line += f" (clothsim{cut_short(base)})"
         out.append(line)
     return "Ratio: " + ("; ".join(out) if out else "no batch has both engines") + "."
 

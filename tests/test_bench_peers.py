@@ -117,8 +117,11 @@ def test_a_row_past_its_time_limit_stops_after_the_step_it_is_on(peers):
                              log=lambda _: None)
     (row,) = results
     assert row["steps"] == 1 and row["env_steps_per_s"] > 0
+    assert row["episode_steps"] == 4 and not peers.whole_episodes(row)
     (whole,) = peers.run_rows(1, [], "cpu", threads=1, repeats=1, record=1, config=SHORT, log=lambda _: None)
-    assert whole["steps"] == SHORT.num_actions == 4
+    assert whole["steps"] == whole["episode_steps"] == SHORT.num_actions == 4 and peers.whole_episodes(whole)
+    (asked,) = peers.run_rows(1, [], "cpu", threads=1, repeats=1, record=1, config=SHORT, steps=2, log=lambda _: None)
+    assert asked["steps"] == 2 and not peers.whole_episodes(asked)  # `--steps 2`: not whole episodes either
 
 
 def test_rows_report_progress_after_every_build_and_repeat(peers):
@@ -142,8 +145,8 @@ def test_ratio_line_prefers_valid_rows_and_names_the_closest_otherwise(peers):
     def row(engine, rate, strain, penetration=0.0):
         metrics = {"finite": True, "max_strain": strain, "p99_strain": strain, "closest": 1.0,
                    "penetration": penetration, "pinch_error": 0.0, "fold_drift": None}
-        return {"engine": engine, "batch": 1, "steps": 37, "env_steps_per_s": rate, "episodes": 1,
-                "tasks": ["corner-to-side-fold"], **metrics,
+        return {"engine": engine, "batch": 1, "steps": 37, "episode_steps": 37, "env_steps_per_s": rate,
+                "episodes": 1, "tasks": ["corner-to-side-fold"], **metrics,
                 "verdict": peers.verdict(metrics, config) or "valid", "shortfall": peers.shortfall(metrics, config)}
 
     valid = [row("clothsim", 100.0, 0.09), row("A", 50.0, 0.09), row("B", 80.0, 0.5)]
@@ -166,6 +169,13 @@ def test_ratio_line_prefers_valid_rows_and_names_the_closest_otherwise(peers):
     assert "10.0x the closest to valid over whole episodes (C: strain 0.2 >= 0.1)" in line
     invalid[2]["steps"] = 4  # cut short: its quality covers 4 steps only, so it is not the closest over whole episodes
     assert "the closest to valid over whole episodes (B:" in peers.ratio_line(invalid)
+    # `--steps 2`: every row, clothsim's too, ran the first 2 of 37 steps; a valid row there is not valid over episodes
+    short = [row("clothsim", 100.0, 0.09), row("A", 50.0, 0.09)]
+    for r in short:
+        r["steps"] = 2
+    line = peers.ratio_line(short)
+    assert "no Newton row passes clothsim's checks over whole episodes" in line and "fastest valid" not in line
+    assert "2.0x the fastest Newton row (A: valid; over 2 of 37 steps) (clothsim; over 2 of 37 steps)" in line
 
 
 def test_step_pacer_keeps_the_host_one_cuda_step_ahead(peers, monkeypatch):
