@@ -729,6 +729,25 @@ class StopOnTerm:
             raise Terminated
 
 
+def until_sigterm(work, in_build: str, in_step: str) -> int | None:
+    """`work(stop)` with SIGTERM handled by a `StopOnTerm` (the handler put back after): None if it ran through,
+    else 143 with one line on stderr, `in_build` where SIGTERM cut a build, `in_step` where it ended a timed repeat
+    after its step."""
+    stop = StopOnTerm()
+    previous = signal.signal(signal.SIGTERM, stop.handle)
+    try:
+        work(stop)
+    except Terminated:
+        print(f"stopped by SIGTERM {in_build}", file=sys.stderr)
+        return 143
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    if stop.requested.is_set():
+        print(f"stopped by SIGTERM: {in_step}", file=sys.stderr)
+        return 143
+    return None
+
+
 def run_rows(batch: int, setups: list[NewtonSetup], device: str, threads: int, repeats: int, record: int,
              steps: int | None = None, budget_s: float | None = None, clock: float | None = None,
              config: SimConfig = SimConfig(), row_budget_s: float | None = None, max_row_s: float | None = None,
@@ -987,16 +1006,15 @@ def main(argv: list[str] | None = None) -> int:
     batches = f"batch {' / '.join(map(str, args.batch))}"
     if args.only is not None:  # a call for other rows at the same batch is another section, not a replacement
         batches += f", rows {' '.join(args.only)}"
-    clock, results = time.perf_counter(), []
+    clock, results, body = time.perf_counter(), [], ""
 
     def write(rows: list[dict]) -> str:  # after every build and timed repeat: a killed run keeps what it measured
         body = render(rows)
         write_results(args.out, preamble(SimConfig()), device, [batches], body, argv)
         return body
 
-    stop = StopOnTerm()
-    previous = signal.signal(signal.SIGTERM, stop.handle)
-    try:
+    def measure(stop: StopOnTerm) -> None:
+        nonlocal results, body
         for batch in args.batch:
             if stop.requested.is_set():
                 break
@@ -1008,14 +1026,11 @@ def main(argv: list[str] | None = None) -> int:
                                 on_progress=lambda rows, done=done: write(done + rows), stop=stop)
             with stop.deferred():
                 body = write(results)
-    except Terminated:
-        print(f"stopped by SIGTERM before the next row was timed: {args.out} holds the rows measured", file=sys.stderr)
-        return 143
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-    if stop.requested.is_set():
-        print(f"stopped by SIGTERM: wrote {args.out} (the last row timed over the steps it did)", file=sys.stderr)
-        return 143
+
+    stopped = until_sigterm(measure, f"before the next row was timed: {args.out} holds the rows measured",
+                            f"wrote {args.out} (the last row timed over the steps it did)")
+    if stopped is not None:
+        return stopped
     print(body)
     print(f"wrote {args.out}")
     return 0

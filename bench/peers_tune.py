@@ -11,7 +11,6 @@ results/bench-peers.md's summary quotes these tables where it says how a row was
 import argparse
 import dataclasses
 import itertools
-import signal
 import sys
 from contextlib import nullcontext
 from pathlib import Path
@@ -137,9 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     base, config, results = setups[args.row], SimConfig(), []
     settings = [f"row {args.row}", f"episodes {' '.join(map(str, args.episodes))}", *args.vary]
-    stop = peers.StopOnTerm()  # `timeout` at a call's limit: the variant under way is judged over its steps done
-    previous = signal.signal(signal.SIGTERM, stop.handle)
-    try:
+    def tune(stop: peers.StopOnTerm) -> None:  # `timeout` at a call's limit: the variant under way keeps its steps
         for change, setup in variants(base, vary):
             if stop.requested.is_set():
                 break
@@ -156,14 +153,11 @@ def main(argv: list[str] | None = None) -> int:
             # after every variant: a call cut at its limit keeps the variants done
             with stop.deferred():
                 write_results(args.out, PREAMBLE, args.device, settings, render(base, results), argv)
-    except peers.Terminated:
-        print(f"stopped by SIGTERM in a build: {args.out} holds the variants done", file=sys.stderr)
-        return 143
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-    if stop.requested.is_set():
-        print(f"stopped by SIGTERM: wrote {args.out} (the last variant over the steps it did)", file=sys.stderr)
-        return 143
+
+    stopped = peers.until_sigterm(tune, f"in a build: {args.out} holds the variants done",
+                                  f"wrote {args.out} (the last variant over the steps it did)")
+    if stopped is not None:
+        return stopped
     print(f"wrote {args.out}")
     return 0
 
