@@ -136,6 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     base, config, results = setups[args.row], SimConfig(), []
     settings = [f"row {args.row}", f"episodes {' '.join(map(str, args.episodes))}", *args.vary]
+
     def tune(stop: peers.StopOnTerm) -> None:  # `timeout` at a call's limit: the variant under way keeps its steps
         for change, setup in variants(base, vary):
             if stop.requested.is_set():
