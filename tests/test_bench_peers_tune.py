@@ -92,7 +92,7 @@ def test_sigterm_mid_variant_judges_it_over_the_steps_done_and_exits_143(tune, m
     assert rc == 143 and signal.getsignal(signal.SIGTERM) is handler
     assert built == [16] and steps == [0, 0, 1]  # the second variant never built
     text = out.read_text()
-    assert "| iterations=16 | 0 | corner-to-side-fold |" in text and "| 2/37 |" in text
+    assert "| iterations=16 | 0 | corner-to-side-fold |" in text and "| 2/37 | valid over the steps done |" in text
     assert "iterations=32" not in text
     assert "stopped by SIGTERM: wrote" in capsys.readouterr().err
 
@@ -112,5 +112,5 @@ def test_sigterm_in_a_build_exits_143_keeping_the_variants_before(tune, monkeypa
     out = tmp_path / "tune.md"
     rc = tune.main(["--row", "10", "--episodes", "0", "--vary", "iterations=16,32", "--out", str(out)])
     assert rc == 143 and built == [16, 32]
-    assert "| iterations=16 | 0 | corner-to-side-fold |" in out.read_text() and "| 37/37 |" in out.read_text()
+    assert "| iterations=16 | 0 | corner-to-side-fold |" in out.read_text() and "| 37/37 | valid |" in out.read_text()
     assert "stopped by SIGTERM in a build" in capsys.readouterr().err
