@@ -93,7 +93,8 @@ def render(base: peers.NewtonSetup, results: list[tuple[dict, list[dict]]]) -> s
             drift = "" if r["fold_drift"] is None else f"{r['fold_drift']:.3f}"
             lines.append(f"| {label} | {r['episode']} | {r['task']} | {r['max_strain']:.3f} | {r['p99_strain']:.3f} "
                          f"| {r['closest']:.2f} | {r['penetration']:.1e} | {r['pinch_error']:.1e} | {drift} "
-                         f"| {r['steps']}/{r['episode_steps']} | {r['verdict']} | {r['rate']:.2f} | {r['setup_s']:.1f} |")
+                         f"| {r['steps']}/{r['episode_steps']} | {r['verdict']} | {r['rate']:.2f} "
+                         f"| {r['setup_s']:.1f} |")
     lines += ["", "A variant is usable only where every episode reads valid over all its steps (fewer: the run was"
               " stopped by SIGTERM, its figures and fold drift at the last step done); the rate is the whole"
               " batch's (one run of the episodes together), not comparable with bench/peers.py's interleaved"
