@@ -598,17 +598,12 @@ class Row:
         self.label = self.runs[0].label
         self.threads = threads
 
-    def time_episodes(self, steps: int, limit_s: float | None = None, stop: threading.Event | None = None,
+    def time_episodes(self, steps: int, limit_s: float | None = None, stop: "StopOnTerm | None" = None,
                       on_step=None) -> float:
-        """Reset, then time `steps` control steps of every run; a run past `limit_s`, or once `stop` is set, stops
-        after its current step (the rate counts the steps done, the metrics cover the recorded ones);
-        `on_step(steps done, seconds)` after each finished step of the first run (a `StepLog`). Returns
-        env-steps/s."""
-        for run in self.runs:
-            run.reset()
-        for run in self.runs:
-            wp.synchronize_device(run.device)
-        start = time.perf_counter()
+        """Reset, then time `steps` control steps of every run; a run past `limit_s`, or once SIGTERM is requested
+        (`stop`, deferred for the timing), stops after its current step (the rate counts the steps done, the
+        metrics cover the recorded ones); `on_step(steps done, seconds)` after each finished step of the first run
+        (a `StepLog`). Returns env-steps/s."""
 
         def go(run) -> int:
             paced = limit_s is not None or stop is not None or on_step is not None
@@ -620,13 +615,19 @@ class Row:
                     if on_step is not None and run is self.runs[0]:  # finished steps: the CPU's launches block
                         on_step(t if pacer.cuda else t + 1, time.perf_counter() - start)
                     late = limit_s is not None and time.perf_counter() - start > limit_s
-                    if late or (stop is not None and stop.is_set()):
+                    if late or (stop is not None and stop.requested.is_set()):
                         wp.synchronize_device(run.device)
                         return t + 1
             wp.synchronize_device(run.device)
             return steps
 
-        done = [go(self.runs[0])] if self.pool is None else list(self.pool.map(go, self.runs))
+        with stop.deferred() if stop is not None else nullcontext():
+            for run in self.runs:
+                run.reset()
+            for run in self.runs:
+                wp.synchronize_device(run.device)
+            start = time.perf_counter()
+            done = [go(self.runs[0])] if self.pool is None else list(self.pool.map(go, self.runs))
         seconds = time.perf_counter() - start
         env_steps = sum(d * run.recorder_rows for d, run in zip(done, self.runs, strict=True))
         self.times.append(seconds)
@@ -776,9 +777,7 @@ def run_rows(batch: int, setups: list[NewtonSetup], device: str, threads: int, r
                 on_progress(results + [row.result() if row.times else row.untimed() for row in rows])
 
     def time_repeat(row: Row, r: int) -> None:
-        with deferred():
-            rate = row.time_episodes(steps, max_row_s, stop.requested if stop is not None else None,
-                                     StepLog(row.label, steps, row.problem.batch, log))
+        rate = row.time_episodes(steps, max_row_s, stop, StepLog(row.label, steps, row.problem.batch, log))
         log(f"  repeat {r + 1}/{repeats} {row.label}: {rate:,.2f} env-steps/s over {row.steps_done[-1]} steps"
             + (" (stopped: SIGTERM)" if stopped() else ""))
         progress()

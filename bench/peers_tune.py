@@ -12,7 +12,6 @@ import argparse
 import dataclasses
 import itertools
 import sys
-from contextlib import nullcontext
 from pathlib import Path
 
 import warp as wp
@@ -67,10 +66,8 @@ def run_variant(setup: peers.NewtonSetup, episodes: list[int], device: str, conf
                                   tasks=tuple(scripted.tasks[e] for e in episodes))  # the chosen episodes, one batch
     row = peers.Row(lambda rows, record: peers.NewtonRun(problem, rows, device, record, setup), problem, threads=1,
                     record=problem.batch)
-    with stop.deferred() if stop is not None else nullcontext():
-        rate = row.time_episodes(problem.steps, stop=stop.requested if stop is not None else None,
-                                 on_step=peers.StepLog(setup.label, problem.steps, problem.batch,
-                                                       lambda m: print(m, flush=True)))
+    step_log = peers.StepLog(setup.label, problem.steps, problem.batch, lambda m: print(m, flush=True))
+    rate = row.time_episodes(problem.steps, stop=stop, on_step=step_log)
     row.close()
     steps = row.steps_done[-1]
     frames = row.runs[0].frames()[:, : steps + 1]  # (E, T, N, 3), clothsim's axes; the frames of the steps done
