@@ -544,23 +544,44 @@ class StepPacer:
     """Keeps the host at most one control step ahead of a CUDA device, so a time limit checked on the host measures
     finished work: a captured step is queued in microseconds, and without this a row's whole episode is queued
     before the first check (Style3D at batch 1,024 ran 117 s past a 45 s limit on an H200 at 4661df5). The step
-    before the latest one is waited for, so the device is never idle on the host. On the CPU launches are
-    synchronous and this does nothing. bench/peers.py paces every timed repeat since 41471e7 (SIGTERM and the
-    progress lines need finished steps too)."""
+    before the latest one is waited for, so the device is never idle on the host. Once a step takes `serial_after_s`
+    or more, the step just queued is waited for instead: nothing is left queued when the host looks, so a limit or
+    SIGTERM is acted on as the running step ends, not one step later (Style3D at 4,096 cloths: ~87 s a step), at a
+    cost of the host's turnaround between steps (~0.1 ms against >= 1 s). On the CPU launches are synchronous and
+    this does nothing. bench/peers.py paces every timed repeat since 41471e7 (SIGTERM and the progress lines need
+    finished steps too)."""
 
-    def __init__(self, device):
+    def __init__(self, device, serial_after_s: float = 1.0, clock=time.perf_counter):
         self.cuda = wp.get_device(device).is_cuda
-        self.device = device
+        self.device, self.serial_after_s, self.clock = device, serial_after_s, clock
         self.previous: wp.Event | None = None
+        self.serial = False
+        self.finished_at = clock()  # made as the first step is queued
+
+    @property
+    def lag(self) -> int:
+        """Steps queued that may not have finished when `stepped` returns (0 or 1)."""
+        return int(self.previous is not None)
+
+    def _finished(self) -> None:
+        now = self.clock()
+        self.serial |= now - self.finished_at >= self.serial_after_s  # one step's time: the device never idled
+        self.finished_at = now
 
     def stepped(self) -> None:
-        """Call after queueing a step: returns once every step before it has finished."""
+        """Call after queueing a step: returns once every step before it (every step, once they are slow) has
+        finished."""
         if not self.cuda:
             return
         event = wp.get_stream(self.device).record_event(wp.Event(self.device))
         if self.previous is not None:
             wp.synchronize_event(self.previous)
+            self._finished()
         self.previous = event
+        if self.serial:
+            wp.synchronize_event(event)
+            self._finished()
+            self.previous = None
 
 
 class StepLog:
@@ -613,7 +634,7 @@ class Row:
                 if pacer is not None and t + 1 < steps:
                     pacer.stepped()  # the clock then counts finished steps (a GPU's queue hides them otherwise)
                     if on_step is not None and run is self.runs[0]:  # finished steps: the CPU's launches block
-                        on_step(t if pacer.cuda else t + 1, time.perf_counter() - start)
+                        on_step(t + 1 - pacer.lag, time.perf_counter() - start)
                     late = limit_s is not None and time.perf_counter() - start > limit_s
                     if late or (stop is not None and stop.requested.is_set()):
                         wp.synchronize_device(run.device)

@@ -178,10 +178,9 @@ def test_ratio_line_prefers_valid_rows_and_names_the_closest_otherwise(peers):
     assert "2.0x the fastest Newton row (A: valid; over 2 of 37 steps) (clothsim; over 2 of 37 steps)" in line
 
 
-def test_step_pacer_keeps_the_host_one_cuda_step_ahead(peers, monkeypatch):
-    """On a CUDA device each step's completion is recorded and the step before the latest waited for (so a time
-    limit checked on the host sees finished steps); on the CPU nothing is recorded."""
-    calls = []
+def _fake_cuda(peers, monkeypatch, step_s: float) -> tuple[list, list]:
+    """A CUDA device whose every wait on a step's event lasts `step_s` on the returned clock."""
+    calls, clock = [], [0.0]
 
     class Stream:
         def record_event(self, event):
@@ -191,21 +190,51 @@ def test_step_pacer_keeps_the_host_one_cuda_step_ahead(peers, monkeypatch):
     class Device:
         is_cuda = True
 
+    def wait(event):
+        calls.append(("wait", event))
+        clock[0] += step_s
+
     monkeypatch.setattr(peers.wp, "get_device", lambda device: Device())
     monkeypatch.setattr(peers.wp, "get_stream", lambda device: Stream())
     monkeypatch.setattr(peers.wp, "Event", lambda device: object())
-    monkeypatch.setattr(peers.wp, "synchronize_event", lambda event: calls.append(("wait", event)))
-    pacer = peers.StepPacer("cuda:0")
+    monkeypatch.setattr(peers.wp, "synchronize_event", wait)
+    return calls, clock
+
+
+def test_step_pacer_keeps_the_host_one_cuda_step_ahead(peers, monkeypatch):
+    """On a CUDA device each step's completion is recorded and the step before the latest waited for (so a time
+    limit checked on the host sees finished steps); on the CPU nothing is recorded."""
+    calls, clock = _fake_cuda(peers, monkeypatch, step_s=0.05)
+    pacer = peers.StepPacer("cuda:0", clock=lambda: clock[0])
+    lags = []
     for _ in range(3):
         pacer.stepped()
+        lags.append(pacer.lag)
     kinds = [kind for kind, _ in calls]
     assert kinds == ["record", "record", "wait", "record", "wait"]
     events = [e for kind, e in calls if kind == "record"]
     assert [e for kind, e in calls if kind == "wait"] == events[:2]  # after step k, step k - 1 is done
+    assert lags == [1, 1, 1] and not pacer.serial  # the latest step still runs
     monkeypatch.undo()
     calls.clear()
-    peers.StepPacer("cpu").stepped()
-    assert calls == []
+    cpu = peers.StepPacer("cpu")
+    cpu.stepped()
+    assert calls == [] and cpu.lag == 0
+
+
+def test_step_pacer_waits_for_every_step_once_they_are_slow(peers, monkeypatch):
+    """Steps of a second or more leave nothing queued: the host looks (limit, SIGTERM) as each one ends."""
+    calls, clock = _fake_cuda(peers, monkeypatch, step_s=2.0)
+    pacer = peers.StepPacer("cuda:0", serial_after_s=1.0, clock=lambda: clock[0])
+    lags = []
+    for _ in range(3):
+        pacer.stepped()
+        lags.append(pacer.lag)
+    events = [e for kind, e in calls if kind == "record"]
+    assert [kind for kind, _ in calls] == ["record", "record", "wait", "wait", "record", "wait"]
+    assert [e for kind, e in calls if kind == "wait"] == events  # from step 1 on, the step just queued
+    assert lags == [1, 0, 0] and pacer.serial  # step 0's time (2 s) was known only once step 1 was queued
+    assert clock[0] == 6.0
 
 
 def test_section_title_names_the_rows_a_call_picked(peers, tmp_path, monkeypatch):
