@@ -14,9 +14,13 @@ pack() {  # results/*.md into $OUT/results-PART.tgz, whole or not at all (each p
 
 start_packer() {
   local every=${1:-15}
-  (while sleep "$every"; do pack; done) >>"$OUT/pack.log" 2>&1 &  # (its own output: holds no caller's pipe)
-  packer=$!
-  trap 'kill "$packer" 2>/dev/null' EXIT
+  # SIGTERM ends the loop between packs: one under way when it comes finishes first (bash runs the trap once tar
+  # returns, then goes on to the mv), and the shell's exit waits for that, so no half-written pack is left in $OUT
+  # (it would take one of the files the device tool brings back).
+  (stop=0; trap 'stop=1; kill $! 2>/dev/null' TERM  # (and the sleep it waits on)
+   while [ "$stop" = 0 ]; do sleep "$every" & wait $!; [ "$stop" = 0 ] && pack; done) >>"$OUT/pack.log" 2>&1 &
+  packer=$!  # (its own output: holds no caller's pipe)
+  trap 'kill "$packer" 2>/dev/null; wait "$packer" 2>/dev/null' EXIT
 }
 
 piece() {

@@ -85,6 +85,18 @@ def test_a_piece_still_running_is_packed_with_what_it_wrote_so_far(tmp_path):
     assert not list((tmp_path / "out").glob(".results-*"))  # no half-written pack left beside it
 
 
+def test_the_shell_exiting_mid_pack_waits_for_that_pack_to_be_whole(tmp_path):
+    # a pack slow enough (1 s) that the shell exits while one is being written: it must finish, not be left as .tmp
+    body = ('pack() { local tmp="$OUT/.results-$part.$BASHPID.tmp"; echo partial > "$tmp"; sleep 1; '
+            'echo whole > "$tmp" && mv "$tmp" "$OUT/results-$part.tgz"; }\n'
+            'start_packer 0.2\n'
+            'sleep 0.6; exit 0')
+    result = _pieces(tmp_path, body)
+    assert result.returncode == 0, result.stderr
+    assert not list((tmp_path / "out").glob(".results-*"))
+    assert (tmp_path / "out" / "results-t.tgz").read_text() == "whole\n"
+
+
 def test_pieces_that_succeed_leave_status_zero_and_the_packer_ends_with_the_shell(tmp_path):
     body = ('start_packer 1\n'
             'piece 10 quick bash -c "echo done > results/second.md"\n'
