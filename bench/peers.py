@@ -577,11 +577,10 @@ class StepPacer:
         if self.previous is not None:
             wp.synchronize_event(self.previous)
             self._finished()
-        self.previous = event
-        if self.serial:
+        if self.serial:  # (it may have become so just above, from the step before this one)
             wp.synchronize_event(event)
             self._finished()
-            self.previous = None
+        self.previous = None if self.serial else event
 
 
 class StepLog:
