@@ -307,8 +307,11 @@ def spring_kinds(template: Template, springs: np.ndarray) -> np.ndarray:
 def newton_mapping(config: SimConfig) -> dict:
     """clothsim's parameters and what each becomes in Newton (the table in results/bench-peers.md)."""
     ground = NewtonSetup.contact_ke
-    other = ", ".join(f"{s.contact_ke:.0e} in row {i}" for i, s in enumerate(newton_setups())
-                      if s.solver != "xpbd" and s.contact_ke != ground)
+    rows_by_ke: dict[float, list[str]] = {}  # each stiffer ground once, with every row that uses it
+    for i, s in enumerate(newton_setups()):
+        if s.solver != "xpbd" and s.contact_ke != ground:
+            rows_by_ke.setdefault(s.contact_ke, []).append(str(i))
+    other = "; ".join(f"{ke:.0e} in row{'s' * (len(rows) > 1)} {', '.join(rows)}" for ke, rows in rows_by_ke.items())
     return {
         "cloth": "40 x 40 `add_cloth_grid` at 0.00625 m (same vertex order and quad diagonals as clothsim's grid)",
         "mass": f"clothsim's lumped masses, {config.areal_density} kg/m^2 (add_cloth_grid's uniform mass overwritten)",

@@ -84,6 +84,18 @@ def test_metrics_pass_clothsims_cloth_and_catch_each_failure(peers):
         assert word in peers.verdict(peers.batch_metrics(bad[:, :4], problem), config)
 
 
+def test_mapping_names_each_stiffer_ground_once_with_all_its_rows(peers):
+    line = peers.newton_mapping(SimConfig())["ground contact"]
+    setups = peers.newton_setups()
+    stiffer = {s.contact_ke for s in setups if s.solver != "xpbd" and s.contact_ke != peers.NewtonSetup.contact_ke}
+    assert stiffer, "no row sets its own ground stiffness: nothing to check"
+    for ke in stiffer:
+        assert line.count(f"{ke:.0e} in row") == 1
+        group = line.split(f"{ke:.0e} in row")[1].split(";")[0].split(")")[0]
+        listed = {int(i) for i in group.lstrip("s ").split(", ")}
+        assert listed == {i for i, s in enumerate(setups) if s.solver != "xpbd" and s.contact_ke == ke}
+
+
 def test_spring_kinds_map_newtons_springs_to_clothsims_constraint_kinds(peers):
     template = grid_template(6, 5)
     pairs, kinds = constraint_pairs(template)
