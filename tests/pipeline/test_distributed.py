@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import faulthandler
 import socket
 
 import pytest
@@ -30,6 +31,9 @@ def _model() -> ToyModel:
 
 
 def _rank_main(rank: int, world: int, port: int, out_dir: str, cfg: TrainConfig = CFG) -> None:
+    # a rank that aborts (once: SIGABRT, "terminate called without an active exception", not reproduced) then shows
+    # where in Python it was
+    faulthandler.enable()
     torch.set_num_threads(1)
     env = {"RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": str(world),
            "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)}
