@@ -718,7 +718,7 @@ def newton_setups() -> list[NewtonSetup]:
         NewtonSetup("style3d", True, iterations=16, stretch_ke=1e4, shear_ke=1e4, bend_ke=1e-3, contact_ke=1e5,
                     name="soft"),
         # 11: row 10 converged further: at 64 iterations the lift holds (CPU, 2c20e0b: worst edge 0.091) and both folds
-        # (0.044 / 0.040, drift 0.019 / 0.039): valid over episodes 0-49 on the CPU (batch 8 at 34e2329, 8-49 by
+        # (0.044 / 0.040, drift 0.019 / 0.039): valid over episodes 0-53 on the CPU (batch 8 at 34e2329, 8-53 by
         # bench/peers_tune.py), 0-2 on an H100 and an H200
         NewtonSetup("style3d", True, iterations=64, stretch_ke=1e4, shear_ke=1e4, bend_ke=1e-3, contact_ke=1e5,
                     name="soft"),
