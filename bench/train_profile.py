@@ -1,10 +1,10 @@
 """Where a training step's GPU time goes: device time per CUDA kernel of one model's optimizer step.
 
     python bench/train_profile.py --device cuda --model prior --batch 256
-    python bench/train_profile.py --device cuda --model residual --config paper --batch 512 --compile blocks
+    python bench/train_profile.py --device cuda --model residual --batch 256 --mode compiled+graphed
 
-Builds the step exactly as bench/train.py times it (synthetic windows, bf16 autocast, AdamW), warms it up, then
-records `--steps` steps with torch.profiler and sums self device time by kernel name. Prints the table and writes it
+Builds the step exactly as bench/train.py times it (the trainer's step in one of its modes, on synthetic windows),
+warms it up, then records `--steps` steps with torch.profiler and sums self device time by kernel name. Prints the table and writes it
 to results/profile-train.md (bench/provenance.py: one section per device, model, batch and compile scope).
 """
 
@@ -22,10 +22,9 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from bench.provenance import write_results  # noqa: E402
-from bench.train import build_step  # noqa: E402
+from bench.train import MODES, trainer_step  # noqa: E402
 from models.graph import MeshGraph  # noqa: E402
 from pipeline.config import load_config, make_template  # noqa: E402
-from pipeline.trainer import COMPILE_SCOPES, compiled_forward  # noqa: E402
 
 TITLE = "# Training step: device time per kernel"
 
@@ -58,7 +57,7 @@ def main() -> int:
     parser.add_argument("--model", default="prior", choices=["prior", "residual", "ddpm"])
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--steps", type=int, default=3, help="profiled steps")
-    parser.add_argument("--compile", default=None, choices=COMPILE_SCOPES)
+    parser.add_argument("--mode", default="plain", choices=MODES, help="the step's mode (bench/train.py)")
     parser.add_argument("--top", type=int, default=25)
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "profile-train.md")
     args = parser.parse_args()
@@ -70,20 +69,18 @@ def main() -> int:
     cfg = load_config(args.config)
     template = make_template(cfg.template)
     graph = MeshGraph.from_template(template, device)
-    model, module, data, make_step = build_step(args.model, cfg, graph, template, args.batch, device)
-    with compiled_forward(model, module, args.compile) as forward:
-        step = make_step(data, forward)
-        for _ in range(3 + 2 * bool(args.compile)):
-            step()
+    with trainer_step(args.model, cfg, graph, template, args.batch, device, args.mode) as (_, step, _flops):
+        for i in range(6):
+            step(i)
         torch.cuda.synchronize()
         t0 = time.perf_counter()
-        for _ in range(args.steps):
-            step()
+        for i in range(args.steps):
+            step(6 + i)
         torch.cuda.synchronize()
         wall_ms = (time.perf_counter() - t0) / args.steps * 1e3
         with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
-            for _ in range(args.steps):
-                step()
+            for i in range(args.steps):
+                step(6 + args.steps + i)
             torch.cuda.synchronize()
     rows, device_ms = kernel_table(prof, args.steps, args.top)
 
@@ -92,7 +89,7 @@ def main() -> int:
              *kernel_markdown(rows, device_ms, "step")]
     body = "\n".join(lines) + "\n"
     print(body)
-    write_results(args.out, TITLE, args.device, [args.model, f"batch {args.batch}", args.compile or "eager"], body)
+    write_results(args.out, TITLE, args.device, [args.model, f"batch {args.batch}", args.mode], body)
     print(f"wrote {args.out}")
     return 0
 

@@ -17,7 +17,7 @@ from dataset.windows import H_FUTURE, K_HIST
 
 # Train-config keys that change what is logged or how fast, not the weights: never a reason to retrain.
 OBSERVATION_KEYS = ("log_every", "ckpt_every", "val_every", "val_batches", "compile", "compile_scope", "compile_mode",
-                    "cache_prior")
+                    "cache_prior", "cuda_graph")
 MODEL_SECTION = {"prior": "prior", "residual": "residual", "ddpm": "ddpm"}
 # Eval keys each evaluation stage reads (with the experiment seed); the rest of `eval` cannot change its result.
 SWEEP_KEYS = ("sweep_split", "sweep_horizon", "sweep_max_episodes", "gammas", "lambdas", "balanced_global_weight",

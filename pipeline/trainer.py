@@ -15,7 +15,6 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from functools import partial
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -27,6 +26,15 @@ from clothsim.fileio import write_text_atomic
 from models.residual_dit import COMPILE_MODES
 from pipeline.checkpoint import load_file, save_atomic, state_dict_to
 from pipeline.distributed import DistContext, all_gather_objects, all_reduce_mean, barrier, broadcast_object
+from pipeline.train_step import (
+    GraphedStep,
+    PlainStep,
+    StepOutput,
+    autocast_for,
+    batch_to_device,
+    make_optimizer,
+    set_capturable,
+)
 
 Batch = dict[str, torch.Tensor]
 # metrics: detached 0-d tensors (or numbers), read by the loop only when it logs
@@ -78,6 +86,8 @@ class TrainConfig:
     #                                 every block: seconds, not minutes, for 15 GNN blocks); "full": the whole loss
     compile_mode: str = "default"   # torch.compile's mode (COMPILE_MODES; "max-autotune-no-cudagraphs" searches
     #                                 Triton matmuls with the pointwise work around them fused in: minutes of compiling)
+    cuda_graph: bool = True         # on one CUDA device, replay the whole step as one CUDA graph (pipeline.train_step);
+    #                                 CPU and DDP runs take the eager step. The update is the same either way
     probe_episodes: int = 0         # > 0: at every validation, roll this many val episodes out autoregressively with
     probe_horizon: int = 15         # the (EMA) model and log their probe_horizon-step Global MSE (the learning curve
     #                                 in the metric that matters, beside hold-still's); 0 = off
@@ -106,6 +116,9 @@ class TrainConfig:
             raise ValueError(f"train.compile_scope must be one of {COMPILE_SCOPES}, got {self.compile_scope!r}")
         if self.compile_mode not in COMPILE_MODES:
             raise ValueError(f"train.compile_mode must be one of {COMPILE_MODES}, got {self.compile_mode!r}")
+        if self.cuda_graph and self.compile and self.compile_mode == "reduce-overhead":
+            raise ValueError("train.compile_mode 'reduce-overhead' captures CUDA graphs of its own: set "
+                             "train.cuda_graph = false to use it")
         if self.probe_horizon < 5 or self.probe_horizon % 5:
             raise ValueError(f"train.probe_horizon must be a positive multiple of 5, got {self.probe_horizon}")
         for name in ("log_every", "val_every", "val_batches", "ckpt_every", "scale_fit_batches", "probe_episodes"):
@@ -176,17 +189,6 @@ def lr_factor(step: int, cfg: TrainConfig, total: int | None = None) -> float:
     return cfg.min_lr_ratio + (1.0 - cfg.min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
-def make_optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
-    """AdamW with weight decay on matrices only (not on biases, norms or embeddings' scalars)."""
-    params = [p for p in model.parameters() if p.requires_grad]
-    groups = [
-        {"params": [p for p in params if p.dim() >= 2], "weight_decay": cfg.weight_decay},
-        {"params": [p for p in params if p.dim() < 2], "weight_decay": 0.0},
-    ]
-    fused = bool(params) and all(p.is_cuda for p in params)
-    return torch.optim.AdamW(groups, lr=cfg.lr, betas=cfg.betas, fused=fused or None)
-
-
 # ------------------------------------------------------------------------------------------------
 #                                      EMA and the loss module
 # ------------------------------------------------------------------------------------------------
@@ -204,13 +206,24 @@ class EMA:
         self.model = copy.deepcopy(model).eval().requires_grad_(False)
         self.updates = 0
 
+    def next_weight(self) -> float:
+        """Count one more update and return its lerp weight, 1 - the ramped decay."""
+        self.updates += 1
+        return 1.0 - min(self.decay, (1 + self.updates) / (10 + self.updates))
+
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
-        self.updates += 1
-        decay = min(self.decay, (1 + self.updates) / (10 + self.updates))
+        self._lerp(model, self.next_weight())
+
+    @torch.no_grad()
+    def update_with(self, model: nn.Module, weight: torch.Tensor) -> None:
+        """The update with a device weight (0-d) that `next_weight` gave: what a captured step replays."""
+        self._lerp(model, [weight] * len(list(self.model.parameters())))
+
+    def _lerp(self, model: nn.Module, weight) -> None:
         ema_params = list(self.model.parameters())
         params = [p.detach() for p in model.parameters()]
-        torch._foreach_lerp_(ema_params, params, 1.0 - decay)
+        torch._foreach_lerp_(ema_params, params, weight)
         for ema_buf, buf in zip(self.model.buffers(), model.buffers(), strict=True):
             ema_buf.copy_(buf)
 
@@ -343,64 +356,56 @@ def train(
     than one job's wall-clock limit continues exactly with `resume` in the next job.
     With `cfg.time_budget_s`, the first steps are timed once and the run (and its cosine) is shortened to end in
     the budget; the shortened length is saved, so a resume continues the same schedule.
+    On one CUDA device (and `cfg.cuda_graph`) every step after the first few is one replayed CUDA graph.
     """
     cfg.validate()
+    if stop_after_s < 0:
+        raise ValueError(f"stop_after_s must be >= 0, got {stop_after_s}")
     out_dir = Path(out_dir)
     device = ctx.device
     model.to(device).train()
     ema = EMA(model, cfg.ema_decay) if cfg.ema_decay > 0 else None
-    optimizer = make_optimizer(model, cfg)
+    graphed = cfg.cuda_graph and device.type == "cuda" and not ctx.enabled
+    optimizer = make_optimizer(model, cfg, capturable=graphed)
     horizon = {"steps": cfg.steps}  # the schedule's length; a time budget may shorten it once
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, cfg, horizon["steps"]))
     sampler = GlobalBatchSampler(len(train_data), cfg.batch_size, seed, ctx.rank, ctx.world_size)
 
-    if stop_after_s < 0:
-        raise ValueError(f"stop_after_s must be >= 0, got {stop_after_s}")
-    step = 0
-    budget_pending = cfg.time_budget_s > 0
-    budgeted: int | None = None  # the run's length once a time budget has set it
+    step, budgeted = 0, None  # budgeted: the run's length once a time budget has set it
     clock = TrainClock()  # training seconds over every invocation of this run (resumes add to it)
     if resume:
         step, budgeted = _load_resume(out_dir / "resume.pt", model, ema, optimizer, scheduler, ctx, seed, clock)
         # A run shortened by its time budget keeps that schedule; otherwise the (possibly longer) config decides.
         horizon["steps"] = budgeted if budgeted is not None else cfg.steps
-        budget_pending = False
     else:
         torch.manual_seed(seed * 1_000_003 + 7 + ctx.rank)  # per-rank stream for training noise / flow times
+    set_capturable(optimizer, graphed, device)
+    budget_pending = cfg.time_budget_s > 0 and not resume
     if ctx.is_main:
         out_dir.mkdir(parents=True, exist_ok=True)
     barrier(ctx)
     log = MetricsLog(out_dir, ctx.is_main, step if resume else None)
 
-    loss_module = LossModule(model, objective)
-    forward = loss_module
+    forward: Callable = LossModule(model, objective)
     if ctx.enabled:
-        forward = DistributedDataParallel(loss_module, device_ids=[device] if device.type == "cuda" else None)
-    autocast = (partial(torch.autocast, "cuda", dtype=torch.bfloat16) if cfg.bf16 and device.type == "cuda"
-                else contextlib.nullcontext)
-    params = [p for p in model.parameters() if p.requires_grad]
-
+        forward = DistributedDataParallel(forward, device_ids=[device] if device.type == "cuda" else None)
+    autocast = autocast_for(device, cfg.bf16)
     last_step = horizon["steps"] if stop_at is None else min(stop_at, horizon["steps"])
     train_loss, val_loss = float("nan"), None
-    t_start = t_last = t_probe = time.perf_counter()
+    rate = _Rate(step, cfg.batch_size)
+    t_start = t_probe = time.perf_counter()
     clock.start()
-    step_last, step_first = step, step
+    step_first = step
     # After the DDP wrap, as torch documents; checkpoints keep the plain module's names.
     scope = cfg.compile_scope if cfg.compile else None
     with _progress_bar(progress and ctx.is_main) as bar, compiled_forward(model, forward, scope, cfg.compile_mode) as forward:
+        run_step = (GraphedStep(forward, model, optimizer, ema, cfg.grad_clip, train_data, device, cfg.bf16,
+                                sampler.local_batch) if graphed
+                    else PlainStep(forward, model, optimizer, ema, cfg.grad_clip, train_data, device, autocast))
         task = bar.add_task(description, total=horizon["steps"], completed=step, loss="-", rate="-")
         while step < last_step:
-            batch = batch_to_device(train_data.get_batch(sampler.indices(step)), device)
-            with autocast():
-                loss, metrics = forward(batch)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            grad_norm = (torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip) if cfg.grad_clip > 0
-                         else torch.zeros((), device=device))
-            optimizer.step()
+            out = run_step(sampler.indices(step))
             scheduler.step()
-            if ema is not None:
-                ema.update(model)
             step += 1
             if budget_pending and step - step_first == BUDGET_WARMUP_STEPS:
                 _sync(device)
@@ -410,8 +415,7 @@ def train(
                 now = time.perf_counter()
                 new_total = budget_steps(step, horizon["steps"], (now - t_probe) / BUDGET_PROBE_STEPS,
                                          now - t_start, cfg.time_budget_s)
-                horizon["steps"] = broadcast_object(new_total, ctx)  # every rank stops at the same step
-                budgeted = horizon["steps"]
+                horizon["steps"] = budgeted = broadcast_object(new_total, ctx)  # every rank stops at one step
                 last_step = horizon["steps"] if stop_at is None else min(stop_at, horizon["steps"])
                 budget_pending = False
                 bar.update(task, total=horizon["steps"])
@@ -423,34 +427,17 @@ def train(
                 if broadcast_object(time.perf_counter() - t_start >= stop_after_s, ctx):
                     last_step = step
             if cfg.log_every and (step % cfg.log_every == 0 or step == last_step):
-                # Metrics stay on the device between log steps (0-d tensors or numbers): one host sync here.
-                keys = sorted(k for k, v in metrics.items()
-                              if isinstance(v, (int, float)) or (torch.is_tensor(v) and v.numel() == 1))
-                values = torch.stack([torch.as_tensor(v, dtype=torch.float64, device=device).reshape(())
-                                      for v in (loss.detach(), grad_norm, *[metrics[k] for k in keys])])
-                values = all_reduce_mean(values, ctx).tolist()
-                now = time.perf_counter()
-                rate = (step - step_last) * cfg.batch_size / max(now - t_last, 1e-9)
-                t_last, step_last = now, step
-                train_loss = values[0]
-                log.write({"step": step, "loss": values[0], "grad_norm": values[1], "lr": scheduler.get_last_lr()[0],
-                           "samples_per_s": rate, "train_s": clock.seconds(),
-                           **dict(zip(keys, values[2:], strict=True))})
-                bar.update(task, loss=f"{train_loss:.4g}", rate=f"{rate:,.0f}")
+                record = {"step": step, **_step_metrics(out, ctx), "lr": float(scheduler.get_last_lr()[0]),
+                          "samples_per_s": rate.samples_per_s(step), "train_s": clock.seconds()}
+                train_loss = record["loss"]
+                log.write(record)
+                bar.update(task, loss=f"{train_loss:.4g}", rate=f"{record['samples_per_s']:,.0f}")
             if val_data is not None and cfg.val_every and (step % cfg.val_every == 0 or step == horizon["steps"]
                                                            or step == last_step):
-                t_val = time.perf_counter()
                 with clock.paused():  # validation is not training time
-                    val = {f"val_{k}": v for k, v in validate(model, val_data, cfg, ctx, seed, objective,
-                                                               autocast).items()}
-                    if ema is not None:
-                        val.update({f"val_{k}_ema": v for k, v in validate(ema.model, val_data, cfg, ctx, seed,
-                                                                           objective, autocast).items()})
-                    if probe is not None and ctx.is_main:  # rank 0 only: a rollout is not a collective
-                        val.update({f"probe_{k}": v for k, v in run_probe(probe, ema.model if ema else model).items()})
-                val_loss = val.get("val_loss_ema", val["val_loss"])
-                # val_s: this validation's wall time (probe included), what a stage spends beside training
-                log.write({"step": step, "train_s": clock.seconds(), "val_s": time.perf_counter() - t_val, **val})
+                    record = _validation(model, ema, val_data, cfg, ctx, seed, objective, autocast, probe)
+                val_loss = record.get("val_loss_ema", record["val_loss"])
+                log.write({"step": step, "train_s": clock.seconds(), **record})
             if (cfg.ckpt_every and step % cfg.ckpt_every == 0) or step == last_step:
                 with clock.paused():
                     _save(out_dir, model, ema, optimizer, scheduler, ctx, cfg, step, meta, horizon["steps"],
@@ -458,6 +445,44 @@ def train(
             bar.update(task, completed=step)
     log.close()
     return TrainResult(checkpoint=out_dir / "last.pt", step=step, train_loss=train_loss, val_loss=val_loss)
+
+
+class _Rate:
+    """Samples per second between successive log steps (what the log and the progress bar show)."""
+
+    def __init__(self, step: int, batch_size: int):
+        self.step, self.batch_size, self.time = step, batch_size, time.perf_counter()
+
+    def samples_per_s(self, step: int) -> float:
+        now = time.perf_counter()
+        rate = (step - self.step) * self.batch_size / max(now - self.time, 1e-9)
+        self.step, self.time = step, now
+        return rate
+
+
+def _step_metrics(out: StepOutput, ctx: DistContext) -> dict[str, float]:
+    """The step's loss, gradient norm and scalar metrics, averaged over the ranks: the one host sync of a log step
+    (the metrics stay on the device between log steps)."""
+    keys = sorted(k for k, v in out.metrics.items()
+                  if isinstance(v, (int, float)) or (torch.is_tensor(v) and v.numel() == 1))
+    values = torch.stack([torch.as_tensor(v, dtype=torch.float64, device=ctx.device).reshape(())
+                          for v in (out.loss.detach(), out.grad_norm, *[out.metrics[k] for k in keys])])
+    values = all_reduce_mean(values, ctx).tolist()
+    return {"loss": values[0], "grad_norm": values[1], **dict(zip(keys, values[2:], strict=True))}
+
+
+def _validation(model: nn.Module, ema: EMA | None, val_data: WindowSource, cfg: TrainConfig, ctx: DistContext,
+                seed: int, objective: Objective | None, autocast, probe: Probe | None) -> dict[str, float]:
+    """One validation's record: the losses of the weights (and of the EMA), the rollout probe on rank 0, and
+    val_s, its wall time (what a stage spends beside training)."""
+    t_val = time.perf_counter()
+    record = {f"val_{k}": v for k, v in validate(model, val_data, cfg, ctx, seed, objective, autocast).items()}
+    if ema is not None:
+        record.update({f"val_{k}_ema": v for k, v in validate(ema.model, val_data, cfg, ctx, seed, objective,
+                                                               autocast).items()})
+    if probe is not None and ctx.is_main:  # rank 0 only: a rollout is not a collective
+        record.update({f"probe_{k}": v for k, v in run_probe(probe, ema.model if ema else model).items()})
+    return {**record, "val_s": time.perf_counter() - t_val}
 
 
 @contextlib.contextmanager
@@ -564,10 +589,6 @@ STOP_CHECK_EVERY = 50  # steps between wall-clock checks of `stop_after_s` when 
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-
-
-def batch_to_device(batch: Batch, device: torch.device) -> Batch:
-    return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
 
 # ------------------------------------------------------------------------------------------------
