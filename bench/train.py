@@ -36,7 +36,7 @@ from models.graph import MeshGraph  # noqa: E402
 from pipeline.config import load_config, make_template  # noqa: E402
 from pipeline.stages import build_model  # noqa: E402
 from pipeline.train_step import GraphedStep, PlainStep, autocast_for, make_optimizer, set_capturable  # noqa: E402
-from pipeline.trainer import COMPILE_MODES, EMA, LossModule, compiled_forward  # noqa: E402
+from pipeline.trainer import COMPILE_MODES, COMPILE_SCOPES, EMA, LossModule, compiled_forward  # noqa: E402
 
 # Dense bf16 tensor-core peaks (FLOP/s) by device-name fragment, for the utilisation column.
 BF16_PEAK = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
@@ -89,7 +89,7 @@ def build_step(kind: str, cfg, graph, template, batch: int, device: torch.device
 
 @contextlib.contextmanager
 def trainer_step(kind: str, cfg, graph, template, batch: int, device: torch.device, mode: str = "plain",
-                 compile_mode: str = "default"):
+                 compile_mode: str = "default", compile_scope: str = "blocks"):
     """Yield (model, step(i): run the i-th step, FLOPs per step) for `mode` steps, inside their compile context."""
     model, module, data, optimizer, ema, graphed, flops = build_step(kind, cfg, graph, template, batch, device, mode)
     tcfg = cfg.train_config(kind)
@@ -98,7 +98,7 @@ def trainer_step(kind: str, cfg, graph, template, batch: int, device: torch.devi
     flops_per_step = flops()
     optimizer.zero_grad(set_to_none=True)
     order = torch.randperm(1 << 20)
-    scope = "blocks" if "compiled" in mode else None
+    scope = compile_scope if "compiled" in mode else None
     with compiled_forward(model, module, scope, compile_mode) as forward:
         if graphed:
             step = GraphedStep(forward, model, optimizer, ema, tcfg.grad_clip, data, device, True, batch)
@@ -108,10 +108,11 @@ def trainer_step(kind: str, cfg, graph, template, batch: int, device: torch.devi
 
 
 def bench_model(kind: str, cfg, graph, template, batch: int, steps: int, device: torch.device,
-                mode: str = "plain", compile_mode: str = "default") -> dict:
+                mode: str = "plain", compile_mode: str = "default", compile_scope: str = "blocks") -> dict:
     warmup = 6 if device.type == "cuda" else 1  # compiling, capture, allocator, cuBLAS heuristics
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
-    with trainer_step(kind, cfg, graph, template, batch, device, mode, compile_mode) as (model, step, flops):
+    with trainer_step(kind, cfg, graph, template, batch, device, mode, compile_mode, compile_scope) as (
+            model, step, flops):
         t_warm = time.perf_counter()
         for i in range(warmup):
             step(i)
@@ -163,6 +164,8 @@ def main() -> None:
     parser.add_argument("--modes", nargs="+", default=None, choices=MODES,
                         help="steps to time (default: plain on CPU, every mode on CUDA)")
     parser.add_argument("--compile-mode", default="default", choices=COMPILE_MODES, help="torch.compile's mode")
+    parser.add_argument("--compile-scope", default="blocks", choices=COMPILE_SCOPES,
+                        help="compiled modes: each repeated block (the trainer's default) or the whole loss")
     parser.add_argument("--sdpa", default="auto", choices=sorted(SDPA_BACKENDS),
                         help="pin scaled_dot_product_attention to one kernel (default: torch's choice)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -181,8 +184,9 @@ def main() -> None:
     if not cuda and any("graphed" in m for m in modes):
         parser.error("graphed steps need --device cuda")
     compile_mode = "" if args.compile_mode == "default" else f"torch.compile {args.compile_mode}"
+    compile_scope = "" if args.compile_scope == "blocks" else f"compile scope {args.compile_scope}"
     # The models, modes and batches are part of the key: a later run of other models keeps this run's section.
-    settings = [f"{torch.get_num_threads()} threads" if not cuda else "", compile_mode, *args.overrides,
+    settings = [f"{torch.get_num_threads()} threads" if not cuda else "", compile_mode, compile_scope, *args.overrides,
                 "" if args.sdpa == "auto" else f"SDPA {args.sdpa}", args.models.replace(",", " + "),
                 " / ".join(modes), "batch " + " / ".join(str(b) for b in batches)]
     out = Path(args.out)
@@ -190,7 +194,8 @@ def main() -> None:
     for kind in args.models.split(","):
         for batch, mode in [(b, m) for b in batches for m in modes]:
             with sdpa_backend(args.sdpa):
-                row = bench_model(kind, cfg, graph, template, batch, steps, device, mode, args.compile_mode)
+                row = bench_model(kind, cfg, graph, template, batch, steps, device, mode, args.compile_mode,
+                                  args.compile_scope)
             print(json.dumps(row), flush=True)
             rows.append(row)
             if device.type == "cuda":
