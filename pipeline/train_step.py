@@ -134,7 +134,7 @@ class GraphedStep:
         self.autocast = autocast_for(device, bf16, cache=False)
         self.params = [p for p in model.parameters() if p.requires_grad]
         self.indices = torch.zeros(local_batch, dtype=torch.int64, device=device)           # (B,) static
-        probe = data.get_batch(torch.zeros(1, dtype=torch.int64, device=device))
+        probe = data.get_batch(torch.zeros(1, dtype=torch.int64))  # host indices: what every source takes
         self.gather_in_graph = all(v.device == device for v in probe.values() if torch.is_tensor(v))
         self.batch: Batch | None = None        # the static batch, when the windows live elsewhere
         self.ema_weight = torch.zeros((), device=device)
