@@ -116,7 +116,7 @@ class PlainStep:
         self.optimizer.step()
         if self.ema is not None:
             self.ema.update(self.model)
-        return StepOutput(loss, grad_norm, metrics)
+        return StepOutput(loss.detach(), grad_norm, metrics)
 
 
 class GraphedStep:
@@ -173,7 +173,9 @@ class GraphedStep:
         self.optimizer.step()
         if self.ema is not None:
             self.ema.update_with(self.model, self.ema_weight)
-        return StepOutput(loss, grad_norm, metrics)
+        # Detached: an output that kept the autograd graph alive would hold the warm-up's gradient nodes on their
+        # side stream into the capture.
+        return StepOutput(loss.detach(), grad_norm, metrics)
 
     def _warmup(self) -> StepOutput:
         self.optimizer.zero_grad(set_to_none=True)

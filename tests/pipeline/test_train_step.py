@@ -142,13 +142,18 @@ def test_captured_step_replays_the_eager_step():
 
 @needs_cuda
 def test_captured_step_draws_fresh_noise_every_replay():
-    """With training noise, replays of one batch give different losses: the graph does not replay one draw."""
+    """With input noise and the learning rate at 0, replays of one batch give different losses: the graph draws
+    new numbers every replay instead of replaying the capture's."""
     cuda = torch.device("cuda")
-    model, optimizer, _, ema, tcfg, data = _setup("ddpm", cuda, graphed=True)
-    optimizer.param_groups[0]["lr"].fill_(0.0)
-    optimizer.param_groups[1]["lr"].fill_(0.0)  # weights fixed: only the draws can change the loss
-    step = GraphedStep(LossModule(model), model, optimizer, ema, 0.0, data, cuda, bf16=True, local_batch=6)
-    losses = [float(step(torch.arange(6)).loss) for _ in range(8)]
+    torch.manual_seed(0)
+    model = ToyModel(noise=0.5).to(cuda)
+    optimizer = make_optimizer(model, TrainConfig(lr=1e-3), capturable=True)
+    set_capturable(optimizer, True, cuda)
+    for group in optimizer.param_groups:
+        group["lr"].fill_(0.0)  # weights fixed: only the draws can change the loss
+    step = GraphedStep(LossModule(model), model, optimizer, None, 0.0, ToyWindows(), cuda, bf16=False,
+                       local_batch=8)
+    losses = [float(step(torch.arange(8)).loss) for _ in range(8)]
     assert step.graph is not None
     assert len(set(losses[4:])) == 4  # the replays
 
