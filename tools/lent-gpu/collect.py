@@ -1,6 +1,6 @@
-"""Here, after a `bench/gpu_run.py` call: take what came back and put it where it belongs.
+"""Here, after a `tools/lent-gpu/run.py` call: take what came back and put it where it belongs.
 
-    python3 bench/gpu_collect.py FILES_AT [--config h100]
+    python3 tools/lent-gpu/collect.py FILES_AT [--config h100]
 
 - the state parts (`state.tgz.NN`) are joined and unpacked into .gpu/state/, what the next call carries when it
   lands on a fresh machine (`carry: [".gpu/state", ...]`);
@@ -20,7 +20,7 @@ import sys
 import tarfile
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 MAX_COMMITTED_BYTES = 16 * 2**20

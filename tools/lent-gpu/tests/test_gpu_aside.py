@@ -1,10 +1,10 @@
-"""bench/gpu_aside.sh: figures and weights set aside for a GPU session and restored exactly, nothing lost."""
+"""tools/lent-gpu/aside.sh: figures and weights set aside for a GPU session and restored exactly, nothing lost."""
 
 import shutil
 import subprocess
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def _git(repo: Path, *args: str) -> str:
@@ -12,13 +12,13 @@ def _git(repo: Path, *args: str) -> str:
 
 
 def _aside(repo: Path, verb: str) -> subprocess.CompletedProcess:
-    return subprocess.run(["bash", "bench/gpu_aside.sh", verb], cwd=repo, capture_output=True, text=True, timeout=60)
+    return subprocess.run(["bash", "tools/lent-gpu/aside.sh", verb], cwd=repo, capture_output=True, text=True, timeout=60)
 
 
 def _repo(tmp_path: Path) -> Path:
     repo = tmp_path / "repo"
-    (repo / "bench").mkdir(parents=True)
-    shutil.copy(ROOT / "bench" / "gpu_aside.sh", repo / "bench")
+    (repo / "tools" / "lent-gpu").mkdir(parents=True)
+    shutil.copy(ROOT / "tools" / "lent-gpu" / "aside.sh", repo / "tools" / "lent-gpu")
     (repo / "results" / "h100" / "checkpoints").mkdir(parents=True)
     (repo / "results" / "h100" / "checkpoints" / "prior.pt").write_bytes(bytes(range(256)) * 8)
     (repo / "results" / "h100" / "figures").mkdir()

@@ -1,17 +1,17 @@
 #!/usr/bin/env bash
 # Set aside the committed files no benchmark reads on the GPU machine (figures, model weights), so the working tree
-# that travels with every device call is ~2 MiB instead of ~11 and bench/gpu_wheels.sh needs 2 parts (calls) not 3:
-#   bash bench/gpu_aside.sh out    # before bench/gpu_wheels.sh: tracked *.png and results/*/checkpoints/*.pt into
+# that travels with every device call is ~2 MiB instead of ~11 and tools/lent-gpu/wheels.sh needs 2 parts (calls) not 3:
+#   bash tools/lent-gpu/aside.sh out    # before tools/lent-gpu/wheels.sh: tracked *.png and results/*/checkpoints/*.pt into
 #                                  #   .gpu/aside.tar (ignored, never carried), then removed from the tree
-#   bash bench/gpu_aside.sh back   # after the session: restored from it, checked against git, the tar removed
-# Not for `gpu_session.sh run`, which reads results/<config>/checkpoints. `out` refuses files with uncommitted
+#   bash tools/lent-gpu/aside.sh back   # after the session: restored from it, checked against git, the tar removed
+# Not for `session.sh run`, which reads results/<config>/checkpoints. `out` refuses files with uncommitted
 # changes (what is set aside is exactly what git has) and a second `out` before `back`.
 set -euo pipefail
 cd "$(git rev-parse --show-toplevel)"
 aside=.gpu/aside.tar
 case "${1:-}" in
   out)
-    [ ! -e "$aside" ] || { echo "error: $aside exists: run 'bash bench/gpu_aside.sh back' first" >&2; exit 1; }
+    [ ! -e "$aside" ] || { echo "error: $aside exists: run 'bash tools/lent-gpu/aside.sh back' first" >&2; exit 1; }
     mapfile -t files < <(git ls-files -- '*.png' 'results/*/checkpoints/*.pt')
     [ ${#files[@]} -gt 0 ] || { echo "gpu_aside: nothing to set aside"; exit 0; }
     if ! git diff --quiet HEAD -- "${files[@]}"; then
@@ -39,6 +39,6 @@ case "${1:-}" in
     echo "gpu_aside: ${#files[@]} files restored$( [ "$kept" -eq 0 ] || echo ", $kept written since and kept as they are")"
     ;;
   *)
-    echo "error: usage: bash bench/gpu_aside.sh out|back" >&2; exit 2
+    echo "error: usage: bash tools/lent-gpu/aside.sh out|back" >&2; exit 2
     ;;
 esac

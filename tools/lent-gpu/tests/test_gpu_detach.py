@@ -1,4 +1,4 @@
-"""bench/gpu_detach.sh: a job that outlives the call that started it, waited on and collected by later calls."""
+"""tools/lent-gpu/detach.sh: a job that outlives the call that started it, waited on and collected by later calls."""
 
 import os
 import signal
@@ -6,7 +6,7 @@ import subprocess
 import time
 from pathlib import Path
 
-SCRIPT = Path(__file__).resolve().parents[1] / "bench" / "gpu_detach.sh"
+SCRIPT = Path(__file__).resolve().parents[1] / "detach.sh"
 STILL_RUNNING = 75
 
 

@@ -1,4 +1,4 @@
-"""bench/gpu_run.py and bench/gpu_collect.py: what one GPU call packs comes back whole and lands where the next call
+"""tools/lent-gpu/run.py and tools/lent-gpu/collect.py: what one GPU call packs comes back whole and lands where the next call
 and the repository expect it; optimizer states of finished stages stay behind."""
 
 import argparse
@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def _fake_run(tmp_path):
@@ -30,8 +30,8 @@ def _fake_run(tmp_path):
     return run_dir, config
 
 
-def test_pack_then_collect_round_trip(tmp_path, bench_script, monkeypatch):
-    gpu_run, gpu_collect = bench_script("gpu_run"), bench_script("gpu_collect")
+def test_pack_then_collect_round_trip(tmp_path, lent_gpu_script, monkeypatch):
+    gpu_run, gpu_collect = lent_gpu_script("run"), lent_gpu_script("collect")
     run_dir, config = _fake_run(tmp_path)
     monkeypatch.setattr(gpu_run, "PART_BYTES", 2048)  # several parts, as a large state would need
     args = argparse.Namespace(deadline=10.0, config=str(config), device="cpu", state=str(tmp_path / "in"))
@@ -78,12 +78,12 @@ def test_published_weights_are_committable_and_run_checkpoints_are_not():
     assert ignored("runs/h100/checkpoints/prior/last.pt") and ignored("results/h100/prior.pt")
 
 
-def test_a_stage_made_under_other_settings_is_set_aside_and_trained_afresh(tmp_path, bench_script, monkeypatch):
+def test_a_stage_made_under_other_settings_is_set_aside_and_trained_afresh(tmp_path, lent_gpu_script, monkeypatch):
     """What travelled from a call of another config (or was left on the machine) never finishes this one."""
     from pipeline.config import config_to_dict, load_config
     from pipeline.fingerprint import split_key
 
-    gpu_run = bench_script("gpu_run")
+    gpu_run = lent_gpu_script("run")
     calls = []
     monkeypatch.setattr(gpu_run, "mpd", lambda *args, **kw: calls.append(args) or 0)
     call, run_dir = _call(gpu_run, tmp_path)
@@ -109,10 +109,10 @@ def test_a_stage_made_under_other_settings_is_set_aside_and_trained_afresh(tmp_p
     assert call.record["stages"][0] == {"stage": "train prior", "stale": reasons}
 
 
-def test_a_new_session_restores_the_published_weights(tmp_path, bench_script):
+def test_a_new_session_restores_the_published_weights(tmp_path, lent_gpu_script):
     """No .gpu/state (a new checkout): finished stages come back from results/<name>/checkpoints with their
     curves; a stage already started on this machine is left alone."""
-    gpu_run = bench_script("gpu_run")
+    gpu_run = lent_gpu_script("run")
     run_dir, config = _fake_run(tmp_path)
     published = tmp_path / "published"
     (published / "checkpoints").mkdir(parents=True)
@@ -157,11 +157,11 @@ def _save_fake(call, run_dir, kind, finished, step=7):
     return d
 
 
-def test_an_unfinished_stage_without_its_optimizer_state_warm_starts_from_its_own_folder(tmp_path, bench_script,
+def test_an_unfinished_stage_without_its_optimizer_state_warm_starts_from_its_own_folder(tmp_path, lent_gpu_script,
                                                                                           monkeypatch):
     """Its last weights and their log move to <kind>-warm-start/ (the log beside the weights gives the warm start
     the origin's curve); `mpd train --init-from ... --force` starts from them."""
-    gpu_run = bench_script("gpu_run")
+    gpu_run = lent_gpu_script("run")
     call, run_dir = _call(gpu_run, tmp_path)
     _save_fake(call, run_dir, "prior", finished=False)
     calls = []
@@ -172,12 +172,12 @@ def test_an_unfinished_stage_without_its_optimizer_state_warm_starts_from_its_ow
     assert calls[0][calls[0].index("--init-from") + 1] == str(warm / "last.pt") and "--force" in calls[0]
 
 
-def test_a_missing_init_from_is_one_recorded_error(tmp_path, bench_script, monkeypatch):
+def test_a_missing_init_from_is_one_recorded_error(tmp_path, lent_gpu_script, monkeypatch):
     """A config's init_from that is missing, or lies in the run's checkpoints (which setting stale stages aside
     moves), is one recorded error, and no `mpd train` starts."""
     from dataclasses import replace
 
-    gpu_run = bench_script("gpu_run")
+    gpu_run = lent_gpu_script("run")
     call, run_dir = _call(gpu_run, tmp_path, extra='[train_prior]\ninit_from = "results/tiny/checkpoints/none.pt"\n')
     monkeypatch.setattr(gpu_run, "mpd", lambda *args, **kw: pytest.fail("started without its init_from"))
     assert call.train("prior") is False
@@ -187,10 +187,10 @@ def test_a_missing_init_from_is_one_recorded_error(tmp_path, bench_script, monke
     assert call.train("prior") is False and "which this script rearranges" in call.record["stages"][-1]["error"]
 
 
-def test_a_stage_killed_after_its_finished_checkpoint_counts_as_finished(tmp_path, bench_script, monkeypatch):
+def test_a_stage_killed_after_its_finished_checkpoint_counts_as_finished(tmp_path, lent_gpu_script, monkeypatch):
     """rc 124 from the timeout while the process exits: the checkpoint says finished, and the call goes on with it.
     A stage whose budget and start extra do not fit what is left does not start."""
-    gpu_run = bench_script("gpu_run")
+    gpu_run = lent_gpu_script("run")
     call, run_dir = _call(gpu_run, tmp_path, extra="[train_residual]\ntime_budget_s = 330\n")
 
     def killed_on_exit(*args, **kw):
@@ -213,7 +213,7 @@ TINY = ["template.nx=5", "template.ny=4", "template.spacing=0.02", "sim.episode_
         "train_ddpm.steps=3", "train_ddpm.batch_size=4", "train_ddpm.val_every=3"]
 
 
-def test_a_config_init_from_continues_the_published_prior(tmp_path, bench_script, monkeypatch):
+def test_a_config_init_from_continues_the_published_prior(tmp_path, lent_gpu_script, monkeypatch):
     """The published prior, made without init_from, is stale once the config continues it: restore copies it in,
     the stale check sets the copy aside, `mpd train prior` warm-starts from the published file (left untouched) and
     the continuation then matches; the published DiT-DDPM, which does not read the prior, is kept."""
@@ -226,7 +226,7 @@ def test_a_config_init_from_continues_the_published_prior(tmp_path, bench_script
     from pipeline.fingerprint import file_digest
     from pipeline.stages import train_stage
 
-    gpu_run = bench_script("gpu_run")
+    gpu_run = lent_gpu_script("run")
     first = load_config("smoke", TINY)
     origin_run, run_dir, published = tmp_path / "first", tmp_path / "run", tmp_path / "results"
     generate(origin_run / "data" / "raw", 9, seed=0, batch=9, shard_size=9, sim_config=first.sim,

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# On the GPU machine, after the staging calls of bench/gpu_wheels.sh copied their parts into /tmp/wp:
+# On the GPU machine, after the staging calls of tools/lent-gpu/wheels.sh copied their parts into /tmp/wp:
 # check warp's parts against their sha256, unpack warp-lang into /tmp/site, pip-install the other wheels there.
 # Idempotent: a second run on the same machine does nothing. Use with `export PYTHONPATH=/tmp/site:$PWD`.
 set -euo pipefail

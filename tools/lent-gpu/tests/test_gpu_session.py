@@ -1,4 +1,4 @@
-"""bench/gpu_session.sh: one part per thing it produces, each inside one 10-minute call of the GPU machine."""
+"""tools/lent-gpu/session.sh: one part per thing it produces, each inside one 10-minute call of the GPU machine."""
 
 import re
 import shlex
@@ -7,8 +7,8 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-SCRIPT = ROOT / "bench" / "gpu_session.sh"
+ROOT = Path(__file__).resolve().parents[3]
+SCRIPT = ROOT / "tools" / "lent-gpu" / "session.sh"
 CALL_S, PACK_S = 600, 30  # the device tool's limit per call; what start-up and the last packing may need
 
 
@@ -23,8 +23,8 @@ def test_parts_map_one_to_one_to_what_they_produce():
     assert sorted(found) == ["data", "engine", "peers", "run", "sample", "sim", "train"]
     header = SCRIPT.read_text().split("set -u", 1)[0]
     for part in found:
-        assert f"gpu_session.sh {part} " in header, f"the header does not describe part {part!r}"
-    assert found["run"].strip().splitlines()[-1].strip() == 'exec python3 bench/gpu_run.py "$@"'
+        assert f"session.sh {part} " in header, f"the header does not describe part {part!r}"
+    assert found["run"].strip().splitlines()[-1].strip() == 'exec python3 tools/lent-gpu/run.py "$@"'
 
 
 def test_every_part_fits_one_call_and_runs_scripts_with_the_options_they_have():
@@ -32,7 +32,7 @@ def test_every_part_fits_one_call_and_runs_scripts_with_the_options_they_have():
     arrays = {f'"${{{name}[@]}}"': value for name, value in re.findall(r"^(\w+)=\((.+)\)$", text, re.MULTILINE)}
     for part, body in parts().items():
         if part == "run":
-            continue  # bench/gpu_run.py keeps its own deadline (--deadline)
+            continue  # tools/lent-gpu/run.py keeps its own deadline (--deadline)
         pieces = re.findall(r"^\s*piece (\d+) ([\w-]+) (.+)$", body.replace("\\\n", " "), re.MULTILINE)
         assert pieces, part
         assert sum(int(seconds) for seconds, _, _ in pieces) <= CALL_S - PACK_S, part
@@ -54,11 +54,11 @@ def test_an_unknown_part_is_one_error_line(tmp_path):
     assert result.stderr.strip().splitlines() == ["error: unknown part 'bench': choose sim, data, engine, train, sample, peers or run"]
 
 
-PIECES = ROOT / "bench" / "gpu_pieces.sh"
+PIECES = ROOT / "tools" / "lent-gpu" / "pieces.sh"
 
 
 def _pieces(tmp_path, body: str, timeout: float = 60) -> subprocess.CompletedProcess:
-    """Run `body` in a shell that sourced bench/gpu_pieces.sh, in a folder holding results/first.md."""
+    """Run `body` in a shell that sourced tools/lent-gpu/pieces.sh, in a folder holding results/first.md."""
     (tmp_path / "results").mkdir()
     (tmp_path / "results" / "first.md").write_text("first\n")
     (tmp_path / "out").mkdir()
@@ -115,7 +115,7 @@ def test_pieces_that_succeed_leave_status_zero_and_the_packer_ends_with_the_shel
 
 def _stubbed_session(tmp_path, *args: str, env: dict | None = None) -> tuple[subprocess.CompletedProcess,
                                                                                list[list[str]]]:
-    """gpu_session.sh with python3 a stub that logs its arguments (and imports nothing): the commands a part runs."""
+    """session.sh with python3 a stub that logs its arguments (and imports nothing): the commands a part runs."""
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir(parents=True)
     calls = tmp_path / "calls"

@@ -4,14 +4,14 @@
 # parts .gpu/p1 .. .gpu/pN (the small wheels in part 1) that each travel beside the working tree under the device
 # tool's 64 MiB per call. warp-lang's 149 MB wheel is unpacked and re-packed as one xz tarball (~106 MB) and split
 # into as many parts as the tree's size leaves room for (the tree holds the committed weights, so it grows: re-run
-# this after committing large files; it re-uses its download). `bash bench/gpu_aside.sh out` first sets aside the
+# this after committing large files; it re-uses its download). `bash tools/lent-gpu/aside.sh out` first sets aside the
 # figures and weights no benchmark reads: 2 parts instead of 3 (docs/gpu.md).
 #
-#   bash bench/gpu_wheels.sh            # once, here (a few minutes: xz); prints the calls to make
+#   bash tools/lent-gpu/wheels.sh            # once, here (a few minutes: xz); prints the calls to make
 # then N calls back to back (the machine stays warm only ~30 s between calls), carry [".gpu/pK"] each:
 #   1 .. N-1:  mkdir -p /tmp/wp && cp .gpu/pK/* /tmp/wp/
-#   N:         cp .gpu/pN/* /tmp/wp/ && bash bench/gpu_install.sh && <the work>
-# (bench/gpu_install.sh checks the parts' sha256, unpacks warp into /tmp/site and pip-installs the other wheels there.)
+#   N:         cp .gpu/pN/* /tmp/wp/ && bash tools/lent-gpu/install.sh && <the work>
+# (tools/lent-gpu/install.sh checks the parts' sha256, unpacks warp into /tmp/site and pip-installs the other wheels there.)
 set -euo pipefail
 cd "$(git rev-parse --show-toplevel)"
 grep -qx '/.gpu/' .git/info/exclude 2>/dev/null || echo '/.gpu/' >> .git/info/exclude
@@ -65,5 +65,5 @@ cp "$cache"/*.whl .gpu/p1/ && mv "$work/warp.sha256" ".gpu/p$parts/" && rmdir "$
 echo "tree $(( tree / 1048576 )) MiB; $parts parts:" && du -sh .gpu/p[0-9]*
 for k in $(seq 1 "$parts"); do
   if [ "$k" -lt "$parts" ]; then echo "call $k, carry [\".gpu/p$k\"]: mkdir -p /tmp/wp && cp .gpu/p$k/* /tmp/wp/"
-  else echo "call $k, carry [\".gpu/p$k\"]: cp .gpu/p$k/* /tmp/wp/ && bash bench/gpu_install.sh && <the work>"; fi
+  else echo "call $k, carry [\".gpu/p$k\"]: cp .gpu/p$k/* /tmp/wp/ && bash tools/lent-gpu/install.sh && <the work>"; fi
 done

@@ -4,10 +4,10 @@
 # after 30 minutes held). So one call starts the job detached and the calls after it, each within ~30 s of the last,
 # wait on it and bring back what it has written so far (docs/gpu.md, "A job past one call").
 #
-#   bash bench/gpu_detach.sh start DIR COMMAND...    COMMAND in a session of its own, its output in DIR/log, its exit
+#   bash tools/lent-gpu/detach.sh start DIR COMMAND...    COMMAND in a session of its own, its output in DIR/log, its exit
 #                                                    status in DIR/rc once it ends; returns at once. Refused while
 #                                                    a job started in DIR still runs.
-#   bash bench/gpu_detach.sh wait DIR SECONDS [DEST] until the job ends or SECONDS pass, then copies DIR's files into
+#   bash tools/lent-gpu/detach.sh wait DIR SECONDS [DEST] until the job ends or SECONDS pass, then copies DIR's files into
 #                                                    DEST ($OUT) either way; exits with the job's status once it has
 #                                                    ended, 75 while it still runs.
 # The job inherits the call's environment (PYTHONPATH, MPD_COMMIT, ...); bound it with `timeout` inside COMMAND so
@@ -21,7 +21,7 @@ running() {  # running DIR: a job started there has not ended
 
 case "${1:-}" in
   start)
-    [ $# -ge 3 ] || { echo "usage: gpu_detach.sh start DIR COMMAND..." >&2; exit 2; }
+    [ $# -ge 3 ] || { echo "usage: detach.sh start DIR COMMAND..." >&2; exit 2; }
     dir=$2; shift 2
     mkdir -p "$dir" || exit 1
     if running "$dir"; then
@@ -36,7 +36,7 @@ case "${1:-}" in
     echo "gpu_detach: started pid $(cat "$dir/pid") in $dir: $*"
     ;;
   wait)
-    [ $# -ge 3 ] || { echo "usage: gpu_detach.sh wait DIR SECONDS [DEST]" >&2; exit 2; }
+    [ $# -ge 3 ] || { echo "usage: detach.sh wait DIR SECONDS [DEST]" >&2; exit 2; }
     dir=$2 seconds=$3 dest=${4:-}
     [[ $seconds =~ ^[0-9]+$ ]] || { echo "gpu_detach: SECONDS must be a whole number, not '$seconds'" >&2; exit 2; }
     [ -f "$dir/pid" ] || { echo "gpu_detach: no job was started in $dir" >&2; exit 1; }
@@ -59,6 +59,6 @@ case "${1:-}" in
     exit 1
     ;;
   *)
-    echo "usage: gpu_detach.sh start DIR COMMAND... | wait DIR SECONDS [DEST]" >&2; exit 2
+    echo "usage: detach.sh start DIR COMMAND... | wait DIR SECONDS [DEST]" >&2; exit 2
     ;;
 esac
