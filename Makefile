@@ -34,10 +34,10 @@ smoke: $(STAMP)
 	$(CPU_ENV) $(VENV)/bin/mpd run --config configs/smoke.toml
 
 bench: $(STAMP)
-	$(CPU_ENV) $(PY) bench/sim.py --device cpu
-	$(CPU_ENV) $(PY) bench/data.py --device cpu
-	$(CPU_ENV) $(PY) bench/train.py --device cpu
-	$(CPU_ENV) $(PY) bench/sample.py --device cpu
+	$(CPU_ENV) $(PY) -m bench.sim --device cpu
+	$(CPU_ENV) $(PY) -m bench.data --device cpu
+	$(CPU_ENV) $(PY) -m bench.train --device cpu
+	$(CPU_ENV) $(PY) -m bench.sample --device cpu
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

@@ -1,7 +1,7 @@
 """Dataset benchmark: generation episodes/s stage by stage, split episodes/s, loader load time and windows/s.
 
-    python bench/data.py --device cpu                    # CPU (committed): stages at 1,024 replayed episodes
-    python bench/data.py --device cuda --episodes 31034  # one GPU (H100): the paper's data set end to end
+    python -m bench.data --device cpu                    # CPU (committed): stages at 1,024 replayed episodes
+    python -m bench.data --device cuda --episodes 31034  # one GPU (H100): the paper's data set end to end
 
 Generation is measured twice. (1) `mpd generate` as a user runs it, in a fresh process (Warp's kernel cache warm),
 on the default 40 x 40 cloth and 38 frames: the command's wall time, split into start-up (process start to the
@@ -35,18 +35,17 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+import torch
+import warp as wp
+
+from bench.provenance import write_results
+from clothsim.simulate import EpisodeRunner, simulate
+from clothsim.template import grid_template
+from dataset.generate import STAGES, generate
+from dataset.split import split, split_store
+
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-import warp as wp  # noqa: E402
-
-from bench.provenance import write_results  # noqa: E402
-from clothsim.simulate import EpisodeRunner, simulate  # noqa: E402
-from clothsim.template import grid_template  # noqa: E402
-from dataset.generate import STAGES, generate  # noqa: E402
-from dataset.split import split, split_store  # noqa: E402
 
 PAPER_EPISODES = 31034
 TITLE = "# Dataset benchmark"

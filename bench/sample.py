@@ -1,7 +1,7 @@
 """Residual DiT sampling speed: latency and windows/s of a full Heun solve (default 50 steps = NFE 100).
 
-    python bench/sample.py --device cpu                         # small: size S, 2 windows
-    python bench/sample.py --device cuda --batch 1024 --size B  # the H100 target: 1,024 windows in < 1 s
+    python -m bench.sample --device cpu                         # small: size S, 2 windows
+    python -m bench.sample --device cuda --batch 1024 --size B  # the H100 target: 1,024 windows in < 1 s
 
 Compares the eager sampler with the CUDA-graph velocity and torch.compile (CUDA only), bf16 autocast on CUDA.
 Each mode is warmed up once (capture / compilation), then timed over --repeats solves. Also reports the model
@@ -14,24 +14,22 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import sys
 import time
 from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from bench.provenance import write_results
+from bench.sdpa import SDPA_BACKENDS, sdpa_backend
+from bench.synthetic import synthetic_windows
+from bench.train_profile import kernel_markdown, kernel_table
+from clothsim.template import grid_template
+from models.decoder import future_displacements
+from models.dit.flops import count_flops
+from models.graph import MeshGraph
+from models.residual_dit import COMPILE_MODES, PRIOR_TOKEN_LAYOUTS, RESIDUAL_DIT_SIZES, ResidualDiT
 
-from bench.provenance import write_results  # noqa: E402
-from bench.sdpa import SDPA_BACKENDS, sdpa_backend  # noqa: E402
-from bench.synthetic import synthetic_windows  # noqa: E402
-from bench.train_profile import kernel_markdown, kernel_table  # noqa: E402
-from clothsim.template import grid_template  # noqa: E402
-from models.decoder import future_displacements  # noqa: E402
-from models.dit.flops import count_flops  # noqa: E402
-from models.graph import MeshGraph  # noqa: E402
-from models.residual_dit import COMPILE_MODES, PRIOR_TOKEN_LAYOUTS, RESIDUAL_DIT_SIZES, ResidualDiT  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def wake_zero_init(model: torch.nn.Module, seed: int, std: float = 0.02) -> None:

@@ -1,8 +1,8 @@
 """Simulator throughput: environment-steps/s, particle-substeps/s and estimated memory traffic, per batch size.
 
-    python bench/sim.py --device cpu                        # batch 1, 2 and 8 of the 40 x 40 cloth, all cores
-    python bench/sim.py --device cuda --batch 1 1024 4096   # on the GPU machine
-    python bench/sim.py --device cuda --batch 4096 --batch-grid hash counting   # both candidate grids
+    python -m bench.sim --device cpu                        # batch 1, 2 and 8 of the 40 x 40 cloth, all cores
+    python -m bench.sim --device cuda --batch 1 1024 4096   # on the GPU machine
+    python -m bench.sim --device cuda --batch 4096 --batch-grid hash counting   # both candidate grids
 
 Each batch size runs `clothsim.bench.run_benchmark`: one untimed warm-up control step (kernel load, CUDA graph
 capture), then `--repeats` times: the batch's scripted episodes (tasks cycling over the three) reset to their start
@@ -18,16 +18,15 @@ import os
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+import warp as wp
 
-import warp as wp  # noqa: E402
+from bench.provenance import cpu_jiffies, device_name, steal_share, write_results
+from clothsim.bench import run_benchmark
+from clothsim.config import SimConfig
+from clothsim.solver import BATCH_GRIDS
+from clothsim.template import grid_template
 
-from bench.provenance import cpu_jiffies, device_name, steal_share, write_results  # noqa: E402
-from clothsim.bench import run_benchmark  # noqa: E402
-from clothsim.config import SimConfig  # noqa: E402
-from clothsim.solver import BATCH_GRIDS  # noqa: E402
-from clothsim.template import grid_template  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 TITLE = "# Simulator throughput"
 INTRO = """\

@@ -117,7 +117,7 @@ def traffic_per_control_step(num_vertices: int, num_pairs: int, batch: int, conf
 def mid_motion_solver(template: Template, config: SimConfig, batch: int, device: str, task: int = 1,
                       **solver_options) -> ClothSolver:
     """A solver holding `batch` scripted episodes of `task` with a mid-motion action set (the gripper carrying the
-    cloth: contacts and stretch, rather than the still start): what bench/sim_profile.py profiles. Held for many
+    cloth: contacts and stretch, rather than the still start): what bench/profile/sim.py profiles. Held for many
     steps it drags the cloth across the floor, a state the scripted episodes never reach: the benchmark replays
     those instead (`run_benchmark`). solver_options: ClothSolver's keyword options (spread_grid, episode_grids,
     batch_grid)."""

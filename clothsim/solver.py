@@ -32,7 +32,7 @@ the settle iterations, below; then the ground clamp, and the substep's velocitie
 long-range limits run every other substep (`long_range_every = 2` then; 3 since the settle iterations), which pays
 for most of those sweeps on the CPU (a replayed scripted episode takes about the same CPU time, within ~6 %) and
 lets fewer far pairs be pulled into contact. Over 21 episodes (seeds 3, 5,
-100-104 x 3 tasks, `bench/sim_quality.py`): worst edge 0.102-0.326 -> 0.100-0.231 (median episode 0.198 -> 0.140;
+100-104 x 3 tasks, `bench/quality/sim.py`): worst edge 0.102-0.326 -> 0.100-0.231 (median episode 0.198 -> 0.140;
 folds 0.100-0.175), closest far pair >= 0.75 collision distances in 19 -> 21 of them (minimum 0.58 -> 0.78); p99
 0.060-0.096 -> 0.075-0.100 (the bulk now sits at the band rather than inside it). Held out (seeds 106-112): worst
 0.221 -> 0.129 median, 0.61 -> 0.29 at most (that lift was rejected before). Alone, the two sweeps after the
@@ -133,7 +133,7 @@ TETHER_REACH_MARGIN = 1e-5
 DISPLACEMENT_LANES = 32
 # The parallel schedule's candidate grids (ClothSolver batch_grid): one wp.HashGrid over the batch, or the
 # counting-sorted cell table of the due episodes (kernels.counting_grid), the default: it sorts only the particles
-# due (~1 episode in 8 per contact pass) and tests each pair once; bench/candidate_query.py times both.
+# due (~1 episode in 8 per contact pass) and tests each pair once; bench/profile/query.py times both.
 BATCH_GRIDS = ("hash", "counting")
 DEFAULT_BATCH_GRID = "counting"
 # The kernel modules a parallel control step launches from (what a CUDA graph capture must find loaded).
@@ -295,7 +295,7 @@ def hash_grid_dims(batch: int, cuda: bool) -> int:
 
     With the cloths spread over it (`grid_cloth_offsets`), a query meets other cloths' points in its 27 cells about
     in proportion to batch / cells, and the ungrouped query (`candidates.collect_candidates`) walks past each of them
-    (one index read). bench/sim_profile.py --query-work, the scripted episodes of the 40 x 40 cloth (64 of them tiled
+    (one index read). bench/profile/sim.py --query-work, the scripted episodes of the 40 x 40 cloth (64 of them tiled
     to the batch), per query against 51 own points: 18.5 other points at batch 1024 in 128^3 cells, 1.3 in 256^3;
     77 and 8.5 at batch 4096. Clearing the two cell tables moves 8 bytes per cell per build (134 MB at 256^3, ~5.5 GB
     per control step: an estimated ~2 ms on an H100, ~3 % of a step at batch 1024), less than those other points
@@ -538,7 +538,7 @@ class ClothSolver:
             if self._graph is None:
                 try:
                     # Load exactly the modules the step launches: force_module_load would load every Warp module
-                    # the process has imported, e.g. all of Newton's beside bench/peers.py (minutes of compiling).
+                    # the process has imported, e.g. all of Newton's beside bench/peers/ (minutes of compiling).
                     for module in CAPTURED_MODULES:
                         wp.load_module(module, device=self.device)
                     with wp.ScopedCapture(device=self.device, force_module_load=False) as capture:

@@ -4,7 +4,7 @@ rejected with a reason, never passed on as data.
 The check runs where the episodes are, on the solver's device (`EpisodeChecker`: one Warp launch over the batch's
 recorded frames, a few numbers per episode back to the host), so that a batch of 4,096 episodes on a GPU is not
 copied to the host and scanned there by numpy (~20 ms an episode on one CPU core). The numpy functions below are the
-physics figures of issue #2 (bench/sim_quality.py, tests), and the reference the kernel is tested against.
+physics figures of issue #2 (bench/quality/sim.py, tests), and the reference the kernel is tested against.
 """
 
 from __future__ import annotations

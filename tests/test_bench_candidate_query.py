@@ -1,13 +1,14 @@
-"""bench/candidate_query.py: the candidate query timed part by part, each part finding what collect_candidates finds."""
+"""bench/profile/query.py: the candidate query timed part by part, each part finding what collect_candidates finds."""
 
 import re
 
 import numpy as np
 import pytest
 
+from bench.profile import query
 
-def test_the_query_is_timed_part_by_part_and_the_parts_agree(tmp_path, bench_script):
-    query = bench_script("candidate_query")
+
+def test_the_query_is_timed_part_by_part_and_the_parts_agree(tmp_path):
     out = tmp_path / "profile-query.md"
     assert query.main(["--device", "cpu", "--batch", "1", "--repeats", "1", "--out", str(out)]) == 0
     text = out.read_text()
@@ -20,10 +21,8 @@ def test_the_query_is_timed_part_by_part_and_the_parts_agree(tmp_path, bench_scr
     assert list(rebuild) == ["hash", "counting"] and all(float(v) > 0 for v in rebuild.values())
 
 
-def test_the_two_grids_must_build_the_same_lists(bench_script):
+def test_the_two_grids_must_build_the_same_lists():
     from clothsim import SimConfig
-
-    query = bench_script("candidate_query")
     hashed = query.flagged_grid(2, "cpu", 2, SimConfig(), "hash")
     counted = query.flagged_grid(2, "cpu", 2, SimConfig(), "counting")
     seconds = query.time_rebuilds(hashed, counted, 1)  # builds both and checks them
@@ -37,8 +36,7 @@ def test_the_two_grids_must_build_the_same_lists(bench_script):
         query.check_lists(hashed, counted, flags)
 
 
-def test_partial_counts_must_equal_collect_candidates(bench_script):
-    query = bench_script("candidate_query")
+def test_partial_counts_must_equal_collect_candidates():
     full = np.array([0, 3, 64])
     query.check_counts(np.array([0, 3, 70]), full.copy(), full, 64)  # over K: the lists keep K, and so does `test`
     with pytest.raises(RuntimeError, match="for 1 particles"):

@@ -4,9 +4,10 @@ import json
 
 import pytest
 
+from bench import data
 
-def test_the_generate_command_is_timed_from_outside_and_split_at_its_log(tmp_path, bench_script):
-    data = bench_script("data")
+
+def test_the_generate_command_is_timed_from_outside_and_split_at_its_log(tmp_path):
     data.warm_up(tmp_path, "cpu")  # as main() does: the subprocess then loads the kernels it compiled
     out = tmp_path / "raw"
     r = data.bench_generate_command(out, "cpu", episodes=2, batch=2, workers=1, writers=1)
@@ -22,16 +23,14 @@ def test_the_generate_command_is_timed_from_outside_and_split_at_its_log(tmp_pat
     assert r["episodes_per_s"] == pytest.approx(2 / r["seconds"])
 
 
-def test_a_failing_generate_command_is_one_error_line(tmp_path, bench_script):
-    data = bench_script("data")
+def test_a_failing_generate_command_is_one_error_line(tmp_path):
     with pytest.raises(SystemExit, match=r"^error: mpd generate failed \(2\): .*batch"):
         data.bench_generate_command(tmp_path / "raw", "cpu", episodes=2, batch=0, workers=1, writers=None)
 
 
-def test_a_run_cut_short_still_reports_what_it_measured(bench_script):
+def test_a_run_cut_short_still_reports_what_it_measured():
     # main() rewrites the section after every stage: a section with only the generation command says which stages
     # were not reached instead of failing (a timeout on the GPU machine must not lose the stages done).
-    data = bench_script("data")
     stages = dict.fromkeys(data.STAGES, 1.0)
     generation = {"episodes": 10, "batch": 5, "workers": 1, "writers": 2, "seconds": 4.0, "written": 9, "rejected": 1,
                   "episodes_per_s": 2.5, "paper_scale_minutes": 206.9, "stages": stages, "bytes_per_episode": 1e5,

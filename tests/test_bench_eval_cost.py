@@ -1,15 +1,16 @@
-"""bench/eval_cost.py: per-window seconds of the published weights, and the sweep + evaluation extrapolated."""
+"""experiments/eval_cost.py: per-window seconds of the published weights, and the sweep + evaluation extrapolated."""
 
 import re
 import subprocess
 import sys
 from pathlib import Path
 
+from experiments import eval_cost
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_the_cost_of_the_cpu_weights_is_measured_and_extrapolated(tmp_path, bench_script, monkeypatch):
-    eval_cost = bench_script("eval_cost")
+def test_the_cost_of_the_cpu_weights_is_measured_and_extrapolated(tmp_path, monkeypatch):
     out = tmp_path / "eval-cost.md"
     monkeypatch.setattr(sys, "argv", ["eval_cost.py", "--results", str(ROOT / "results" / "cpu"), "--config", "cpu",
                                       "--batch", "1", "--out", str(out)])
@@ -36,7 +37,7 @@ def test_missing_weights_are_one_error_line(tmp_path):
     for name in ("prior.pt", "residual.pt", "ddpm.pt"):
         if name != missing:
             (tmp_path / "checkpoints" / name).write_bytes(b"")
-    result = subprocess.run([sys.executable, str(ROOT / "bench" / "eval_cost.py"), "--results", str(tmp_path),
+    result = subprocess.run([sys.executable, "-m", "experiments.eval_cost", "--results", str(tmp_path),
                              "--out", str(tmp_path / "out.md")], capture_output=True, text=True, cwd=ROOT)
     assert result.returncode != 0 and not (tmp_path / "out.md").exists()
     assert result.stderr.strip().splitlines() == [f"error: {tmp_path}/checkpoints lacks {missing}"]

@@ -1,4 +1,4 @@
-"""bench/flow_head.py: its variants, the flow's own estimate of the conditional mean, and a flow that learns one."""
+"""experiments/flow_head.py: its variants, the flow's own estimate of the conditional mean, and a flow that learns one."""
 
 import dataclasses
 
@@ -7,15 +7,11 @@ import torch
 from residual_windows import OffsetPrior
 
 from clothsim.template import grid_template
+from experiments import flow_head as head
 from models.dit import DIT_SIZES
 from models.graph import MeshGraph
 from models.residual_dit import ResidualDiT, ResidualDiTConfig
 from pipeline.trainer import TrainConfig
-
-
-@pytest.fixture
-def head(bench_script):
-    return bench_script("flow_head")
 
 
 def tiny(prediction: str = "velocity", flow_loss: str = "velocity") -> ResidualDiT:
@@ -28,7 +24,7 @@ def tiny(prediction: str = "velocity", flow_loss: str = "velocity") -> ResidualD
     return net
 
 
-def test_every_variant_names_a_valid_head_and_loss(head):
+def test_every_variant_names_a_valid_head_and_loss():
     base = ResidualDiTConfig(backbone=DIT_SIZES["XS"])
     assert "velocity" in head.VARIANTS and "regressor" in head.VARIANTS
     for variant in head.VARIANTS:
@@ -44,7 +40,7 @@ def test_every_variant_names_a_valid_head_and_loss(head):
     assert (early.tau_sampling, early.tau_logit_mean, early.tau_logit_std) == ("logit_normal", -1.0, 0.5)
 
 
-def test_the_flows_mean_estimate_is_its_endpoint_at_tau_zero(head):
+def test_the_flows_mean_estimate_is_its_endpoint_at_tau_zero():
     torch.manual_seed(0)
     windows = OffsetPrior(grid_template(4, 4), 6).get_batch(torch.arange(6))
     # fresh endpoint heads point at 0 from any X_0 at tau = 0 (R_hat = 0; c_skip(0) = 0 and F = 0)
@@ -59,7 +55,7 @@ def test_the_flows_mean_estimate_is_its_endpoint_at_tau_zero(head):
     assert torch.allclose(estimate, x0 * free * 4e-3)
 
 
-def test_a_flow_learns_a_predictable_residual_and_its_mean_estimate_finds_it(head):
+def test_a_flow_learns_a_predictable_residual_and_its_mean_estimate_finds_it():
     torch.manual_seed(0)
     template = grid_template(4, 4)
     train, val = OffsetPrior(template, 32), OffsetPrior(template, 8)
@@ -79,7 +75,7 @@ def test_a_flow_learns_a_predictable_residual_and_its_mean_estimate_finds_it(hea
     assert curve[-1]["mean"] < 0.2 * before
 
 
-def test_bad_variants_or_a_run_without_checkpoints_are_one_line_and_exit_2(head, tmp_path, capsys):
+def test_bad_variants_or_a_run_without_checkpoints_are_one_line_and_exit_2(tmp_path, capsys):
     assert head.main(["--variants", "velocity,noise", "--run-dir", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: --variants") and "\n" not in err

@@ -1,4 +1,4 @@
-"""bench/peers_tune.py: the variants a --vary makes, the per-episode judging of a run (here clothsim's own run standing
+"""bench/peers/tune.py: the variants a --vary makes, the per-episode judging of a run (here clothsim's own run standing
 in for Newton's, so it needs no newton) and its one-line refusals of bad input."""
 
 import os
@@ -6,21 +6,19 @@ import signal
 
 import pytest
 
+from bench.peers import engines, report, tune
+from bench.peers import rows as peer_rows
+from bench.peers.problem import Problem, episode_metrics, verdict
 from clothsim.config import SimConfig
 
 SHORT = SimConfig(episode_frames=5)  # 4 control steps
 
 
-@pytest.fixture
-def tune(bench_script):
-    return bench_script("peers_tune")
-
-
-def test_vary_makes_the_cartesian_product_of_the_values(tune):
+def test_vary_makes_the_cartesian_product_of_the_values():
     vary = tune.parse_vary(["stretch_ke=2e4,5e4", "iterations=16,32,64"])
     assert vary == {"stretch_ke": [2e4, 5e4], "iterations": [16, 32, 64]}
     assert isinstance(vary["iterations"][0], int)
-    base = tune.peers.newton_setups()[10]
+    base = peer_rows.newton_setups()[10]
     made = tune.variants(base, vary)
     assert len(made) == 6
     assert {(c["stretch_ke"], c["iterations"]) for c, _ in made} == {(s, i) for s in (2e4, 5e4) for i in (16, 32, 64)}
@@ -31,28 +29,28 @@ def test_vary_makes_the_cartesian_product_of_the_values(tune):
 
 
 @pytest.mark.parametrize("item", ["stretch_ke", "solver=vbd", "mass=1", "iterations=a", "bend_ke="])
-def test_vary_refuses_what_is_not_a_numeric_field(tune, item):
+def test_vary_refuses_what_is_not_a_numeric_field(item):
     with pytest.raises(ValueError, match="--vary"):
         tune.parse_vary([item])
 
 
-def test_each_episode_is_judged_on_its_own(tune, monkeypatch):
-    monkeypatch.setattr(tune.peers, "NewtonRun",
-                        lambda problem, rows, device, record, setup: tune.peers.ClothsimRun(problem, rows, device,
+def test_each_episode_is_judged_on_its_own(monkeypatch):
+    monkeypatch.setattr(engines, "NewtonRun",
+                        lambda problem, rows, device, record, setup: engines.ClothsimRun(problem, rows, device,
                                                                                             record))
-    rows = tune.run_variant(tune.peers.newton_setups()[10], [0, 2], "cpu", SHORT)
+    rows = tune.run_variant(peer_rows.newton_setups()[10], [0, 2], "cpu", SHORT)
     assert [r["episode"] for r in rows] == [0, 2]
     assert [r["task"] for r in rows] == ["corner-to-side-fold", "vertical-lift"]
     from clothsim import simulate
 
     episodes = simulate([0, 2], seed=0, config=SHORT, tasks=[0, 2])
-    problem = tune.peers.Problem.scripted(3, config=SHORT)
+    problem = Problem.scripted(3, config=SHORT)
     for r, frames, ep in zip(rows, episodes.positions, (0, 2), strict=True):
-        expected = tune.peers.episode_metrics(frames, problem.plans[ep], problem.template, SHORT, problem.tasks[ep])
+        expected = episode_metrics(frames, problem.plans[ep], problem.template, SHORT, problem.tasks[ep])
         assert all(r[k] == expected[k] for k in expected)
-        assert r["verdict"] == (tune.peers.verdict(expected, SHORT) or "valid") and r["rate"] > 0
+        assert r["verdict"] == (verdict(expected, SHORT) or "valid") and r["rate"] > 0
     assert rows[0]["fold_drift"] is not None and rows[1]["fold_drift"] is None  # a lift has no fold drift
-    assert "| (the row) | 2 | vertical-lift |" in tune.render(tune.peers.newton_setups()[10], [({}, rows)])
+    assert "| (the row) | 2 | vertical-lift |" in tune.render(peer_rows.newton_setups()[10], [({}, rows)])
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -60,21 +58,21 @@ def test_each_episode_is_judged_on_its_own(tune, monkeypatch):
     (["--row", "10", "--vary", "colour=1"], "--vary takes FIELD="),
     (["--row", "10", "--episodes", "-1"], "--episodes are indices"),
 ])
-def test_bad_input_is_one_line_and_exit_2(tune, monkeypatch, capsys, tmp_path, argv, message):
-    monkeypatch.setattr(tune.peers, "newton_version", lambda: "1.8.0")
+def test_bad_input_is_one_line_and_exit_2(monkeypatch, capsys, tmp_path, argv, message):
+    monkeypatch.setattr(report, "newton_version", lambda: "1.8.0")
     assert tune.main([*argv, "--out", str(tmp_path / "t.md")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and message in err and "\n" not in err
     assert not (tmp_path / "t.md").exists()
 
 
-def test_sigterm_mid_variant_judges_it_over_the_steps_done_and_exits_143(tune, monkeypatch, tmp_path, capsys):
+def test_sigterm_mid_variant_judges_it_over_the_steps_done_and_exits_143(monkeypatch, tmp_path, capsys):
     """`timeout` at a call's limit: the variant under way stops after its current step, is written judged over
     the steps it did, no later variant starts, the run exits 143 and SIGTERM's handler is put back."""
-    monkeypatch.setattr(tune.peers, "newton_version", lambda: "1.8.0")
+    monkeypatch.setattr(report, "newton_version", lambda: "1.8.0")
     steps, built = [], []
 
-    class TermOnSecondTimedStep(tune.peers.ClothsimRun):
+    class TermOnSecondTimedStep(engines.ClothsimRun):
         def step(self, t):
             super().step(t)
             steps.append(t)
@@ -85,7 +83,7 @@ def test_sigterm_mid_variant_judges_it_over_the_steps_done_and_exits_143(tune, m
         built.append(setup.iterations)
         return TermOnSecondTimedStep(problem, rows, device, record)
 
-    monkeypatch.setattr(tune.peers, "NewtonRun", make)
+    monkeypatch.setattr(engines, "NewtonRun", make)
     handler = signal.getsignal(signal.SIGTERM)
     out = tmp_path / "tune.md"
     rc = tune.main(["--row", "10", "--episodes", "0", "--vary", "iterations=16,32", "--out", str(out)])
@@ -97,8 +95,8 @@ def test_sigterm_mid_variant_judges_it_over_the_steps_done_and_exits_143(tune, m
     assert "stopped by SIGTERM: wrote" in capsys.readouterr().err
 
 
-def test_sigterm_in_a_build_exits_143_keeping_the_variants_before(tune, monkeypatch, tmp_path, capsys):
-    monkeypatch.setattr(tune.peers, "newton_version", lambda: "1.8.0")
+def test_sigterm_in_a_build_exits_143_keeping_the_variants_before(monkeypatch, tmp_path, capsys):
+    monkeypatch.setattr(report, "newton_version", lambda: "1.8.0")
     built = []
 
     def make(problem, rows, device, record, setup):
@@ -106,9 +104,9 @@ def test_sigterm_in_a_build_exits_143_keeping_the_variants_before(tune, monkeypa
         if setup.iterations == 32:
             os.kill(os.getpid(), signal.SIGTERM)
             built.append("the build went on")  # never: the handler raises at once
-        return tune.peers.ClothsimRun(problem, rows, device, record)
+        return engines.ClothsimRun(problem, rows, device, record)
 
-    monkeypatch.setattr(tune.peers, "NewtonRun", make)
+    monkeypatch.setattr(engines, "NewtonRun", make)
     out = tmp_path / "tune.md"
     rc = tune.main(["--row", "10", "--episodes", "0", "--vary", "iterations=16,32", "--out", str(out)])
     assert rc == 143 and built == [16, 32]

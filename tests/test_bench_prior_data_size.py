@@ -1,9 +1,10 @@
-"""bench/prior_data_size.py: priors of runs of one generator scored on test episodes none of them saw; refusals."""
+"""experiments/prior_data_size.py: priors of runs of one generator scored on test episodes none of them saw; refusals."""
 
 import numpy as np
 import pytest
 
 from dataset.loader import EpisodeDataset
+from experiments import prior_data_size as size
 from pipeline.chain import run_all
 from pipeline.stages import splits_dir
 
@@ -12,11 +13,6 @@ TINY_PRIOR = [
     "generate.shard_size=9", "train_prior.steps=2", "train_prior.batch_size=4", "train_prior.warmup_steps=0",
     "train_prior.val_every=0", "train_prior.ckpt_every=0", "train_prior.log_every=1", "split.fractions=[0.5, 0.2, 0.3]",
 ]
-
-
-@pytest.fixture
-def size(bench_script):
-    return bench_script("prior_data_size")
 
 
 @pytest.fixture(scope="module")
@@ -35,12 +31,12 @@ def ids(run_dir, split):
     return {int(e) for e in EpisodeDataset(splits_dir(run_dir) / f"{split}.zarr").episode_ids}
 
 
-def test_unseen_rows_drop_every_seen_id(size):
+def test_unseen_rows_drop_every_seen_id():
     assert size.unseen_rows(np.array([4, 7, 9, 12]), {7, 12, 30}).tolist() == [0, 2]
     assert size.unseen_rows(np.array([1, 2]), {1, 2}).tolist() == []
 
 
-def test_generator_settings_name_what_makes_an_episode_id_an_episode(size):
+def test_generator_settings_name_what_makes_an_episode_id_an_episode():
     config = {"generate": {"seed": 3, "tasks": [], "episodes": 100}, "sim": {"substeps": 40}, "template": {"nx": 5}}
     assert size.generator_settings(config) == {"generate.seed": 3, "generate.tasks": [], "sim": {"substeps": 40},
                                                "template": {"nx": 5}}
@@ -49,7 +45,7 @@ def test_generator_settings_name_what_makes_an_episode_id_an_episode(size):
         size.generator_settings(config)
 
 
-def test_both_priors_are_scored_on_test_episodes_neither_saw(size, runs, tmp_path, capsys):
+def test_both_priors_are_scored_on_test_episodes_neither_saw(runs, tmp_path, capsys):
     out = tmp_path / "size.md"
     assert size.main(["--runs", str(runs["small"]), str(runs["large"]), "--horizons", "2", "5", "--episodes", "9",
                       "--out", str(out)]) == 0
@@ -63,7 +59,7 @@ def test_both_priors_are_scored_on_test_episodes_neither_saw(size, runs, tmp_pat
     assert all(np.isfinite(values)) and all(v >= 0 for v in values)
 
 
-def test_runs_of_another_generator_or_without_a_prior_are_refused_in_one_line(size, runs, tmp_path, capsys):
+def test_runs_of_another_generator_or_without_a_prior_are_refused_in_one_line(runs, tmp_path, capsys):
     out = tmp_path / "size.md"
     assert size.main(["--runs", str(runs["small"]), str(runs["other"]), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()

@@ -9,13 +9,13 @@ from pathlib import Path
 import pytest
 import torch
 
+from bench import provenance
 from pipeline.distributed import cpu_model, device_name
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_a_section_is_replaced_in_place_and_the_others_kept(tmp_path, bench_script):
-    provenance = bench_script("provenance")
+def test_a_section_is_replaced_in_place_and_the_others_kept(tmp_path):
     path = tmp_path / "bench-sim.md"
     provenance.write_section(path, "A", "## A\nold", "# Title")
     provenance.write_section(path, "H100", "## H100\nfast", "# Title")
@@ -30,8 +30,7 @@ def test_a_section_is_replaced_in_place_and_the_others_kept(tmp_path, bench_scri
     assert "new" in text and "faster" in text
 
 
-def test_results_sections_name_the_device_and_carry_the_provenance(tmp_path, bench_script, monkeypatch):
-    provenance = bench_script("provenance")
+def test_results_sections_name_the_device_and_carry_the_provenance(tmp_path, monkeypatch):
     monkeypatch.setenv("MPD_COMMIT", "abc1234")
     monkeypatch.setattr(sys, "argv", [str(ROOT / "bench" / "sim.py"), "--device", "cpu", "--note", "two words"])
     path = tmp_path / "r.md"
@@ -40,26 +39,28 @@ def test_results_sections_name_the_device_and_carry_the_provenance(tmp_path, ben
     assert title == f"{cpu}, size B" == provenance.section_title("cpu", "size B")
     lines = path.read_text().splitlines()
     assert lines[:5] == ["# Bench", "", f"<!-- section: {title} -->", f"## {title}", ""]
-    assert lines[5:8] == ["- command: `python bench/sim.py --device cpu --note 'two words'`", "- commit: abc1234",
+    assert lines[5:8] == ["- command: `python -m bench.sim --device cpu --note 'two words'`", "- commit: abc1234",
                           f"- device: {cpu}"]
     assert lines[8].startswith("- date: ") and lines[9].startswith("- versions: python ")
     assert "torch " in lines[9] and lines[10:] == ["", "| a |", "|---|", "| 1 |", f"<!-- end section: {title} -->"]
     provenance.write_results(path, "# Bench", "cpu", ["size B"], "| 2 |", argv=["--again"])  # same key: replaced
     text = path.read_text()
     assert text.count("<!-- section: ") == 1 and "| 2 |" in text and "| 1 |" not in text
-    assert "`python bench/sim.py --again`" in text
+    assert "`python -m bench.sim --again`" in text
+    monkeypatch.setattr(sys, "argv", [str(ROOT / "bench" / "peers" / "__main__.py"), "--batch", "1"])
+    assert provenance.command_line() == "python -m bench.peers --batch 1"  # a package's __main__: the package
+    monkeypatch.setattr(sys, "argv", [str(ROOT / "tools" / "lent-gpu" / "run.py"), "--deadline", "5"])
+    assert provenance.command_line() == "python tools/lent-gpu/run.py --deadline 5"  # not a module: its path
 
 
-def test_the_cpu_is_named_by_its_model_and_a_missing_card_is_an_error(bench_script):
-    provenance = bench_script("provenance")
+def test_the_cpu_is_named_by_its_model_and_a_missing_card_is_an_error():
     assert provenance.device_name("cpu") == cpu_model() == device_name(torch.device("cpu"))  # one name everywhere
     assert re.fullmatch(r".+ \(\d+ logical cores\)", cpu_model())
     with pytest.raises(ValueError, match="no CUDA device is visible"):  # the tests hide every GPU
         provenance.device_name("cuda")
 
 
-def test_steal_share_from_proc_stat_readings(bench_script):
-    provenance = bench_script("provenance")
+def test_steal_share_from_proc_stat_readings():
     assert provenance.steal_share((10, 1000), (15, 1100)) == 0.05
     assert provenance.steal_share(None, (15, 1100)) is None
     assert provenance.steal_share((10, 1000), (10, 1000)) is None
@@ -83,9 +84,7 @@ def test_committed_results_files_keep_the_one_section_format(path):
         assert not re.search(r"^## ", outside, re.MULTILINE), f"{path.name}: a `## ` heading outside every section"
 
 
-def test_the_commit_is_taken_when_the_benchmark_starts_and_results_files_do_not_make_it_dirty(bench_script,
-                                                                                                 monkeypatch, tmp_path):
-    provenance = bench_script("provenance")
+def test_the_commit_is_taken_when_the_benchmark_starts_and_results_files_do_not_make_it_dirty(monkeypatch, tmp_path):
     monkeypatch.delenv("MPD_COMMIT", raising=False)
     at_start = provenance.git_commit()
     assert at_start == provenance.head_commit()

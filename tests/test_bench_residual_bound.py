@@ -1,4 +1,4 @@
-"""bench/residual_bound.py: its window error, Hold-still, and a regressor that learns a predictable residual."""
+"""experiments/residual_bound.py: its window error, Hold-still, and a regressor that learns a predictable residual."""
 
 import dataclasses
 
@@ -7,16 +7,12 @@ import torch
 from residual_windows import OffsetPrior
 
 from clothsim.template import grid_template
+from experiments import residual_bound as bound
 from models.decoder import future_displacements
 from models.dit import DIT_SIZES
 from models.graph import MeshGraph
 from models.residual_dit import ResidualDiT, ResidualDiTConfig
 from pipeline.trainer import TrainConfig
-
-
-@pytest.fixture
-def bound(bench_script):
-    return bench_script("residual_bound")
 
 
 def windows(template, count: int, seed: int):
@@ -25,7 +21,7 @@ def windows(template, count: int, seed: int):
     return synthetic_windows(template, count, "cpu", seed)
 
 
-def test_window_mse_is_zero_for_the_truth_and_is_the_mean_squared_error_of_the_positions(bound):
+def test_window_mse_is_zero_for_the_truth_and_is_the_mean_squared_error_of_the_positions():
     template = grid_template(4, 4)
     batch = windows(template, 3, 0)
     truth = future_displacements(batch["hist"], batch["future"])                  # (B, H, N, 3)
@@ -38,7 +34,7 @@ def test_window_mse_is_zero_for_the_truth_and_is_the_mean_squared_error_of_the_p
 
 
 @pytest.mark.parametrize("explained", [0.1, 0.5, 0.9])
-def test_sampled_error_ratio_matches_independent_draws_from_the_residuals_distribution(bound, explained):
+def test_sampled_error_ratio_matches_independent_draws_from_the_residuals_distribution(explained):
     # R = m + sigma z, S = m + sigma z' (z, z' independent): |m|^2 is the explained share of E|R|^2.
     generator = torch.Generator().manual_seed(0)
     n = 400_000
@@ -56,7 +52,7 @@ def test_sampled_error_ratio_matches_independent_draws_from_the_residuals_distri
     assert bound.sampled_error_ratio(explained, explained) == pytest.approx(1 - explained**2)
 
 
-def test_the_regressor_learns_a_predictable_residual(bound):
+def test_the_regressor_learns_a_predictable_residual():
     torch.manual_seed(0)
     template = grid_template(4, 4)
     train, val = OffsetPrior(template, 32), OffsetPrior(template, 8)
@@ -74,7 +70,7 @@ def test_the_regressor_learns_a_predictable_residual(bound):
     assert curve[-1]["mse"] < 0.1 * before  # a constant residual is explained almost whole
 
 
-def test_a_run_without_checkpoints_is_one_line_and_exit_2(bound, tmp_path, capsys):
+def test_a_run_without_checkpoints_is_one_line_and_exit_2(tmp_path, capsys):
     assert bound.main(["--config", "smoke", "--run-dir", str(tmp_path), "--out", str(tmp_path / "r.md")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and "\n" not in err and not (tmp_path / "r.md").exists()

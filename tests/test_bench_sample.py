@@ -3,13 +3,13 @@ zero-output DiT of a fresh initialization."""
 
 import torch
 
+from bench import sample as bench_sample
 from clothsim.template import grid_template
 from models.graph import MeshGraph
 from models.residual_dit import RESIDUAL_DIT_SIZES, ResidualDiT
 
 
-def test_woken_model_moves_samples_away_from_their_noise(bench_script):
-    bench = bench_script("sample")
+def test_woken_model_moves_samples_away_from_their_noise():
     from bench.synthetic import synthetic_windows
 
     template = grid_template(10, 10)
@@ -23,7 +23,7 @@ def test_woken_model_moves_samples_away_from_their_noise(bench_script):
     fresh = sample()  # adaLN-Zero: the velocity is exactly 0, so the sample is its starting noise
     noise = fresh.clone()
     assert torch.equal(sample(), noise)
-    bench.wake_zero_init(model, seed=1)
+    bench_sample.wake_zero_init(model, seed=1)
     assert not any(bool((p == 0).all()) for p in model.parameters() if p.dim() > 1)
     woken = sample()
     grasped = batch["grasp_mask"][:, None, :, None].expand_as(woken)  # (B, H, N, 3)

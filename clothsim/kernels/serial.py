@@ -1,5 +1,5 @@
 """The serial schedule (CPU): one launch per control step, one thread per episode, visiting particles and
-constraints in the parallel schedule's order, so it computes the same numbers (bench/sim_stages.py instruments
+constraints in the parallel schedule's order, so it computes the same numbers (bench/profile/sim_stages.py instruments
 this kernel's source: its stage lines are anchors there)."""
 
 from __future__ import annotations

@@ -3,6 +3,8 @@
 import numpy as np
 import pytest
 
+from bench import sim
+from bench.profile import sim_stages as stages
 from clothsim import SimConfig, grid_template, simulate
 from clothsim.bench import episode_solver, run_benchmark, step_episodes, traffic_per_control_step
 from clothsim.simulate import episode_actions, reset_to_plans
@@ -102,8 +104,7 @@ def test_traffic_model_scales_with_batch_substeps_and_sweeps():
     assert counted["hash_grid_build"] < every["hash_grid_build"]
 
 
-def test_gpu_lines_name_the_grid_and_the_data_engine_target(bench_script):
-    sim = bench_script("sim")
+def test_gpu_lines_name_the_grid_and_the_data_engine_target():
     rows = [{"batch": 4096, "grid": "hash", "env_steps_per_s": 22_000.0},
             {"batch": 4096, "grid": "counting", "env_steps_per_s": 31_000.0}]
     line = sim.target_line(rows, "cuda", (40, 40))
@@ -113,9 +114,8 @@ def test_gpu_lines_name_the_grid_and_the_data_engine_target(bench_script):
     assert "4,096: NOT met (29,000, counting grid)" in sim.target_line(rows, "cuda", (40, 40))
 
 
-def test_sim_benchmark_compares_the_grids_end_states(bench_script, tmp_path):
+def test_sim_benchmark_compares_the_grids_end_states(tmp_path):
     # Both candidate grids on the parallel schedule, each batch with each: the section says whether they ended alike.
-    sim = bench_script("sim")
     out = tmp_path / "bench-sim.md"
     assert sim.main(["--device", "cpu", "--batch", "3", "--steps", "2", "--repeats", "1", "--threads", "1",
                      "--batch-grid", "hash", "counting", "--out", str(out)]) == 0
@@ -124,15 +124,13 @@ def test_sim_benchmark_compares_the_grids_end_states(bench_script, tmp_path):
     assert "Batch 3: the hash, counting grids ended bit for bit alike" in text
 
 
-def test_peak_bandwidth_picks_the_most_specific_card(bench_script):
-    sim = bench_script("sim")
+def test_peak_bandwidth_picks_the_most_specific_card():
     assert sim.peak_bandwidth("NVIDIA H100 80GB HBM3") == 3.35e12
     assert sim.peak_bandwidth("NVIDIA H100 PCIe") == 2.0e12
 
 
-def test_cpu_target_is_judged_on_batches_with_every_task(bench_script):
+def test_cpu_target_is_judged_on_batches_with_every_task():
     # Tasks cycle over a batch, so a batch of 2 has no vertical lift (the dearest task): the verdict uses batches >= 3.
-    sim = bench_script("sim")
     rows = [{"batch": 1, "threads": 1, "env_steps_per_s": 60.0}, {"batch": 2, "threads": 2, "env_steps_per_s": 120.0},
             {"batch": 8, "threads": 2, "env_steps_per_s": 95.0}]
     line = sim.target_line(rows, "cpu", (40, 40))
@@ -141,14 +139,12 @@ def test_cpu_target_is_judged_on_batches_with_every_task(bench_script):
     assert "met (101.0 at batch 8" in sim.target_line(rows, "cpu", (40, 40))
 
 
-def test_stage_profiler_finds_every_stage_of_the_serial_kernel(bench_script):
-    # bench/sim_stages.py instruments a copy of the serial kernel by inserting stamps before fixed lines: each must
+def test_stage_profiler_finds_every_stage_of_the_serial_kernel():
+    # bench/profile/sim_stages.py instruments a copy of the serial kernel by inserting stamps before fixed lines: each must
     # still be there (else the script would stop), every stage opened is closed, and the copy is valid Python.
     import ast
     import re
     from pathlib import Path
-
-    stages = bench_script("sim_stages")
     names, instrumented_kernels = stages.STAGES, stages.instrumented_kernels
     source = (Path(__file__).resolve().parents[2] / "clothsim" / "kernels" / "serial.py").read_text()
     staged = instrumented_kernels(source)

@@ -1,8 +1,9 @@
-"""Episode figures (issue #2's physics criteria) on constructed positions, and their table in bench/sim_quality.py."""
+"""Episode figures (issue #2's physics criteria) on constructed positions, and their table in bench/quality/sim.py."""
 
 import numpy as np
 import pytest
 
+from bench.quality import sim as sim_quality
 from clothsim import SimConfig, grid_template
 from clothsim.validity import edge_strain, episode_figures
 
@@ -23,13 +24,12 @@ def test_figures_of_a_resting_and_a_stretched_cloth():
     assert g["median_strain"] == pytest.approx(0.0, abs=1e-6)
 
 
-def test_quality_table_counts_the_criteria(bench_script):
-    bench = bench_script("sim_quality")
+def test_quality_table_counts_the_criteria():
     rows = [{"seed": 3, "task": "diagonal-fold", "valid": True, "reason": "", "worst_strain": 0.08,
              "p99_strain": 0.05, "median_strain": 0.001, "closest": 0.95},
             {"seed": 3, "task": "vertical-lift", "valid": False, "reason": "edge strain 0.7 exceeds 0.6",
              "worst_strain": 0.7, "p99_strain": 0.2, "median_strain": 0.01, "closest": 0.5}]
-    text = bench.render(rows)
+    text = sim_quality.render(rows)
     assert "| 3 | vertical-lift | no: edge strain 0.7 exceeds 0.6 | 0.7000 |" in text
     assert "Worst strain < 10 %: 1 of 2 episodes (worst of all 0.7000" in text and "collision distances: 1 of 2; valid: 1 of 2." in text
 

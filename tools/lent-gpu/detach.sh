@@ -11,7 +11,7 @@
 #                                                    DEST ($OUT) either way; exits with the job's status once it has
 #                                                    ended, 75 while it still runs.
 # The job inherits the call's environment (PYTHONPATH, MPD_COMMIT, ...); bound it with `timeout` inside COMMAND so
-# it ends, and writes what it measured (bench/peers.py does on SIGTERM), before the machine goes back.
+# it ends, and writes what it measured (`python -m bench.peers` does on SIGTERM), before the machine goes back.
 set -uo pipefail
 still_running=75
 

@@ -36,21 +36,21 @@ fi
 source "$(dirname "$0")/pieces.sh"  # piece, pack, start_packer
 [ "$part" = run ] || start_packer 15  # (run packs its own state)
 
-paper=(python3 bench/train.py --device cuda --config paper --steps 10 --out results/bench-train-paper.md)
+paper=(python3 -m bench.train --device cuda --config paper --steps 10 --out results/bench-train-paper.md)
 large=(--set residual.backbone.hidden_dim=768 --set residual.backbone.depth=12 --set residual.backbone.num_heads=12)
-sample=(python3 bench/sample.py --device cuda --batch 1024 --repeats 2)
-simulator=(python3 bench/sim.py --device cuda --repeats 2 --batch-grid counting hash)
-generation=(python3 bench/data.py --device cuda --episodes 31034 --batch 2048 --writers 8 --replay-episodes 0)
+sample=(python3 -m bench.sample --device cuda --batch 1024 --repeats 2)
+simulator=(python3 -m bench.sim --device cuda --repeats 2 --batch-grid counting hash)
+generation=(python3 -m bench.data --device cuda --episodes 31034 --batch 2048 --writers 8 --replay-episodes 0)
 
 case "$part" in
   sim)
     piece 150 bench-sim "${simulator[@]}" --batch 1 1024 4096
-    piece 80 sim-devices python3 bench/sim_devices.py
-    piece 90 sim-quality python3 bench/sim_quality.py --device cuda
-    piece 90 sim-quality python3 bench/sim_quality.py --device cuda --seeds 106 107 108 109 110 111 112 \
+    piece 80 sim-devices python3 -m bench.quality.devices
+    piece 90 sim-quality python3 -m bench.quality.sim --device cuda
+    piece 90 sim-quality python3 -m bench.quality.sim --device cuda --seeds 106 107 108 109 110 111 112 \
       --out results/sim-quality-heldout.md
-    piece 40 profile-sim python3 bench/sim_profile.py --device cuda --batch 1 1024 --steps 3
-    piece 60 profile-query python3 bench/candidate_query.py --device cuda --batch 1024 4096
+    piece 40 profile-sim python3 -m bench.profile.sim --device cuda --batch 1 1024 --steps 3
+    piece 60 profile-query python3 -m bench.profile.query --device cuda --batch 1024 4096
     ;;
   data)  # the paper's 31,034 (17 GB), its split (17 GB more) and loader, then the command with writer threads
     piece 540 bench-data "${generation[@]}" --writer-threads-too
@@ -61,10 +61,10 @@ case "$part" in
     piece 460 bench-data "${generation[@]}"
     ;;
   train)  # the h100 config's three models; the paper's DiT-B pair; the same Residual DiT at width 768 (MFU)
-    piece 150 bench-train python3 bench/train.py --device cuda --compile blocks --batch 256 --steps 10
+    piece 150 bench-train python3 -m bench.train --device cuda --compile blocks --batch 256 --steps 10
     piece 170 bench-train "${paper[@]}" --compile full --models residual,ddpm --batch 512
     piece 100 bench-train "${paper[@]}" --compile full --models residual --batch 1024 "${large[@]}"
-    piece 60 profile-train python3 bench/train_profile.py --device cuda --model prior --batch 128 --compile blocks
+    piece 60 profile-train python3 -m bench.train_profile --device cuda --model prior --batch 128 --compile blocks
     ;;
   sample)  # compiling a solve takes about a minute
     piece 90 bench-sample "${sample[@]}" --size S --modes none,compile
@@ -78,13 +78,13 @@ case "$part" in
     fi
     # (one batch a call: on a fresh H100 at d2feb0a the builds took 157 s at batch 1, Newton's kernels compiling on
     # first use, 117 s at 1,024 and 222 s for five rows at 4,096; peers.py writes every row as it is measured)
-    # PEERS_ONLY="1 2 5" picks Newton's rows (bench/peers.py --only; default every row but the two that diverge)
+    # PEERS_ONLY="1 2 5" picks Newton's rows (`python -m bench.peers --only`; default every row but the two that diverge)
     # (leave row 8 out at 4,096: its 1,280-substep model had not built 345 s into an H200 call at e3f7622; each row
     # is timed as it is built, so put it last where it is tried at all)
     batches=("$@")
     [ ${#batches[@]} -gt 0 ] || batches=(1 1024 4096)
     read -r -a only <<< "${PEERS_ONLY:-1 2 3 5 6 7 8 9 10 11}"
-    piece 480 bench-peers python3 bench/peers.py --device cuda --batch "${batches[@]}" --repeats 2 --row-budget-s 15 \
+    piece 480 bench-peers python3 -m bench.peers --device cuda --batch "${batches[@]}" --repeats 2 --row-budget-s 15 \
       --max-row-s 45 --budget-s 300 --quality-episodes 3 --only "${only[@]}"
     ;;
   run)  # tools/lent-gpu/run.py packs its own state into $OUT (see its docstring)

@@ -40,8 +40,9 @@ def test_every_part_fits_one_call_and_runs_scripts_with_the_options_they_have():
             for name, value in arrays.items():
                 command = command.replace(name, value)
             words = shlex.split(command)
-            script = next(w for w in words if w.startswith("bench/"))
-            options = set(re.findall(r'add_argument\("(--[\w-]+)"', (ROOT / script).read_text()))
+            script = ROOT / words[words.index("-m") + 1].replace(".", "/")  # a module, or a package's folder
+            sources = sorted(script.glob("*.py")) if script.is_dir() else [script.with_suffix(".py")]
+            options = {o for s in sources for o in re.findall(r'add_argument\("(--[\w-]+)"', s.read_text())}
             unknown = [w for w in words if w.startswith("--") and w not in options]
             assert not unknown, f"{part}: {script} has no option {unknown}"
 
@@ -133,7 +134,7 @@ def test_peers_runs_the_batches_named_and_all_three_by_default(tmp_path):
     result, calls = _stubbed_session(tmp_path / "a", "peers", "1", "1024")
     assert result.returncode == 0, result.stderr
     (words,) = calls
-    assert words[0] == "bench/peers.py"
+    assert words[:2] == ["-m", "bench.peers"]
     batch = words.index("--batch")
     assert words[batch + 1: batch + 3] == ["1", "1024"] and words[batch + 3].startswith("--")
     result, calls = _stubbed_session(tmp_path / "b", "peers")
@@ -150,5 +151,5 @@ def test_peers_runs_the_batches_named_and_all_three_by_default(tmp_path):
 def test_engine_runs_the_simulator_then_generation_of_the_papers_episodes(tmp_path):
     result, calls = _stubbed_session(tmp_path, "engine")
     assert result.returncode == 0, result.stderr
-    assert [words[0] for words in calls] == ["bench/sim.py", "bench/data.py"]
+    assert [words[:2] for words in calls] == [["-m", "bench.sim"], ["-m", "bench.data"]]
     assert "4096" in calls[0] and "31034" in calls[1] and "--writer-threads-too" not in calls[1]

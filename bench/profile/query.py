@@ -1,6 +1,6 @@
 """What the contact-candidate query costs, part by part: the hash-grid walk, the contact tests, the stores, the sort.
 
-    python bench/candidate_query.py --device cuda --batch 1024 4096
+    python -m bench.profile.query --device cuda --batch 1024 4096
 
 `candidates.collect_candidates` took ~40 % of a batch-1,024 control step on the H100 at b68dadb, when it was CUDA's
 schedule (results/profile-sim.md; the counting grid replaced it). To see which part of it, this builds the batch's
@@ -33,17 +33,16 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+import numpy as np
+import warp as wp
 
-import numpy as np  # noqa: E402
-import warp as wp  # noqa: E402
+from bench.provenance import write_results
+from clothsim.bench import mid_motion_solver
+from clothsim.config import SimConfig
+from clothsim.kernels.candidates import collect_candidates, in_contact_range, store_candidate
+from clothsim.template import grid_template
 
-from bench.provenance import write_results  # noqa: E402
-from clothsim.bench import mid_motion_solver  # noqa: E402
-from clothsim.config import SimConfig  # noqa: E402
-from clothsim.kernels.candidates import collect_candidates, in_contact_range, store_candidate  # noqa: E402
-from clothsim.template import grid_template  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]
 
 VARIANTS = ("walk", "test", "store", "full")
 REBUILDS = {"hash": "the batch's hash grid from every particle, then `collect_candidates`",

@@ -11,17 +11,17 @@ Variants, "<head>[/<loss>]" (`ResidualDiTConfig.prediction`, `.flow_loss`):
   R_hat = c_skip X_tau + c_out F: the network neither copies its input nor sees it at another scale at another tau.
 - loss "velocity" (the paper's L_flow, the default), "endpoint": |X_tau + (1 - tau) v_hat - R_bar|^2, the same loss
   weighted by (1 - tau)^2, or "balanced" (preconditioned head): weighted by s^2 / sigma^2, i.e. |F - F*|^2.
-- "regressor": the backbone trained as a plain regressor of R_bar from X = 0, tau = 0 (`bench/residual_bound.py`):
+- "regressor": the backbone trained as a plain regressor of R_bar from X = 0, tau = 0 (`experiments/residual_bound.py`):
   what a flow whose samples sat at the conditional mean would reach in this time.
 `--tau-logit-mean m` trains the flows on tau = sigmoid(m + std z) instead of U(0, 1) (`residual.tau_sampling`):
 with m < 0 more of training sits near the noise, where the flow's target is the conditional mean.
 All are sampled by the paper's Heun ODE. Scored as Global MSE over the window's 5 steps (1e-5 m^2, `window_mse` of
-`bench/residual_bound.py`): the prior plus one sample at gamma 1 and 0.5, plus the mean of K samples, plus the
+`experiments/residual_bound.py`): the prior plus one sample at gamma 1 and 0.5, plus the mean of K samples, plus the
 solve from X_0 = 0 (the source's mean: deterministic, but a start the flow never trained from), plus the flow's own
 estimate of the conditional mean, X_0 + v(X_0, 0) averaged over K draws of X_0 (at tau = 0 flow matching's optimum
 velocity is E[R_bar | c] - X_0: the regressor's target); against the prior alone (GNN-Only) and Hold-still.
 
-    python bench/flow_head.py --config cpu --run-dir runs/cpu3k --budget 360
+    python -m experiments.flow_head --config cpu --run-dir runs/cpu3k --budget 360
 
 writes results/flow-head.md (one section per run, variants, budget and device). It runs on the CPU.
 """
@@ -35,12 +35,9 @@ from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
-
-from bench.provenance import write_results  # noqa: E402
-from bench.residual_bound import (  # noqa: E402
+from bench.provenance import write_results
+from dataset.loader import load_split_template
+from experiments.residual_bound import (
     baseline_scores,
     chunks,
     drawn_samples,
@@ -51,15 +48,16 @@ from bench.residual_bound import (  # noqa: E402
     train_timed,
     window_mse,
 )
-from dataset.loader import load_split_template  # noqa: E402
-from models.decoder import future_displacements  # noqa: E402
-from models.graph import MeshGraph  # noqa: E402
-from models.residual_dit import FLOW_LOSSES, PREDICTIONS, ResidualDiT, ResidualDiTConfig  # noqa: E402
-from pipeline.stages import splits_dir  # noqa: E402
+from models.decoder import future_displacements
+from models.graph import MeshGraph
+from models.residual_dit import FLOW_LOSSES, PREDICTIONS, ResidualDiT, ResidualDiTConfig
+from pipeline.stages import splits_dir
+
+ROOT = Path(__file__).resolve().parents[1]
 
 CHUNK = 256
 # "<head>/<loss>" (the loss "velocity" may be left out), and "regressor": the same backbone trained as a plain
-# regressor of R_bar (`bench/residual_bound.py`), what a head that found the conditional mean would reach.
+# regressor of R_bar (`experiments/residual_bound.py`), what a head that found the conditional mean would reach.
 VARIANTS = (*[h if loss == "velocity" else f"{h}/{loss}" for h in PREDICTIONS for loss in FLOW_LOSSES
               if loss != "balanced" or h == "preconditioned"], "regressor")
 

@@ -1,13 +1,13 @@
 """Where a CPU control step's time goes, stage by stage, measured inside the serial kernel (no stage switched off).
 
-    python bench/sim_stages.py                 # six scripted episodes (two of each task), one thread; ~30 s
-    python bench/sim_stages.py --batch 3 --repeats 5
+    python -m bench.profile.sim_stages                 # six scripted episodes (two of each task), one thread; ~30 s
+    python -m bench.profile.sim_stages --batch 3 --repeats 5
 
 The CPU runs a whole control step as one launch per episode (`kernels.serial.control_step_serial`), so no outside
 timer can split it. This script compiles a copy of `clothsim/kernels/serial.py` whose kernel reads the CPU's time-stamp
 counter (`__builtin_readcyclecounter`, a native snippet) around each stage of the substep and around the settle,
 summing the cycles per episode into an extra array; the solver launches that copy instead. Unlike
-bench/sim_ablation.py nothing is switched off, so every episode runs its own trajectory and the stages add up to the
+bench/profile/sim_ablation.py nothing is switched off, so every episode runs its own trajectory and the stages add up to the
 step. Cycles are turned into time at the counter's nominal rate (the kernel's `cpu MHz`); the fastest of --repeats
 replays of the whole episodes is shown. The copy is made by inserting the stamps before fixed lines of the kernel:
 when those lines change, the script stops with the line it could not find. Results replace the CPU's section of
@@ -26,16 +26,15 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+import clothsim.solver as solver_module
+from bench.provenance import write_results
+from clothsim.bench import episode_solver, step_episodes
+from clothsim.config import SimConfig
+from clothsim.simulate import episode_actions, reset_to_plans
+from clothsim.tasks import TASK_NAMES
+from clothsim.template import grid_template
 
-import clothsim.solver as solver_module  # noqa: E402
-from bench.provenance import write_results  # noqa: E402
-from clothsim.bench import episode_solver, step_episodes  # noqa: E402
-from clothsim.config import SimConfig  # noqa: E402
-from clothsim.simulate import episode_actions, reset_to_plans  # noqa: E402
-from clothsim.tasks import TASK_NAMES  # noqa: E402
-from clothsim.template import grid_template  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]
 
 STAMP = '''@wp.func_native("""
 long long now_ = (long long)__builtin_readcyclecounter();
@@ -64,7 +63,7 @@ STAGES = ["predict", "distance constraints", "long-range limits", "tethers", "st
 SLOTS = 16
 PREAMBLE = """# Simulator CPU step by stage
 
-`python bench/sim_stages.py`: the serial CPU kernel instrumented with the time-stamp counter around each stage
+`python -m bench.profile.sim_stages`: the serial CPU kernel instrumented with the time-stamp counter around each stage
 (see the script's docstring), over whole scripted episodes; ms per control step of one episode, the fastest of
 the repeats. Nothing is switched off, so the stages add up to the step (the rest: the anchor copy and the copy
 back of each substep's result)."""
@@ -81,7 +80,7 @@ def instrumented_kernels(source: str) -> str:
         at = body.find(line)
         if at < 0:
             raise SystemExit(f"error: kernels.serial.control_step_serial no longer has the line {line.strip()!r}: "
-                             "update bench/sim_stages.py MARKS")
+                             "update bench/profile/sim_stages.py MARKS")
         body = body[:at] + "".join(" " * indent + f"stamp(prof, b * {SLOTS} + {s}, {sign})\n"
                                    for s, sign in stamps) + body[at:]
     return head + body.rstrip("\n") + f"\n    stamp(prof, b * {SLOTS} + 8, 1)\n"

@@ -1,7 +1,7 @@
 """Issue #2's physics criteria over many scripted episodes: worst edge strain, its 99th percentile, closest pair.
 
-    python bench/sim_quality.py                          # seeds 3 (the tests' default episodes), 5, 100-104
-    python bench/sim_quality.py --seeds 3 5 --device cuda
+    python -m bench.quality.sim                          # seeds 3 (the tests' default episodes), 5, 100-104
+    python -m bench.quality.sim --seeds 3 5 --device cuda
 
 Every seed runs the three tasks (corner-to-side fold, diagonal fold, vertical lift) at the default physics on the
 default 40 x 40 cloth. Per episode: valid (or the reject reason), the worst |strain| of any edge in any frame (the
@@ -13,23 +13,21 @@ distances (1 = exactly the collision distance). Results replace the device's sec
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from bench.provenance import write_results
+from clothsim import TASK_NAMES, SimConfig, simulate
+from clothsim.template import grid_template
+from clothsim.validity import episode_figures
 
-from bench.provenance import write_results  # noqa: E402
-from clothsim import TASK_NAMES, SimConfig, simulate  # noqa: E402
-from clothsim.template import grid_template  # noqa: E402
-from clothsim.validity import episode_figures  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]
 
 PREAMBLE = """# Simulator physics over scripted episodes
 
-Issue #2's criteria on the default 40 x 40 cloth at the default physics (`bench/sim_quality.py`): the worst edge
+Issue #2's criteria on the default 40 x 40 cloth at the default physics (`bench/quality/sim.py`): the worst edge
 strain |l - L| / L of any edge in any frame (target < 10 %), its 99th percentile and median, and the closest pair of
 particles the self-collision must space (material distance >= 2 collision distances), in collision distances."""
 

@@ -1,13 +1,13 @@
 """Where a control step's GPU time goes: per-kernel (and per-memcpy) device time of the simulator's launch sequence.
 
-    python bench/sim_profile.py --device cuda --batch 1024 --steps 3
+    python -m bench.profile.sim --device cuda --batch 1024 --steps 3
 
 Runs the launch sequence of `ClothSolver._control_step` eagerly (no CUDA graph, so each launch is timed by Warp's
 activity timing, `wp.timing_begin` / `wp.timing_end`) on mid-motion diagonal-fold episodes, sums device time by
 kernel name over `--steps` control steps and prints a table (also the device's section of results/profile-sim.md,
 bench/provenance.py). Eager launch adds host overhead between kernels but not to the kernels' own times.
 
-    python bench/sim_profile.py --query-work --device cpu --batch 256 --tile 4 --steps 2
+    python -m bench.profile.sim --query-work --device cpu --batch 256 --tile 4 --steps 2
 
 prints instead (writes nothing) the candidate query's work per query and how many episodes each rebuild pass flags
 (`query_work`): counts that predict the GPU cost of `collect_candidates` on any device, the CPU included.
@@ -20,19 +20,18 @@ import collections
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+import numpy as np
+import warp as wp
 
-import numpy as np  # noqa: E402
-import warp as wp  # noqa: E402
+from bench.provenance import write_results
+from clothsim.bench import mid_motion_solver
+from clothsim.config import SimConfig
+from clothsim.simulate import reset_to_plans
+from clothsim.solver import ClothSolver, grid_cloth_offsets, hash_grid_dims
+from clothsim.tasks import plan_episode
+from clothsim.template import grid_template
 
-from bench.provenance import write_results  # noqa: E402
-from clothsim.bench import mid_motion_solver  # noqa: E402
-from clothsim.config import SimConfig  # noqa: E402
-from clothsim.simulate import reset_to_plans  # noqa: E402
-from clothsim.solver import ClothSolver, grid_cloth_offsets, hash_grid_dims  # noqa: E402
-from clothsim.tasks import plan_episode  # noqa: E402
-from clothsim.template import grid_template  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def profile(device: str, batch: int, steps: int, config: SimConfig) -> tuple[list[tuple[str, int, float]], float]:

@@ -8,7 +8,7 @@ The script takes the test split of the last run, drops every episode id that is 
 keeps a task-balanced subset and rolls each prior out from frame 0 (GNN-Only, as `mpd evaluate`), beside Hold-still
 and Constant-velocity; Global MSE in 1e-5 m^2 averaged over rollout steps 1..h, as the report's Table 1.
 
-    python bench/prior_data_size.py --runs runs/cpu-750 runs/cpu
+    python -m experiments.prior_data_size --runs runs/cpu-750 runs/cpu
 
 writes results/prior-data-size.md. It runs on the CPU.
 """
@@ -22,18 +22,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+from bench.provenance import write_results
+from clothsim.tasks import TASK_NAMES
+from dataset.loader import EpisodeDataset, load_split_template
+from models.graph import MeshGraph
+from pipeline.evaluate import evaluate_methods
+from pipeline.predictors import build_predictor
+from pipeline.rollout import select_episodes
+from pipeline.stages import load_run_checkpoint, model_from_checkpoint, splits_dir
 
-from bench.provenance import write_results  # noqa: E402
-from clothsim.tasks import TASK_NAMES  # noqa: E402
-from dataset.loader import EpisodeDataset, load_split_template  # noqa: E402
-from models.graph import MeshGraph  # noqa: E402
-from pipeline.evaluate import evaluate_methods  # noqa: E402
-from pipeline.predictors import build_predictor  # noqa: E402
-from pipeline.rollout import select_episodes  # noqa: E402
-from pipeline.stages import load_run_checkpoint, model_from_checkpoint, splits_dir  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 UNIT = 1e-5  # m^2
 # What makes episode id e the same episode in two runs: the generator's seed and tasks, the simulator, the template.

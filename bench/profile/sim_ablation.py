@@ -1,8 +1,8 @@
 """Where a CPU control step's time goes: the same mid-motion step with one solver stage switched off at a time.
 
-    python bench/sim_ablation.py            # one cloth, one thread; ~1 minute
+    python -m bench.profile.sim_ablation            # one cloth, one thread; ~1 minute
 
-The CPU runs a whole control step in one serial kernel, so per-kernel timing (bench/sim_profile.py) cannot split it;
+The CPU runs a whole control step in one serial kernel, so per-kernel timing (bench/profile/sim.py) cannot split it;
 instead each variant's SimConfig turns one stage off (or coarsens it) and the difference to the default is that
 stage's cost. Times are process CPU time (not wall time: this VM's steal time moves wall clocks by +-20 %), the
 median of --repeats rounds of --steps control steps, variants interleaved so drift hits all alike. A variant also
@@ -16,17 +16,15 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import statistics
-import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from bench.provenance import write_results
+from clothsim.bench import mid_motion_solver
+from clothsim.config import SimConfig
+from clothsim.template import grid_template
 
-from bench.provenance import write_results  # noqa: E402
-from clothsim.bench import mid_motion_solver  # noqa: E402
-from clothsim.config import SimConfig  # noqa: E402
-from clothsim.template import grid_template  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]
 
 VARIANTS: dict[str, dict] = {
     "default": {},

@@ -1,8 +1,8 @@
 """What evaluating published weights costs on this machine: seconds per rollout window of each method, measured on
 synthetic windows with the real checkpoints, and the sweep + evaluation of the config extrapolated from them.
 
-    python bench/eval_cost.py                                  # results/h100's weights on this CPU
-    python bench/eval_cost.py --results results/cpu --config cpu --device cpu
+    python -m experiments.eval_cost                                  # results/h100's weights on this CPU
+    python -m experiments.eval_cost --results results/cpu --config cpu --device cpu
 
 A rollout window's cost does not depend on the values it is fed (fixed solver steps), so timing synthetic windows
 (bench/synthetic.py) measures what `mpd sweep` and `mpd evaluate` spend per window; their totals are that times the
@@ -19,18 +19,17 @@ from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from bench.provenance import write_results
+from bench.synthetic import synthetic_windows
+from clothsim.template import grid_template
+from dataset.windows import H_FUTURE
+from models.graph import MeshGraph
+from pipeline.checkpoint import load_model_checkpoint
+from pipeline.config import load_config
+from pipeline.predictors import DDPMPredictor, MeshPriorDiTPredictor
+from pipeline.stages import model_from_checkpoint
 
-from bench.provenance import write_results  # noqa: E402
-from bench.synthetic import synthetic_windows  # noqa: E402
-from clothsim.template import grid_template  # noqa: E402
-from dataset.windows import H_FUTURE  # noqa: E402
-from models.graph import MeshGraph  # noqa: E402
-from pipeline.checkpoint import load_model_checkpoint  # noqa: E402
-from pipeline.config import load_config  # noqa: E402
-from pipeline.predictors import DDPMPredictor, MeshPriorDiTPredictor  # noqa: E402
-from pipeline.stages import model_from_checkpoint  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 TITLE = "# Evaluation cost of published weights"
 

@@ -1,6 +1,6 @@
 """The default episodes (seed 3, all three tasks) on the CPU and on CUDA: the same physics on both schedules?
 
-    python bench/sim_devices.py            # needs a CUDA device
+    python -m bench.quality.devices            # needs a CUDA device
 
 The CPU runs one serial kernel per episode, CUDA per-colour launches; both must give the same episodes to float
 tolerance (different summation order), the same validity and the same strain / collision figures. Results replace
@@ -10,19 +10,17 @@ the card's section of results/sim-devices.md (bench/provenance.py).
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from bench.provenance import write_results
+from clothsim import SimConfig, simulate
+from clothsim.template import grid_template
+from clothsim.validity import episode_figures
+from pipeline.distributed import cpu_model
 
-from bench.provenance import write_results  # noqa: E402
-from clothsim import SimConfig, simulate  # noqa: E402
-from clothsim.template import grid_template  # noqa: E402
-from clothsim.validity import episode_figures  # noqa: E402
-from pipeline.distributed import cpu_model  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def figures(episodes, template, config) -> list[str]:

@@ -16,7 +16,7 @@ Why it matters: under squared error a sample from a calibrated generative residu
 its mean's error, so sampling helps only where the residual is mostly explainable; the mean of K samples shrinks the
 spread K-fold. The regression bound says how much there is to explain.
 
-    python bench/residual_bound.py --config cpu --budget 600
+    python -m experiments.residual_bound --config cpu --budget 600
 
 writes results/residual-bound.md (one section per run and device). It runs on the CPU.
 """
@@ -33,20 +33,18 @@ from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+from bench.provenance import write_results
+from dataset.loader import WindowDataset, load_split_template
+from models.decoder import future_displacements, integrate_displacements
+from models.graph import MeshGraph
+from models.residual_dit import ResidualDiT
+from pipeline.config import load_config, run_dir_for
+from pipeline.metrics import per_step_mse
+from pipeline.predictors import KinematicPredictor
+from pipeline.stages import PriorCachedWindows, load_trained, splits_dir
+from pipeline.trainer import lr_factor, make_optimizer
 
-from bench.provenance import write_results  # noqa: E402
-from dataset.loader import WindowDataset, load_split_template  # noqa: E402
-from models.decoder import future_displacements, integrate_displacements  # noqa: E402
-from models.graph import MeshGraph  # noqa: E402
-from models.residual_dit import ResidualDiT  # noqa: E402
-from pipeline.config import load_config, run_dir_for  # noqa: E402
-from pipeline.metrics import per_step_mse  # noqa: E402
-from pipeline.predictors import KinematicPredictor  # noqa: E402
-from pipeline.stages import PriorCachedWindows, load_trained, splits_dir  # noqa: E402
-from pipeline.trainer import lr_factor, make_optimizer  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 UNIT = 1e-5  # m^2, the evaluation's Global MSE unit
 
