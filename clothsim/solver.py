@@ -1,115 +1,31 @@
 """Batched XPBD cloth solver on Warp: B cloths of one template advanced together, one control step at a time.
 
-Why XPBD distance constraints rather than explicit springs: cloth is nearly inextensible (SoftGym users complain
-its cloth is too stretchy), and stiff explicit springs need a step far below the 0.08 s control step to stay
-stable. XPBD (Macklin et al. 2016) is unconditionally stable, its compliance alpha = 1/k is a physical stiffness
-independent of the step, and with many substeps of one iteration each ("small steps", Macklin et al. 2019) it
-converges far better than many iterations of one large step. The constraint solve is Gauss-Seidel over a
-greedy colouring of the constraints (no two constraints of a colour share a vertex; ~15 colours for the grid), so
-each launch parallelises over B x (constraints of a colour) without atomics and is deterministic on CPU and CUDA.
-(Averaged Jacobi, tried first, propagates a pull one vertex per iteration and left a lifted 40 x 40 cloth
-stretched by > 30% even at 80 substeps.) Gauss-Seidel still carries a pull only a few edges per sweep, so two kinds
-of unilateral long-range limits keep the cloth from over-stretching at 40 sweeps per control step:
-- max-distance limits between vertices 2, 4 and 8 edges apart (hierarchical position-based dynamics, Mueller 2008),
-  solved in the same coloured sweep: no cloth configuration is longer than the material distance;
-- tethers from every particle to EVERY grasped vertex (long-range attachments, Kim et al. 2012), after the sweep.
-Measured at the defaults (40 x 40, all tasks) before the strain limiting below: median |strain| < 1 %, 99th percentile
-6-11 %, worst edge 0.27-0.5 in the ring around the pinch; without the limits the 99th percentile was 12-21 %. That worst
-edge is not a convergence limit (4 iterations or 120 substeps leave it at 0.2-0.4): around a rigid, flat pinch the
-draped cloth must crumple, and with the quads made rigid by the stiff shear pairs (alpha~ 0.25 against 1/m ~ 3200) and
-bending at ~93 % of a full projection per substep, that crumple costs edge strain; the hard tethers and the contact
-pass at the end of the substep then pin such states (a held cloth stays at 15 % for many frames). Traced: in a lift
-the tether to a pinch vertex one quad diagonal away projected a ring vertex radially onto its sphere and compressed
-its edge to the next pinch vertex by 42 %; in a settled fold the contact pass pushed a flap vertex out of the layer
-below by ~1.4 mm (with a sideways part and friction) every substep, straining its edges by 20 %, and the next sweep
-pulled it back in: a limit cycle between the sweep and the contacts.
-Strain limiting (Provot 1995; `SimConfig.strain_limit`): after the tethers, one coloured Gauss-Seidel sweep over the
-mesh edges projects any edge outside +-10 % back to the band (grasped vertices immovable), then the contacts. On
-seeds 3 and 5 (all tasks) the worst edge went 0.31 / 0.33 / 0.42 and 0.24 / 0.75 / 0.45 -> 0.21 / 0.11 / 0.24 and
-0.11 / 0.33 / 0.30, every episode valid, closest far pairs as before; ~free on the CPU. What it could not fix is
-what the contact pass does after it, so two more sweeps follow the contacts (`strain_limit_post_passes`; one since
-the settle iterations, below; then the ground clamp, and the substep's velocities from the result), and the
-long-range limits run every other substep (`long_range_every = 2` then; 3 since the settle iterations), which pays
-for most of those sweeps on the CPU (a replayed scripted episode takes about the same CPU time, within ~6 %) and
-lets fewer far pairs be pulled into contact. Over 21 episodes (seeds 3, 5,
-100-104 x 3 tasks, `bench/quality/sim.py`): worst edge 0.102-0.326 -> 0.100-0.231 (median episode 0.198 -> 0.140;
-folds 0.100-0.175), closest far pair >= 0.75 collision distances in 19 -> 21 of them (minimum 0.58 -> 0.78); p99
-0.060-0.096 -> 0.075-0.100 (the bulk now sits at the band rather than inside it). Held out (seeds 106-112): worst
-0.221 -> 0.129 median, 0.61 -> 0.29 at most (that lift was rejected before). Alone, the two sweeps after the
-contacts cost ~14 % of the CPU's step and brought the lifts' closest pairs down to 0.59-0.62; the long-range limits
-every other substep alone kept the closest pairs >= 0.80 but left the worst edges a little higher (median episode
-0.24). What stayed above 10 % (0.10-0.23) sat within 1-3 edges of the pinch, 30-70 edges at a time in a lift: rows
-jammed at the band's edges, where one Gauss-Seidel projection pushes the next edge out and a sweep gains ~1 % (a lift's
-frame alone needs ~30-100 sweeps of the band, moving particles < 1 mm; more sweeps per substep only meet new
-violations from the tethers and contacts). Tried and not kept:
-weighting the sweep follow-the-leader from the pinch (lifts 0.14-0.17), two or three contact rounds (lifts
-0.13-0.22, ~25 % slower per extra round), no contacts with the pinch within 3 collision distances (no change); a
-stretch-only band (lifts' tension still 0.13-0.17 while compression reached 0.4), the tethers again after the
-contacts (worse), 8 sweeps after them (lifts still 0.13-0.14), softer shear (1e-4 / 1e-3: no change, diagonal folds
-worse), a one-vertex grasp (lifts still 0.12-0.13), slack tethers (1.05 / 1.1 x the material distance: lifts
-0.22-0.52), no tethers within 1-2 edges of the pinch (mixed), softer bending (2e-3 -> 1e-2), a 4.5 mm collision
-distance (worse).
-Settle (`SimConfig.settle_iterations`): every control step ends with position-only iterations, after its last
-substep has set the velocities: a Jacobi contact pass (the first `settle_contact_iterations` only), one sweep of the
-strain band over-relaxed by `settle_omega` = 1.6 (which lands a jammed edge inside the band rather than on its edge,
-so the jam opens in ~10 sweeps instead of ~50), then the ground; the band is 1 % inside `strain_limit` (0.099,
-`SETTLE_BAND`), the iterations stop at the first that moves nothing (edges within 0.05 % of strain beyond the band
-and pairs within 1 % of the collision distance count as done: without that tolerance they traded ever smaller moves
-until the cap in 20 of a corner fold's 37 steps), and the last ones skip the contacts so that the band has the last
-word. Over the 21 episodes: worst edge 0.100-0.233 -> 0.0999 in all
-(42 of 42 with the held-out seeds 106-112, whose worst was 0.27), closest far pair 0.76-0.99 -> 0.99-1.00 (held
-out: 20 -> 19 of 21 >= 0.75, minimum 0.56 -> 0.60); on the CPU 2-2.5 iterations per step in folds and 5-8 in lifts
-(with the tolerance; 4 and 17-27 without), ~1-2 % of a step. The band alone (no contacts) left a held-out lift's closest pair at 0.34; 10 contact iterations of
-30, 0.52; the velocities are left alone because folding ~1 mm corrections into them kicked particles at ~0.5 m/s.
-With the settle iterations the long-range limits run every third substep (`long_range_every = 3`, ~4 % less CPU):
-over 63 episodes (seeds 3, 5, 100-104, 106-112, 200-206) every edge stays < 10 % either way, and the closest far
-pair's minimum goes 0.60 -> 0.78 (all 63 >= 0.75 against 61; every fourth substep: 0.55). With the band at 0.099
-(was 0.0999) and the tolerance, the worst edge over the 63 is 0.0995, the closest pairs as before.
-With the settle, one sweep after the contacts does what two did (`strain_limit_post_passes = 1`, ~5 % less CPU):
-over the same 63 episodes every edge < 10 % (worst 0.0995), the closest far pair >= 0.77 in all (none: one held-out
-edge at 0.106; no sweep before the contacts with one after: 0.110 and a fold's closest pair at 0.67; one after and
-long-range limits every fourth substep: 0.101, closest 0.58). The internal damping divides each edge's share by its
-rest length squared, not its current length squared (edges stay within 10 % of it; no division per edge).
-Tethers (one per-particle pass, in place), the strain limiting, then collisions and the ground (one per-particle
-Jacobi pass) and the sweeps after them end the substep, in that order, so that the contacts have the last word over
-the tethers (the other way round, a tether pulled a draped layer back into the one beside it: 0.52-0.65 collision
-distances in lifts). Its contact pushes are over-relaxed (sum x 1.5 / n, at most one push; plain averaging
-left particles pressed by several others at 0.6 collision distances in folds), and a push against a particle lying
-on the ground goes whole to the particle above (the floor takes the other half, which the ground clamp undid:
-the upper layer sagged into the lower one). Over 30 episodes (seeds 100-109 x 3 tasks) the closest non-neighbours
-moved from 0.58-0.62 to 0.83-0.96 collision distances in folds (medians 0.81-0.85 -> 0.97-0.98) and from a median
-of 0.72 to 0.93 in lifts; two early lifts still reach 0.56-0.69, where layers swing together faster than the skin
-below covers between rebuilds. The price: a few more lifts rejected for edge strain near the pinch (3 of 26 against
-1 of 26 before, seeds 100-109 and 16 lifts of seed 7).
+The model: XPBD distance constraints (Macklin et al. 2016) for stretch, shear and bend, derived from the triangle
+topology so any template works, solved with many substeps of one Gauss-Seidel sweep each ("small steps", Macklin et
+al. 2019) over a greedy colouring (no two constraints of a colour share a vertex: no atomics, deterministic). XPBD
+rather than explicit springs: cloth is nearly inextensible, and the compliance is a stiffness independent of the
+step. Because a sweep carries a pull only a few edges, long-range limits keep the cloth from over-stretching:
+max-distance limits 2, 4 and 8 edges apart (hierarchical PBD, Mueller 2008) and tethers to every grasped vertex
+(long-range attachments, Kim et al. 2012); a strain band (Provot 1995) projects edges outside +-10 % back, before
+and after the contacts. Contacts are position based: Coulomb friction against the ground y = 0, and self-collision
+between particles of one episode at least `rest_skip_factor` collision distances apart in material, found in
+Verlet lists rebuilt only once an episode's displacements span the skin (so no contact is missed and trajectories
+equal lists rebuilt every pass). Each control step ends with position-only settle iterations (contacts, the
+over-relaxed band, the ground) until nothing moves.
 
-Constraints, derived from the triangle topology so any template works:
-- stretch: every mesh edge (for the grid: the 1-apart neighbours and one quad diagonal);
-- shear: the opposite vertices of two triangles whose shared edge is the longest of both (the other quad diagonal);
-- bend: the opposite vertices across every other interior edge (soft, so the cloth folds).
-Contact: ground plane y = 0 with Coulomb friction (position based), and particle-particle self-collision between
-particles of the same episode whose material distance is at least `rest_skip_factor * collision_distance` (closer
-ones are rest neighbours, which the constraints already space). A spatial grid gives each free particle the
-particles within collision distance + `collision_skin` as its contact candidates (a Verlet list, at most
-`max_contact_candidates`; an episode that overflows it is rejected), and the contact passes test only those. An
-episode's lists are rebuilt, from the positions the contact pass is about to test, once the displacements of its
-particles since the last rebuild span more than the skin (`SimConfig.rebuild_when_moved`, `candidates.rebuild_due`): no
-two particles can then have closed in by more than the skin, so the lists hold every pair within collision distance
-and the trajectories are bit-identical to lists rebuilt before every contact pass. Over the scripted episodes that
-takes ~3-4 rebuilds per control step in folds and ~10 in lifts (the draped and the lying parts move apart), against
-10 for the fixed cadence of every 4 substeps used before, which missed contacts in lifts (swinging layers closing
-faster than 0.75 m/s) and still rebuilt a cloth lying still. The grid: on CUDA (since 6855aee) a counting-sorted
-cell table of the due episodes' particles only, each pair tested once (`kernels/counting_grid.py`; 28,188 against
-22,851 env-steps/s at batch 4,096 on an H100). Before it, and still as `batch_grid="hash"`: one `wp.HashGrid` over the
-batch, built before every contact pass and queried for the episodes due, each cloth shifted by whole cells to its own
-region of the periodic grid (`grid_cloth_offsets`), which is sized to the batch (`hash_grid_dims`) so that cloths
-rarely share a cell; the query skips other episodes' points by index (an ungrouped grid: no binary search of (cell,
-episode) keys per cell, and half the sort). On the CPU a dense grid per episode, counting-sorted by one thread
-(`episode_grids`). Querying a hash grid every substep, as before the lists, was half of a CPU substep.
+Grasped vertices have inverse mass 0 and sit on the commanded path: at substep k of n at anchor + action * (k / n),
+so a control step ends exactly at anchor + action in float32. On CUDA the whole control step is captured once as a
+CUDA graph (`kernels/parallel.py`; candidates on a counting-sorted cell table, `kernels/counting_grid.py`, or one
+`wp.HashGrid` with `batch_grid="hash"`); on the CPU it is one launch, one thread per episode, visiting the same
+order (`kernels/serial.py`), bit-identical alone or in any batch.
 
-Grasped vertices have inverse mass 0 and sit on the commanded path: at substep k of n they are at
-anchor + action * (k / n), so at the end of the control step they are exactly anchor + action in float32.
-On CUDA the whole control step (rebuild decisions and grid rebuilds included) is captured once in a CUDA graph and
-replayed; on the CPU it is one launch, one thread per episode (`serial.control_step_serial`).
+Limitations: edges within 1-3 of a rigid pinch jam at the band's edge (the settle iterations resolve them; an
+episode that still breaks the validity checks is rejected, not written); the ground is a clamp, not a contact
+model; friction between layers is one coefficient; a cloth's candidate lists are bounded
+(`max_contact_candidates`, overflow rejects the episode).
+
+Quality is measured in results/sim-quality.md and results/sim-quality-heldout.md (`bench/quality/sim.py`), speed in
+results/bench-sim.md; docs/simulator.md describes the model stage by stage and the designs tried and not kept.
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ synthetic windows with the real checkpoints, and the sweep + evaluation of the c
 A rollout window's cost does not depend on the values it is fed (fixed solver steps), so timing synthetic windows
 (bench/synthetic.py) measures what `mpd sweep` and `mpd evaluate` spend per window; their totals are that times the
 windows they roll out (episodes x horizon / 5 per method or grid point). Data generation and loading are not
-counted. Results replace this device's section of results/eval-cost.md (bench/provenance.py).
+counted. Results replace this device's section of results/studies/eval-cost.md (bench/provenance.py).
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ def main() -> int:
     parser.add_argument("--batch", type=int, default=4, help="windows per timed call")
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--threads", type=int, default=0, help="CPU intra-op threads (0 = torch default)")
-    parser.add_argument("--out", type=Path, default=ROOT / "results" / "eval-cost.md")
+    parser.add_argument("--out", type=Path, default=ROOT / "results" / "studies" / "eval-cost.md")
     args = parser.parse_args()
     missing = [k for k in ("prior", "residual", "ddpm") if not (args.results / "checkpoints" / f"{k}.pt").is_file()]
     if missing:

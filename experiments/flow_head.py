@@ -23,7 +23,7 @@ velocity is E[R_bar | c] - X_0: the regressor's target); against the prior alone
 
     python -m experiments.flow_head --config cpu --run-dir runs/cpu3k --budget 360
 
-writes results/flow-head.md (one section per run, variants, budget and device). It runs on the CPU.
+writes results/studies/flow-head.md (one section per run, variants, budget and device). It runs on the CPU.
 """
 
 from __future__ import annotations
@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="train the flows on logit-normal tau of this location (default: tau ~ U(0, 1))")
     parser.add_argument("--tau-logit-std", type=float, default=1.0, help="its scale")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=ROOT / "results" / "flow-head.md")
+    parser.add_argument("--out", type=Path, default=ROOT / "results" / "studies" / "flow-head.md")
     args = parser.parse_args(argv)
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     unknown = [v for v in variants if v not in VARIANTS]

@@ -10,7 +10,7 @@ and Constant-velocity; Global MSE in 1e-5 m^2 averaged over rollout steps 1..h, 
 
     python -m experiments.prior_data_size --runs runs/cpu-750 runs/cpu
 
-writes results/prior-data-size.md. It runs on the CPU.
+writes results/studies/prior-data-size.md. It runs on the CPU.
 """
 
 from __future__ import annotations
@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=150, help="test episodes scored (task-balanced)")
     parser.add_argument("--horizons", type=int, nargs="+", default=[5, 15, 20, 35])
     parser.add_argument("--batch", type=int, default=60)
-    parser.add_argument("--out", type=Path, default=ROOT / "results" / "prior-data-size.md")
+    parser.add_argument("--out", type=Path, default=ROOT / "results" / "studies" / "prior-data-size.md")
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.batch < 1 or min(args.horizons) < 1:
         print("error: --episodes, --batch and every horizon must be positive", file=sys.stderr)

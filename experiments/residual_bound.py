@@ -18,7 +18,7 @@ spread K-fold. The regression bound says how much there is to explain.
 
     python -m experiments.residual_bound --config cpu --budget 600
 
-writes results/residual-bound.md (one section per run and device). It runs on the CPU.
+writes results/studies/residual-bound.md (one section per run and device). It runs on the CPU.
 """
 
 from __future__ import annotations
@@ -227,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-every", type=int, default=500)
     parser.add_argument("--threads", type=int, default=0, help="CPU intra-op threads (0 = torch default)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=ROOT / "results" / "residual-bound.md")
+    parser.add_argument("--out", type=Path, default=ROOT / "results" / "studies" / "residual-bound.md")
     args = parser.parse_args(argv)
     if (args.budget <= 0 or args.windows < 1 or args.train_windows < 0 or args.samples < 1 or args.heun_steps < 1
             or args.eval_every < 1):

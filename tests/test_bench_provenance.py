@@ -70,7 +70,8 @@ def test_steal_share_from_proc_stat_readings():
         assert 0 <= steal <= total
 
 
-@pytest.mark.parametrize("path", sorted((ROOT / "results").glob("*.md")), ids=lambda p: p.name)
+@pytest.mark.parametrize("path", sorted([*(ROOT / "results").glob("*.md"), *(ROOT / "results" / "studies").glob("*.md")]),
+                         ids=lambda p: p.name)
 def test_committed_results_files_keep_the_one_section_format(path):
     # A section's key is its heading, so a rerun on the same device and settings replaces it instead of adding one.
     text = path.read_text()
