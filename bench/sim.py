@@ -31,14 +31,13 @@ ROOT = Path(__file__).resolve().parents[1]
 TITLE = "# Simulator throughput"
 INTRO = """\
 One environment step = one 0.08 s control step of one cloth (`ClothSolver.step`, a replayed CUDA graph on GPUs), timed
-over whole scripted episodes (tasks cycling over the batch) as dataset generation runs them; sections measured up to
-commit 2dbac03 held one mid-motion action for every step instead, which drags the cloth across the floor.
+over whole scripted episodes (tasks cycling over the batch) as dataset generation runs them.
 Warm-up (kernel load, CUDA graph capture) is excluded; each batch is timed `repeats` times, the median is shown
 (best in brackets). Memory traffic is the model in `clothsim/bench.py` (`traffic_per_control_step`): bytes of the
 per-particle and per-constraint arrays each launch reads and writes, every element once per launch; neighbour reads
 are counted as cache hits. It is an effective bandwidth, compared with the card's peak DRAM bandwidth. Candidate
 rebuilds: per cloth and control step (of 40 substeps), when the displacement since the last one spans the skin
-(`SimConfig.rebuild_when_moved`, from commit 0a42bd5 on; every 4 substeps before, i.e. 10). Grid: where a rebuild
+(`SimConfig.rebuild_when_moved`). Grid: where a rebuild
 finds the candidates (`ClothSolver`): `episode`, a dense grid per episode (the CPU's serial schedule); `hash`, one
 `wp.HashGrid` over the batch built before every contact pass; `counting`, a counting-sorted cell table of the due
 episodes only (`clothsim/kernels/counting_grid.py`). CPU steal: the share

@@ -2,8 +2,8 @@
 
     python -m bench.profile.query --device cuda --batch 1024 4096
 
-`candidates.collect_candidates` took ~40 % of a batch-1,024 control step on the H100 at b68dadb, when it was CUDA's
-schedule (results/profile-sim.md; the counting grid replaced it). To see which part of it, this builds the batch's
+`candidates.collect_candidates` over one `wp.HashGrid` was the largest part of a batch-1,024 control step on an H100
+when it was CUDA's schedule (the counting grid replaced it). To see which part of it, this builds the batch's
 hash grid as `ClothSolver(batch_grid="hash")` does (one `wp.HashGrid` over every cloth, each shifted to its own
 cells) from mid-motion diagonal folds (`clothsim.bench.mid_motion_solver`, a few control steps in), flags every
 episode for a rebuild, and times four kernels over every particle:

@@ -19,13 +19,12 @@ every contact pass although ~1 in 8 episodes is due at a time, and each particle
 Each episode owns a power of two >= N slots and the sorted range [b * N, (b + 1) * N). Cells sharing a slot share its
 block, so a visit may meet another cell's points: a point in range counts only if it lies in the cell visited (tested
 after the distance, so only for the few in range), or a pair met from two visits would be appended twice, and its list
-could overflow with fewer than K in range (before this check repeats were dropped after the sort, too late for the
-overflow flag: the likely cause of the 5 rejections in 31,039 episodes on the H100 at d2feb0a, where the hash grid, at
-b68dadb, had rejected none). Appends are atomic, so a list's order before its sort, and which candidates an
+could overflow with fewer than K in range (dropping repeats after the sort would be too late for the overflow flag).
+Appends are atomic, so a list's order before its sort, and which candidates an
 overflowing list keeps, depend on the thread order; sorted, a list that did not overflow is the same set in the same
-order as `candidates.collect_candidates` finds (an overflow flags the episode invalid). Measured on an H100
-(results/profile-sim.md, 6855aee): one counter for the whole batch's blocks and insertion sorts in global memory cost
-4.5 and 8.5 ms of a batch-1,024 control step; hence the per-episode counters and the local sort.
+order as `candidates.collect_candidates` finds (an overflow flags the episode invalid). Counters are per episode and
+each list is sorted in thread-local memory: one counter for the whole batch's blocks and insertion sorts in global
+memory were a fifth of a batch-1,024 control step on an H100 (results/profile-sim.md).
 """
 
 from __future__ import annotations
