@@ -277,72 +277,108 @@ class ClothSolver:
             raise ValueError(f"batch must be >= 1, got {batch}")
         self.template, self.config, self.batch = template, config, int(batch)
         self.device = resolve_device(device)
-        self.num_vertices = n = template.num_vertices
-        self.num_particles = p = n * self.batch
-        dt = config.substep_dt
-
-        pairs, kinds = constraint_pairs(template)
-        order, self.colour_ranges = colour_order(pairs, n)
-        pairs, kinds = pairs[order], kinds[order]
+        self.num_vertices = template.num_vertices
+        self.num_particles = self.num_vertices * self.batch
         rest = template.rest_positions.astype(np.float64)
+        rest_len, kinds = self._init_constraints(rest)
+        self._init_damping(rest_len, kinds)
+        self._init_long_range_limits()
+        self._init_strain_band(rest)
+        self._init_state()
+        cuda = wp.get_device(self.device).is_cuda
+        self._choose_grid(cuda, spread_grid, episode_grids, batch_grid)
+        if self.episode_grids:
+            self._init_episode_grids()
+        elif self.batch_grid == "counting":
+            self._init_counting_grid()
+        else:
+            self._init_hash_grid(cuda)
+        self._init_candidate_lists()
+        self._graph = None
+        self._launches: dict = {}
+        # CPU: one launch per control step (serial.control_step_serial, dense per-episode grids); CUDA (or one
+        # grouped hash grid): parallel launches per stage and colour.
+        self.serial = not cuda and self.episode_grids
+
+    def _array(self, values: np.ndarray, dtype) -> wp.array:
+        return wp.array(values, dtype=dtype, device=self.device)
+
+    def _init_constraints(self, rest: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The XPBD distance constraints in colour order; returns their rest lengths and kinds."""
+        config = self.config
+        pairs, kinds = constraint_pairs(self.template)
+        order, self.colour_ranges = colour_order(pairs, self.num_vertices)
+        pairs, kinds = pairs[order], kinds[order]
         rest_len = pair_distances(rest, pairs)
         compliance = np.array([config.stretch_compliance, config.shear_compliance, config.bend_compliance])[kinds]
         self.constraint_kinds = kinds
         self.constraint_pairs = pairs
-        long_pairs = template_long_range_pairs(template, tuple(config.long_range_hops))
-        long_order, self.long_ranges = colour_order(long_pairs, n)
-        long_pairs = long_pairs[long_order]
+        self.pair_i = self._array(pairs[:, 0].astype(np.int32), wp.int32)
+        self.pair_j = self._array(pairs[:, 1].astype(np.int32), wp.int32)
+        self.pair_rest = self._array(rest_len.astype(np.float32), wp.float32)
+        self.pair_alpha = self._array((compliance / config.substep_dt**2).astype(np.float32), wp.float32)
+        return rest_len, kinds
 
-        dev = self.device
-        self.pair_i = wp.array(pairs[:, 0].astype(np.int32), dtype=wp.int32, device=dev)
-        self.pair_j = wp.array(pairs[:, 1].astype(np.int32), dtype=wp.int32, device=dev)
-        self.pair_rest = wp.array(rest_len.astype(np.float32), dtype=wp.float32, device=dev)
-        self.pair_alpha = wp.array((compliance / dt**2).astype(np.float32), dtype=wp.float32, device=dev)
-        # Mesh-edge adjacency (CSR over template vertices, both directions) for the internal damping: the stretch
-        # edges span every in-plane direction; adding the shear and bend pairs doubled the cost for the same strain.
-        # Per entry 1 / rest length^2, per vertex the damping over its edge count (integrate.predict_particle).
-        edge_pairs = pairs[kinds == 0]
+    def _init_damping(self, rest_len: np.ndarray, kinds: np.ndarray) -> None:
+        """Mesh-edge adjacency (CSR over template vertices, both directions) for the internal damping: the stretch
+        edges span every in-plane direction; adding the shear and bend pairs doubled the cost for the same strain.
+        Per entry 1 / rest length^2, per vertex the damping over its edge count (integrate.predict_particle)."""
+        edge_pairs = self.constraint_pairs[kinds == 0]
         src = np.concatenate([edge_pairs[:, 0], edge_pairs[:, 1]])
         dst = np.concatenate([edge_pairs[:, 1], edge_pairs[:, 0]])
         csr = np.lexsort((dst, src))
-        offsets = np.zeros(n + 1, np.int64)
+        offsets = np.zeros(self.num_vertices + 1, np.int64)
         np.add.at(offsets, src + 1, 1)
-        self.nbr_offsets = wp.array(np.cumsum(offsets).astype(np.int32), dtype=wp.int32, device=dev)
-        self.nbr_index = wp.array(dst[csr].astype(np.int32), dtype=wp.int32, device=dev)
+        self.nbr_offsets = self._array(np.cumsum(offsets).astype(np.int32), wp.int32)
+        self.nbr_index = self._array(dst[csr].astype(np.int32), wp.int32)
         edge_rest = rest_len[kinds == 0]
-        self.nbr_inv_rest_sq = wp.array((1.0 / np.concatenate([edge_rest, edge_rest])[csr] ** 2).astype(np.float32),
-                                        dtype=wp.float32, device=dev)
+        self.nbr_inv_rest_sq = self._array((1.0 / np.concatenate([edge_rest, edge_rest])[csr] ** 2).astype(np.float32),
+                                           wp.float32)
         degree = offsets[1:]  # edges per vertex
-        share = np.where(degree > 0, config.internal_damping / np.maximum(degree, 1), 0.0)
-        self.damping_share = wp.array(share.astype(np.float32), dtype=wp.float32, device=dev)
-        self.uv = wp.array(template.uv, dtype=wp.vec2, device=dev)
-        self.long_i = wp.array(long_pairs[:, 0].astype(np.int32), dtype=wp.int32, device=dev)
-        self.long_j = wp.array(long_pairs[:, 1].astype(np.int32), dtype=wp.int32, device=dev)
-        self.long_max = wp.array(pair_distances(template.uv.astype(np.float64), long_pairs).astype(np.float32),
-                                 dtype=wp.float32, device=dev)
-        # Strain limiting (Provot 1995): the mesh edges again, coloured on their own, projected back to the band.
-        edges = template.edges.astype(np.int64)
-        edge_order, self.edge_ranges = colour_order(edges, n)
-        edges = edges[edge_order]
-        self.edge_i = wp.array(edges[:, 0].astype(np.int32), dtype=wp.int32, device=dev)
-        self.edge_j = wp.array(edges[:, 1].astype(np.int32), dtype=wp.int32, device=dev)
-        self.edge_rest = wp.array(pair_distances(rest, edges).astype(np.float32), dtype=wp.float32, device=dev)
-        self.vertex_inv_mass = (1.0 / lumped_masses(template, config.areal_density)).astype(np.float32)
+        share = np.where(degree > 0, self.config.internal_damping / np.maximum(degree, 1), 0.0)
+        self.damping_share = self._array(share.astype(np.float32), wp.float32)
 
-        zeros = np.zeros((p, 3), np.float32)
-        self.x = wp.array(zeros, dtype=wp.vec3, device=dev)
+    def _init_long_range_limits(self) -> None:
+        """Max-distance limits between vertices `long_range_hops` edges apart, at most their material distance."""
+        template = self.template
+        self.uv = self._array(template.uv, wp.vec2)
+        long_pairs = template_long_range_pairs(template, tuple(self.config.long_range_hops))
+        long_order, self.long_ranges = colour_order(long_pairs, self.num_vertices)
+        long_pairs = long_pairs[long_order]
+        self.long_i = self._array(long_pairs[:, 0].astype(np.int32), wp.int32)
+        self.long_j = self._array(long_pairs[:, 1].astype(np.int32), wp.int32)
+        self.long_max = self._array(pair_distances(template.uv.astype(np.float64), long_pairs).astype(np.float32),
+                                    wp.float32)
+
+    def _init_strain_band(self, rest: np.ndarray) -> None:
+        """Strain limiting (Provot 1995): the mesh edges again, coloured on their own, projected back to the band."""
+        edges = self.template.edges.astype(np.int64)
+        edge_order, self.edge_ranges = colour_order(edges, self.num_vertices)
+        edges = edges[edge_order]
+        self.edge_i = self._array(edges[:, 0].astype(np.int32), wp.int32)
+        self.edge_j = self._array(edges[:, 1].astype(np.int32), wp.int32)
+        self.edge_rest = self._array(pair_distances(rest, edges).astype(np.float32), wp.float32)
+        self.vertex_inv_mass = (1.0 / lumped_masses(self.template, self.config.areal_density)).astype(np.float32)
+
+    def _init_state(self) -> None:
+        """Per-particle and per-episode state: positions, velocities, the pinch, the action."""
+        p, b, dev = self.num_particles, self.batch, self.device
+        self.x = self._array(np.zeros((p, 3), np.float32), wp.vec3)
         self.x_tmp = wp.zeros_like(self.x)
         self.x_pred = wp.zeros_like(self.x)
         self.v = wp.zeros_like(self.x)
         self.anchor = wp.zeros_like(self.x)
         self.inv_mass = wp.zeros(p, dtype=wp.float32, device=dev)
-        self.grasp_index = wp.full(self.batch, -1, dtype=wp.int32, device=dev)
+        self.grasp_index = wp.full(b, -1, dtype=wp.int32, device=dev)
         self.max_grasped = 1
-        self.pinch_offset = wp.zeros(self.batch, dtype=wp.vec3, device=dev)  # tethers.tether_bounds, at reset
+        self.pinch_offset = wp.zeros(b, dtype=wp.vec3, device=dev)  # tethers.tether_bounds, at reset
         self.tether_reach = wp.zeros(p, dtype=wp.float32, device=dev)
-        self.action = wp.zeros(self.batch, dtype=wp.vec3, device=dev)
-        self.cell_size = config.collision_distance + config.collision_skin
-        cuda = wp.get_device(dev).is_cuda
+        self.action = wp.zeros(b, dtype=wp.vec3, device=dev)
+
+    def _choose_grid(self, cuda: bool, spread_grid: bool | None, episode_grids: bool | None,
+                     batch_grid: str | None) -> None:
+        """Where a rebuild finds the candidates (see __init__'s options and their defaults)."""
+        self.cell_size = self.config.collision_distance + self.config.collision_skin
         self.grid = None
         self.episode_grids = (not cuda) if episode_grids is None else bool(episode_grids)
         self.batch_grid = DEFAULT_BATCH_GRID if batch_grid is None else batch_grid
@@ -351,43 +387,54 @@ class ClothSolver:
         if self.episode_grids:
             self.batch_grid = "none"
         self.spread_grid = (cuda if spread_grid is None else bool(spread_grid)) and not self.episode_grids
-        if self.episode_grids:
-            # Dense per-episode grids sorted by one thread per episode (candidates.collect_candidates_serial); each
-            # rebuild clears only the cells its bounding box needs, at most D^3 per episode.
-            cells = EPISODE_GRID_DIM**3
-            self.cell_start = wp.zeros(self.batch * (cells + 1), dtype=wp.int32, device=dev)
-            self.cell_fill = wp.zeros(self.batch * cells, dtype=wp.int32, device=dev)
-            self.sorted_particle = wp.zeros(p, dtype=wp.int32, device=dev)
-            self.particle_cell = wp.zeros(p, dtype=wp.int32, device=dev)
-            self.grid_cells = cells * self.batch  # an upper bound for the traffic model
-        elif self.batch_grid == "counting":
-            # Per episode a power of two >= its particles of slots (>= ~3 per occupied cell: few cells share one).
-            self.episode_slots = 1 << max(4, (n - 1).bit_length())
-            self.slot_mask = self.episode_slots - 1
-            slots = self.episode_slots * self.batch
-            self.grid_cells = slots
-            self.cell_count = wp.zeros(slots, dtype=wp.int32, device=dev)  # zero between rebuilds
-            self.cell_start = wp.zeros(slots, dtype=wp.int32, device=dev)
-            self.particle_slot = wp.zeros(p, dtype=wp.int32, device=dev)
-            self.particle_rank = wp.zeros(p, dtype=wp.int32, device=dev)
-            self.sorted_particle = wp.zeros(p, dtype=wp.int32, device=dev)
-            self.sorted_x = wp.zeros(p, dtype=wp.vec3, device=dev)
-            self.sorted_uv = wp.zeros(p, dtype=wp.vec2, device=dev)
-            self.episode_fill = wp.zeros(self.batch, dtype=wp.int32, device=dev)  # zero between rebuilds
-            # serial.control_step_serial's dense-grid scratch, unused here
-            self.cell_fill = self.particle_cell = wp.zeros(1, dtype=wp.int32, device=dev)
-        else:
-            dim = hash_grid_dims(self.batch, cuda)
-            self.grid = wp.HashGrid(dim, dim, dim, device=dev)
-            self.grid.reserve(p)
-            self.grid_cells = dim**3
-            self.grid_points = wp.zeros_like(self.x)  # x + cloth_offset, what the grid is built from
-            # serial.control_step_serial's dense-grid scratch, unused here (the hash grid rebuilds on the host)
-            self.cell_start = self.cell_fill = self.sorted_particle = self.particle_cell = wp.zeros(
-                1, dtype=wp.int32, device=dev)
-            offsets = (grid_cloth_offsets(self.batch, self.cell_size, (dim, dim, dim)) if self.spread_grid
-                       else np.zeros((self.batch, 3), np.float32))
-            self.cloth_offset = wp.array(offsets, dtype=wp.vec3, device=dev)
+
+    def _init_episode_grids(self) -> None:
+        """Dense per-episode grids sorted by one thread per episode (candidates.collect_candidates_serial); each
+        rebuild clears only the cells its bounding box needs, at most D^3 per episode."""
+        p, dev = self.num_particles, self.device
+        cells = EPISODE_GRID_DIM**3
+        self.cell_start = wp.zeros(self.batch * (cells + 1), dtype=wp.int32, device=dev)
+        self.cell_fill = wp.zeros(self.batch * cells, dtype=wp.int32, device=dev)
+        self.sorted_particle = wp.zeros(p, dtype=wp.int32, device=dev)
+        self.particle_cell = wp.zeros(p, dtype=wp.int32, device=dev)
+        self.grid_cells = cells * self.batch  # an upper bound for the traffic model
+
+    def _init_counting_grid(self) -> None:
+        """Per episode a power of two >= its particles of slots (>= ~3 per occupied cell: few cells share one)."""
+        p, dev = self.num_particles, self.device
+        self.episode_slots = 1 << max(4, (self.num_vertices - 1).bit_length())
+        self.slot_mask = self.episode_slots - 1
+        slots = self.episode_slots * self.batch
+        self.grid_cells = slots
+        self.cell_count = wp.zeros(slots, dtype=wp.int32, device=dev)  # zero between rebuilds
+        self.cell_start = wp.zeros(slots, dtype=wp.int32, device=dev)
+        self.particle_slot = wp.zeros(p, dtype=wp.int32, device=dev)
+        self.particle_rank = wp.zeros(p, dtype=wp.int32, device=dev)
+        self.sorted_particle = wp.zeros(p, dtype=wp.int32, device=dev)
+        self.sorted_x = wp.zeros(p, dtype=wp.vec3, device=dev)
+        self.sorted_uv = wp.zeros(p, dtype=wp.vec2, device=dev)
+        self.episode_fill = wp.zeros(self.batch, dtype=wp.int32, device=dev)  # zero between rebuilds
+        # serial.control_step_serial's dense-grid scratch, unused here
+        self.cell_fill = self.particle_cell = wp.zeros(1, dtype=wp.int32, device=dev)
+
+    def _init_hash_grid(self, cuda: bool) -> None:
+        """One `wp.HashGrid` over the batch, each cloth shifted to its own cells where `spread_grid`."""
+        dev = self.device
+        dim = hash_grid_dims(self.batch, cuda)
+        self.grid = wp.HashGrid(dim, dim, dim, device=dev)
+        self.grid.reserve(self.num_particles)
+        self.grid_cells = dim**3
+        self.grid_points = wp.zeros_like(self.x)  # x + cloth_offset, what the grid is built from
+        # serial.control_step_serial's dense-grid scratch, unused here (the hash grid rebuilds on the host)
+        self.cell_start = self.cell_fill = self.sorted_particle = self.particle_cell = wp.zeros(
+            1, dtype=wp.int32, device=dev)
+        offsets = (grid_cloth_offsets(self.batch, self.cell_size, (dim, dim, dim)) if self.spread_grid
+                   else np.zeros((self.batch, 3), np.float32))
+        self.cloth_offset = self._array(offsets, wp.vec3)
+
+    def _init_candidate_lists(self) -> None:
+        """The Verlet lists, their rebuild bookkeeping and the settle iterations' state."""
+        config, p, b, dev = self.config, self.num_particles, self.batch, self.device
         k = config.max_contact_candidates
         self.candidates = wp.zeros(p * k, dtype=wp.int32, device=dev)  # (P, K) flat
         self.candidate_count = wp.zeros(p, dtype=wp.int32, device=dev)
@@ -396,18 +443,13 @@ class ClothSolver:
         self.settle_strain_limit = config.strain_limit * SETTLE_BAND
         self.settle_contact_activation = config.collision_distance * (1.0 - SETTLE_CONTACT_TOLERANCE)
         self.x_ref = wp.zeros_like(self.x)  # the positions each episode's lists were built from
-        self.stale = wp.ones(self.batch, dtype=wp.int32, device=dev)  # lists predating the episode: rebuild first
-        self.rebuild_count = wp.zeros(self.batch, dtype=wp.int32, device=dev)
-        self.rebuild_flag = wp.zeros(self.batch, dtype=wp.int32, device=dev)  # parallel schedule: rebuild now
-        self.settling = wp.ones(self.batch, dtype=wp.int32, device=dev)  # parallel settle: not yet at rest
-        self.settle_moved = wp.zeros(self.batch, dtype=wp.int32, device=dev)  # ... moved in this iteration
-        self.bound_lo = wp.zeros(self.batch * DISPLACEMENT_LANES, dtype=wp.vec3, device=dev)
+        self.stale = wp.ones(b, dtype=wp.int32, device=dev)  # lists predating the episode: rebuild first
+        self.rebuild_count = wp.zeros(b, dtype=wp.int32, device=dev)
+        self.rebuild_flag = wp.zeros(b, dtype=wp.int32, device=dev)  # parallel schedule: rebuild now
+        self.settling = wp.ones(b, dtype=wp.int32, device=dev)  # parallel settle: not yet at rest
+        self.settle_moved = wp.zeros(b, dtype=wp.int32, device=dev)  # ... moved in this iteration
+        self.bound_lo = wp.zeros(b * DISPLACEMENT_LANES, dtype=wp.vec3, device=dev)
         self.bound_hi = wp.zeros_like(self.bound_lo)
-        self._graph = None
-        self._launches: dict = {}
-        # CPU: one launch per control step (serial.control_step_serial, dense per-episode grids); CUDA (or one
-        # grouped hash grid): parallel launches per stage and colour.
-        self.serial = not cuda and self.episode_grids
 
     # --------------------------------------------------------------------------------------------
 
