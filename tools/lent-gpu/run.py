@@ -34,18 +34,14 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 TRAIN_KINDS = ("prior", "residual", "ddpm")
-# Seconds each evaluation stage is expected to take at the h100 config (estimated from the 1,500-episode run of
-# 4d49ff6, with margin; not yet measured at this size): started only when that much time is left, so that the call
-# still packs its state before the device tool's limit.
+# Seconds each evaluation stage is expected to take at the h100 config (estimated, with margin): started only when
+# that much time is left, so that the call still packs its state before the device tool's limit.
 STAGE_SECONDS = {"sweep": 90, "evaluate": 100, "nfe": 60, "report": 70}
 # A stage that has not started yet starts only when its whole time budget and these seconds (start-up, compilation,
 # the Residual DiT's prior cache, validations with rollout probes, checkpoints, exit) fit what is left, so that it
 # need not span calls (a resumed Residual DiT would fill its cache again); one that has started continues when
-# MIN_RESUME_SECONDS are left. Measured on the H100 (results/h100/calls.jsonl), stage wall minus budget: prior -2 s
-# (478 s for 480 at 914f912: the budget keeps 10 % back, which covers its 15 validations), Residual DiT 192 s at
-# dda26af (522 s for 330) and 202 s at b68dadb (532 s: started with 200 s, --stop-after stopped it 4 steps short and
-# resuming them cost 119 s), DiT-DDPM 59 s (359 s for 300 at dda26af); the extras keep >= 10 s over that and over
-# what EXIT_MARGIN_S takes off --stop-after.
+# MIN_RESUME_SECONDS are left. The extras are the stage wall minus budget measured on the H100
+# (results/h100/calls.jsonl) plus >= 10 s, and over what EXIT_MARGIN_S takes off --stop-after.
 START_EXTRA_SECONDS = {"prior": 35, "residual": 240, "ddpm": 70}
 MIN_RESUME_SECONDS = {"prior": 60, "residual": 120, "ddpm": 60}
 EXIT_MARGIN_S = 35           # what a stopping training stage needs to start up, validate, checkpoint and exit

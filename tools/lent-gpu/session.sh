@@ -76,11 +76,11 @@ case "$part" in
       echo "error: newton is not importable: re-run tools/lent-gpu/wheels.sh and tools/lent-gpu/install.sh" >&2
       exit 2
     fi
-    # (one batch a call: on a fresh H100 at d2feb0a the builds took 157 s at batch 1, Newton's kernels compiling on
-    # first use, 117 s at 1,024 and 222 s for five rows at 4,096; peers.py writes every row as it is measured)
+    # (one batch a call on a fresh machine: Newton's kernels compile on first use, and the builds take minutes;
+    # every row is written as it is measured)
     # PEERS_ONLY="1 2 5" picks Newton's rows (`python -m bench.peers --only`; default every row but the two that diverge)
-    # (leave row 8 out at 4,096: its 1,280-substep model had not built 345 s into an H200 call at e3f7622; each row
-    # is timed as it is built, so put it last where it is tried at all)
+    # (leave row 8 out at 4,096: its 1,280-substep model does not build within a call; each row is timed as it is
+    # built, so put it last where it is tried at all)
     batches=("$@")
     [ ${#batches[@]} -gt 0 ] || batches=(1 1024 4096)
     read -r -a only <<< "${PEERS_ONLY:-1 2 3 5 6 7 8 9 10 11}"
