@@ -92,3 +92,17 @@ def test_the_checker_sees_every_kind_of_import_and_finds_a_circle(tmp_path):
                       "def f():\n    from clothsim import kernels\n    import dataset.split\n")
     known = {"pipeline.run", "clothsim", "clothsim.kernels", "dataset.split", "pipeline.m"}
     assert imported_modules(module, "pipeline.m", known) == {"pipeline.run", "clothsim.kernels", "dataset.split"}
+
+
+def test_the_product_never_imports_the_benchmarks_studies_or_tools():
+    # bench/, experiments/ and tools/ stand on the product (the layers and cli.py), never under it: a wheel of the
+    # product holds none of them.
+    outside = ("bench", "experiments", "tools")
+    files = [f for package in LAYERS for f in sorted((ROOT / package).rglob("*.py"))] + [ROOT / "cli.py"]
+    found = []
+    for path in files:
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            names = ([alias.name for alias in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else [])
+            found += [f"{path.relative_to(ROOT)} imports {name}" for name in names if name.split(".")[0] in outside]
+    assert found == []
