@@ -155,7 +155,7 @@ FAIRNESS = f"""Where the comparison favours one side:
   one solver each, and copy every control step's positions of the quality episodes.
 Metrics and verdict are clothsim's own (`clothsim.validity`), applied to both engines' frames alike, and the fold's: a
 fold leaves its far side where it lay (fold drift: how far the vertex farthest in material from the pick moved by the
-episode's end, in cloth sides, at most {MAX_FOLD_DRIFT}; clothsim's move 0.01-0.03, Newton VBD's <= 0.005)."""
+episode's end, in cloth sides, at most {MAX_FOLD_DRIFT})."""
 
 
 def preamble(config: SimConfig) -> str:
