@@ -1,8 +1,8 @@
 """Simulator throughput: environment-steps/s, particle-substeps/s and estimated memory traffic, per batch size.
 
-    python bench/sim.py --device cpu                        # batch 1, 2 and 8 of the 40 x 40 cloth, all cores
-    python bench/sim.py --device cuda --batch 1 1024 4096   # on the GPU machine
-    python bench/sim.py --device cuda --batch 4096 --batch-grid hash counting   # both candidate grids
+    python -m bench.sim --device cpu                        # batch 1, 2 and 8 of the 40 x 40 cloth, all cores
+    python -m bench.sim --device cuda --batch 1 1024 4096   # on the GPU machine
+    python -m bench.sim --device cuda --batch 4096 --batch-grid hash counting   # both candidate grids
 
 Each batch size runs `clothsim.bench.run_benchmark`: one untimed warm-up control step (kernel load, CUDA graph
 capture), then `--repeats` times: the batch's scripted episodes (tasks cycling over the three) reset to their start
@@ -18,28 +18,26 @@ import os
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+import warp as wp
 
-import warp as wp  # noqa: E402
+from bench.provenance import cpu_jiffies, device_name, steal_share, write_results
+from clothsim.bench import run_benchmark
+from clothsim.config import SimConfig
+from clothsim.solver import BATCH_GRIDS
+from clothsim.template import grid_template
 
-from bench.provenance import cpu_jiffies, device_name, steal_share, write_results  # noqa: E402
-from clothsim.bench import run_benchmark  # noqa: E402
-from clothsim.config import SimConfig  # noqa: E402
-from clothsim.solver import BATCH_GRIDS  # noqa: E402
-from clothsim.template import grid_template  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 TITLE = "# Simulator throughput"
 INTRO = """\
 One environment step = one 0.08 s control step of one cloth (`ClothSolver.step`, a replayed CUDA graph on GPUs), timed
-over whole scripted episodes (tasks cycling over the batch) as dataset generation runs them; sections measured up to
-commit 2dbac03 held one mid-motion action for every step instead, which drags the cloth across the floor.
+over whole scripted episodes (tasks cycling over the batch) as dataset generation runs them.
 Warm-up (kernel load, CUDA graph capture) is excluded; each batch is timed `repeats` times, the median is shown
 (best in brackets). Memory traffic is the model in `clothsim/bench.py` (`traffic_per_control_step`): bytes of the
 per-particle and per-constraint arrays each launch reads and writes, every element once per launch; neighbour reads
 are counted as cache hits. It is an effective bandwidth, compared with the card's peak DRAM bandwidth. Candidate
 rebuilds: per cloth and control step (of 40 substeps), when the displacement since the last one spans the skin
-(`SimConfig.rebuild_when_moved`, from commit 0a42bd5 on; every 4 substeps before, i.e. 10). Grid: where a rebuild
+(`SimConfig.rebuild_when_moved`). Grid: where a rebuild
 finds the candidates (`ClothSolver`): `episode`, a dense grid per episode (the CPU's serial schedule); `hash`, one
 `wp.HashGrid` over the batch built before every contact pass; `counting`, a counting-sorted cell table of the due
 episodes only (`clothsim/kernels/counting_grid.py`). CPU steal: the share

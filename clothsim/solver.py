@@ -1,115 +1,31 @@
 """Batched XPBD cloth solver on Warp: B cloths of one template advanced together, one control step at a time.
 
-Why XPBD distance constraints rather than explicit springs: cloth is nearly inextensible (SoftGym users complain
-its cloth is too stretchy), and stiff explicit springs need a step far below the 0.08 s control step to stay
-stable. XPBD (Macklin et al. 2016) is unconditionally stable, its compliance alpha = 1/k is a physical stiffness
-independent of the step, and with many substeps of one iteration each ("small steps", Macklin et al. 2019) it
-converges far better than many iterations of one large step. The constraint solve is Gauss-Seidel over a
-greedy colouring of the constraints (no two constraints of a colour share a vertex; ~15 colours for the grid), so
-each launch parallelises over B x (constraints of a colour) without atomics and is deterministic on CPU and CUDA.
-(Averaged Jacobi, tried first, propagates a pull one vertex per iteration and left a lifted 40 x 40 cloth
-stretched by > 30% even at 80 substeps.) Gauss-Seidel still carries a pull only a few edges per sweep, so two kinds
-of unilateral long-range limits keep the cloth from over-stretching at 40 sweeps per control step:
-- max-distance limits between vertices 2, 4 and 8 edges apart (hierarchical position-based dynamics, Mueller 2008),
-  solved in the same coloured sweep: no cloth configuration is longer than the material distance;
-- tethers from every particle to EVERY grasped vertex (long-range attachments, Kim et al. 2012), after the sweep.
-Measured at the defaults (40 x 40, all tasks) before the strain limiting below: median |strain| < 1 %, 99th percentile
-6-11 %, worst edge 0.27-0.5 in the ring around the pinch; without the limits the 99th percentile was 12-21 %. That worst
-edge is not a convergence limit (4 iterations or 120 substeps leave it at 0.2-0.4): around a rigid, flat pinch the
-draped cloth must crumple, and with the quads made rigid by the stiff shear pairs (alpha~ 0.25 against 1/m ~ 3200) and
-bending at ~93 % of a full projection per substep, that crumple costs edge strain; the hard tethers and the contact
-pass at the end of the substep then pin such states (a held cloth stays at 15 % for many frames). Traced: in a lift
-the tether to a pinch vertex one quad diagonal away projected a ring vertex radially onto its sphere and compressed
-its edge to the next pinch vertex by 42 %; in a settled fold the contact pass pushed a flap vertex out of the layer
-below by ~1.4 mm (with a sideways part and friction) every substep, straining its edges by 20 %, and the next sweep
-pulled it back in: a limit cycle between the sweep and the contacts.
-Strain limiting (Provot 1995; `SimConfig.strain_limit`): after the tethers, one coloured Gauss-Seidel sweep over the
-mesh edges projects any edge outside +-10 % back to the band (grasped vertices immovable), then the contacts. On
-seeds 3 and 5 (all tasks) the worst edge went 0.31 / 0.33 / 0.42 and 0.24 / 0.75 / 0.45 -> 0.21 / 0.11 / 0.24 and
-0.11 / 0.33 / 0.30, every episode valid, closest far pairs as before; ~free on the CPU. What it could not fix is
-what the contact pass does after it, so two more sweeps follow the contacts (`strain_limit_post_passes`; one since
-the settle iterations, below; then the ground clamp, and the substep's velocities from the result), and the
-long-range limits run every other substep (`long_range_every = 2` then; 3 since the settle iterations), which pays
-for most of those sweeps on the CPU (a replayed scripted episode takes about the same CPU time, within ~6 %) and
-lets fewer far pairs be pulled into contact. Over 21 episodes (seeds 3, 5,
-100-104 x 3 tasks, `bench/sim_quality.py`): worst edge 0.102-0.326 -> 0.100-0.231 (median episode 0.198 -> 0.140;
-folds 0.100-0.175), closest far pair >= 0.75 collision distances in 19 -> 21 of them (minimum 0.58 -> 0.78); p99
-0.060-0.096 -> 0.075-0.100 (the bulk now sits at the band rather than inside it). Held out (seeds 106-112): worst
-0.221 -> 0.129 median, 0.61 -> 0.29 at most (that lift was rejected before). Alone, the two sweeps after the
-contacts cost ~14 % of the CPU's step and brought the lifts' closest pairs down to 0.59-0.62; the long-range limits
-every other substep alone kept the closest pairs >= 0.80 but left the worst edges a little higher (median episode
-0.24). What stayed above 10 % (0.10-0.23) sat within 1-3 edges of the pinch, 30-70 edges at a time in a lift: rows
-jammed at the band's edges, where one Gauss-Seidel projection pushes the next edge out and a sweep gains ~1 % (a lift's
-frame alone needs ~30-100 sweeps of the band, moving particles < 1 mm; more sweeps per substep only meet new
-violations from the tethers and contacts). Tried and not kept:
-weighting the sweep follow-the-leader from the pinch (lifts 0.14-0.17), two or three contact rounds (lifts
-0.13-0.22, ~25 % slower per extra round), no contacts with the pinch within 3 collision distances (no change); a
-stretch-only band (lifts' tension still 0.13-0.17 while compression reached 0.4), the tethers again after the
-contacts (worse), 8 sweeps after them (lifts still 0.13-0.14), softer shear (1e-4 / 1e-3: no change, diagonal folds
-worse), a one-vertex grasp (lifts still 0.12-0.13), slack tethers (1.05 / 1.1 x the material distance: lifts
-0.22-0.52), no tethers within 1-2 edges of the pinch (mixed), softer bending (2e-3 -> 1e-2), a 4.5 mm collision
-distance (worse).
-Settle (`SimConfig.settle_iterations`): every control step ends with position-only iterations, after its last
-substep has set the velocities: a Jacobi contact pass (the first `settle_contact_iterations` only), one sweep of the
-strain band over-relaxed by `settle_omega` = 1.6 (which lands a jammed edge inside the band rather than on its edge,
-so the jam opens in ~10 sweeps instead of ~50), then the ground; the band is 1 % inside `strain_limit` (0.099,
-`SETTLE_BAND`), the iterations stop at the first that moves nothing (edges within 0.05 % of strain beyond the band
-and pairs within 1 % of the collision distance count as done: without that tolerance they traded ever smaller moves
-until the cap in 20 of a corner fold's 37 steps), and the last ones skip the contacts so that the band has the last
-word. Over the 21 episodes: worst edge 0.100-0.233 -> 0.0999 in all
-(42 of 42 with the held-out seeds 106-112, whose worst was 0.27), closest far pair 0.76-0.99 -> 0.99-1.00 (held
-out: 20 -> 19 of 21 >= 0.75, minimum 0.56 -> 0.60); on the CPU 2-2.5 iterations per step in folds and 5-8 in lifts
-(with the tolerance; 4 and 17-27 without), ~1-2 % of a step. The band alone (no contacts) left a held-out lift's closest pair at 0.34; 10 contact iterations of
-30, 0.52; the velocities are left alone because folding ~1 mm corrections into them kicked particles at ~0.5 m/s.
-With the settle iterations the long-range limits run every third substep (`long_range_every = 3`, ~4 % less CPU):
-over 63 episodes (seeds 3, 5, 100-104, 106-112, 200-206) every edge stays < 10 % either way, and the closest far
-pair's minimum goes 0.60 -> 0.78 (all 63 >= 0.75 against 61; every fourth substep: 0.55). With the band at 0.099
-(was 0.0999) and the tolerance, the worst edge over the 63 is 0.0995, the closest pairs as before.
-With the settle, one sweep after the contacts does what two did (`strain_limit_post_passes = 1`, ~5 % less CPU):
-over the same 63 episodes every edge < 10 % (worst 0.0995), the closest far pair >= 0.77 in all (none: one held-out
-edge at 0.106; no sweep before the contacts with one after: 0.110 and a fold's closest pair at 0.67; one after and
-long-range limits every fourth substep: 0.101, closest 0.58). The internal damping divides each edge's share by its
-rest length squared, not its current length squared (edges stay within 10 % of it; no division per edge).
-Tethers (one per-particle pass, in place), the strain limiting, then collisions and the ground (one per-particle
-Jacobi pass) and the sweeps after them end the substep, in that order, so that the contacts have the last word over
-the tethers (the other way round, a tether pulled a draped layer back into the one beside it: 0.52-0.65 collision
-distances in lifts). Its contact pushes are over-relaxed (sum x 1.5 / n, at most one push; plain averaging
-left particles pressed by several others at 0.6 collision distances in folds), and a push against a particle lying
-on the ground goes whole to the particle above (the floor takes the other half, which the ground clamp undid:
-the upper layer sagged into the lower one). Over 30 episodes (seeds 100-109 x 3 tasks) the closest non-neighbours
-moved from 0.58-0.62 to 0.83-0.96 collision distances in folds (medians 0.81-0.85 -> 0.97-0.98) and from a median
-of 0.72 to 0.93 in lifts; two early lifts still reach 0.56-0.69, where layers swing together faster than the skin
-below covers between rebuilds. The price: a few more lifts rejected for edge strain near the pinch (3 of 26 against
-1 of 26 before, seeds 100-109 and 16 lifts of seed 7).
+The model: XPBD distance constraints (Macklin et al. 2016) for stretch, shear and bend, derived from the triangle
+topology so any template works, solved with many substeps of one Gauss-Seidel sweep each ("small steps", Macklin et
+al. 2019) over a greedy colouring (no two constraints of a colour share a vertex: no atomics, deterministic). XPBD
+rather than explicit springs: cloth is nearly inextensible, and the compliance is a stiffness independent of the
+step. Because a sweep carries a pull only a few edges, long-range limits keep the cloth from over-stretching:
+max-distance limits 2, 4 and 8 edges apart (hierarchical PBD, Mueller 2008) and tethers to every grasped vertex
+(long-range attachments, Kim et al. 2012); a strain band (Provot 1995) projects edges outside +-10 % back, before
+and after the contacts. Contacts are position based: Coulomb friction against the ground y = 0, and self-collision
+between particles of one episode at least `rest_skip_factor` collision distances apart in material, found in
+Verlet lists rebuilt only once an episode's displacements span the skin (so no contact is missed and trajectories
+equal lists rebuilt every pass). Each control step ends with position-only settle iterations (contacts, the
+over-relaxed band, the ground) until nothing moves.
 
-Constraints, derived from the triangle topology so any template works:
-- stretch: every mesh edge (for the grid: the 1-apart neighbours and one quad diagonal);
-- shear: the opposite vertices of two triangles whose shared edge is the longest of both (the other quad diagonal);
-- bend: the opposite vertices across every other interior edge (soft, so the cloth folds).
-Contact: ground plane y = 0 with Coulomb friction (position based), and particle-particle self-collision between
-particles of the same episode whose material distance is at least `rest_skip_factor * collision_distance` (closer
-ones are rest neighbours, which the constraints already space). A spatial grid gives each free particle the
-particles within collision distance + `collision_skin` as its contact candidates (a Verlet list, at most
-`max_contact_candidates`; an episode that overflows it is rejected), and the contact passes test only those. An
-episode's lists are rebuilt, from the positions the contact pass is about to test, once the displacements of its
-particles since the last rebuild span more than the skin (`SimConfig.rebuild_when_moved`, `candidates.rebuild_due`): no
-two particles can then have closed in by more than the skin, so the lists hold every pair within collision distance
-and the trajectories are bit-identical to lists rebuilt before every contact pass. Over the scripted episodes that
-takes ~3-4 rebuilds per control step in folds and ~10 in lifts (the draped and the lying parts move apart), against
-10 for the fixed cadence of every 4 substeps used before, which missed contacts in lifts (swinging layers closing
-faster than 0.75 m/s) and still rebuilt a cloth lying still. The grid: on CUDA (since 6855aee) a counting-sorted
-cell table of the due episodes' particles only, each pair tested once (`kernels/counting_grid.py`; 28,188 against
-22,851 env-steps/s at batch 4,096 on an H100). Before it, and still as `batch_grid="hash"`: one `wp.HashGrid` over the
-batch, built before every contact pass and queried for the episodes due, each cloth shifted by whole cells to its own
-region of the periodic grid (`grid_cloth_offsets`), which is sized to the batch (`hash_grid_dims`) so that cloths
-rarely share a cell; the query skips other episodes' points by index (an ungrouped grid: no binary search of (cell,
-episode) keys per cell, and half the sort). On the CPU a dense grid per episode, counting-sorted by one thread
-(`episode_grids`). Querying a hash grid every substep, as before the lists, was half of a CPU substep.
+Grasped vertices have inverse mass 0 and sit on the commanded path: at substep k of n at anchor + action * (k / n),
+so a control step ends exactly at anchor + action in float32. On CUDA the whole control step is captured once as a
+CUDA graph (`kernels/parallel.py`; candidates on a counting-sorted cell table, `kernels/counting_grid.py`, or one
+`wp.HashGrid` with `batch_grid="hash"`); on the CPU it is one launch, one thread per episode, visiting the same
+order (`kernels/serial.py`), bit-identical alone or in any batch.
 
-Grasped vertices have inverse mass 0 and sit on the commanded path: at substep k of n they are at
-anchor + action * (k / n), so at the end of the control step they are exactly anchor + action in float32.
-On CUDA the whole control step (rebuild decisions and grid rebuilds included) is captured once in a CUDA graph and
-replayed; on the CPU it is one launch, one thread per episode (`serial.control_step_serial`).
+Limitations: edges within 1-3 of a rigid pinch jam at the band's edge (the settle iterations resolve them; an
+episode that still breaks the validity checks is rejected, not written); the ground is a clamp, not a contact
+model; friction between layers is one coefficient; a cloth's candidate lists are bounded
+(`max_contact_candidates`, overflow rejects the episode).
+
+Quality is measured in results/sim-quality.md and results/sim-quality-heldout.md (`bench/quality/sim.py`), speed in
+results/bench-sim.md; docs/simulator.md describes the model stage by stage and the designs tried and not kept.
 """
 
 from __future__ import annotations
@@ -133,7 +49,7 @@ TETHER_REACH_MARGIN = 1e-5
 DISPLACEMENT_LANES = 32
 # The parallel schedule's candidate grids (ClothSolver batch_grid): one wp.HashGrid over the batch, or the
 # counting-sorted cell table of the due episodes (kernels.counting_grid), the default: it sorts only the particles
-# due (~1 episode in 8 per contact pass) and tests each pair once; bench/candidate_query.py times both.
+# due (~1 episode in 8 per contact pass) and tests each pair once; bench/profile/query.py times both.
 BATCH_GRIDS = ("hash", "counting")
 DEFAULT_BATCH_GRID = "counting"
 # The kernel modules a parallel control step launches from (what a CUDA graph capture must find loaded).
@@ -295,7 +211,7 @@ def hash_grid_dims(batch: int, cuda: bool) -> int:
 
     With the cloths spread over it (`grid_cloth_offsets`), a query meets other cloths' points in its 27 cells about
     in proportion to batch / cells, and the ungrouped query (`candidates.collect_candidates`) walks past each of them
-    (one index read). bench/sim_profile.py --query-work, the scripted episodes of the 40 x 40 cloth (64 of them tiled
+    (one index read). bench/profile/sim.py --query-work, the scripted episodes of the 40 x 40 cloth (64 of them tiled
     to the batch), per query against 51 own points: 18.5 other points at batch 1024 in 128^3 cells, 1.3 in 256^3;
     77 and 8.5 at batch 4096. Clearing the two cell tables moves 8 bytes per cell per build (134 MB at 256^3, ~5.5 GB
     per control step: an estimated ~2 ms on an H100, ~3 % of a step at batch 1024), less than those other points
@@ -361,72 +277,108 @@ class ClothSolver:
             raise ValueError(f"batch must be >= 1, got {batch}")
         self.template, self.config, self.batch = template, config, int(batch)
         self.device = resolve_device(device)
-        self.num_vertices = n = template.num_vertices
-        self.num_particles = p = n * self.batch
-        dt = config.substep_dt
-
-        pairs, kinds = constraint_pairs(template)
-        order, self.colour_ranges = colour_order(pairs, n)
-        pairs, kinds = pairs[order], kinds[order]
+        self.num_vertices = template.num_vertices
+        self.num_particles = self.num_vertices * self.batch
         rest = template.rest_positions.astype(np.float64)
+        rest_len, kinds = self._init_constraints(rest)
+        self._init_damping(rest_len, kinds)
+        self._init_long_range_limits()
+        self._init_strain_band(rest)
+        self._init_state()
+        cuda = wp.get_device(self.device).is_cuda
+        self._choose_grid(cuda, spread_grid, episode_grids, batch_grid)
+        if self.episode_grids:
+            self._init_episode_grids()
+        elif self.batch_grid == "counting":
+            self._init_counting_grid()
+        else:
+            self._init_hash_grid(cuda)
+        self._init_candidate_lists()
+        self._graph = None
+        self._launches: dict = {}
+        # CPU: one launch per control step (serial.control_step_serial, dense per-episode grids); CUDA (or one
+        # grouped hash grid): parallel launches per stage and colour.
+        self.serial = not cuda and self.episode_grids
+
+    def _array(self, values: np.ndarray, dtype) -> wp.array:
+        return wp.array(values, dtype=dtype, device=self.device)
+
+    def _init_constraints(self, rest: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The XPBD distance constraints in colour order; returns their rest lengths and kinds."""
+        config = self.config
+        pairs, kinds = constraint_pairs(self.template)
+        order, self.colour_ranges = colour_order(pairs, self.num_vertices)
+        pairs, kinds = pairs[order], kinds[order]
         rest_len = pair_distances(rest, pairs)
         compliance = np.array([config.stretch_compliance, config.shear_compliance, config.bend_compliance])[kinds]
         self.constraint_kinds = kinds
         self.constraint_pairs = pairs
-        long_pairs = template_long_range_pairs(template, tuple(config.long_range_hops))
-        long_order, self.long_ranges = colour_order(long_pairs, n)
-        long_pairs = long_pairs[long_order]
+        self.pair_i = self._array(pairs[:, 0].astype(np.int32), wp.int32)
+        self.pair_j = self._array(pairs[:, 1].astype(np.int32), wp.int32)
+        self.pair_rest = self._array(rest_len.astype(np.float32), wp.float32)
+        self.pair_alpha = self._array((compliance / config.substep_dt**2).astype(np.float32), wp.float32)
+        return rest_len, kinds
 
-        dev = self.device
-        self.pair_i = wp.array(pairs[:, 0].astype(np.int32), dtype=wp.int32, device=dev)
-        self.pair_j = wp.array(pairs[:, 1].astype(np.int32), dtype=wp.int32, device=dev)
-        self.pair_rest = wp.array(rest_len.astype(np.float32), dtype=wp.float32, device=dev)
-        self.pair_alpha = wp.array((compliance / dt**2).astype(np.float32), dtype=wp.float32, device=dev)
-        # Mesh-edge adjacency (CSR over template vertices, both directions) for the internal damping: the stretch
-        # edges span every in-plane direction; adding the shear and bend pairs doubled the cost for the same strain.
-        # Per entry 1 / rest length^2, per vertex the damping over its edge count (integrate.predict_particle).
-        edge_pairs = pairs[kinds == 0]
+    def _init_damping(self, rest_len: np.ndarray, kinds: np.ndarray) -> None:
+        """Mesh-edge adjacency (CSR over template vertices, both directions) for the internal damping: the stretch
+        edges span every in-plane direction; adding the shear and bend pairs doubled the cost for the same strain.
+        Per entry 1 / rest length^2, per vertex the damping over its edge count (integrate.predict_particle)."""
+        edge_pairs = self.constraint_pairs[kinds == 0]
         src = np.concatenate([edge_pairs[:, 0], edge_pairs[:, 1]])
         dst = np.concatenate([edge_pairs[:, 1], edge_pairs[:, 0]])
         csr = np.lexsort((dst, src))
-        offsets = np.zeros(n + 1, np.int64)
+        offsets = np.zeros(self.num_vertices + 1, np.int64)
         np.add.at(offsets, src + 1, 1)
-        self.nbr_offsets = wp.array(np.cumsum(offsets).astype(np.int32), dtype=wp.int32, device=dev)
-        self.nbr_index = wp.array(dst[csr].astype(np.int32), dtype=wp.int32, device=dev)
+        self.nbr_offsets = self._array(np.cumsum(offsets).astype(np.int32), wp.int32)
+        self.nbr_index = self._array(dst[csr].astype(np.int32), wp.int32)
         edge_rest = rest_len[kinds == 0]
-        self.nbr_inv_rest_sq = wp.array((1.0 / np.concatenate([edge_rest, edge_rest])[csr] ** 2).astype(np.float32),
-                                        dtype=wp.float32, device=dev)
+        self.nbr_inv_rest_sq = self._array((1.0 / np.concatenate([edge_rest, edge_rest])[csr] ** 2).astype(np.float32),
+                                           wp.float32)
         degree = offsets[1:]  # edges per vertex
-        share = np.where(degree > 0, config.internal_damping / np.maximum(degree, 1), 0.0)
-        self.damping_share = wp.array(share.astype(np.float32), dtype=wp.float32, device=dev)
-        self.uv = wp.array(template.uv, dtype=wp.vec2, device=dev)
-        self.long_i = wp.array(long_pairs[:, 0].astype(np.int32), dtype=wp.int32, device=dev)
-        self.long_j = wp.array(long_pairs[:, 1].astype(np.int32), dtype=wp.int32, device=dev)
-        self.long_max = wp.array(pair_distances(template.uv.astype(np.float64), long_pairs).astype(np.float32),
-                                 dtype=wp.float32, device=dev)
-        # Strain limiting (Provot 1995): the mesh edges again, coloured on their own, projected back to the band.
-        edges = template.edges.astype(np.int64)
-        edge_order, self.edge_ranges = colour_order(edges, n)
-        edges = edges[edge_order]
-        self.edge_i = wp.array(edges[:, 0].astype(np.int32), dtype=wp.int32, device=dev)
-        self.edge_j = wp.array(edges[:, 1].astype(np.int32), dtype=wp.int32, device=dev)
-        self.edge_rest = wp.array(pair_distances(rest, edges).astype(np.float32), dtype=wp.float32, device=dev)
-        self.vertex_inv_mass = (1.0 / lumped_masses(template, config.areal_density)).astype(np.float32)
+        share = np.where(degree > 0, self.config.internal_damping / np.maximum(degree, 1), 0.0)
+        self.damping_share = self._array(share.astype(np.float32), wp.float32)
 
-        zeros = np.zeros((p, 3), np.float32)
-        self.x = wp.array(zeros, dtype=wp.vec3, device=dev)
+    def _init_long_range_limits(self) -> None:
+        """Max-distance limits between vertices `long_range_hops` edges apart, at most their material distance."""
+        template = self.template
+        self.uv = self._array(template.uv, wp.vec2)
+        long_pairs = template_long_range_pairs(template, tuple(self.config.long_range_hops))
+        long_order, self.long_ranges = colour_order(long_pairs, self.num_vertices)
+        long_pairs = long_pairs[long_order]
+        self.long_i = self._array(long_pairs[:, 0].astype(np.int32), wp.int32)
+        self.long_j = self._array(long_pairs[:, 1].astype(np.int32), wp.int32)
+        self.long_max = self._array(pair_distances(template.uv.astype(np.float64), long_pairs).astype(np.float32),
+                                    wp.float32)
+
+    def _init_strain_band(self, rest: np.ndarray) -> None:
+        """Strain limiting (Provot 1995): the mesh edges again, coloured on their own, projected back to the band."""
+        edges = self.template.edges.astype(np.int64)
+        edge_order, self.edge_ranges = colour_order(edges, self.num_vertices)
+        edges = edges[edge_order]
+        self.edge_i = self._array(edges[:, 0].astype(np.int32), wp.int32)
+        self.edge_j = self._array(edges[:, 1].astype(np.int32), wp.int32)
+        self.edge_rest = self._array(pair_distances(rest, edges).astype(np.float32), wp.float32)
+        self.vertex_inv_mass = (1.0 / lumped_masses(self.template, self.config.areal_density)).astype(np.float32)
+
+    def _init_state(self) -> None:
+        """Per-particle and per-episode state: positions, velocities, the pinch, the action."""
+        p, b, dev = self.num_particles, self.batch, self.device
+        self.x = self._array(np.zeros((p, 3), np.float32), wp.vec3)
         self.x_tmp = wp.zeros_like(self.x)
         self.x_pred = wp.zeros_like(self.x)
         self.v = wp.zeros_like(self.x)
         self.anchor = wp.zeros_like(self.x)
         self.inv_mass = wp.zeros(p, dtype=wp.float32, device=dev)
-        self.grasp_index = wp.full(self.batch, -1, dtype=wp.int32, device=dev)
+        self.grasp_index = wp.full(b, -1, dtype=wp.int32, device=dev)
         self.max_grasped = 1
-        self.pinch_offset = wp.zeros(self.batch, dtype=wp.vec3, device=dev)  # tethers.tether_bounds, at reset
+        self.pinch_offset = wp.zeros(b, dtype=wp.vec3, device=dev)  # tethers.tether_bounds, at reset
         self.tether_reach = wp.zeros(p, dtype=wp.float32, device=dev)
-        self.action = wp.zeros(self.batch, dtype=wp.vec3, device=dev)
-        self.cell_size = config.collision_distance + config.collision_skin
-        cuda = wp.get_device(dev).is_cuda
+        self.action = wp.zeros(b, dtype=wp.vec3, device=dev)
+
+    def _choose_grid(self, cuda: bool, spread_grid: bool | None, episode_grids: bool | None,
+                     batch_grid: str | None) -> None:
+        """Where a rebuild finds the candidates (see __init__'s options and their defaults)."""
+        self.cell_size = self.config.collision_distance + self.config.collision_skin
         self.grid = None
         self.episode_grids = (not cuda) if episode_grids is None else bool(episode_grids)
         self.batch_grid = DEFAULT_BATCH_GRID if batch_grid is None else batch_grid
@@ -435,43 +387,54 @@ class ClothSolver:
         if self.episode_grids:
             self.batch_grid = "none"
         self.spread_grid = (cuda if spread_grid is None else bool(spread_grid)) and not self.episode_grids
-        if self.episode_grids:
-            # Dense per-episode grids sorted by one thread per episode (candidates.collect_candidates_serial); each
-            # rebuild clears only the cells its bounding box needs, at most D^3 per episode.
-            cells = EPISODE_GRID_DIM**3
-            self.cell_start = wp.zeros(self.batch * (cells + 1), dtype=wp.int32, device=dev)
-            self.cell_fill = wp.zeros(self.batch * cells, dtype=wp.int32, device=dev)
-            self.sorted_particle = wp.zeros(p, dtype=wp.int32, device=dev)
-            self.particle_cell = wp.zeros(p, dtype=wp.int32, device=dev)
-            self.grid_cells = cells * self.batch  # an upper bound for the traffic model
-        elif self.batch_grid == "counting":
-            # Per episode a power of two >= its particles of slots (>= ~3 per occupied cell: few cells share one).
-            self.episode_slots = 1 << max(4, (n - 1).bit_length())
-            self.slot_mask = self.episode_slots - 1
-            slots = self.episode_slots * self.batch
-            self.grid_cells = slots
-            self.cell_count = wp.zeros(slots, dtype=wp.int32, device=dev)  # zero between rebuilds
-            self.cell_start = wp.zeros(slots, dtype=wp.int32, device=dev)
-            self.particle_slot = wp.zeros(p, dtype=wp.int32, device=dev)
-            self.particle_rank = wp.zeros(p, dtype=wp.int32, device=dev)
-            self.sorted_particle = wp.zeros(p, dtype=wp.int32, device=dev)
-            self.sorted_x = wp.zeros(p, dtype=wp.vec3, device=dev)
-            self.sorted_uv = wp.zeros(p, dtype=wp.vec2, device=dev)
-            self.episode_fill = wp.zeros(self.batch, dtype=wp.int32, device=dev)  # zero between rebuilds
-            # serial.control_step_serial's dense-grid scratch, unused here
-            self.cell_fill = self.particle_cell = wp.zeros(1, dtype=wp.int32, device=dev)
-        else:
-            dim = hash_grid_dims(self.batch, cuda)
-            self.grid = wp.HashGrid(dim, dim, dim, device=dev)
-            self.grid.reserve(p)
-            self.grid_cells = dim**3
-            self.grid_points = wp.zeros_like(self.x)  # x + cloth_offset, what the grid is built from
-            # serial.control_step_serial's dense-grid scratch, unused here (the hash grid rebuilds on the host)
-            self.cell_start = self.cell_fill = self.sorted_particle = self.particle_cell = wp.zeros(
-                1, dtype=wp.int32, device=dev)
-            offsets = (grid_cloth_offsets(self.batch, self.cell_size, (dim, dim, dim)) if self.spread_grid
-                       else np.zeros((self.batch, 3), np.float32))
-            self.cloth_offset = wp.array(offsets, dtype=wp.vec3, device=dev)
+
+    def _init_episode_grids(self) -> None:
+        """Dense per-episode grids sorted by one thread per episode (candidates.collect_candidates_serial); each
+        rebuild clears only the cells its bounding box needs, at most D^3 per episode."""
+        p, dev = self.num_particles, self.device
+        cells = EPISODE_GRID_DIM**3
+        self.cell_start = wp.zeros(self.batch * (cells + 1), dtype=wp.int32, device=dev)
+        self.cell_fill = wp.zeros(self.batch * cells, dtype=wp.int32, device=dev)
+        self.sorted_particle = wp.zeros(p, dtype=wp.int32, device=dev)
+        self.particle_cell = wp.zeros(p, dtype=wp.int32, device=dev)
+        self.grid_cells = cells * self.batch  # an upper bound for the traffic model
+
+    def _init_counting_grid(self) -> None:
+        """Per episode a power of two >= its particles of slots (>= ~3 per occupied cell: few cells share one)."""
+        p, dev = self.num_particles, self.device
+        self.episode_slots = 1 << max(4, (self.num_vertices - 1).bit_length())
+        self.slot_mask = self.episode_slots - 1
+        slots = self.episode_slots * self.batch
+        self.grid_cells = slots
+        self.cell_count = wp.zeros(slots, dtype=wp.int32, device=dev)  # zero between rebuilds
+        self.cell_start = wp.zeros(slots, dtype=wp.int32, device=dev)
+        self.particle_slot = wp.zeros(p, dtype=wp.int32, device=dev)
+        self.particle_rank = wp.zeros(p, dtype=wp.int32, device=dev)
+        self.sorted_particle = wp.zeros(p, dtype=wp.int32, device=dev)
+        self.sorted_x = wp.zeros(p, dtype=wp.vec3, device=dev)
+        self.sorted_uv = wp.zeros(p, dtype=wp.vec2, device=dev)
+        self.episode_fill = wp.zeros(self.batch, dtype=wp.int32, device=dev)  # zero between rebuilds
+        # serial.control_step_serial's dense-grid scratch, unused here
+        self.cell_fill = self.particle_cell = wp.zeros(1, dtype=wp.int32, device=dev)
+
+    def _init_hash_grid(self, cuda: bool) -> None:
+        """One `wp.HashGrid` over the batch, each cloth shifted to its own cells where `spread_grid`."""
+        dev = self.device
+        dim = hash_grid_dims(self.batch, cuda)
+        self.grid = wp.HashGrid(dim, dim, dim, device=dev)
+        self.grid.reserve(self.num_particles)
+        self.grid_cells = dim**3
+        self.grid_points = wp.zeros_like(self.x)  # x + cloth_offset, what the grid is built from
+        # serial.control_step_serial's dense-grid scratch, unused here (the hash grid rebuilds on the host)
+        self.cell_start = self.cell_fill = self.sorted_particle = self.particle_cell = wp.zeros(
+            1, dtype=wp.int32, device=dev)
+        offsets = (grid_cloth_offsets(self.batch, self.cell_size, (dim, dim, dim)) if self.spread_grid
+                   else np.zeros((self.batch, 3), np.float32))
+        self.cloth_offset = self._array(offsets, wp.vec3)
+
+    def _init_candidate_lists(self) -> None:
+        """The Verlet lists, their rebuild bookkeeping and the settle iterations' state."""
+        config, p, b, dev = self.config, self.num_particles, self.batch, self.device
         k = config.max_contact_candidates
         self.candidates = wp.zeros(p * k, dtype=wp.int32, device=dev)  # (P, K) flat
         self.candidate_count = wp.zeros(p, dtype=wp.int32, device=dev)
@@ -480,18 +443,13 @@ class ClothSolver:
         self.settle_strain_limit = config.strain_limit * SETTLE_BAND
         self.settle_contact_activation = config.collision_distance * (1.0 - SETTLE_CONTACT_TOLERANCE)
         self.x_ref = wp.zeros_like(self.x)  # the positions each episode's lists were built from
-        self.stale = wp.ones(self.batch, dtype=wp.int32, device=dev)  # lists predating the episode: rebuild first
-        self.rebuild_count = wp.zeros(self.batch, dtype=wp.int32, device=dev)
-        self.rebuild_flag = wp.zeros(self.batch, dtype=wp.int32, device=dev)  # parallel schedule: rebuild now
-        self.settling = wp.ones(self.batch, dtype=wp.int32, device=dev)  # parallel settle: not yet at rest
-        self.settle_moved = wp.zeros(self.batch, dtype=wp.int32, device=dev)  # ... moved in this iteration
-        self.bound_lo = wp.zeros(self.batch * DISPLACEMENT_LANES, dtype=wp.vec3, device=dev)
+        self.stale = wp.ones(b, dtype=wp.int32, device=dev)  # lists predating the episode: rebuild first
+        self.rebuild_count = wp.zeros(b, dtype=wp.int32, device=dev)
+        self.rebuild_flag = wp.zeros(b, dtype=wp.int32, device=dev)  # parallel schedule: rebuild now
+        self.settling = wp.ones(b, dtype=wp.int32, device=dev)  # parallel settle: not yet at rest
+        self.settle_moved = wp.zeros(b, dtype=wp.int32, device=dev)  # ... moved in this iteration
+        self.bound_lo = wp.zeros(b * DISPLACEMENT_LANES, dtype=wp.vec3, device=dev)
         self.bound_hi = wp.zeros_like(self.bound_lo)
-        self._graph = None
-        self._launches: dict = {}
-        # CPU: one launch per control step (serial.control_step_serial, dense per-episode grids); CUDA (or one
-        # grouped hash grid): parallel launches per stage and colour.
-        self.serial = not cuda and self.episode_grids
 
     # --------------------------------------------------------------------------------------------
 
@@ -538,7 +496,7 @@ class ClothSolver:
             if self._graph is None:
                 try:
                     # Load exactly the modules the step launches: force_module_load would load every Warp module
-                    # the process has imported, e.g. all of Newton's beside bench/peers.py (minutes of compiling).
+                    # the process has imported, e.g. all of Newton's beside bench/peers/ (minutes of compiling).
                     for module in CAPTURED_MODULES:
                         wp.load_module(module, device=self.device)
                     with wp.ScopedCapture(device=self.device, force_module_load=False) as capture:
