@@ -22,7 +22,7 @@ import torch
 from bench.provenance import write_results
 from bench.sdpa import SDPA_BACKENDS, sdpa_backend
 from bench.synthetic import synthetic_windows
-from bench.train_profile import kernel_markdown, kernel_table
+from bench.profile.train import kernel_markdown, kernel_table
 from clothsim.template import grid_template
 from models.decoder import future_displacements
 from models.dit.flops import count_flops

@@ -1,7 +1,7 @@
 """Training throughput per model: samples/s of the trainer's own optimizer steps, plain, compiled and graphed.
 
-    python bench/train.py --device cpu            # the h100 config's models on the 40 x 40 cloth, small batches
-    python bench/train.py --device cuda --batch 64 256 --modes plain compiled graphed compiled+graphed
+    python -m bench.train --device cpu            # the h100 config's models on the 40 x 40 cloth, small batches
+    python -m bench.train --device cuda --batch 64 256 --modes plain compiled graphed compiled+graphed
 
 One step is `pipeline.train_step`'s, as `mpd train` runs it: gather the batch from device-resident windows, forward
 under bf16 autocast (CUDA), backward, clip the gradient norm, fused AdamW, EMA. "plain" is the eager `PlainStep`,
@@ -18,25 +18,23 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import sys
 import time
 from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from bench.provenance import device_name, write_results
+from bench.sdpa import SDPA_BACKENDS, sdpa_backend
+from bench.synthetic import synthetic_windows
+from models.decoder import future_displacements
+from models.dit.flops import count_flops
+from models.graph import MeshGraph
+from pipeline.config import load_config, make_template
+from pipeline.stages import build_model
+from pipeline.train_step import GraphedStep, PlainStep, autocast_for, make_optimizer, set_capturable
+from pipeline.trainer import COMPILE_MODES, COMPILE_SCOPES, EMA, LossModule, compiled_forward
 
-from bench.provenance import device_name, write_results  # noqa: E402
-from bench.sdpa import SDPA_BACKENDS, sdpa_backend  # noqa: E402
-from bench.synthetic import synthetic_windows  # noqa: E402
-from models.decoder import future_displacements  # noqa: E402
-from models.dit.flops import count_flops  # noqa: E402
-from models.graph import MeshGraph  # noqa: E402
-from pipeline.config import load_config, make_template  # noqa: E402
-from pipeline.stages import build_model  # noqa: E402
-from pipeline.train_step import GraphedStep, PlainStep, autocast_for, make_optimizer, set_capturable  # noqa: E402
-from pipeline.trainer import COMPILE_MODES, COMPILE_SCOPES, EMA, LossModule, compiled_forward  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 # Dense bf16 tensor-core peaks (FLOP/s) by device-name fragment, for the utilisation column.
 BF16_PEAK = {"H100": 989e12, "H200": 989e12, "A100": 312e12}

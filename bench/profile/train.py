@@ -1,7 +1,7 @@
 """Where a training step's GPU time goes: device time per CUDA kernel of one model's optimizer step.
 
-    python bench/train_profile.py --device cuda --model prior --batch 256
-    python bench/train_profile.py --device cuda --model residual --batch 256 --mode compiled+graphed
+    python -m bench.profile.train --device cuda --model prior --batch 256
+    python -m bench.profile.train --device cuda --model residual --batch 256 --mode compiled+graphed
 
 Builds the step exactly as bench/train.py times it (the trainer's step in one of its modes, on synthetic windows),
 warms it up, then records `--steps` steps with torch.profiler and sums self device time by kernel name. Prints the table and writes it
@@ -18,13 +18,12 @@ from pathlib import Path
 import torch
 from torch.profiler import ProfilerActivity, profile
 
-ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
+from bench.provenance import write_results
+from bench.train import MODES, trainer_step
+from models.graph import MeshGraph
+from pipeline.config import load_config, make_template
 
-from bench.provenance import write_results  # noqa: E402
-from bench.train import MODES, trainer_step  # noqa: E402
-from models.graph import MeshGraph  # noqa: E402
-from pipeline.config import load_config, make_template  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]
 
 TITLE = "# Training step: device time per kernel"
 
