@@ -19,10 +19,10 @@ from pathlib import Path
 
 import torch
 
+from bench.profile.train import kernel_markdown, kernel_table
 from bench.provenance import write_results
 from bench.sdpa import SDPA_BACKENDS, sdpa_backend
 from bench.synthetic import synthetic_windows
-from bench.profile.train import kernel_markdown, kernel_table
 from clothsim.template import grid_template
 from models.decoder import future_displacements
 from models.dit.flops import count_flops

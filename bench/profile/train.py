@@ -56,7 +56,8 @@ def main() -> int:
     parser.add_argument("--model", default="prior", choices=["prior", "residual", "ddpm"])
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--steps", type=int, default=3, help="profiled steps")
-    parser.add_argument("--mode", default="plain", choices=MODES, help="the step's mode (bench/train.py)")
+    parser.add_argument("--mode", default="plain", choices=MODES,
+                        help="the step's mode (bench/train.py); a replayed graph's kernels are not listed, only its time")
     parser.add_argument("--top", type=int, default=25)
     parser.add_argument("--out", type=Path, default=ROOT / "results" / "profile-train.md")
     args = parser.parse_args()
