@@ -2,13 +2,18 @@
 
 generate -> split -> train -> rollout -> evaluate -> report, each a command; `mpd run --config X` chains them.
 Imports of the layers happen inside the commands so `mpd --help` stays instant.
-User mistakes (ValueError / FileNotFoundError from any layer) become one line on stderr and exit code 2.
+Every failure is one `error:` line on stderr (`failure_line`): a mistake in the input (ValueError / FileNotFoundError
+from any layer, a bad option) exits 2, the machine refusing (no space, no permission, a file-size limit) or an
+unexpected failure exits 1, Ctrl-C exits 130 with how to continue. MPD_DEBUG=1 shows the traceback instead.
 """
 
 from __future__ import annotations
 
+import errno
 import functools
+import logging
 import os
+import shutil
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -20,7 +25,33 @@ import typer
 # own default would be ~/.cache/warp). An explicit WARP_CACHE_PATH wins.
 os.environ.setdefault("WARP_CACHE_PATH", str(Path.home() / ".cache" / "meshpriordit" / "warp"))
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="MeshPriorDiT: action-conditioned cloth dynamics.")
+
+
+class PlainErrorGroup(typer.core.TyperGroup):
+    """The top-level group: a bad option or argument is one `error:` line (exit 2), not Typer's boxed panel."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        from typer._click.exceptions import ClickException, NoArgsIsHelpError
+
+        try:
+            code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except NoArgsIsHelpError as exc:  # `mpd` or `mpd train` alone: the help, as Typer shows it
+            typer.echo(exc.ctx.get_help() if exc.ctx is not None else str(exc), err=True)
+            code = 2
+        except ClickException as exc:
+            where = getattr(getattr(exc, "ctx", None), "command_path", None) or "mpd"
+            typer.secho(f"error: {exc.format_message().rstrip('.')} (`{where} --help` lists the options)",
+                        fg=typer.colors.RED, err=True)
+            code = exc.exit_code
+        except typer.Abort:
+            code = 130
+        if not standalone_mode:
+            return code
+        sys.exit(code if isinstance(code, int) else 0)
+
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, cls=PlainErrorGroup,
+                  help="MeshPriorDiT: action-conditioned cloth dynamics.")
 sim_app = typer.Typer(no_args_is_help=True, help="The Warp cloth simulator.")
 data_app = typer.Typer(no_args_is_help=True, help="Inspect and validate datasets.")
 train_app = typer.Typer(no_args_is_help=True, help="Train a model (single process or torchrun/DDP).")
@@ -35,17 +66,79 @@ F = TypeVar("F", bound=Callable)
 #                                      Error handling
 # ------------------------------------------------------------------------------------------------
 
+EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED = 1, 2, 130
+
+# What an OSError's errno means for the user, and what to do; {f} is the file it names.
+OS_CAUSES = {
+    errno.ENOSPC: "no space left on device writing {f}",
+    errno.EDQUOT: "disk quota exceeded writing {f}",
+    errno.EFBIG: "file too large writing {f} (the file-size limit, `ulimit -f`)",
+    errno.EACCES: "permission denied: {f}",
+    errno.EPERM: "permission denied: {f}",
+    errno.EROFS: "read-only file system: {f}",
+}
+INTERRUPTED = ("interrupted: run the same command again to continue (`mpd generate` and `mpd run` pick up where "
+               "they stopped; `mpd train <kind> --resume` continues from the last checkpoint)")
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _free_space(path: str) -> str:
+    """' (N MiB free on <dir>)' for the nearest existing directory of `path`, or '' where it cannot be read."""
+    directory = Path(path).absolute().parent
+    while not directory.exists() and directory != directory.parent:
+        directory = directory.parent
+    try:
+        free = shutil.disk_usage(directory).free
+    except OSError:
+        return ""
+    return f" ({free / 2**20:,.1f} MiB free on {directory})"
+
+
+def failure_line(exc: BaseException) -> tuple[int, str]:
+    """(exit code, the one line) for any exception a command raises."""
+    if isinstance(exc, KeyboardInterrupt):
+        return EXIT_INTERRUPTED, INTERRUPTED
+    if isinstance(exc, OSError) and exc.errno is not None:
+        name = str(exc.filename) if exc.filename is not None else None
+        cause = OS_CAUSES.get(exc.errno)
+        if cause is None:
+            cause = f"{exc.strerror or _first_line(exc)}: {{f}}"
+        line = cause.format(f=name) if name else cause.replace(" writing {f}", "").replace(": {f}", "")
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT) and name:
+            line += _free_space(name)
+        return EXIT_FAILED, line
+    if isinstance(exc, (ValueError, OSError)):  # our own one-line messages (ValueError, FileNotFoundError, ...)
+        return EXIT_INPUT, _first_line(exc)
+    if isinstance(exc, MemoryError):
+        return EXIT_FAILED, f"out of memory{': ' + str(exc) if str(exc) else ''}"
+    if isinstance(exc, RuntimeError) and "unexpected pos" in str(exc):  # torch's zip writer: a write() failed
+        return EXIT_FAILED, f"a checkpoint write failed (no space left or a file-size limit?): {_first_line(exc)}"
+    return EXIT_FAILED, f"{type(exc).__name__}: {_first_line(exc)} (MPD_DEBUG=1 shows the traceback)"
+
+
 def user_errors(fn: F) -> F:
-    """Turn a user mistake into `error: <one line>` and exit 2; real bugs still raise with a traceback."""
+    """Turn any failure of a command into `error: <one line>` and its exit code (`failure_line`); with
+    MPD_DEBUG=1 the exception propagates with its traceback."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
-        except (ValueError, FileNotFoundError, FileExistsError, NotADirectoryError) as exc:
-            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            typer.secho(f"error: {msg}", fg=typer.colors.RED, err=True)
-            raise typer.Exit(code=2) from None
+        except (typer.Exit, typer.Abort, SystemExit):
+            raise
+        except BaseException as exc:
+            if os.environ.get("MPD_DEBUG", "") not in ("", "0"):
+                raise
+            code, line = failure_line(exc)
+            # zarr's event-loop thread may still hold writes that the failure cut short; their "task was destroyed"
+            # notes at exit would bury the one line.
+            logging.getLogger("asyncio").setLevel(logging.CRITICAL)
+            typer.secho(f"error: {line}", fg=typer.colors.RED, err=True)
+            raise typer.Exit(code=code) from None
 
     return wrapper  # type: ignore[return-value]
 

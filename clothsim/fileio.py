@@ -25,6 +25,11 @@ def write_atomically(path: str | os.PathLike, write: Callable[[Path], object]) -
     try:
         write(tmp)
         os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        if exc.filename in (None, str(tmp), tmp):  # a failed write() names no file, or only the temporary one
+            raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
+        raise
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -39,6 +44,8 @@ def _create_sibling(path: Path) -> Path:
             os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))  # the umask applies, as for open()
         except FileExistsError:
             continue
+        except OSError as exc:  # no space, no permission: name the file asked for, not the temporary one
+            raise OSError(exc.errno, exc.strerror, str(path)) from None
         return tmp
     raise FileExistsError(f"could not create a temporary file beside {path}")
 

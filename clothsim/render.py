@@ -419,5 +419,6 @@ def render_gif(panels: Sequence[tuple[str, np.ndarray]], template: Template, gra
 
     comment = json.dumps(metadata, sort_keys=True, default=str) if metadata else None
     extra = {"comment": comment} if comment else {}
-    return write_atomically(out_path, lambda tmp: iio.imwrite(
-        tmp, np.stack(frames), extension=".gif", duration=1000.0 / fps, loop=0, **extra))
+    # Encoded in memory, then written: a failed write (no space) leaves no half-closed encoder to retry it at exit.
+    data = iio.imwrite("<bytes>", np.stack(frames), extension=".gif", duration=1000.0 / fps, loop=0, **extra)
+    return write_atomically(out_path, lambda tmp: tmp.write_bytes(data))

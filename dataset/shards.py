@@ -90,10 +90,14 @@ def write_episode_group(path: Path, episodes: Episodes, attrs: dict[str, Any]) -
     """Write a whole group atomically: build it beside `path`, mark it complete, then rename it into place."""
     _, t, n, _ = episodes.positions.shape
     tmp = temp_path(path)
-    group = create_episode_group(tmp, len(episodes), t, n, attrs)
-    if len(episodes):
-        write_rows(group, 0, episodes)
-    mark_complete(group)
+    try:
+        group = create_episode_group(tmp, len(episodes), t, n, attrs)
+        if len(episodes):
+            write_rows(group, 0, episodes)
+        mark_complete(group)
+    except OSError as exc:  # zarr's chunk writes name no file: name the store (and free what was written)
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
     publish(tmp, path)
 
 

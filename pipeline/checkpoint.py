@@ -23,8 +23,21 @@ MODEL_KINDS = ("prior", "residual", "ddpm")
 
 
 def save_atomic(obj: Any, path: str | Path) -> Path:
-    """torch.save to a temp file in the same directory, then os.replace: a crash never leaves half a file."""
-    return write_atomically(path, lambda tmp: torch.save(obj, tmp))
+    """torch.save to a temp file in the same directory, then os.replace: a crash never leaves half a file.
+
+    torch.save writes through an open Python file, so a failed write surfaces as the OSError behind it (no space
+    left, file-size limit) rather than the zip writer's "unexpected pos" RuntimeError, which never says why."""
+
+    def save(tmp: Path) -> None:
+        with open(tmp, "wb") as fh:
+            try:
+                torch.save(obj, fh)
+            except RuntimeError as exc:
+                if isinstance(exc.__context__, OSError):
+                    raise exc.__context__ from None
+                raise
+
+    return write_atomically(path, save)
 
 
 def load_file(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
