@@ -16,10 +16,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from pipeline.config import config_to_dict, load_config, make_template
+from pipeline.config import load_config, make_template
 from pipeline.context import RunContext, open_run
 from pipeline.fingerprint import (
-    checkpoint_mismatches,
     differences,
     expected_generation_params,
     expected_split_params,
@@ -44,8 +43,7 @@ def pipeline_stages(ctx: RunContext) -> list[Stage]:
     from clothsim.fileio import read_json
     from dataset.generate import generate
     from dataset.split import split
-    from pipeline.checkpoint import load_file
-    from pipeline.stages import is_trained, stage_inputs, train_stage
+    from pipeline.stages import checkpoint_problems, is_trained, train_stage
 
     cfg, run_dir = ctx.cfg, ctx.run_dir
     raw, splits, results = run_dir / "data" / "raw", ctx.split_dir, ctx.results_dir
@@ -91,11 +89,8 @@ def pipeline_stages(ctx: RunContext) -> list[Stage]:
     for kind in ("prior", "residual", "ddpm"):
         folder = run_dir / "checkpoints" / kind
 
-        def train_stale(kind=kind, folder=folder) -> list[str]:
-            if not (folder / "last.pt").is_file():  # only resume.pt: killed before the first export; resume it
-                return []
-            return checkpoint_mismatches(load_file(folder / "last.pt"), folder / "last.pt", kind,
-                                         stage_inputs(run_dir, kind), config_to_dict(cfg))
+        def train_stale(kind=kind) -> list[str]:  # only resume.pt: killed before the first export; resume it
+            return checkpoint_problems(run_dir, kind, cfg)
 
         def run_train(fresh: bool, kind=kind, folder=folder) -> None:
             resume = not fresh and (folder / "resume.pt").is_file()
@@ -134,6 +129,16 @@ def pipeline_stages(ctx: RunContext) -> list[Stage]:
     return stages
 
 
+def stage_problems(stage: Stage) -> list[str]:
+    """Why a stage's existing artifact cannot be skipped: made from another config or inputs (`stage.stale`), or a
+    file of it damaged or of another kind (the one line its reader raises), which --force redoes like any other."""
+    try:
+        return stage.stale()
+    except (ValueError, OSError) as exc:
+        text = str(exc).strip()
+        return [f"damaged or foreign: {text.splitlines()[0] if text else type(exc).__name__}"]
+
+
 def run_all(config: str, overrides: list[str], run_dir: Path | None, device: str | None,
             until: str | None = None, force: bool = False) -> Path:
     """Every stage in order (or up to and including `until`), skipping those whose artifact matches; returns the
@@ -158,7 +163,7 @@ def run_all(config: str, overrides: list[str], run_dir: Path | None, device: str
         stages = stages[: names.index(until) + 1]
     for stage in stages:
         exists = stage.exists()
-        reasons = stage.stale() if exists else []
+        reasons = stage_problems(stage) if exists else []
         if reasons and stage.precious and not force:
             raise ValueError(f"stage {stage.name!r}: {stage.artifact} does not match this run: {'; '.join(reasons)}; "
                              f"pass --force to redo it and the stages after it, or use another --run-dir")

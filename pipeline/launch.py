@@ -23,7 +23,7 @@ CHILD_ENV = {"NCCL_NVLS_ENABLE": "0"}
 def torchrun_argv(kind: str, config: str, overrides: list[str], run_dir: str | Path, gpus: int, nnodes: int = 1,
                   node_rank: int = 0, master_addr: str = "127.0.0.1", master_port: int = 29500,
                   resume: bool = False, cache_prior: bool = False, python: str = sys.executable,
-                  init_from: str | Path | None = None, stop_after_s: float = 0.0) -> list[str]:
+                  init_from: str | Path | None = None, stop_after_s: float = 0.0, force: bool = False) -> list[str]:
     """The torchrun command line for `gpus` GPUs in total over `nnodes` nodes (pure: no side effects)."""
     if kind not in MODEL_KINDS:
         raise ValueError(f"unknown model kind {kind!r}; expected one of {', '.join(MODEL_KINDS)}")
@@ -45,6 +45,8 @@ def torchrun_argv(kind: str, config: str, overrides: list[str], run_dir: str | P
         argv += ["--set", item]
     if resume:
         argv.append("--resume")
+    if force:
+        argv.append("--force")
     if cache_prior:
         argv.append("--cache-prior")
     if init_from is not None:
@@ -69,7 +71,6 @@ def train_command(kind: str, config: str, overrides: list[str], run_dir: Path | 
         checkpoint_dir,
         checkpoint_path,
         claim_checkpoint_dir,
-        discard_checkpoints,
         train_stage,
     )
 
@@ -90,11 +91,9 @@ def train_command(kind: str, config: str, overrides: list[str], run_dir: Path | 
     if gpus > 1 or nnodes > 1:
         argv = torchrun_argv(kind, config, overrides, run, gpus, nnodes, node_rank, master_addr, master_port,
                              resume=resume, cache_prior=cache_prior, init_from=init_from,
-                             stop_after_s=stop_after_s)
+                             stop_after_s=stop_after_s, force=force)
         require_gpus(gpus // nnodes, gpus, nnodes)  # before torchrun: its failure is a page of tracebacks per rank
-        claim_checkpoint_dir(checkpoint_dir(run, kind), kind, resume, force)  # here: the ranks never see --force
-        if force:
-            discard_checkpoints(checkpoint_dir(run, kind))
+        claim_checkpoint_dir(checkpoint_dir(run, kind), kind, resume, force)  # refused before any rank starts
         rc = subprocess.run(argv, env={**os.environ, **CHILD_ENV}).returncode
         if rc != 0:
             raise SystemExit(rc)
@@ -128,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", dest="overrides", action="append", default=[])
     parser.add_argument("--run-dir", required=True)
     parser.add_argument("--resume", action="store_true")
+    parser.add_argument("--force", action="store_true")
     parser.add_argument("--cache-prior", action="store_true")
     parser.add_argument("--init-from", default=None)
     parser.add_argument("--stop-after", type=float, default=0.0)
@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = load_config(args.config, args.overrides)
         train_stage(cfg, Path(args.run_dir), args.kind, resume=args.resume, cache_prior=args.cache_prior,
-                    init_from=args.init_from, stop_after_s=args.stop_after)
+                    init_from=args.init_from, stop_after_s=args.stop_after, force=args.force)
     except (ValueError, FileNotFoundError) as exc:
         if int(os.environ.get("RANK", "0")) == 0:  # every rank hits the same user error: one of them says it
             print(f"error: {str(exc).strip().splitlines()[0]}", file=sys.stderr)

@@ -7,6 +7,8 @@ Workspace). `load_trained` is the one way a trained model comes back (template h
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +29,7 @@ from pipeline.distributed import DistContext, cleanup_distributed, init_distribu
 from pipeline.fingerprint import (
     check_checkpoint_inputs,
     check_template,
+    checkpoint_mismatches,
     digest,
     file_digest,
     model_mismatches,
@@ -123,8 +126,59 @@ def model_from_checkpoint(ckpt: dict, path: str | Path, kind: str, graph: MeshGr
     """The `kind` model of a loaded checkpoint in eval mode, built from the config it stores (EMA weights when kept
     and `ema`). No check of what it was trained on: `load_trained` makes those for a run's checkpoints."""
     model = build_model(kind, dataclass_from_dict(ExperimentConfig, ckpt["config"]), graph.to(device))
+    problem = weights_mismatch(checkpoint_weights(ckpt, path, ema), model, path, kind)
+    if problem:
+        raise ValueError(problem)
     model.load_state_dict(checkpoint_weights(ckpt, path, ema))
     return model.to(device).eval().requires_grad_(False)
+
+
+def weights_mismatch(weights: dict, model: nn.Module, path: str | Path, kind: str) -> str | None:
+    """Why the state dict `weights` from `path` cannot be loaded into `model` (missing, extra or differently shaped
+    entries), in one line; None when it fits."""
+    if not isinstance(weights, dict):
+        return f"{path} holds no {kind} weights"
+    reference = model.state_dict()
+    wrong = sorted(set(reference) ^ set(weights)) + sorted(
+        k for k in set(reference) & set(weights)
+        if not torch.is_tensor(weights[k]) or tuple(weights[k].shape) != tuple(reference[k].shape))
+    if not wrong:
+        return None
+    more = f" and {len(wrong) - 1} more" if len(wrong) > 1 else ""
+    return f"{path} does not fit this {kind} model (another model or size): {wrong[0]}{more}"
+
+
+def resume_mismatch(path: Path, kind: str, model: nn.Module) -> str | None:
+    """Why `path` (a resume.pt) cannot continue a `kind` run of `model`: another kind's state, other weights, or a
+    file that is not one (load_file's one line). None when it can."""
+    try:
+        state = load_file(path)
+    except ValueError as exc:
+        return str(exc)
+    if state.get("kind") != kind:
+        return f"{path} holds the resume state of a {state.get('kind')!r} run, expected {kind!r}"
+    return weights_mismatch(state.get("model"), model, path, kind)
+
+
+def checkpoint_problems(run_dir: Path, kind: str, config: ExperimentConfig) -> list[str]:
+    """What `mpd run` finds wrong with a stage's checkpoints before it skips or resumes them, as the stage's own
+    commands would find it: a damaged or foreign file (another kind, template or model size), or one trained on
+    other inputs or settings than this run's. [] = fit to use."""
+    folder = checkpoint_dir(run_dir, kind)
+    graph = MeshGraph.from_template(load_split_template(splits_dir(run_dir)))
+    problems = []
+    if (folder / "last.pt").is_file():
+        path = folder / "last.pt"
+        try:
+            ckpt = load_model_checkpoint(path, kind, graph.template_hash)
+            problems += checkpoint_mismatches(ckpt, path, kind, stage_inputs(run_dir, kind), config_to_dict(config))
+            model_from_checkpoint(ckpt, path, kind, graph)
+        except ValueError as exc:
+            problems.append(str(exc))
+    if (folder / "resume.pt").is_file() and not problems:
+        problem = resume_mismatch(folder / "resume.pt", kind, build_model(kind, config, graph))
+        problems += [problem] if problem else []
+    return problems
 
 
 def checkpoint_weights(ckpt: dict, path: str | Path, ema: bool = True) -> dict:
@@ -426,8 +480,8 @@ def train_stage(exp_cfg: ExperimentConfig, run_dir: str | Path, kind: str, resum
 
 
 def claim_checkpoint_dir(out_dir: Path, kind: str, resume: bool, force: bool) -> None:
-    """Refuse to overwrite a stage's checkpoints unless resuming them (`resume`) or replacing them (`force`; then
-    `discard_checkpoints` removes them once the new run is about to start)."""
+    """Refuse to overwrite a stage's checkpoints unless resuming them (`resume`) or replacing them (`force`; the new
+    run then trains in `replacement_dir` and `replace_checkpoints` swaps it in only once it has ended)."""
     if resume and force:
         raise ValueError("--resume continues the existing run and --force replaces it: pass one of them")
     existing = [out_dir / name for name in ("last.pt", "resume.pt") if (out_dir / name).is_file()]
@@ -440,10 +494,28 @@ def claim_checkpoint_dir(out_dir: Path, kind: str, resume: bool, force: bool) ->
                          f"--resume to continue it or --force to replace it (models trained on it are then refused)")
 
 
-def discard_checkpoints(out_dir: Path) -> None:
-    """Remove a replaced run's checkpoints, so a later --resume can never continue it."""
-    for name in ("last.pt", "resume.pt"):
-        (out_dir / name).unlink(missing_ok=True)
+RUN_FILES = ("metrics.jsonl", "tensorboard", "resume.pt", "last.pt")  # what a stage's run writes; last.pt last
+
+
+def replacement_dir(out_dir: Path) -> Path:
+    """Where a `--force` run of a stage trains, beside the checkpoints it replaces (the same name on every rank)."""
+    return out_dir.parent / f".{out_dir.name}.replacement"
+
+
+def replace_checkpoints(new_dir: Path, out_dir: Path) -> None:
+    """Move a replacement run's files over the replaced run's (resume.pt before last.pt, as the trainer writes
+    them) and drop what is left of the replaced run: until here a failed or killed `--force` run left the previous
+    checkpoints as they were."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for name in RUN_FILES:
+        new, old = new_dir / name, out_dir / name
+        if old.is_dir() and not old.is_symlink():
+            shutil.rmtree(old)
+        if new.exists():
+            os.replace(new, old)
+        else:
+            old.unlink(missing_ok=True)
+    shutil.rmtree(new_dir)
 
 
 def seconds_left(stop_after_s: float, started: float) -> float:
@@ -474,6 +546,9 @@ def _train_stage(exp_cfg: ExperimentConfig, run_dir: Path, splits: Path, out_dir
 
     torch.manual_seed(seed)  # identical initial weights on every rank (DDP also broadcasts rank 0's)
     model = build_model(kind, exp_cfg, graph).to(device)
+    problem = resume_mismatch(out_dir / "resume.pt", kind, model) if resume else None
+    if problem:
+        raise ValueError(f"{problem}; --force replaces it with a new run")
     objective = None
     if kind == "prior":
         model.fit_normalizers(load_stats(splits))
@@ -507,10 +582,12 @@ def _train_stage(exp_cfg: ExperimentConfig, run_dir: Path, splits: Path, out_dir
         "init_from": None if origin is None else origin["path"],
         "origin": origin,                        # what a warm start began from (origin_record), else None
     }
-    if force and ctx.is_main:  # everything the new run needs has loaded: only now is the replaced run let go
-        discard_checkpoints(out_dir)
-    result = train(model, train_data, val_data, tcfg, out_dir, ctx=ctx, seed=seed, meta=meta, objective=objective,
-                   resume=resume, progress=progress, probe=probe,
-                   stop_after_s=seconds_left(stop_after_s, started),
-                   description=f"train {kind}")
-    return result.checkpoint
+    train_dir = replacement_dir(out_dir) if force else out_dir
+    if force and ctx.is_main:
+        shutil.rmtree(train_dir, ignore_errors=True)  # an earlier replacement that never ended
+    train(model, train_data, val_data, tcfg, train_dir, ctx=ctx, seed=seed, meta=meta, objective=objective,
+          resume=resume, progress=progress, probe=probe, stop_after_s=seconds_left(stop_after_s, started),
+          description=f"train {kind}")
+    if force and ctx.is_main:
+        replace_checkpoints(train_dir, out_dir)
+    return checkpoint_path(run_dir, kind)

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import errno
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -47,13 +50,36 @@ def test_failed_write_keeps_the_old_file(tmp_path, monkeypatch):
     path = save_atomic(_ckpt(), tmp_path / "last.pt")
 
     def boom(obj, f):
-        open(f, "wb").write(b"partial")
-        raise OSError("disk full")
+        f.write(b"partial")
+        raise OSError(errno.ENOSPC, "No space left on device")  # a write() error names no file
 
     monkeypatch.setattr(torch, "save", boom)
-    with pytest.raises(OSError):
+    with pytest.raises(OSError) as info:
         save_atomic(_ckpt(kind="ddpm"), path)
+    assert info.value.errno == errno.ENOSPC and info.value.filename == str(path)  # the file it was writing
     assert load_file(path)["kind"] == "prior" and list(tmp_path.iterdir()) == [path]
+
+
+def test_a_write_failure_inside_torch_save_is_the_os_error_behind_it(tmp_path):
+    # torch's zip writer reports a failed write() as "unexpected pos ..."; save_atomic surfaces the OSError behind
+    # it. A real one: the file-size limit (RLIMIT_FSIZE) makes write() fail with EFBIG part-way through the file.
+    import subprocess
+    import sys
+
+    code = (
+        "import resource, sys, torch\n"
+        "from pipeline.checkpoint import save_atomic\n"
+        "resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))\n"
+        "try:\n"
+        "    save_atomic({'w': torch.zeros(100_000)}, sys.argv[1])\n"
+        "except OSError as exc:\n"
+        "    print(exc.errno, exc.filename)\n"
+    )
+    target = tmp_path / "last.pt"
+    out = subprocess.run([sys.executable, "-c", code, str(target)], capture_output=True, text=True, timeout=120,
+                         cwd=Path(__file__).resolve().parents[2])
+    assert out.stdout.split() == [str(errno.EFBIG), str(target)], out.stderr
+    assert list(tmp_path.iterdir()) == []  # no partial file, no temporary left
 
 
 def test_bf16_export_keeps_buffers_exact():

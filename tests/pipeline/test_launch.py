@@ -110,9 +110,15 @@ def test_an_existing_run_is_refused_before_torchrun_starts(monkeypatch, tmp_path
     with pytest.raises(ValueError, match="already holds a prior run"):
         train_command("prior", "smoke", [], tmp_path, gpus=2)
     assert (folder / "last.pt").read_bytes() == b"trained"
-    monkeypatch.setattr(launch.subprocess, "run", lambda argv, env: subprocess.CompletedProcess(argv, 0))
-    train_command("prior", "smoke", [], tmp_path, gpus=2, force=True)
-    assert not (folder / "last.pt").exists()  # --force removed it before the ranks started (they get no --force)
+    started = []
+    monkeypatch.setattr(launch.subprocess, "run",
+                        lambda argv, env: started.append(argv) or subprocess.CompletedProcess(argv, 3))
+    with pytest.raises(SystemExit):
+        train_command("prior", "smoke", [], tmp_path, gpus=2, force=True)
+    # --force goes to the ranks, which train beside the old run and replace it only once they have ended: a failed
+    # launch leaves it in place.
+    assert "--force" in started[0]
+    assert (folder / "last.pt").read_bytes() == b"trained"
 
 
 @pytest.mark.parametrize("rank, lines", [("0", 1), ("1", 0)])
