@@ -201,6 +201,26 @@ def sim_bench(
     )
 
 
+# Options shared by the commands that read an experiment config and a run directory.
+_CONFIG = typer.Option("smoke", "--config", "-c", help="Config name (smoke|h100|paper) or TOML path.")
+_SET = typer.Option([], "--set", help="Override a config value: key.sub=value (repeatable).")
+_RUN = typer.Option(None, help="Run directory (default runs/<config name>).")
+_GPUS = typer.Option(0, help="GPUs in total over all nodes (per node = gpus / nnodes); >1 relaunches through "
+                                "torchrun (NCCL). 0 = this process on the config's device (or the ranks srun started).")
+_NNODES = typer.Option(1, help="Nodes for multi-node torchrun.")
+_NODE_RANK = typer.Option(0, help="This node's rank (multi-node).")
+_ADDR = typer.Option("127.0.0.1", help="Rendezvous host (multi-node).")
+_PORT = typer.Option(29500, help="Rendezvous port.")
+_RESUME = typer.Option(False, help="Continue from the last checkpoint exactly.")
+_FORCE = typer.Option(False, help="Replace the stage's existing checkpoints (without it, an existing run is refused).")
+_INIT = typer.Option(None, help="Start from the weights of this checkpoint (same kind, template and model settings) "
+                                "with a fresh optimizer and schedule (a warm start; --resume continues a run "
+                                "exactly). Wins over the config's train_<kind>.init_from.")
+_STOP = typer.Option(0.0, "--stop-after", help="Seconds after which this invocation stops with a checkpoint, counted "
+                                               "from the stage's start (data, prior cache, compilation included); "
+                                               "--resume continues (a run longer than one job). 0 = run to the end.")
+
+
 # ------------------------------------------------------------------------------------------------
 #                                      mpd generate / split / data
 # ------------------------------------------------------------------------------------------------
@@ -208,7 +228,8 @@ def sim_bench(
 @app.command("generate")
 @user_errors
 def generate_cmd(
-    episodes: int = typer.Option(..., help="Total episodes in the dataset (e.g. 31034)."),
+    episodes: int | None = typer.Option(None, help="Total episodes in the dataset (e.g. 31034; default: the "
+                                                   "config's generate.episodes, needed without --config)."),
     out: Path = typer.Option(Path("data/raw"), help="Raw dataset directory."),
     device: str = typer.Option("cpu", help="cpu | cuda | cuda:N"),
     batch: int | None = typer.Option(None, help="Episodes simulated together in one launch (default: 64 on the CPU, "
@@ -223,7 +244,8 @@ def generate_cmd(
     shard_size: int = typer.Option(256, help="Episodes per zarr shard."),
     shard_index: int = typer.Option(0, help="This job's part when the job is split (0-based)."),
     num_shards: int = typer.Option(1, help="Number of independent parts the job is split into."),
-    config: str | None = typer.Option(None, help="Experiment config (name or TOML) for simulator settings."),
+    config: str | None = typer.Option(None, "--config", "-c", help="Experiment config (name or TOML) for the "
+                                      "simulator, template and episode count (default: the paper's cloth)."),
 ):
     """Simulate scripted episodes into trajectory-complete zarr shards (resumable, crash-safe)."""
     from dataset.generate import generate
@@ -236,6 +258,9 @@ def generate_cmd(
 
         cfg = load_config(config)
         kwargs.update(sim_config=cfg.sim, template=make_template(cfg.template), max_attempts=cfg.generate.max_attempts)
+        episodes = cfg.generate.episodes if episodes is None else episodes
+    if episodes is None:
+        raise ValueError("--episodes is needed without --config (which would give generate.episodes)")
     summary = generate(
         out_dir=out, episodes=episodes, seed=seed, device=device, batch=batch, workers=workers, writers=writers,
         writer_processes=writer_processes, tasks=_parse_tasks(tasks), shard_size=shard_size, shard_index=shard_index,
@@ -252,15 +277,22 @@ def generate_cmd(
 def split_cmd(
     raw_dir: Path = typer.Argument(..., help="Raw dataset directory from `mpd generate`."),
     out: Path = typer.Option(Path("data/splits"), help="Split directory."),
-    fractions: tuple[float, float, float] = typer.Option((0.8, 0.1, 0.1), help="train val test fractions."),
-    stride: int = typer.Option(2, help="Frames between window starts."),
-    seed: int = typer.Option(0, help="Split seed."),
+    fractions: tuple[float, float, float] | None = typer.Option(None, help="train val test fractions (default: "
+                                                                           "the config's split.fractions)."),
+    stride: int | None = typer.Option(None, help="Frames between window starts (default: the config's)."),
+    seed: int | None = typer.Option(None, help="Split seed (default: the config's)."),
+    config: str = _CONFIG,
 ):
     """Trajectory-disjoint, task-balanced train/val/test splits with a window index and statistics."""
     from dataset.split import split
+    from pipeline.config import load_config
     from pipeline.outputs import check_output_dir
 
     check_output_dir(out, "--out")
+    own = load_config(config).split
+    fractions = tuple(own.fractions) if fractions is None else fractions
+    stride = own.stride if stride is None else stride
+    seed = own.seed if seed is None else seed
     summary = split(raw_dir=raw_dir, out_dir=out, fractions=tuple(fractions), stride=stride, seed=seed)
     typer.echo(" ".join(f"{k}={v}" for k, v in summary.items() if not isinstance(v, (dict, list))))
 
@@ -307,25 +339,6 @@ def _train(kind: str, config: str, overrides: list[str], run_dir: Path | None, g
     )
     if ckpt is not None:
         typer.echo(f"checkpoint {ckpt}")
-
-
-_CONFIG = typer.Option("smoke", "--config", "-c", help="Config name (smoke|h100|paper) or TOML path.")
-_SET = typer.Option([], "--set", help="Override a config value: key.sub=value (repeatable).")
-_RUN = typer.Option(None, help="Run directory (default runs/<config name>).")
-_GPUS = typer.Option(0, help="GPUs in total over all nodes (per node = gpus / nnodes); >1 relaunches through "
-                                "torchrun (NCCL). 0 = this process on the config's device (or the ranks srun started).")
-_NNODES = typer.Option(1, help="Nodes for multi-node torchrun.")
-_NODE_RANK = typer.Option(0, help="This node's rank (multi-node).")
-_ADDR = typer.Option("127.0.0.1", help="Rendezvous host (multi-node).")
-_PORT = typer.Option(29500, help="Rendezvous port.")
-_RESUME = typer.Option(False, help="Continue from the last checkpoint exactly.")
-_FORCE = typer.Option(False, help="Replace the stage's existing checkpoints (without it, an existing run is refused).")
-_INIT = typer.Option(None, help="Start from the weights of this checkpoint (same kind, template and model settings) "
-                                "with a fresh optimizer and schedule (a warm start; --resume continues a run "
-                                "exactly). Wins over the config's train_<kind>.init_from.")
-_STOP = typer.Option(0.0, "--stop-after", help="Seconds after which this invocation stops with a checkpoint, counted "
-                                               "from the stage's start (data, prior cache, compilation included); "
-                                               "--resume continues (a run longer than one job). 0 = run to the end.")
 
 
 @train_app.command("prior")

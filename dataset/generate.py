@@ -189,9 +189,25 @@ def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", b
     template = grid_template() if template is None else template
 
     out_dir = Path(out_dir)
+    check_generation_fits(out_dir, episodes, batch, workers, sim_config, template)
     params = generation_params(episodes, seed, tasks, shard_size, max_attempts, sim_config, template)
     key = generation_key(params)
+    created = not (out_dir / MANIFEST).exists()
     _prepare_out_dir(out_dir, params, key, template)
+    try:
+        return _generate_into(out_dir, key, params, tasks, seed, device, batch, workers, writers, writer_processes,
+                              shard_index, num_shards, sim_config, template, progress)
+    except BaseException:
+        # A run that finished no shard leaves no manifest for `split` to wait on (a finished one is kept: resumable).
+        if created and not any(p.name.startswith("shard-") for p in (out_dir / SHARDS_DIR).iterdir()):
+            shutil.rmtree(out_dir, ignore_errors=True)
+        raise
+
+
+def _generate_into(out_dir: Path, key: str, params: dict, tasks, seed: int, device: str, batch: int, workers: int,
+                   writers: int, writer_processes: bool, shard_index: int, num_shards: int, sim_config, template,
+                   progress: bool) -> dict:
+    """`generate`'s simulation into the prepared `out_dir`."""
     raw = RawDataset(out_dir)
     plan = raw.plan
 
@@ -240,6 +256,53 @@ def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", b
     log.write(event="end", **summary)
     refresh_manifest_summary(out_dir)
     return summary
+
+
+MEMORY_PER_BATCH_EPISODE = 4  # an episode in flight is held about this many times (simulator, sort, shard buffers)
+
+
+def check_generation_fits(out_dir: Path, episodes: int, batch: int, workers: int, sim_config, template) -> None:
+    """Refuse, before anything is simulated or written, a data set larger than the free disk under `out_dir`
+    (counted as uncompressed float32 positions, less what its shards already hold) or batches larger than the
+    free memory, saying what would fit."""
+    per_episode = int(sim_config.episode_frames) * int(template.num_vertices) * 3 * 4
+    shape = f"{sim_config.episode_frames} frames x {template.num_vertices} vertices"
+    directory = out_dir.absolute()
+    while not directory.exists() and directory != directory.parent:
+        directory = directory.parent
+    free = shutil.disk_usage(directory).free
+    held = sum(f.stat().st_size for f in (out_dir / SHARDS_DIR).rglob("*") if f.is_file()) \
+        if (out_dir / SHARDS_DIR).is_dir() else 0
+    need = episodes * per_episode - held
+    if need > free:
+        raise ValueError(f"{episodes:,} episodes of {shape} need about {_size(need)} under {out_dir} but "
+                         f"{directory} has {_size(free)} free: about {(free + held) // per_episode:,} episodes fit")
+    available = _available_memory()
+    in_flight = MEMORY_PER_BATCH_EPISODE * per_episode * min(batch, episodes) * max(1, workers)
+    if available is not None and in_flight > available:
+        fits = available // (MEMORY_PER_BATCH_EPISODE * per_episode * max(1, workers))
+        raise ValueError(f"a batch of {min(batch, episodes):,} episodes of {shape} x {max(1, workers)} worker(s) "
+                         f"needs about {_size(in_flight)} of memory but {_size(available)} is available: "
+                         f"--batch {max(1, fits):,} fits")
+
+
+def _available_memory() -> int | None:
+    """MemAvailable from /proc/meminfo in bytes (None where there is none)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def _size(n: float) -> str:
+    for unit in ("bytes", "KiB", "MiB", "GiB", "TiB"):
+        if abs(n) < 1024 or unit == "TiB":
+            return f"{n:,.0f} {unit}" if unit == "bytes" else f"{n:,.1f} {unit}"
+        n /= 1024
+    return f"{n:,.1f} TiB"
 
 
 def default_batch(device: str) -> int:

@@ -226,13 +226,63 @@ def resolve_config_path(name_or_path: str | Path) -> Path:
     return path
 
 
-def load_config(name_or_path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> ExperimentConfig:
-    """Load `configs/<name>.toml` (or a path), apply `--set` overrides, build and validate the config."""
-    path = resolve_config_path(name_or_path)
+# What a config file must set itself unless it names a `base` to start from: without them a file would silently run
+# the defaults (the paper's 31,034 episodes of the 40 x 40 cloth) into runs/experiment.
+REQUIRED_KEYS = (("name",), ("generate", "episodes"))
+
+
+def read_config_file(path: Path, seen: tuple[Path, ...] = ()) -> dict:
+    """A config file's tables, merged onto those of its `base` (a registry name or a path relative to the file)
+    when it names one; a file without a base must set REQUIRED_KEYS. One line naming the file otherwise."""
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError:
+        raise ValueError(f"config {path} is not a TOML file (not UTF-8 text)") from None
     except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"config {path}: {exc}") from None
+        raise ValueError(f"config {path} is not valid TOML: {exc}") from None
+    base = data.pop("base", None)
+    if base is None:
+        missing = [".".join(key) for key in REQUIRED_KEYS if _lookup(data, key) is None]
+        if missing:
+            raise ValueError(f"config {path} sets no {' and no '.join(missing)}: name a config to start from "
+                             f"(base = \"smoke\", or {', '.join(c for c in CONFIGS if c != 'smoke')} or a path) or set "
+                             f"them, rather than run the defaults (the paper's data set)")
+        return data
+    if not isinstance(base, str) or not base:
+        raise ValueError(f"config {path}: base must be a config name or a TOML path, got {base!r}")
+    base_path = CONFIGS.get(base) or (path.parent / base)
+    if base_path.resolve() in seen or base_path.resolve() == path.resolve():
+        raise ValueError(f"config {path}: base {base!r} leads back to itself")
+    if not base_path.is_file():
+        raise FileNotFoundError(f"config {path}: base {base!r} is neither a registry name ({', '.join(CONFIGS)}) "
+                                f"nor a TOML file beside it")
+    merged = _merge(read_config_file(base_path, (*seen, path.resolve())), data)
+    if "name" not in data:  # its own run directory, never the base's
+        merged["name"] = path.stem
+    return merged
+
+
+def _lookup(data: dict, key: tuple[str, ...]):
+    for part in key:
+        if not isinstance(data, dict) or part not in data:
+            return None
+        data = data[part]
+    return data
+
+
+def _merge(base: dict, top: dict) -> dict:
+    """`top`'s tables over `base`'s, key by key (a value in `top` wins; tables merge)."""
+    out = _deep_copy(base)
+    for key, value in top.items():
+        out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
+
+
+def load_config(name_or_path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> ExperimentConfig:
+    """Load `configs/<name>.toml` (or a path, merged onto its `base`), apply `--set` overrides, build and validate
+    the config."""
+    path = resolve_config_path(name_or_path)
+    data = read_config_file(path)
     cfg = dataclass_from_dict(ExperimentConfig, apply_overrides(data, list(overrides)))
     validate_config(cfg)
     return cfg

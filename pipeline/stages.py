@@ -543,6 +543,9 @@ def _train_stage(exp_cfg: ExperimentConfig, run_dir: Path, splits: Path, out_dir
         train_data = WindowDataset(splits / "train.zarr", mode="memory", device=device)
     with naming_damaged_chunks(splits / "val.zarr"):
         val_data = WindowDataset(splits / "val.zarr", mode="memory", device=device)
+    if tcfg.batch_size > len(train_data):  # every batch would repeat windows (and may not fit in memory)
+        raise ValueError(f"train_{kind}.batch_size {tcfg.batch_size:,} is larger than the {len(train_data):,} windows "
+                         f"of {splits / 'train.zarr'}: a batch of at most {len(train_data):,} fits")
 
     torch.manual_seed(seed)  # identical initial weights on every rank (DDP also broadcasts rank 0's)
     model = build_model(kind, exp_cfg, graph).to(device)

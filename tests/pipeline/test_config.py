@@ -116,7 +116,7 @@ def test_load_config_overrides_and_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="neither a registry name"):
         load_config("no-such-config")
     bad = tmp_path / "bad.toml"
-    bad.write_text("name = 'x'\n[prior]\nhiden = 3\n")
+    bad.write_text("name = 'x'\n[generate]\nepisodes = 3\n[prior]\nhiden = 3\n")
     with pytest.raises(ValueError, match="'prior.hiden'"):
         load_config(bad)
     broken = tmp_path / "broken.toml"
@@ -124,3 +124,38 @@ def test_load_config_overrides_and_errors(tmp_path):
     with pytest.raises(ValueError, match="broken.toml"):
         load_config(broken)
     assert dataclasses.is_dataclass(cfg.sim)
+
+
+def test_a_config_file_names_what_it_sets_or_the_config_it_starts_from(tmp_path):
+    # An empty or partial file would otherwise run the defaults (the paper's 31,034 episodes): refused, naming it.
+    empty = tmp_path / "empty.toml"
+    empty.write_text("")
+    with pytest.raises(ValueError, match=r"empty.toml sets no name and no generate.episodes.*base = \"smoke\""):
+        load_config(empty)
+    partial = tmp_path / "partial.toml"
+    partial.write_text("name = 'mine'\n[train_prior]\nsteps = 5\n")
+    with pytest.raises(ValueError, match="partial.toml sets no generate.episodes"):
+        load_config(partial)
+    # With a base, the file's keys go onto the base's; the run gets the file's own name (never the base's folder).
+    derived = tmp_path / "derived.toml"
+    derived.write_text("base = 'smoke'\n[generate]\nepisodes = 6\n[train_prior]\nsteps = 5\n")
+    cfg, smoke = load_config(derived), load_config("smoke")
+    assert (cfg.name, cfg.generate.episodes, cfg.train_prior.steps) == ("derived", 6, 5)
+    assert cfg.template == smoke.template and cfg.train_prior.batch_size == smoke.train_prior.batch_size
+    assert cfg.generate.shard_size == smoke.generate.shard_size  # a table merges key by key
+    # A base that is a file beside it, a chain, a loop.
+    (tmp_path / "top.toml").write_text("base = 'derived.toml'\nname = 'top'\n")
+    assert load_config(tmp_path / "top.toml").generate.episodes == 6
+    (tmp_path / "loop.toml").write_text("base = 'loop.toml'\n")
+    with pytest.raises(ValueError, match="leads back to itself"):
+        load_config(tmp_path / "loop.toml")
+    (tmp_path / "lost.toml").write_text("base = 'no-such'\n")
+    with pytest.raises(FileNotFoundError, match="lost.toml: base 'no-such'"):
+        load_config(tmp_path / "lost.toml")
+
+
+def test_a_config_of_random_bytes_is_named(tmp_path):
+    junk = tmp_path / "junk.toml"
+    junk.write_bytes(bytes(range(128, 256)) * 3)
+    with pytest.raises(ValueError, match=r"config .*junk.toml is not a TOML file \(not UTF-8 text\)"):
+        load_config(junk)
