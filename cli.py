@@ -39,7 +39,8 @@ class PlainErrorGroup(typer.core.TyperGroup):
             typer.echo(exc.ctx.get_help() if exc.ctx is not None else str(exc), err=True)
             code = 2
         except ClickException as exc:
-            where = getattr(getattr(exc, "ctx", None), "command_path", None) or "mpd"
+            path = getattr(getattr(exc, "ctx", None), "command_path", None) or "mpd"
+            where = " ".join(["mpd", *path.split()[1:]])  # the program's name, however it was started
             typer.secho(f"error: {exc.format_message().rstrip('.')} (`{where} --help` lists the options)",
                         fg=typer.colors.RED, err=True)
             code = exc.exit_code
