@@ -1,7 +1,6 @@
 """`run_all`: stage skipping, downstream re-runs, loud failure on a missing artifact, and a tiny end-to-end run."""
 
 import json
-import time
 
 import pytest
 
@@ -136,11 +135,10 @@ def test_run_all_end_to_end_on_a_tiny_config(tiny_run):
     assert results["operating_points"]["balanced"]["gamma"] == sweep["selected"]["balanced"]["gamma"]
     for name in ("fig2_rollouts.png", "fig3_per_step_mse.png", "fig5_sweep_heatmaps.png"):
         assert (run_dir / "results" / "figures" / name).is_file()
-    # A second run finds every artifact and does nothing.
-    stamp = report.stat().st_mtime_ns
-    t0 = time.perf_counter()
+    # A second run finds every artifact and does nothing: no file of the run is rewritten.
+    stamps = {p: p.stat().st_mtime_ns for p in run_dir.rglob("*") if p.is_file()}
     run_all("smoke", TINY, run_dir, "cpu")
-    assert report.stat().st_mtime_ns == stamp and time.perf_counter() - t0 < 20
+    assert {p: p.stat().st_mtime_ns for p in run_dir.rglob("*") if p.is_file()} == stamps
 
 
 def test_export_meshes_round_trip(tmp_path):
@@ -264,3 +262,43 @@ def test_an_evaluation_at_another_horizon_is_named_by_it(tiny_run, tmp_path):
     assert md == run_dir / "results" / "table1_test_h5.md" and md.is_file()
     assert json.loads((run_dir / "results" / "evaluation_test_h5.json").read_text())["horizons"] == [5]
     assert default.read_bytes() == before  # the configured-horizon evaluation (the report's) is untouched
+
+
+def _damage(run_dir, how):
+    """Break a finished run the ways a user finds it broken; returns the artifact and the line its refusal names."""
+    import shutil
+
+    prior, ddpm = run_dir / "checkpoints" / "prior" / "last.pt", run_dir / "checkpoints" / "ddpm" / "last.pt"
+    if how == "foreign checkpoint":  # the DiT-DDPM's in the prior's place
+        shutil.copy(ddpm, prior)
+        return prior, "holds a 'ddpm' model, expected 'prior'"
+    if how == "truncated checkpoint":
+        prior.write_bytes(prior.read_bytes()[: prior.stat().st_size // 2])
+        return prior, "truncated or damaged"
+    if how == "corrupted split.json":
+        split_json = run_dir / "data" / "splits" / "split.json"
+        split_json.write_text(split_json.read_text()[:40])
+        return split_json, "split.json is corrupted"
+    raise AssertionError(how)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", ["foreign checkpoint", "truncated checkpoint", "corrupted split.json"])
+def test_mpd_run_refuses_a_damaged_or_foreign_artifact_and_force_redoes_it(tiny_run, tmp_path, capsys, how):
+    from pipeline.checkpoint import load_file
+    from pipeline.fingerprint import split_key
+
+    run_dir = _copy_run(tiny_run, tmp_path)
+    key = split_key(run_dir / "data" / "splits")
+    artifact, reason = _damage(run_dir, how)
+    stage = "split" if artifact.name == "split.json" else "train prior"
+    with pytest.raises(ValueError, match=f"stage '{stage}': .*{reason}.*pass --force to redo it"):
+        run_all("smoke", TINY, run_dir, "cpu")
+    capsys.readouterr()
+    run_all("smoke", TINY, run_dir, "cpu", force=True)
+    assert f"redo {stage}: " in capsys.readouterr().err
+    assert split_key(run_dir / "data" / "splits") == key  # the same split again
+    assert load_file(run_dir / "checkpoints" / "prior" / "last.pt")["kind"] == "prior"
+    # and the run is whole again: a plain rerun skips every stage
+    run_all("smoke", TINY, run_dir, "cpu")
+    assert "redo" not in capsys.readouterr().err

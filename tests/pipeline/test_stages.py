@@ -312,3 +312,100 @@ def test_checkpoint_weights_prefer_the_ema_and_name_the_file_when_missing():
         checkpoint_weights({"ema": ema, "model": None}, "a.pt", ema=False)
     with pytest.raises(ValueError, match="checkpoint b.pt holds no weights"):
         checkpoint_weights({"ema": None}, "b.pt")
+
+
+def test_a_failed_force_run_leaves_the_previous_checkpoints(prior_run, tmp_path):
+    # A real process whose checkpoint writes fail (the file-size limit: write() fails with EFBIG part-way): one
+    # error line naming the file, and the run it was replacing is left exactly as it was.
+    import os
+    import resource
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    _, source = prior_run
+    run_dir = _copy(source, tmp_path)
+    folder = checkpoint_path(run_dir, "prior").parent
+    before = {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()}
+    limit = len(before["last.pt"]) // 2
+
+    def small_files():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+
+    argv = [sys.executable, "-c", "from cli import app; app()", "train", "prior", "--force", "--run-dir",
+            str(run_dir), *[a for item in TINY for a in ("--set", item)]]
+    result = subprocess.run(argv, capture_output=True, text=True, timeout=300, preexec_fn=small_files,
+                            cwd=Path(__file__).resolve().parents[2],
+                            env={**os.environ, "CUDA_VISIBLE_DEVICES": "", "PYTHONDONTWRITEBYTECODE": "1"})
+    assert result.returncode == 1, result.stderr
+    errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "Traceback" not in result.stderr, result.stderr
+    # the replacement trains beside the old run, so its write is the one that failed
+    assert errors[0] == (f"error: file too large writing {folder.parent / '.prior.replacement' / 'resume.pt'} "
+                         f"(the file-size limit, `ulimit -f`)")
+    assert {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()} == before
+    # Without the limit the replacement ends and takes the old run's place; nothing of it is left beside.
+    train_stage(load_config("smoke", [*TINY, "train_prior.steps=2"]), run_dir, "prior", force=True, progress=False)
+    assert load_file(checkpoint_path(run_dir, "prior"))["step"] == 2
+    assert load_file(folder / "resume.pt")["step"] == 2
+    assert sorted(p.name for p in folder.parent.iterdir()) == ["prior"]
+
+
+def test_resuming_another_kinds_state_is_refused_in_one_line(prior_run, tmp_path):
+    from typer.testing import CliRunner
+
+    from cli import app
+
+    cfg, source = prior_run
+    run_dir = _copy(source, tmp_path)
+    ddpm = checkpoint_path(run_dir, "ddpm").parent
+    ddpm.mkdir(parents=True)
+    shutil.copy(checkpoint_path(run_dir, "prior").parent / "resume.pt", ddpm / "resume.pt")
+    with pytest.raises(ValueError, match=r"resume.pt holds the resume state of a 'prior' run, expected 'ddpm'"):
+        train_stage(cfg, run_dir, "ddpm", resume=True, progress=False)
+    result = CliRunner().invoke(app, ["train", "ddpm", "--resume", "--run-dir", str(run_dir),
+                                      *[a for item in TINY for a in ("--set", item)]])
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert result.exit_code == 2 and len(lines) == 1 and "expected 'ddpm'; --force replaces it" in lines[0]
+
+
+def test_a_batch_larger_than_the_train_split_is_refused(run):
+    cfg, run_dir = run
+    windows = len(WindowDataset(splits_dir(run_dir) / "train.zarr"))
+    big = load_config("smoke", [*TINY, f"train_prior.batch_size={windows + 1}"])
+    with pytest.raises(ValueError, match=f"batch_size {windows + 1:,} is larger than the {windows:,} windows of "
+                                         f".*train.zarr: a batch of at most {windows:,} fits"):
+        train_stage(big, run_dir, "prior", progress=False)
+    assert not checkpoint_path(run_dir, "prior").parent.exists()
+
+
+def test_a_checkpoint_trained_on_another_split_is_refused(prior_run, tmp_path):
+    cfg, source = prior_run
+    run_dir = _copy(source, tmp_path)
+    load_trained(run_dir, "prior")  # its own split: fine
+    shutil.rmtree(splits_dir(run_dir))
+    split(run_dir / "data" / "raw", splits_dir(run_dir), fractions=(0.34, 0.33, 0.33), stride=2, seed=1,
+          progress=False)
+    with pytest.raises(ValueError, match="last.pt was trained on another split of the data than this run's"):
+        load_trained(run_dir, "prior")
+    with pytest.raises(ValueError, match="trained on another split"):
+        train_stage(cfg, run_dir, "prior", resume=True, progress=False)
+
+
+@pytest.mark.parametrize("kind", ["prior", "ddpm"])
+def test_a_stage_stopped_and_resumed_ends_bit_identical_to_one_run_straight_through(run, tmp_path, kind):
+    cfg, run_dir = run
+    cfg = load_config("smoke", [*TINY, f"train_{kind}.log_every=1", f"train_{kind}.steps=5"])
+    straight = _copy(run_dir, tmp_path)
+    train_stage(cfg, straight, kind, progress=False)
+    train_stage(cfg, run_dir, kind, progress=False, stop_after_s=1e-9)  # stops at its first check, step 1
+    assert load_file(checkpoint_path(run_dir, kind))["step"] < 5
+    train_stage(cfg, run_dir, kind, resume=True, progress=False)
+    a, b = load_file(checkpoint_path(straight, kind)), load_file(checkpoint_path(run_dir, kind))
+    assert a["step"] == b["step"] == 5
+    for key in ("model", "ema"):
+        assert a[key].keys() == b[key].keys()
+        assert all(torch.equal(a[key][k], b[key][k]) for k in a[key]), key
+    ra = load_file(checkpoint_path(straight, kind).parent / "resume.pt")
+    rb = load_file(checkpoint_path(run_dir, kind).parent / "resume.pt")
+    assert all(torch.equal(ra["rng"][0][k], rb["rng"][0][k]) for k in ra["rng"][0])
