@@ -51,7 +51,7 @@ class PlainErrorGroup(typer.core.TyperGroup):
         sys.exit(code if isinstance(code, int) else 0)
 
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, cls=PlainErrorGroup,
+app = typer.Typer(add_completion=False, no_args_is_help=True, cls=PlainErrorGroup, pretty_exceptions_enable=False,
                   help="MeshPriorDiT: action-conditioned cloth dynamics.")
 sim_app = typer.Typer(no_args_is_help=True, help="The Warp cloth simulator.")
 data_app = typer.Typer(no_args_is_help=True, help="Inspect and validate datasets.")

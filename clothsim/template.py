@@ -126,6 +126,11 @@ def load_template(path: str | os.PathLike) -> Template:
         raise ValueError(f"template mesh must be .obj or .ply, got '{path.suffix or path.name}'")
     if not path.is_file():
         raise FileNotFoundError(f"template mesh not found: {path}")
+    if path.suffix.lower() == ".obj":  # OBJ is text: bytes that are not would send trimesh guessing an encoding
+        try:
+            path.read_bytes().decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ValueError(f"{path} is not an OBJ mesh (not UTF-8 text at byte {exc.start})") from None
     try:
         mesh = trimesh.load(path, force="mesh", process=False, maintain_order=True)
     except Exception as exc:  # trimesh raises many types on malformed files

@@ -12,7 +12,7 @@ from rich.table import Table
 
 from clothsim.fileio import read_json
 from dataset.raw import MANIFEST, TEMPLATE, RawDataset
-from dataset.shards import store_bytes
+from dataset.shards import naming_the_store, store_bytes
 from dataset.split import SPLIT_JSON, SPLITS, STATS_JSON, split_store
 from dataset.stats import NormStats
 from dataset.windows import WINDOW_FRAMES, window_index
@@ -43,15 +43,28 @@ def fingerprint(split_dir: Path) -> str:
     depend on compression settings): two data sets with this hash hold the same episodes, bit for bit."""
     from dataset.loader import open_split_store
 
+    return _content_digest([(name, split_store(Path(split_dir), name), open_split_store)
+                            for name in SPLITS])
+
+
+def raw_fingerprint(raw: RawDataset) -> str:
+    """`fingerprint` of a raw directory's present shards, in shard order."""
+    return _content_digest([(f"shard {k}", raw.shard_path(k), lambda _, k=k: raw.open_shard(k))
+                            for k in raw.present_shards()])
+
+
+def _content_digest(stores) -> str:
+    """BLAKE2b of the episode arrays of each (label, path, open(path)) store, in order."""
     digest = hashlib.blake2b(digest_size=16)
-    for name in SPLITS:
-        g = open_split_store(split_store(Path(split_dir), name))
-        num = g["positions"].shape[0]
-        for array in FINGERPRINT_ARRAYS:
-            stored = g[array]
-            digest.update(f"{name}/{array}{tuple(stored.shape)}{stored.dtype}".encode())
-            for lo in range(0, num, _CHECK_ROWS):
-                digest.update(np.ascontiguousarray(stored[lo:lo + _CHECK_ROWS]).tobytes())
+    for label, path, open_store in stores:
+        with naming_the_store(path):
+            g = open_store(path)
+            num = g["positions"].shape[0]
+            for array in FINGERPRINT_ARRAYS:
+                stored = g[array]
+                digest.update(f"{label}/{array}{tuple(stored.shape)}{stored.dtype}".encode())
+                for lo in range(0, num, _CHECK_ROWS):
+                    digest.update(np.ascontiguousarray(stored[lo:lo + _CHECK_ROWS]).tobytes())
     return digest.hexdigest()
 
 
@@ -74,7 +87,8 @@ def info(path: Path) -> str:
         totals = np.zeros(3, dtype=np.int64)
         size = 0
         for k in raw.present_shards():
-            totals += np.bincount(np.asarray(raw.open_shard(k)["task"][:]), minlength=3)
+            with naming_the_store(raw.shard_path(k)):
+                totals += np.bincount(np.asarray(raw.open_shard(k)["task"][:]), minlength=3)
             size += store_bytes(raw.shard_path(k))
         s = raw.manifest.get("summary", {})
         t, n = raw.params["num_frames"], raw.params["num_vertices"]
@@ -82,14 +96,16 @@ def info(path: Path) -> str:
                       *map(str, totals.tolist()), "-", f"{t}x{n}x3", f"{size / 1e6:.1f}")
         lines = [f"seed {raw.params['seed']}, {raw.params['episodes']} slots, shard size {raw.params['shard_size']}, "
                  f"tasks {raw.params['tasks']}, rejected {len(s.get('rejected', []))}, "
-                 f"shortfall {len(s.get('shortfall_slots', []))}", f"template {raw.template_hash[:16]}"]
+                 f"shortfall {len(s.get('shortfall_slots', []))}", f"template {raw.template_hash[:16]}",
+                 f"generation key {raw.manifest['generation_key'][:16]}", f"content fingerprint {raw_fingerprint(raw)}"]
     else:
         from dataset.loader import open_split_store
 
         meta = read_json(path / SPLIT_JSON, "split description")
         for name in SPLITS:
             g = open_split_store(split_store(path, name))
-            tasks = np.bincount(np.asarray(g["task"][:]), minlength=3)
+            with naming_the_store(split_store(path, name)):
+                tasks = np.bincount(np.asarray(g["task"][:]), minlength=3)
             table.add_row(name, str(g["positions"].shape[0]), *map(str, tasks.tolist()), str(g["windows"].shape[0]),
                           "x".join(map(str, g["positions"].shape[1:])), f"{store_bytes(split_store(path, name)) / 1e6:.1f}")
         p = meta["params"]

@@ -13,9 +13,12 @@ missing chunk file is detected as truncation instead of reading back as zeros.
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import platform
 import shutil
+from collections.abc import Iterator
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -169,28 +172,58 @@ def open_episode_group(path: Path, template_hash: str | None = None, kind: str |
     return group
 
 
+def _arrays(group: zarr.Group, path: Path) -> dict[str, zarr.Array]:
+    """Every array of a store, its metadata read once; an unreadable zarr.json is one line naming that file."""
+    try:
+        return {name: arr for name, arr in group.arrays()}
+    except Exception as exc:  # zarr raises several types for unreadable metadata, naming no file
+        for meta in sorted(path.glob("*/zarr.json")):
+            try:
+                json.loads(meta.read_text())
+            except ValueError as bad:
+                raise ValueError(f"{meta} is unreadable: {bad}") from None
+        raise ValueError(f"{path} has unreadable array metadata: {exc}") from None
+
+
 def validate_schema(group: zarr.Group, path: Path) -> tuple[int, int, int]:
     """Check array names, dtypes, consistent shapes and that no chunk is missing; return (E, T, N)."""
-    names = set(group.array_keys())
-    missing = [name for name in EPISODE_ARRAYS if name not in names]
+    arrays = _arrays(group, path)
+    missing = [name for name in EPISODE_ARRAYS if name not in arrays]
     if missing:
         raise ValueError(f"{path} is missing arrays {missing}")
     for name, dtype in EPISODE_ARRAYS.items():
-        if str(group[name].dtype) != dtype:
-            raise ValueError(f"{path}/{name} has dtype {group[name].dtype}, expected {dtype}")
-    pos = group["positions"].shape
+        if str(arrays[name].dtype) != dtype:
+            raise ValueError(f"{path}/{name} has dtype {arrays[name].dtype}, expected {dtype}")
+    pos = arrays["positions"].shape
     if len(pos) != 4 or pos[3] != 3:
         raise ValueError(f"{path}/positions has shape {pos}, expected (E, T, N, 3)")
     e, t, n, _ = pos
     for name, shape in episode_shapes(e, t, n).items():
-        if tuple(group[name].shape) != shape:
-            raise ValueError(f"{path}/{name} has shape {tuple(group[name].shape)}, expected {shape}")
-    for name in names:
-        arr = group[name]
+        if tuple(arrays[name].shape) != shape:
+            raise ValueError(f"{path}/{name} has shape {tuple(arrays[name].shape)}, expected {shape}")
+    for arr in arrays.values():
         if arr.nchunks_initialized != arr.nchunks:
-            raise ValueError(f"{path}/{name} is truncated: {arr.nchunks - arr.nchunks_initialized} of "
+            raise ValueError(f"{path}/{arr.basename} is truncated: {arr.nchunks - arr.nchunks_initialized} of "
                              f"{arr.nchunks} chunks missing")
     return e, t, n
+
+
+CHECKSUM_ERROR = "checksum do not match"  # zarr's Crc32cCodec message, which names no file
+
+
+def is_damaged_chunk_error(exc: BaseException) -> bool:
+    return isinstance(exc, ValueError) and CHECKSUM_ERROR in str(exc)
+
+
+@contextlib.contextmanager
+def naming_the_store(path: Path) -> Iterator[None]:
+    """Re-raise a chunk's checksum failure while reading the store at `path` as one line naming it."""
+    try:
+        yield
+    except ValueError as exc:
+        if not is_damaged_chunk_error(exc):
+            raise
+        raise ValueError(f"{path} is damaged: a chunk fails its checksum (`mpd data check` names each)") from None
 
 
 def store_bytes(path: Path) -> int:

@@ -13,11 +13,7 @@ import contextlib
 from collections.abc import Iterator
 from pathlib import Path
 
-CHECKSUM_ERROR = "checksum do not match"  # zarr's Crc32cCodec message
-
-
-def is_damaged_chunk_error(exc: BaseException) -> bool:
-    return isinstance(exc, ValueError) and CHECKSUM_ERROR in str(exc)
+from dataset.shards import is_damaged_chunk_error
 
 
 @contextlib.contextmanager

@@ -28,11 +28,80 @@ def test_valid_datasets_have_no_faults(raw_dir, split_dir):
     assert check(split_dir) == []
 
 
+def _table_rows(text: str) -> dict[str, list[str]]:
+    """The body rows of info()'s table: {store: [cells after it]}."""
+    rows = {}
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip().strip("│").split("│")]
+        if len(cells) == 8 and cells[1].isdigit():
+            rows[cells[0]] = cells[1:]
+    return rows
+
+
 def test_info_reports_counts_per_split_and_task(raw_dir, split_dir):
-    text = info(split_dir)
-    for token in ("train", "val", "test", "1 diagonal-fold", "task 2", "108", "12x20x3"):
-        assert token in text
-    assert "8/8 shards" in info(raw_dir) and "60" in info(raw_dir)
+    # Every cell against the stores themselves: episodes, per task, windows, shape.
+    from dataset.loader import open_split_store
+    from dataset.windows import window_index
+
+    rows = _table_rows(info(split_dir))
+    assert list(rows) == ["train", "val", "test"]
+    total = 0
+    for name, cells in rows.items():
+        g = open_split_store(split_store(split_dir, name))
+        tasks = np.bincount(np.asarray(g["task"][:]), minlength=3).tolist()
+        e, t, n, _ = g["positions"].shape
+        assert cells[:6] == [str(e), *map(str, tasks), str(g["windows"].shape[0]), f"{t}x{n}x3"], name
+        assert g["windows"].shape[0] == len(window_index(e, t, 2))
+        total += e
+    assert total == 60
+    raw_rows = _table_rows(info(raw_dir))
+    assert raw_rows["8/8 shards"][:6] == ["60", "20", "20", "20", "-", "12x20x3"]
+
+
+def test_info_shows_each_datasets_fingerprint(raw_dir, split_dir, raw_copy):
+    from dataset.inspect import fingerprint, raw_fingerprint
+    from dataset.raw import RawDataset
+
+    assert f"content fingerprint {fingerprint(split_dir)}" in info(split_dir)
+    assert f"content fingerprint {raw_fingerprint(RawDataset(raw_dir))}" in info(raw_dir)
+    # the content, not the files: a changed episode changes it
+    g = zarr.open_group(str(raw_copy / "shards" / "shard-00000.zarr"), mode="r+", zarr_format=3)
+    g["actions"][0, 0, 0] = g["actions"][0, 0, 0] + 1.0
+    assert raw_fingerprint(RawDataset(raw_copy)) != raw_fingerprint(RawDataset(raw_dir))
+
+
+def test_info_on_a_checksum_failure_names_the_store(split_copy):
+    chunk = sorted(p for p in (split_copy / "train.zarr" / "task" / "c").rglob("*") if p.is_file())[0]
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    chunk.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=f"^{split_copy / 'train.zarr'} is damaged: a chunk fails its checksum"):
+        info(split_copy)
+
+
+def test_data_check_exits_1_naming_each_fault_and_0_when_valid(raw_dir, raw_copy):
+    from typer.testing import CliRunner
+
+    from cli import app
+
+    ok = CliRunner().invoke(app, ["data", "check", str(raw_dir)])
+    assert ok.exit_code == 0 and ok.stdout.strip() == f"ok: {raw_dir}"
+    shutil.rmtree(raw_copy / "shards" / "shard-00005.zarr")
+    bad = CliRunner().invoke(app, ["data", "check", str(raw_copy)])
+    assert bad.exit_code == 1
+    faults = [line for line in bad.stderr.splitlines() if line.strip()]
+    assert faults == [f"fault: {f}" for f in check(raw_copy)] and len(faults) >= 1
+    assert any("shard-00005.zarr: missing" in f for f in faults)
+
+
+def test_a_broken_array_zarr_json_is_named(raw_copy):
+    from dataset.raw import RawDataset
+
+    meta = raw_copy / "shards" / "shard-00001.zarr" / "positions" / "zarr.json"
+    meta.write_text("{\n")
+    with pytest.raises(ValueError, match=f"^{meta} is unreadable: "):
+        RawDataset(raw_copy).open_shard(1)
+    assert any(str(meta) in f for f in check(raw_copy))
 
 
 def test_corrupted_chunk_is_a_fault(raw_copy):
