@@ -395,6 +395,9 @@ def rollout_cmd(
     device: str = typer.Option("cpu", help="cpu | cuda"),
 ):
     """Roll one episode out autoregressively and render it beside ground truth."""
+    from dataset.windows import check_rollout_horizon
+
+    check_rollout_horizon(horizon, "--horizon")  # before torch is imported (seconds)
     from pipeline.run import rollout_command
 
     path = rollout_command(model=model, episode=episode, out=out, config=config, overrides=set_, run_dir=run_dir,
@@ -412,6 +415,9 @@ def evaluate_cmd(
 ):
     """Evaluate every trained model: Table-1-style markdown and JSON under <run>/results/ (table1_<split>.md at the
     config's longest horizon, table1_<split>_h<H>.md at any other)."""
+    from dataset.windows import check_rollout_horizon
+
+    check_rollout_horizon(horizon, "--horizon")  # before torch is imported (seconds)
     from pipeline.run import evaluate_command
 
     path = evaluate_command(horizon=horizon, split=split, config=config, overrides=set_, run_dir=run_dir,
@@ -422,7 +428,8 @@ def evaluate_cmd(
 @app.command("sweep")
 @user_errors
 def sweep_cmd(
-    split: str = typer.Option("val", help="Operating points are chosen on validation only."),
+    split: str = typer.Option("val", help="Operating points are chosen on validation only (val; train and test "
+                                          "are refused)."),
     config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN,
     device: str = typer.Option("cpu", help="cpu | cuda"),
 ):
@@ -437,13 +444,19 @@ def sweep_cmd(
 @user_errors
 def nfe_cmd(
     split: str = typer.Option("test", help="val | test"),
-    horizon: int = typer.Option(35, help="Rollout length; scored at 15 steps and at this horizon."),
+    horizon: int | None = typer.Option(None, help="Rollout length; scored at 15 steps and at this horizon (default: "
+                                                  "the config's longest, the study `mpd run` makes; another one "
+                                                  "writes nfe_<split>_h<H>.*)."),
     max_episodes: int | None = typer.Option(None, help="Task-balanced episodes (default eval.nfe_max_episodes; "
                                                        "0 = the whole split)."),
     config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN,
     device: str = typer.Option("cpu", help="cpu | cuda"),
 ):
     """Accuracy against sampling cost: Residual DiT rollouts at NFE 2..100, Heun and Euler, with wall times."""
+    from dataset.windows import check_rollout_horizon
+
+    if horizon is not None:
+        check_rollout_horizon(horizon, "--horizon")  # before torch is imported (seconds)
     from pipeline.run import nfe_command
 
     path = nfe_command(split=split, horizon=horizon, max_episodes=max_episodes, config=config, overrides=set_,

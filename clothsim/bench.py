@@ -159,9 +159,9 @@ def run_benchmark(device: str = "cpu", batch: int = 16, steps: int | None = None
     keyword options (episode_grids, batch_grid, ...; default: the device's schedule).
     """
     steps = config.num_actions if steps is None else steps
-    if batch < 1 or steps < 1 or repeats < 1:
-        raise ValueError(f"batch, steps and repeats must be positive, got batch={batch}, steps={steps}, "
-                         f"repeats={repeats}")
+    for name, value in (("batch", batch), ("steps", steps), ("repeats", repeats)):
+        if value < 1:
+            raise ValueError(f"{name} must be a positive integer, got {value}")
     if steps > config.num_actions:
         raise ValueError(f"steps ({steps}) must not exceed an episode's {config.num_actions} control steps")
     check_cpu_threads(threads, device)

@@ -34,3 +34,10 @@ def cut_window(positions: np.ndarray, actions: np.ndarray, start: int) -> tuple[
     t = start + K_HIST - 1
     return (positions[start : start + K_HIST], positions[start + K_HIST : start + WINDOW_FRAMES],
             actions[t : t + H_FUTURE])
+
+
+def check_rollout_horizon(horizon: int, what: str = "rollout horizon") -> int:
+    """A rollout length must be a positive multiple of H (whole windows); ValueError naming `what` otherwise."""
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon <= 0 or horizon % H_FUTURE:
+        raise ValueError(f"{what} must be a positive multiple of H={H_FUTURE}, got {horizon}")
+    return horizon

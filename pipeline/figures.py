@@ -255,12 +255,14 @@ def learning_curves(curves: dict, out_path: Path) -> Path:
         row[0].set_title(f"{label}: loss against step", fontsize=9)
         row[0].set_yscale("log")
         row[0].legend(fontsize=7)
+        row[1].set_title(f"{label}: validation loss against training time", fontsize=9)
         if len(vsteps):
             row[1].plot(vmin, vloss, "o-", color="tab:red", ms=3)
-        row[1].set_xlabel("training minutes")
-        row[1].set_ylabel(key)
-        row[1].set_yscale("log")
-        row[1].set_title(f"{label}: validation loss against training time", fontsize=9)
+            row[1].set_xlabel("training minutes")
+            row[1].set_ylabel(key)
+            row[1].set_yscale("log")
+        else:
+            _no_data(row[1], "no validation logged (val_every = 0)")
         probe = c.probe_key()
         if probe is not None:
             model = np.array([r.get(probe, np.nan) for r in c.val]) / GLOBAL_UNIT
@@ -272,12 +274,26 @@ def learning_curves(curves: dict, out_path: Path) -> Path:
             horizon = probe.removeprefix("probe_rollout").removesuffix("_mse")
             row[2].set_ylabel(f"{horizon}-step Global MSE (1e-5)")
             row[2].set_title(f"{label}: validation rollouts against training time", fontsize=9)
+            row[2].set_xlabel("training minutes")
         else:
-            row[2].text(0.5, 0.5, "no rollout probe logged", ha="center", va="center", transform=row[2].transAxes)
-        row[2].set_xlabel("training minutes")
+            _no_data(row[2], "no rollout probe logged (probe_episodes = 0 or val_every = 0)")
         for ax in row:
             ax.grid(alpha=0.3)
     return save_figure(fig, out_path)
+
+
+def _no_data(ax, note: str) -> None:
+    """A panel with nothing to draw says why instead of showing empty axes."""
+    ax.text(0.5, 0.5, note, ha="center", va="center", transform=ax.transAxes, fontsize=8, wrap=True)
+    ax.set_axis_off()
+
+
+def _nfe_ticks(ax, nfes) -> None:
+    """The NFE values tried as plain numbers on the log axis (not 2x10^0, 3x10^0)."""
+    from matplotlib.ticker import NullLocator
+
+    ax.set_xticks(nfes, [str(n) for n in nfes])
+    ax.xaxis.set_minor_locator(NullLocator())
 
 
 def prior_step_error(curve, out_path: Path) -> Path:
@@ -308,6 +324,7 @@ def nfe_curves(result: dict, out_path: Path) -> Path:
     horizons = result["horizons"]
     rows = result["rows"]
     prior = next((r for r in rows if r["nfe"] == 0), None)
+    nfes = sorted({r["nfe"] for r in rows if r["nfe"] > 0})
     fig, axes = plt.subplots(1, len(horizons) + 1, figsize=(4.4 * (len(horizons) + 1), 3.5), layout="constrained")
     for ax, h in zip(axes, horizons, strict=False):
         for solver, marker in (("heun", "o-"), ("euler", "s--")):
@@ -317,6 +334,7 @@ def nfe_curves(result: dict, out_path: Path) -> Path:
         if prior is not None:
             ax.axhline(prior["global_mse"][str(h)] / GLOBAL_UNIT, color="tab:orange", ls=":", label="prior alone")
         ax.set_xscale("log")
+        _nfe_ticks(ax, nfes)
         ax.set_xlabel("NFE per window")
         ax.set_ylabel(f"{h}-step Global MSE (1e-5)")
         ax.grid(alpha=0.3)
@@ -327,6 +345,7 @@ def nfe_curves(result: dict, out_path: Path) -> Path:
         if pts:
             ax.plot(*zip(*pts, strict=True), marker, ms=4, label=solver)
     ax.set_xscale("log")
+    _nfe_ticks(ax, nfes)
     ax.set_yscale("log")
     ax.set_xlabel("NFE per window")
     ax.set_ylabel(f"ms per window ({result['device']})")

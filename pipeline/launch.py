@@ -82,6 +82,8 @@ def train_command(kind: str, config: str, overrides: list[str], run_dir: Path | 
         raise ValueError(f"unknown training options: {', '.join(sorted(extra))}")
     if gpus < 0:
         raise ValueError(f"--gpus must be >= 0, got {gpus}")
+    if nnodes < 1:
+        raise ValueError(f"--nnodes must be >= 1, got {nnodes}")
     overrides = list(overrides)
     if gpus == 1 and nnodes == 1:
         overrides.append('device="cuda"')

@@ -104,9 +104,9 @@ def nfe_markdown(result: dict) -> str:
 
 
 def nfe_study(ctx: RunContext, split: str, horizons: Sequence[int], max_episodes: int,
-              nfes: Sequence[int] = NFE_GRID, solvers: Sequence[str] = NFE_SOLVERS) -> Path:
-    """Roll out to max(horizons) on `split` (never train), score at `horizons`, write the JSON and markdown;
-    returns the markdown path."""
+              nfes: Sequence[int] = NFE_GRID, solvers: Sequence[str] = NFE_SOLVERS, tag: str | None = None) -> Path:
+    """Roll out to max(horizons) on `split` (never train), score at `horizons`, write the JSON and markdown
+    (results/nfe_<tag>.*, the tag the split by default); returns the markdown path."""
     if split == "train":
         raise ValueError("the NFE study runs on val or test, not on the split the models were fitted to")
     for kind in ("prior", "residual"):
@@ -129,7 +129,8 @@ def nfe_study(ctx: RunContext, split: str, horizons: Sequence[int], max_episodes
               "episode_ids": episodes["episode"].cpu().tolist(), **ctx.provenance()}
     results_dir = ctx.results_dir
     results_dir.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(results_dir / f"nfe_{split}.json", result)
-    md = results_dir / f"nfe_{split}.md"
+    tag = split if tag is None else tag
+    write_json_atomic(results_dir / f"nfe_{tag}.json", result)
+    md = results_dir / f"nfe_{tag}.md"
     write_text_atomic(md, nfe_markdown(result))
     return md

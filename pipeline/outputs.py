@@ -37,6 +37,10 @@ def _check_ancestor(directory: Path, flag: str, shown: Path) -> None:
     ancestor = directory.absolute()
     while not ancestor.exists():
         ancestor = ancestor.parent
+    if ancestor == Path(ancestor.anchor) and ancestor != directory.absolute():
+        # a new folder at the filesystem's root is a mistyped path far more often than a wish
+        first = directory.absolute().parts[1]
+        raise ValueError(f"{flag} {shown}: {ancestor}{first} does not exist; create it first if it is meant")
     if not ancestor.is_dir():
         raise ValueError(f"{flag} {shown}: {ancestor} is a file, not a directory")
     if not os.access(ancestor, os.W_OK | os.X_OK):

@@ -54,7 +54,7 @@ def evaluation_json(results_dir: Path, split: str) -> Path:
     found = (f"only {', '.join(others)} (report on one with --set eval.split={others[0]})" if others
              else "none")
     raise FileNotFoundError(f"no evaluation results for the {split} split in {results_dir}: found {found}; "
-                            f"run `mpd evaluate --set eval.split={split}` first")
+                            f"run `mpd evaluate --split {split}` first")
 
 
 # ------------------------------------------------------------------------------------------------

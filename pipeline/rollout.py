@@ -13,7 +13,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from dataset.windows import H_FUTURE, K_HIST
+from dataset.windows import H_FUTURE, K_HIST, check_rollout_horizon
 
 
 class Predictor(Protocol):
@@ -29,8 +29,7 @@ class Predictor(Protocol):
 
 def check_horizon(horizon: int, start_frame: int, num_frames: int) -> int:
     """Validate a rollout length; returns the number of windows W."""
-    if horizon <= 0 or horizon % H_FUTURE:
-        raise ValueError(f"rollout horizon must be a positive multiple of H={H_FUTURE}, got {horizon}")
+    check_rollout_horizon(horizon)
     if start_frame < 0 or start_frame + K_HIST + horizon > num_frames:
         raise ValueError(f"a {horizon}-step rollout from frame {start_frame} needs {start_frame + K_HIST + horizon} "
                          f"frames; episodes have {num_frames}")

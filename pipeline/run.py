@@ -14,7 +14,7 @@ import torch
 
 from clothsim.fileio import read_json, write_atomically, write_json_atomic
 from clothsim.tasks import TASK_NAMES
-from dataset.windows import H_FUTURE, K_HIST
+from dataset.windows import K_HIST, check_rollout_horizon
 from pipeline.context import RunContext, open_run, require_checkpoints, trained_kinds
 from pipeline.evaluate import (
     METRIC_DEFINITIONS,
@@ -43,8 +43,7 @@ def evaluate_run(ctx: RunContext, split: str, horizon: int, progress: bool = Tru
     ev = ctx.cfg.eval
     if split == "train":
         raise ValueError("evaluate on val or test; the train split is what the models were fitted to")
-    if horizon <= 0 or horizon % H_FUTURE:
-        raise ValueError(f"--horizon must be a positive multiple of H={H_FUTURE}, got {horizon}")
+    check_rollout_horizon(horizon, "--horizon")
     ctx.split_path(split)
     horizons = reported_horizons(ev.horizons, horizon)
     points = operating_points(ctx.results_dir, ev)
@@ -85,8 +84,9 @@ def sweep_run(ctx: RunContext, split: str, progress: bool = True) -> Path:
     from pipeline.figures import sweep_heatmaps
 
     ev = ctx.cfg.eval
-    if split == "test":
-        raise ValueError("the sweep selects operating points, so it runs on val (or train), never on test")
+    if split != "val":
+        raise ValueError(f"the sweep selects operating points on the val split only, got {split!r}: never on test "
+                         f"(what the evaluation reports) nor train (what the models were fitted to)")
     ctx.split_path(split)
     require_checkpoints(ctx.run_dir, "meshpriordit")
     episodes = ctx.episodes(split, ev.sweep_max_episodes)
@@ -136,21 +136,22 @@ def nfe_run(ctx: RunContext, split: str, horizon: int, max_episodes: int | None 
     from pipeline.nfe import NFE_SOLVERS, nfe_study
 
     ev = ctx.cfg.eval
-    if horizon <= 0 or horizon % H_FUTURE:
-        raise ValueError(f"--horizon must be a positive multiple of H={H_FUTURE}, got {horizon}")
+    check_rollout_horizon(horizon, "--horizon")
     ctx.split_path(split)
     horizons = [h for h in reported_horizons(ev.horizons, horizon) if h == 15 or h == horizon]
     episodes = ev.nfe_max_episodes if max_episodes is None else max_episodes
     fingerprint = ctx.fingerprint("nfe", horizon=horizon, episodes=episodes)  # of the inputs before the study
-    md = nfe_study(ctx, split, horizons, episodes, ev.nfe_grid, NFE_SOLVERS)
-    record = ctx.results_dir / f"nfe_{split}.json"  # written by nfe_study; the fingerprint joins it for `mpd run`
+    tag = split if horizon == max(ev.horizons) else f"{split}_h{horizon}"  # never the run's own study's file
+    md = nfe_study(ctx, split, horizons, episodes, ev.nfe_grid, NFE_SOLVERS, tag)
+    record = ctx.results_dir / f"nfe_{tag}.json"  # written by nfe_study; the fingerprint joins it for `mpd run`
     write_json_atomic(record, {**read_json(record, "NFE study"), "fingerprint": fingerprint})
     return md
 
 
-def nfe_command(split: str, horizon: int, max_episodes: int | None, config: str, overrides: list[str],
+def nfe_command(split: str, horizon: int | None, max_episodes: int | None, config: str, overrides: list[str],
                 run_dir: Path | None, device: str) -> Path:
-    return nfe_run(open_run(config, overrides, run_dir, device), split, horizon, max_episodes)
+    ctx = open_run(config, overrides, run_dir, device)
+    return nfe_run(ctx, split, max(ctx.cfg.eval.horizons) if horizon is None else horizon, max_episodes)
 
 
 # ------------------------------------------------------------------------------------------------

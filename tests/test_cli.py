@@ -38,6 +38,10 @@ def _error_lines(result) -> list[str]:
     (["split", "/no/such/raw/dir"], "/no/such/raw/dir"),
     (["train", "prior", "--set", 'train_prior.init_from="/no/such/prior.pt"'],
      "train_prior.init_from checkpoint not found: /no/such/prior.pt"),
+    (["sweep", "--split", "train"], "val split only, got 'train'"),
+    (["train", "prior", "--nnodes", "0"], "--nnodes must be >= 1, got 0"),
+    (["nfe", "--horizon", "12"], "--horizon must be a positive multiple of H=5, got 12"),
+    (["rollout", "--horizon", "0"], "--horizon must be a positive multiple of H=5, got 0"),
 ])
 def test_bad_inputs_give_one_error_line_and_exit_2(args, fragment, tmp_path):
     result = runner.invoke(app, [*args, "--run-dir", str(tmp_path / "run")] if args[0] != "split" else args)
@@ -102,3 +106,55 @@ def test_generate_writes_through_writer_processes_when_asked(tmp_path):
     start = json.loads((out / "generate.jsonl").read_text().splitlines()[0])
     assert start["writer_processes"] is True and start["writers"] == 2
     assert sorted(p.name for p in (out / "shards").iterdir()) == ["shard-00000.zarr", "shard-00001.zarr"]
+
+
+def test_sim_bench_names_the_bad_argument():
+    bad = runner.invoke(app, ["sim", "bench", "--batch", "0", "--threads", "1"])
+    assert bad.exit_code == 2 and _error_lines(bad) == ["error: batch must be a positive integer, got 0"]
+
+
+def test_an_output_is_not_made_at_the_filesystem_root(tmp_path):
+    import uuid
+    from pathlib import Path
+
+    top = Path("/") / f"mpd-no-such-{uuid.uuid4().hex[:8]}"
+    result = runner.invoke(app, ["sim", "demo", "--out", str(top / "dir" / "x.gif")])
+    assert result.exit_code == 2 and not top.exists()
+    assert _error_lines(result) == [f"error: --out {top / 'dir' / 'x.gif'}: {top} does not exist; create it first "
+                                    "if it is meant"]
+    ok = runner.invoke(app, ["sim", "demo", "--out", str(tmp_path / "new" / "x.gif"), "--seed", "1"])
+    assert ok.exit_code == 0 and (tmp_path / "new" / "x.gif").is_file()  # below an existing folder: made
+
+
+def test_a_bad_horizon_is_refused_before_torch_is_imported():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = ("import sys\nfrom cli import app\n"
+            "code = app(['evaluate', '--horizon', '7'], standalone_mode=False)\n"
+            "print(code, 'torch' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.stdout.split() == ["2", "False"], out.stderr
+    assert "--horizon must be a positive multiple of H=5, got 7" in out.stderr
+
+
+def test_standalone_nfe_studies_the_configs_horizon_unless_told(monkeypatch, tmp_path):
+    import pipeline.run as run
+
+    seen = []
+    monkeypatch.setattr(run, "nfe_run", lambda ctx, split, horizon, episodes: seen.append(horizon) or tmp_path)
+    from pipeline.config import load_config
+
+    assert runner.invoke(app, ["nfe", "--run-dir", str(tmp_path)]).exit_code == 0
+    assert runner.invoke(app, ["nfe", "--horizon", "10", "--run-dir", str(tmp_path)]).exit_code == 0
+    assert seen == [max(load_config("smoke").eval.horizons), 10]
+
+
+def test_a_report_without_its_evaluation_names_the_command_that_makes_it(tmp_path):
+    from pipeline.report import evaluation_json
+
+    (tmp_path / "evaluation_val.json").write_text("{}")
+    with pytest.raises(FileNotFoundError, match=r"found only val .*run `mpd evaluate --split test` first"):
+        evaluation_json(tmp_path, "test")
