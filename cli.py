@@ -267,6 +267,9 @@ def generate_cmd(
         writer_processes=writer_processes, tasks=_parse_tasks(tasks), shard_size=shard_size, shard_index=shard_index,
         num_shards=num_shards, **kwargs,
     )
+    for name in summary.get("damaged_redone", []):
+        typer.secho(f"warning: {name} was damaged since it was written: simulated again", fg=typer.colors.YELLOW,
+                    err=True)
     typer.echo(
         f"episodes written {summary['written']}, rejected {summary['rejected']}, "
         f"skipped (already done) {summary.get('skipped', 0)}, bytes {summary['bytes']:,}"

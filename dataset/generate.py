@@ -53,6 +53,7 @@ from dataset.shards import (
     package_versions,
     remove_stale_temps,
     temp_path,
+    verify_store,
 )
 from dataset.windows import WINDOW_FRAMES
 
@@ -213,8 +214,17 @@ def _generate_into(out_dir: Path, key: str, params: dict, tasks, seed: int, devi
 
     mine = plan.shards_of_job(shard_index, num_shards)
     done = [k for k in mine if raw.shard_path(k).exists()]
+    damaged = []
     for k in done:  # a present shard was renamed into place complete; verify it is really ours and intact
-        raw.open_shard(k)
+        try:
+            verify_store(raw.shard_path(k), raw.open_shard(k))
+        except ValueError as exc:
+            if "damaged" not in str(exc):  # another run's or another version's shard: never ours to replace
+                raise
+            damaged.append((k, str(exc)))
+    for k, _ in damaged:  # damaged since it was written: simulated again, the same episodes bit for bit
+        shutil.rmtree(raw.shard_path(k))
+    done = [k for k in done if k not in dict(damaged)]
     todo = [k for k in mine if k not in done]
     for k in todo:
         remove_stale_temps(raw.shards_dir, shard_name(k))
@@ -228,8 +238,10 @@ def _generate_into(out_dir: Path, key: str, params: dict, tasks, seed: int, devi
                             "sim_config": params["sim_config"], "template_hash": params["template_hash"],
                             "versions": package_versions()})
     summary = {"written": 0, "rejected": 0, "shortfall": 0, "skipped": sum(len(plan.shard_slots(k)) for k in done),
-               "bytes": 0, "shards_written": 0}
+               "bytes": 0, "shards_written": 0, "damaged_redone": [shard_name(k) for k, _ in damaged]}
     log = _JsonlLog(out_dir / "generate.jsonl")
+    for k, reason in damaged:
+        log.write(event="damaged", shard=k, reason=reason)
     log.write(event="start", shard_index=shard_index, num_shards=num_shards, todo_shards=len(todo),
               device=str(device), batch=batch, workers=workers, writers=writers, writer_processes=writer_processes,
               **({"writer_note": writer_note} if writer_note else {}), params=params)

@@ -226,6 +226,24 @@ def naming_the_store(path: Path) -> Iterator[None]:
         raise ValueError(f"{path} is damaged: a chunk fails its checksum (`mpd data check` names each)") from None
 
 
+VERIFY_ROWS = 32  # episodes decoded at a time by verify_store
+
+
+def verify_store(path: Path, group: zarr.Group) -> None:
+    """Read every chunk of an open store (each CRC32C-checked as it decodes): one ValueError line naming the store
+    when one fails. What a re-run checks of data it would otherwise reuse, since damage after the write (a flipped
+    bit, a cut-off chunk file) passes every metadata check."""
+    with naming_the_store(path):
+        try:
+            for _, arr in group.arrays():
+                for lo in range(0, max(arr.shape[0], 1), VERIFY_ROWS):
+                    arr[lo:lo + VERIFY_ROWS]
+        except ValueError:
+            raise
+        except Exception as exc:  # a cut-off chunk: the decompressor's own error type
+            raise ValueError(f"{path} is damaged: a chunk does not decode ({type(exc).__name__}: {exc})") from None
+
+
 def store_bytes(path: Path) -> int:
     """Bytes on disk of a store (all files under it)."""
     return sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())

@@ -51,10 +51,15 @@ def pipeline_stages(ctx: RunContext) -> list[Stage]:
     manifest, split_json = raw / "manifest.json", splits / "split.json"
 
     def raw_complete() -> bool:
+        """Every shard there and intact (a damaged one is not done: generate simulates it again, identically)."""
         from dataset.raw import RawDataset
+        from dataset.shards import verify_store
 
         try:
-            RawDataset(raw).require_complete()
+            data = RawDataset(raw)
+            data.require_complete()
+            for k in range(data.plan.num_shards):
+                verify_store(data.shard_path(k), data.open_shard(k))
         except ValueError:
             return False
         return True
@@ -72,9 +77,18 @@ def pipeline_stages(ctx: RunContext) -> list[Stage]:
                  template=make_template(cfg.template), max_attempts=g.max_attempts)
 
     def split_stale() -> list[str]:
+        """Other settings or raw data than this config's, or a split store that is damaged or not one."""
+        from dataset.loader import open_split_store
+        from dataset.shards import verify_store
+        from dataset.split import SPLITS, split_store
+
         key = read_json(manifest, "raw dataset manifest")["generation_key"]
         recorded = read_json(split_json, "split description").get("params", {})
-        return differences(flatten(expected_split_params(cfg, key)), flatten(recorded), str(split_json))
+        reasons = differences(flatten(expected_split_params(cfg, key)), flatten(recorded), str(split_json))
+        for name in SPLITS:
+            store = split_store(splits, name)
+            verify_store(store, open_split_store(store))
+        return reasons
 
     def run_split(fresh: bool) -> None:
         if fresh:

@@ -313,3 +313,31 @@ def test_the_batch_defaults_to_the_device(fake_sim, tmp_path):
     summary = generate_fake(tmp_path / "raw", 4, batch=None)
     start = json.loads((tmp_path / "raw" / "generate.jsonl").read_text().splitlines()[0])
     assert start["batch"] == 64 and summary["written"] == 4
+
+
+def _flip_a_byte(chunk: Path) -> None:
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    chunk.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("damage", ["flipped bit", "cut-off chunk"])
+def test_a_rerun_simulates_a_shard_damaged_since_it_was_written_again(monkeypatch, tmp_path, damage):
+    from dataset.inspect import raw_fingerprint
+
+    sim = importlib.import_module("clothsim.simulate")
+    monkeypatch.setattr(sim, "EpisodeRunner", FakeRunner)
+    generate_fake(tmp_path / "raw", 20, shard_size=8)
+    intact = raw_fingerprint(RawDataset(tmp_path / "raw"))
+    shard = RawDataset(tmp_path / "raw").shard_path(1)
+    chunk = sorted(p for p in (shard / "positions" / "c").rglob("*") if p.is_file())[0]
+    if damage == "flipped bit":
+        _flip_a_byte(chunk)
+    else:
+        chunk.write_bytes(chunk.read_bytes()[:20])
+    summary = generate_fake(tmp_path / "raw", 20, shard_size=8)
+    assert summary["damaged_redone"] == [shard.name] and summary["written"] == 8 and summary["skipped"] == 12
+    assert raw_fingerprint(RawDataset(tmp_path / "raw")) == intact  # the same episodes, bit for bit
+    events = [json.loads(line) for line in (tmp_path / "raw" / "generate.jsonl").read_text().splitlines()]
+    assert [e["shard"] for e in events if e["event"] == "damaged"] == [1]
+    assert generate_fake(tmp_path / "raw", 20, shard_size=8)["damaged_redone"] == []  # whole again

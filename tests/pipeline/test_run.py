@@ -279,11 +279,22 @@ def _damage(run_dir, how):
         split_json = run_dir / "data" / "splits" / "split.json"
         split_json.write_text(split_json.read_text()[:40])
         return split_json, "split.json is corrupted"
+    if how == "damaged split chunk":
+        store = run_dir / "data" / "splits" / "test.zarr"
+        _flip_a_byte(sorted(p for p in (store / "positions" / "c").rglob("*") if p.is_file())[0])
+        return run_dir / "data" / "splits" / "split.json", "test.zarr is damaged: a chunk fails its checksum"
     raise AssertionError(how)
 
 
+def _flip_a_byte(chunk):
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    chunk.write_bytes(bytes(data))
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("how", ["foreign checkpoint", "truncated checkpoint", "corrupted split.json"])
+@pytest.mark.parametrize("how", ["foreign checkpoint", "truncated checkpoint", "corrupted split.json",
+                                 "damaged split chunk"])
 def test_mpd_run_refuses_a_damaged_or_foreign_artifact_and_force_redoes_it(tiny_run, tmp_path, capsys, how):
     from pipeline.checkpoint import load_file
     from pipeline.fingerprint import split_key
@@ -302,3 +313,21 @@ def test_mpd_run_refuses_a_damaged_or_foreign_artifact_and_force_redoes_it(tiny_
     # and the run is whole again: a plain rerun skips every stage
     run_all("smoke", TINY, run_dir, "cpu")
     assert "redo" not in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_mpd_run_simulates_a_damaged_raw_shard_again_and_keeps_the_rest(tiny_run, tmp_path, capsys):
+    # The raw data is regenerated bit for bit, so a damaged shard needs no --force; nothing after it changes.
+    from dataset.inspect import raw_fingerprint
+    from dataset.raw import RawDataset
+
+    run_dir = _copy_run(tiny_run, tmp_path)
+    raw = RawDataset(run_dir / "data" / "raw")
+    intact = raw_fingerprint(raw)
+    prior = (run_dir / "checkpoints" / "prior" / "last.pt").read_bytes()
+    _flip_a_byte(sorted(p for p in (raw.shard_path(0) / "positions" / "c").rglob("*") if p.is_file())[0])
+    run_all("smoke", TINY, run_dir, "cpu")
+    assert raw_fingerprint(RawDataset(run_dir / "data" / "raw")) == intact
+    assert (run_dir / "checkpoints" / "prior" / "last.pt").read_bytes() == prior
+    err = capsys.readouterr().err
+    assert "skip split" in err and "skip train prior" in err
