@@ -6,9 +6,11 @@ Workspace). `load_trained` is the one way a trained model comes back (template h
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +19,7 @@ import torch
 from torch import nn
 
 from dataset.loader import WindowDataset, load_split_template, load_stats
+from dataset.progress import ProgressLines, on_terminal
 from models.ddpm import DiTDDPM
 from models.decoder import future_displacements
 from models.graph import MeshGraph
@@ -518,6 +521,39 @@ def replace_checkpoints(new_dir: Path, out_dir: Path) -> None:
     shutil.rmtree(new_dir)
 
 
+@contextlib.contextmanager
+def logged_progress(log: Path, description: str, total: int, enabled: bool):
+    """Progress lines for a training run whose output is not a terminal (the trainer's bar draws only there): the
+    last step and loss its metrics log holds, every ProgressLines.every_s seconds and once at the end."""
+    if not enabled:
+        yield
+        return
+    lines = ProgressLines(description, total, "steps")
+    stop = threading.Event()
+
+    def report() -> None:
+        try:
+            records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+        except (OSError, ValueError):
+            return
+        last = next((r for r in reversed(records) if "loss" in r), None)
+        if last is not None:
+            lines.report(int(last["step"]), f"loss {last['loss']:.4g}")
+
+    def watch() -> None:
+        while not stop.wait(lines.every_s):
+            report()
+
+    watcher = threading.Thread(target=watch, name="progress-lines", daemon=True)
+    watcher.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        watcher.join()
+        report()
+
+
 def seconds_left(stop_after_s: float, started: float) -> float:
     """What is left of a stage's `stop_after_s` (0 = no limit) since `started` (time.monotonic()): never 0, which
     would lift the limit, so a stage whose set-up ate it all stops at its first check."""
@@ -588,9 +624,11 @@ def _train_stage(exp_cfg: ExperimentConfig, run_dir: Path, splits: Path, out_dir
     train_dir = replacement_dir(out_dir) if force else out_dir
     if force and ctx.is_main:
         shutil.rmtree(train_dir, ignore_errors=True)  # an earlier replacement that never ended
-    train(model, train_data, val_data, tcfg, train_dir, ctx=ctx, seed=seed, meta=meta, objective=objective,
-          resume=resume, progress=progress, probe=probe, stop_after_s=seconds_left(stop_after_s, started),
-          description=f"train {kind}")
+    lines = progress and ctx.is_main and not on_terminal()
+    with logged_progress(train_dir / "metrics.jsonl", f"train {kind}", tcfg.steps, lines):
+        train(model, train_data, val_data, tcfg, train_dir, ctx=ctx, seed=seed, meta=meta, objective=objective,
+              resume=resume, progress=progress and not lines, probe=probe,
+              stop_after_s=seconds_left(stop_after_s, started), description=f"train {kind}")
     if force and ctx.is_main:
         replace_checkpoints(train_dir, out_dir)
     return checkpoint_path(run_dir, kind)

@@ -193,3 +193,14 @@ def test_mpd_debug_shows_the_traceback(tmp_path):
 def test_failure_lines(exc, code, line):
     got_code, got_line = failure_line(exc)
     assert got_code == code and got_line.startswith(line)
+
+
+def test_progress_is_printed_as_lines_when_output_is_not_a_terminal(tmp_path):
+    result = subprocess.run([*MPD, "generate", "-c", "smoke", "--episodes", "6", "--batch", "3", "--shard-size", "3",
+                             "--out", str(tmp_path / "raw")], capture_output=True, text=True, cwd=REPO,
+                            env=_env(MPD_PROGRESS_EVERY_S="0"), timeout=300)
+    assert result.returncode == 0, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.startswith("generate raw: ")]
+    assert [line.split()[2] for line in lines] == ["3/6", "6/6"], result.stderr
+    assert lines[-1].startswith("generate raw: 6/6 ep (100 %), ") and "ep/s" in lines[-1]
+    assert "\x1b[" not in result.stderr  # no terminal control codes in a log

@@ -409,3 +409,22 @@ def test_a_stage_stopped_and_resumed_ends_bit_identical_to_one_run_straight_thro
     ra = load_file(checkpoint_path(straight, kind).parent / "resume.pt")
     rb = load_file(checkpoint_path(run_dir, kind).parent / "resume.pt")
     assert all(torch.equal(ra["rng"][0][k], rb["rng"][0][k]) for k in ra["rng"][0])
+
+
+def test_training_off_a_terminal_prints_progress_lines(run):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    _, run_dir = run
+    argv = [sys.executable, "-c", "from cli import app; app()", "train", "prior", "--run-dir", str(run_dir),
+            *[a for item in TINY for a in ("--set", item)], "--set", "train_prior.log_every=2"]
+    result = subprocess.run(argv, capture_output=True, text=True, timeout=300, cwd=Path(__file__).resolve().parents[2],
+                            env={**os.environ, "CUDA_VISIBLE_DEVICES": "", "MPD_PROGRESS_EVERY_S": "3600"})
+    assert result.returncode == 0, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.startswith("train prior: ")]
+    assert len(lines) == 1 and lines[0].startswith("train prior: 6/6 steps (100 %), "), result.stderr
+    last = [r for r in map(__import__("json").loads, (checkpoint_path(run_dir, "prior").parent / "metrics.jsonl")
+                           .read_text().splitlines()) if "loss" in r][-1]
+    assert lines[0].endswith(f"loss {last['loss']:.4g}")
