@@ -26,9 +26,11 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# No bytecode: the suite (and every process it starts, which inherits the variable) leaves no __pycache__/ in the
+# tree; only .venv/, the kernel cache and .pytest_cache/ remain.
 test: $(STAMP)
 	@echo "test order seed $(TEST_SEED) (replay: make test TEST_SEED=$(TEST_SEED))"
-	$(CPU_ENV) $(PY) -m pytest -q -p randomly --randomly-seed=$(TEST_SEED)
+	$(CPU_ENV) PYTHONDONTWRITEBYTECODE=1 $(PY) -m pytest -q -p randomly --randomly-seed=$(TEST_SEED)
 
 smoke: $(STAMP)
 	$(CPU_ENV) $(VENV)/bin/mpd run --config configs/smoke.toml
