@@ -89,9 +89,9 @@ def _first_line(exc: BaseException) -> str:
 
 def _free_space(path: str) -> str:
     """' (N MiB free on <dir>)' for the nearest existing directory of `path`, or '' where it cannot be read."""
-    directory = Path(path).absolute().parent
-    while not directory.exists() and directory != directory.parent:
-        directory = directory.parent
+    from clothsim.fileio import nearest_existing
+
+    directory = nearest_existing(Path(path).absolute().parent)
     try:
         free = shutil.disk_usage(directory).free
     except OSError:

@@ -50,6 +50,14 @@ def _create_sibling(path: Path) -> Path:
     raise FileExistsError(f"could not create a temporary file beside {path}")
 
 
+def nearest_existing(path: str | os.PathLike) -> Path:
+    """`path` (absolute) if it exists, else its nearest ancestor that does: where it would be created."""
+    found = Path(path).absolute()
+    while not found.exists() and found != found.parent:
+        found = found.parent
+    return found
+
+
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
     """Write `text` to `path` atomically (write_atomically: the mode an ordinary write gives under the umask)."""
     return write_atomically(path, lambda tmp: tmp.write_text(text))

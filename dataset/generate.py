@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from clothsim.episodes import Episodes
-from clothsim.fileio import read_json, write_json_atomic
+from clothsim.fileio import nearest_existing, read_json, write_json_atomic
 from dataset.config import positive_int, validate_generation
 from dataset.progress import episode_progress
 from dataset.raw import (
@@ -279,9 +279,7 @@ def check_generation_fits(out_dir: Path, episodes: int, batch: int, workers: int
     free memory, saying what would fit."""
     per_episode = int(sim_config.episode_frames) * int(template.num_vertices) * 3 * 4
     shape = f"{sim_config.episode_frames} frames x {template.num_vertices} vertices"
-    directory = out_dir.absolute()
-    while not directory.exists() and directory != directory.parent:
-        directory = directory.parent
+    directory = nearest_existing(out_dir)
     free = shutil.disk_usage(directory).free
     held = sum(f.stat().st_size for f in (out_dir / SHARDS_DIR).rglob("*") if f.is_file()) \
         if (out_dir / SHARDS_DIR).is_dir() else 0

@@ -9,6 +9,8 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
+from clothsim.fileio import nearest_existing
+
 
 def check_output_dir(path: str | os.PathLike, flag: str) -> Path:
     """`path` is a directory, or one that can be created (its nearest existing ancestor is a writable directory)."""
@@ -34,9 +36,7 @@ def check_output_file(path: str | os.PathLike, flag: str, suffixes: Sequence[str
 
 def _check_ancestor(directory: Path, flag: str, shown: Path) -> None:
     """The nearest existing ancestor of `directory` (itself included) is a directory this process may write in."""
-    ancestor = directory.absolute()
-    while not ancestor.exists():
-        ancestor = ancestor.parent
+    ancestor = nearest_existing(directory)
     if ancestor == Path(ancestor.anchor) and ancestor != directory.absolute():
         # a new folder at the filesystem's root is a mistyped path far more often than a wish
         first = directory.absolute().parts[1]

@@ -158,7 +158,7 @@ def resume_mismatch(path: Path, kind: str, model: nn.Module) -> str | None:
         state = load_file(path)
     except ValueError as exc:
         return str(exc)
-    if state.get("kind") != kind:
+    if state.get("kind") not in (kind, None):  # None: written before resume states recorded their kind
         return f"{path} holds the resume state of a {state.get('kind')!r} run, expected {kind!r}"
     return weights_mismatch(state.get("model"), model, path, kind)
 
@@ -168,17 +168,20 @@ def checkpoint_problems(run_dir: Path, kind: str, config: ExperimentConfig) -> l
     commands would find it: a damaged or foreign file (another kind, template or model size), or one trained on
     other inputs or settings than this run's. [] = fit to use."""
     folder = checkpoint_dir(run_dir, kind)
-    graph = MeshGraph.from_template(load_split_template(splits_dir(run_dir)))
+    # Without the split's template (the split stage finds that) only what needs no model is checked.
+    graph = (MeshGraph.from_template(load_split_template(splits_dir(run_dir)))
+             if (splits_dir(run_dir) / "template.npz").is_file() else None)
     problems = []
     if (folder / "last.pt").is_file():
         path = folder / "last.pt"
         try:
-            ckpt = load_model_checkpoint(path, kind, graph.template_hash)
+            ckpt = load_model_checkpoint(path, kind, None if graph is None else graph.template_hash)
             problems += checkpoint_mismatches(ckpt, path, kind, stage_inputs(run_dir, kind), config_to_dict(config))
-            model_from_checkpoint(ckpt, path, kind, graph)
+            if graph is not None:
+                model_from_checkpoint(ckpt, path, kind, graph)
         except ValueError as exc:
             problems.append(str(exc))
-    if (folder / "resume.pt").is_file() and not problems:
+    if (folder / "resume.pt").is_file() and graph is not None and not problems:
         problem = resume_mismatch(folder / "resume.pt", kind, build_model(kind, config, graph))
         problems += [problem] if problem else []
     return problems

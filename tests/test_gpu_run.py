@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def _fake_run(tmp_path):
     run_dir = tmp_path / "run"
     config = tmp_path / "tiny.toml"
-    config.write_text(f'name = "tiny"\nrun_dir = "{run_dir}"\n')
+    config.write_text(f'name = "tiny"\nrun_dir = "{run_dir}"\n[generate]\nepisodes = 31034\n')
     for kind, finished in (("prior", True), ("residual", False)):
         d = run_dir / "checkpoints" / kind
         d.mkdir(parents=True)
@@ -138,7 +138,7 @@ def _call(gpu_run, tmp_path, extra=""):
     splits.mkdir(parents=True)
     (splits / "split.json").write_text(json.dumps({"params": {"seed": 0}, "template_hash": "t"}))
     config = tmp_path / "tiny.toml"
-    config.write_text(f'name = "tiny"\nrun_dir = "{run_dir}"\n{extra}')
+    config.write_text(f'name = "tiny"\nrun_dir = "{run_dir}"\n[generate]\nepisodes = 31034\n{extra}')
     call = gpu_run.Call(argparse.Namespace(deadline=10_000.0, config=str(config), device="cpu",
                                            state=str(tmp_path / "in")))
     return call, run_dir
@@ -244,7 +244,7 @@ def test_a_config_init_from_continues_the_published_prior(tmp_path, bench_script
     source_bytes = source.read_bytes()
 
     config = tmp_path / "tiny.toml"
-    config.write_text(f'name = "tiny"\nrun_dir = "{run_dir}"\n')
+    config.write_text(f'name = "tiny"\nrun_dir = "{run_dir}"\n[generate]\nepisodes = 31034\n')
     call = gpu_run.Call(argparse.Namespace(deadline=10_000.0, config=str(config), device="cpu",
                                            state=str(tmp_path / "no-state")))
     call.cfg = replace(first, run_dir=str(run_dir),

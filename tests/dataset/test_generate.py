@@ -260,7 +260,8 @@ def test_progress_bar_run_logs_and_summarizes(fake_sim, tmp_path, capsys):
     s = generate(tmp_path / "raw", 7, template=tiny_template(), sim_config=tiny_sim_config(), shard_size=4,
                  batch=3, progress=True)
     assert s["written"] == 7 and s["shards_written"] == 2 and s["episodes_per_s"] > 0
-    assert "ep/s" in capsys.readouterr().out
+    # captured output is not a terminal: progress comes as lines on stderr, the last at the end
+    assert "generate raw: 7/7 ep (100 %), " in capsys.readouterr().err
 
 
 def test_a_shard_from_another_generation_is_refused(fake_sim, tmp_path):
