@@ -79,10 +79,31 @@ def test_start_frame_and_row_subset():
     torch.testing.assert_close(target, episodes["positions"][1:3, 2 + K_HIST :])
 
 
-def test_grasped_vertices_follow_the_commanded_path_across_windows():
-    episodes = make_episodes()
-    pred, target = rollout_episodes(DampedExtrapolation(), episodes, horizon=15)
-    torch.testing.assert_close(pred[:, :, 0], target[:, :, 0], rtol=0, atol=1e-6)
+def _real_predictor(name: str, num_vertices: int):
+    """The predictors `mpd evaluate` rolls out (an untrained mesh prior for GNN-Only), on a 5 x 4 cloth."""
+    from clothsim.template import grid_template
+    from models.graph import MeshGraph
+    from models.mesh_prior import MeshPriorGNN
+    from pipeline.config import load_config
+    from pipeline.predictors import KinematicPredictor, MeshPriorDiTPredictor
+
+    graph = MeshGraph.from_template(grid_template(5, 4, 0.02), "cpu")
+    assert graph.num_vertices == num_vertices
+    if name == "gnn":
+        torch.manual_seed(0)
+        return MeshPriorDiTPredictor(MeshPriorGNN(load_config("smoke").prior, graph).eval(), None, graph, 0.0, 0.0)
+    return KinematicPredictor(0.0 if name == "hold" else 1.0)
+
+
+@pytest.mark.parametrize("name", ["gnn", "hold", "constant-velocity"])
+def test_grasped_vertices_follow_the_commanded_path_across_windows(name):
+    # The real predictors, stitched over three windows: each window's actions must be the episode's own at that
+    # window (a shifted or stale action would put the grasped vertex off the ground-truth path from window 2 on).
+    episodes = make_episodes(N=20)
+    with torch.no_grad():
+        pred, target = rollout_episodes(_real_predictor(name, 20), episodes, horizon=15)
+    torch.testing.assert_close(pred[:, :, 0], target[:, :, 0], rtol=0, atol=1e-5)
+    assert not torch.allclose(pred[:, :, 1:], target[:, :, 1:], atol=1e-3)  # free vertices are predicted, not copied
 
 
 def test_bad_horizons_raise():
