@@ -79,7 +79,13 @@ class Template:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"template file not found: {path}")
-        with np.load(path) as data:
+        try:
+            data = np.load(path)
+        except (ValueError, OSError, EOFError) as exc:  # not an .npz (np.load takes other bytes for a pickle)
+            raise ValueError(f"template file {path} is not an .npz archive of arrays: {exc}") from None
+        if not hasattr(data, "files"):
+            raise ValueError(f"template file {path} holds one array, not a template's .npz archive")
+        with data:
             missing = {"rest_positions", "uv", "faces", "edges"} - set(data.files)
             if missing:
                 raise ValueError(f"template file {path} lacks arrays {sorted(missing)}")

@@ -94,14 +94,27 @@ def write_episode_group(path: Path, episodes: Episodes, attrs: dict[str, Any]) -
     _, t, n, _ = episodes.positions.shape
     tmp = temp_path(path)
     try:
-        group = create_episode_group(tmp, len(episodes), t, n, attrs)
-        if len(episodes):
-            write_rows(group, 0, episodes)
-        mark_complete(group)
-    except OSError as exc:  # zarr's chunk writes name no file: name the store (and free what was written)
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
+        with naming_the_write(path):
+            group = create_episode_group(tmp, len(episodes), t, n, attrs)
+            if len(episodes):
+                write_rows(group, 0, episodes)
+            mark_complete(group)
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)  # free what was written
+        raise
     publish(tmp, path)
+
+
+@contextlib.contextmanager
+def naming_the_write(path: Path) -> Iterator[None]:
+    """Re-raise an OSError that names no file (zarr's chunk writes: no space, a file-size limit) as one naming
+    `path`, the store being written."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.filename is not None:
+            raise
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
 
 
 def mark_complete(group: zarr.Group) -> None:

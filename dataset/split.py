@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from clothsim.episodes import EPISODE_ARRAYS, episode_shapes
-from clothsim.fileio import read_json, write_json_atomic
+from clothsim.fileio import nearest_existing, read_json, write_json_atomic
 from dataset.config import positive_int, validate_fractions
 from dataset.progress import episode_progress
 from dataset.raw import TEMPLATE, RawDataset
@@ -30,6 +30,7 @@ from dataset.shards import (
     create_array,
     create_episode_group,
     mark_complete,
+    naming_the_write,
     package_versions,
     read_episodes,
     remove_stale_temps,
@@ -126,12 +127,18 @@ def split(raw_dir: Path, out_dir: Path, fractions=(0.8, 0.1, 0.1), stride: int =
     # ---- write every split store into a private temporary directory, then rename it into place
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temps(out_dir.parent, out_dir.name)  # left by a killed run
+    need = sum(store_bytes(raw.shard_path(k)) for k in shards)  # the split stores hold the same episodes
+    free = shutil.disk_usage(nearest_existing(out_dir)).free
+    if need > free:
+        raise ValueError(f"the split of {raw.path} needs about {need / 2**20:,.1f} MiB under {out_dir} (the raw "
+                         f"data's size) but {nearest_existing(out_dir)} has {free / 2**20:,.1f} MiB free")
     tmp = temp_path(out_dir)
     tmp.mkdir()
     try:
         sizes = [g["episode_id"].shape[0] for g in groups]
-        summary = _write_splits(raw, tmp, shards, sizes, assignment, all_ids, all_tasks, counts, num_frames, params,
-                                progress, workers)
+        with naming_the_write(out_dir):
+            summary = _write_splits(raw, tmp, shards, sizes, assignment, all_ids, all_tasks, counts, num_frames,
+                                    params, progress, workers)
         if out_dir.exists():
             out_dir.rmdir()  # _existing_split allowed only an empty directory
         os.rename(tmp, out_dir)

@@ -78,13 +78,15 @@ def pipeline_stages(ctx: RunContext) -> list[Stage]:
 
     def split_stale() -> list[str]:
         """Other settings or raw data than this config's, or a split store that is damaged or not one."""
-        from dataset.loader import open_split_store
+        from dataset.loader import load_split_template, load_stats, open_split_store
         from dataset.shards import verify_store
         from dataset.split import SPLITS, split_store
 
         key = read_json(manifest, "raw dataset manifest")["generation_key"]
         recorded = read_json(split_json, "split description").get("params", {})
         reasons = differences(flatten(expected_split_params(cfg, key)), flatten(recorded), str(split_json))
+        load_split_template(splits)  # each raises one line naming its file when it is missing or damaged
+        load_stats(splits)
         for name in SPLITS:
             store = split_store(splits, name)
             verify_store(store, open_split_store(store))

@@ -204,3 +204,35 @@ def test_progress_is_printed_as_lines_when_output_is_not_a_terminal(tmp_path):
     assert [line.split()[2] for line in lines] == ["3/6", "6/6"], result.stderr
     assert lines[-1].startswith("generate raw: 6/6 ep (100 %), ") and "ep/s" in lines[-1]
     assert "\x1b[" not in result.stderr  # no terminal control codes in a log
+
+
+@pytest.fixture(scope="module")
+def smoke_raw(tmp_path_factory):
+    """The smoke config's 24 raw episodes (generated once for this module)."""
+    out = tmp_path_factory.mktemp("smoke") / "raw"
+    result = runner.invoke(app, ["generate", "-c", "smoke", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    return out
+
+
+@needs_tmpfs
+def test_a_split_that_cannot_fit_is_refused_before_it_starts(smoke_raw, tmp_path):
+    result = _on_a_full_disk(tmp_path, ["split", str(smoke_raw), "--out", "{disk}/splits"], size_kb=600, fill_kb=0)
+    assert result.returncode == EXIT_INPUT, result.stderr
+    lines = _error_lines(result.stderr)
+    assert len(lines) == 1 and lines[0].startswith(f"error: the split of {smoke_raw} needs about 0.9 MiB under ")
+    assert lines[0].endswith("MiB free")
+
+
+def test_a_split_write_that_runs_out_of_space_names_the_split_and_leaves_nothing(smoke_raw, tmp_path, monkeypatch):
+    import dataset.split as split_module
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(split_module, "_write_splits", full)
+    out = tmp_path / "splits"
+    result = runner.invoke(app, ["split", str(smoke_raw), "--out", str(out)])
+    assert result.exit_code == EXIT_FAILED
+    assert _error_lines(result.stderr)[0].startswith(f"error: no space left on device writing {out} (")
+    assert list(tmp_path.iterdir()) == []  # no split, no temporary

@@ -279,6 +279,9 @@ def _damage(run_dir, how):
         split_json = run_dir / "data" / "splits" / "split.json"
         split_json.write_text(split_json.read_text()[:40])
         return split_json, "split.json is corrupted"
+    if how == "random bytes for the split's template":
+        (run_dir / "data" / "splits" / "template.npz").write_bytes(bytes(range(256)))
+        return run_dir / "data" / "splits" / "split.json", "template.npz is not an .npz archive"
     if how == "damaged split chunk":
         store = run_dir / "data" / "splits" / "test.zarr"
         _flip_a_byte(sorted(p for p in (store / "positions" / "c").rglob("*") if p.is_file())[0])
@@ -294,7 +297,7 @@ def _flip_a_byte(chunk):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("how", ["foreign checkpoint", "truncated checkpoint", "corrupted split.json",
-                                 "damaged split chunk"])
+                                 "damaged split chunk", "random bytes for the split's template"])
 def test_mpd_run_refuses_a_damaged_or_foreign_artifact_and_force_redoes_it(tiny_run, tmp_path, capsys, how):
     from pipeline.checkpoint import load_file
     from pipeline.fingerprint import split_key
