@@ -14,6 +14,7 @@ def test_the_pytest_command_imports_the_packages_not_the_test_folders():
     # fails where tests/clothsim is taken for a namespace package `clothsim`.
     code = ("import sys, pytest; sys.exit(pytest.main(['tests/clothsim/test_bench.py', '-q', '-p', 'no:randomly', "
             "'-p', 'no:cacheprovider']))")
-    result = subprocess.run([sys.executable, "-I", "-c", code], cwd=ROOT, capture_output=True, text=True)
+    # -B: no bytecode (-I ignores PYTHONDONTWRITEBYTECODE), so the suite leaves no __pycache__ in the tree
+    result = subprocess.run([sys.executable, "-I", "-B", "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
     assert " passed" in result.stdout
