@@ -46,6 +46,9 @@ class EvalConfig:
         for name in ("split", "sweep_split"):
             if getattr(self, name) not in SPLITS:
                 raise ValueError(f"eval.{name} must be one of {', '.join(SPLITS)}, got {getattr(self, name)!r}")
+        if self.sweep_split != "val":  # the operating points the evaluation then uses on test
+            raise ValueError(f"eval.sweep_split must be val (operating points are chosen on validation only), got "
+                             f"{self.sweep_split!r}")
         if not self.horizons or any(h <= 0 for h in self.horizons) or list(self.horizons) != sorted(set(self.horizons)):
             raise ValueError(f"eval.horizons must be increasing positive integers, got {self.horizons}")
         if not self.nfe_grid or any(n < 1 for n in self.nfe_grid):

@@ -136,16 +136,20 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     from pipeline.config import load_config
+    from pipeline.failures import failure_line
     from pipeline.stages import train_stage
 
     try:
         cfg = load_config(args.config, args.overrides)
         train_stage(cfg, Path(args.run_dir), args.kind, resume=args.resume, cache_prior=args.cache_prior,
                     init_from=args.init_from, stop_after_s=args.stop_after, force=args.force)
-    except (ValueError, FileNotFoundError) as exc:
-        if int(os.environ.get("RANK", "0")) == 0:  # every rank hits the same user error: one of them says it
-            print(f"error: {str(exc).strip().splitlines()[0]}", file=sys.stderr)
-        return 2
+    except Exception as exc:
+        if os.environ.get("MPD_DEBUG", "") not in ("", "0"):
+            raise
+        code, line = failure_line(exc)
+        if int(os.environ.get("RANK", "0")) == 0:  # every rank hits the same error: one of them says it
+            print(f"error: {line}", file=sys.stderr)
+        return code
     return 0
 
 

@@ -16,7 +16,8 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from cli import EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED, app, failure_line
+from cli import app
+from pipeline.failures import EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED, failure_line
 
 REPO = Path(__file__).resolve().parents[1]
 runner = CliRunner()

@@ -127,3 +127,18 @@ def test_a_rank_reports_a_user_error_once(monkeypatch, tmp_path, capsys, rank, l
     assert launch.main(["prior", "--config", "smoke", "--run-dir", str(tmp_path)]) == 2
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert len(err) == lines and all(line.startswith("error: ") and "mpd generate" in line for line in err)
+
+
+def test_a_rank_whose_disk_fills_reports_it_in_one_line(monkeypatch, tmp_path, capsys):
+    import errno
+
+    import pipeline.stages as stages
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "resume.pt"))
+
+    monkeypatch.setenv("RANK", "0")
+    monkeypatch.setattr(stages, "train_stage", full)
+    assert launch.main(["prior", "--config", "smoke", "--run-dir", str(tmp_path)]) == 1
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and err[0].startswith(f"error: no space left on device writing {tmp_path / 'resume.pt'} (")
