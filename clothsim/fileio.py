@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import secrets
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -56,6 +57,26 @@ def nearest_existing(path: str | os.PathLike) -> Path:
     while not found.exists() and found != found.parent:
         found = found.parent
     return found
+
+
+def format_bytes(n: float) -> str:
+    """1,234 bytes, 12.3 KiB, 4.5 MiB, 6.7 GiB, 8.9 TiB."""
+    for unit in ("bytes", "KiB", "MiB", "GiB"):
+        if abs(n) < 1024:
+            return f"{n:,.0f} {unit}" if unit == "bytes" else f"{n:,.1f} {unit}"
+        n /= 1024
+    return f"{n:,.1f} TiB"
+
+
+def require_free_space(path: str | os.PathLike, need: float, what: str, fits: Callable[[int], str] | None = None,
+                       ) -> None:
+    """Refuse, before any work, to write `need` bytes under `path` where its filesystem has less free: one
+    ValueError line '<what> needs about N under <path> but <dir> has M free', and what fits (`fits(free)`)."""
+    where = nearest_existing(path)
+    free = shutil.disk_usage(where).free
+    if need > free:
+        raise ValueError(f"{what} needs about {format_bytes(need)} under {path} but {where} has {format_bytes(free)} "
+                         f"free{': ' + fits(free) if fits else ''}")
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from clothsim.episodes import Episodes
-from clothsim.fileio import nearest_existing, read_json, write_json_atomic
+from clothsim.fileio import format_bytes, read_json, require_free_space, write_json_atomic
 from dataset.config import positive_int, validate_generation
 from dataset.progress import episode_progress
 from dataset.raw import (
@@ -279,20 +279,17 @@ def check_generation_fits(out_dir: Path, episodes: int, batch: int, workers: int
     free memory, saying what would fit."""
     per_episode = int(sim_config.episode_frames) * int(template.num_vertices) * 3 * 4
     shape = f"{sim_config.episode_frames} frames x {template.num_vertices} vertices"
-    directory = nearest_existing(out_dir)
-    free = shutil.disk_usage(directory).free
     held = sum(f.stat().st_size for f in (out_dir / SHARDS_DIR).rglob("*") if f.is_file()) \
         if (out_dir / SHARDS_DIR).is_dir() else 0
-    need = episodes * per_episode - held
-    if need > free:
-        raise ValueError(f"{episodes:,} episodes of {shape} need about {_size(need)} under {out_dir} but "
-                         f"{directory} has {_size(free)} free: about {(free + held) // per_episode:,} episodes fit")
+    require_free_space(out_dir, episodes * per_episode - held, f"a data set of {episodes:,} episodes of {shape}",
+                       lambda free: f"about {(free + held) // per_episode:,} episodes fit")
     available = _available_memory()
     in_flight = MEMORY_PER_BATCH_EPISODE * per_episode * min(batch, episodes) * max(1, workers)
     if available is not None and in_flight > available:
         fits = available // (MEMORY_PER_BATCH_EPISODE * per_episode * max(1, workers))
         raise ValueError(f"a batch of {min(batch, episodes):,} episodes of {shape} x {max(1, workers)} worker(s) "
-                         f"needs about {_size(in_flight)} of memory but {_size(available)} is available: "
+                         f"needs about {format_bytes(in_flight)} of memory but {format_bytes(available)} is "
+                         f"available: "
                          f"--batch {max(1, fits):,} fits")
 
 
@@ -305,14 +302,6 @@ def _available_memory() -> int | None:
     except (OSError, ValueError, IndexError):
         return None
     return None
-
-
-def _size(n: float) -> str:
-    for unit in ("bytes", "KiB", "MiB", "GiB", "TiB"):
-        if abs(n) < 1024 or unit == "TiB":
-            return f"{n:,.0f} {unit}" if unit == "bytes" else f"{n:,.1f} {unit}"
-        n /= 1024
-    return f"{n:,.1f} TiB"
 
 
 def default_batch(device: str) -> int:

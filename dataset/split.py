@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from clothsim.episodes import EPISODE_ARRAYS, episode_shapes
-from clothsim.fileio import nearest_existing, read_json, write_json_atomic
+from clothsim.fileio import read_json, require_free_space, write_json_atomic
 from dataset.config import positive_int, validate_fractions
 from dataset.progress import episode_progress
 from dataset.raw import TEMPLATE, RawDataset
@@ -127,11 +127,8 @@ def split(raw_dir: Path, out_dir: Path, fractions=(0.8, 0.1, 0.1), stride: int =
     # ---- write every split store into a private temporary directory, then rename it into place
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temps(out_dir.parent, out_dir.name)  # left by a killed run
-    need = sum(store_bytes(raw.shard_path(k)) for k in shards)  # the split stores hold the same episodes
-    free = shutil.disk_usage(nearest_existing(out_dir)).free
-    if need > free:
-        raise ValueError(f"the split of {raw.path} needs about {need / 2**20:,.1f} MiB under {out_dir} (the raw "
-                         f"data's size) but {nearest_existing(out_dir)} has {free / 2**20:,.1f} MiB free")
+    # the split stores hold the same episodes as the raw shards
+    require_free_space(out_dir, sum(store_bytes(raw.shard_path(k)) for k in shards), f"the split of {raw.path}")
     tmp = temp_path(out_dir)
     tmp.mkdir()
     try:

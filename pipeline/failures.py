@@ -11,7 +11,7 @@ import errno
 import shutil
 from pathlib import Path
 
-from clothsim.fileio import nearest_existing
+from clothsim.fileio import format_bytes, nearest_existing
 
 EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED = 1, 2, 130
 
@@ -40,7 +40,7 @@ def _free_space(path: str) -> str:
         free = shutil.disk_usage(directory).free
     except OSError:
         return ""
-    return f" ({free / 2**20:,.1f} MiB free on {directory})"
+    return f" ({format_bytes(free)} free on {directory})"
 
 
 def failure_line(exc: BaseException) -> tuple[int, str]:

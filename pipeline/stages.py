@@ -18,6 +18,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from clothsim.fileio import require_free_space
 from dataset.loader import WindowDataset, load_split_template, load_stats
 from dataset.progress import ProgressLines, on_terminal
 from models.ddpm import DiTDDPM
@@ -485,6 +486,16 @@ def train_stage(exp_cfg: ExperimentConfig, run_dir: str | Path, kind: str, resum
         cleanup_distributed()
 
 
+# float32 copies of the weights on disk at a save: last.pt (model, EMA) and resume.pt (model, EMA, two Adam moments),
+# with the temporary file of the larger one beside its previous version while it is written.
+CHECKPOINT_COPIES = 2 + 4 + 4
+
+
+def checkpoint_bytes(model: nn.Module) -> int:
+    """About how many bytes a stage's checkpoints of `model` take on disk at their largest."""
+    return CHECKPOINT_COPIES * sum(v.numel() * 4 for v in model.state_dict().values())
+
+
 def claim_checkpoint_dir(out_dir: Path, kind: str, resume: bool, force: bool) -> None:
     """Refuse to overwrite a stage's checkpoints unless resuming them (`resume`) or replacing them (`force`; the new
     run then trains in `replacement_dir` and `replace_checkpoints` swaps it in only once it has ended)."""
@@ -611,6 +622,8 @@ def _train_stage(exp_cfg: ExperimentConfig, run_dir: Path, splits: Path, out_dir
     if kind == "ddpm" and exp_cfg.ddpm.target_scale == "fitted" and not resume and warm is None:
         fit_ddpm_target_scale(model, train_data, tcfg.batch_size, tcfg.scale_fit_batches, seed, device)
 
+    if ctx.is_main:  # before any step: a run that cannot write its checkpoints would train for nothing
+        require_free_space(out_dir, checkpoint_bytes(model), f"training {kind} (its checkpoints)")
     probe = rollout_probe(exp_cfg, splits, kind, graph, device, seed, prior if kind == "residual" else None) \
         if tcfg.probe_episodes and tcfg.val_every else None
     meta = {

@@ -64,7 +64,7 @@ def test_disk_full_writing_a_gif_is_one_line_naming_it(tmp_path):
     lines = _error_lines(result.stderr)
     assert len(lines) == 1, result.stderr
     assert lines[0].startswith(f"error: no space left on device writing {tmp_path / 'disk' / 'demo.gif'} (")
-    assert "MiB free on" in lines[0]
+    assert lines[0].endswith(f" free on {tmp_path / 'disk'})")
 
 
 @needs_tmpfs
@@ -74,7 +74,8 @@ def test_generate_on_a_nearly_full_disk_is_refused_before_it_starts(tmp_path):
     assert result.returncode == EXIT_INPUT, result.stderr
     lines = _error_lines(result.stderr)
     assert len(lines) == 1 and "Traceback" not in result.stderr, result.stderr
-    assert lines[0].startswith("error: 24 episodes of 38 frames x 100 vertices need about 1.0 MiB under ")
+    assert lines[0].startswith("error: a data set of 24 episodes of 38 frames x 100 vertices needs about 1.0 MiB "
+                               f"under {tmp_path / 'disk' / 'raw'} but {tmp_path / 'disk'} has ")
     assert lines[0].endswith("KiB free: about 2 episodes fit")
 
 
@@ -101,7 +102,8 @@ def test_an_absurd_size_is_refused_before_any_work_saying_what_fits(tmp_path):
     result = runner.invoke(app, ["generate", "--episodes", "1000000000000", "--out", str(out)])
     assert result.exit_code == EXIT_INPUT
     lines = _error_lines(result.stderr)
-    assert len(lines) == 1 and "1,000,000,000,000 episodes of 38 frames x 1600 vertices need about" in lines[0]
+    assert len(lines) == 1
+    assert lines[0].startswith("error: a data set of 1,000,000,000,000 episodes of 38 frames x 1600 vertices needs about")
     fits = int(lines[0].rsplit("about ", 1)[1].split()[0].replace(",", ""))
     free = shutil.disk_usage(tmp_path).free
     assert abs(fits - free // (38 * 1600 * 12)) <= max(10, fits // 100)  # what fits, from the free space
@@ -221,8 +223,12 @@ def test_a_split_that_cannot_fit_is_refused_before_it_starts(smoke_raw, tmp_path
     result = _on_a_full_disk(tmp_path, ["split", str(smoke_raw), "--out", "{disk}/splits"], size_kb=600, fill_kb=0)
     assert result.returncode == EXIT_INPUT, result.stderr
     lines = _error_lines(result.stderr)
-    assert len(lines) == 1 and lines[0].startswith(f"error: the split of {smoke_raw} needs about 0.9 MiB under ")
-    assert lines[0].endswith("MiB free")
+    from clothsim.fileio import format_bytes
+    from dataset.shards import store_bytes
+
+    need = format_bytes(sum(store_bytes(p) for p in (smoke_raw / "shards").iterdir()))
+    assert len(lines) == 1 and lines[0].startswith(f"error: the split of {smoke_raw} needs about {need} under ")
+    assert lines[0].endswith(" free")
 
 
 def test_a_split_write_that_runs_out_of_space_names_the_split_and_leaves_nothing(smoke_raw, tmp_path, monkeypatch):

@@ -428,3 +428,24 @@ def test_training_off_a_terminal_prints_progress_lines(run):
     last = [r for r in map(__import__("json").loads, (checkpoint_path(run_dir, "prior").parent / "metrics.jsonl")
                            .read_text().splitlines()) if "loss" in r][-1]
     assert lines[0].endswith(f"loss {last['loss']:.4g}")
+
+
+def test_training_whose_checkpoints_cannot_fit_is_refused_before_the_first_step(run, monkeypatch):
+    import collections
+
+    import clothsim.fileio as fileio
+    from pipeline.stages import build_model, checkpoint_bytes
+
+    cfg, run_dir = run
+    graph = MeshGraph.from_template(grid_template(5, 4, 0.02), "cpu")
+    need = checkpoint_bytes(build_model("prior", cfg, graph))
+    usage = collections.namedtuple("usage", "total used free")
+    monkeypatch.setattr(fileio.shutil, "disk_usage", lambda path: usage(need, need - 1000, 1000))
+    with pytest.raises(ValueError, match=r"training prior \(its checkpoints\) needs about .* under "
+                                         r".*checkpoints/prior but .* has 1,000 bytes free"):
+        train_stage(cfg, run_dir, "prior", progress=False)
+    assert not checkpoint_path(run_dir, "prior").parent.exists()
+    monkeypatch.setattr(fileio.shutil, "disk_usage", lambda path: usage(need, 0, need))
+    train_stage(cfg, run_dir, "prior", progress=False)  # exactly enough
+    total = sum(p.stat().st_size for p in checkpoint_path(run_dir, "prior").parent.iterdir())
+    assert total < need  # the estimate bounds what is written
