@@ -2,12 +2,15 @@
 
 generate -> split -> train -> rollout -> evaluate -> report, each a command; `mpd run --config X` chains them.
 Imports of the layers happen inside the commands so `mpd --help` stays instant.
-User mistakes (ValueError / FileNotFoundError from any layer) become one line on stderr and exit code 2.
+Every failure is one `error:` line on stderr (pipeline.failures): a mistake in the input (ValueError / FileNotFoundError
+from any layer, a bad option) exits 2, the machine refusing (no space, no permission, a file-size limit) or an
+unexpected failure exits 1, Ctrl-C exits 130 with how to continue. MPD_DEBUG=1 shows the traceback instead.
 """
 
 from __future__ import annotations
 
 import functools
+import logging
 import os
 import sys
 from collections.abc import Callable
@@ -20,7 +23,34 @@ import typer
 # own default would be ~/.cache/warp). An explicit WARP_CACHE_PATH wins.
 os.environ.setdefault("WARP_CACHE_PATH", str(Path.home() / ".cache" / "meshpriordit" / "warp"))
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="MeshPriorDiT: action-conditioned cloth dynamics.")
+
+
+class PlainErrorGroup(typer.core.TyperGroup):
+    """The top-level group: a bad option or argument is one `error:` line (exit 2), not Typer's boxed panel."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        from typer._click.exceptions import ClickException, NoArgsIsHelpError
+
+        try:
+            code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except NoArgsIsHelpError as exc:  # `mpd` or `mpd train` alone: the help, as Typer shows it
+            typer.echo(exc.ctx.get_help() if exc.ctx is not None else str(exc), err=True)
+            code = 2
+        except ClickException as exc:
+            path = getattr(getattr(exc, "ctx", None), "command_path", None) or "mpd"
+            where = " ".join(["mpd", *path.split()[1:]])  # the program's name, however it was started
+            typer.secho(f"error: {exc.format_message().rstrip('.')} (`{where} --help` lists the options)",
+                        fg=typer.colors.RED, err=True)
+            code = exc.exit_code
+        except typer.Abort:
+            code = 130
+        if not standalone_mode:
+            return code
+        sys.exit(code if isinstance(code, int) else 0)
+
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, cls=PlainErrorGroup, pretty_exceptions_enable=False,
+                  help="MeshPriorDiT: action-conditioned cloth dynamics.")
 sim_app = typer.Typer(no_args_is_help=True, help="The Warp cloth simulator.")
 data_app = typer.Typer(no_args_is_help=True, help="Inspect and validate datasets.")
 train_app = typer.Typer(no_args_is_help=True, help="Train a model (single process or torchrun/DDP).")
@@ -36,16 +66,26 @@ F = TypeVar("F", bound=Callable)
 # ------------------------------------------------------------------------------------------------
 
 def user_errors(fn: F) -> F:
-    """Turn a user mistake into `error: <one line>` and exit 2; real bugs still raise with a traceback."""
+    """Turn any failure of a command into `error: <one line>` and its exit code (`failure_line`); with
+    MPD_DEBUG=1 the exception propagates with its traceback."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
-        except (ValueError, FileNotFoundError, FileExistsError, NotADirectoryError) as exc:
-            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            typer.secho(f"error: {msg}", fg=typer.colors.RED, err=True)
-            raise typer.Exit(code=2) from None
+        except (typer.Exit, typer.Abort, SystemExit):
+            raise
+        except BaseException as exc:
+            if os.environ.get("MPD_DEBUG", "") not in ("", "0"):
+                raise
+            from pipeline.failures import failure_line  # here: importing the layers at start-up costs seconds
+
+            code, line = failure_line(exc)
+            # zarr's event-loop thread may still hold writes that the failure cut short; their "task was destroyed"
+            # notes at exit would bury the one line.
+            logging.getLogger("asyncio").setLevel(logging.CRITICAL)
+            typer.secho(f"error: {line}", fg=typer.colors.RED, err=True)
+            raise typer.Exit(code=code) from None
 
     return wrapper  # type: ignore[return-value]
 
@@ -108,6 +148,26 @@ def sim_bench(
     )
 
 
+# Options shared by the commands that read an experiment config and a run directory.
+_CONFIG = typer.Option("smoke", "--config", "-c", help="Config name (smoke|h100|paper) or TOML path.")
+_SET = typer.Option([], "--set", help="Override a config value: key.sub=value (repeatable).")
+_RUN = typer.Option(None, help="Run directory (default runs/<config name>).")
+_GPUS = typer.Option(0, help="GPUs in total over all nodes (per node = gpus / nnodes); >1 relaunches through "
+                                "torchrun (NCCL). 0 = this process on the config's device (or the ranks srun started).")
+_NNODES = typer.Option(1, help="Nodes for multi-node torchrun.")
+_NODE_RANK = typer.Option(0, help="This node's rank (multi-node).")
+_ADDR = typer.Option("127.0.0.1", help="Rendezvous host (multi-node).")
+_PORT = typer.Option(29500, help="Rendezvous port.")
+_RESUME = typer.Option(False, help="Continue from the last checkpoint exactly.")
+_FORCE = typer.Option(False, help="Replace the stage's existing checkpoints (without it, an existing run is refused).")
+_INIT = typer.Option(None, help="Start from the weights of this checkpoint (same kind, template and model settings) "
+                                "with a fresh optimizer and schedule (a warm start; --resume continues a run "
+                                "exactly). Wins over the config's train_<kind>.init_from.")
+_STOP = typer.Option(0.0, "--stop-after", help="Seconds after which this invocation stops with a checkpoint, counted "
+                                               "from the stage's start (data, prior cache, compilation included); "
+                                               "--resume continues (a run longer than one job). 0 = run to the end.")
+
+
 # ------------------------------------------------------------------------------------------------
 #                                      mpd generate / split / data
 # ------------------------------------------------------------------------------------------------
@@ -115,7 +175,8 @@ def sim_bench(
 @app.command("generate")
 @user_errors
 def generate_cmd(
-    episodes: int = typer.Option(..., help="Total episodes in the dataset (e.g. 31034)."),
+    episodes: int | None = typer.Option(None, help="Total episodes in the dataset (e.g. 31034; default: the "
+                                                   "config's generate.episodes, needed without --config)."),
     out: Path = typer.Option(Path("data/raw"), help="Raw dataset directory."),
     device: str = typer.Option("cpu", help="cpu | cuda | cuda:N"),
     batch: int | None = typer.Option(None, help="Episodes simulated together in one launch (default: 64 on the CPU, "
@@ -130,7 +191,8 @@ def generate_cmd(
     shard_size: int = typer.Option(256, help="Episodes per zarr shard."),
     shard_index: int = typer.Option(0, help="This job's part when the job is split (0-based)."),
     num_shards: int = typer.Option(1, help="Number of independent parts the job is split into."),
-    config: str | None = typer.Option(None, help="Experiment config (name or TOML) for simulator settings."),
+    config: str | None = typer.Option(None, "--config", "-c", help="Experiment config (name or TOML) for the "
+                                      "simulator, template and episode count (default: the paper's cloth)."),
 ):
     """Simulate scripted episodes into trajectory-complete zarr shards (resumable, crash-safe)."""
     from dataset.generate import generate
@@ -143,11 +205,17 @@ def generate_cmd(
 
         cfg = load_config(config)
         kwargs.update(sim_config=cfg.sim, template=make_template(cfg.template), max_attempts=cfg.generate.max_attempts)
+        episodes = cfg.generate.episodes if episodes is None else episodes
+    if episodes is None:
+        raise ValueError("--episodes is needed without --config (which would give generate.episodes)")
     summary = generate(
         out_dir=out, episodes=episodes, seed=seed, device=device, batch=batch, workers=workers, writers=writers,
         writer_processes=writer_processes, tasks=_parse_tasks(tasks), shard_size=shard_size, shard_index=shard_index,
         num_shards=num_shards, **kwargs,
     )
+    for name in summary.get("damaged_redone", []):
+        typer.secho(f"warning: {name} was damaged since it was written: simulated again", fg=typer.colors.YELLOW,
+                    err=True)
     typer.echo(
         f"episodes written {summary['written']}, rejected {summary['rejected']}, "
         f"skipped (already done) {summary.get('skipped', 0)}, bytes {summary['bytes']:,}"
@@ -159,15 +227,22 @@ def generate_cmd(
 def split_cmd(
     raw_dir: Path = typer.Argument(..., help="Raw dataset directory from `mpd generate`."),
     out: Path = typer.Option(Path("data/splits"), help="Split directory."),
-    fractions: tuple[float, float, float] = typer.Option((0.8, 0.1, 0.1), help="train val test fractions."),
-    stride: int = typer.Option(2, help="Frames between window starts."),
-    seed: int = typer.Option(0, help="Split seed."),
+    fractions: tuple[float, float, float] | None = typer.Option(None, help="train val test fractions (default: "
+                                                                           "the config's split.fractions)."),
+    stride: int | None = typer.Option(None, help="Frames between window starts (default: the config's)."),
+    seed: int | None = typer.Option(None, help="Split seed (default: the config's)."),
+    config: str = _CONFIG,
 ):
     """Trajectory-disjoint, task-balanced train/val/test splits with a window index and statistics."""
     from dataset.split import split
+    from pipeline.config import load_config
     from pipeline.outputs import check_output_dir
 
     check_output_dir(out, "--out")
+    own = load_config(config).split
+    fractions = tuple(own.fractions) if fractions is None else fractions
+    stride = own.stride if stride is None else stride
+    seed = own.seed if seed is None else seed
     summary = split(raw_dir=raw_dir, out_dir=out, fractions=tuple(fractions), stride=stride, seed=seed)
     typer.echo(" ".join(f"{k}={v}" for k, v in summary.items() if not isinstance(v, (dict, list))))
 
@@ -214,25 +289,6 @@ def _train(kind: str, config: str, overrides: list[str], run_dir: Path | None, g
     )
     if ckpt is not None:
         typer.echo(f"checkpoint {ckpt}")
-
-
-_CONFIG = typer.Option("smoke", "--config", "-c", help="Config name (smoke|h100|paper) or TOML path.")
-_SET = typer.Option([], "--set", help="Override a config value: key.sub=value (repeatable).")
-_RUN = typer.Option(None, help="Run directory (default runs/<config name>).")
-_GPUS = typer.Option(0, help="GPUs in total over all nodes (per node = gpus / nnodes); >1 relaunches through "
-                                "torchrun (NCCL). 0 = this process on the config's device (or the ranks srun started).")
-_NNODES = typer.Option(1, help="Nodes for multi-node torchrun.")
-_NODE_RANK = typer.Option(0, help="This node's rank (multi-node).")
-_ADDR = typer.Option("127.0.0.1", help="Rendezvous host (multi-node).")
-_PORT = typer.Option(29500, help="Rendezvous port.")
-_RESUME = typer.Option(False, help="Continue from the last checkpoint exactly.")
-_FORCE = typer.Option(False, help="Replace the stage's existing checkpoints (without it, an existing run is refused).")
-_INIT = typer.Option(None, help="Start from the weights of this checkpoint (same kind, template and model settings) "
-                                "with a fresh optimizer and schedule (a warm start; --resume continues a run "
-                                "exactly). Wins over the config's train_<kind>.init_from.")
-_STOP = typer.Option(0.0, "--stop-after", help="Seconds after which this invocation stops with a checkpoint, counted "
-                                               "from the stage's start (data, prior cache, compilation included); "
-                                               "--resume continues (a run longer than one job). 0 = run to the end.")
 
 
 @train_app.command("prior")
@@ -288,6 +344,9 @@ def rollout_cmd(
     device: str = typer.Option("cpu", help="cpu | cuda"),
 ):
     """Roll one episode out autoregressively and render it beside ground truth."""
+    from dataset.windows import check_rollout_horizon
+
+    check_rollout_horizon(horizon, "--horizon")  # before torch is imported (seconds)
     from pipeline.run import rollout_command
 
     path = rollout_command(model=model, episode=episode, out=out, config=config, overrides=set_, run_dir=run_dir,
@@ -305,6 +364,9 @@ def evaluate_cmd(
 ):
     """Evaluate every trained model: Table-1-style markdown and JSON under <run>/results/ (table1_<split>.md at the
     config's longest horizon, table1_<split>_h<H>.md at any other)."""
+    from dataset.windows import check_rollout_horizon
+
+    check_rollout_horizon(horizon, "--horizon")  # before torch is imported (seconds)
     from pipeline.run import evaluate_command
 
     path = evaluate_command(horizon=horizon, split=split, config=config, overrides=set_, run_dir=run_dir,
@@ -315,7 +377,8 @@ def evaluate_cmd(
 @app.command("sweep")
 @user_errors
 def sweep_cmd(
-    split: str = typer.Option("val", help="Operating points are chosen on validation only."),
+    split: str = typer.Option("val", help="Operating points are chosen on validation only (val; train and test "
+                                          "are refused)."),
     config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN,
     device: str = typer.Option("cpu", help="cpu | cuda"),
 ):
@@ -330,13 +393,19 @@ def sweep_cmd(
 @user_errors
 def nfe_cmd(
     split: str = typer.Option("test", help="val | test"),
-    horizon: int = typer.Option(35, help="Rollout length; scored at 15 steps and at this horizon."),
+    horizon: int | None = typer.Option(None, help="Rollout length; scored at 15 steps and at this horizon (default: "
+                                                  "the config's longest, the study `mpd run` makes; another one "
+                                                  "writes nfe_<split>_h<H>.*)."),
     max_episodes: int | None = typer.Option(None, help="Task-balanced episodes (default eval.nfe_max_episodes; "
                                                        "0 = the whole split)."),
     config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN,
     device: str = typer.Option("cpu", help="cpu | cuda"),
 ):
     """Accuracy against sampling cost: Residual DiT rollouts at NFE 2..100, Heun and Euler, with wall times."""
+    from dataset.windows import check_rollout_horizon
+
+    if horizon is not None:
+        check_rollout_horizon(horizon, "--horizon")  # before torch is imported (seconds)
     from pipeline.run import nfe_command
 
     path = nfe_command(split=split, horizon=horizon, max_episodes=max_episodes, config=config, overrides=set_,

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import secrets
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,11 @@ def write_atomically(path: str | os.PathLike, write: Callable[[Path], object]) -
     try:
         write(tmp)
         os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        if exc.filename in (None, str(tmp), tmp):  # a failed write() names no file, or only the temporary one
+            raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
+        raise
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -39,8 +45,38 @@ def _create_sibling(path: Path) -> Path:
             os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))  # the umask applies, as for open()
         except FileExistsError:
             continue
+        except OSError as exc:  # no space, no permission: name the file asked for, not the temporary one
+            raise OSError(exc.errno, exc.strerror, str(path)) from None
         return tmp
     raise FileExistsError(f"could not create a temporary file beside {path}")
+
+
+def nearest_existing(path: str | os.PathLike) -> Path:
+    """`path` (absolute) if it exists, else its nearest ancestor that does: where it would be created."""
+    found = Path(path).absolute()
+    while not found.exists() and found != found.parent:
+        found = found.parent
+    return found
+
+
+def format_bytes(n: float) -> str:
+    """1,234 bytes, 12.3 KiB, 4.5 MiB, 6.7 GiB, 8.9 TiB."""
+    for unit in ("bytes", "KiB", "MiB", "GiB"):
+        if abs(n) < 1024:
+            return f"{n:,.0f} {unit}" if unit == "bytes" else f"{n:,.1f} {unit}"
+        n /= 1024
+    return f"{n:,.1f} TiB"
+
+
+def require_free_space(path: str | os.PathLike, need: float, what: str, fits: Callable[[int], str] | None = None,
+                       ) -> None:
+    """Refuse, before any work, to write `need` bytes under `path` where its filesystem has less free: one
+    ValueError line '<what> needs about N under <path> but <dir> has M free', and what fits (`fits(free)`)."""
+    where = nearest_existing(path)
+    free = shutil.disk_usage(where).free
+    if need > free:
+        raise ValueError(f"{what} needs about {format_bytes(need)} under {path} but {where} has {format_bytes(free)} "
+                         f"free{': ' + fits(free) if fits else ''}")
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:

@@ -79,7 +79,13 @@ class Template:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"template file not found: {path}")
-        with np.load(path) as data:
+        try:
+            data = np.load(path)
+        except (ValueError, OSError, EOFError) as exc:  # not an .npz (np.load takes other bytes for a pickle)
+            raise ValueError(f"template file {path} is not an .npz archive of arrays: {exc}") from None
+        if not hasattr(data, "files"):
+            raise ValueError(f"template file {path} holds one array, not a template's .npz archive")
+        with data:
             missing = {"rest_positions", "uv", "faces", "edges"} - set(data.files)
             if missing:
                 raise ValueError(f"template file {path} lacks arrays {sorted(missing)}")
@@ -126,6 +132,11 @@ def load_template(path: str | os.PathLike) -> Template:
         raise ValueError(f"template mesh must be .obj or .ply, got '{path.suffix or path.name}'")
     if not path.is_file():
         raise FileNotFoundError(f"template mesh not found: {path}")
+    if path.suffix.lower() == ".obj":  # OBJ is text: bytes that are not would send trimesh guessing an encoding
+        try:
+            path.read_bytes().decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ValueError(f"{path} is not an OBJ mesh (not UTF-8 text at byte {exc.start})") from None
     try:
         mesh = trimesh.load(path, force="mesh", process=False, maintain_order=True)
     except Exception as exc:  # trimesh raises many types on malformed files

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from clothsim.episodes import Episodes
-from clothsim.fileio import read_json, write_json_atomic
+from clothsim.fileio import format_bytes, read_json, require_free_space, write_json_atomic
 from dataset.config import positive_int, validate_generation
 from dataset.progress import episode_progress
 from dataset.raw import (
@@ -53,6 +53,7 @@ from dataset.shards import (
     package_versions,
     remove_stale_temps,
     temp_path,
+    verify_store,
 )
 from dataset.windows import WINDOW_FRAMES
 
@@ -189,16 +190,41 @@ def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", b
     template = grid_template() if template is None else template
 
     out_dir = Path(out_dir)
+    check_generation_fits(out_dir, episodes, batch, workers, sim_config, template)
     params = generation_params(episodes, seed, tasks, shard_size, max_attempts, sim_config, template)
     key = generation_key(params)
+    created = not (out_dir / MANIFEST).exists()
     _prepare_out_dir(out_dir, params, key, template)
+    try:
+        return _generate_into(out_dir, key, params, tasks, seed, device, batch, workers, writers, writer_processes,
+                              shard_index, num_shards, sim_config, template, progress)
+    except BaseException:
+        # A run that finished no shard leaves no manifest for `split` to wait on (a finished one is kept: resumable).
+        if created and not any(p.name.startswith("shard-") for p in (out_dir / SHARDS_DIR).iterdir()):
+            shutil.rmtree(out_dir, ignore_errors=True)
+        raise
+
+
+def _generate_into(out_dir: Path, key: str, params: dict, tasks, seed: int, device: str, batch: int, workers: int,
+                   writers: int, writer_processes: bool, shard_index: int, num_shards: int, sim_config, template,
+                   progress: bool) -> dict:
+    """`generate`'s simulation into the prepared `out_dir`."""
     raw = RawDataset(out_dir)
     plan = raw.plan
 
     mine = plan.shards_of_job(shard_index, num_shards)
     done = [k for k in mine if raw.shard_path(k).exists()]
+    damaged = []
     for k in done:  # a present shard was renamed into place complete; verify it is really ours and intact
-        raw.open_shard(k)
+        try:
+            verify_store(raw.shard_path(k), raw.open_shard(k))
+        except ValueError as exc:
+            if "damaged" not in str(exc):  # another run's or another version's shard: never ours to replace
+                raise
+            damaged.append((k, str(exc)))
+    for k, _ in damaged:  # damaged since it was written: simulated again, the same episodes bit for bit
+        shutil.rmtree(raw.shard_path(k))
+    done = [k for k in done if k not in dict(damaged)]
     todo = [k for k in mine if k not in done]
     for k in todo:
         remove_stale_temps(raw.shards_dir, shard_name(k))
@@ -212,8 +238,10 @@ def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", b
                             "sim_config": params["sim_config"], "template_hash": params["template_hash"],
                             "versions": package_versions()})
     summary = {"written": 0, "rejected": 0, "shortfall": 0, "skipped": sum(len(plan.shard_slots(k)) for k in done),
-               "bytes": 0, "shards_written": 0}
+               "bytes": 0, "shards_written": 0, "damaged_redone": [shard_name(k) for k, _ in damaged]}
     log = _JsonlLog(out_dir / "generate.jsonl")
+    for k, reason in damaged:
+        log.write(event="damaged", shard=k, reason=reason)
     log.write(event="start", shard_index=shard_index, num_shards=num_shards, todo_shards=len(todo),
               device=str(device), batch=batch, workers=workers, writers=writers, writer_processes=writer_processes,
               **({"writer_note": writer_note} if writer_note else {}), params=params)
@@ -240,6 +268,40 @@ def generate(out_dir: Path, episodes: int, seed: int = 0, device: str = "cpu", b
     log.write(event="end", **summary)
     refresh_manifest_summary(out_dir)
     return summary
+
+
+MEMORY_PER_BATCH_EPISODE = 4  # an episode in flight is held about this many times (simulator, sort, shard buffers)
+
+
+def check_generation_fits(out_dir: Path, episodes: int, batch: int, workers: int, sim_config, template) -> None:
+    """Refuse, before anything is simulated or written, a data set larger than the free disk under `out_dir`
+    (counted as uncompressed float32 positions, less what its shards already hold) or batches larger than the
+    free memory, saying what would fit."""
+    per_episode = int(sim_config.episode_frames) * int(template.num_vertices) * 3 * 4
+    shape = f"{sim_config.episode_frames} frames x {template.num_vertices} vertices"
+    held = sum(f.stat().st_size for f in (out_dir / SHARDS_DIR).rglob("*") if f.is_file()) \
+        if (out_dir / SHARDS_DIR).is_dir() else 0
+    require_free_space(out_dir, episodes * per_episode - held, f"a data set of {episodes:,} episodes of {shape}",
+                       lambda free: f"about {(free + held) // per_episode:,} episodes fit")
+    available = _available_memory()
+    in_flight = MEMORY_PER_BATCH_EPISODE * per_episode * min(batch, episodes) * max(1, workers)
+    if available is not None and in_flight > available:
+        fits = available // (MEMORY_PER_BATCH_EPISODE * per_episode * max(1, workers))
+        raise ValueError(f"a batch of {min(batch, episodes):,} episodes of {shape} x {max(1, workers)} worker(s) "
+                         f"needs about {format_bytes(in_flight)} of memory but {format_bytes(available)} is "
+                         f"available: "
+                         f"--batch {max(1, fits):,} fits")
+
+
+def _available_memory() -> int | None:
+    """MemAvailable from /proc/meminfo in bytes (None where there is none)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
 
 
 def default_batch(device: str) -> int:

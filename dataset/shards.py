@@ -13,9 +13,12 @@ missing chunk file is detected as truncation instead of reading back as zeros.
 
 from __future__ import annotations
 
+import contextlib
+import json
 import os
 import platform
 import shutil
+from collections.abc import Iterator
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -90,11 +93,28 @@ def write_episode_group(path: Path, episodes: Episodes, attrs: dict[str, Any]) -
     """Write a whole group atomically: build it beside `path`, mark it complete, then rename it into place."""
     _, t, n, _ = episodes.positions.shape
     tmp = temp_path(path)
-    group = create_episode_group(tmp, len(episodes), t, n, attrs)
-    if len(episodes):
-        write_rows(group, 0, episodes)
-    mark_complete(group)
+    try:
+        with naming_the_write(path):
+            group = create_episode_group(tmp, len(episodes), t, n, attrs)
+            if len(episodes):
+                write_rows(group, 0, episodes)
+            mark_complete(group)
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)  # free what was written
+        raise
     publish(tmp, path)
+
+
+@contextlib.contextmanager
+def naming_the_write(path: Path) -> Iterator[None]:
+    """Re-raise an OSError that names no file (zarr's chunk writes: no space, a file-size limit) as one naming
+    `path`, the store being written."""
+    try:
+        yield
+    except OSError as exc:
+        if exc.filename is not None:
+            raise
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
 
 
 def mark_complete(group: zarr.Group) -> None:
@@ -165,28 +185,76 @@ def open_episode_group(path: Path, template_hash: str | None = None, kind: str |
     return group
 
 
+def _arrays(group: zarr.Group, path: Path) -> dict[str, zarr.Array]:
+    """Every array of a store, its metadata read once; an unreadable zarr.json is one line naming that file."""
+    try:
+        return {name: arr for name, arr in group.arrays()}
+    except Exception as exc:  # zarr raises several types for unreadable metadata, naming no file
+        for meta in sorted(path.glob("*/zarr.json")):
+            try:
+                json.loads(meta.read_text())
+            except ValueError as bad:
+                raise ValueError(f"{meta} is unreadable: {bad}") from None
+        raise ValueError(f"{path} has unreadable array metadata: {exc}") from None
+
+
 def validate_schema(group: zarr.Group, path: Path) -> tuple[int, int, int]:
     """Check array names, dtypes, consistent shapes and that no chunk is missing; return (E, T, N)."""
-    names = set(group.array_keys())
-    missing = [name for name in EPISODE_ARRAYS if name not in names]
+    arrays = _arrays(group, path)
+    missing = [name for name in EPISODE_ARRAYS if name not in arrays]
     if missing:
         raise ValueError(f"{path} is missing arrays {missing}")
     for name, dtype in EPISODE_ARRAYS.items():
-        if str(group[name].dtype) != dtype:
-            raise ValueError(f"{path}/{name} has dtype {group[name].dtype}, expected {dtype}")
-    pos = group["positions"].shape
+        if str(arrays[name].dtype) != dtype:
+            raise ValueError(f"{path}/{name} has dtype {arrays[name].dtype}, expected {dtype}")
+    pos = arrays["positions"].shape
     if len(pos) != 4 or pos[3] != 3:
         raise ValueError(f"{path}/positions has shape {pos}, expected (E, T, N, 3)")
     e, t, n, _ = pos
     for name, shape in episode_shapes(e, t, n).items():
-        if tuple(group[name].shape) != shape:
-            raise ValueError(f"{path}/{name} has shape {tuple(group[name].shape)}, expected {shape}")
-    for name in names:
-        arr = group[name]
+        if tuple(arrays[name].shape) != shape:
+            raise ValueError(f"{path}/{name} has shape {tuple(arrays[name].shape)}, expected {shape}")
+    for arr in arrays.values():
         if arr.nchunks_initialized != arr.nchunks:
-            raise ValueError(f"{path}/{name} is truncated: {arr.nchunks - arr.nchunks_initialized} of "
+            raise ValueError(f"{path}/{arr.basename} is truncated: {arr.nchunks - arr.nchunks_initialized} of "
                              f"{arr.nchunks} chunks missing")
     return e, t, n
+
+
+CHECKSUM_ERROR = "checksum do not match"  # zarr's Crc32cCodec message, which names no file
+
+
+def is_damaged_chunk_error(exc: BaseException) -> bool:
+    return isinstance(exc, ValueError) and CHECKSUM_ERROR in str(exc)
+
+
+@contextlib.contextmanager
+def naming_the_store(path: Path) -> Iterator[None]:
+    """Re-raise a chunk's checksum failure while reading the store at `path` as one line naming it."""
+    try:
+        yield
+    except ValueError as exc:
+        if not is_damaged_chunk_error(exc):
+            raise
+        raise ValueError(f"{path} is damaged: a chunk fails its checksum (`mpd data check` names each)") from None
+
+
+VERIFY_ROWS = 32  # episodes decoded at a time by verify_store
+
+
+def verify_store(path: Path, group: zarr.Group) -> None:
+    """Read every chunk of an open store (each CRC32C-checked as it decodes): one ValueError line naming the store
+    when one fails. What a re-run checks of data it would otherwise reuse, since damage after the write (a flipped
+    bit, a cut-off chunk file) passes every metadata check."""
+    with naming_the_store(path):
+        try:
+            for _, arr in group.arrays():
+                for lo in range(0, max(arr.shape[0], 1), VERIFY_ROWS):
+                    arr[lo:lo + VERIFY_ROWS]
+        except ValueError:
+            raise
+        except Exception as exc:  # a cut-off chunk: the decompressor's own error type
+            raise ValueError(f"{path} is damaged: a chunk does not decode ({type(exc).__name__}: {exc})") from None
 
 
 def store_bytes(path: Path) -> int:

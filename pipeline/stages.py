@@ -6,7 +6,11 @@ Workspace). `load_trained` is the one way a trained model comes back (template h
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import shutil
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,7 +18,9 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from clothsim.fileio import require_free_space
 from dataset.loader import WindowDataset, load_split_template, load_stats
+from dataset.progress import ProgressLines, on_terminal
 from models.ddpm import DiTDDPM
 from models.decoder import future_displacements
 from models.graph import MeshGraph
@@ -27,6 +33,7 @@ from pipeline.distributed import DistContext, cleanup_distributed, init_distribu
 from pipeline.fingerprint import (
     check_checkpoint_inputs,
     check_template,
+    checkpoint_mismatches,
     digest,
     file_digest,
     model_mismatches,
@@ -123,8 +130,62 @@ def model_from_checkpoint(ckpt: dict, path: str | Path, kind: str, graph: MeshGr
     """The `kind` model of a loaded checkpoint in eval mode, built from the config it stores (EMA weights when kept
     and `ema`). No check of what it was trained on: `load_trained` makes those for a run's checkpoints."""
     model = build_model(kind, dataclass_from_dict(ExperimentConfig, ckpt["config"]), graph.to(device))
+    problem = weights_mismatch(checkpoint_weights(ckpt, path, ema), model, path, kind)
+    if problem:
+        raise ValueError(problem)
     model.load_state_dict(checkpoint_weights(ckpt, path, ema))
     return model.to(device).eval().requires_grad_(False)
+
+
+def weights_mismatch(weights: dict, model: nn.Module, path: str | Path, kind: str) -> str | None:
+    """Why the state dict `weights` from `path` cannot be loaded into `model` (missing, extra or differently shaped
+    entries), in one line; None when it fits."""
+    if not isinstance(weights, dict):
+        return f"{path} holds no {kind} weights"
+    reference = model.state_dict()
+    wrong = sorted(set(reference) ^ set(weights)) + sorted(
+        k for k in set(reference) & set(weights)
+        if not torch.is_tensor(weights[k]) or tuple(weights[k].shape) != tuple(reference[k].shape))
+    if not wrong:
+        return None
+    more = f" and {len(wrong) - 1} more" if len(wrong) > 1 else ""
+    return f"{path} does not fit this {kind} model (another model or size): {wrong[0]}{more}"
+
+
+def resume_mismatch(path: Path, kind: str, model: nn.Module) -> str | None:
+    """Why `path` (a resume.pt) cannot continue a `kind` run of `model`: another kind's state, other weights, or a
+    file that is not one (load_file's one line). None when it can."""
+    try:
+        state = load_file(path)
+    except ValueError as exc:
+        return str(exc)
+    if state.get("kind") not in (kind, None):  # None: written before resume states recorded their kind
+        return f"{path} holds the resume state of a {state.get('kind')!r} run, expected {kind!r}"
+    return weights_mismatch(state.get("model"), model, path, kind)
+
+
+def checkpoint_problems(run_dir: Path, kind: str, config: ExperimentConfig) -> list[str]:
+    """What `mpd run` finds wrong with a stage's checkpoints before it skips or resumes them, as the stage's own
+    commands would find it: a damaged or foreign file (another kind, template or model size), or one trained on
+    other inputs or settings than this run's. [] = fit to use."""
+    folder = checkpoint_dir(run_dir, kind)
+    # Without the split's template (the split stage finds that) only what needs no model is checked.
+    graph = (MeshGraph.from_template(load_split_template(splits_dir(run_dir)))
+             if (splits_dir(run_dir) / "template.npz").is_file() else None)
+    problems = []
+    if (folder / "last.pt").is_file():
+        path = folder / "last.pt"
+        try:
+            ckpt = load_model_checkpoint(path, kind, None if graph is None else graph.template_hash)
+            problems += checkpoint_mismatches(ckpt, path, kind, stage_inputs(run_dir, kind), config_to_dict(config))
+            if graph is not None:
+                model_from_checkpoint(ckpt, path, kind, graph)
+        except ValueError as exc:
+            problems.append(str(exc))
+    if (folder / "resume.pt").is_file() and graph is not None and not problems:
+        problem = resume_mismatch(folder / "resume.pt", kind, build_model(kind, config, graph))
+        problems += [problem] if problem else []
+    return problems
 
 
 def checkpoint_weights(ckpt: dict, path: str | Path, ema: bool = True) -> dict:
@@ -425,9 +486,19 @@ def train_stage(exp_cfg: ExperimentConfig, run_dir: str | Path, kind: str, resum
         cleanup_distributed()
 
 
+# float32 copies of the weights on disk at a save: last.pt (model, EMA) and resume.pt (model, EMA, two Adam moments),
+# with the temporary file of the larger one beside its previous version while it is written.
+CHECKPOINT_COPIES = 2 + 4 + 4
+
+
+def checkpoint_bytes(model: nn.Module) -> int:
+    """About how many bytes a stage's checkpoints of `model` take on disk at their largest."""
+    return CHECKPOINT_COPIES * sum(v.numel() * 4 for v in model.state_dict().values())
+
+
 def claim_checkpoint_dir(out_dir: Path, kind: str, resume: bool, force: bool) -> None:
-    """Refuse to overwrite a stage's checkpoints unless resuming them (`resume`) or replacing them (`force`; then
-    `discard_checkpoints` removes them once the new run is about to start)."""
+    """Refuse to overwrite a stage's checkpoints unless resuming them (`resume`) or replacing them (`force`; the new
+    run then trains in `replacement_dir` and `replace_checkpoints` swaps it in only once it has ended)."""
     if resume and force:
         raise ValueError("--resume continues the existing run and --force replaces it: pass one of them")
     existing = [out_dir / name for name in ("last.pt", "resume.pt") if (out_dir / name).is_file()]
@@ -440,10 +511,61 @@ def claim_checkpoint_dir(out_dir: Path, kind: str, resume: bool, force: bool) ->
                          f"--resume to continue it or --force to replace it (models trained on it are then refused)")
 
 
-def discard_checkpoints(out_dir: Path) -> None:
-    """Remove a replaced run's checkpoints, so a later --resume can never continue it."""
-    for name in ("last.pt", "resume.pt"):
-        (out_dir / name).unlink(missing_ok=True)
+RUN_FILES = ("metrics.jsonl", "tensorboard", "resume.pt", "last.pt")  # what a stage's run writes; last.pt last
+
+
+def replacement_dir(out_dir: Path) -> Path:
+    """Where a `--force` run of a stage trains, beside the checkpoints it replaces (the same name on every rank)."""
+    return out_dir.parent / f".{out_dir.name}.replacement"
+
+
+def replace_checkpoints(new_dir: Path, out_dir: Path) -> None:
+    """Move a replacement run's files over the replaced run's (resume.pt before last.pt, as the trainer writes
+    them) and drop what is left of the replaced run: until here a failed or killed `--force` run left the previous
+    checkpoints as they were."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for name in RUN_FILES:
+        new, old = new_dir / name, out_dir / name
+        if old.is_dir() and not old.is_symlink():
+            shutil.rmtree(old)
+        if new.exists():
+            os.replace(new, old)
+        else:
+            old.unlink(missing_ok=True)
+    shutil.rmtree(new_dir)
+
+
+@contextlib.contextmanager
+def logged_progress(log: Path, description: str, total: int, enabled: bool):
+    """Progress lines for a training run whose output is not a terminal (the trainer's bar draws only there): the
+    last step and loss its metrics log holds, every ProgressLines.every_s seconds and once at the end."""
+    if not enabled:
+        yield
+        return
+    lines = ProgressLines(description, total, "steps")
+    stop = threading.Event()
+
+    def report() -> None:
+        try:
+            records = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+        except (OSError, ValueError):
+            return
+        last = next((r for r in reversed(records) if "loss" in r), None)
+        if last is not None:
+            lines.report(int(last["step"]), f"loss {last['loss']:.4g}")
+
+    def watch() -> None:
+        while not stop.wait(lines.every_s):
+            report()
+
+    watcher = threading.Thread(target=watch, name="progress-lines", daemon=True)
+    watcher.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        watcher.join()
+        report()
 
 
 def seconds_left(stop_after_s: float, started: float) -> float:
@@ -471,9 +593,15 @@ def _train_stage(exp_cfg: ExperimentConfig, run_dir: Path, splits: Path, out_dir
         train_data = WindowDataset(splits / "train.zarr", mode="memory", device=device)
     with naming_damaged_chunks(splits / "val.zarr"):
         val_data = WindowDataset(splits / "val.zarr", mode="memory", device=device)
+    if tcfg.batch_size > len(train_data):  # every batch would repeat windows (and may not fit in memory)
+        raise ValueError(f"train_{kind}.batch_size {tcfg.batch_size:,} is larger than the {len(train_data):,} windows "
+                         f"of {splits / 'train.zarr'}: a batch of at most {len(train_data):,} fits")
 
     torch.manual_seed(seed)  # identical initial weights on every rank (DDP also broadcasts rank 0's)
     model = build_model(kind, exp_cfg, graph).to(device)
+    problem = resume_mismatch(out_dir / "resume.pt", kind, model) if resume else None
+    if problem:
+        raise ValueError(f"{problem}; --force replaces it with a new run")
     objective = None
     if kind == "prior":
         model.fit_normalizers(load_stats(splits))
@@ -494,6 +622,8 @@ def _train_stage(exp_cfg: ExperimentConfig, run_dir: Path, splits: Path, out_dir
     if kind == "ddpm" and exp_cfg.ddpm.target_scale == "fitted" and not resume and warm is None:
         fit_ddpm_target_scale(model, train_data, tcfg.batch_size, tcfg.scale_fit_batches, seed, device)
 
+    if ctx.is_main:  # before any step: a run that cannot write its checkpoints would train for nothing
+        require_free_space(out_dir, checkpoint_bytes(model), f"training {kind} (its checkpoints)")
     probe = rollout_probe(exp_cfg, splits, kind, graph, device, seed, prior if kind == "residual" else None) \
         if tcfg.probe_episodes and tcfg.val_every else None
     meta = {
@@ -507,10 +637,14 @@ def _train_stage(exp_cfg: ExperimentConfig, run_dir: Path, splits: Path, out_dir
         "init_from": None if origin is None else origin["path"],
         "origin": origin,                        # what a warm start began from (origin_record), else None
     }
-    if force and ctx.is_main:  # everything the new run needs has loaded: only now is the replaced run let go
-        discard_checkpoints(out_dir)
-    result = train(model, train_data, val_data, tcfg, out_dir, ctx=ctx, seed=seed, meta=meta, objective=objective,
-                   resume=resume, progress=progress, probe=probe,
-                   stop_after_s=seconds_left(stop_after_s, started),
-                   description=f"train {kind}")
-    return result.checkpoint
+    train_dir = replacement_dir(out_dir) if force else out_dir
+    if force and ctx.is_main:
+        shutil.rmtree(train_dir, ignore_errors=True)  # an earlier replacement that never ended
+    lines = progress and ctx.is_main and not on_terminal()
+    with logged_progress(train_dir / "metrics.jsonl", f"train {kind}", tcfg.steps, lines):
+        train(model, train_data, val_data, tcfg, train_dir, ctx=ctx, seed=seed, meta=meta, objective=objective,
+              resume=resume, progress=progress and not lines, probe=probe,
+              stop_after_s=seconds_left(stop_after_s, started), description=f"train {kind}")
+    if force and ctx.is_main:
+        replace_checkpoints(train_dir, out_dir)
+    return checkpoint_path(run_dir, kind)

@@ -110,9 +110,15 @@ def test_an_existing_run_is_refused_before_torchrun_starts(monkeypatch, tmp_path
     with pytest.raises(ValueError, match="already holds a prior run"):
         train_command("prior", "smoke", [], tmp_path, gpus=2)
     assert (folder / "last.pt").read_bytes() == b"trained"
-    monkeypatch.setattr(launch.subprocess, "run", lambda argv, env: subprocess.CompletedProcess(argv, 0))
-    train_command("prior", "smoke", [], tmp_path, gpus=2, force=True)
-    assert not (folder / "last.pt").exists()  # --force removed it before the ranks started (they get no --force)
+    started = []
+    monkeypatch.setattr(launch.subprocess, "run",
+                        lambda argv, env: started.append(argv) or subprocess.CompletedProcess(argv, 3))
+    with pytest.raises(SystemExit):
+        train_command("prior", "smoke", [], tmp_path, gpus=2, force=True)
+    # --force goes to the ranks, which train beside the old run and replace it only once they have ended: a failed
+    # launch leaves it in place.
+    assert "--force" in started[0]
+    assert (folder / "last.pt").read_bytes() == b"trained"
 
 
 @pytest.mark.parametrize("rank, lines", [("0", 1), ("1", 0)])
@@ -121,3 +127,18 @@ def test_a_rank_reports_a_user_error_once(monkeypatch, tmp_path, capsys, rank, l
     assert launch.main(["prior", "--config", "smoke", "--run-dir", str(tmp_path)]) == 2
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert len(err) == lines and all(line.startswith("error: ") and "mpd generate" in line for line in err)
+
+
+def test_a_rank_whose_disk_fills_reports_it_in_one_line(monkeypatch, tmp_path, capsys):
+    import errno
+
+    import pipeline.stages as stages
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "resume.pt"))
+
+    monkeypatch.setenv("RANK", "0")
+    monkeypatch.setattr(stages, "train_stage", full)
+    assert launch.main(["prior", "--config", "smoke", "--run-dir", str(tmp_path)]) == 1
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and err[0].startswith(f"error: no space left on device writing {tmp_path / 'resume.pt'} (")
