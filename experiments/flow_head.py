@@ -7,10 +7,8 @@ Variants, "<head>[/<loss>]" (`ResidualDiTConfig.prediction`, `.flow_loss`):
   v_phi = (R_hat - X_tau) / max(1 - tau, floor). A velocity head at tau = 0 must output E[R | c] - eps, i.e. copy the
   unit-variance noise to well within the residual's ~0.2 rms before its output says anything about the residual; an
   endpoint head at tau = 0 is a regressor of E[R | c].
-  Head "preconditioned" (EDM's, for the linear path) feeds X_tau / s and outputs F with
-  R_hat = c_skip X_tau + c_out F: the network neither copies its input nor sees it at another scale at another tau.
-- loss "velocity" (the paper's L_flow, the default), "endpoint": |X_tau + (1 - tau) v_hat - R_bar|^2, the same loss
-  weighted by (1 - tau)^2, or "balanced" (preconditioned head): weighted by s^2 / sigma^2, i.e. |F - F*|^2.
+- loss "velocity" (the paper's L_flow, the default), or "endpoint": |X_tau + (1 - tau) v_hat - R_bar|^2, the same
+  loss weighted by (1 - tau)^2.
 - "regressor": the backbone trained as a plain regressor of R_bar from X = 0, tau = 0 (`experiments/residual_bound.py`):
   what a flow whose samples sat at the conditional mean would reach in this time.
 `--tau-logit-mean m` trains the flows on tau = sigmoid(m + std z) instead of U(0, 1) (`residual.tau_sampling`):
@@ -31,6 +29,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+import textwrap
 from pathlib import Path
 
 import torch
@@ -48,7 +47,6 @@ from experiments.residual_bound import (
     train_timed,
     window_mse,
 )
-from models.decoder import future_displacements
 from models.graph import MeshGraph
 from models.residual_dit import FLOW_LOSSES, PREDICTIONS, ResidualDiT, ResidualDiTConfig
 from pipeline.stages import splits_dir
@@ -58,8 +56,14 @@ ROOT = Path(__file__).resolve().parents[1]
 CHUNK = 256
 # "<head>/<loss>" (the loss "velocity" may be left out), and "regressor": the same backbone trained as a plain
 # regressor of R_bar (`experiments/residual_bound.py`), what a head that found the conditional mean would reach.
-VARIANTS = (*[h if loss == "velocity" else f"{h}/{loss}" for h in PREDICTIONS for loss in FLOW_LOSSES
-              if loss != "balanced" or h == "preconditioned"], "regressor")
+VARIANTS = (*[h if loss == "velocity" else f"{h}/{loss}" for h in PREDICTIONS for loss in FLOW_LOSSES], "regressor")
+# The results file also records variants measured before their options left the model (the preamble says so).
+REMOVED_VARIANTS = ("The sections below also hold two variants that were removed from the model after this study, "
+                    "their code kept in git history: head \"preconditioned\" (EDM's preconditioning for the linear "
+                    "path: it feeds X_tau / s, s^2 = (1 - tau)^2 + tau^2 sigma^2, sigma the rms of R_bar, and outputs "
+                    "F with R_hat = c_skip X_tau + c_out F) and loss \"balanced\" (the velocity loss weighted by "
+                    "s^2 / sigma^2, i.e. |F - F*|^2); neither did better than the endpoint head with the endpoint "
+                    "loss.")
 
 
 def variant_config(config: ResidualDiTConfig, variant: str, tau_logit: tuple[float, float] | None = None
@@ -163,17 +167,12 @@ def main(argv: list[str] | None = None) -> int:
     base = baseline_scores(val)
     train_data, train = sampled_windows(run_dir, "train", prior, args.train_windows, args.seed + 3, CHUNK)
     graph = MeshGraph.from_template(load_split_template(splits_dir(run_dir)), "cpu")
-    fit = train.get_batch(torch.arange(min(len(train), 4096)))   # sigma, the rms of R_bar, under the run's S
-    sigma = ResidualDiT.normalized_rms(future_displacements(fit["hist"], fit["future"]) - fit["prior_disp"],
-                                       fit["grasp_mask"], trained.residual_scale)
-    print(f"sigma (rms of R_bar) {sigma:.3f}", flush=True)
 
     finals, curves = {}, {}
     for variant in variants:
         torch.manual_seed(args.seed)   # every variant starts from the same initial weights
         net = ResidualDiT(variant_config(trained.config, variant, tau_logit), graph)
         net.residual_scale.copy_(trained.residual_scale)
-        net.residual_rms.fill_(sigma)
         net.scale_fitted.fill_(True)
         if variant == "regressor":
             curves[variant] = [{**p, "mean": p["mse"]} for p in train_regressor(
@@ -234,7 +233,8 @@ def main(argv: list[str] | None = None) -> int:
     tau_text = f"tau logit-normal({tau_logit[0]:g}, {tau_logit[1]:g})" if tau_logit else ""
     settings = [f"run {run_dir.name}", " ".join(variants), tau_text, f"{args.budget:.0f} s per variant",
                 f"{torch.get_num_threads()} threads"]
-    preamble = "# Flow-matching head: velocity or endpoint\n\n" + __doc__.split("\n\n    python")[0]
+    preamble = ("# Flow-matching head: velocity or endpoint\n\n" + __doc__.split("\n\n    python")[0] + "\n\n"
+                + textwrap.fill(REMOVED_VARIANTS, 116))
     write_results(args.out, preamble, "cpu", settings, body, argv)
     print(f"wrote {args.out}")
     return 0

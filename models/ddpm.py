@@ -4,12 +4,10 @@ It generates the H future per-frame displacements dQ (B, H, N, 3) of a window di
 same patch-token backbone as the Residual DiT (`models/dit`). Choices, each after UniClothDiff unless stated:
 
 - Target: dQ[h] = future[h] - future[h-1] (future[-1] = hist[-1]) divided by disp_scale = 0.05 m and clipped to
-  [-1, 1]; positions are rebuilt by a cumulative sum from the last history frame (the predictor does it).
-  `target_scale = "fitted"` (not UniClothDiff's) divides by the per-coordinate rms of dQ over training windows
-  instead, so the targets have unit variance, the data scale a 1,000-step schedule is made for: our cloth moves a
-  centimetre or so per frame, dQ / 0.05 m has an rms of ~0.2 (0.21-0.25 per coordinate on the cpu config's data),
-  and the signal then stands above the noise only over the last ~5 % of the steps (alpha-bar > 0.95). The clip
-  stays the same 0.05 m in metres. (No clear gain on CPU: results/cpu/RUN.md.)
+  [-1, 1]; positions are rebuilt by a cumulative sum from the last history frame (the predictor does it). Our
+  cloth moves a centimetre or so per frame, so these targets have an rms of ~0.2, not the unit variance a 1,000-step
+  schedule is made for; targets scaled to unit variance gave no clear gain (results/cpu/RUN.md,
+  docs/model-options.md).
 - DDPM, 1,000 training steps, scaled-linear betas, epsilon prediction, loss over every vertex. `prediction =
   "sample"` (not UniClothDiff's) makes the network predict the clean targets x0 under their own MSE instead: the
   epsilon loss weights an x0 error at step t by SNR(t) (~0.005 at the noisiest step), so an epsilon model learns
@@ -61,7 +59,6 @@ from models.graph import MeshGraph
 
 FRAME_CHANNELS = 7          # position (3), per-frame displacement (3), grasp mask (1)
 BATCH_KEYS = ("hist", "actions", "grasp_mask")
-TARGET_SCALES = ("fixed", "fitted")
 PREDICTIONS = ("epsilon", "sample")
 
 
@@ -96,7 +93,6 @@ class DDPMConfig:
     spacing: str = "trailing"       # timestep grid, see models.diffusion.timestep_grid
     sample_steps: int = 100         # default NFE of `sample`
     clip_x0: bool = True            # clip predicted clean targets to the data range (+-disp_scale in metres)
-    target_scale: str = "fixed"     # "fixed": dQ / disp_scale (UniClothDiff); "fitted": dQ / its training rms
     prediction: str = "epsilon"     # what the network outputs: the noise (UniClothDiff) or the clean targets x0
     bf16_sampling: bool = True      # bf16 autocast of the network while sampling (CUDA only)
 
@@ -117,9 +113,6 @@ class DDPMConfig:
             raise ValueError(f"ddpm eta must be >= 0, got {self.eta}")
         if self.prediction not in PREDICTIONS:
             raise ValueError(f"unknown ddpm prediction {self.prediction!r}; choose one of {', '.join(PREDICTIONS)}")
-        if self.target_scale not in TARGET_SCALES:
-            raise ValueError(f"unknown ddpm target_scale {self.target_scale!r}; choose one of "
-                             f"{', '.join(TARGET_SCALES)}")
         check_sample_steps(self.sample_steps, self.schedule.num_train_steps)
 
 
@@ -192,13 +185,8 @@ class DiTDDPM(nn.Module):
         self.net = build_patch_dit(config.backbone, graph.uv.cpu(), in_channels=FRAME_CHANNELS, out_channels=3,
                                    num_frames=history + horizon, out_frames=horizon, time_scale=1.0)
         self.action_tokens = ActionTokens(config.backbone.hidden_dim, horizon, config.action_scale)
-        # metres per unit of the normalized target, per coordinate: disp_scale, or the training rms of dQ once
-        # fit_target_scale ran; saved only where fitted, so "fixed" checkpoints keep their keys
-        fitted = config.target_scale == "fitted"
-        self.register_buffer("target_std", torch.full((3,), config.disp_scale), persistent=fitted)
-        self.register_buffer("target_scale_fitted", torch.tensor(not fitted), persistent=fitted)
-        self._scale_known_fitted = not fitted  # host-side memo of target_scale_fitted (a state-dict load clears it)
-        self.register_load_state_dict_post_hook(lambda module, _keys: setattr(module, "_scale_known_fitted", False))
+        # metres per unit of the normalized target, per coordinate: disp_scale (a constant, not saved)
+        self.register_buffer("target_std", torch.full((3,), config.disp_scale), persistent=False)
         initialize_weights(self)          # the one DiT init, over the backbone and our action embedder
 
     @property
@@ -208,32 +196,10 @@ class DiTDDPM(nn.Module):
     def normalizer_state(self) -> dict:
         """The input and target scales, for the checkpoint's record."""
         return {"disp_scale": self.config.disp_scale, "action_scale": self.config.action_scale,
-                "position_scale": self.config.position_scale, "target_scale": self.config.target_scale,
-                "target_std": [float(v) for v in self.target_std]}
-
-    # --------------------------------------------------------------------------------------------
-    #                                  Target scale
-    # --------------------------------------------------------------------------------------------
-
-    @torch.no_grad()
-    def fit_target_scale(self, disp: torch.Tensor) -> torch.Tensor:
-        """target_scale "fitted": set the per-coordinate scale (3,) to the rms of training displacements dQ
-        (M, H, N, 3) over every vertex (the loss covers every vertex), floored at 1e-6 m. Returns it."""
-        if self.config.target_scale != "fitted":
-            raise ValueError("fit_target_scale applies to target_scale = 'fitted' only")
-        if disp.ndim != 4 or disp.shape[-1] != 3 or disp.shape[1:3] != (self.horizon, self.num_vertices):
-            raise ValueError(f"fit_target_scale expects displacements (M, {self.horizon}, {self.num_vertices}, 3), "
-                             f"got {tuple(disp.shape)}")
-        values = disp.detach().float().reshape(-1, 3)
-        if not torch.isfinite(values).all():
-            raise ValueError("fit_target_scale got non-finite displacements")
-        rms = values.square().mean(dim=0).sqrt().clamp_min(1e-6)                      # (3,)
-        self.target_std.copy_(rms.to(self.target_std))
-        self.target_scale_fitted.fill_(True)
-        return self.target_std.clone()
+                "position_scale": self.config.position_scale, "target_std": [float(v) for v in self.target_std]}
 
     def target_clip(self) -> torch.Tensor:
-        """The clip of normalized targets (3,): disp_scale in metres (1 for the fixed scale)."""
+        """The clip of normalized targets (3,): disp_scale in metres, i.e. 1."""
         return self.config.disp_scale / self.target_std.float()
 
     # --------------------------------------------------------------------------------------------
@@ -269,10 +235,6 @@ class DiTDDPM(nn.Module):
         hist, actions, grasp_mask = self._unpack(batch)
         if "future" not in batch:
             raise ValueError("DiT-DDPM loss needs batch['future']")
-        if not self._scale_known_fitted:  # the buffer is read once (a host sync), not every step
-            if not bool(self.target_scale_fitted):
-                raise ValueError("DiTDDPM.fit_target_scale must be called before training (target_scale 'fitted')")
-            self._scale_known_fitted = True
         disp = future_displacements(hist.float(), batch["future"].float())         # (B, H, N, 3)
         x0 = self.normalize_targets(disp)
 

@@ -34,8 +34,8 @@ from models.graph import MeshGraph
 
 SAMPLER_ACCELERATIONS = ("none", "cuda_graph", "compile")
 PRIOR_TOKEN_LAYOUTS = ("joint", "summed")
-PREDICTIONS = ("velocity", "sample", "preconditioned")  # what the backbone's output is (see ResidualDiTConfig)
-FLOW_LOSSES = ("velocity", "endpoint", "balanced")  # what the training loss compares (see ResidualDiTConfig)
+PREDICTIONS = ("velocity", "sample")  # what the backbone's output is (see ResidualDiTConfig)
+FLOW_LOSSES = ("velocity", "endpoint")  # what the training loss compares (see ResidualDiTConfig)
 TAU_SAMPLINGS = ("uniform", "logit_normal")  # how training draws the flow time (see ResidualDiTConfig)
 COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")  # torch.compile's
 FRAME_CHANNELS = 7       # 3 + 3 + grasp mask, for history and residual frames alike
@@ -60,18 +60,11 @@ class ResidualDiTConfig:
     straight line from X_tau to R_hat (the linear path's, so the loss and the ODE are the paper's). Why: a velocity
     head must reproduce -eps (unit variance per coordinate) to within the residual's ~0.2 rms before its output says
     anything about the residual; an endpoint head at tau = 0 is a plain regressor of the conditional mean.
-    "preconditioned" (EDM's preconditioning, for this linear path) gives the network unit-variance input and
-    target at every tau and carries X_tau to the output analytically: with sigma the rms of R_bar (fitted with S) and
-    s^2 = (1 - tau)^2 + tau^2 sigma^2 (the variance of X_tau), the endpoint is R_hat = c_skip X_tau + c_out F(X_tau / s)
-    with c_skip = tau sigma^2 / s^2 (the posterior mean of R_bar were it Gaussian) and c_out = sigma (1 - tau) / s (its
-    posterior std), i.e. v_phi = ((tau sigma^2 - (1 - tau)) X_tau + sigma s F) / s^2, finite at tau = 1: the network
-    never has to copy its input, which a token of width D cannot do for the patch's H x slots x 3 noise values.
     flow_loss: "velocity" is the paper's L_flow, |v_hat - u*|^2; "endpoint" compares the endpoint the velocity
     points to, X_tau + (1 - tau) v_hat, with R_bar: the same loss weighted by (1 - tau)^2, so that the flow times
     near 1 (where the endpoint is X_tau itself, nothing to learn) do not outweigh those near 0 (where the endpoint
     is the conditional mean) up to 1 / floor^2-fold, as they do for an endpoint head under the velocity loss.
-    "balanced" (the preconditioned head only) weights the velocity loss by s^2 / sigma^2, so that it is |F - F*|^2:
-    the same weight at every tau (EDM's), where the velocity loss weights tau = 1 1 / sigma^2-fold over tau = 0.
+    (Heads and losses measured and not kept: docs/model-options.md.)
     tau_sampling: "uniform" (the paper's tau ~ U(0, 1)) or "logit_normal": tau = sigmoid(tau_logit_mean +
     tau_logit_std z) (SD3's), which with a negative mean spends more of training near the noise, where the flow's
     target is the residual's conditional mean.
@@ -120,9 +113,6 @@ class ResidualDiTConfig:
         if not (self.tau_logit_std > 0 and math.isfinite(self.tau_logit_mean)):
             raise ValueError(f"tau_logit_std must be positive and tau_logit_mean finite, got {self.tau_logit_std}, "
                              f"{self.tau_logit_mean}")
-        if self.flow_loss == "balanced" and self.prediction != "preconditioned":
-            raise ValueError("flow_loss 'balanced' weights the loss by the preconditioned head's s^2 / sigma^2: it "
-                             "needs prediction 'preconditioned'")
         if not 0.0 < self.sample_tau_floor <= 1.0:
             raise ValueError(f"sample_tau_floor must be in (0, 1], got {self.sample_tau_floor}")
         if self.sampler_acceleration not in SAMPLER_ACCELERATIONS:
@@ -169,9 +159,6 @@ class ResidualDiT(nn.Module):
                              persistent=False)
         self.register_buffer("residual_scale", torch.ones(3))                      # S, set by fit_scale
         self.register_buffer("scale_fitted", torch.tensor(False))
-        # sigma, the rms of R_bar over free coordinates (set by fit_scale); saved only where the head uses it, so
-        # checkpoints of the other heads keep their keys
-        self.register_buffer("residual_rms", torch.tensor(1.0), persistent=config.prediction == "preconditioned")
         self._scale_known_fitted = False  # host-side memo of scale_fitted == True (a state-dict load clears it)
         self.register_load_state_dict_post_hook(lambda module, _keys: setattr(module, "_scale_known_fitted", False))
         self.path = LinearPath()
@@ -200,16 +187,8 @@ class ResidualDiT(nn.Module):
         rank = math.ceil(self.config.scale_quantile * (values.shape[0] - 1)) + 1     # torch.quantile 'higher'
         scale = values.kthvalue(rank, dim=0).values.clamp_min(1e-8)                # (3,)
         self.residual_scale.copy_(scale.to(self.residual_scale))
-        self.residual_rms.fill_(self.normalized_rms(residual, grasp_mask, scale))
         self.scale_fitted.fill_(True)
         return self.residual_scale.clone()
-
-    @staticmethod
-    def normalized_rms(residual: torch.Tensor, grasp_mask: torch.Tensor, scale: torch.Tensor) -> float:
-        """sigma: the rms of clip(R* / S, -1, 1) over the free vertices' coordinates of residuals (M, H, N, 3)."""
-        free = ~grasp_mask.bool()
-        values = torch.clamp(residual.detach().float() / scale.float(), -1.0, 1.0).permute(0, 2, 1, 3)[free]
-        return float(values.pow(2).mean().sqrt().clamp_min(1e-6))
 
     def normalized_residual(self, batch: dict[str, torch.Tensor], prior_disp: torch.Tensor) -> torch.Tensor:
         """R_bar = F_H * clip((dQ* - P^G) / S, -1, 1): (B, H, N, 3)."""
@@ -264,20 +243,13 @@ class ResidualDiT(nn.Module):
                         patch_cond: torch.Tensor | None, grasp: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
         """`velocity` on the context's tensors: what `compiled_velocity` compiles, so the frame concatenation and
         the free-vertex mask are compiled with the backbone (eager, the concatenation was 5 % of an evaluation)."""
-        head = self.config.prediction
-        t = tau.float()[:, None, None, None]
-        if head == "preconditioned":
-            sigma = self.residual_rms.float()
-            s = self.path_std(t)                                                     # (B, 1, 1, 1)
-        x_in = x / s if head == "preconditioned" else x
-        residual_frames = torch.cat([x_in.to(history.dtype), torch.zeros_like(x, dtype=history.dtype), grasp],
+        residual_frames = torch.cat([x.to(history.dtype), torch.zeros_like(x, dtype=history.dtype), grasp],
                                     dim=-1)                                          # (B, H, N, 7)
         frames = torch.cat([history, residual_frames], dim=1)                        # (B, K + H, N, 7)
         out = self.net(frames, cond_tokens, tau, patch_cond=patch_cond).float()      # (B, H, N, 3)
-        if head == "sample":                                                         # out is R_hat
+        if self.config.prediction == "sample":                                       # out is R_hat
+            t = tau.float()[:, None, None, None]
             out = (out - x.float()) / (1.0 - t).clamp_min(self.config.sample_tau_floor)
-        elif head == "preconditioned":                                               # out is F
-            out = ((t * sigma**2 - (1.0 - t)) * x.float() + sigma * s * out) / s**2
         return out * free[:, None, :, None]
 
     # ----------------------------------------------------------------------------------------------------------------
@@ -303,18 +275,10 @@ class ResidualDiT(nn.Module):
         t = tau[:, None, None, None]
         if self.config.flow_loss == "endpoint":                                      # X_tau + (1 - tau) v vs R_bar
             loss = masked_velocity_loss(point.x_tau + (1.0 - t) * velocity, target, ctx.free)
-        elif self.config.flow_loss == "balanced":                                    # |F - F*|^2: weight s^2 / sigma^2
-            weight = self.path_std(t) / self.residual_rms
-            loss = masked_velocity_loss(weight * velocity, weight * point.dx_tau, ctx.free)
         else:
             loss = masked_velocity_loss(velocity, point.dx_tau, ctx.free)
         clipped = ((target.abs() >= 1.0).float() * free4).sum() / (free4.sum() * target.shape[1] * 3)
         return loss, {"loss": loss.detach(), "clip_fraction": clipped.detach()}
-
-    def path_std(self, t: torch.Tensor) -> torch.Tensor:
-        """s, the std of X_tau = (1 - tau) eps + tau R_bar per coordinate were R_bar's rms sigma: sqrt((1 - tau)^2 +
-        tau^2 sigma^2), for flow times t of any shape (the preconditioned head's input scale and loss weight)."""
-        return ((1.0 - t) ** 2 + (t * self.residual_rms.float()) ** 2).sqrt()
 
     def sample_tau(self, count: int, device: torch.device, generator: torch.Generator | None = None) -> torch.Tensor:
         """Training flow times (count,): U(0, 1), or sigmoid of a normal draw ("logit_normal")."""

@@ -29,6 +29,20 @@ T = TypeVar("T")
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 CONFIGS: dict[str, Path] = {name: CONFIG_DIR / f"{name}.toml" for name in ("smoke", "cpu", "h100", "paper")}
+# Options removed from the models (measured without gain, docs/model-options.md): a config that sets one is refused
+# in one line with what to use instead. A removed key maps to (the value whose behaviour is now the only one, the
+# advice); set to that value, as published checkpoints record it, the key is dropped (and pipeline.fingerprint
+# compares an artifact recording it as one recording nothing).
+REMOVED_KEYS: dict[str, tuple[Any, str]] = {
+    "ddpm.target_scale": ("fixed", "the DiT-DDPM's targets are always dQ / ddpm.disp_scale (UniClothDiff's fixed "
+                                   "scale, results/cpu/RUN.md); delete the key"),
+}
+REMOVED_VALUES: dict[tuple[str, str], str] = {
+    ("residual.prediction", "preconditioned"): 'use "sample" (the configs\') or "velocity" (the paper\'s); '
+                                               "results/studies/flow-head.md",
+    ("residual.flow_loss", "balanced"): 'use "endpoint" (the configs\') or "velocity" (the paper\'s); '
+                                        "results/studies/flow-head.md",
+}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -104,7 +118,8 @@ def dataclass_from_dict(cls: type[T], data: dict, prefix: str = "", base: T | No
 
     The defaults of a nested table are those of the enclosing default instance (so `[ddpm.backbone]` with one key
     changes that key of DDPMConfig's own default backbone, not of a bare DiTConfig()). Unknown keys and wrongly
-    typed values raise ValueError naming the full dotted key, so a typo never passes silently.
+    typed values raise ValueError naming the full dotted key, so a typo never passes silently; so do removed
+    options (REMOVED_KEYS, REMOVED_VALUES).
     """
     if not isinstance(data, dict):
         raise ValueError(f"{prefix or 'config'} must be a table, got {type(data).__name__}")
@@ -119,7 +134,14 @@ def dataclass_from_dict(cls: type[T], data: dict, prefix: str = "", base: T | No
     for key, value in data.items():
         dotted = f"{prefix}.{key}" if prefix else key
         if key not in names:
+            if dotted in REMOVED_KEYS:
+                kept, advice = REMOVED_KEYS[dotted]
+                if value == kept:
+                    continue
+                raise ValueError(f"config key {dotted!r} was removed: {advice}")
             raise ValueError(f"unknown config key {dotted!r} (valid: {', '.join(sorted(names))})")
+        if isinstance(value, str) and (dotted, value) in REMOVED_VALUES:
+            raise ValueError(f"config key {dotted!r} = {value!r} was removed: {REMOVED_VALUES[dotted, value]}")
         kwargs[key] = _coerce(hints[key], value, dotted, getattr(base, key, None))
     try:
         return dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from dataset.windows import H_FUTURE, K_HIST
+from pipeline.config import REMOVED_KEYS
 
 # Train-config keys that change what is logged or how fast, not the weights: never a reason to retrain.
 OBSERVATION_KEYS = ("log_every", "ckpt_every", "val_every", "val_batches", "compile", "compile_scope", "compile_mode",
@@ -31,9 +32,12 @@ EVAL_STAGE_KEYS = {"sweep": SWEEP_KEYS, "evaluate": EVALUATE_KEYS, "nfe": NFE_KE
 LATER_SETTINGS: dict[str, Any] = {"prior.grasp_context": False, "residual.prediction": "velocity",
                                   "residual.sample_tau_floor": 0.05, "residual.flow_loss": "velocity",
                                   "residual.tau_sampling": "uniform", "residual.tau_logit_mean": 0.0,
-                                  "residual.tau_logit_std": 1.0, "ddpm.target_scale": "fixed",
-                                  "ddpm.prediction": "epsilon", "train_prior.init_from": "",
-                                  "train_residual.init_from": "", "train_ddpm.init_from": ""}
+                                  "residual.tau_logit_std": 1.0, "ddpm.prediction": "epsilon",
+                                  "train_prior.init_from": "", "train_residual.init_from": "",
+                                  "train_ddpm.init_from": ""}
+# Settings removed from the config, with the value whose behaviour is now the only one: an artifact that records
+# that value is compared as one that records nothing; any other value it records is a difference.
+REMOVED_SETTINGS: dict[str, Any] = {key: kept for key, (kept, _) in REMOVED_KEYS.items()}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -118,8 +122,10 @@ def expected_generation_params(cfg) -> dict:
 def differences(expected: dict[str, Any], recorded: dict[str, Any], what: str, ours: str = "in the config",
                 limit: int = 4) -> list[str]:
     """'key: A in the config, B in <what>' for each flat key that differs (at most `limit`, then 'and N more');
-    a key of LATER_SETTINGS that `recorded` lacks stands for its value there."""
+    a key of LATER_SETTINGS that `recorded` lacks stands for its value there, a key of REMOVED_SETTINGS that
+    `expected` lacks for its value in `expected`."""
     recorded = {**{k: v for k, v in LATER_SETTINGS.items() if k in expected}, **recorded}
+    expected = {**{k: v for k, v in REMOVED_SETTINGS.items() if k in recorded}, **expected}
     keys = sorted(k for k in set(expected) | set(recorded) if expected.get(k) != recorded.get(k))
     lines = [f"{k}: {_show(expected.get(k))} {ours}, {_show(recorded.get(k))} in {what}" for k in keys[:limit]]
     if len(keys) > limit:

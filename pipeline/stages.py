@@ -335,16 +335,6 @@ def fit_residual_scale(dit: ResidualDiT, prior: MeshPriorGNN, data, batch_size: 
     return dit.fit_scale(torch.cat(residuals), torch.cat(masks))
 
 
-@torch.no_grad()
-def fit_ddpm_target_scale(ddpm: DiTDDPM, data, batch_size: int, batches: int, seed: int,
-                          device: torch.device) -> torch.Tensor:
-    """The DiT-DDPM's fitted target scale from dQ* over `batches` seeded training batches (the same on every
-    rank). Returns it (3,)."""
-    disps = [future_displacements(batch["hist"], batch["future"])
-             for batch in seeded_batches(data, batch_size, batches, seed, device)]
-    return ddpm.fit_target_scale(torch.cat(disps))
-
-
 # ------------------------------------------------------------------------------------------------
 #                                      The rollout probe (learning curves in rollout error)
 # ------------------------------------------------------------------------------------------------
@@ -491,8 +481,6 @@ def _train_stage(exp_cfg: ExperimentConfig, run_dir: Path, splits: Path, out_dir
             fit_residual_scale(model, prior, train_data, tcfg.batch_size, tcfg.scale_fit_batches, seed, device,
                                bf16)
         objective = residual_objective(prior, bf16)
-    if kind == "ddpm" and exp_cfg.ddpm.target_scale == "fitted" and not resume and warm is None:
-        fit_ddpm_target_scale(model, train_data, tcfg.batch_size, tcfg.scale_fit_batches, seed, device)
 
     probe = rollout_probe(exp_cfg, splits, kind, graph, device, seed, prior if kind == "residual" else None) \
         if tcfg.probe_episodes and tcfg.val_every else None

@@ -38,6 +38,7 @@ def _error_lines(result) -> list[str]:
     (["split", "/no/such/raw/dir"], "/no/such/raw/dir"),
     (["train", "prior", "--set", 'train_prior.init_from="/no/such/prior.pt"'],
      "train_prior.init_from checkpoint not found: /no/such/prior.pt"),
+    (["run", "--set", 'residual.flow_loss="balanced"'], "'residual.flow_loss' = 'balanced' was removed: use"),
 ])
 def test_bad_inputs_give_one_error_line_and_exit_2(args, fragment, tmp_path):
     result = runner.invoke(app, [*args, "--run-dir", str(tmp_path / "run")] if args[0] != "split" else args)

@@ -19,14 +19,13 @@ def tiny(prediction: str = "velocity", flow_loss: str = "velocity") -> ResidualD
                                flow_loss=flow_loss)
     net = ResidualDiT(config, MeshGraph.from_template(grid_template(4, 4)))
     net.residual_scale.fill_(4e-3)
-    net.residual_rms.fill_(0.5)
     net.scale_fitted.fill_(True)
     return net
 
 
 def test_every_variant_names_a_valid_head_and_loss():
     base = ResidualDiTConfig(backbone=DIT_SIZES["XS"])
-    assert "velocity" in head.VARIANTS and "regressor" in head.VARIANTS
+    assert head.VARIANTS == ("velocity", "velocity/endpoint", "sample", "sample/endpoint", "regressor")
     for variant in head.VARIANTS:
         config = head.variant_config(base, variant)
         config.validate()
@@ -43,10 +42,9 @@ def test_every_variant_names_a_valid_head_and_loss():
 def test_the_flows_mean_estimate_is_its_endpoint_at_tau_zero():
     torch.manual_seed(0)
     windows = OffsetPrior(grid_template(4, 4), 6).get_batch(torch.arange(6))
-    # fresh endpoint heads point at 0 from any X_0 at tau = 0 (R_hat = 0; c_skip(0) = 0 and F = 0)
-    for prediction in ("sample", "preconditioned"):
-        estimate = head.endpoint_at_zero(tiny(prediction), windows, 3, torch.Generator().manual_seed(0))
-        assert estimate.shape == windows["prior_disp"].shape and torch.all(estimate == 0)
+    # a fresh endpoint head points at 0 from any X_0 at tau = 0 (R_hat = 0)
+    estimate = head.endpoint_at_zero(tiny("sample"), windows, 3, torch.Generator().manual_seed(0))
+    assert estimate.shape == windows["prior_disp"].shape and torch.all(estimate == 0)
     # a fresh velocity head (v = 0) leaves X_0 where it is: the estimate is the draws' mean, times S
     net = tiny()
     estimate = head.endpoint_at_zero(net, windows, 1, torch.Generator().manual_seed(5))
@@ -75,11 +73,22 @@ def test_a_flow_learns_a_predictable_residual_and_its_mean_estimate_finds_it():
     assert curve[-1]["mean"] < 0.2 * before
 
 
-def test_bad_variants_or_a_run_without_checkpoints_are_one_line_and_exit_2(tmp_path, capsys):
-    assert head.main(["--variants", "velocity,noise", "--run-dir", str(tmp_path)]) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("error: --variants") and "\n" not in err
+def test_bad_or_removed_variants_or_a_run_without_checkpoints_are_one_line_and_exit_2(tmp_path, capsys):
+    for variants in ("velocity,noise", "preconditioned", "preconditioned/balanced"):
+        assert head.main(["--variants", variants, "--run-dir", str(tmp_path)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: --variants") and "\n" not in err
     out = tmp_path / "r.md"
     assert head.main(["--config", "smoke", "--run-dir", str(tmp_path), "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and "\n" not in err and not out.exists()
+
+
+def test_the_results_files_preamble_is_the_studys_and_records_the_removed_variants():
+    """write_results replaces the text before the first section with the study's preamble: the results file keeps
+    the removed variants' description because the preamble carries it."""
+    text = (head.ROOT / "results" / "studies" / "flow-head.md").read_text()
+    preamble = text[:text.find("<!-- section: ")]
+    assert head.__doc__.split("\n\n    python")[0] in preamble
+    assert " ".join(preamble.split()).endswith(head.REMOVED_VARIANTS)
+    assert "preconditioned/balanced" in text  # their sections stay

@@ -239,55 +239,27 @@ def test_bad_batches_and_step_counts_raise(perturbed_model):
 
 
 # ------------------------------------------------------------------------------------------------
-#                                    Fitted target scale
+#                                    The target scale
 # ------------------------------------------------------------------------------------------------
 
-def fitted_model(graph, batch) -> DiTDDPM:
-    model = DiTDDPM(replace(DDPM_SIZES["XS"], target_scale="fitted"), graph)
-    model.fit_target_scale(future_displacements(batch["hist"], batch["future"]))
-    return model
-
-
-def test_fitted_targets_have_unit_rms_and_keep_the_5cm_clip_in_metres(graph):
-    batch = make_windows(batch=8)
-    model = fitted_model(graph, batch)
-    disp = future_displacements(batch["hist"], batch["future"])
-    rms = disp.reshape(-1, 3).square().mean(dim=0).sqrt()
-    torch.testing.assert_close(model.target_std, rms)
-    x0 = model.normalize_targets(disp)
-    torch.testing.assert_close(x0.reshape(-1, 3).square().mean(dim=0).sqrt(), torch.ones(3))   # nothing clipped
+def test_targets_are_displacements_over_the_fixed_5cm_scale_clipped_to_one(graph):
+    """UniClothDiff's targets, bit for bit: dQ / 0.05 m clipped to [-1, 1]; the scale is a constant, not saved."""
+    model = DiTDDPM(DDPM_SIZES["XS"], graph)
+    disp = 0.04 * torch.randn(4, 5, NX * NX, 3, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(model.normalize_targets(disp), (disp / torch.full((3,), 0.05)).clamp(-1.0, 1.0))
     big = torch.tensor([[0.2, -0.2, 0.04]])                                      # metres
-    clipped = model.normalize_targets(big) * model.target_std
-    torch.testing.assert_close(clipped, torch.tensor([[0.05, -0.05, 0.04]]))
-
-
-def test_fitted_scale_is_needed_before_training_and_travels_with_the_weights(graph):
+    torch.testing.assert_close(model.normalize_targets(big) * 0.05, torch.tensor([[0.05, -0.05, 0.04]]))
+    assert torch.equal(model.target_clip(), torch.ones(3))
+    assert not any("target" in key for key in model.state_dict())               # the published weights' keys
+    fresh = DiTDDPM(DDPM_SIZES["XS"], graph)
+    fresh.load_state_dict(model.state_dict())                                    # strict
     batch = make_windows()
-    fresh = DiTDDPM(replace(DDPM_SIZES["XS"], target_scale="fitted"), graph)
-    with pytest.raises(ValueError, match="fit_target_scale must be called"):
-        fresh.loss(batch)
-    model = fitted_model(graph, batch)
-    assert torch.isfinite(model.loss(batch)[0])
-    fresh.load_state_dict(model.state_dict())
-    assert torch.equal(fresh.target_std, model.target_std) and torch.isfinite(fresh.loss(batch)[0])
-    # the fixed scale keeps the old checkpoint keys: nothing new is saved
-    assert "target_std" not in DiTDDPM(DDPM_SIZES["XS"], graph).state_dict()
-    with pytest.raises(ValueError, match="applies to target_scale = 'fitted' only"):
-        DiTDDPM(DDPM_SIZES["XS"], graph).fit_target_scale(torch.zeros(1, 5, NX * NX, 3))
-    with pytest.raises(ValueError, match="unknown ddpm target_scale"):
-        DDPMConfig(target_scale="learned")
-
-
-@pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
-def test_an_exact_denoiser_samples_the_true_displacements_at_the_fitted_scale(graph, sampler):
-    batch = make_windows(batch=2)
-    model = fitted_model(graph, batch)
-    model.config = replace(model.config, sampler=sampler)
-    model.eval()
-    truth = future_displacements(batch["hist"], batch["future"])
-    x0 = model.normalize_targets(truth)
-    model.forward = lambda x_t, t, *_: predict_eps(model.schedule, x_t, t, x0)
-    torch.testing.assert_close(model.sample(batch, steps=20), truth, atol=2e-6, rtol=0)
+    torch.manual_seed(0)
+    first = model.loss(batch)[0]
+    torch.manual_seed(0)
+    assert torch.equal(first, fresh.loss(batch)[0])
+    with pytest.raises(TypeError):
+        DDPMConfig(target_scale="fitted")                                        # no such option
 
 
 # ------------------------------------------------------------------------------------------------

@@ -6,6 +6,7 @@ import torch
 from clothsim.template import grid_template
 from models.decoder import future_displacements
 from models.dit import DIT_SIZES
+from models.flow import masked_velocity_loss
 from models.graph import MeshGraph
 from models.residual_dit import RESIDUAL_DIT_SIZES, ResidualDiT, ResidualDiTConfig
 
@@ -147,8 +148,7 @@ def test_loss_falls_on_a_handful_of_windows(prior_tokens):
 
 
 @pytest.mark.parametrize("prediction, flow_loss", [("velocity", "velocity"), ("sample", "velocity"),
-                                                   ("sample", "endpoint"), ("preconditioned", "velocity"),
-                                                   ("preconditioned", "balanced")])
+                                                   ("sample", "endpoint")])
 def test_tiny_model_samples_the_conditional_mean(prediction, flow_loss):
     """Toy conditional law: R = s * mu + 0.15 |mu| z, with the sign s read from the first planned action."""
     model = tiny_model(seed=3, prediction=prediction, flow_loss=flow_loss)
@@ -210,7 +210,8 @@ def test_sample_from_a_given_start_is_deterministic_and_checked():
 @pytest.mark.parametrize("fields, message", [({"prediction": "noise"}, "unknown prediction"),
                                              ({"sample_tau_floor": 0.0}, "sample_tau_floor"),
                                              ({"flow_loss": "x"}, "unknown flow_loss"),
-                                             ({"flow_loss": "balanced"}, "needs prediction 'preconditioned'"),
+                                             ({"prediction": "preconditioned"}, "unknown prediction"),
+                                             ({"flow_loss": "balanced"}, "unknown flow_loss"),
                                              ({"tau_sampling": "beta"}, "unknown tau_sampling"),
                                              ({"tau_logit_std": 0.0}, "tau_logit_std")])
 def test_config_rejects_an_unknown_head_loss_or_floor(fields, message):
@@ -218,34 +219,30 @@ def test_config_rejects_an_unknown_head_loss_or_floor(fields, message):
         ResidualDiTConfig(backbone=DIT_SIZES["XS"], **fields).validate()
 
 
-def test_preconditioned_head_scales_its_input_and_skips_it_to_the_output():
-    """Same weights: the preconditioned velocity is ((tau sigma^2 - (1 - tau)) x + sigma s F(x / s)) / s^2, F the raw
-    head (what a velocity head with these weights outputs at input x / s); at tau = 1 it is x + F, finite."""
-    velocity_head, batch, prior, ctx = fitted_context(4)
-    pre = tiny_model(prediction="preconditioned")
-    pre.load_state_dict(velocity_head.state_dict(), strict=False)                  # all but sigma
-    sigma = 0.3
-    pre.residual_rms.fill_(sigma)
-    x = torch.randn(4, H, 16, 3) * ctx.free[:, None, :, None]
-    tau = torch.tensor([0.0, 0.4, 0.8, 1.0])
+@pytest.mark.parametrize("prediction, flow_loss", [("velocity", "velocity"), ("velocity", "endpoint"),
+                                                   ("sample", "velocity"), ("sample", "endpoint")])
+def test_the_loss_is_the_heads_flow_matching_loss_written_out(prediction, flow_loss):
+    """Bit for bit, from one generator: eps then tau drawn, X_tau on the linear path, the head's velocity (the
+    backbone's output, or the line to the endpoint it predicts), and the velocity loss or the endpoint's."""
+    model = tiny_model(prediction=prediction, flow_loss=flow_loss)
+    batch, prior, r = windows(model, 4)
+    model.fit_scale(r, batch["grasp_mask"])
+    randomize(model)
+    loss, _ = model.loss(batch, prior, generator=torch.Generator().manual_seed(3))
+    g = torch.Generator().manual_seed(3)
+    ctx = model.context(batch, prior)
+    target = model.normalized_residual(batch, prior)
+    free = ctx.free[:, None, :, None]
+    eps = torch.randn(target.shape, generator=g) * free
+    tau = torch.rand(4, generator=g)
     t = tau[:, None, None, None]
-    s = ((1 - t) ** 2 + (t * sigma) ** 2).sqrt()
-    raw = velocity_head.velocity(x / s, tau, ctx)
-    expected = ((t * sigma**2 - (1 - t)) * x + sigma * s * raw) / s**2
-    got = pre.velocity(x, tau, ctx)
-    assert torch.allclose(got, expected, atol=1e-5) and torch.isfinite(got).all()
-    assert torch.allclose(got[3], x[3] + raw[3], atol=1e-5)
-    assert torch.all(got[:, :, 0] == 0)
-
-
-def test_sigma_is_the_rms_of_the_clipped_normalized_residual_and_saved_only_where_used():
-    model = tiny_model(prediction="preconditioned")
-    batch, _, r = windows(model, 8)
-    scale = model.fit_scale(r, batch["grasp_mask"])
-    free = ~batch["grasp_mask"]
-    expected = torch.clamp(r / scale, -1, 1).permute(0, 2, 1, 3)[free].pow(2).mean().sqrt()
-    assert abs(float(model.residual_rms) - float(expected)) < 1e-6
-    assert "residual_rms" in model.state_dict() and "residual_rms" not in tiny_model().state_dict()
+    x = (1 - t) * eps + t * target
+    frames = torch.cat([ctx.history, torch.cat([x, torch.zeros_like(x), ctx.grasp], dim=-1)], dim=1)
+    out = model.net(frames, ctx.cond_tokens, tau).float()
+    velocity = (out if prediction == "velocity" else (out - x) / (1.0 - t).clamp_min(0.05)) * free
+    pred, goal = (x + (1.0 - t) * velocity, target) if flow_loss == "endpoint" else (velocity, target - eps)
+    assert torch.equal(loss, masked_velocity_loss(pred, goal, ctx.free))
+    assert sorted(model.state_dict()) == sorted(tiny_model().state_dict())      # one set of keys for every head
 
 
 def test_logit_normal_flow_times_follow_their_law_and_uniform_ones_stay_uniform():

@@ -124,3 +124,30 @@ def test_load_config_overrides_and_errors(tmp_path):
     with pytest.raises(ValueError, match="broken.toml"):
         load_config(broken)
     assert dataclasses.is_dataclass(cfg.sim)
+
+
+@pytest.mark.parametrize("table, line, message", [
+    ("ddpm", 'target_scale = "fitted"', "config key 'ddpm.target_scale' was removed: the DiT-DDPM's targets are "
+                                        "always dQ / ddpm.disp_scale"),
+    ("residual", 'prediction = "preconditioned"', "config key 'residual.prediction' = 'preconditioned' was removed: "
+                                                  'use "sample"'),
+    ("residual", 'flow_loss = "balanced"', "config key 'residual.flow_loss' = 'balanced' was removed: use "
+                                           '"endpoint"'),
+])
+def test_a_config_naming_a_removed_option_is_refused_with_what_to_use_instead(tmp_path, table, line, message):
+    path = tmp_path / "old.toml"
+    path.write_text(f"name = 'old'\n[{table}]\n{line}\n")
+    with pytest.raises(ValueError) as refused:
+        load_config(path)
+    assert str(refused.value).startswith(message) and "\n" not in str(refused.value)
+    with pytest.raises(ValueError, match=message.split(":")[0]):
+        load_config("smoke", [f"{table}.{line.replace(' ', '')}"])               # the same as an override
+
+
+def test_the_removed_ddpm_scale_set_to_todays_behaviour_is_dropped(tmp_path):
+    path = tmp_path / "fixed.toml"
+    path.write_text("name = 'x'\n[ddpm]\ntarget_scale = \"fixed\"\n")
+    assert load_config(path).ddpm == ExperimentConfig().ddpm
+    recorded = config_to_dict(load_config("smoke"))                              # as published checkpoints record it
+    recorded["ddpm"]["target_scale"] = "fixed"
+    assert dataclass_from_dict(ExperimentConfig, recorded) == load_config("smoke")

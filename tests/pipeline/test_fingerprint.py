@@ -51,8 +51,8 @@ def test_a_setting_added_later_reads_as_its_old_behaviour_where_an_artifact_lack
     endpoint = train_settings(config_to_dict(load_config("paper", ["residual.prediction=sample"])), "residual")
     assert differences(endpoint, old_residual, "ckpt") == ["residual.prediction: sample in the config, velocity in ckpt"]
     ddpm = train_settings(config_to_dict(load_config("paper")), "ddpm")
-    old_ddpm = {k: v for k, v in ddpm.items() if k not in ("ddpm.prediction", "ddpm.target_scale")}
-    assert len(old_ddpm) == len(ddpm) - 2 and differences(ddpm, old_ddpm, "ckpt") == []  # an epsilon DDPM of before
+    old_ddpm = {k: v for k, v in ddpm.items() if k != "ddpm.prediction"}
+    assert len(old_ddpm) == len(ddpm) - 1 and differences(ddpm, old_ddpm, "ckpt") == []  # an epsilon DDPM of before
     x0 = train_settings(config_to_dict(load_config("paper", ["ddpm.prediction=sample"])), "ddpm")
     assert differences(x0, old_ddpm, "ckpt") == ["ddpm.prediction: sample in the config, epsilon in ckpt"]
 
@@ -76,3 +76,11 @@ def test_file_digest_follows_the_file(tmp_path):
     path.write_bytes(b"two")
     os.utime(path, ns=(1, 1))  # a new mtime and content: never the cached digest
     assert file_digest(path) != first and len(first) == 64
+
+
+def test_a_removed_setting_recorded_with_todays_behaviour_is_no_difference():
+    ddpm = train_settings(config_to_dict(load_config("paper")), "ddpm")
+    assert "ddpm.target_scale" not in ddpm
+    assert differences(ddpm, {**ddpm, "ddpm.target_scale": "fixed"}, "ckpt") == []  # what published weights record
+    assert differences(ddpm, {**ddpm, "ddpm.target_scale": "fitted"}, "ckpt") == [
+        "ddpm.target_scale: fixed in the config, fitted in ckpt"]                    # weights of a removed option

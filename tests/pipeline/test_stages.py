@@ -157,25 +157,6 @@ def test_ddpm_stage(run):
     assert load_file(checkpoint_path(run_dir, "ddpm"))["kind"] == "ddpm" and not model.training
 
 
-def test_a_fitted_ddpm_scale_is_fitted_from_the_training_windows_and_saved(run):
-    from dataclasses import replace
-
-    from models.decoder import future_displacements
-    from pipeline.stages import STAGE_SEED_OFFSET, seeded_batches
-
-    cfg, run_dir = run
-    cfg = replace(cfg, ddpm=replace(cfg.ddpm, target_scale="fitted"))
-    train_stage(cfg, run_dir, "ddpm", progress=False)
-    model = load_trained(run_dir, "ddpm", ema=False)
-    data = WindowDataset(splits_dir(run_dir) / "train.zarr", mode="memory")
-    tcfg = cfg.train_config("ddpm")
-    disp = torch.cat([future_displacements(b["hist"], b["future"])
-                      for b in seeded_batches(data, tcfg.batch_size, tcfg.scale_fit_batches,
-                                                cfg.seed + STAGE_SEED_OFFSET["ddpm"], "cpu")])
-    torch.testing.assert_close(model.target_std, disp.reshape(-1, 3).square().mean(0).sqrt())
-    assert not torch.allclose(model.target_std, torch.full((3,), cfg.ddpm.disp_scale))
-
-
 def test_wrong_template_or_kind_is_refused(prior_run, tmp_path):
     cfg, run_dir = prior_run
     other = MeshGraph.from_template(grid_template(6, 4, 0.02), "cpu")
