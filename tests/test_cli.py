@@ -42,6 +42,7 @@ def _error_lines(result) -> list[str]:
     (["train", "prior", "--nnodes", "0"], "--nnodes must be >= 1, got 0"),
     (["nfe", "--horizon", "12"], "--horizon must be a positive multiple of H=5, got 12"),
     (["rollout", "--horizon", "0"], "--horizon must be a positive multiple of H=5, got 0"),
+    (["run", "--set", 'residual.flow_loss="balanced"'], "'residual.flow_loss' = 'balanced' was removed: use"),
 ])
 def test_bad_inputs_give_one_error_line_and_exit_2(args, fragment, tmp_path):
     result = runner.invoke(app, [*args, "--run-dir", str(tmp_path / "run")] if args[0] != "split" else args)
