@@ -3,7 +3,10 @@
 Every task's episodes are shuffled (seeded by (seed, task)) and cut by the fractions (val and test rounded half up,
 train takes the rest), so no trajectory - and no window - crosses splits and each split holds the tasks in the
 proportions of the whole dataset. The raw shards are streamed once, shard by shard: each episode is copied into its
-split's store, and train episodes feed the streaming statistics, so memory stays at about one shard.
+split's store, and train episodes feed the streaming statistics, so memory stays at about one shard per worker.
+Shards are copied by worker processes, not threads: zarr 3 runs every chunk read and write of a process on its one
+event-loop thread (~3 ms of Python per episode read and written), and the statistics hold the interpreter between
+numpy calls, so threads queue on one core while processes scale with the cores.
 
     SPLITDIR/{train,val,test}.zarr   episode arrays (dataset.shards) + windows (W, 2) int64 = (episode row, start)
     SPLITDIR/template.npz            the raw dataset's template
@@ -13,25 +16,28 @@ split's store, and train episodes feed the streaming statistics, so memory stays
 
 from __future__ import annotations
 
+import contextlib
+import multiprocessing as mp
 import os
 import shutil
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
+import zarr
 
-from clothsim.episodes import EPISODE_ARRAYS, episode_shapes
+from clothsim.episodes import EPISODE_ARRAYS, Episodes, episode_shapes
 from clothsim.fileio import read_json, write_json_atomic
 from dataset.config import positive_int, validate_fractions
 from dataset.progress import episode_progress
 from dataset.raw import TEMPLATE, RawDataset
+from dataset.shard_processes import start_writer
 from dataset.shards import (
     create_array,
     create_episode_group,
     mark_complete,
     package_versions,
-    read_episodes,
     remove_stale_temps,
     store_bytes,
     temp_path,
@@ -44,7 +50,8 @@ SPLITS = ("train", "val", "test")
 SPLIT_KIND = "split"
 SPLIT_JSON = "split.json"
 STATS_JSON = "stats.json"
-_READ_ROWS = 64  # episodes read from a raw shard at a time (by each thread)
+_READ_ROWS = 64  # episodes read from a raw shard at a time (by each worker)
+_EPISODES_PER_WORKER = 128  # a worker process takes ~1 s to start (interpreter, numpy, zarr): ~2 s of copying each
 SMALL_ARRAYS = ("actions", "grasp_mask", "task", "episode_id")  # gathered in memory, written once per store
 
 
@@ -89,10 +96,12 @@ def split(raw_dir: Path, out_dir: Path, fractions=(0.8, 0.1, 0.1), stride: int =
           progress: bool = True, workers: int | None = None) -> dict:
     """Write SPLITDIR (see module docstring) atomically; an identical finished split is kept (skipped=True).
 
-    workers: threads copying raw shards (default min(16, cores)); the result does not depend on it."""
+    workers: processes copying raw shards (default: one per core, at most one per shard and per
+    _EPISODES_PER_WORKER episodes); 1 copies in this process. The result does not depend on it, byte for byte."""
     fractions = validate_fractions(fractions)
     positive_int("stride", stride)
-    workers = min(16, os.cpu_count() or 1) if workers is None else positive_int("workers", workers)
+    if workers is not None:
+        positive_int("workers", workers)
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise ValueError(f"seed must be an integer, got {seed!r}")
     raw = RawDataset(raw_dir)
@@ -122,6 +131,8 @@ def split(raw_dir: Path, out_dir: Path, fractions=(0.8, 0.1, 0.1), stride: int =
     for name, count in zip(SPLITS, counts, strict=True):
         if count == 0:
             raise ValueError(f"fractions {fractions} leave the {name} split empty with {len(all_ids)} episodes")
+    if workers is None:
+        workers = min(os.cpu_count() or 1, max(1, len(all_ids) // _EPISODES_PER_WORKER))
 
     # ---- write every split store into a private temporary directory, then rename it into place
     out_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -171,7 +182,7 @@ def _write_splits(raw: RawDataset, tmp: Path, shards: list[int], sizes: list[int
     # Store rows follow raw order, so each shard's episodes of a split fill one row range known in advance: the
     # shards are processed in parallel, each writing its own positions chunks (one per episode). The small arrays,
     # whose chunks span many episodes, are gathered here and written once; the train statistics of each shard are
-    # merged in shard order, so the result does not depend on which thread finished first.
+    # merged in shard order, so the result does not depend on which worker finished first, or on how many there are.
     starts = np.concatenate([[0], np.cumsum(sizes)])
     per_shard = np.stack([np.bincount(assignment[starts[j]:starts[j + 1]], minlength=3) for j in range(len(shards))])
     offsets = np.concatenate([np.zeros((1, 3), np.int64), np.cumsum(per_shard, axis=0)])  # (shards + 1, 3)
@@ -180,12 +191,11 @@ def _write_splits(raw: RawDataset, tmp: Path, shards: list[int], sizes: list[int
                     if field in SMALL_ARRAYS}
              for i, name in enumerate(SPLITS)}
     stats = StatsAccumulator()
+    jobs = [(str(raw.path), k, str(tmp), assignment[starts[j]:starts[j + 1]], offsets[j]) for j, k in enumerate(shards)]
     with episode_progress(f"split {raw.path.name}", len(all_ids), enabled=progress) as advance, \
-            ThreadPoolExecutor(max_workers=workers, thread_name_prefix="split") as pool:
-        futures = [pool.submit(_copy_shard, raw, k, groups, assignment[starts[j]:starts[j + 1]], offsets[j],
-                               advance) for j, k in enumerate(shards)]
-        for j, fut in enumerate(futures):
-            parts, shard_stats = fut.result()
+            contextlib.closing(_copied_shards(jobs, workers)) as copied:  # closed (workers stopped) before tmp goes
+        for j, (parts, shard_stats) in enumerate(copied):
+            advance(sizes[j])
             stats.merge(shard_stats)
             for i, name in enumerate(SPLITS):
                 rows = slice(int(offsets[j, i]), int(offsets[j + 1, i]))
@@ -220,24 +230,52 @@ def _write_splits(raw: RawDataset, tmp: Path, shards: list[int], sizes: list[int
     return summary
 
 
-def _copy_shard(raw: RawDataset, k: int, groups: dict, where: np.ndarray, offsets: np.ndarray,
-                advance) -> tuple[dict, StatsAccumulator]:
-    """Copy raw shard k's episodes of split i into rows offsets[i]... of its store (positions written here, chunk by
-    chunk; the small arrays returned: {split: {array: values}}), checking them, with the statistics of its train
-    episodes."""
+def _copied_shards(jobs: list[tuple], workers: int):
+    """`_copy_shard(*job)` of every job, yielded in job order: in this process (workers 1, or one job), else in up to
+    `workers` spawned processes (never forked: zarr's event-loop thread would not survive a fork), each dying with
+    this one (`start_writer`), so a killed split leaves only its temporary directory behind."""
+    if workers == 1 or len(jobs) == 1:
+        for job in jobs:
+            yield _copy_shard(*job)
+        return
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
+                             initializer=start_writer) as pool:
+        futures = [pool.submit(_copy_shard, *job) for job in jobs]
+        try:
+            for fut in futures:
+                yield fut.result()
+        finally:
+            for fut in futures:  # after a failure: the queued shards are not started
+                fut.cancel()
+
+
+def _copy_shard(raw_dir: str, k: int, tmp: str, where: np.ndarray,
+                offsets: np.ndarray) -> tuple[dict, StatsAccumulator]:
+    """Copy raw shard k's episodes of split i into rows offsets[i]... of its store under `tmp` (positions written
+    here, chunk by chunk; the small arrays returned: {split: {array: values}}), checking them, with the statistics of
+    its train episodes. The shard's small arrays are read once (each is one chunk of many episodes), its positions
+    _READ_ROWS episodes at a time."""
+    raw = RawDataset(Path(raw_dir))
     shard = raw.open_shard(k)
     num = shard["episode_id"].shape[0]
     stats = StatsAccumulator()
     small: dict[str, dict[str, list]] = {name: {field: [] for field in SMALL_ARRAYS} for name in SPLITS}
     filled = [int(o) for o in offsets]
-    positions = {name: writable(groups[name]["positions"]) for name in SPLITS}
+    positions = {name: writable(zarr.open_group(str(split_store(Path(tmp), name)), mode="r+")["positions"])
+                 for name in SPLITS}
+
+    def read(fields, rows: slice) -> dict[str, np.ndarray]:
+        try:
+            return {field: np.asarray(shard[field][rows]) for field in fields}
+        except Exception as exc:  # CRC / codec failures come as several exception types
+            raise ValueError(f"{raw.shard_path(k)} is corrupted (episodes {rows.start}..{rows.stop - 1}): "
+                             f"{str(exc).splitlines()[0]}; run `mpd data check`") from exc
+
+    shard_small = read(SMALL_ARRAYS, slice(0, num))
     for lo in range(0, num, _READ_ROWS):
         hi = min(lo + _READ_ROWS, num)
-        try:
-            block = read_episodes(shard, slice(lo, hi))
-        except Exception as exc:  # CRC / codec failures come as several exception types
-            raise ValueError(f"{raw.shard_path(k)} is corrupted (episodes {lo}..{hi - 1}): "
-                             f"{str(exc).splitlines()[0]}; run `mpd data check`") from exc
+        block = Episodes(**read(("positions",), slice(lo, hi)),
+                         **{field: values[lo:hi] for field, values in shard_small.items()})
         for i, name in enumerate(SPLITS):
             rows = np.flatnonzero(where[lo:hi] == i)
             if len(rows) == 0:
@@ -251,6 +289,5 @@ def _copy_shard(raw: RawDataset, k: int, groups: dict, where: np.ndarray, offset
                 small[name][field].append(getattr(part, field))
             if name == "train":
                 stats.update(part)
-        advance(hi - lo)
     return {name: {field: np.concatenate(v) for field, v in arrays.items() if v}
             for name, arrays in small.items()}, stats

@@ -85,12 +85,14 @@ class MomentAccumulator:
         self.m2 = np.zeros(3, dtype=np.float64)
 
     def update(self, x: np.ndarray) -> None:
-        x = np.asarray(x, dtype=np.float64).reshape(-1, 3)  # (M, 3)
+        x = np.array(x, dtype=np.float64).reshape(-1, 3)  # (M, 3), a private copy: the deviations are formed in it
         m = len(x)
         if m == 0:
             return
         batch_mean = x.mean(axis=0)
-        self._combine(m, batch_mean, ((x - batch_mean) ** 2).sum(axis=0))
+        x -= batch_mean
+        x *= x  # in place, the same values as (x - batch_mean) ** 2 without two more (M, 3) temporaries
+        self._combine(m, batch_mean, x.sum(axis=0))
 
     def merge(self, other: MomentAccumulator) -> None:
         """Fold in another accumulator's moments, as if its values had come through `update` as one batch."""
@@ -111,14 +113,15 @@ class MomentAccumulator:
 
 
 def episode_terms(positions: np.ndarray, actions: np.ndarray, grasp_mask: np.ndarray) -> dict[str, np.ndarray]:
-    """The four quantities of the module docstring for a batch of episodes, each flattened to (M, 3)."""
+    """The four quantities of the module docstring for a batch of episodes, each flattened to (M, 3): velocity in
+    (episode, frame, vertex) order, the free-vertex terms in (episode, free vertex, frame) order. The free vertices'
+    trajectories are gathered once, before differencing, so the gather moves T frames instead of 2T - 3."""
     vel = positions[:, 1:] - positions[:, :-1]                                  # (E, T-1, N, 3) float32
-    acc = positions[:, 2:] - 2.0 * positions[:, 1:-1] + positions[:, :-2]      # (E, T-2, N, 3)
-    free = ~grasp_mask                                                          # (E, N)
+    free = positions.transpose(0, 2, 1, 3)[~grasp_mask]                         # (F, T, 3) free vertices' paths
     return {
         "velocity": vel.reshape(-1, 3),
-        "accel": acc.transpose(0, 2, 1, 3)[free].reshape(-1, 3),
-        "disp": vel.transpose(0, 2, 1, 3)[free].reshape(-1, 3),
+        "accel": (free[:, 2:] - 2.0 * free[:, 1:-1] + free[:, :-2]).reshape(-1, 3),
+        "disp": (free[:, 1:] - free[:, :-1]).reshape(-1, 3),
         "action": actions.reshape(-1, 3),
     }
 

@@ -117,16 +117,39 @@ def test_split_is_deterministic_and_an_identical_rerun_is_skipped(raw_dir, split
     assert (again / "split.json").stat().st_mtime_ns == mtime
 
 
-def test_split_does_not_depend_on_its_threads(raw_dir, split_dir, tmp_path):
-    # split_dir was split with the default threads (each raw shard in its own); one thread must write the same.
-    serial = tmp_path / "serial"
-    split(raw_dir, serial, fractions=(0.6, 0.2, 0.2), stride=2, seed=1, progress=False, workers=1)
-    assert (split_dir / "stats.json").read_text() == (serial / "stats.json").read_text()
-    for name in ("train", "val", "test"):
-        a, b = zarr.open_group(str(split_dir / f"{name}.zarr"), mode="r"), zarr.open_group(str(serial / f"{name}.zarr"),
-                                                                                           mode="r")
-        for array in ("positions", "actions", "grasp_mask", "task", "episode_id", "windows"):
-            np.testing.assert_array_equal(a[array][:], b[array][:], err_msg=f"{name}/{array}")
+def test_split_in_worker_processes_writes_the_bytes_of_the_serial_split(raw_dir, split_dir, tmp_path):
+    # split_dir was split in this process (60 episodes are too few for a worker); two worker processes, one shard at
+    # a time each, must write the same stores, chunk file for chunk file, and the same statistics.
+    parallel = tmp_path / "parallel"
+    split(raw_dir, parallel, fractions=(0.6, 0.2, 0.2), stride=2, seed=1, progress=False, workers=2)
+    assert (split_dir / "stats.json").read_bytes() == (parallel / "stats.json").read_bytes()
+    a, b = (json.loads((d / "split.json").read_text()) for d in (split_dir, parallel))
+    assert a["episode_ids"] == b["episode_ids"] and a["summary"] == b["summary"]
+    for name in SPLITS:
+        files = {d: {f.relative_to(d): f.read_bytes() for f in split_store(d, name).rglob("*")
+                     if f.is_file() and f.name != "zarr.json"}  # the metadata records the writer's versions
+                 for d in (split_dir, parallel)}
+        assert len(files[split_dir]) > 12 and files[split_dir] == files[parallel], name
+
+
+def test_statistics_terms_equal_the_direct_formulas_bit_for_bit(raw_dir):
+    from dataset.stats import episode_terms
+
+    e = read_raw_episodes(raw_dir)
+    pos, free = e.positions, ~e.grasp_mask
+    vel = pos[:, 1:] - pos[:, :-1]
+    acc = pos[:, 2:] - 2.0 * pos[:, 1:-1] + pos[:, :-2]
+    expected = {"velocity": vel.reshape(-1, 3), "accel": acc.transpose(0, 2, 1, 3)[free].reshape(-1, 3),
+                "disp": vel.transpose(0, 2, 1, 3)[free].reshape(-1, 3), "action": e.actions.reshape(-1, 3)}
+    terms = episode_terms(e.positions, e.actions, e.grasp_mask)
+    for term, values in expected.items():
+        assert terms[term].dtype == values.dtype and terms[term].tobytes() == values.tobytes(), term
+    x = np.random.default_rng(2).normal(0.5, 1e-3, (1000, 3)).astype(np.float32)
+    acc64 = MomentAccumulator()
+    acc64.update(x)
+    x64 = x.astype(np.float64)
+    assert acc64.mean.tobytes() == x64.mean(0).tobytes()
+    assert acc64.m2.tobytes() == ((x64 - x64.mean(0)) ** 2).sum(0).tobytes()
 
 
 # ------------------------------------------------------------------------------------------------
