@@ -16,7 +16,6 @@ numpy calls, so threads queue on one core while processes scale with the cores.
 
 from __future__ import annotations
 
-import contextlib
 import multiprocessing as mp
 import os
 import shutil
@@ -96,8 +95,8 @@ def split(raw_dir: Path, out_dir: Path, fractions=(0.8, 0.1, 0.1), stride: int =
           progress: bool = True, workers: int | None = None) -> dict:
     """Write SPLITDIR (see module docstring) atomically; an identical finished split is kept (skipped=True).
 
-    workers: processes copying raw shards (default: one per core, at most one per shard and per
-    _EPISODES_PER_WORKER episodes); 1 copies in this process. The result does not depend on it, byte for byte."""
+    workers: processes reading and copying raw shards (default `default_workers`, at most one per shard); 1 works
+    in this process. The result does not depend on it, byte for byte."""
     fractions = validate_fractions(fractions)
     positive_int("stride", stride)
     if workers is not None:
@@ -117,38 +116,45 @@ def split(raw_dir: Path, out_dir: Path, fractions=(0.8, 0.1, 0.1), stride: int =
     if existing is not None:
         return {**existing["summary"], "skipped": True}
 
-    # ---- which episode goes where (small arrays only)
     shards = list(range(raw.plan.num_shards))
-    groups = [raw.open_shard(k) for k in shards]  # each opened (and checked) once
-    all_ids = np.concatenate([np.asarray(g["episode_id"][:]) for g in groups])
-    all_tasks = np.concatenate([np.asarray(g["task"][:]) for g in groups])
-    if len(all_ids) == 0:
-        raise ValueError(f"{raw_dir} holds no episodes (every slot was rejected; see its manifest.json)")
-    if len(np.unique(all_ids)) != len(all_ids):
-        raise ValueError(f"{raw_dir} holds duplicate episode ids; run `mpd data check {raw_dir}`")
-    assignment = assign_splits(all_ids, all_tasks, fractions, seed)
-    counts = np.bincount(assignment, minlength=3)
-    for name, count in zip(SPLITS, counts, strict=True):
-        if count == 0:
-            raise ValueError(f"fractions {fractions} leave the {name} split empty with {len(all_ids)} episodes")
-    if workers is None:
-        workers = min(os.cpu_count() or 1, max(1, len(all_ids) // _EPISODES_PER_WORKER))
+    workers = default_workers(raw.plan.episodes) if workers is None else workers
+    with _Workers(min(workers, len(shards))) as pool:
+        # ---- which episode goes where (small arrays only; every shard opened and checked by a worker)
+        indexes = list(pool.map(_shard_index, [(str(raw.path), k) for k in shards]))
+        all_ids = np.concatenate([ids for ids, _ in indexes])
+        all_tasks = np.concatenate([tasks for _, tasks in indexes])
+        if len(all_ids) == 0:
+            raise ValueError(f"{raw_dir} holds no episodes (every slot was rejected; see its manifest.json)")
+        if len(np.unique(all_ids)) != len(all_ids):
+            raise ValueError(f"{raw_dir} holds duplicate episode ids; run `mpd data check {raw_dir}`")
+        assignment = assign_splits(all_ids, all_tasks, fractions, seed)
+        counts = np.bincount(assignment, minlength=3)
+        for name, count in zip(SPLITS, counts, strict=True):
+            if count == 0:
+                raise ValueError(f"fractions {fractions} leave the {name} split empty with {len(all_ids)} episodes")
 
-    # ---- write every split store into a private temporary directory, then rename it into place
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_temps(out_dir.parent, out_dir.name)  # left by a killed run
-    tmp = temp_path(out_dir)
-    tmp.mkdir()
-    try:
-        sizes = [g["episode_id"].shape[0] for g in groups]
-        summary = _write_splits(raw, tmp, shards, sizes, assignment, all_ids, all_tasks, counts, num_frames, params,
-                                progress, workers)
-        if out_dir.exists():
-            out_dir.rmdir()  # _existing_split allowed only an empty directory
-        os.rename(tmp, out_dir)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        # ---- write every split store into a private temporary directory, then rename it into place
+        out_dir.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_temps(out_dir.parent, out_dir.name)  # left by a killed run
+        tmp = temp_path(out_dir)
+        tmp.mkdir()
+        try:
+            sizes = [len(ids) for ids, _ in indexes]
+            summary = _write_splits(raw, tmp, shards, sizes, assignment, all_ids, all_tasks, counts, num_frames,
+                                    params, progress, pool)
+            if out_dir.exists():
+                out_dir.rmdir()  # _existing_split allowed only an empty directory
+            os.rename(tmp, out_dir)
+        finally:
+            pool.stop()  # no worker writes into tmp any more
+            shutil.rmtree(tmp, ignore_errors=True)
     return {**summary, "skipped": False}
+
+
+def default_workers(num_episodes: int) -> int:
+    """Worker processes of a split of `num_episodes` when none are asked for: one per core, but at most one per
+    _EPISODES_PER_WORKER episodes (a process costs its start-up)."""
+    return min(os.cpu_count() or 1, max(1, num_episodes // _EPISODES_PER_WORKER))
 
 
 def _existing_split(out_dir: Path, params: dict) -> dict | None:
@@ -172,7 +178,7 @@ def _existing_split(out_dir: Path, params: dict) -> dict | None:
 
 def _write_splits(raw: RawDataset, tmp: Path, shards: list[int], sizes: list[int], assignment: np.ndarray,
                   all_ids: np.ndarray, all_tasks: np.ndarray, counts: np.ndarray, num_frames: int, params: dict,
-                  progress: bool, workers: int) -> dict:
+                  progress: bool, pool: _Workers) -> dict:
     num_vertices = int(raw.params["num_vertices"])
     attrs = {"kind": SPLIT_KIND, "template_hash": raw.template_hash, "seed": raw.params["seed"],
              "sim_config": raw.params["sim_config"], "split_params": params, "versions": package_versions()}
@@ -192,9 +198,8 @@ def _write_splits(raw: RawDataset, tmp: Path, shards: list[int], sizes: list[int
              for i, name in enumerate(SPLITS)}
     stats = StatsAccumulator()
     jobs = [(str(raw.path), k, str(tmp), assignment[starts[j]:starts[j + 1]], offsets[j]) for j, k in enumerate(shards)]
-    with episode_progress(f"split {raw.path.name}", len(all_ids), enabled=progress) as advance, \
-            contextlib.closing(_copied_shards(jobs, workers)) as copied:  # closed (workers stopped) before tmp goes
-        for j, (parts, shard_stats) in enumerate(copied):
+    with episode_progress(f"split {raw.path.name}", len(all_ids), enabled=progress) as advance:
+        for j, (parts, shard_stats) in enumerate(pool.map(_copy_shard, jobs)):
             advance(sizes[j])
             stats.merge(shard_stats)
             for i, name in enumerate(SPLITS):
@@ -230,23 +235,37 @@ def _write_splits(raw: RawDataset, tmp: Path, shards: list[int], sizes: list[int
     return summary
 
 
-def _copied_shards(jobs: list[tuple], workers: int):
-    """`_copy_shard(*job)` of every job, yielded in job order: in this process (workers 1, or one job), else in up to
-    `workers` spawned processes (never forked: zarr's event-loop thread would not survive a fork), each dying with
-    this one (`start_writer`), so a killed split leaves only its temporary directory behind."""
-    if workers == 1 or len(jobs) == 1:
-        for job in jobs:
-            yield _copy_shard(*job)
-        return
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=mp.get_context("spawn"),
-                             initializer=start_writer) as pool:
-        futures = [pool.submit(_copy_shard, *job) for job in jobs]
-        try:
-            for fut in futures:
-                yield fut.result()
-        finally:
-            for fut in futures:  # after a failure: the queued shards are not started
-                fut.cancel()
+class _Workers:
+    """Where split's per-shard functions run: in this process (one worker) or in that many spawned processes
+    (never forked: zarr's event-loop thread would not survive a fork), each dying with this one (`start_writer`),
+    so a killed split leaves only its temporary directory behind. `map` yields results in job order."""
+
+    def __init__(self, workers: int) -> None:
+        self.pool = None if workers == 1 else ProcessPoolExecutor(
+            max_workers=workers, mp_context=mp.get_context("spawn"), initializer=start_writer)
+
+    def __enter__(self) -> _Workers:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def map(self, fn, jobs: list[tuple]):
+        if self.pool is None:
+            return (fn(*job) for job in jobs)
+        futures = [self.pool.submit(fn, *job) for job in jobs]
+        return (future.result() for future in futures)
+
+    def stop(self) -> None:
+        """Wait for the running jobs, cancel the queued ones (after a failure: they are not started)."""
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _shard_index(raw_dir: str, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """(episode_id, task) of raw shard k, opened and checked (`RawDataset.open_shard`)."""
+    shard = RawDataset(Path(raw_dir)).open_shard(k)
+    return np.asarray(shard["episode_id"][:]), np.asarray(shard["task"][:])
 
 
 def _copy_shard(raw_dir: str, k: int, tmp: str, where: np.ndarray,
