@@ -12,7 +12,9 @@ exit (the manifest, teardown).
 (`ReplayRunner`): every other stage is the real one (planning, reset, the device record, the validity kernel, the
 copy to the host, sorting into shards, compression and writing), so its rate is the ceiling the rest of the
 pipeline puts on generation, at a realistic volume on any machine. The replayed data set is then split
-(`dataset.split`) and its train store loaded into memory (`dataset.loader.WindowDataset`, on --device) and read
+(`dataset.split`, its default worker processes; with `--serial-split` a second time in this process, workers 1, the
+baseline of the processes' speed-up; both with their CPU seconds, parent and workers together, so the split's time on
+more cores can be worked out) and its train store loaded into memory (`dataset.loader.WindowDataset`, on --device) and read
 in random batches, as training reads it. With `--replay-episodes 0` there is no replay: the command's own data set
 is split and loaded (the GPU session does this at the paper's 31,034); `--writer-threads-too` times the command a
 second time, last, with `--writer-threads` (the GPU default writes shards from processes). Every stage is printed
@@ -28,6 +30,7 @@ import contextlib
 import importlib
 import json
 import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -153,11 +156,19 @@ def warm_up(tmp: Path, device: str) -> None:
 #                                      Split and loader
 # ------------------------------------------------------------------------------------------------
 
-def bench_split(raw: Path, out: Path) -> dict:
-    start = time.perf_counter()
-    s = split(raw, out, progress=False)
+def cpu_seconds() -> float:
+    """User + system CPU seconds of this process and its finished children (split's worker processes)."""
+    return sum(u.ru_utime + u.ru_stime for u in map(resource.getrusage, (resource.RUSAGE_SELF,
+                                                                         resource.RUSAGE_CHILDREN)))
+
+
+def bench_split(raw: Path, out: Path, workers: int | None = None) -> dict:
+    cpu, start = cpu_seconds(), time.perf_counter()
+    s = split(raw, out, progress=False, workers=workers)
     sec = time.perf_counter() - start
-    return {"episodes": s["episodes"], "seconds": sec, "episodes_per_s": s["episodes"] / sec,
+    cpu = cpu_seconds() - cpu
+    return {"episodes": s["episodes"], "workers": s["workers"], "seconds": sec, "episodes_per_s": s["episodes"] / sec,
+            "cpu_seconds": cpu, "cpu_ms_per_episode": 1e3 * cpu / s["episodes"],
             "paper_scale_minutes": PAPER_EPISODES / (s["episodes"] / sec) / 60.0, "train": s["train"],
             "train_windows": s["train_windows"]}
 
@@ -234,6 +245,12 @@ def writer_kind(run: dict) -> str:
     return f"{run['writers']} writer {'processes' if run.get('writer_processes') else 'threads'}"
 
 
+def split_cell(sp: dict) -> str:
+    workers = "in this process" if sp["workers"] == 1 else f"{sp['workers']} worker processes"
+    return (f"{sp['episodes_per_s']:.1f} episodes/s ({sp['episodes']} episodes in {sp['seconds']:.1f} s, {workers}; "
+            f"{sp['cpu_ms_per_episode']:.1f} CPU ms per episode; paper scale {sp['paper_scale_minutes']:.1f} min)")
+
+
 def render_section(r: dict) -> str:
     """The device's section from the stages measured so far (`main` rewrites it after each)."""
     g, rp, sp, m = (r.get(k) for k in ("generation", "replay", "split", "memory"))
@@ -263,9 +280,11 @@ def render_section(r: dict) -> str:
                      "read the command's own data set) |")
     else:
         lines.append(f"| generation with replayed physics | {NOT_REACHED} |")
-    lines.append(f"| split (read, check, statistics, write) | {sp['episodes_per_s']:.1f} episodes/s ({sp['episodes']} "
-                 f"episodes in {sp['seconds']:.1f} s; paper scale {sp['paper_scale_minutes']:.1f} min) |" if sp
-                 else f"| split | {NOT_REACHED} |")
+    lines.append(f"| split (read, check, statistics, write) | {split_cell(sp)} |" if sp else f"| split | {NOT_REACHED} |")
+    ss = r.get("split_serial")
+    if ss:
+        lines.append(f"| the same split in one process (`workers=1`) | {split_cell(ss)}; the workers' speed-up "
+                     f"{ss['seconds'] / sp['seconds']:.2f}x |")
     if m:
         lines += [
             f"| loader, memory mode: load | {m['load_episodes_per_s']:.0f} episodes/s ({m['episodes']} train "
@@ -307,6 +326,8 @@ def main() -> None:
     p.add_argument("--writer-threads-too", action="store_true",
                    help="last, time the command again with --writer-threads (the same data, shard writers as "
                         "threads instead of the GPU default's processes)")
+    p.add_argument("--serial-split", action="store_true",
+                   help="time the split a second time in this process (workers 1): the worker processes' baseline")
     p.add_argument("--replay-batch", type=int, default=None, help="replay batch (cpu 256, cuda: --batch)")
     p.add_argument("--loader-batch", type=int, default=256)
     p.add_argument("--stream-workers", type=int, default=min(8, os.cpu_count() or 1))
@@ -354,6 +375,10 @@ def main() -> None:
             source = tmp / "replay"
         t = time.perf_counter()
         done("split", bench_split(source, tmp / "splits"), t)
+        if args.serial_split:
+            t = time.perf_counter()
+            done("split_serial", bench_split(source, tmp / "splits-serial", workers=1), t)
+            shutil.rmtree(tmp / "splits-serial")  # the disk (17 GB at the paper's size)
         train = split_store(tmp / "splits", "train")
         t = time.perf_counter()
         done("memory", bench_memory(train, args.device, args.loader_batch, iters=200 if cuda else 50), t)

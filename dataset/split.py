@@ -93,7 +93,8 @@ def assign_splits(episode_ids: np.ndarray, tasks: np.ndarray, fractions, seed: i
 
 def split(raw_dir: Path, out_dir: Path, fractions=(0.8, 0.1, 0.1), stride: int = 2, seed: int = 0,
           progress: bool = True, workers: int | None = None) -> dict:
-    """Write SPLITDIR (see module docstring) atomically; an identical finished split is kept (skipped=True).
+    """Write SPLITDIR (see module docstring) atomically; an identical finished split is kept (skipped=True). Returns
+    split.json's summary with `skipped` and, for a split written now, the `workers` it ran on.
 
     workers: processes reading and copying raw shards (default `default_workers`, at most one per shard); 1 works
     in this process. The result does not depend on it, byte for byte."""
@@ -148,7 +149,7 @@ def split(raw_dir: Path, out_dir: Path, fractions=(0.8, 0.1, 0.1), stride: int =
         finally:
             pool.stop()  # no worker writes into tmp any more
             shutil.rmtree(tmp, ignore_errors=True)
-    return {**summary, "skipped": False}
+    return {**summary, "skipped": False, "workers": workers}
 
 
 def default_workers(num_episodes: int) -> int:
