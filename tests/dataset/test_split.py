@@ -121,7 +121,8 @@ def test_split_in_worker_processes_writes_the_bytes_of_the_serial_split(raw_dir,
     # split_dir was split in this process (60 episodes are too few for a worker); two worker processes, one shard at
     # a time each, must write the same stores, chunk file for chunk file, and the same statistics.
     parallel = tmp_path / "parallel"
-    assert split(raw_dir, parallel, fractions=(0.6, 0.2, 0.2), stride=2, seed=1, progress=False, workers=2)["workers"] == 2
+    s = split(raw_dir, parallel, fractions=(0.6, 0.2, 0.2), stride=2, seed=1, progress=False, workers=2)
+    assert s["workers"] == 2
     assert (split_dir / "stats.json").read_bytes() == (parallel / "stats.json").read_bytes()
     a, b = (json.loads((d / "split.json").read_text()) for d in (split_dir, parallel))
     assert a["episode_ids"] == b["episode_ids"] and a["summary"] == b["summary"]
