@@ -162,13 +162,16 @@ def split_cmd(
     fractions: tuple[float, float, float] = typer.Option((0.8, 0.1, 0.1), help="train val test fractions."),
     stride: int = typer.Option(2, help="Frames between window starts."),
     seed: int = typer.Option(0, help="Split seed."),
+    workers: int | None = typer.Option(None, help="Processes reading and copying raw shards (default: one per core, "
+                                                  "at most one per 128 episodes); the split does not depend on it."),
 ):
     """Trajectory-disjoint, task-balanced train/val/test splits with a window index and statistics."""
     from dataset.split import split
     from pipeline.outputs import check_output_dir
 
     check_output_dir(out, "--out")
-    summary = split(raw_dir=raw_dir, out_dir=out, fractions=tuple(fractions), stride=stride, seed=seed)
+    summary = split(raw_dir=raw_dir, out_dir=out, fractions=tuple(fractions), stride=stride, seed=seed,
+                    workers=workers)
     typer.echo(" ".join(f"{k}={v}" for k, v in summary.items() if not isinstance(v, (dict, list))))
 
 

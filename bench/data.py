@@ -12,9 +12,10 @@ exit (the manifest, teardown).
 (`ReplayRunner`): every other stage is the real one (planning, reset, the device record, the validity kernel, the
 copy to the host, sorting into shards, compression and writing), so its rate is the ceiling the rest of the
 pipeline puts on generation, at a realistic volume on any machine. The replayed data set is then split
-(`dataset.split`, its default worker processes; with `--serial-split` a second time in this process, workers 1, the
-baseline of the processes' speed-up; both with their CPU seconds, parent and workers together, so the split's time on
-more cores can be worked out) and its train store loaded into memory (`dataset.loader.WindowDataset`, on --device) and read
+(`mpd split` in a fresh process, as a user runs it, on its default worker processes; with `--serial-split` a second
+time with `--workers 1`, all in one process, the baseline of the workers' speed-up; both with their CPU seconds,
+parent and workers together, so the split's time on more cores can be worked out) and its train store loaded into
+memory (`dataset.loader.WindowDataset`, on --device) and read
 in random batches, as training reads it. With `--replay-episodes 0` there is no replay: the command's own data set
 is split and loaded (the GPU session does this at the paper's 31,034); `--writer-threads-too` times the command a
 second time, last, with `--writer-threads` (the GPU default writes shards from processes). Every stage is printed
@@ -49,7 +50,7 @@ from bench.provenance import write_results  # noqa: E402
 from clothsim.simulate import EpisodeRunner, simulate  # noqa: E402
 from clothsim.template import grid_template  # noqa: E402
 from dataset.generate import STAGES, generate  # noqa: E402
-from dataset.split import split, split_store  # noqa: E402
+from dataset.split import split_store  # noqa: E402
 
 PAPER_EPISODES = 31034
 TITLE = "# Dataset benchmark"
@@ -156,17 +157,25 @@ def warm_up(tmp: Path, device: str) -> None:
 #                                      Split and loader
 # ------------------------------------------------------------------------------------------------
 
-def cpu_seconds() -> float:
-    """User + system CPU seconds of this process and its finished children (split's worker processes)."""
-    return sum(u.ru_utime + u.ru_stime for u in map(resource.getrusage, (resource.RUSAGE_SELF,
-                                                                         resource.RUSAGE_CHILDREN)))
+def children_cpu_seconds() -> float:
+    """User + system CPU seconds of this process's finished children and theirs (a command and its workers)."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
 
 
 def bench_split(raw: Path, out: Path, workers: int | None = None) -> dict:
-    cpu, start = cpu_seconds(), time.perf_counter()
-    s = split(raw, out, progress=False, workers=workers)
+    """`mpd split` in a fresh process (its workers import only what the command does), timed from outside; its
+    summary line (`key=value ...`) gives the episodes and the workers it ran on."""
+    args = ["split", str(raw), "--out", str(out), *(["--workers", str(workers)] if workers else [])]
+    cpu, start = children_cpu_seconds(), time.perf_counter()
+    proc = subprocess.run([sys.executable, str(REPO / "cli.py"), *args], capture_output=True, text=True, cwd=REPO)
     sec = time.perf_counter() - start
-    cpu = cpu_seconds() - cpu
+    cpu = children_cpu_seconds() - cpu
+    if proc.returncode != 0:
+        raise SystemExit(f"error: mpd split failed ({proc.returncode}): {proc.stderr.strip()[-400:]}")
+    line = [line for line in proc.stdout.splitlines() if line.startswith("episodes=")][-1]
+    s = dict(item.split("=", 1) for item in line.split())
+    s = {key: int(s[key]) for key in ("episodes", "workers", "train", "train_windows")}
     return {"episodes": s["episodes"], "workers": s["workers"], "seconds": sec, "episodes_per_s": s["episodes"] / sec,
             "cpu_seconds": cpu, "cpu_ms_per_episode": 1e3 * cpu / s["episodes"],
             "paper_scale_minutes": PAPER_EPISODES / (s["episodes"] / sec) / 60.0, "train": s["train"],
@@ -246,8 +255,9 @@ def writer_kind(run: dict) -> str:
 
 
 def split_cell(sp: dict) -> str:
-    workers = "in this process" if sp["workers"] == 1 else f"{sp['workers']} worker processes"
-    return (f"{sp['episodes_per_s']:.1f} episodes/s ({sp['episodes']} episodes in {sp['seconds']:.1f} s, {workers}; "
+    workers = "in one process" if sp["workers"] == 1 else f"{sp['workers']} worker processes"
+    return (f"`mpd split`, a fresh process: {sp['episodes_per_s']:.1f} episodes/s ({sp['episodes']} episodes in "
+            f"{sp['seconds']:.1f} s wall, {workers}; "
             f"{sp['cpu_ms_per_episode']:.1f} CPU ms per episode; paper scale {sp['paper_scale_minutes']:.1f} min)")
 
 
@@ -283,7 +293,7 @@ def render_section(r: dict) -> str:
     lines.append(f"| split (read, check, statistics, write) | {split_cell(sp)} |" if sp else f"| split | {NOT_REACHED} |")
     ss = r.get("split_serial")
     if ss:
-        lines.append(f"| the same split in one process (`workers=1`) | {split_cell(ss)}; the workers' speed-up "
+        lines.append(f"| the same with `--workers 1` | {split_cell(ss)}; the workers' speed-up "
                      f"{ss['seconds'] / sp['seconds']:.2f}x |")
     if m:
         lines += [
@@ -327,7 +337,7 @@ def main() -> None:
                    help="last, time the command again with --writer-threads (the same data, shard writers as "
                         "threads instead of the GPU default's processes)")
     p.add_argument("--serial-split", action="store_true",
-                   help="time the split a second time in this process (workers 1): the worker processes' baseline")
+                   help="time `mpd split` a second time with --workers 1: the worker processes' baseline")
     p.add_argument("--replay-batch", type=int, default=None, help="replay batch (cpu 256, cuda: --batch)")
     p.add_argument("--loader-batch", type=int, default=256)
     p.add_argument("--stream-workers", type=int, default=min(8, os.cpu_count() or 1))

@@ -57,9 +57,9 @@ def test_the_split_rows_give_the_workers_their_cpu_time_and_the_speed_up(bench_s
                 "cpu_ms_per_episode": 11.7, "paper_scale_minutes": 4.0, "train": 820, "train_windows": 13120}
     serial = {**parallel, "workers": 1, "seconds": 12.0, "episodes_per_s": 85.3, "paper_scale_minutes": 6.1}
     text = data.render_section({"device": "cpu", "load_average": "0.10", "split": parallel, "split_serial": serial})
-    assert ("| split (read, check, statistics, write) | 128.0 episodes/s (1024 episodes in 8.0 s, 2 worker processes; "
-            "11.7 CPU ms per episode; paper scale 4.0 min) |") in text
-    assert ("| the same split in one process (`workers=1`) | 85.3 episodes/s (1024 episodes in 12.0 s, in this "
-            "process; 11.7 CPU ms per episode; paper scale 6.1 min); the workers' speed-up 1.50x |") in text
-    assert "the same split in one process" not in data.render_section({"device": "cpu", "load_average": "0.10",
-                                                                        "split": parallel})
+    assert ("| split (read, check, statistics, write) | `mpd split`, a fresh process: 128.0 episodes/s (1024 episodes "
+            "in 8.0 s wall, 2 worker processes; 11.7 CPU ms per episode; paper scale 4.0 min) |") in text
+    assert ("| the same with `--workers 1` | `mpd split`, a fresh process: 85.3 episodes/s (1024 episodes in 12.0 s "
+            "wall, in one process; 11.7 CPU ms per episode; paper scale 6.1 min); the workers' speed-up 1.50x |") in text
+    assert "the same with `--workers 1`" not in data.render_section({"device": "cpu", "load_average": "0.10",
+                                                                     "split": parallel})
