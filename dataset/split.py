@@ -97,7 +97,8 @@ def split(raw_dir: Path, out_dir: Path, fractions=(0.8, 0.1, 0.1), stride: int =
     split.json's summary with `skipped` and, for a split written now, the `workers` it ran on.
 
     workers: processes reading and copying raw shards (default `default_workers`, at most one per shard); 1 works
-    in this process. The result does not depend on it, byte for byte."""
+    in this process. The result does not depend on it, byte for byte. The processes are spawned: a script that calls
+    `split` must guard its main (`if __name__ == "__main__":`)."""
     fractions = validate_fractions(fractions)
     positive_int("stride", stride)
     if workers is not None:
