@@ -85,14 +85,18 @@ class MomentAccumulator:
         self.m2 = np.zeros(3, dtype=np.float64)
 
     def update(self, x: np.ndarray) -> None:
-        x = np.array(x, dtype=np.float64).reshape(-1, 3)  # (M, 3), a private copy: the deviations are formed in it
-        m = len(x)
+        """Fold in the 3-vectors x (M, 3): the batch's mean and M2 are sums in row order (numpy's sum over the rows
+        of an (M, 3) array adds them one after another), computed per coordinate as np.add.accumulate along a
+        contiguous row, which adds in the same order with far less per-row overhead, so the bits are the same.
+        A coordinate-major x (the transpose of a (3, M) array, as `episode_terms` returns) is not copied twice."""
+        cols = np.array(np.asarray(x).reshape(-1, 3).T, dtype=np.float64, order="C")  # (3, M), private
+        m = cols.shape[1]
         if m == 0:
             return
-        batch_mean = x.mean(axis=0)
-        x -= batch_mean
-        x *= x  # in place, the same values as (x - batch_mean) ** 2 without two more (M, 3) temporaries
-        self._combine(m, batch_mean, x.sum(axis=0))
+        batch_mean = np.add.accumulate(cols, axis=1)[:, -1] / m
+        cols -= batch_mean[:, None]
+        cols *= cols  # the same values as (x - batch_mean) ** 2
+        self._combine(m, batch_mean, np.add.accumulate(cols, axis=1, out=cols)[:, -1].copy())
 
     def merge(self, other: MomentAccumulator) -> None:
         """Fold in another accumulator's moments, as if its values had come through `update` as one batch."""
@@ -113,15 +117,18 @@ class MomentAccumulator:
 
 
 def episode_terms(positions: np.ndarray, actions: np.ndarray, grasp_mask: np.ndarray) -> dict[str, np.ndarray]:
-    """The four quantities of the module docstring for a batch of episodes, each flattened to (M, 3): velocity in
-    (episode, frame, vertex) order, the free-vertex terms in (episode, free vertex, frame) order. The free vertices'
-    trajectories are gathered once, before differencing, so the gather moves T frames instead of 2T - 3."""
-    vel = positions[:, 1:] - positions[:, :-1]                                  # (E, T-1, N, 3) float32
-    free = positions.transpose(0, 2, 1, 3)[~grasp_mask]                         # (F, T, 3) free vertices' paths
+    """The four quantities of the module docstring for a batch of episodes, each as (M, 3): velocity in (episode,
+    frame, vertex) order, the free-vertex terms in (episode, free vertex, frame) order. They are computed
+    coordinate-major (a contiguous (3, M) array, returned transposed), so the differences run along contiguous rows
+    and `MomentAccumulator.update` needs no transposing copy; the free vertices' paths are gathered once, before
+    differencing (T frames instead of 2T - 3)."""
+    by_coord = np.ascontiguousarray(positions.transpose(3, 0, 1, 2))            # (3, E, T, N) float32
+    vel = by_coord[:, :, 1:] - by_coord[:, :, :-1]                              # (3, E, T-1, N)
+    free = by_coord.transpose(0, 1, 3, 2)[:, ~grasp_mask]                       # (3, F, T) free vertices' paths
     return {
-        "velocity": vel.reshape(-1, 3),
-        "accel": (free[:, 2:] - 2.0 * free[:, 1:-1] + free[:, :-2]).reshape(-1, 3),
-        "disp": (free[:, 1:] - free[:, :-1]).reshape(-1, 3),
+        "velocity": vel.reshape(3, -1).T,
+        "accel": (free[:, :, 2:] - 2.0 * free[:, :, 1:-1] + free[:, :, :-2]).reshape(3, -1).T,
+        "disp": (free[:, :, 1:] - free[:, :, :-1]).reshape(3, -1).T,
         "action": actions.reshape(-1, 3),
     }
 
