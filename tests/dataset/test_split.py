@@ -195,7 +195,8 @@ def test_bad_sources_and_destinations(raw_dir, fake_sim, tmp_path):
     assert not (tmp_path / "s").exists()
 
 
-def test_corrupted_or_foreign_version_raw_data_is_refused(raw_dir, tmp_path):
+@pytest.mark.parametrize("workers", [1, 2])  # in this process, and raised in a worker process
+def test_corrupted_or_foreign_version_raw_data_is_refused(raw_dir, tmp_path, workers):
     import shutil
 
     raw = tmp_path / "raw"
@@ -206,7 +207,7 @@ def test_corrupted_or_foreign_version_raw_data_is_refused(raw_dir, tmp_path):
     chunk.write_bytes(bytes(data))
     (tmp_path / f".tmp-s-{12345}").mkdir()  # a killed split's leftovers
     with pytest.raises(ValueError, match=r"shard-00004.zarr is corrupted \(episodes 0..7\)"):
-        split(raw, tmp_path / "s", fractions=(0.6, 0.2, 0.2), progress=False)
+        split(raw, tmp_path / "s", fractions=(0.6, 0.2, 0.2), progress=False, workers=workers)
     assert not (tmp_path / "s").exists() and not list(tmp_path.glob(".tmp-*"))
     manifest = json.loads((raw / "manifest.json").read_text())
     manifest["format_version"] = 7
