@@ -4,9 +4,10 @@ Every task's episodes are shuffled (seeded by (seed, task)) and cut by the fract
 train takes the rest), so no trajectory - and no window - crosses splits and each split holds the tasks in the
 proportions of the whole dataset. The raw shards are streamed once, shard by shard: each episode is copied into its
 split's store, and train episodes feed the streaming statistics, so memory stays at about one shard per worker.
-Shards are copied by worker processes, not threads: zarr 3 runs every chunk read and write of a process on its one
-event-loop thread (~3 ms of Python per episode read and written), and the statistics hold the interpreter between
-numpy calls, so threads queue on one core while processes scale with the cores.
+Shards are read, checked and copied by worker processes, not threads: zarr 3 runs every chunk read and write of a
+process through its one event-loop thread (3-4 CPU ms per episode read and written), and the statistics hold the
+interpreter between numpy calls, so copying threads queue on one core (the rate of that one thread, whatever the
+cores) while processes, each with its own loop and interpreter, scale with the cores.
 
     SPLITDIR/{train,val,test}.zarr   episode arrays (dataset.shards) + windows (W, 2) int64 = (episode row, start)
     SPLITDIR/template.npz            the raw dataset's template
@@ -50,7 +51,7 @@ SPLIT_KIND = "split"
 SPLIT_JSON = "split.json"
 STATS_JSON = "stats.json"
 _READ_ROWS = 64  # episodes read from a raw shard at a time (by each worker)
-_EPISODES_PER_WORKER = 128  # a worker process takes ~1 s to start (interpreter, numpy, zarr): ~2 s of copying each
+_EPISODES_PER_WORKER = 128  # a worker process costs ~1 s to start (interpreter, numpy, zarr): ~copying this many
 SMALL_ARRAYS = ("actions", "grasp_mask", "task", "episode_id")  # gathered in memory, written once per store
 
 

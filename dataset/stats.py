@@ -85,10 +85,11 @@ class MomentAccumulator:
         self.m2 = np.zeros(3, dtype=np.float64)
 
     def update(self, x: np.ndarray) -> None:
-        """Fold in the 3-vectors x (M, 3): the batch's mean and M2 are sums in row order (numpy's sum over the rows
-        of an (M, 3) array adds them one after another), computed per coordinate as np.add.accumulate along a
-        contiguous row, which adds in the same order with far less per-row overhead, so the bits are the same.
-        A coordinate-major x (the transpose of a (3, M) array, as `episode_terms` returns) is not copied twice."""
+        """Fold in the 3-vectors x (M, 3). The batch's mean and M2 are row-order sums, x_0 + x_1 + ... (what
+        np.sum over the rows of an (M, 3) array computes), taken per coordinate by np.add.accumulate along a
+        contiguous row: the same additions in the same order, so the same bits, without numpy's per-row overhead
+        of a 3-wide reduction. A coordinate-major x (the transpose of a (3, M) array, as `episode_terms` returns)
+        becomes that row layout with one converting copy."""
         cols = np.array(np.asarray(x).reshape(-1, 3).T, dtype=np.float64, order="C")  # (3, M), private
         m = cols.shape[1]
         if m == 0:
