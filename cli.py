@@ -231,6 +231,8 @@ def split_cmd(
                                                                            "the config's split.fractions)."),
     stride: int | None = typer.Option(None, help="Frames between window starts (default: the config's)."),
     seed: int | None = typer.Option(None, help="Split seed (default: the config's)."),
+    workers: int | None = typer.Option(None, help="Processes reading and copying raw shards (default: one per core, "
+                                                  "at most one per 128 episodes); the split does not depend on it."),
     config: str = _CONFIG,
 ):
     """Trajectory-disjoint, task-balanced train/val/test splits with a window index and statistics."""
@@ -243,7 +245,8 @@ def split_cmd(
     fractions = tuple(own.fractions) if fractions is None else fractions
     stride = own.stride if stride is None else stride
     seed = own.seed if seed is None else seed
-    summary = split(raw_dir=raw_dir, out_dir=out, fractions=tuple(fractions), stride=stride, seed=seed)
+    summary = split(raw_dir=raw_dir, out_dir=out, fractions=tuple(fractions), stride=stride, seed=seed,
+                    workers=workers)
     typer.echo(" ".join(f"{k}={v}" for k, v in summary.items() if not isinstance(v, (dict, list))))
 
 

@@ -85,12 +85,19 @@ class MomentAccumulator:
         self.m2 = np.zeros(3, dtype=np.float64)
 
     def update(self, x: np.ndarray) -> None:
-        x = np.asarray(x, dtype=np.float64).reshape(-1, 3)  # (M, 3)
-        m = len(x)
+        """Fold in the 3-vectors x (M, 3). The batch's mean and M2 are row-order sums, x_0 + x_1 + ... (what
+        np.sum over the rows of an (M, 3) array computes), taken per coordinate by np.add.accumulate along a
+        contiguous row: the same additions in the same order, so the same bits, without numpy's per-row overhead
+        of a 3-wide reduction. A coordinate-major x (the transpose of a (3, M) array, as `episode_terms` returns)
+        becomes that row layout with one converting copy."""
+        cols = np.array(np.asarray(x).reshape(-1, 3).T, dtype=np.float64, order="C")  # (3, M), private
+        m = cols.shape[1]
         if m == 0:
             return
-        batch_mean = x.mean(axis=0)
-        self._combine(m, batch_mean, ((x - batch_mean) ** 2).sum(axis=0))
+        batch_mean = np.add.accumulate(cols, axis=1)[:, -1] / m
+        cols -= batch_mean[:, None]
+        cols *= cols  # the same values as (x - batch_mean) ** 2
+        self._combine(m, batch_mean, np.add.accumulate(cols, axis=1, out=cols)[:, -1].copy())
 
     def merge(self, other: MomentAccumulator) -> None:
         """Fold in another accumulator's moments, as if its values had come through `update` as one batch."""
@@ -111,14 +118,18 @@ class MomentAccumulator:
 
 
 def episode_terms(positions: np.ndarray, actions: np.ndarray, grasp_mask: np.ndarray) -> dict[str, np.ndarray]:
-    """The four quantities of the module docstring for a batch of episodes, each flattened to (M, 3)."""
-    vel = positions[:, 1:] - positions[:, :-1]                                  # (E, T-1, N, 3) float32
-    acc = positions[:, 2:] - 2.0 * positions[:, 1:-1] + positions[:, :-2]      # (E, T-2, N, 3)
-    free = ~grasp_mask                                                          # (E, N)
+    """The four quantities of the module docstring for a batch of episodes, each as (M, 3): velocity in (episode,
+    frame, vertex) order, the free-vertex terms in (episode, free vertex, frame) order. They are computed
+    coordinate-major (a contiguous (3, M) array, returned transposed), so the differences run along contiguous rows
+    and `MomentAccumulator.update` needs no transposing copy; the free vertices' paths are gathered once, before
+    differencing (T frames instead of 2T - 3)."""
+    by_coord = np.ascontiguousarray(positions.transpose(3, 0, 1, 2))            # (3, E, T, N) float32
+    vel = by_coord[:, :, 1:] - by_coord[:, :, :-1]                              # (3, E, T-1, N)
+    free = by_coord.transpose(0, 1, 3, 2)[:, ~grasp_mask]                       # (3, F, T) free vertices' paths
     return {
-        "velocity": vel.reshape(-1, 3),
-        "accel": acc.transpose(0, 2, 1, 3)[free].reshape(-1, 3),
-        "disp": vel.transpose(0, 2, 1, 3)[free].reshape(-1, 3),
+        "velocity": vel.reshape(3, -1).T,
+        "accel": (free[:, :, 2:] - 2.0 * free[:, :, 1:-1] + free[:, :, :-2]).reshape(3, -1).T,
+        "disp": (free[:, :, 1:] - free[:, :, :-1]).reshape(3, -1).T,
         "action": actions.reshape(-1, 3),
     }
 
