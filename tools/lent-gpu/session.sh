@@ -61,10 +61,10 @@ case "$part" in
     piece 460 bench-data "${generation[@]}"
     ;;
   train)  # the h100 config's three models; the paper's DiT-B pair; the same Residual DiT at width 768 (MFU)
-    piece 150 bench-train python3 -m bench.train --device cuda --compile blocks --batch 256 --steps 10
-    piece 170 bench-train "${paper[@]}" --compile full --models residual,ddpm --batch 512
-    piece 100 bench-train "${paper[@]}" --compile full --models residual --batch 1024 "${large[@]}"
-    piece 60 profile-train python3 -m bench.train_profile --device cuda --model prior --batch 128 --compile blocks
+    piece 150 bench-train python3 -m bench.train --device cuda --modes compiled compiled+graphed --batch 64 256 --steps 10
+    piece 170 bench-train "${paper[@]}" --modes compiled+graphed --compile-scope full --models residual,ddpm --batch 512
+    piece 100 bench-train "${paper[@]}" --modes compiled+graphed --compile-scope full --models residual --batch 1024 "${large[@]}"
+    piece 60 profile-train python3 -m bench.profile.train --device cuda --model prior --batch 128 --mode compiled
     ;;
   sample)  # compiling a solve takes about a minute
     piece 90 bench-sample "${sample[@]}" --size S --modes none,compile
