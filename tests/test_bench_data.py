@@ -50,8 +50,7 @@ def test_a_run_cut_short_still_reports_what_it_measured():
     assert "2 writer processes" in skipped
 
 
-def test_the_split_rows_give_the_workers_their_cpu_time_and_the_speed_up(bench_script):
-    data = bench_script("data")
+def test_the_split_rows_give_the_workers_their_cpu_time_and_the_speed_up():
     parallel = {"episodes": 1024, "workers": 2, "seconds": 8.0, "episodes_per_s": 128.0, "cpu_seconds": 12.0,
                 "cpu_ms_per_episode": 11.7, "paper_scale_minutes": 4.0, "train": 820, "train_windows": 13120}
     serial = {**parallel, "workers": 1, "seconds": 12.0, "episodes_per_s": 85.3, "paper_scale_minutes": 6.1}
