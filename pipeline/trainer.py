@@ -380,7 +380,6 @@ def train(
     else:
         torch.manual_seed(seed * 1_000_003 + 7 + ctx.rank)  # per-rank stream for training noise / flow times
     set_capturable(optimizer, graphed, device)
-    budget_pending = cfg.time_budget_s > 0 and not resume
     if ctx.is_main:
         out_dir.mkdir(parents=True, exist_ok=True)
     barrier(ctx)
@@ -393,9 +392,9 @@ def train(
     last_step = horizon["steps"] if stop_at is None else min(stop_at, horizon["steps"])
     train_loss, val_loss = float("nan"), None
     rate = _Rate(step, cfg.batch_size)
-    t_start = t_probe = time.perf_counter()
+    t_start = time.perf_counter()
     clock.start()
-    step_first = step
+    budget = _BudgetProbe(cfg.time_budget_s, step, t_start, device) if cfg.time_budget_s > 0 and not resume else None
     # After the DDP wrap, as torch documents; checkpoints keep the plain module's names.
     scope = cfg.compile_scope if cfg.compile else None
     with _progress_bar(progress and ctx.is_main) as bar, compiled_forward(model, forward, scope, cfg.compile_mode) as forward:
@@ -407,17 +406,10 @@ def train(
             out = run_step(sampler.indices(step))
             scheduler.step()
             step += 1
-            if budget_pending and step - step_first == BUDGET_WARMUP_STEPS:
-                _sync(device)
-                t_probe = time.perf_counter()
-            elif budget_pending and step - step_first == BUDGET_WARMUP_STEPS + BUDGET_PROBE_STEPS:
-                _sync(device)
-                now = time.perf_counter()
-                new_total = budget_steps(step, horizon["steps"], (now - t_probe) / BUDGET_PROBE_STEPS,
-                                         now - t_start, cfg.time_budget_s)
+            if budget is not None and (new_total := budget.after(step, horizon["steps"])) is not None:
                 horizon["steps"] = budgeted = broadcast_object(new_total, ctx)  # every rank stops at one step
                 last_step = horizon["steps"] if stop_at is None else min(stop_at, horizon["steps"])
-                budget_pending = False
+                budget = None
                 bar.update(task, total=horizon["steps"])
                 log.write({"step": step, "time_budget_s": cfg.time_budget_s, "scheduled_steps": horizon["steps"]})
 
@@ -445,6 +437,28 @@ def train(
             bar.update(task, completed=step)
     log.close()
     return TrainResult(checkpoint=out_dir / "last.pt", step=step, train_loss=train_loss, val_loss=val_loss)
+
+
+class _BudgetProbe:
+    """Times BUDGET_PROBE_STEPS steps after BUDGET_WARMUP_STEPS (compilation and capture left out) once, and from
+    them the run's length that ends inside the time budget."""
+
+    def __init__(self, budget_s: float, first_step: int, t_start: float, device: torch.device):
+        self.budget_s, self.first_step, self.t_start, self.device = budget_s, first_step, t_start, device
+        self.t_probe = t_start
+
+    def after(self, step: int, total: int) -> int | None:
+        """After `step`: the new length once the probe is done, else None."""
+        done = step - self.first_step
+        if done == BUDGET_WARMUP_STEPS:
+            _sync(self.device)
+            self.t_probe = time.perf_counter()
+        elif done == BUDGET_WARMUP_STEPS + BUDGET_PROBE_STEPS:
+            _sync(self.device)
+            now = time.perf_counter()
+            return budget_steps(step, total, (now - self.t_probe) / BUDGET_PROBE_STEPS, now - self.t_start,
+                                self.budget_s)
+        return None
 
 
 class _Rate:
