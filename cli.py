@@ -350,7 +350,7 @@ def rollout_cmd(
     from dataset.windows import check_rollout_horizon
 
     check_rollout_horizon(horizon, "--horizon")  # before torch is imported (seconds)
-    from pipeline.run import rollout_command
+    from pipeline.evaluation_stages import rollout_command
 
     path = rollout_command(model=model, episode=episode, out=out, config=config, overrides=set_, run_dir=run_dir,
                            split=split, horizon=horizon, gamma=gamma, lam=lam, export=export, device=device)
@@ -370,7 +370,7 @@ def evaluate_cmd(
     from dataset.windows import check_rollout_horizon
 
     check_rollout_horizon(horizon, "--horizon")  # before torch is imported (seconds)
-    from pipeline.run import evaluate_command
+    from pipeline.evaluation_stages import evaluate_command
 
     path = evaluate_command(horizon=horizon, split=split, config=config, overrides=set_, run_dir=run_dir,
                             device=device)
@@ -386,7 +386,7 @@ def sweep_cmd(
     device: str = typer.Option("cpu", help="cpu | cuda"),
 ):
     """gamma x lambda sweep at eval.sweep_horizon steps (15 in h100 and paper, 5 in smoke); picks Balanced and MinMSE."""
-    from pipeline.run import sweep_command
+    from pipeline.evaluation_stages import sweep_command
 
     path = sweep_command(split=split, config=config, overrides=set_, run_dir=run_dir, device=device)
     typer.echo(f"wrote {path}")
@@ -409,7 +409,7 @@ def nfe_cmd(
 
     if horizon is not None:
         check_rollout_horizon(horizon, "--horizon")  # before torch is imported (seconds)
-    from pipeline.run import nfe_command
+    from pipeline.evaluation_stages import nfe_command
 
     path = nfe_command(split=split, horizon=horizon, max_episodes=max_episodes, config=config, overrides=set_,
                        run_dir=run_dir, device=device)
@@ -421,7 +421,7 @@ def nfe_cmd(
 def report_cmd(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN,
                device: str = typer.Option("cpu", help="cpu | cuda")):
     """Write <run>/results/report.md with the table and figures."""
-    from pipeline.run import report_command
+    from pipeline.evaluation_stages import report_command
 
     path = report_command(config=config, overrides=set_, run_dir=run_dir, device=device)
     typer.echo(f"wrote {path}")
@@ -436,7 +436,7 @@ def run_cmd(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None 
                                        "settings (without it they are refused; results are always redone).")):
     """generate -> split -> train prior/residual/ddpm -> sweep -> evaluate -> report, skipping stages whose
     artifacts were made from this config."""
-    from pipeline.chain import run_all
+    from pipeline.run import run_all
 
     path = run_all(config=config, overrides=set_, run_dir=run_dir, device=device, until=until, force=force)
     typer.echo(f"done: {path}")

@@ -30,9 +30,9 @@ from models.decoder import future_displacements
 from models.dit.flops import count_flops
 from models.graph import MeshGraph
 from pipeline.config import load_config, make_template
-from pipeline.stages import build_model
 from pipeline.train_step import GraphedStep, PlainStep, autocast_for, make_optimizer, set_capturable
 from pipeline.trainer import COMPILE_MODES, COMPILE_SCOPES, EMA, LossModule, compiled_forward
+from pipeline.training_stages import build_model
 
 ROOT = Path(__file__).resolve().parent.parent
 

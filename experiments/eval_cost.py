@@ -27,7 +27,7 @@ from models.graph import MeshGraph
 from pipeline.checkpoint import load_model_checkpoint
 from pipeline.config import load_config
 from pipeline.predictors import DDPMPredictor, MeshPriorDiTPredictor
-from pipeline.stages import model_from_checkpoint
+from pipeline.training_stages import model_from_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 

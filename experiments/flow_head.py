@@ -49,7 +49,7 @@ from experiments.residual_bound import (
 )
 from models.graph import MeshGraph
 from models.residual_dit import FLOW_LOSSES, PREDICTIONS, ResidualDiT, ResidualDiTConfig
-from pipeline.stages import splits_dir
+from pipeline.training_stages import splits_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 

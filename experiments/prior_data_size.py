@@ -29,7 +29,7 @@ from models.graph import MeshGraph
 from pipeline.evaluate import evaluate_methods
 from pipeline.predictors import build_predictor
 from pipeline.rollout import select_episodes
-from pipeline.stages import load_run_checkpoint, model_from_checkpoint, splits_dir
+from pipeline.training_stages import load_run_checkpoint, model_from_checkpoint, splits_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -41,8 +41,8 @@ from models.residual_dit import ResidualDiT
 from pipeline.config import load_config, run_dir_for
 from pipeline.metrics import per_step_mse
 from pipeline.predictors import KinematicPredictor
-from pipeline.stages import PriorCachedWindows, load_trained, splits_dir
 from pipeline.trainer import lr_factor, make_optimizer
+from pipeline.training_stages import PriorCachedWindows, load_trained, splits_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -3,7 +3,7 @@
 Two files per stage in `runs/<name>/checkpoints/<kind>/`:
 - `last.pt`   the exported model: `model` (state dict, optionally bf16), `ema` (if kept), `config` (the experiment
               config as a dict), `normalizers`, `step`, `template_hash`, `kind`, `seed`, `finished`, and for a
-              warm start `init_from` and `origin` (what it began from: pipeline.stages.origin_record).
+              warm start `init_from` and `origin` (what it began from: pipeline.training_stages.origin_record).
 - `resume.pt` everything an exact resume needs: float32 `model` and `ema`, `optimizer`, `scheduler`, per-rank `rng`
               states, `step`. Kept apart so the exported file stays small (optimizer moments are 2x the weights).
 """

@@ -1,8 +1,8 @@
 """One run directory opened for evaluation (`RunContext`), and the trained models of a run directory.
 
-What the evaluation commands (pipeline.run), the NFE study (pipeline.nfe) and the report (pipeline.report) share: the
+What the evaluation commands (pipeline.evaluation_stages), the NFE study (pipeline.nfe) and the report (pipeline.report) share: the
 config, the device, the split's template and mesh graph, and each trained model loaded once (`ModelCache`, through
-pipeline.stages.load_trained, which refuses a checkpoint of another kind, template, split or prior).
+pipeline.training_stages.load_trained, which refuses a checkpoint of another kind, template, split or prior).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from pipeline.evaluation_config import SPLITS
 from pipeline.fingerprint import check_template, eval_settings, file_digest, split_key
 from pipeline.predictors import MODEL_NAMES, REQUIRED_CHECKPOINTS, build_predictor
 from pipeline.rollout import select_episodes
-from pipeline.stages import checkpoint_path, load_trained
+from pipeline.training_stages import checkpoint_path, load_trained
 
 # ------------------------------------------------------------------------------------------------
 #                                      The trained models of a run directory
@@ -46,7 +46,7 @@ def require_checkpoints(run_dir: Path, model: str) -> None:
 
 
 class ModelCache:
-    """Loads each trained model of a run once. pipeline.stages.load_trained refuses another kind, template or split,
+    """Loads each trained model of a run once. pipeline.training_stages.load_trained refuses another kind, template or split,
     a residual of another prior, and (given `config`) a checkpoint trained with other settings than it."""
 
     def __init__(self, run_dir: Path, device: str | torch.device, graph, config=None):

@@ -67,7 +67,7 @@ def train_command(kind: str, config: str, overrides: list[str], run_dir: Path | 
     """
     from pipeline.config import load_config, run_dir_for
     from pipeline.outputs import check_output_dir
-    from pipeline.stages import (
+    from pipeline.training_stages import (
         checkpoint_dir,
         checkpoint_path,
         claim_checkpoint_dir,
@@ -137,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from pipeline.config import load_config
     from pipeline.failures import failure_line
-    from pipeline.stages import train_stage
+    from pipeline.training_stages import train_stage
 
     try:
         cfg = load_config(args.config, args.overrides)

@@ -21,7 +21,7 @@ from models.decoder import commanded_positions, compose, integrate_displacements
 
 MODEL_NAMES = ("gnn", "meshpriordit", "ddpm", "oracle", "hold", "cv")
 BASELINE_MODELS = ("hold", "cv")  # need no checkpoint and no ground truth
-# Checkpoint kinds (pipeline.stages) each predictor needs.
+# Checkpoint kinds (pipeline.training_stages) each predictor needs.
 REQUIRED_CHECKPOINTS = {"gnn": ("prior",), "meshpriordit": ("prior", "residual"), "ddpm": ("ddpm",), "oracle": (),
                         "hold": (), "cv": ()}
 

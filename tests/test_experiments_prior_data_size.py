@@ -5,8 +5,8 @@ import pytest
 
 from dataset.loader import EpisodeDataset
 from experiments import prior_data_size as size
-from pipeline.chain import run_all
-from pipeline.stages import splits_dir
+from pipeline.run import run_all
+from pipeline.training_stages import splits_dir
 
 TINY_PRIOR = [
     "template.nx=5", "template.ny=5", "sim.max_strain=5.0", "sim.episode_frames=18", "generate.batch=9",

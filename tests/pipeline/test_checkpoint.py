@@ -109,7 +109,7 @@ def test_files_that_are_not_checkpoints_say_so(tmp_path, content, message):
 
 def test_is_trained_reads_through_the_same_checks(tmp_path):
     # `mpd run` asks whether a stage is trained before loading anything: an empty last.pt is a clear error there too.
-    from pipeline.stages import checkpoint_path, is_trained
+    from pipeline.training_stages import checkpoint_path, is_trained
 
     ckpt = checkpoint_path(tmp_path, "prior")
     ckpt.parent.mkdir(parents=True)

@@ -132,7 +132,7 @@ def test_a_rank_reports_a_user_error_once(monkeypatch, tmp_path, capsys, rank, l
 def test_a_rank_whose_disk_fills_reports_it_in_one_line(monkeypatch, tmp_path, capsys):
     import errno
 
-    import pipeline.stages as stages
+    import pipeline.training_stages as stages
 
     def full(*args, **kwargs):
         raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "resume.pt"))

@@ -4,9 +4,9 @@ import json
 
 import pytest
 
-import pipeline.chain as chain
-import pipeline.run as run_module
-from pipeline.chain import Stage, run_all
+import pipeline.evaluation_stages as evaluation_stages
+import pipeline.run as mpd_run
+from pipeline.run import Stage, run_all
 
 TINY = [
     "template.nx=5", "template.ny=5", "sim.max_strain=5.0", "sim.episode_frames=18",
@@ -50,7 +50,7 @@ def fake_stages(tmp_path, calls, settings, broken=None):
 
 
 def _use_fakes(monkeypatch, tmp_path, calls, settings, broken=None):
-    monkeypatch.setattr(chain, "pipeline_stages", lambda ctx: fake_stages(tmp_path, calls, settings, broken))
+    monkeypatch.setattr(mpd_run, "pipeline_stages", lambda ctx: fake_stages(tmp_path, calls, settings, broken))
 
 
 def test_stages_skip_when_they_match_and_redo_results_that_do_not(tmp_path, monkeypatch):
@@ -146,7 +146,7 @@ def test_export_meshes_round_trip(tmp_path):
     import trimesh
 
     from clothsim.template import grid_template
-    from pipeline.run import export_meshes
+    from pipeline.evaluation_stages import export_meshes
 
     template = grid_template(3, 3)
     frames = template.rest_positions[None] + np.arange(2, dtype=np.float32)[:, None, None] * 0.01
@@ -169,7 +169,7 @@ def test_rollout_command_renders_and_exports(tiny_run, tmp_path, monkeypatch):
     monkeypatch.setattr(render, "render_gif", lambda panels, *a, **k: (titles.extend(t for t, _ in panels),
                                                                         original(panels, *a, **k))[1])
     run_dir, _ = tiny_run
-    out = run_module.rollout_command(model="gnn", episode=0, out=tmp_path / "r.gif", config="smoke", overrides=TINY,
+    out = evaluation_stages.rollout_command(model="gnn", episode=0, out=tmp_path / "r.gif", config="smoke", overrides=TINY,
                                      run_dir=run_dir, split="test", horizon=10, gamma=None, lam=None,
                                      export=tmp_path / "meshes", device="cpu")
     assert out.is_file() and out.stat().st_size > 0
@@ -179,7 +179,7 @@ def test_rollout_command_renders_and_exports(tiny_run, tmp_path, monkeypatch):
     assert comment["episode_id"] == episode_id and comment["seed"] == 0 and comment["config"]["template"]["nx"] == 5
     assert len(list((tmp_path / "meshes").glob("frame_*.obj"))) == 3 + 10
     with pytest.raises(ValueError, match="out of range"):
-        run_module.rollout_command(model="oracle", episode=99, out=tmp_path / "o.gif", config="smoke", overrides=TINY,
+        evaluation_stages.rollout_command(model="oracle", episode=99, out=tmp_path / "o.gif", config="smoke", overrides=TINY,
                                    run_dir=run_dir, split="test", horizon=10, gamma=None, lam=None, export=None,
                                    device="cpu")
 
@@ -248,7 +248,7 @@ def test_a_checkpoint_of_the_wrong_kind_is_refused_even_at_gamma_0(tiny_run, tmp
 def test_evaluate_refuses_a_template_other_than_the_data(tiny_run):
     run_dir, _ = tiny_run
     with pytest.raises(ValueError, match=r"the config's template \(8 x 5 grid, 40 vertices\) is not the one the data"):
-        run_module.evaluate_command(horizon=10, split="test", config="smoke", overrides=[*TINY, "template.nx=8"],
+        evaluation_stages.evaluate_command(horizon=10, split="test", config="smoke", overrides=[*TINY, "template.nx=8"],
                                     run_dir=run_dir, device="cpu")
 
 
@@ -257,7 +257,7 @@ def test_an_evaluation_at_another_horizon_is_named_by_it(tiny_run, tmp_path):
     run_dir = _copy_run(tiny_run, tmp_path)
     default = run_dir / "results" / "evaluation_test.json"
     before = default.read_bytes()
-    md = run_module.evaluate_command(horizon=5, split="test", config="smoke", overrides=TINY, run_dir=run_dir,
+    md = evaluation_stages.evaluate_command(horizon=5, split="test", config="smoke", overrides=TINY, run_dir=run_dir,
                                      device="cpu")
     assert md == run_dir / "results" / "table1_test_h5.md" and md.is_file()
     assert json.loads((run_dir / "results" / "evaluation_test_h5.json").read_text())["horizons"] == [5]

@@ -11,9 +11,9 @@ from bench.synthetic import synthetic_windows
 from models.graph import MeshGraph
 from pipeline.config import load_config, make_template
 from pipeline.distributed import DistContext
-from pipeline.stages import build_model
 from pipeline.train_step import GraphedStep, PlainStep, autocast_for, make_optimizer, set_capturable
 from pipeline.trainer import EMA, LossModule, TrainConfig, lr_factor, train
+from pipeline.training_stages import build_model
 
 CUDA = torch.cuda.is_available()
 needs_cuda = pytest.mark.skipif(not CUDA, reason="CUDA graphs need a GPU (run with CUDA_VISIBLE_DEVICES set)")

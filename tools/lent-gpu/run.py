@@ -158,8 +158,8 @@ class Call:
         """Why the run directory's artifact of stage `name` ("train prior", "sweep", ...) was not made from this
         config and the artifacts upstream of it ([] when it was, or when there is none): what `mpd run` checks
         before it skips a stage. A changed config must never finish on what travelled from an earlier one."""
-        from pipeline.chain import pipeline_stages
         from pipeline.context import open_run
+        from pipeline.run import pipeline_stages
 
         ctx = open_run(self.cfg, run_dir=self.run_dir, device=self.device)
         stage = next(s for s in pipeline_stages(ctx) if s.name == name)

@@ -224,7 +224,7 @@ def test_a_config_init_from_continues_the_published_prior(tmp_path, lent_gpu_scr
     from pipeline.checkpoint import load_file
     from pipeline.config import load_config, make_template
     from pipeline.fingerprint import file_digest
-    from pipeline.stages import train_stage
+    from pipeline.training_stages import train_stage
 
     gpu_run = lent_gpu_script("run")
     first = load_config("smoke", TINY)

@@ -17,7 +17,7 @@ from models.residual_dit import ResidualDiT
 from pipeline.checkpoint import load_file
 from pipeline.config import load_config, make_template
 from pipeline.fingerprint import file_digest, split_key
-from pipeline.stages import (
+from pipeline.training_stages import (
     PriorCachedWindows,
     checkpoint_path,
     is_trained,
@@ -231,7 +231,7 @@ def test_the_configs_init_from_warm_starts_and_records_its_origin(prior_run, tmp
     origin: its file, steps, training seconds and logged curve, summed over a chain of warm starts."""
     import json
 
-    from pipeline.stages import seconds_left
+    from pipeline.training_stages import seconds_left
 
     _, source = prior_run
     origin = checkpoint_path(source, "prior")
@@ -283,7 +283,7 @@ def test_a_warm_start_must_be_found_and_be_this_model_and_other_data_is_recorded
 
 
 def test_checkpoint_weights_prefer_the_ema_and_name_the_file_when_missing():
-    from pipeline.stages import checkpoint_weights
+    from pipeline.training_stages import checkpoint_weights
 
     ema, model = {"w": 1}, {"w": 2}
     assert checkpoint_weights({"ema": ema, "model": model}, "a.pt") is ema
@@ -415,7 +415,7 @@ def test_training_whose_checkpoints_cannot_fit_is_refused_before_the_first_step(
     import collections
 
     import clothsim.fileio as fileio
-    from pipeline.stages import build_model, checkpoint_bytes
+    from pipeline.training_stages import build_model, checkpoint_bytes
 
     cfg, run_dir = run
     graph = MeshGraph.from_template(grid_template(5, 4, 0.02), "cpu")

@@ -1,0 +1,238 @@
+"""The stages after training, sweep -> evaluate (-> nfe) -> report, and `mpd rollout`, on one run directory.
+
+Each stage is a `*_run(ctx)` that `mpd run` (pipeline.run) calls and a `*_command` behind its own `mpd` command.
+Run directory (DESIGN.md "Workspace"): data/raw, data/splits, checkpoints/<kind>/, results/. The sweep, the
+evaluation, the NFE study and the report each record a fingerprint (pipeline.fingerprint: the settings they read and
+the digests of the checkpoints and results they were made from), which `mpd run` compares before skipping them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from clothsim.fileio import read_json, write_atomically, write_json_atomic
+from clothsim.tasks import TASK_NAMES
+from dataset.windows import K_HIST, check_rollout_horizon
+from pipeline.context import RunContext, open_run, require_checkpoints, trained_kinds
+from pipeline.evaluate import (
+    METRIC_DEFINITIONS,
+    evaluate_methods,
+    improvements,
+    method_specs,
+    operating_points,
+    write_results,
+)
+from pipeline.predictors import MODEL_NAMES
+from pipeline.rollout import check_horizon, rollout_episodes
+from pipeline.sweep import BALANCED_RULE, select_operating_points, sweep_grid
+
+
+def reported_horizons(eval_horizons: tuple[int, ...], horizon: int) -> list[int]:
+    """The configured horizons (5/15/20/35) up to `horizon`, and `horizon` itself."""
+    return sorted({h for h in eval_horizons if h <= horizon} | {horizon})
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      mpd evaluate
+# ------------------------------------------------------------------------------------------------
+
+def evaluate_run(ctx: RunContext, split: str, horizon: int, progress: bool = True) -> Path:
+    """Evaluate every trained model on `split`; returns the Table-1 markdown path (JSON beside it)."""
+    ev = ctx.cfg.eval
+    if split == "train":
+        raise ValueError("evaluate on val or test; the train split is what the models were fitted to")
+    check_rollout_horizon(horizon, "--horizon")
+    ctx.split_path(split)
+    horizons = reported_horizons(ev.horizons, horizon)
+    points = operating_points(ctx.results_dir, ev)
+    specs = method_specs(trained_kinds(ctx.run_dir), points)
+    episodes = ctx.episodes(split, ev.max_episodes)
+    check_horizon(horizon, ev.start_frame, episodes["positions"].shape[1])
+    predictors = {s.label: ctx.predictor(s.model, s.gamma, s.lam) for s in specs}
+    scores = evaluate_methods(predictors, episodes, ctx.graph, horizons, TASK_NAMES, ev.batch_size, ev.start_frame,
+                              ctx.cfg.seed, progress, ctx.results_dir / "evaluate.jsonl")
+    methods = {s.label: {"model": s.model, "gamma": s.gamma, "lambda": s.lam, "metrics": scores[s.label]}
+               for s in specs}
+    results = {
+        "split": split, "horizons": horizons, "episodes": int(episodes["positions"].shape[0]),
+        "episode_ids": episodes["episode"].cpu().tolist(), "start_frame": ev.start_frame,
+        "residual_steps": ev.residual_steps, "ddpm_steps": ev.ddpm_steps,
+        "task_names": list(TASK_NAMES), "definitions": METRIC_DEFINITIONS,
+        "units": {"global_mse": "m^2 (tables: 1e-5)", "edge_mse": "strain^2 (tables: 1e-3)"},
+        "operating_points": points, "methods": methods,
+        "relative_improvements": improvements(methods, horizons),
+        "fingerprint": ctx.fingerprint("evaluate", horizon=horizon), **ctx.provenance(),
+    }
+    _, md_path = write_results(ctx.results_dir, results, default_horizon=max(ev.horizons))
+    return md_path
+
+
+def evaluate_command(horizon: int, split: str, config: str, overrides: list[str], run_dir: Path | None,
+                     device: str) -> Path:
+    return evaluate_run(open_run(config, overrides, run_dir, device), split, horizon)
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      mpd sweep
+# ------------------------------------------------------------------------------------------------
+
+def sweep_run(ctx: RunContext, split: str, progress: bool = True) -> Path:
+    """gamma x lambda sweep on `split` (never test); writes results/sweep.json and the Figure 5 heatmaps."""
+    from pipeline.evaluate import score_predictor
+    from pipeline.figures import sweep_heatmaps
+
+    ev = ctx.cfg.eval
+    if split != "val":
+        raise ValueError(f"the sweep selects operating points on the val split only, got {split!r}: never on test "
+                         f"(what the evaluation reports) nor train (what the models were fitted to)")
+    ctx.split_path(split)
+    require_checkpoints(ctx.run_dir, "meshpriordit")
+    episodes = ctx.episodes(split, ev.sweep_max_episodes)
+    check_horizon(ev.sweep_horizon, ev.start_frame, episodes["positions"].shape[1])
+    edges, rest = ctx.graph.mesh_edges, ctx.graph.rest_lengths
+    log_path = ctx.results_dir / "sweep.jsonl"
+
+    def score(predictor) -> dict:
+        label = f"gamma={predictor.gamma:g} lambda={predictor.lam:g}"
+        return score_predictor(predictor, episodes, edges, rest, ev.sweep_horizon, [ev.sweep_horizon], TASK_NAMES,
+                               ev.batch_size, ev.start_frame, ctx.cfg.seed, progress, label)
+
+    def log(gamma: float, lam: float, summary: dict) -> None:
+        from pipeline.evaluate import append_jsonl
+
+        append_jsonl(log_path, {"gamma": gamma, "lambda": lam, "global_mse": summary["overall"]["global_mse"],
+                                "edge_mse": summary["overall"]["edge_mse"]})
+
+    grid = sweep_grid(score, lambda g, lam: ctx.predictor("meshpriordit", g, lam), ev.gammas, ev.lambdas,
+                      ev.sweep_horizon, on_point=log)
+    selected = select_operating_points(grid["global_mse"], grid["edge_mse"], ev.gammas, ev.lambdas,
+                                       ev.balanced_global_weight)
+    rule = BALANCED_RULE.format(w=ev.balanced_global_weight, split=split, h=ev.sweep_horizon)
+    figure = sweep_heatmaps(grid["global_mse"], grid["edge_mse"], ev.gammas, ev.lambdas, selected, ev.sweep_horizon,
+                            ctx.results_dir / "figures" / "fig5_sweep_heatmaps.png")
+    out = ctx.results_dir / "sweep.json"
+    write_json_atomic(out, {
+        "split": split, "horizon": ev.sweep_horizon, "episodes": int(episodes["positions"].shape[0]),
+        "gammas": list(ev.gammas), "lambdas": list(ev.lambdas), "global_mse": grid["global_mse"].tolist(),
+        "edge_mse": grid["edge_mse"].tolist(), "per_task": grid["per_task"], "selected": selected,
+        "balanced_rule": rule, "figure": str(figure.relative_to(ctx.results_dir)),
+        "fingerprint": ctx.fingerprint("sweep"), **ctx.provenance(),
+    })
+    return out
+
+
+def sweep_command(split: str, config: str, overrides: list[str], run_dir: Path | None, device: str) -> Path:
+    return sweep_run(open_run(config, overrides, run_dir, device), split)
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      mpd nfe
+# ------------------------------------------------------------------------------------------------
+
+def nfe_run(ctx: RunContext, split: str, horizon: int, max_episodes: int | None = None) -> Path:
+    """The accuracy-against-sampling-cost study (pipeline/nfe.py) at the configured NFE grid."""
+    from pipeline.nfe import NFE_SOLVERS, nfe_study
+
+    ev = ctx.cfg.eval
+    check_rollout_horizon(horizon, "--horizon")
+    ctx.split_path(split)
+    horizons = [h for h in reported_horizons(ev.horizons, horizon) if h == 15 or h == horizon]
+    episodes = ev.nfe_max_episodes if max_episodes is None else max_episodes
+    fingerprint = ctx.fingerprint("nfe", horizon=horizon, episodes=episodes)  # of the inputs before the study
+    tag = split if horizon == max(ev.horizons) else f"{split}_h{horizon}"  # never the run's own study's file
+    md = nfe_study(ctx, split, horizons, episodes, ev.nfe_grid, NFE_SOLVERS, tag)
+    record = ctx.results_dir / f"nfe_{tag}.json"  # written by nfe_study; the fingerprint joins it for `mpd run`
+    write_json_atomic(record, {**read_json(record, "NFE study"), "fingerprint": fingerprint})
+    return md
+
+
+def nfe_command(split: str, horizon: int | None, max_episodes: int | None, config: str, overrides: list[str],
+                run_dir: Path | None, device: str) -> Path:
+    ctx = open_run(config, overrides, run_dir, device)
+    return nfe_run(ctx, split, max(ctx.cfg.eval.horizons) if horizon is None else horizon, max_episodes)
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      mpd report
+# ------------------------------------------------------------------------------------------------
+
+def report_run(ctx: RunContext) -> Path:
+    """results/report.md, and beside it report.json: the fingerprint of what the report shows (`mpd run` reads it)."""
+    from pipeline.report import build_report
+
+    path = build_report(ctx)
+    write_json_atomic(ctx.results_dir / "report.json", {"report": path.name, "fingerprint": ctx.fingerprint("report"),
+                                                        **ctx.provenance()})
+    return path
+
+
+def report_command(config: str, overrides: list[str], run_dir: Path | None, device: str) -> Path:
+    return report_run(open_run(config, overrides, run_dir, device))
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      mpd rollout
+# ------------------------------------------------------------------------------------------------
+
+def rollout_command(model: str, episode: int, out: Path, config: str, overrides: list[str], run_dir: Path | None,
+                    split: str, horizon: int, gamma: float | None, lam: float | None, export: Path | None,
+                    device: str) -> Path:
+    """Roll episode row `episode` of `split` out and render it beside ground truth; optionally export meshes."""
+    from dataset.loader import EpisodeDataset
+    from pipeline.outputs import check_output_dir, check_output_file
+
+    if model not in MODEL_NAMES:
+        raise ValueError(f"unknown model {model!r}; choose one of {', '.join(MODEL_NAMES)}")
+    out = check_output_file(out, "--out", (".gif",))  # both outputs checked before any rollout or rendering
+    if export is not None:
+        export = check_output_dir(export, "--export")
+    ctx = open_run(config, overrides, run_dir, device)
+    if model == "meshpriordit" and (gamma is None or lam is None):
+        points = operating_points(ctx.results_dir, ctx.cfg.eval)["balanced"]
+        gamma = points["gamma"] if gamma is None else gamma
+        lam = points["lambda"] if lam is None else lam
+    elif model != "meshpriordit" and (gamma is not None or lam is not None):
+        raise ValueError(f"--gamma/--lambda apply to meshpriordit only, not {model!r}")
+    require_checkpoints(ctx.run_dir, model)
+    dataset = EpisodeDataset(ctx.split_path(split))
+    if not 0 <= episode < len(dataset):
+        raise ValueError(f"episode {episode} is out of range: the {split} split has {len(dataset)} episodes "
+                         f"(0..{len(dataset) - 1})")
+    start = ctx.cfg.eval.start_frame
+    episodes = ctx.episodes(split, rows=[episode])
+    check_horizon(horizon, start, episodes["positions"].shape[1])
+    predictor = ctx.predictor(model, gamma, lam, episodes=episodes)
+    torch.manual_seed(ctx.cfg.seed)
+    pred, target = rollout_episodes(predictor, episodes, horizon, start)
+    observed = episodes["positions"][0, start : start + K_HIST].cpu().numpy()             # (K, N, 3)
+    pred_frames = np.concatenate([observed, pred[0].cpu().numpy()])                         # (K+T, N, 3)
+    true_frames = np.concatenate([observed, target[0].cpu().numpy()])
+    actions = episodes["actions"][0, start : start + K_HIST + horizon - 1].cpu().numpy()    # (K+T-1, 3)
+    from clothsim.render import render_gif
+
+    episode_id = int(episodes["episode"][0])
+    label = model if model != "meshpriordit" else f"meshpriordit (gamma={gamma:g}, lambda={lam:g})"
+    title = f"{split} episode {episode_id}"
+    metadata = {"model": model, "gamma": gamma, "lambda": lam, "split": split, "row": episode,
+                "episode_id": episode_id, "horizon": horizon, "start_frame": start, **ctx.provenance()}
+    render_gif([(f"{label}, {title}", pred_frames), (f"ground truth, {title}", true_frames)], ctx.template,
+               episodes["grasp_mask"][0].cpu().numpy(), out, actions=actions, metadata=metadata)
+    if export is not None:
+        export_meshes(pred_frames, ctx.template.faces, export, ctx.cfg.eval.export_format)
+    return out
+
+
+def export_meshes(frames: np.ndarray, faces: np.ndarray, out_dir: Path, fmt: str = "obj") -> list[Path]:
+    """One mesh file per frame (frame_000.obj, ...) through trimesh, each written atomically."""
+    import trimesh
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i, vertices in enumerate(frames):
+        mesh = trimesh.Trimesh(vertices=np.asarray(vertices, dtype=np.float64), faces=np.asarray(faces), process=False)
+        paths.append(write_atomically(out_dir / f"frame_{i:03d}.{fmt}",
+                                      lambda tmp, mesh=mesh: mesh.export(tmp, file_type=fmt)))
+    return paths
