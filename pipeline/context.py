@@ -19,9 +19,8 @@ from clothsim.tasks import TASK_NAMES
 from pipeline.config import ExperimentConfig, config_to_dict, load_config, run_dir_for
 from pipeline.damaged_data import naming_damaged_chunks
 from pipeline.distributed import device_name, use_tensor_cores
-from pipeline.evaluate import operating_points
 from pipeline.evaluation_config import SPLITS
-from pipeline.fingerprint import check_template, eval_settings, file_digest, split_key
+from pipeline.fingerprint import check_template, file_digest, split_key
 from pipeline.predictors import MODEL_NAMES, REQUIRED_CHECKPOINTS, build_predictor
 from pipeline.rollout import select_episodes
 from pipeline.training_stages import checkpoint_path, load_trained
@@ -153,22 +152,10 @@ class RunContext:
                                residual_steps=self.cfg.eval.residual_steps, ddpm_steps=self.cfg.eval.ddpm_steps,
                                episodes=episodes)
 
-    def fingerprint(self, stage: str, **extra_settings) -> dict:
-        """What the sweep / evaluation / report of this run is made from (pipeline.fingerprint): its settings, the
-        split's key, the sha256 of each checkpoint it reads, and for the report those of the results it shows."""
-        settings = {**eval_settings(config_to_dict(self.cfg), stage), **extra_settings}
-        if stage == "report":
-            split = self.cfg.eval.split
-            shown = {"evaluation": f"evaluation_{split}.json", "sweep": "sweep.json", "nfe": f"nfe_{split}.json"}
-            inputs = {name: file_digest(self.results_dir / file) if (self.results_dir / file).is_file() else None
-                      for name, file in shown.items()}
-        else:
-            kinds = ("prior", "residual") if stage == "sweep" else sorted(trained_kinds(self.run_dir))
-            inputs = {"split": split_key(self.split_dir), **{k: file_digest(checkpoint_path(self.run_dir, k))
-                                                             for k in kinds}}
-            if stage != "sweep":
-                inputs["operating_points"] = operating_points(self.results_dir, self.cfg.eval)
-        return {"settings": settings, "inputs": inputs}
+    def model_inputs(self, kinds) -> dict:
+        """The split's key and the sha256 of each of `kinds`' checkpoints: the inputs of a stage that rolls them out
+        (pipeline.evaluation_stages names which kinds and what else it reads)."""
+        return {"split": split_key(self.split_dir), **{k: file_digest(checkpoint_path(self.run_dir, k)) for k in kinds}}
 
     def provenance(self) -> dict:
         """What every artifact records: config (as a dict), seed, where and when."""

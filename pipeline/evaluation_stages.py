@@ -16,6 +16,7 @@ import torch
 from clothsim.fileio import read_json, write_atomically, write_json_atomic
 from clothsim.tasks import TASK_NAMES
 from dataset.windows import K_HIST, check_rollout_horizon
+from pipeline.config import config_to_dict
 from pipeline.context import RunContext, open_run, require_checkpoints, trained_kinds
 from pipeline.evaluate import (
     METRIC_DEFINITIONS,
@@ -25,9 +26,28 @@ from pipeline.evaluate import (
     operating_points,
     write_results,
 )
+from pipeline.fingerprint import file_digest, section_settings
 from pipeline.predictors import MODEL_NAMES
 from pipeline.rollout import check_horizon, rollout_episodes
 from pipeline.sweep import BALANCED_RULE, select_operating_points, sweep_grid
+
+# The eval settings each stage reads (with the experiment seed): the rest of `eval` cannot change its result.
+SWEEP_KEYS = ("sweep_split", "sweep_horizon", "sweep_max_episodes", "gammas", "lambdas", "balanced_global_weight",
+              "batch_size", "start_frame", "residual_steps")
+EVALUATE_KEYS = ("split", "horizons", "max_episodes", "batch_size", "start_frame", "residual_steps", "ddpm_steps")
+NFE_KEYS = ("split", "horizons", "nfe_grid", "batch_size", "start_frame")
+REPORT_KEYS = ("split", "figure_episodes_per_task", "snapshots", "start_frame", "residual_steps", "ddpm_steps")
+
+
+def stage_settings(ctx: RunContext, keys: tuple[str, ...], **extra) -> dict:
+    """The settings a stage records: the seed, its `keys` of the eval section, and `extra` (its own arguments)."""
+    return {**section_settings(config_to_dict(ctx.cfg), "eval", keys), **extra}
+
+
+def rolled_out_inputs(ctx: RunContext) -> dict:
+    """What the evaluation and the NFE study roll out: the split, every trained checkpoint, the operating points."""
+    return {**ctx.model_inputs(sorted(trained_kinds(ctx.run_dir))),
+            "operating_points": operating_points(ctx.results_dir, ctx.cfg.eval)}
 
 
 def reported_horizons(eval_horizons: tuple[int, ...], horizon: int) -> list[int]:
@@ -38,6 +58,10 @@ def reported_horizons(eval_horizons: tuple[int, ...], horizon: int) -> list[int]
 # ------------------------------------------------------------------------------------------------
 #                                      mpd evaluate
 # ------------------------------------------------------------------------------------------------
+
+def evaluate_fingerprint(ctx: RunContext, horizon: int) -> dict:
+    return {"settings": stage_settings(ctx, EVALUATE_KEYS, horizon=horizon), "inputs": rolled_out_inputs(ctx)}
+
 
 def evaluate_run(ctx: RunContext, split: str, horizon: int, progress: bool = True) -> Path:
     """Evaluate every trained model on `split`; returns the Table-1 markdown path (JSON beside it)."""
@@ -64,7 +88,7 @@ def evaluate_run(ctx: RunContext, split: str, horizon: int, progress: bool = Tru
         "units": {"global_mse": "m^2 (tables: 1e-5)", "edge_mse": "strain^2 (tables: 1e-3)"},
         "operating_points": points, "methods": methods,
         "relative_improvements": improvements(methods, horizons),
-        "fingerprint": ctx.fingerprint("evaluate", horizon=horizon), **ctx.provenance(),
+        "fingerprint": evaluate_fingerprint(ctx, horizon), **ctx.provenance(),
     }
     _, md_path = write_results(ctx.results_dir, results, default_horizon=max(ev.horizons))
     return md_path
@@ -78,6 +102,11 @@ def evaluate_command(horizon: int, split: str, config: str, overrides: list[str]
 # ------------------------------------------------------------------------------------------------
 #                                      mpd sweep
 # ------------------------------------------------------------------------------------------------
+
+def sweep_fingerprint(ctx: RunContext) -> dict:
+    """The sweep rolls out the meshpriordit only: its inputs are the split and the prior and residual checkpoints."""
+    return {"settings": stage_settings(ctx, SWEEP_KEYS), "inputs": ctx.model_inputs(("prior", "residual"))}
+
 
 def sweep_run(ctx: RunContext, split: str, progress: bool = True) -> Path:
     """gamma x lambda sweep on `split` (never test); writes results/sweep.json and the Figure 5 heatmaps."""
@@ -119,7 +148,7 @@ def sweep_run(ctx: RunContext, split: str, progress: bool = True) -> Path:
         "gammas": list(ev.gammas), "lambdas": list(ev.lambdas), "global_mse": grid["global_mse"].tolist(),
         "edge_mse": grid["edge_mse"].tolist(), "per_task": grid["per_task"], "selected": selected,
         "balanced_rule": rule, "figure": str(figure.relative_to(ctx.results_dir)),
-        "fingerprint": ctx.fingerprint("sweep"), **ctx.provenance(),
+        "fingerprint": sweep_fingerprint(ctx), **ctx.provenance(),
     })
     return out
 
@@ -132,6 +161,11 @@ def sweep_command(split: str, config: str, overrides: list[str], run_dir: Path |
 #                                      mpd nfe
 # ------------------------------------------------------------------------------------------------
 
+def nfe_fingerprint(ctx: RunContext, horizon: int, episodes: int) -> dict:
+    return {"settings": stage_settings(ctx, NFE_KEYS, horizon=horizon, episodes=episodes),
+            "inputs": rolled_out_inputs(ctx)}
+
+
 def nfe_run(ctx: RunContext, split: str, horizon: int, max_episodes: int | None = None) -> Path:
     """The accuracy-against-sampling-cost study (pipeline/nfe.py) at the configured NFE grid."""
     from pipeline.nfe import NFE_SOLVERS, nfe_study
@@ -141,7 +175,7 @@ def nfe_run(ctx: RunContext, split: str, horizon: int, max_episodes: int | None 
     ctx.split_path(split)
     horizons = [h for h in reported_horizons(ev.horizons, horizon) if h == 15 or h == horizon]
     episodes = ev.nfe_max_episodes if max_episodes is None else max_episodes
-    fingerprint = ctx.fingerprint("nfe", horizon=horizon, episodes=episodes)  # of the inputs before the study
+    fingerprint = nfe_fingerprint(ctx, horizon, episodes)  # of the inputs before the study
     tag = split if horizon == max(ev.horizons) else f"{split}_h{horizon}"  # never the run's own study's file
     md = nfe_study(ctx, split, horizons, episodes, ev.nfe_grid, NFE_SOLVERS, tag)
     record = ctx.results_dir / f"nfe_{tag}.json"  # written by nfe_study; the fingerprint joins it for `mpd run`
@@ -159,12 +193,22 @@ def nfe_command(split: str, horizon: int | None, max_episodes: int | None, confi
 #                                      mpd report
 # ------------------------------------------------------------------------------------------------
 
+def report_fingerprint(ctx: RunContext) -> dict:
+    """The report shows the evaluation, the sweep and the NFE study: its inputs are their files' sha256 (None when
+    one is absent)."""
+    split = ctx.cfg.eval.split
+    shown = {"evaluation": f"evaluation_{split}.json", "sweep": "sweep.json", "nfe": f"nfe_{split}.json"}
+    inputs = {name: file_digest(ctx.results_dir / file) if (ctx.results_dir / file).is_file() else None
+              for name, file in shown.items()}
+    return {"settings": stage_settings(ctx, REPORT_KEYS), "inputs": inputs}
+
+
 def report_run(ctx: RunContext) -> Path:
     """results/report.md, and beside it report.json: the fingerprint of what the report shows (`mpd run` reads it)."""
     from pipeline.report import build_report
 
     path = build_report(ctx)
-    write_json_atomic(ctx.results_dir / "report.json", {"report": path.name, "fingerprint": ctx.fingerprint("report"),
+    write_json_atomic(ctx.results_dir / "report.json", {"report": path.name, "fingerprint": report_fingerprint(ctx),
                                                         **ctx.provenance()})
     return path
 

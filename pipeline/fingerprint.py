@@ -3,7 +3,9 @@
 Every artifact of a run records a fingerprint: the config settings its stage reads (`settings`, flat dotted keys)
 and the identity of the artifacts it was made from (`inputs`: the split's key, the sha256 of a checkpoint file, ...).
 `differences` turns two fingerprints into the lines a refusal shows ("prior.hidden: 16 in the config, 32 in ...").
-The raw dataset and the split record theirs through the dataset layer (manifest `params`, split.json `params`).
+Each stage names what it reads beside its own code: the raw dataset and the split (pipeline.run, recorded through
+the dataset layer as manifest `params` and split.json `params`), the training stages (pipeline.training_stages,
+`train_settings`), and the stages after training (pipeline.evaluation_stages, `SWEEP_KEYS` ...).
 """
 
 from __future__ import annotations
@@ -13,20 +15,8 @@ import json
 from pathlib import Path
 from typing import Any
 
-from dataset.windows import H_FUTURE, K_HIST
 from pipeline.config import REMOVED_KEYS
 
-# Train-config keys that change what is logged or how fast, not the weights: never a reason to retrain.
-OBSERVATION_KEYS = ("log_every", "ckpt_every", "val_every", "val_batches", "compile", "compile_scope", "compile_mode",
-                    "cache_prior", "cuda_graph")
-MODEL_SECTION = {"prior": "prior", "residual": "residual", "ddpm": "ddpm"}
-# Eval keys each evaluation stage reads (with the experiment seed); the rest of `eval` cannot change its result.
-SWEEP_KEYS = ("sweep_split", "sweep_horizon", "sweep_max_episodes", "gammas", "lambdas", "balanced_global_weight",
-              "batch_size", "start_frame", "residual_steps")
-EVALUATE_KEYS = ("split", "horizons", "max_episodes", "batch_size", "start_frame", "residual_steps", "ddpm_steps")
-NFE_KEYS = ("split", "horizons", "nfe_grid", "batch_size", "start_frame")
-REPORT_KEYS = ("split", "figure_episodes_per_task", "snapshots", "start_frame", "residual_steps", "ddpm_steps")
-EVAL_STAGE_KEYS = {"sweep": SWEEP_KEYS, "evaluate": EVALUATE_KEYS, "nfe": NFE_KEYS, "report": REPORT_KEYS}
 # Settings added after artifacts had recorded their fingerprints: an artifact that records no value for one was made
 # before it existed, i.e. with the value here (the behaviour of that time), and is compared as such.
 LATER_SETTINGS: dict[str, Any] = {"prior.grasp_context": False, "residual.prediction": "velocity",
@@ -77,16 +67,9 @@ def file_digest(path: str | Path) -> str:
     return _FILE_DIGESTS[key]
 
 
-def train_settings(config: dict, kind: str) -> dict[str, Any]:
-    """The settings that determine a trained `kind` model: the seed, its model section and its training config."""
-    train = {k: v for k, v in config[f"train_{kind}"].items() if k not in OBSERVATION_KEYS}
-    return flatten({"seed": config["seed"], MODEL_SECTION[kind]: config[MODEL_SECTION[kind]], f"train_{kind}": train})
-
-
-def eval_settings(config: dict, stage: str) -> dict[str, Any]:
-    """The settings that determine the sweep, the evaluation or the report."""
-    keys = EVAL_STAGE_KEYS[stage]
-    return flatten({"seed": config["seed"], "eval": {k: config["eval"][k] for k in keys}})
+def section_settings(config: dict, section: str, keys: tuple[str, ...]) -> dict[str, Any]:
+    """The experiment seed and the `keys` of one config `section`, flat: the settings of a stage that reads them."""
+    return flatten({"seed": config["seed"], section: {k: config[section][k] for k in keys}})
 
 
 def split_key(split_dir: str | Path) -> str:
@@ -95,24 +78,6 @@ def split_key(split_dir: str | Path) -> str:
 
     meta = read_json(Path(split_dir) / "split.json", "split description")
     return digest({"params": meta.get("params"), "template_hash": meta.get("template_hash")})
-
-
-def expected_split_params(cfg, generation_key: str) -> dict:
-    """The split.json params `dataset.split.split` records for the config's split of the raw data `generation_key`."""
-    s = cfg.split
-    return {"fractions": [float(f) for f in s.fractions], "stride": int(s.stride), "seed": int(s.seed), "K": K_HIST,
-            "H": H_FUTURE, "source_generation_key": generation_key}
-
-
-def expected_generation_params(cfg) -> dict:
-    """The manifest params `dataset.generate.generate` records for the config's generate/sim/template sections."""
-    from dataset.config import validate_tasks
-    from dataset.generate import generation_params
-    from pipeline.config import make_template
-
-    g = cfg.generate
-    return generation_params(g.episodes, g.seed, validate_tasks(g.tasks or None), g.shard_size, g.max_attempts,
-                             cfg.sim, make_template(cfg.template))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -127,7 +92,7 @@ def differences(expected: dict[str, Any], recorded: dict[str, Any], what: str, o
     recorded = {**{k: v for k, v in LATER_SETTINGS.items() if k in expected}, **recorded}
     expected = {**{k: v for k, v in REMOVED_SETTINGS.items() if k in recorded}, **expected}
     keys = sorted(k for k in set(expected) | set(recorded) if expected.get(k) != recorded.get(k))
-    lines = [f"{k}: {_show(expected.get(k))} {ours}, {_show(recorded.get(k))} in {what}" for k in keys[:limit]]
+    lines = [f"{k}: {shown(expected.get(k))} {ours}, {shown(recorded.get(k))} in {what}" for k in keys[:limit]]
     if len(keys) > limit:
         lines.append(f"and {len(keys) - limit} more")
     return lines
@@ -142,7 +107,8 @@ def fingerprint_differences(expected: dict, recorded: dict | None, what: str) ->
                           ours="now"))
 
 
-def _show(value: Any) -> str:
+def shown(value: Any) -> str:
+    """A value as a difference line shows it: unset, "", its JSON, or a sha256's head."""
     if value is None:
         return "unset"
     if value == "":
@@ -162,40 +128,3 @@ def check_template(cfg_template, data_template, where: Path) -> None:
     raise ValueError(f"the config's template ({asked}, {own.num_vertices} vertices) is not the one the data at "
                      f"{where} was made with ({data_template.num_vertices} vertices, hash "
                      f"{data_template.template_hash()[:12]}...); use the config the data was made with")
-
-
-def checkpoint_mismatches(ckpt: dict, path: Path, kind: str, inputs: dict[str, str],
-                          config: dict | None = None) -> list[str]:
-    """Why a `kind` checkpoint does not belong to a run whose inputs are `inputs` (the split's key, for the
-    residual the prior file's sha256) and, when `config` is given, whose settings are this config's."""
-    recorded = ckpt.get("inputs")
-    if not isinstance(recorded, dict):
-        return [f"{path} records no fingerprint of the data it was trained on (an older checkpoint)"]
-    reasons = []
-    if recorded.get("split") != inputs["split"]:
-        reasons.append(f"{path} was trained on another split of the data than this run's data/splits")
-    if kind == "residual" and recorded.get("prior") != inputs.get("prior"):
-        reasons.append(f"{path} was trained on another prior (sha256 {_show(recorded.get('prior'))}) than the "
-                       f"run's checkpoints/prior/last.pt ({_show(inputs.get('prior'))})")
-    if config is not None:
-        reasons += differences(train_settings(config, kind), train_settings(ckpt["config"], kind), str(path))
-    return reasons
-
-
-def model_mismatches(ckpt: dict, path: Path, kind: str, config: dict) -> list[str]:
-    """Why a `kind` checkpoint is not a model of the config's model settings (its `prior`, `residual` or `ddpm`
-    section): what a warm start checks beyond the template and the weights' shapes."""
-    section = MODEL_SECTION[kind]
-    recorded = (ckpt.get("config") or {}).get(section)
-    if not isinstance(recorded, dict):
-        return [f"{path} records no {section} settings (an older checkpoint)"]
-    return differences(flatten(config[section], section), flatten(recorded, section), str(path))
-
-
-def check_checkpoint_inputs(ckpt: dict, path: Path, kind: str, inputs: dict[str, str],
-                            config: dict | None = None) -> None:
-    """ValueError (one line) naming every `checkpoint_mismatches` reason."""
-    reasons = checkpoint_mismatches(ckpt, path, kind, inputs, config)
-    if reasons:
-        raise ValueError(f"{'; '.join(reasons)}: use the config it was trained with, or retrain it "
-                         f"(`mpd train {kind} --force`)")

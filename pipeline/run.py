@@ -18,16 +18,20 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from dataset.windows import H_FUTURE, K_HIST
 from pipeline.config import load_config, make_template
 from pipeline.context import RunContext, open_run
-from pipeline.evaluation_stages import evaluate_run, nfe_run, report_run, sweep_run
-from pipeline.fingerprint import (
-    differences,
-    expected_generation_params,
-    expected_split_params,
-    fingerprint_differences,
-    flatten,
+from pipeline.evaluation_stages import (
+    evaluate_fingerprint,
+    evaluate_run,
+    nfe_fingerprint,
+    nfe_run,
+    report_fingerprint,
+    report_run,
+    sweep_fingerprint,
+    sweep_run,
 )
+from pipeline.fingerprint import differences, fingerprint_differences, flatten
 
 
 @dataclass(frozen=True)
@@ -39,6 +43,23 @@ class Stage:
     stale: Callable[[], list[str]]    # why the existing artifact was not made from this config and inputs ([] = it was)
     run: Callable[[bool], object]     # run(fresh): fresh = discard the existing artifact first
     precious: bool = False            # simulation / training: redone only with --force
+
+
+def expected_split_params(cfg, generation_key: str) -> dict:
+    """The split.json params `dataset.split.split` records for the config's split of the raw data `generation_key`."""
+    s = cfg.split
+    return {"fractions": [float(f) for f in s.fractions], "stride": int(s.stride), "seed": int(s.seed), "K": K_HIST,
+            "H": H_FUTURE, "source_generation_key": generation_key}
+
+
+def expected_generation_params(cfg) -> dict:
+    """The manifest params `dataset.generate.generate` records for the config's generate/sim/template sections."""
+    from dataset.config import validate_tasks
+    from dataset.generate import generation_params
+
+    g = cfg.generate
+    return generation_params(g.episodes, g.seed, validate_tasks(g.tasks or None), g.shard_size, g.max_attempts,
+                             cfg.sim, make_template(cfg.template))
 
 
 def pipeline_stages(ctx: RunContext) -> list[Stage]:
@@ -135,14 +156,14 @@ def pipeline_stages(ctx: RunContext) -> list[Stage]:
     horizon = max(ev.horizons)
     stages += [
         derived("sweep", results / "sweep.json", lambda: sweep_run(ctx, ev.sweep_split),
-                lambda: ctx.fingerprint("sweep")),
+                lambda: sweep_fingerprint(ctx)),
         derived("evaluate", results / f"evaluation_{ev.split}.json", lambda: evaluate_run(ctx, ev.split, horizon),
-                lambda: ctx.fingerprint("evaluate", horizon=horizon)),
+                lambda: evaluate_fingerprint(ctx, horizon)),
     ]
     if ev.nfe_max_episodes:
         stages.append(derived("nfe", results / f"nfe_{ev.split}.json", lambda: nfe_run(ctx, ev.split, horizon),
-                              lambda: ctx.fingerprint("nfe", horizon=horizon, episodes=ev.nfe_max_episodes)))
-    stages.append(derived("report", results / "report.md", lambda: report_run(ctx), lambda: ctx.fingerprint("report"),
+                              lambda: nfe_fingerprint(ctx, horizon, ev.nfe_max_episodes)))
+    stages.append(derived("report", results / "report.md", lambda: report_run(ctx), lambda: report_fingerprint(ctx),
                           record=results / "report.json"))
     return stages
 

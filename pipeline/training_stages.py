@@ -14,6 +14,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 from torch import nn
@@ -30,16 +31,7 @@ from pipeline.checkpoint import MODEL_KINDS, load_file, load_model_checkpoint
 from pipeline.config import ExperimentConfig, config_to_dict, dataclass_from_dict
 from pipeline.damaged_data import naming_damaged_chunks
 from pipeline.distributed import DistContext, cleanup_distributed, init_distributed
-from pipeline.fingerprint import (
-    check_checkpoint_inputs,
-    check_template,
-    checkpoint_mismatches,
-    digest,
-    file_digest,
-    model_mismatches,
-    split_key,
-    train_settings,
-)
+from pipeline.fingerprint import check_template, differences, digest, file_digest, flatten, shown, split_key
 from pipeline.learning import origin_nodes
 from pipeline.trainer import Batch, GlobalBatchSampler, batch_to_device, train
 
@@ -78,6 +70,59 @@ def _require_splits(run_dir: Path) -> Path:
             raise FileNotFoundError(f"{splits / name} is missing: run `mpd generate` and `mpd split` "
                                     f"(or `mpd run`) for {run_dir} first")
     return splits
+
+
+# ------------------------------------------------------------------------------------------------
+#                                      What a trained model is made from
+# ------------------------------------------------------------------------------------------------
+
+# Train-config keys that change what is logged or how fast, not the weights: never a reason to retrain.
+OBSERVATION_KEYS = ("log_every", "ckpt_every", "val_every", "val_batches", "compile", "compile_scope", "compile_mode",
+                    "cache_prior", "cuda_graph")
+MODEL_SECTION = {"prior": "prior", "residual": "residual", "ddpm": "ddpm"}
+
+
+def train_settings(config: dict, kind: str) -> dict[str, Any]:
+    """The settings that determine a trained `kind` model: the seed, its model section and its training config."""
+    train = {k: v for k, v in config[f"train_{kind}"].items() if k not in OBSERVATION_KEYS}
+    return flatten({"seed": config["seed"], MODEL_SECTION[kind]: config[MODEL_SECTION[kind]], f"train_{kind}": train})
+
+
+def checkpoint_mismatches(ckpt: dict, path: Path, kind: str, inputs: dict[str, str],
+                          config: dict | None = None) -> list[str]:
+    """Why a `kind` checkpoint does not belong to a run whose inputs are `inputs` (the split's key, for the
+    residual the prior file's sha256) and, when `config` is given, whose settings are this config's."""
+    recorded = ckpt.get("inputs")
+    if not isinstance(recorded, dict):
+        return [f"{path} records no fingerprint of the data it was trained on (an older checkpoint)"]
+    reasons = []
+    if recorded.get("split") != inputs["split"]:
+        reasons.append(f"{path} was trained on another split of the data than this run's data/splits")
+    if kind == "residual" and recorded.get("prior") != inputs.get("prior"):
+        reasons.append(f"{path} was trained on another prior (sha256 {shown(recorded.get('prior'))}) than the "
+                       f"run's checkpoints/prior/last.pt ({shown(inputs.get('prior'))})")
+    if config is not None:
+        reasons += differences(train_settings(config, kind), train_settings(ckpt["config"], kind), str(path))
+    return reasons
+
+
+def model_mismatches(ckpt: dict, path: Path, kind: str, config: dict) -> list[str]:
+    """Why a `kind` checkpoint is not a model of the config's model settings (its `prior`, `residual` or `ddpm`
+    section): what a warm start checks beyond the template and the weights' shapes."""
+    section = MODEL_SECTION[kind]
+    recorded = (ckpt.get("config") or {}).get(section)
+    if not isinstance(recorded, dict):
+        return [f"{path} records no {section} settings (an older checkpoint)"]
+    return differences(flatten(config[section], section), flatten(recorded, section), str(path))
+
+
+def check_checkpoint_inputs(ckpt: dict, path: Path, kind: str, inputs: dict[str, str],
+                            config: dict | None = None) -> None:
+    """ValueError (one line) naming every `checkpoint_mismatches` reason."""
+    reasons = checkpoint_mismatches(ckpt, path, kind, inputs, config)
+    if reasons:
+        raise ValueError(f"{'; '.join(reasons)}: use the config it was trained with, or retrain it "
+                         f"(`mpd train {kind} --force`)")
 
 
 # ------------------------------------------------------------------------------------------------

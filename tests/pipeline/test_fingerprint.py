@@ -5,7 +5,8 @@ from __future__ import annotations
 import os
 
 from pipeline.config import config_to_dict, load_config
-from pipeline.fingerprint import differences, file_digest, fingerprint_differences, flatten, train_settings
+from pipeline.fingerprint import differences, file_digest, fingerprint_differences, flatten
+from pipeline.training_stages import train_settings
 
 
 def test_flatten_and_differences_name_each_key():

@@ -8,8 +8,7 @@ import pytest
 from models.graph import MeshGraph
 from pipeline.checkpoint import load_file, load_model_checkpoint
 from pipeline.config import ExperimentConfig, config_to_dict, dataclass_from_dict, load_config, make_template
-from pipeline.fingerprint import checkpoint_mismatches
-from pipeline.training_stages import model_from_checkpoint
+from pipeline.training_stages import checkpoint_mismatches, model_from_checkpoint
 
 ROOT = Path(__file__).resolve().parents[2]
 
