@@ -1,8 +1,9 @@
 """One run directory opened for evaluation (`RunContext`), and the trained models of a run directory.
 
-What the evaluation commands (pipeline.evaluation_stages), the NFE study (pipeline.nfe) and the report (pipeline.report) share: the
-config, the device, the split's template and mesh graph, and each trained model loaded once (`ModelCache`, through
-pipeline.training_stages.load_trained, which refuses a checkpoint of another kind, template, split or prior).
+What the stages after training (pipeline.evaluation_stages), the NFE study (pipeline.nfe) and the report
+(pipeline.report) share: the config, the device, the split's template and mesh graph, and each trained model loaded
+once (`ModelCache`, through pipeline.training_stages.load_trained, which refuses a checkpoint of another kind,
+template, split or prior).
 """
 
 from __future__ import annotations
@@ -45,8 +46,8 @@ def require_checkpoints(run_dir: Path, model: str) -> None:
 
 
 class ModelCache:
-    """Loads each trained model of a run once. pipeline.training_stages.load_trained refuses another kind, template or split,
-    a residual of another prior, and (given `config`) a checkpoint trained with other settings than it."""
+    """Loads each trained model of a run once. pipeline.training_stages.load_trained refuses another kind, template
+    or split, a residual of another prior, and (given `config`) a checkpoint trained with other settings than it."""
 
     def __init__(self, run_dir: Path, device: str | torch.device, graph, config=None):
         self.run_dir, self.device, self.graph, self.config = Path(run_dir), torch.device(device), graph, config

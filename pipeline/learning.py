@@ -6,7 +6,8 @@ prior's one-step error beside Hold-still's and Constant-velocity's, and whether 
 last fifth of the run (a plateau) or still falling (more budget would help).
 
 A warm-started model (`--init-from`, train_<kind>.init_from) counts its origin's steps and training minutes in its
-totals (its checkpoint's "origin", pipeline.training_stages.origin_record); the plateau stays measured on its own curve.
+totals (its checkpoint's "origin", pipeline.training_stages.origin_record); the plateau stays measured on its own
+curve.
 """
 
 from __future__ import annotations
@@ -81,8 +82,8 @@ def warm_start_offset(curves: Curves) -> tuple[int, float]:
 
 
 def origin_nodes(origin: dict | None):
-    """The records of a warm-start chain (pipeline.training_stages.origin_record): the one a run started from first, then
-    the one that started from (its "origin"), ..."""
+    """The records of a warm-start chain (pipeline.training_stages.origin_record): the one a run started from first,
+    then the one that started from (its "origin"), ..."""
     while origin:
         yield origin
         origin = origin.get("origin")

@@ -63,18 +63,20 @@ def expected_generation_params(cfg) -> dict:
 
 
 def pipeline_stages(ctx: RunContext) -> list[Stage]:
+    """The stages of `mpd run` in order: the raw data and its split, the three trainings, the results."""
+    trainings = [training_stage(ctx, kind) for kind in ("prior", "residual", "ddpm")]
+    return [generate_stage(ctx), split_stage(ctx), *trainings, *results_stages(ctx)]
+
+
+def generate_stage(ctx: RunContext) -> Stage:
+    """data/raw: complete when every shard is there and intact (a damaged one is simulated again, identically)."""
     from clothsim.fileio import read_json
     from dataset.generate import generate
-    from dataset.split import split
-    from pipeline.training_stages import checkpoint_problems, is_trained, train_stage
 
-    cfg, run_dir = ctx.cfg, ctx.run_dir
-    raw, splits, results = run_dir / "data" / "raw", ctx.split_dir, ctx.results_dir
-    device = str(ctx.device)
-    manifest, split_json = raw / "manifest.json", splits / "split.json"
+    cfg, raw = ctx.cfg, ctx.run_dir / "data" / "raw"
+    manifest = raw / "manifest.json"
 
     def raw_complete() -> bool:
-        """Every shard there and intact (a damaged one is not done: generate simulates it again, identically)."""
         from dataset.raw import RawDataset
         from dataset.shards import verify_store
 
@@ -95,17 +97,28 @@ def pipeline_stages(ctx: RunContext) -> list[Stage]:
         if fresh:
             shutil.rmtree(raw)
         g = cfg.generate
-        generate(out_dir=raw, episodes=g.episodes, seed=g.seed, device=device, batch=g.batch, workers=g.workers,
-                 tasks=list(g.tasks) or None, shard_size=g.shard_size, sim_config=cfg.sim,
+        generate(out_dir=raw, episodes=g.episodes, seed=g.seed, device=str(ctx.device), batch=g.batch,
+                 workers=g.workers, tasks=list(g.tasks) or None, shard_size=g.shard_size, sim_config=cfg.sim,
                  template=make_template(cfg.template), max_attempts=g.max_attempts)
 
+    return Stage("generate", manifest, manifest.is_file, raw_complete, raw_stale, run_generate, precious=True)
+
+
+def split_stage(ctx: RunContext) -> Stage:
+    """data/splits: stale on other settings or raw data than this config's, or a split store that is damaged or not
+    one."""
+    from clothsim.fileio import read_json
+    from dataset.split import split
+
+    cfg, raw, splits = ctx.cfg, ctx.run_dir / "data" / "raw", ctx.split_dir
+    split_json = splits / "split.json"
+
     def split_stale() -> list[str]:
-        """Other settings or raw data than this config's, or a split store that is damaged or not one."""
         from dataset.loader import load_split_template, load_stats, open_split_store
         from dataset.shards import verify_store
         from dataset.split import SPLITS, split_store
 
-        key = read_json(manifest, "raw dataset manifest")["generation_key"]
+        key = read_json(raw / "manifest.json", "raw dataset manifest")["generation_key"]
         recorded = read_json(split_json, "split description").get("params", {})
         reasons = differences(flatten(expected_split_params(cfg, key)), flatten(recorded), str(split_json))
         load_split_template(splits)  # each raises one line naming its file when it is missing or damaged
@@ -121,51 +134,57 @@ def pipeline_stages(ctx: RunContext) -> list[Stage]:
         split(raw_dir=raw, out_dir=splits, fractions=tuple(cfg.split.fractions), stride=cfg.split.stride,
               seed=cfg.split.seed)
 
-    stages = [
-        Stage("generate", manifest, manifest.is_file, raw_complete, raw_stale, run_generate, precious=True),
-        Stage("split", split_json, split_json.is_file, split_json.is_file, split_stale, run_split, precious=True),
-    ]
-    for kind in ("prior", "residual", "ddpm"):
-        folder = run_dir / "checkpoints" / kind
+    return Stage("split", split_json, split_json.is_file, split_json.is_file, split_stale, run_split, precious=True)
 
-        def train_stale(kind=kind) -> list[str]:  # only resume.pt: killed before the first export; resume it
-            return checkpoint_problems(run_dir, kind, cfg)
 
-        def run_train(fresh: bool, kind=kind, folder=folder) -> None:
-            resume = not fresh and (folder / "resume.pt").is_file()
-            train_stage(cfg, run_dir, kind, resume=resume, force=not resume)
+def training_stage(ctx: RunContext, kind: str) -> Stage:
+    """checkpoints/<kind>: a resume.pt alone (killed before the first export) is continued, not redone."""
+    from pipeline.training_stages import checkpoint_problems, is_trained, train_stage
 
-        stages.append(Stage(
-            f"train {kind}", folder / "last.pt",
-            lambda folder=folder: (folder / "last.pt").is_file() or (folder / "resume.pt").is_file(),
-            lambda kind=kind: is_trained(run_dir, kind), train_stale, run_train, precious=True))
+    cfg, run_dir = ctx.cfg, ctx.run_dir
+    folder = run_dir / "checkpoints" / kind
 
-    ev = cfg.eval
+    def run_train(fresh: bool) -> None:
+        resume = not fresh and (folder / "resume.pt").is_file()
+        train_stage(cfg, run_dir, kind, resume=resume, force=not resume)
 
-    def derived(name: str, artifact: Path, make: Callable[[], object], expected: Callable[[], dict],
-                record: Path | None = None) -> Stage:
-        """A results stage; its fingerprint is read from `record` (default: the artifact itself)."""
-        record = record or artifact
+    return Stage(f"train {kind}", folder / "last.pt",
+                 lambda: (folder / "last.pt").is_file() or (folder / "resume.pt").is_file(),
+                 lambda: is_trained(run_dir, kind), lambda: checkpoint_problems(run_dir, kind, cfg), run_train,
+                 precious=True)
 
-        def stale() -> list[str]:
-            recorded = read_json(record, name).get("fingerprint") if record.is_file() else None
-            return fingerprint_differences(expected(), recorded, record.name)
 
-        return Stage(name, artifact, artifact.is_file, artifact.is_file, stale, lambda fresh: make())
-
+def results_stages(ctx: RunContext) -> list[Stage]:
+    """The sweep, the evaluation at the longest horizon, the NFE study (when the config asks for one), the report."""
+    ev, results = ctx.cfg.eval, ctx.results_dir
     horizon = max(ev.horizons)
-    stages += [
-        derived("sweep", results / "sweep.json", lambda: sweep_run(ctx, ev.sweep_split),
-                lambda: sweep_fingerprint(ctx)),
-        derived("evaluate", results / f"evaluation_{ev.split}.json", lambda: evaluate_run(ctx, ev.split, horizon),
-                lambda: evaluate_fingerprint(ctx, horizon)),
+    stages = [
+        results_stage("sweep", results / "sweep.json", lambda: sweep_run(ctx, ev.sweep_split),
+                      lambda: sweep_fingerprint(ctx)),
+        results_stage("evaluate", results / f"evaluation_{ev.split}.json",
+                      lambda: evaluate_run(ctx, ev.split, horizon), lambda: evaluate_fingerprint(ctx, horizon)),
     ]
     if ev.nfe_max_episodes:
-        stages.append(derived("nfe", results / f"nfe_{ev.split}.json", lambda: nfe_run(ctx, ev.split, horizon),
-                              lambda: nfe_fingerprint(ctx, horizon, ev.nfe_max_episodes)))
-    stages.append(derived("report", results / "report.md", lambda: report_run(ctx), lambda: report_fingerprint(ctx),
-                          record=results / "report.json"))
+        stages.append(results_stage("nfe", results / f"nfe_{ev.split}.json", lambda: nfe_run(ctx, ev.split, horizon),
+                                    lambda: nfe_fingerprint(ctx, horizon, ev.nfe_max_episodes)))
+    stages.append(results_stage("report", results / "report.md", lambda: report_run(ctx),
+                                lambda: report_fingerprint(ctx), record=results / "report.json"))
     return stages
+
+
+def results_stage(name: str, artifact: Path, make: Callable[[], object], expected: Callable[[], dict],
+                  record: Path | None = None) -> Stage:
+    """A stage made from the run's checkpoints and results (cheap: redone, never refused); its fingerprint is read
+    from `record` (default: the artifact itself)."""
+    from clothsim.fileio import read_json
+
+    record = record or artifact
+
+    def stale() -> list[str]:
+        recorded = read_json(record, name).get("fingerprint") if record.is_file() else None
+        return fingerprint_differences(expected(), recorded, record.name)
+
+    return Stage(name, artifact, artifact.is_file, artifact.is_file, stale, lambda fresh: make())
 
 
 def stage_problems(stage: Stage) -> list[str]:

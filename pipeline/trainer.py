@@ -39,7 +39,7 @@ from pipeline.train_step import (
 Batch = dict[str, torch.Tensor]
 # metrics: detached 0-d tensors (or numbers), read by the loop only when it logs
 Objective = Callable[[nn.Module, Batch], tuple[torch.Tensor, dict[str, torch.Tensor | float]]]
-# rollout probe: the (EMA) model in eval mode -> metrics of an autoregressive rollout (pipeline.training_stages builds it)
+# rollout probe: the (EMA) model in eval mode -> metrics of an autoregressive rollout (training_stages builds it)
 Probe = Callable[[nn.Module], dict[str, float]]
 
 

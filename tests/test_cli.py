@@ -145,7 +145,8 @@ def test_standalone_nfe_studies_the_configs_horizon_unless_told(monkeypatch, tmp
     import pipeline.evaluation_stages as evaluation_stages
 
     seen = []
-    monkeypatch.setattr(evaluation_stages, "nfe_run", lambda ctx, split, horizon, episodes: seen.append(horizon) or tmp_path)
+    monkeypatch.setattr(evaluation_stages, "nfe_run",
+                        lambda ctx, split, horizon, episodes: seen.append(horizon) or tmp_path)
     from pipeline.config import load_config
 
     assert runner.invoke(app, ["nfe", "--run-dir", str(tmp_path)]).exit_code == 0

@@ -67,7 +67,8 @@ def test_commands_check_their_outputs_before_working(tmp_path, monkeypatch):
 def test_rollout_checks_gif_and_export_before_rolling_out(tmp_path, monkeypatch):
     import pipeline.evaluation_stages
 
-    monkeypatch.setattr(pipeline.evaluation_stages, "open_run", lambda *a, **k: pytest.fail("rolled out before the check"))
+    monkeypatch.setattr(pipeline.evaluation_stages, "open_run",
+                        lambda *a, **k: pytest.fail("rolled out before the check"))
     blocker = tmp_path / "a-file"
     blocker.write_text("x")
     gif = tmp_path / "r.gif"

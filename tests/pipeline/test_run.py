@@ -169,9 +169,9 @@ def test_rollout_command_renders_and_exports(tiny_run, tmp_path, monkeypatch):
     monkeypatch.setattr(render, "render_gif", lambda panels, *a, **k: (titles.extend(t for t, _ in panels),
                                                                         original(panels, *a, **k))[1])
     run_dir, _ = tiny_run
-    out = evaluation_stages.rollout_command(model="gnn", episode=0, out=tmp_path / "r.gif", config="smoke", overrides=TINY,
-                                     run_dir=run_dir, split="test", horizon=10, gamma=None, lam=None,
-                                     export=tmp_path / "meshes", device="cpu")
+    out = evaluation_stages.rollout_command(model="gnn", episode=0, out=tmp_path / "r.gif", config="smoke",
+                                            overrides=TINY, run_dir=run_dir, split="test", horizon=10, gamma=None,
+                                            lam=None, export=tmp_path / "meshes", device="cpu")
     assert out.is_file() and out.stat().st_size > 0
     episode_id = int(EpisodeDataset(run_dir / "data" / "splits" / "test.zarr").episode_ids[0])
     assert titles == [f"gnn, test episode {episode_id}", f"ground truth, test episode {episode_id}"]
@@ -179,9 +179,9 @@ def test_rollout_command_renders_and_exports(tiny_run, tmp_path, monkeypatch):
     assert comment["episode_id"] == episode_id and comment["seed"] == 0 and comment["config"]["template"]["nx"] == 5
     assert len(list((tmp_path / "meshes").glob("frame_*.obj"))) == 3 + 10
     with pytest.raises(ValueError, match="out of range"):
-        evaluation_stages.rollout_command(model="oracle", episode=99, out=tmp_path / "o.gif", config="smoke", overrides=TINY,
-                                   run_dir=run_dir, split="test", horizon=10, gamma=None, lam=None, export=None,
-                                   device="cpu")
+        evaluation_stages.rollout_command(model="oracle", episode=99, out=tmp_path / "o.gif", config="smoke",
+                                          overrides=TINY, run_dir=run_dir, split="test", horizon=10, gamma=None,
+                                          lam=None, export=None, device="cpu")
 
 
 def test_missing_checkpoint_is_named(tmp_path):
@@ -248,8 +248,8 @@ def test_a_checkpoint_of_the_wrong_kind_is_refused_even_at_gamma_0(tiny_run, tmp
 def test_evaluate_refuses_a_template_other_than_the_data(tiny_run):
     run_dir, _ = tiny_run
     with pytest.raises(ValueError, match=r"the config's template \(8 x 5 grid, 40 vertices\) is not the one the data"):
-        evaluation_stages.evaluate_command(horizon=10, split="test", config="smoke", overrides=[*TINY, "template.nx=8"],
-                                    run_dir=run_dir, device="cpu")
+        evaluation_stages.evaluate_command(horizon=10, split="test", config="smoke",
+                                           overrides=[*TINY, "template.nx=8"], run_dir=run_dir, device="cpu")
 
 
 @pytest.mark.slow
@@ -257,8 +257,8 @@ def test_an_evaluation_at_another_horizon_is_named_by_it(tiny_run, tmp_path):
     run_dir = _copy_run(tiny_run, tmp_path)
     default = run_dir / "results" / "evaluation_test.json"
     before = default.read_bytes()
-    md = evaluation_stages.evaluate_command(horizon=5, split="test", config="smoke", overrides=TINY, run_dir=run_dir,
-                                     device="cpu")
+    md = evaluation_stages.evaluate_command(horizon=5, split="test", config="smoke", overrides=TINY,
+                                            run_dir=run_dir, device="cpu")
     assert md == run_dir / "results" / "table1_test_h5.md" and md.is_file()
     assert json.loads((run_dir / "results" / "evaluation_test_h5.json").read_text())["horizons"] == [5]
     assert default.read_bytes() == before  # the configured-horizon evaluation (the report's) is untouched
