@@ -31,16 +31,10 @@ from pipeline.predictors import MODEL_NAMES
 from pipeline.rollout import check_horizon, rollout_episodes
 from pipeline.sweep import BALANCED_RULE, select_operating_points, sweep_grid
 
-# The eval settings each stage reads (with the experiment seed): the rest of `eval` cannot change its result.
-SWEEP_KEYS = ("sweep_split", "sweep_horizon", "sweep_max_episodes", "gammas", "lambdas", "balanced_global_weight",
-              "batch_size", "start_frame", "residual_steps")
-EVALUATE_KEYS = ("split", "horizons", "max_episodes", "batch_size", "start_frame", "residual_steps", "ddpm_steps")
-NFE_KEYS = ("split", "horizons", "nfe_grid", "batch_size", "start_frame")
-REPORT_KEYS = ("split", "figure_episodes_per_task", "snapshots", "start_frame", "residual_steps", "ddpm_steps")
-
 
 def stage_settings(ctx: RunContext, keys: tuple[str, ...], **extra) -> dict:
-    """The settings a stage records: the seed, its `keys` of the eval section, and `extra` (its own arguments)."""
+    """The settings a stage records: the seed, the `keys` of the eval section it reads (the rest of `eval` cannot
+    change its result: each stage's *_KEYS below), and `extra` (its own arguments)."""
     return {**section_settings(config_to_dict(ctx.cfg), "eval", keys), **extra}
 
 
@@ -58,6 +52,9 @@ def reported_horizons(eval_horizons: tuple[int, ...], horizon: int) -> list[int]
 # ------------------------------------------------------------------------------------------------
 #                                      mpd evaluate
 # ------------------------------------------------------------------------------------------------
+
+EVALUATE_KEYS = ("split", "horizons", "max_episodes", "batch_size", "start_frame", "residual_steps", "ddpm_steps")
+
 
 def evaluate_fingerprint(ctx: RunContext, horizon: int) -> dict:
     return {"settings": stage_settings(ctx, EVALUATE_KEYS, horizon=horizon), "inputs": rolled_out_inputs(ctx)}
@@ -102,6 +99,10 @@ def evaluate_command(horizon: int, split: str, config: str, overrides: list[str]
 # ------------------------------------------------------------------------------------------------
 #                                      mpd sweep
 # ------------------------------------------------------------------------------------------------
+
+SWEEP_KEYS = ("sweep_split", "sweep_horizon", "sweep_max_episodes", "gammas", "lambdas", "balanced_global_weight",
+              "batch_size", "start_frame", "residual_steps")
+
 
 def sweep_fingerprint(ctx: RunContext) -> dict:
     """The sweep rolls out the meshpriordit only: its inputs are the split and the prior and residual checkpoints."""
@@ -161,6 +162,9 @@ def sweep_command(split: str, config: str, overrides: list[str], run_dir: Path |
 #                                      mpd nfe
 # ------------------------------------------------------------------------------------------------
 
+NFE_KEYS = ("split", "horizons", "nfe_grid", "batch_size", "start_frame")
+
+
 def nfe_fingerprint(ctx: RunContext, horizon: int, episodes: int) -> dict:
     return {"settings": stage_settings(ctx, NFE_KEYS, horizon=horizon, episodes=episodes),
             "inputs": rolled_out_inputs(ctx)}
@@ -192,6 +196,9 @@ def nfe_command(split: str, horizon: int | None, max_episodes: int | None, confi
 # ------------------------------------------------------------------------------------------------
 #                                      mpd report
 # ------------------------------------------------------------------------------------------------
+
+REPORT_KEYS = ("split", "figure_episodes_per_task", "snapshots", "start_frame", "residual_steps", "ddpm_steps")
+
 
 def report_fingerprint(ctx: RunContext) -> dict:
     """The report shows the evaluation, the sweep and the NFE study: its inputs are their files' sha256 (None when
