@@ -364,16 +364,20 @@ def evaluate_cmd(
     split: str = typer.Option("test", help="val | test"),
     config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN,
     device: str = typer.Option("cpu", help="cpu | cuda"),
+    out_of_sample: bool = typer.Option(False, "--out-of-sample",
+                                       help="Evaluate weights trained on another split of the data (published weights "
+                                            "on your own episodes, another seed); the table says so."),
 ):
     """Evaluate every trained model: Table-1-style markdown and JSON under <run>/results/ (table1_<split>.md at the
-    config's longest horizon, table1_<split>_h<H>.md at any other)."""
+    config's longest horizon, table1_<split>_h<H>.md at any other). Weights trained on another split of the data are
+    refused unless --out-of-sample; another template or model config always is."""
     from dataset.windows import check_rollout_horizon
 
     check_rollout_horizon(horizon, "--horizon")  # before torch is imported (seconds)
     from pipeline.run import evaluate_command
 
     path = evaluate_command(horizon=horizon, split=split, config=config, overrides=set_, run_dir=run_dir,
-                            device=device)
+                            device=device, out_of_sample=out_of_sample)
     typer.echo(f"wrote {path}")
 
 

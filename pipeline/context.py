@@ -46,11 +46,13 @@ def require_checkpoints(run_dir: Path, model: str) -> None:
 
 
 class ModelCache:
-    """Loads each trained model of a run once. pipeline.stages.load_trained refuses another kind, template or split,
-    a residual of another prior, and (given `config`) a checkpoint trained with other settings than it."""
+    """Loads each trained model of a run once. pipeline.stages.load_trained refuses another kind, template or split
+    (another split accepted when `out_of_sample`), a residual of another prior, and (given `config`) a checkpoint
+    trained with other settings than it."""
 
-    def __init__(self, run_dir: Path, device: str | torch.device, graph, config=None):
+    def __init__(self, run_dir: Path, device: str | torch.device, graph, config=None, out_of_sample: bool = False):
         self.run_dir, self.device, self.graph, self.config = Path(run_dir), torch.device(device), graph, config
+        self.out_of_sample = out_of_sample
         self._models: dict[str, nn.Module] = {}
 
     def get(self, kind: str) -> nn.Module:
@@ -59,7 +61,7 @@ class ModelCache:
             if not path.is_file():
                 raise FileNotFoundError(f"no {kind} checkpoint at {path}; run `mpd train {kind}` first")
             self._models[kind] = load_trained(self.run_dir, kind, self.device, ema=True, graph=self.graph,
-                                              config=self.config)
+                                              config=self.config, out_of_sample=self.out_of_sample)
         return self._models[kind]
 
 
@@ -69,11 +71,13 @@ class ModelCache:
 
 @dataclass
 class RunContext:
-    """One run directory opened for evaluation: config, device, template, mesh graph, trained models."""
+    """One run directory opened for evaluation: config, device, template, mesh graph, trained models.
+    `out_of_sample`: its models may have been trained on another split of the data (`mpd evaluate --out-of-sample`)."""
 
     cfg: ExperimentConfig
     run_dir: Path
     device: torch.device
+    out_of_sample: bool = False
     _template: object = field(default=None, repr=False)
     _graph: object = field(default=None, repr=False)
     _models: ModelCache | None = field(default=None, repr=False)
@@ -117,7 +121,7 @@ class RunContext:
     @property
     def models(self) -> ModelCache:
         if self._models is None:
-            self._models = ModelCache(self.run_dir, self.device, self.graph, self.cfg)
+            self._models = ModelCache(self.run_dir, self.device, self.graph, self.cfg, self.out_of_sample)
         return self._models
 
     def split_tasks(self, split: str) -> np.ndarray:
@@ -190,7 +194,7 @@ def resolve_device(device: str | None, cfg: ExperimentConfig) -> torch.device:
 
 
 def open_run(config: str | ExperimentConfig, overrides: list[str] | tuple[str, ...] = (),
-             run_dir: Path | str | None = None, device: str | None = None) -> RunContext:
+             run_dir: Path | str | None = None, device: str | None = None, out_of_sample: bool = False) -> RunContext:
     cfg = config if isinstance(config, ExperimentConfig) else load_config(config, list(overrides))
     cfg.eval.validate()
-    return RunContext(cfg, run_dir_for(cfg, run_dir), resolve_device(device, cfg))
+    return RunContext(cfg, run_dir_for(cfg, run_dir), resolve_device(device, cfg), out_of_sample)

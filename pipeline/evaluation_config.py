@@ -20,6 +20,9 @@ class EvalConfig:
     start_frame: int = 0                             # first observed frame of every rollout
     residual_steps: int = 50                         # Heun steps of the Residual DiT (NFE = 2x)
     ddpm_steps: int = 100                            # reverse-diffusion steps of the DiT-DDPM baseline
+    # Sampling seeds of the generative rows (MeshPriorDiT, DiT-DDPM): each is rolled out once per seed and reports
+    # the mean over seeds and the between-seed spread. Empty = the experiment seed alone.
+    sampling_seeds: tuple[int, ...] = ()
     # --- gamma-lambda sweep (Figure 5) -----------------------------------------------------------------
     sweep_split: str = "val"                         # operating points are chosen on validation only
     sweep_horizon: int = 15
@@ -53,6 +56,8 @@ class EvalConfig:
             raise ValueError(f"eval.horizons must be increasing positive integers, got {self.horizons}")
         if not self.nfe_grid or any(n < 1 for n in self.nfe_grid):
             raise ValueError(f"eval.nfe_grid must hold positive NFE counts, got {self.nfe_grid}")
+        if len(set(self.sampling_seeds)) != len(self.sampling_seeds) or any(s < 0 for s in self.sampling_seeds):
+            raise ValueError(f"eval.sampling_seeds must be distinct seeds >= 0, got {list(self.sampling_seeds)}")
         for name in ("max_episodes", "sweep_max_episodes", "start_frame", "nfe_max_episodes"):
             if getattr(self, name) < 0:
                 raise ValueError(f"eval.{name} must be >= 0, got {getattr(self, name)}")

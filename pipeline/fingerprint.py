@@ -23,7 +23,8 @@ MODEL_SECTION = {"prior": "prior", "residual": "residual", "ddpm": "ddpm"}
 # Eval keys each evaluation stage reads (with the experiment seed); the rest of `eval` cannot change its result.
 SWEEP_KEYS = ("sweep_split", "sweep_horizon", "sweep_max_episodes", "gammas", "lambdas", "balanced_global_weight",
               "batch_size", "start_frame", "residual_steps")
-EVALUATE_KEYS = ("split", "horizons", "max_episodes", "batch_size", "start_frame", "residual_steps", "ddpm_steps")
+EVALUATE_KEYS = ("split", "horizons", "max_episodes", "batch_size", "start_frame", "residual_steps", "ddpm_steps",
+                 "sampling_seeds")
 NFE_KEYS = ("split", "horizons", "nfe_grid", "batch_size", "start_frame")
 REPORT_KEYS = ("split", "figure_episodes_per_task", "snapshots", "start_frame", "residual_steps", "ddpm_steps")
 EVAL_STAGE_KEYS = {"sweep": SWEEP_KEYS, "evaluate": EVALUATE_KEYS, "nfe": NFE_KEYS, "report": REPORT_KEYS}
@@ -34,7 +35,7 @@ LATER_SETTINGS: dict[str, Any] = {"prior.grasp_context": False, "residual.predic
                                   "residual.tau_sampling": "uniform", "residual.tau_logit_mean": 0.0,
                                   "residual.tau_logit_std": 1.0, "ddpm.prediction": "epsilon",
                                   "train_prior.init_from": "", "train_residual.init_from": "",
-                                  "train_ddpm.init_from": ""}
+                                  "train_ddpm.init_from": "", "eval.sampling_seeds": []}
 # Settings removed from the config, with the value whose behaviour is now the only one: an artifact that records
 # that value is compared as one that records nothing; any other value it records is a difference.
 REMOVED_SETTINGS: dict[str, Any] = {key: kept for key, (kept, _) in REMOVED_KEYS.items()}
@@ -165,14 +166,15 @@ def check_template(cfg_template, data_template, where: Path) -> None:
 
 
 def checkpoint_mismatches(ckpt: dict, path: Path, kind: str, inputs: dict[str, str],
-                          config: dict | None = None) -> list[str]:
+                          config: dict | None = None, out_of_sample: bool = False) -> list[str]:
     """Why a `kind` checkpoint does not belong to a run whose inputs are `inputs` (the split's key, for the
-    residual the prior file's sha256) and, when `config` is given, whose settings are this config's."""
+    residual the prior file's sha256) and, when `config` is given, whose settings are this config's.
+    `out_of_sample` (an evaluation of weights on data they were not trained on) accepts another split."""
     recorded = ckpt.get("inputs")
     if not isinstance(recorded, dict):
         return [f"{path} records no fingerprint of the data it was trained on (an older checkpoint)"]
     reasons = []
-    if recorded.get("split") != inputs["split"]:
+    if recorded.get("split") != inputs["split"] and not out_of_sample:
         reasons.append(f"{path} was trained on another split of the data than this run's data/splits")
     if kind == "residual" and recorded.get("prior") != inputs.get("prior"):
         reasons.append(f"{path} was trained on another prior (sha256 {_show(recorded.get('prior'))}) than the "
@@ -193,9 +195,9 @@ def model_mismatches(ckpt: dict, path: Path, kind: str, config: dict) -> list[st
 
 
 def check_checkpoint_inputs(ckpt: dict, path: Path, kind: str, inputs: dict[str, str],
-                            config: dict | None = None) -> None:
+                            config: dict | None = None, out_of_sample: bool = False) -> None:
     """ValueError (one line) naming every `checkpoint_mismatches` reason."""
-    reasons = checkpoint_mismatches(ckpt, path, kind, inputs, config)
+    reasons = checkpoint_mismatches(ckpt, path, kind, inputs, config, out_of_sample)
     if reasons:
         raise ValueError(f"{'; '.join(reasons)}: use the config it was trained with, or retrain it "
                          f"(`mpd train {kind} --force`)")

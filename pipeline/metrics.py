@@ -108,6 +108,13 @@ def summarize(mse: np.ndarray, strain: np.ndarray, tasks: np.ndarray, horizons: 
     return out
 
 
+def episode_errors(mse: np.ndarray, strain: np.ndarray, horizons: Sequence[int]) -> dict[str, dict[str, np.ndarray]]:
+    """Per-episode h-step errors: {"global_mse"|"edge_mse": {str(h): (E,)}}; their mean over a group's episodes is
+    the group's value in `summarize` (the same array averaged the same way)."""
+    return {"global_mse": {str(h): horizon_mean(mse, h) for h in horizons},
+            "edge_mse": {str(h): horizon_mean(strain, h) for h in horizons}}
+
+
 def relative_improvement(ours: float, baseline: float) -> float:
     """Percent reduction of `ours` relative to `baseline` (positive = better), from unrounded values."""
     if baseline == 0:

@@ -17,7 +17,14 @@ import torch
 
 from clothsim.fileio import read_json, write_text_atomic
 from dataset.windows import H_FUTURE, K_HIST
-from pipeline.evaluate import RANK_LEGEND, format_improvements, format_table
+from pipeline.evaluate import (
+    RANK_LEGEND,
+    data_lines,
+    format_improvements,
+    format_table,
+    noise_lines,
+    seed_lines,
+)
 from pipeline.evaluation_config import SPLITS
 from pipeline.figures import (
     SnapshotRow,
@@ -201,6 +208,8 @@ def build_report(ctx: RunContext, with_rollouts: bool = True) -> Path:
     if nfe is not None:
         figures["nfe"] = nfe_curves(nfe, figures_dir / f"nfe_{evaluation['split']}.png")
     if with_rollouts:
+        # The figures roll out the weights the evaluation scored: out-of-sample ones where it was out-of-sample.
+        ctx.out_of_sample = ctx.out_of_sample or bool(evaluation.get("out_of_sample"))
         figures.update(qualitative_figures(ctx, evaluation, figures_dir))
     learning = {kind: summary(c) for kind, c in curves.items()}
     text = report_markdown(evaluation, sweep, figures, results_dir, ctx.provenance(), learning, nfe)
@@ -341,22 +350,33 @@ def report_markdown(evaluation: dict, sweep: dict | None, figures: dict, results
         "exactly like the models, with grasped vertices on the command in every row.",
         "",
     ]
+    if data_lines(evaluation):
+        lines += [*data_lines(evaluation), ""]
     lines += targets_section(evaluation, learning)
     lines += ["", "## Metrics", "",
               f"- {evaluation['definitions']['global_mse']}",
               f"- {evaluation['definitions']['edge_mse']}",
               "- Relative reductions are computed from the unrounded values in the JSON.", ""]
     lines += operating_points_section(evaluation, sweep)
+    note = evaluation.get("bootstrap", {}).get("note")
     lines += ["", f"## Table 1 ({evaluation['split']}, all tasks)", "",
-              f"Global MSE in 1e-5, Edge-strain MSE in 1e-3; {RANK_LEGEND}.", "",
+              f"Global MSE in 1e-5, Edge-strain MSE in 1e-3; {RANK_LEGEND}" + (f"; [lo, hi]: {note}" if note else "")
+              + ".", "",
               format_table(methods, horizons).rstrip()]
     for task in evaluation["task_names"]:
         if any(task in m["metrics"]["per_task"] for m in methods.values()):
             n = next(m["metrics"]["per_task"][task]["episodes"] for m in methods.values()
                      if task in m["metrics"]["per_task"])
             lines += ["", f"### {task} ({n} episodes)", "", format_table(methods, horizons, group=task).rstrip()]
-    lines += ["", "## Relative reduction of Global / Edge-strain MSE (overall)", "",
-              format_improvements(evaluation["relative_improvements"], horizons).rstrip(), ""]
+    intervals = evaluation.get("relative_improvement_intervals")
+    groups = ("overall",) if intervals is None else ("overall", *evaluation["task_names"])
+    lines += ["", "## Relative reduction of Global / Edge-strain MSE" + (" (overall)" if intervals is None else ""),
+              "", format_improvements(evaluation["relative_improvements"], horizons, intervals, groups).rstrip(), ""]
+    if noise_lines(evaluation):
+        lines += ["### Within noise", "", *noise_lines(evaluation), ""]
+    if seed_lines(evaluation):
+        lines += ["### Sampling seeds (overall; mean over seeds, spread = max - min)", "", *seed_lines(evaluation),
+                  ""]
     lines += paper_section(evaluation)
     lines += [""] + learning_section(learning, figures, results_dir)
     if nfe is not None:

@@ -18,14 +18,17 @@ from dataset.windows import K_HIST, check_rollout_horizon
 from pipeline.context import RunContext, open_run, require_checkpoints, trained_kinds
 from pipeline.evaluate import (
     METRIC_DEFINITIONS,
-    evaluate_methods,
-    improvements,
+    data_record,
+    method_rows,
     method_specs,
     operating_points,
+    rollout_errors,
+    sampling_seeds,
     write_results,
 )
 from pipeline.predictors import MODEL_NAMES
 from pipeline.rollout import check_horizon, rollout_episodes
+from pipeline.stages import checkpoint_path
 from pipeline.sweep import BALANCED_RULE, select_operating_points, sweep_grid
 
 
@@ -39,7 +42,8 @@ def reported_horizons(eval_horizons: tuple[int, ...], horizon: int) -> list[int]
 # ------------------------------------------------------------------------------------------------
 
 def evaluate_run(ctx: RunContext, split: str, horizon: int, progress: bool = True) -> Path:
-    """Evaluate every trained model on `split`; returns the Table-1 markdown path (JSON beside it)."""
+    """Evaluate every trained model on `split`; returns the Table-1 markdown path (JSON beside it). With
+    `ctx.out_of_sample` the weights may have been trained on another split; the results then say which."""
     ev = ctx.cfg.eval
     if split == "train":
         raise ValueError("evaluate on val or test; the train split is what the models were fitted to")
@@ -47,22 +51,23 @@ def evaluate_run(ctx: RunContext, split: str, horizon: int, progress: bool = Tru
     ctx.split_path(split)
     horizons = reported_horizons(ev.horizons, horizon)
     points = operating_points(ctx.results_dir, ev)
-    specs = method_specs(trained_kinds(ctx.run_dir), points)
+    kinds = trained_kinds(ctx.run_dir)
+    specs = method_specs(kinds, points)
     episodes = ctx.episodes(split, ev.max_episodes)
     check_horizon(horizon, ev.start_frame, episodes["positions"].shape[1])
     predictors = {s.label: ctx.predictor(s.model, s.gamma, s.lam) for s in specs}
-    scores = evaluate_methods(predictors, episodes, ctx.graph, horizons, TASK_NAMES, ev.batch_size, ev.start_frame,
-                              ctx.cfg.seed, progress, ctx.results_dir / "evaluate.jsonl")
-    methods = {s.label: {"model": s.model, "gamma": s.gamma, "lambda": s.lam, "metrics": scores[s.label]}
-               for s in specs}
+    seeds = sampling_seeds(specs, ev.sampling_seeds or (ctx.cfg.seed,))
+    errors = rollout_errors(predictors, episodes, ctx.graph, horizons, TASK_NAMES, ev.batch_size, seeds,
+                            ev.start_frame, progress, ctx.results_dir / "evaluate.jsonl")
+    rows = method_rows(specs, errors, seeds, horizons, TASK_NAMES, ctx.cfg.seed)
     results = {
         "split": split, "horizons": horizons, "episodes": int(episodes["positions"].shape[0]),
-        "episode_ids": episodes["episode"].cpu().tolist(), "start_frame": ev.start_frame,
-        "residual_steps": ev.residual_steps, "ddpm_steps": ev.ddpm_steps,
+        "episode_ids": episodes["episode"].cpu().tolist(), "episode_tasks": rows.pop("episode_tasks"),
+        "start_frame": ev.start_frame, "residual_steps": ev.residual_steps, "ddpm_steps": ev.ddpm_steps,
         "task_names": list(TASK_NAMES), "definitions": METRIC_DEFINITIONS,
         "units": {"global_mse": "m^2 (tables: 1e-5)", "edge_mse": "strain^2 (tables: 1e-3)"},
-        "operating_points": points, "methods": methods,
-        "relative_improvements": improvements(methods, horizons),
+        "operating_points": points, **rows,
+        **data_record({k: checkpoint_path(ctx.run_dir, k) for k in kinds}, ctx.split_dir, ctx.run_dir / "data" / "raw"),
         "fingerprint": ctx.fingerprint("evaluate", horizon=horizon), **ctx.provenance(),
     }
     _, md_path = write_results(ctx.results_dir, results, default_horizon=max(ev.horizons))
@@ -70,8 +75,8 @@ def evaluate_run(ctx: RunContext, split: str, horizon: int, progress: bool = Tru
 
 
 def evaluate_command(horizon: int, split: str, config: str, overrides: list[str], run_dir: Path | None,
-                     device: str) -> Path:
-    return evaluate_run(open_run(config, overrides, run_dir, device), split, horizon)
+                     device: str, out_of_sample: bool = False) -> Path:
+    return evaluate_run(open_run(config, overrides, run_dir, device, out_of_sample), split, horizon)
 
 
 # ------------------------------------------------------------------------------------------------

@@ -104,24 +104,27 @@ def stage_inputs(run_dir: str | Path, kind: str) -> dict[str, str]:
 
 
 def load_trained(run_dir: str | Path, kind: str, device: str | torch.device = "cpu", ema: bool = True,
-                 graph: MeshGraph | None = None, config: ExperimentConfig | None = None) -> nn.Module:
+                 graph: MeshGraph | None = None, config: ExperimentConfig | None = None,
+                 out_of_sample: bool = False) -> nn.Module:
     """The trained `kind` model of a run in eval mode (EMA weights when kept and `ema`), built from the config
     stored in its checkpoint. Refuses a checkpoint of another kind, of another template or split than the run's, a
-    residual trained on another prior than the run's, and (given `config`) one trained with other settings."""
+    residual trained on another prior than the run's, and (given `config`) one trained with other settings;
+    `out_of_sample` (evaluating weights on data they were not trained on) accepts another split."""
     run_dir = Path(run_dir)
     if graph is None:
         graph = MeshGraph.from_template(load_split_template(splits_dir(run_dir)), device)
-    ckpt, path = load_run_checkpoint(run_dir, kind, graph, config)
+    ckpt, path = load_run_checkpoint(run_dir, kind, graph, config, out_of_sample)
     return model_from_checkpoint(ckpt, path, kind, graph, device, ema)
 
 
-def load_run_checkpoint(run_dir: Path, kind: str, graph: MeshGraph,
-                        config: ExperimentConfig | None = None) -> tuple[dict, Path]:
+def load_run_checkpoint(run_dir: Path, kind: str, graph: MeshGraph, config: ExperimentConfig | None = None,
+                        out_of_sample: bool = False) -> tuple[dict, Path]:
     """A run's `kind` checkpoint, loaded and checked as `load_trained` checks it, with its path."""
     path = checkpoint_path(run_dir, kind)
     ckpt = load_model_checkpoint(path, kind, graph.template_hash)
     inputs = stage_inputs(run_dir, kind)
-    check_checkpoint_inputs(ckpt, path, kind, inputs, None if config is None else config_to_dict(config))
+    check_checkpoint_inputs(ckpt, path, kind, inputs, None if config is None else config_to_dict(config),
+                            out_of_sample)
     return ckpt, path
 
 
