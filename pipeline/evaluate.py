@@ -246,7 +246,7 @@ def method_rows(specs: Sequence[MethodSpec], errors: dict[str, list[tuple]], see
            "relative_improvements": improvements(methods, horizons),
            "relative_improvement_intervals": {
                f"{a} vs {b}": _grouped(groups, lambda task, m, h, a=a, b=b: reduction_interval(
-                   per_episode[a][m][h], per_episode[b][m][h], draws, task), horizons) for a, b in pairs}}
+                   per_episode[a][m][h], per_episode[b][m][h], draws, task), horizons, flat=True) for a, b in pairs}}
     if all(label in per_episode for label in OPERATING_POINTS):
         first, second = (per_episode[label] for label in OPERATING_POINTS)
 
@@ -257,15 +257,17 @@ def method_rows(specs: Sequence[MethodSpec], errors: dict[str, list[tuple]], see
                     "within_noise": within_noise(interval)}
 
         out["operating_point_difference"] = {"first": OPERATING_POINTS[0], "second": OPERATING_POINTS[1],
-                                             **_grouped(groups, difference, horizons)}
+                                             **_grouped(groups, difference, horizons, flat=True)}
     return out
 
 
-def _grouped(groups, cell, horizons: Sequence[int]) -> dict:
-    """{"overall": {metric: {h: cell(None, metric, h)}}, "per_task": {name: {metric: {h: cell(task, ...)}}}}."""
+def _grouped(groups, cell, horizons: Sequence[int], flat: bool = False) -> dict:
+    """{"overall": {metric: {h: cell(None, metric, h)}}, "per_task": {name: {metric: {h: cell(task, ...)}}}} (the
+    layout of a row's metrics), or with `flat` the tasks beside "overall" (the layout of relative_improvements)."""
     def node(task):
         return {m: {str(h): cell(task, m, str(h)) for h in horizons} for m in ("global_mse", "edge_mse")}
-    return {"overall": node(None), "per_task": {name: node(task) for task, name in groups if task is not None}}
+    tasks = {name: node(task) for task, name in groups if task is not None}
+    return {"overall": node(None), **tasks} if flat else {"overall": node(None), "per_task": tasks}
 
 
 def _headline(summary: dict) -> dict:
@@ -378,7 +380,8 @@ def _bracket(interval: Sequence[float], decimals: int) -> str:
 
 
 def _group_node(tree: dict, group: str) -> dict | None:
-    return tree["overall"] if group == "overall" else tree["per_task"].get(group)
+    """A comparison's node for `group` ("overall" or a task; relative_improvements' layout)."""
+    return tree.get(group)
 
 
 def format_improvements(improv: dict, horizons: Sequence[int], intervals: dict | None = None,

@@ -10,14 +10,18 @@ from clothsim.template import grid_template
 from dataset.windows import K_HIST
 from models.graph import MeshGraph
 from pipeline.evaluate import (
+    MethodSpec,
     evaluate_methods,
     format_table,
     improvements,
+    method_rows,
     method_specs,
     operating_points,
+    rollout_errors,
     table_markdown,
     write_results,
 )
+from pipeline.evaluate import sampling_seeds as seeds_for
 from pipeline.evaluation_config import EvalConfig
 from pipeline.predictors import OraclePredictor
 
@@ -107,3 +111,75 @@ def test_write_results_json_and_markdown(tmp_path):
         assert f"## {task}" in text
     per_task = np.mean([scores["GNN-Only"]["per_task"][t]["global_mse"]["10"] for t in TASKS])
     assert per_task == pytest.approx(scores["GNN-Only"]["overall"]["global_mse"]["10"])  # 2 episodes per task
+
+
+class SampledOracle(NoisyOracle):
+    """Ground truth plus noise drawn from torch's generator: a generative row, whose error depends on the seed."""
+
+    def predict(self, batch):
+        out = self.oracle.predict(batch)
+        free = (~batch["grasp_mask"])[:, None, :, None]
+        return torch.where(free, out + self.offset * torch.randn_like(out), out)
+
+
+def _rows(graph, episodes, sampling_seeds):
+    specs = [MethodSpec("DiT-DDPM", "ddpm"), MethodSpec("GNN-Only", "gnn", 0.0, 0.0),
+             MethodSpec("MeshPriorDiT-Balanced", "meshpriordit", 0.5, 0.8),
+             MethodSpec("MeshPriorDiT-MinMSE", "meshpriordit", 1.0, 0.8)]
+    preds = {"DiT-DDPM": SampledOracle(episodes, 0.004), "GNN-Only": NoisyOracle(episodes, 0.002),
+             "MeshPriorDiT-Balanced": SampledOracle(episodes, 0.001),
+             "MeshPriorDiT-MinMSE": NoisyOracle(episodes, 0.001)}
+    seeds = seeds_for(specs, sampling_seeds)
+    errors = rollout_errors(preds, episodes, graph, (5, 10), TASKS, 4, seeds, progress=False)
+    return preds, method_rows(specs, errors, seeds, (5, 10), TASKS, bootstrap_seed=0)
+
+
+def test_per_episode_errors_average_to_the_reported_values_exactly():
+    graph, episodes = make_run(E=12, T=K_HIST + 10)
+    episodes["task"] = torch.arange(12) % 3
+    preds, rows = _rows(graph, episodes, [0])
+    # One sampling seed: the rows are the single-seed evaluation's, bit for bit.
+    plain = evaluate_methods(preds, episodes, graph, (5, 10), TASKS, batch_size=4, seed=0, progress=False)
+    tasks = np.array(rows["episode_tasks"])
+    assert list(tasks) == [TASKS[t] for t in episodes["task"].tolist()]
+    for label, row in rows["methods"].items():
+        assert row["metrics"] == plain[label]
+        for m in ("global_mse", "edge_mse"):
+            for h in ("5", "10"):
+                values = np.array(row["per_episode"][m][h])
+                assert np.mean(values) == row["metrics"]["overall"][m][h]
+                lo, hi = row["intervals"]["overall"][m][h]
+                assert lo <= row["metrics"]["overall"][m][h] <= hi
+                for task in TASKS:
+                    assert np.mean(values[tasks == task]) == row["metrics"]["per_task"][task][m][h]
+    assert rows["methods"]["DiT-DDPM"]["sampling_seeds"] == [0] and "sampling_seeds" not in rows["methods"]["GNN-Only"]
+    # Balanced 10x below GNN-Only in MSE on every episode: the reduction's interval excludes zero; Balanced and
+    # MinMSE (the same expected error, one of them random) are within noise.
+    lo, hi = rows["relative_improvement_intervals"]["MeshPriorDiT-Balanced vs GNN-Only"]["overall"]["global_mse"]["10"]
+    assert 0 < lo <= rows["relative_improvements"]["MeshPriorDiT-Balanced vs GNN-Only"]["overall"]["global_mse"]["10"] <= hi
+    diff = rows["operating_point_difference"]
+    assert diff["first"] == "MeshPriorDiT-Balanced" and diff["overall"]["global_mse"]["10"]["within_noise"]
+
+
+def test_two_sampling_seeds_report_their_mean_and_spread():
+    graph, episodes = make_run(E=12, T=K_HIST + 10)
+    episodes["task"] = torch.arange(12) % 3
+    _, one = _rows(graph, episodes, [0])
+    _, two = _rows(graph, episodes, [0, 1])
+    ddpm, gnn = two["methods"]["DiT-DDPM"], two["methods"]["GNN-Only"]
+    assert ddpm["sampling_seeds"] == [0, 1] and "per_seed" not in gnn
+    assert gnn["metrics"] == one["methods"]["GNN-Only"]["metrics"]  # deterministic rows: rolled out once, unchanged
+    assert ddpm["per_seed"]["0"]["overall"] == {k: one["methods"]["DiT-DDPM"]["metrics"]["overall"][k]
+                                                for k in ("global_mse", "edge_mse")}
+    a, b = (ddpm["per_seed"][s]["overall"]["global_mse"]["10"] for s in ("0", "1"))
+    assert a != b
+    assert ddpm["metrics"]["overall"]["global_mse"]["10"] == pytest.approx((a + b) / 2, rel=1e-12)
+    assert ddpm["seed_spread"]["overall"]["global_mse"]["10"] == pytest.approx(abs(a - b))
+    assert np.mean(ddpm["per_episode"]["global_mse"]["10"]) == ddpm["metrics"]["overall"]["global_mse"]["10"]
+    results = {"split": "test", "horizons": [5, 10], "episodes": 12, "task_names": list(TASKS), **two}
+    text = table_markdown(results)
+    assert "## Sampling seeds" in text and "| DiT-DDPM (0, 1) |" in text
+    assert "## Within noise" in text and "MeshPriorDiT-Balanced vs GNN-Only, diagonal-fold" in text
+    row = next(line for line in text.splitlines() if line.startswith("| GNN-Only |"))
+    lo, hi = gnn["intervals"]["overall"]["global_mse"]["5"]
+    assert f"[{lo / 1e-5:.3f}, {hi / 1e-5:.3f}]" in row  # "value [lo, hi]"

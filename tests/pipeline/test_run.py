@@ -334,3 +334,39 @@ def test_mpd_run_simulates_a_damaged_raw_shard_again_and_keeps_the_rest(tiny_run
     assert (run_dir / "checkpoints" / "prior" / "last.pt").read_bytes() == prior
     err = capsys.readouterr().err
     assert "skip split" in err and "skip train prior" in err
+
+
+@pytest.mark.slow
+def test_weights_trained_on_another_split_are_evaluated_out_of_sample_only_when_asked(tiny_run, tmp_path):
+    import shutil
+
+    from dataset.split import split
+    from pipeline.config import load_config
+    from pipeline.fingerprint import split_key
+    from pipeline.stages import checkpoint_problems
+
+    run_dir = _copy_run(tiny_run, tmp_path)
+    splits = run_dir / "data" / "splits"
+    trained_on = split_key(splits)
+    shutil.rmtree(splits)  # the same weights, another split of the data (another seed)
+    split(run_dir / "data" / "raw", splits, fractions=(0.5, 0.25, 0.25), stride=4, seed=1, progress=False)
+    evaluate = dict(horizon=10, split="test", config="smoke", run_dir=run_dir, device="cpu")
+    with pytest.raises(ValueError, match="trained on another split of the data"):
+        run_module.evaluate_command(overrides=TINY, **evaluate)
+    with pytest.raises(ValueError, match="prior.hidden: 16 in the config"):  # another model: refused all the same
+        run_module.evaluate_command(overrides=[*TINY, "prior.hidden=16"], out_of_sample=True, **evaluate)
+    md = run_module.evaluate_command(overrides=TINY, out_of_sample=True, **evaluate)
+    results = json.loads((run_dir / "results" / "evaluation_test.json").read_text())
+    assert results["out_of_sample"] is True
+    data = results["data"]
+    assert data["evaluated_on"]["split"] == split_key(splits) != trained_on and data["evaluated_on"]["split_seed"] == 1
+    assert {kind: t["split"] for kind, t in data["trained_on"].items()} == dict.fromkeys(("ddpm", "prior", "residual"),
+                                                                                        trained_on)
+    assert "Out-of-sample evaluation" in md.read_text() and trained_on[:12] in md.read_text()
+    row = results["methods"]["GNN-Only"]
+    assert len(row["per_episode"]["global_mse"]["10"]) == results["episodes"] == len(results["episode_tasks"])
+    # Training and `mpd run` still refuse the weights for this data.
+    cfg = load_config("smoke", [*TINY, "split.seed=1"])
+    assert any("trained on another split" in p for p in checkpoint_problems(run_dir, "prior", cfg))
+    with pytest.raises(ValueError, match="stage 'train prior': .*trained on another split"):
+        run_all("smoke", [*TINY, "split.seed=1"], run_dir, "cpu")
