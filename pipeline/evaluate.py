@@ -4,6 +4,13 @@ Writes `<run>/results/evaluation_<split>.json` (unrounded metrics, per-step curv
 and `<run>/results/table1_<split>.md` at the config's longest horizon, `..._<split>_h<H>.*` at any other (so an
 evaluation at another horizon never replaces the one the report reads). MeshPriorDiT is evaluated at the Balanced and MinMSE operating points chosen by
 the validation sweep (`results/sweep.json`) when one exists, else at the config's defaults (recorded as such).
+
+Every row keeps its per-episode errors (aligned with `episode_ids` and `episode_tasks`) and the 95 % bootstrap
+intervals over episodes of each value (pipeline.bootstrap); each relative reduction has a paired interval, and where
+the interval of Balanced - MinMSE includes zero the table says the two are within noise. Generative rows are rolled
+out once per `eval.sampling_seeds` seed and report the mean and the spread. The results also say which split each
+checkpoint was trained on and which it is evaluated on (`out_of_sample` when they differ: `mpd evaluate
+--out-of-sample`).
 """
 
 from __future__ import annotations
@@ -48,6 +55,12 @@ METRIC_DEFINITIONS = {
     "edge_mse": "h-step Edge-strain MSE = mean over material edges and steps 1..h of the squared difference between "
                 "predicted and ground-truth strain (|q_i - q_j| - |u_i - u_j|) / |u_i - u_j|, then averaged over "
                 "episodes; reported in units of 1e-3.",
+    "per_episode": "methods.<row>.per_episode.<metric>.<h>: the row's h-step error of each evaluated episode, in the "
+                   "order of episode_ids / episode_tasks (averaged over the row's sampling seeds); their mean (numpy) "
+                   "over a group's episodes is the group's value.",
+    "intervals": "methods.<row>.intervals and relative_improvement_intervals: 95 % percentile bootstrap intervals "
+                 "[lo, hi] over episodes (see `bootstrap`); a reduction's interval is paired over the same episodes.",
+    "seed_spread": "methods.<row>.seed_spread: max - min over the row's sampling seeds of each value (per_seed).",
 }
 # Table 1 order; keys of `methods` in the results JSON.
 METHOD_ORDER = ("DiT-DDPM", "GNN-Only", "MeshPriorDiT-Balanced", "MeshPriorDiT-MinMSE", "Hold-still",
@@ -502,6 +515,7 @@ def write_results(results_dir: Path, results: dict, default_horizon: int | None 
     results_dir = Path(results_dir)
     results_dir.mkdir(parents=True, exist_ok=True)
     json_path, md_path = result_paths(results_dir, results["split"], max(results["horizons"]), default_horizon)
+    text = table_markdown(results)  # before either file: a table that cannot be drawn leaves no JSON to skip on
     write_json_atomic(json_path, results)
-    write_text_atomic(md_path, table_markdown(results))
+    write_text_atomic(md_path, text)
     return json_path, md_path

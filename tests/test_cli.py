@@ -31,6 +31,7 @@ def _error_lines(result) -> list[str]:
     (["evaluate", "--split", "train"], "val or test"),
     (["sweep", "--split", "test"], "never on test"),
     (["evaluate", "--set", "eval.horizons=[15, 5]"], "eval.horizons"),
+    (["evaluate", "--out-of-sample", "--set", "eval.sampling_seeds=[1, 1]"], "eval.sampling_seeds must be distinct"),
     (["rollout", "--model", "transformer"], "unknown model"),
     (["rollout", "--model", "gnn", "--gamma", "0.5"], "meshpriordit only"),
     (["evaluate", "--device", "cuda"], "CUDA is not available"),
