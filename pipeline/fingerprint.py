@@ -175,7 +175,8 @@ def checkpoint_mismatches(ckpt: dict, path: Path, kind: str, inputs: dict[str, s
         return [f"{path} records no fingerprint of the data it was trained on (an older checkpoint)"]
     reasons = []
     if recorded.get("split") != inputs["split"] and not out_of_sample:
-        reasons.append(f"{path} was trained on another split of the data than this run's data/splits")
+        reasons.append(f"{path} was trained on another split of the data than this run's data/splits (`mpd evaluate "
+                       f"--out-of-sample` evaluates it on them)")
     if kind == "residual" and recorded.get("prior") != inputs.get("prior"):
         reasons.append(f"{path} was trained on another prior (sha256 {_show(recorded.get('prior'))}) than the "
                        f"run's checkpoints/prior/last.pt ({_show(inputs.get('prior'))})")
