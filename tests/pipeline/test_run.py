@@ -365,6 +365,8 @@ def test_weights_trained_on_another_split_are_evaluated_out_of_sample_only_when_
     assert "Out-of-sample evaluation" in md.read_text() and trained_on[:12] in md.read_text()
     row = results["methods"]["GNN-Only"]
     assert len(row["per_episode"]["global_mse"]["10"]) == results["episodes"] == len(results["episode_tasks"])
+    report = run_module.report_command("smoke", TINY, run_dir, "cpu")  # its figures roll the same weights out
+    assert "**Out-of-sample evaluation**" in report.read_text()
     # Training and `mpd run` still refuse the weights for this data.
     cfg = load_config("smoke", [*TINY, "split.seed=1"])
     assert any("trained on another split" in p for p in checkpoint_problems(run_dir, "prior", cfg))
