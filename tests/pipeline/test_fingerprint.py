@@ -84,3 +84,13 @@ def test_a_removed_setting_recorded_with_todays_behaviour_is_no_difference():
     assert differences(ddpm, {**ddpm, "ddpm.target_scale": "fixed"}, "ckpt") == []  # what published weights record
     assert differences(ddpm, {**ddpm, "ddpm.target_scale": "fitted"}, "ckpt") == [
         "ddpm.target_scale: fixed in the config, fitted in ckpt"]                    # weights of a removed option
+
+
+def test_an_evaluation_made_before_sampling_seeds_existed_matches_the_default():
+    from pipeline.fingerprint import eval_settings
+
+    ours = eval_settings(config_to_dict(load_config("smoke")), "evaluate")
+    before = {k: v for k, v in ours.items() if k != "eval.sampling_seeds"}
+    assert ours["eval.sampling_seeds"] == [] and differences(ours, before, "x") == []
+    two = eval_settings(config_to_dict(load_config("smoke", ["eval.sampling_seeds=[0, 1]"])), "evaluate")
+    assert differences(two, before, "x") == ["eval.sampling_seeds: [0, 1] in the config, [] in x"]
