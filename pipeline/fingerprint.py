@@ -24,7 +24,7 @@ LATER_SETTINGS: dict[str, Any] = {"prior.grasp_context": False, "residual.predic
                                   "residual.tau_sampling": "uniform", "residual.tau_logit_mean": 0.0,
                                   "residual.tau_logit_std": 1.0, "ddpm.prediction": "epsilon",
                                   "train_prior.init_from": "", "train_residual.init_from": "",
-                                  "train_ddpm.init_from": ""}
+                                  "train_ddpm.init_from": "", "eval.sampling_seeds": []}
 # Settings removed from the config, with the value whose behaviour is now the only one: an artifact that records
 # that value is compared as one that records nothing; any other value it records is a difference.
 REMOVED_SETTINGS: dict[str, Any] = {key: kept for key, (kept, _) in REMOVED_KEYS.items()}

@@ -89,15 +89,17 @@ def train_settings(config: dict, kind: str) -> dict[str, Any]:
 
 
 def checkpoint_mismatches(ckpt: dict, path: Path, kind: str, inputs: dict[str, str],
-                          config: dict | None = None) -> list[str]:
+                          config: dict | None = None, out_of_sample: bool = False) -> list[str]:
     """Why a `kind` checkpoint does not belong to a run whose inputs are `inputs` (the split's key, for the
-    residual the prior file's sha256) and, when `config` is given, whose settings are this config's."""
+    residual the prior file's sha256) and, when `config` is given, whose settings are this config's.
+    `out_of_sample` (an evaluation of weights on data they were not trained on) accepts another split."""
     recorded = ckpt.get("inputs")
     if not isinstance(recorded, dict):
         return [f"{path} records no fingerprint of the data it was trained on (an older checkpoint)"]
     reasons = []
-    if recorded.get("split") != inputs["split"]:
-        reasons.append(f"{path} was trained on another split of the data than this run's data/splits")
+    if recorded.get("split") != inputs["split"] and not out_of_sample:
+        reasons.append(f"{path} was trained on another split of the data than this run's data/splits (`mpd evaluate "
+                       f"--out-of-sample` evaluates it on them)")
     if kind == "residual" and recorded.get("prior") != inputs.get("prior"):
         reasons.append(f"{path} was trained on another prior (sha256 {shown(recorded.get('prior'))}) than the "
                        f"run's checkpoints/prior/last.pt ({shown(inputs.get('prior'))})")
@@ -117,9 +119,9 @@ def model_mismatches(ckpt: dict, path: Path, kind: str, config: dict) -> list[st
 
 
 def check_checkpoint_inputs(ckpt: dict, path: Path, kind: str, inputs: dict[str, str],
-                            config: dict | None = None) -> None:
+                            config: dict | None = None, out_of_sample: bool = False) -> None:
     """ValueError (one line) naming every `checkpoint_mismatches` reason."""
-    reasons = checkpoint_mismatches(ckpt, path, kind, inputs, config)
+    reasons = checkpoint_mismatches(ckpt, path, kind, inputs, config, out_of_sample)
     if reasons:
         raise ValueError(f"{'; '.join(reasons)}: use the config it was trained with, or retrain it "
                          f"(`mpd train {kind} --force`)")
@@ -149,24 +151,27 @@ def stage_inputs(run_dir: str | Path, kind: str) -> dict[str, str]:
 
 
 def load_trained(run_dir: str | Path, kind: str, device: str | torch.device = "cpu", ema: bool = True,
-                 graph: MeshGraph | None = None, config: ExperimentConfig | None = None) -> nn.Module:
+                 graph: MeshGraph | None = None, config: ExperimentConfig | None = None,
+                 out_of_sample: bool = False) -> nn.Module:
     """The trained `kind` model of a run in eval mode (EMA weights when kept and `ema`), built from the config
     stored in its checkpoint. Refuses a checkpoint of another kind, of another template or split than the run's, a
-    residual trained on another prior than the run's, and (given `config`) one trained with other settings."""
+    residual trained on another prior than the run's, and (given `config`) one trained with other settings;
+    `out_of_sample` (evaluating weights on data they were not trained on) accepts another split."""
     run_dir = Path(run_dir)
     if graph is None:
         graph = MeshGraph.from_template(load_split_template(splits_dir(run_dir)), device)
-    ckpt, path = load_run_checkpoint(run_dir, kind, graph, config)
+    ckpt, path = load_run_checkpoint(run_dir, kind, graph, config, out_of_sample)
     return model_from_checkpoint(ckpt, path, kind, graph, device, ema)
 
 
-def load_run_checkpoint(run_dir: Path, kind: str, graph: MeshGraph,
-                        config: ExperimentConfig | None = None) -> tuple[dict, Path]:
+def load_run_checkpoint(run_dir: Path, kind: str, graph: MeshGraph, config: ExperimentConfig | None = None,
+                        out_of_sample: bool = False) -> tuple[dict, Path]:
     """A run's `kind` checkpoint, loaded and checked as `load_trained` checks it, with its path."""
     path = checkpoint_path(run_dir, kind)
     ckpt = load_model_checkpoint(path, kind, graph.template_hash)
     inputs = stage_inputs(run_dir, kind)
-    check_checkpoint_inputs(ckpt, path, kind, inputs, None if config is None else config_to_dict(config))
+    check_checkpoint_inputs(ckpt, path, kind, inputs, None if config is None else config_to_dict(config),
+                            out_of_sample)
     return ckpt, path
 
 
