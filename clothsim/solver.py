@@ -453,14 +453,22 @@ class ClothSolver:
 
     # --------------------------------------------------------------------------------------------
 
-    def reset(self, positions: np.ndarray, grasp_mask: np.ndarray) -> None:
-        """positions (B, N, 3) float32 at rest; grasp_mask (B, N) bool."""
+    def reset(self, positions: np.ndarray, grasp_mask: np.ndarray, velocities: np.ndarray | None = None) -> None:
+        """positions (B, N, 3) float32 m; grasp_mask (B, N) bool; velocities (B, N, 3) m/s, None: at rest.
+
+        With the positions and `velocities()` of a running solver this starts a batch from that mid-episode state
+        (what a planner's candidates branch from): the rest of the solver's state is derived from those two, the
+        contact lists rebuilt before the first step, and the pinch's tether bounds recomputed (it only translates
+        after the grasp, so they are the episode start's within float rounding, which their margin covers)."""
         b, n = self.batch, self.num_vertices
         positions = np.asarray(positions, np.float32).reshape(b * n, 3)
         mask = np.asarray(grasp_mask, bool).reshape(b, n)
         inv_mass = np.where(mask, 0.0, self.vertex_inv_mass[None, :]).astype(np.float32).ravel()
         self.x.assign(positions)
-        self.v.zero_()
+        if velocities is None:
+            self.v.zero_()
+        else:
+            self.v.assign(np.asarray(velocities, np.float32).reshape(b * n, 3))
         self.inv_mass.assign(inv_mass)
         self.candidate_overflow.zero_()
         self.stale.fill_(1)
@@ -686,3 +694,7 @@ class ClothSolver:
 
     def positions(self) -> np.ndarray:
         return self.x.numpy().reshape(self.batch, self.num_vertices, 3).copy()  # numpy() aliases CPU memory
+
+    def velocities(self) -> np.ndarray:
+        """(B, N, 3) m/s at the end of the last control step (the settle iterations move positions only)."""
+        return self.v.numpy().reshape(self.batch, self.num_vertices, 3).copy()
