@@ -427,6 +427,41 @@ def report_cmd(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | No
     typer.echo(f"wrote {path}")
 
 
+@app.command("plan")
+@user_errors
+def plan_cmd(
+    model: list[str] | None = typer.Option(None, "--model", help="Dynamics to plan with: sim | gnn | meshpriordit | "
+                                           "ddpm (repeat or comma-separate; default: sim and every trained model)."),
+    goals: int = typer.Option(2, help="Held-out goal episodes per task."),
+    split: str = typer.Option("test", help="val | test: where the goal episodes come from."),
+    candidates: int = typer.Option(64, help="Action sequences per CEM iteration (one batch)."),
+    iterations: int = typer.Option(3, help="CEM iterations per planning step."),
+    elites: int = typer.Option(8, help="Cheapest candidates each CEM refit uses."),
+    horizon_windows: int = typer.Option(2, help="Windows of 5 steps each candidate sequence spans."),
+    seed: int = typer.Option(0, help="Sampling seed (candidates and the models' sampling)."),
+    chamfer_weight: float = typer.Option(1.0, help="Objective: mean vertex distance + this x Chamfer distance."),
+    threshold: float = typer.Option(0.02, help="Success: final mean vertex distance below this (m)."),
+    gamma: float | None = typer.Option(None, help="Residual gain (meshpriordit; default: the Balanced point)."),
+    lam: float | None = typer.Option(None, "--lambda", help="Jacobi smoothing (meshpriordit; default: Balanced)."),
+    nfe: int | None = typer.Option(None, help="Residual DiT sampling steps (default: eval.residual_steps)."),
+    sampler: str = typer.Option("heun", help="Residual DiT ODE solver: heun | euler."),
+    out: Path | None = typer.Option(None, help="Output directory (default <run>/results/planning)."),
+    config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN,
+    device: str | None = typer.Option(None, help="cpu | cuda (default: the config's)."),
+):
+    """Fold cloth by model-predictive control (CEM over 5-step windows) towards held-out episodes' final states;
+    each chosen window runs in clothsim. Writes plan_<split>.json and a table per task (plan_<split>.md)."""
+    from pipeline.planning import PlanConfig, plan_command
+
+    methods = [m for item in model for m in item.split(",") if m] if model else None
+    plan_config = PlanConfig(candidates=candidates, iterations=iterations, elites=elites,
+                             horizon_windows=horizon_windows, seed=seed, chamfer_weight=chamfer_weight,
+                             success_threshold=threshold)
+    json_path, md_path = plan_command(config, set_, run_dir, methods, goals, split, plan_config, gamma, lam, nfe,
+                                      sampler, out, device)
+    typer.echo(f"wrote {json_path} and {md_path}")
+
+
 @app.command("run")
 @user_errors
 def run_cmd(config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN,
