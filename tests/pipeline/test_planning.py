@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 import pytest
+from test_run import TINY  # the tiny smoke settings test_run trains with
 from typer.testing import CliRunner
 
 from clothsim import SimConfig, grid_template, simulate
@@ -23,7 +24,6 @@ from pipeline.planning import (
     start_env,
 )
 from pipeline.predictors import KinematicPredictor
-from test_run import TINY  # the tiny smoke settings test_run trains with
 
 TEMPLATE = grid_template(10, 10, 0.0278)
 CONFIG = SimConfig(episode_frames=18, grasp_radius=0.03, max_strain=1.5)  # 3 observed frames + 3 windows
