@@ -445,12 +445,17 @@ def plan_cmd(
     lam: float | None = typer.Option(None, "--lambda", help="Jacobi smoothing (meshpriordit; default: Balanced)."),
     nfe: int | None = typer.Option(None, help="Residual DiT sampling steps (default: eval.residual_steps)."),
     sampler: str = typer.Option("heun", help="Residual DiT ODE solver: heun | euler."),
+    ddpm_steps: int | None = typer.Option(None, help="DiT-DDPM sampling steps (default: eval.ddpm_steps)."),
+    checkpoints: Path | None = typer.Option(None, help="A folder of exported checkpoints (<kind>.pt, e.g. "
+                                            "results/cpu/checkpoints) instead of the run's; goals are then fresh "
+                                            "episodes past the config's dataset (needs --out)."),
     out: Path | None = typer.Option(None, help="Output directory (default <run>/results/planning)."),
     config: str = _CONFIG, set_: list[str] = _SET, run_dir: Path | None = _RUN,
     device: str | None = typer.Option(None, help="cpu | cuda (default: the config's)."),
 ):
     """Fold cloth by model-predictive control (CEM over 5-step windows) towards held-out episodes' final states;
-    each chosen window runs in clothsim. Writes plan_<split>.json and a table per task (plan_<split>.md)."""
+    each chosen window runs in clothsim. Writes plan_<split>.json (plan_heldout.json with --checkpoints) and a table
+    per task beside it (.md)."""
     from pipeline.planning import PlanConfig, plan_command
 
     methods = [m for item in model for m in item.split(",") if m] if model else None
@@ -458,7 +463,7 @@ def plan_cmd(
                              horizon_windows=horizon_windows, seed=seed, chamfer_weight=chamfer_weight,
                              success_threshold=threshold)
     json_path, md_path = plan_command(config, set_, run_dir, methods, goals, split, plan_config, gamma, lam, nfe,
-                                      sampler, out, device)
+                                      sampler, out, device, checkpoints, ddpm_steps)
     typer.echo(f"wrote {json_path} and {md_path}")
 
 

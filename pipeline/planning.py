@@ -445,76 +445,162 @@ def write_outputs(out_dir: Path, stem: str, record: dict, table: str) -> tuple[P
 #                                      `mpd plan`
 # ------------------------------------------------------------------------------------------------
 
+class PublishedModels:
+    """Exported checkpoints in one folder (results/<config>/checkpoints/<kind>.pt, the published weights): each
+    loaded once, refused when of another kind or template. There is no run directory to check their training data
+    against, so goals come from episodes the dataset never held (`heldout_goals`)."""
+
+    def __init__(self, folder: Path, graph, device):
+        self.folder, self.graph, self.device = Path(folder), graph, device
+        self._models: dict = {}
+
+    def path(self, kind: str) -> Path:
+        return self.folder / f"{kind}.pt"
+
+    def get(self, kind: str):
+        from pipeline.checkpoint import load_model_checkpoint
+        from pipeline.stages import model_from_checkpoint
+
+        if kind not in self._models:
+            path = self.path(kind)
+            if not path.is_file():
+                raise FileNotFoundError(f"no {kind} checkpoint at {path}")
+            ckpt = load_model_checkpoint(path, kind, self.graph.template_hash)
+            self._models[kind] = model_from_checkpoint(ckpt, path, kind, self.graph, self.device)
+        return self._models[kind]
+
+
+def heldout_goals(template, sim_config, seed: int, first_id: int, per_task: int) -> list[Goal]:
+    """`per_task` valid scripted episodes of each task with ids from `first_id` on (past the dataset's last id, so
+    no model trained on it), simulated by clothsim as dataset generation simulates them."""
+    from clothsim import simulate
+    from clothsim.tasks import TASK_NAMES
+
+    goals: list[Goal] = []
+    for task in range(len(TASK_NAMES)):
+        ids = first_id + len(TASK_NAMES) * np.arange(2 * per_task) + task  # twice as many: rejects are skipped
+        batch = simulate(ids, seed, template, sim_config, tasks=task)
+        rows = np.flatnonzero(batch.valid)[:per_task]
+        goals += [Goal(int(batch.episode_id[r]), task, batch.positions[r], batch.actions[r], batch.grasp_mask[r])
+                  for r in rows]
+    return goals
+
+
+def split_goals(ctx, split: str, per_task: int) -> list[Goal]:
+    """`per_task` episodes of each task of a run's split (task-balanced, in split order)."""
+    from clothsim.tasks import TASK_NAMES
+    from pipeline.rollout import select_episodes
+
+    rows = select_episodes(ctx.split_tasks(split), per_task * len(TASK_NAMES), len(TASK_NAMES))
+    episodes = {k: v.cpu().numpy() for k, v in ctx.episodes(split, rows=rows).items()}
+    return [Goal(int(episodes["episode"][i]), int(episodes["task"][i]), episodes["positions"][i],
+                 episodes["actions"][i], episodes["grasp_mask"][i].astype(bool)) for i in range(len(rows))]
+
+
 def plan_command(config: str, overrides: list[str], run_dir: Path | None, methods: Sequence[str] | None,
                  goals_per_task: int, split: str, plan_config: PlanConfig, gamma: float | None, lam: float | None,
-                 nfe: int | None, sampler: str, out: Path | None, device: str | None) -> tuple[Path, Path]:
-    """Plan towards the final states of `goals_per_task` held-out episodes per task of a run's split with each of
-    `methods` (default: `sim` and every learned model the run has checkpoints for); write JSON and markdown."""
+                 nfe: int | None, sampler: str, out: Path | None, device: str | None,
+                 checkpoints: Path | None = None, ddpm_steps: int | None = None) -> tuple[Path, Path]:
+    """Plan towards `goals_per_task` held-out goals per task with each of `methods` (default: `sim` and every learned
+    model there are checkpoints for); write JSON and markdown. Goals and models come from a run directory (its split,
+    its checkpoints) or, with `checkpoints`, from that folder of exported checkpoints and fresh episodes past the
+    config's dataset (`heldout_goals`)."""
     from clothsim.tasks import TASK_NAMES
     from models.flow import SOLVERS
-    from pipeline.context import open_run, require_checkpoints, trained_kinds
+    from models.graph import MeshGraph
+    from pipeline.config import load_config, make_template
+    from pipeline.context import open_run, require_checkpoints, resolve_device, trained_kinds
     from pipeline.evaluate import operating_points
     from pipeline.outputs import check_output_dir
-    from pipeline.predictors import MeshPriorDiTPredictor, build_predictor
-    from pipeline.rollout import select_episodes
+    from pipeline.predictors import REQUIRED_CHECKPOINTS, MeshPriorDiTPredictor, build_predictor
 
     plan_config.validate()
     if goals_per_task < 1:
         raise ValueError(f"--goals must be >= 1 per task, got {goals_per_task}")
     if sampler not in SOLVERS:
         raise ValueError(f"unknown --sampler {sampler!r}; choose one of {', '.join(SOLVERS)}")
-    if nfe is not None and nfe < 1:
-        raise ValueError(f"--nfe must be >= 1, got {nfe}")
-    ctx = open_run(config, overrides, run_dir, device)
-    out = check_output_dir(ctx.results_dir / "planning" if out is None else out, "--out")
-    kinds = trained_kinds(ctx.run_dir)
+    for flag, value in (("--nfe", nfe), ("--ddpm-steps", ddpm_steps)):
+        if value is not None and value < 1:
+            raise ValueError(f"{flag} must be >= 1, got {value}")
+    if checkpoints is None:
+        ctx = open_run(config, overrides, run_dir, device)
+        cfg, dev, template, graph, results_dir = ctx.cfg, ctx.device, ctx.template, None, ctx.results_dir
+        kinds, models = trained_kinds(ctx.run_dir), ctx.models
+        provenance = ctx.provenance()
+        out = check_output_dir(results_dir / "planning" if out is None else out, "--out")
+    else:
+        checkpoints = Path(checkpoints)
+        if not checkpoints.is_dir():
+            raise FileNotFoundError(f"--checkpoints {checkpoints} is not a directory")
+        if out is None:
+            raise ValueError("--out is needed with --checkpoints (there is no run directory to write into)")
+        out = check_output_dir(out, "--out")
+        cfg = load_config(config, list(overrides))
+        cfg.eval.validate()
+        dev = resolve_device(device, cfg)
+        template = make_template(cfg.template)
+        graph = MeshGraph.from_template(template, dev)
+        models = PublishedModels(checkpoints, graph, dev)
+        kinds = {k for k in ("prior", "residual", "ddpm") if models.path(k).is_file()}
+        results_dir = checkpoints.parent  # where the published sweep.json sits beside them
+        provenance = {"config_name": cfg.name, "seed": cfg.seed, "checkpoints": str(checkpoints),
+                      "device": str(dev), "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
     if methods is None:
-        methods = ["sim"] + [m for m, need in (("gnn", "prior"), ("meshpriordit", "residual"), ("ddpm", "ddpm"))
-                             if need in kinds and (m != "meshpriordit" or "prior" in kinds)]
+        methods = ["sim"] + [m for m in ("gnn", "meshpriordit", "ddpm") if set(REQUIRED_CHECKPOINTS[m]) <= kinds]
     for name in methods:
         if name not in PLAN_DYNAMICS:
             raise ValueError(f"unknown dynamics {name!r}; choose from {', '.join(PLAN_DYNAMICS)}")
-        if name != "sim":
+        if name == "sim":
+            continue
+        if checkpoints is None:
             require_checkpoints(ctx.run_dir, name)
+        elif not set(REQUIRED_CHECKPOINTS[name]) <= kinds:
+            raise FileNotFoundError(f"dynamics {name!r} needs {' and '.join(REQUIRED_CHECKPOINTS[name])} checkpoints "
+                                    f"in {checkpoints}")
     if "meshpriordit" in methods:
-        points = operating_points(ctx.results_dir, ctx.cfg.eval)["balanced"]
+        points = operating_points(results_dir, cfg.eval)["balanced"]
         gamma = points["gamma"] if gamma is None else gamma
         lam = points["lambda"] if lam is None else lam
-    nfe = ctx.cfg.eval.residual_steps if nfe is None else nfe
+    nfe = cfg.eval.residual_steps if nfe is None else nfe
+    ddpm_steps = cfg.eval.ddpm_steps if ddpm_steps is None else ddpm_steps
 
-    template, sim_config, graph = ctx.template, ctx.cfg.sim, None
+    sim_config = cfg.sim
     factories: dict[str, Callable[[], Dynamics]] = {}
     for name in methods:
         if name == "sim":
             factories[name] = lambda: SimDynamics(template, sim_config, plan_config.candidates)
             continue
-        graph = ctx.graph
+        graph = ctx.graph if checkpoints is None else graph
         if name == "meshpriordit":
-            predictor = MeshPriorDiTPredictor(ctx.models.get("prior"), ctx.models.get("residual"), graph, gamma, lam,
-                                              nfe, sampler)
+            predictor = MeshPriorDiTPredictor(models.get("prior"), models.get("residual"), graph, gamma, lam, nfe,
+                                              sampler)
         else:
-            predictor = build_predictor(name, ctx.models, graph, ddpm_steps=ctx.cfg.eval.ddpm_steps)
-        factories[name] = lambda predictor=predictor: ModelDynamics(predictor, ctx.device)
+            predictor = build_predictor(name, models, graph, ddpm_steps=ddpm_steps)
+        factories[name] = lambda predictor=predictor: ModelDynamics(predictor, dev)
 
-    rows = select_episodes(ctx.split_tasks(split), goals_per_task * len(TASK_NAMES), len(TASK_NAMES))
-    episodes = {k: v.cpu().numpy() for k, v in ctx.episodes(split, rows=rows).items()}
+    if checkpoints is None:
+        goal_list, goal_source = split_goals(ctx, split, goals_per_task), f"the run's {split} split"
+    else:
+        first = cfg.generate.episodes
+        goal_list = heldout_goals(template, sim_config, cfg.generate.seed, first, goals_per_task)
+        goal_source = f"episodes {first}+ of seed {cfg.generate.seed} (past the {first}-episode dataset)"
     bounds = scripted_action_bounds(template, sim_config)
     goals = []
-    for i in range(len(rows)):
-        goal = Goal(int(episodes["episode"][i]), int(episodes["task"][i]), episodes["positions"][i],
-                    episodes["actions"][i], episodes["grasp_mask"][i].astype(bool))
-        scores = run_goal(goal, template, sim_config, factories, bounds, plan_config, ctx.device)
+    for goal in goal_list:
+        scores = run_goal(goal, template, sim_config, factories, bounds, plan_config, dev)
         goals.append({"episode_id": goal.episode_id, "task": TASK_NAMES[goal.task], "methods": scores})
     labels = {"replay": "replay (scripted actions)", "random": "random actions", "sim": "CEM + sim (oracle)",
-              "gnn": "CEM + GNN-Only", "ddpm": "CEM + DiT-DDPM",
+              "gnn": "CEM + GNN-Only", "ddpm": f"CEM + DiT-DDPM ({ddpm_steps} steps)",
               "meshpriordit": f"CEM + MeshPriorDiT (gamma={gamma}, lambda={lam}, NFE {nfe}, {sampler})"}
     summary = summarize(goals, TASK_NAMES)
-    record = {"split": split, "plan_config": asdict(plan_config), "success_threshold_m": plan_config.success_threshold,
+    record = {"goals_from": goal_source, "plan_config": asdict(plan_config),
+              "success_threshold_m": plan_config.success_threshold,
               "objective": f"mean vertex distance + {plan_config.chamfer_weight:g} x Chamfer distance (m) on each "
                            "candidate's last predicted frame",
               "units": "distances in metres, step_seconds in seconds (all candidates, all CEM iterations, one window)",
               "action_bounds": bounds.to_dict(), "methods": {m: labels[m] for m in (*BASELINES, *methods)},
               "meshpriordit": {"gamma": gamma, "lambda": lam, "nfe": nfe, "sampler": sampler}
-              if "meshpriordit" in methods else None,
-              "summary": summary, "goals": goals, **ctx.provenance()}
-    return write_outputs(out, f"plan_{split}", record, markdown_tables(summary, plan_config, labels))
+              if "meshpriordit" in methods else None, "ddpm_steps": ddpm_steps if "ddpm" in methods else None,
+              "summary": summary, "goals": goals, **provenance}
+    stem = f"plan_{split}" if checkpoints is None else "plan_heldout"
+    return write_outputs(out, stem, record, markdown_tables(summary, plan_config, labels))
