@@ -132,3 +132,21 @@ def test_mpd_plan_names_a_bad_model_in_one_line(tiny_trained, tmp_path):
                                       *[a for s in TINY for a in ("--set", s)], "--model", "oracle"])
     assert result.exit_code == 2
     assert result.output.count("error:") == 1 and "unknown dynamics 'oracle'" in result.output
+
+
+def test_mpd_plan_with_a_folder_of_exported_checkpoints_plans_towards_fresh_episodes(tiny_trained, tmp_path):
+    import shutil
+
+    from cli import app
+
+    folder = tmp_path / "checkpoints"  # the published layout: <kind>.pt
+    folder.mkdir()
+    shutil.copy(tiny_trained / "checkpoints" / "prior" / "last.pt", folder / "prior.pt")
+    args = ["plan", "-c", "smoke", *[a for s in TINY for a in ("--set", s)], "--checkpoints", str(folder),
+            "--goals", "1", "--candidates", "4", "--iterations", "1", "--elites", "2", "--out", str(tmp_path / "o")]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    record = json.loads((tmp_path / "o" / "plan_heldout.json").read_text())
+    assert set(record["methods"]) == {"replay", "random", "sim", "gnn"}
+    assert all(g["episode_id"] >= 9 for g in record["goals"])  # past the tiny config's 9-episode dataset
+    assert all(g["methods"]["replay"]["final_distance"] == 0.0 for g in record["goals"])
