@@ -48,6 +48,8 @@ MIN_STD_FRACTION = 0.02  # CEM's spread never collapses below this fraction of i
 
 @dataclass(frozen=True)
 class PlanConfig:
+    """The CEM's settings (`mpd plan`'s options) and the success threshold the report states."""
+
     candidates: int = 64           # action sequences per CEM iteration, evaluated as one batch
     iterations: int = 3            # CEM refits per planning step
     elites: int = 8                # cheapest candidates each refit uses
@@ -335,8 +337,9 @@ def start_env(template, sim_config, goal: Goal) -> ClothEnv:
 
 def random_actions(bounds: ActionBounds, goal: Goal, steps: int, rng: np.random.Generator) -> np.ndarray:
     """(steps, 3): one sequence drawn as the planner's first candidates are (zero mean, the initial spread),
-    projected into the action set."""
-    previous = goal.actions[K_HIST - 2]
+    projected into the action set from the last action the observed frames show (as the planner sees it)."""
+    m = goal.grasp_mask
+    previous = goal.positions[K_HIST - 1][m].mean(0) - goal.positions[K_HIST - 2][m].mean(0)
     samples = rng.standard_normal((1, steps, 3)) * (bounds.high - bounds.low) / 2
     height = float(goal.positions[K_HIST - 1][goal.grasp_mask, 1].mean())
     floor = float(goal.positions[0][goal.grasp_mask, 1].mean())
