@@ -203,15 +203,17 @@ class ModelDynamics:
 
 
 class SimDynamics:
-    """clothsim as the model (the oracle): the candidates are C copies of the real state, stepped in one batch."""
+    """clothsim as the model (the oracle): the candidates are C copies of the real state, stepped in one batch on
+    `device` (a GPU's schedule follows the CPU's within ~0.3 mm, results/sim-devices.md; the ground truth, ClothEnv,
+    stays on the CPU, bit-identical to the CPU-generated episodes)."""
 
-    def __init__(self, template, sim_config, candidates: int):
+    def __init__(self, template, sim_config, candidates: int, device: str = "cpu"):
         import warp as wp
 
         from clothsim.solver import ClothSolver
 
         self._wp = wp
-        self.solver = ClothSolver(template, sim_config, candidates)
+        self.solver = ClothSolver(template, sim_config, candidates, device)
 
     def predict(self, state: PlanState, actions: np.ndarray) -> torch.Tensor:
         if state.sim_state is None:
@@ -223,7 +225,8 @@ class SimDynamics:
         self.solver.reset(np.repeat(x, c, 0), np.repeat(state.grasp_mask[None], c, 0), np.repeat(v, c, 0))
         frames = []
         for t in range(actions.shape[1]):
-            self.solver.set_action(self._wp.array(actions[:, t].astype(np.float32), dtype=self._wp.vec3))
+            self.solver.set_action(self._wp.array(actions[:, t].astype(np.float32), dtype=self._wp.vec3,
+                                                  device=self.solver.device))
             self.solver.step()
             frames.append(self.solver.positions())
         return torch.from_numpy(np.stack(frames, 1))                              # (C, L, N, 3)
@@ -571,7 +574,8 @@ def plan_command(config: str, overrides: list[str], run_dir: Path | None, method
     factories: dict[str, Callable[[], Dynamics]] = {}
     for name in methods:
         if name == "sim":
-            factories[name] = lambda: SimDynamics(template, sim_config, plan_config.candidates)
+            sim_device = str(dev) if dev.type == "cuda" else "cpu"
+            factories[name] = lambda d=sim_device: SimDynamics(template, sim_config, plan_config.candidates, d)
             continue
         graph = ctx.graph if checkpoints is None else graph
         if name == "meshpriordit":
