@@ -465,7 +465,7 @@ class PublishedModels:
 
     def get(self, kind: str):
         from pipeline.checkpoint import load_model_checkpoint
-        from pipeline.stages import model_from_checkpoint
+        from pipeline.training_stages import model_from_checkpoint
 
         if kind not in self._models:
             path = self.path(kind)

@@ -96,7 +96,7 @@ def test_bad_plan_settings_are_named():
 
 @pytest.fixture(scope="module")
 def tiny_trained(tmp_path_factory):
-    from pipeline.chain import run_all
+    from pipeline.run import run_all
 
     run_dir = tmp_path_factory.mktemp("plan") / "run"
     run_all("smoke", TINY, run_dir, "cpu", until="train ddpm")
