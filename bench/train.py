@@ -57,8 +57,11 @@ class SyntheticWindows:
         return {k: v.index_select(0, idx) for k, v in self.windows.items()}
 
 
-def build_step(kind: str, cfg, graph, template, batch: int, device: torch.device, mode: str = "plain"):
-    """(model, the step, a FLOP-counting closure) for `mode` steps on `batch` windows, as the trainer builds them."""
+@contextlib.contextmanager
+def trainer_step(kind: str, cfg, graph, template, batch: int, device: torch.device, mode: str = "plain",
+                 compile_mode: str = "default", compile_scope: str = "blocks"):
+    """Yield (model, step(i): run the i-th step, FLOPs per step) for `mode` steps on `batch` synthetic windows, built
+    as the trainer builds them, inside their compile context."""
     torch.manual_seed(0)
     tcfg = cfg.train_config(kind)
     model = build_model(kind, cfg, graph).to(device).train()
@@ -75,25 +78,12 @@ def build_step(kind: str, cfg, graph, template, batch: int, device: torch.device
     set_capturable(optimizer, graphed, device)
     ema = EMA(model, tcfg.ema_decay) if tcfg.ema_decay > 0 else None
     autocast = autocast_for(device, True)
-
-    def flops() -> int:
-        few = data.get_batch(torch.arange(min(batch, 4), device=device))
-        with autocast():
-            loss, _ = module(few)
-        return count_flops(loss.backward) * batch // len(few["hist"])
-
-    return model, module, data, optimizer, ema, graphed, flops
-
-
-@contextlib.contextmanager
-def trainer_step(kind: str, cfg, graph, template, batch: int, device: torch.device, mode: str = "plain",
-                 compile_mode: str = "default", compile_scope: str = "blocks"):
-    """Yield (model, step(i): run the i-th step, FLOPs per step) for `mode` steps, inside their compile context."""
-    model, module, data, optimizer, ema, graphed, flops = build_step(kind, cfg, graph, template, batch, device, mode)
-    tcfg = cfg.train_config(kind)
     # FLOPs grow linearly with the batch: counted eagerly on a few windows, so a batch that only fits compiled can
     # still be measured.
-    flops_per_step = flops()
+    few = data.get_batch(torch.arange(min(batch, 4), device=device))
+    with autocast():
+        loss, _ = module(few)
+    flops_per_step = count_flops(loss.backward) * batch // len(few["hist"])
     optimizer.zero_grad(set_to_none=True)
     order = torch.randperm(1 << 20)
     scope = compile_scope if "compiled" in mode else None
@@ -101,7 +91,7 @@ def trainer_step(kind: str, cfg, graph, template, batch: int, device: torch.devi
         if graphed:
             step = GraphedStep(forward, model, optimizer, ema, tcfg.grad_clip, data, device, True, batch)
         else:
-            step = PlainStep(forward, model, optimizer, ema, tcfg.grad_clip, data, device, autocast_for(device, True))
+            step = PlainStep(forward, model, optimizer, ema, tcfg.grad_clip, data, device, autocast)
         yield model, lambda i: step(order[i * batch % len(order):][:batch]), flops_per_step
 
 

@@ -143,8 +143,9 @@ class GraphedStep:
         self.output: StepOutput | None = None  # the graph's static outputs
 
     def __call__(self, indices: torch.Tensor) -> StepOutput:
-        self.indices.copy_(_pinned(indices), non_blocking=True)
-        if not self.gather_in_graph:
+        if self.gather_in_graph:
+            self.indices.copy_(_pinned(indices), non_blocking=True)
+        else:
             fresh = batch_to_device(self.data.get_batch(indices), self.device)
             if self.batch is None:
                 self.batch = {k: v.clone() if torch.is_tensor(v) else v for k, v in fresh.items()}
@@ -155,10 +156,9 @@ class GraphedStep:
             self.ema_weight.fill_(self.ema.next_weight())
         self.steps += 1
         if not self.capture:
-            self.optimizer.zero_grad(set_to_none=True)
-            return self._body()
+            return self._eager_step()
         if self.steps <= WARMUP_STEPS:
-            return self._on_side_stream(self._warmup)
+            return self._on_side_stream(self._eager_step)
         if self.graph is None:
             self._record()
         self.graph.replay()
@@ -177,7 +177,8 @@ class GraphedStep:
         # side stream into the capture.
         return StepOutput(loss.detach(), grad_norm, metrics)
 
-    def _warmup(self) -> StepOutput:
+    def _eager_step(self) -> StepOutput:
+        """The body run now: a warm-up step, or every step without capture."""
         self.optimizer.zero_grad(set_to_none=True)
         return self._body()
 

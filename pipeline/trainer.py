@@ -78,7 +78,7 @@ class TrainConfig:
     ckpt_every: int = 500           # 0 = only at the end
     export_bf16: bool = False       # store the exported weights (last.pt) in bf16 to halve the file
     export_ema_only: bool = False   # with EMA on, last.pt keeps only the EMA weights (what sampling uses)
-    scale_fit_batches: int = 8      # training batches that fix the Residual DiT's S (and a fitted DDPM scale)
+    scale_fit_batches: int = 8      # training batches that fix the Residual DiT's residual scale S
     time_budget_s: float = 0.0      # > 0: after a short probe, shorten the run (and its cosine) to end in this time
     cache_prior: bool = False       # residual stage: roll the frozen prior out once per window (= --cache-prior)
     compile: bool = False           # run the training forward (loss) through torch.compile; the weights are the same
